@@ -2,6 +2,10 @@
 
 The CLI only dispatches: each command lives in ``workbench/commands/<module>.py`` as
 ``add_arguments``/``run`` around a library function. ``main(argv)`` takes a list so tests call it in-process.
+
+``key=value`` words are settings. A command module that takes them sets ``TAKES_OVERRIDES = True`` and hands
+them to the strict config loader (``workbench.config``), which rejects unknown keys naming the known ones;
+for every other command ``main`` rejects them here, before any work starts.
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
             mod.add_arguments(p)
-            p.set_defaults(_run=mod.run)
+            p.set_defaults(_run=mod.run, _takes_overrides=getattr(mod, "TAKES_OVERRIDES", False), _prog=p.prog)
         else:
             mods = {k: _load(v) for k, v in target.items()}
             mods = {k: m for k, m in mods.items() if m is not None}
@@ -61,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
             for k, mod in mods.items():
                 q = subsub.add_parser(k, help=mod.HELP, description=mod.HELP)
                 mod.add_arguments(q)
-                q.set_defaults(_run=mod.run)
+                q.set_defaults(_run=mod.run, _takes_overrides=getattr(mod, "TAKES_OVERRIDES", False), _prog=q.prog)
     return parser
 
 
@@ -78,6 +82,11 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         parser.error(f"unrecognized arguments: {' '.join(bad)}")
     args.overrides = list(getattr(args, "overrides", None) or []) + extra
+    if args.overrides and not args._takes_overrides:
+        keys = sorted({o.split("=", 1)[0] for o in args.overrides})
+        print(f"error: unknown key(s) {keys} for `{args._prog}`; known: [] (it takes no key=value settings, only "
+              f"the flags in `{args._prog} --help`)", file=sys.stderr)
+        return 2
     try:
         return int(args._run(args) or 0)
     except WorkbenchError as e:

@@ -1,7 +1,10 @@
 """Configs are dataclasses loaded from YAML (or dicts) with ``key=value`` overrides; unknown keys are errors.
 
-``load_config(MyConfig, "recipe.yaml", ["optim.lr=0.01"])`` builds nested dataclasses strictly, and
-``save_config(cfg, path)`` writes the resolved config beside an output so every artifact says how it was made.
+``load_config(MyConfig, "recipe.yaml", ["optim.lr=0.01"])`` builds nested dataclasses strictly (unknown keys,
+wrong types and values outside a ``Literal[...]`` are errors naming the key), and
+``save_config(cfg, path)`` writes the resolved config beside an output so every artifact says how it was made;
+``load_config(MyConfig, path)`` of that file gives back an equal config. ``check(cfg)`` applies the same
+checks to a config built in Python.
 """
 
 from __future__ import annotations
@@ -53,6 +56,11 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
     args = typing.get_args(tp)
     if tp is Any:
         return value
+    if origin is typing.Literal:
+        # Equal and of the same type: YAML's `true` must not pass for 1, nor 1 for 1.0.
+        if any(value == a and type(value) is type(a) for a in args):
+            return value
+        raise ConfigError(f"{where}: {value!r} is not one of {list(args)}")
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
@@ -123,6 +131,13 @@ def from_dict(cls: type[T], data: dict | None, where: str = "") -> T:
     post = getattr(obj, "validate", None)
     if callable(post):
         post()
+    return obj
+
+
+def check(obj: T) -> T:
+    """Check a config built in Python (nested dataclasses) as strictly as :func:`from_dict` checks YAML:
+    types, ``Literal`` choices and every ``validate()``. Returns ``obj``; raises ConfigError."""
+    from_dict(type(obj), to_dict(obj), type(obj).__name__)
     return obj
 
 

@@ -12,7 +12,6 @@ import json
 import shutil
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +26,6 @@ class Stage:
     argv: list[str]
     done_marker: str | None = None  # a path that exists once the stage has finished
     expect_rc: int = 0
-    after: Callable[[], None] | None = None
 
 
 def stages(out: Path, *, episodes: int, workers: int) -> list[Stage]:
@@ -42,9 +40,9 @@ def stages(out: Path, *, episodes: int, workers: int) -> list[Stage]:
         Stage("inspect --check: bundled nuScenes scene-0061 sample",
               ["inspect", str(ds / "nuscenes-scene0061.yaml"), "--check"]),
         Stage("inspect: bundled CARLA-style sample", ["inspect", str(ds / "carla-tiny.yaml")]),
-        Stage("build instruct: multi-view VLM data from DriveLM (qwen2.5-vl boxes)",
+        Stage("build instruct: DriveLM QA dialogues (qwen2.5-vl boxes)",
               ["build", "instruct", "--spec", str(ds / "drivelm-sample.yaml"), "--out", str(out / "instruct_drivelm"),
-               "box_format=qwen2.5-vl"], str(out / "instruct_drivelm" / "stats.json")),
+               "mode=drivelm_qa", "box_format=qwen2.5-vl"], str(out / "instruct_drivelm" / "stats.json")),
         Stage("build instruct: multi-frame VLM data from the simulator",
               ["build", "instruct", "--source", "native", "--input", str(sim), "--out", str(out / "instruct_sim"),
                "mode=multi_frame", "box_format=internvl"], str(out / "instruct_sim" / "stats.json")),
@@ -80,7 +78,7 @@ def run_demo(out: Path, *, episodes: int = 8, workers: int = 2, fresh: bool = Fa
     summary = {"out": str(out), "total_seconds": round(time.time() - t_start, 1), "stages": timings}
     (out / "demo_summary.json").write_text(json.dumps(summary, indent=1))
     print(f"\n=== demo finished in {summary['total_seconds']} s")
-    for name, rel in (("simulated logs", "sim"), ("instruction data (DriveLM)", "instruct_drivelm"),
+    for name, rel in (("simulated logs", "sim"), ("instruction data (DriveLM QA)", "instruct_drivelm"),
                       ("instruction data (sim, multi-frame)", "instruct_sim"), ("label preview (open in a browser)",
                       "preview/index.html"), ("contrastive sets", "contrastive"), ("memory bank", "memory")):
         if (out / rel).exists():

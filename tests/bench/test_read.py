@@ -7,10 +7,10 @@ from pathlib import Path
 import pytest
 
 from workbench.bench.read import bench_devkit_tables, bench_synthetic
-from workbench.bench.synthetic import make_carla_routes, make_nuscenes_tables
 from workbench.cli import main
 from workbench.logs.base import detect_source, open_reader
 from workbench.logs.check import check_episodes
+from workbench.testing.synthetic import make_carla_routes, make_nuscenes_tables
 
 REPO = Path(__file__).resolve().parents[2]
 

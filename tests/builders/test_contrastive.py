@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import yaml
 
-from workbench.bench.memory import synthetic_episode
 from workbench.builders.contrastive import (
     ContrastiveConfig,
     build_contrastive,
@@ -16,6 +15,7 @@ from workbench.errors import ConfigError
 from workbench.logs.native import write_episode
 from workbench.logs.schema import Camera, Controls, Frame
 from workbench.logs.spec import adhoc_spec
+from workbench.testing.drive_logs import synthetic_episode
 
 IMG = np.zeros((8, 8, 3), np.uint8)
 

@@ -106,7 +106,7 @@ def test_empty_scene_and_kinematics():
     assert "no critical" in render_summary(f, [], random.Random(0)).lower() or "nothing critical" in \
         render_summary(f, [], random.Random(0)).lower()
     clip = [frame([obj("lead", "car", 20.0 - 2 * k, 0.0, vx=6.0 - 1.0 * k)], index=k, ts=k * 500_000) for k in range(5)]
-    k = track_kinematics(clip, "lead", CriticalObjectPolicy())
+    k = track_kinematics(clip, "lead")
     assert k["trend"] == "decelerating" and k["range"] == "approaching"
     assert k["accel_mps2"] == pytest.approx(-2.0) and k["speed_mps"] == pytest.approx(2.0)
 
@@ -174,7 +174,7 @@ def test_range_trend_is_current():
     # An oncoming car passes ego: distance falls, then grows over the last step -> receding now.
     xs = [20.0, 12.0, 4.0, -0.5, -4.0]
     clip = [frame([obj("onc", "car", x, 3.2, vx=-8.0)], index=k, ts=k * 500_000) for k, x in enumerate(xs)]
-    k = track_kinematics(clip, "onc", CriticalObjectPolicy())
+    k = track_kinematics(clip, "onc")
     assert k["range"] == "receding" and k["trend"] == "constant" and k["speed_mps"] == pytest.approx(8.0)
     ctxs = critical_contexts(clip[-1], CriticalObjectPolicy())
     assert "has already passed ego" in reasoning(ctxs[0], clip[-1], random.Random(0)) or \

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-from workbench.bench.instruct import make_synthetic_log
 from workbench.builders.boxes import format_box, qwen_image_tokens
 from workbench.builders.instruct import (
     InstructConfig,
@@ -21,6 +20,7 @@ from workbench.builders.instruct import (
 from workbench.config import load_config
 from workbench.errors import ConfigError, LogError
 from workbench.logs.spec import adhoc_spec
+from workbench.testing.camera_logs import make_synthetic_log
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 SPLIT = ["split.mode=lists", "split.train=[ep000, ep001]", "split.val=[ep002]"]

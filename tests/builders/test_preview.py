@@ -7,12 +7,12 @@ import re
 import cv2
 import pytest
 
-from workbench.bench.instruct import make_synthetic_log
 from workbench.builders.instruct import InstructConfig, build_instruct, iter_rows
 from workbench.builders.preview import decode_box, render_preview
 from workbench.cli import main
 from workbench.errors import ConfigError
 from workbench.logs.spec import adhoc_spec
+from workbench.testing.camera_logs import make_synthetic_log
 
 
 @pytest.mark.parametrize("box_format", ["qwen2.5-vl", "internvl"])

@@ -4,8 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from workbench.bench.synthetic import make_nuscenes_tables
 from workbench.cli import main
+from workbench.testing.synthetic import make_nuscenes_tables
 
 
 def test_inspect_json_and_check_exit_codes(native_log, capsys):
@@ -197,7 +197,7 @@ def test_drivelm_bad_inputs(tmp_path, capsys):
 
 
 def test_text_output_caps_each_kind_of_problem():
-    from workbench.commands.inspect import format_problems
+    from workbench.logs.inspect import format_problems
 
     probs = [{"severity": "error", "message": f"'t{i}' points to no sample record", "file": "/d/sample.json",
               "record": f"s{i}", "field": "next"} for i in range(25)]

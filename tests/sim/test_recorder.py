@@ -17,6 +17,7 @@ import pytest
 from workbench.errors import ConfigError
 from workbench.logs.native import NativeReader, finished_episode_dirs
 from workbench.logs.schema import CATEGORIES, LANE_RELATIONS, META_ACTIONS, NAV_COMMANDS, Frame
+from workbench.sim.highway import SimConfig
 from workbench.sim.recorder import CollectConfig, collect, collection_stats, episode_seed, plan
 
 REPO = Path(__file__).resolve().parents[2]
@@ -25,7 +26,7 @@ SCENARIOS = ["highway", "merge", "roundabout", "intersection"]
 
 
 def _cfg(episodes: int = 4) -> CollectConfig:
-    return CollectConfig(scenarios=SCENARIOS, episodes=episodes, seed=11, sim=dict(SIM))
+    return CollectConfig(scenarios=SCENARIOS, episodes=episodes, seed=11, sim=SimConfig(**SIM))
 
 
 def _digest(ep_dir: Path) -> dict[str, str]:
@@ -199,7 +200,7 @@ def test_killed_collection_keeps_finished_episodes_and_resumes(collected, tmp_pa
     for d in finished_episode_dirs(collected):
         assert _digest(out / d.name) == _digest(d)
     with pytest.raises(ConfigError, match="different settings"):
-        collect(CollectConfig(scenarios=SCENARIOS, episodes=4, seed=12, sim=dict(SIM)), out, progress=False)
+        collect(CollectConfig(scenarios=SCENARIOS, episodes=4, seed=12, sim=SimConfig(**SIM)), out, progress=False)
 
 
 def test_headless_rendering_is_forced(monkeypatch, collected):

@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Literal, get_args
 
-BOX_FORMATS: tuple[str, ...] = ("qwen-vl", "qwen2-vl", "qwen2.5-vl", "internvl")
+BoxFormat = Literal["qwen-vl", "qwen2-vl", "qwen2.5-vl", "internvl"]
+BOX_FORMATS: tuple[str, ...] = get_args(BoxFormat)
 
 #: Qwen2-VL / Qwen2.5-VL image processor: 14 px patches merged 2×2, so sides are multiples of 28.
 QWEN_FACTOR = 28

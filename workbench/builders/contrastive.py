@@ -31,21 +31,22 @@ import shutil
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 from tqdm import tqdm
 
 from workbench.builders.labels import LabelConfig, label_episode
 from workbench.builders.positives import SIGMA_ACT, acc_positive_mask, act_positive_mask
-from workbench.config import save_config, to_dict
+from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError
 from workbench.logs.schema import Frame, ego_state_vector
 from workbench.logs.spec import DatasetSpec
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("parquet", "jsonl")
+Format = Literal["parquet", "jsonl"]
+FORMATS = get_args(Format)
 #: Camera names tried, in order, when no camera is configured ("the front camera").
 FRONT_CAMERAS = ("CAM_FRONT", "front", "rgb_front", "FRONT", "camera_front", "rgb")
 
@@ -65,7 +66,7 @@ class ContrastiveConfig:
     dataset_weights: dict[str, float] = field(default_factory=dict)
     require_images: bool = True  # skip frames without the chosen camera(s) (counted in stats)
     labels: LabelConfig = field(default_factory=LabelConfig)
-    format: str = "parquet"
+    format: Format = "parquet"
     overwrite: bool = False
     stats_max_queries: int = 4096  # queries sampled per split for the positive fractions
     stats_sigmas: list[float] = field(default_factory=lambda: [0.02, 0.04, 0.08])  # ACT fractions also at these
@@ -81,8 +82,6 @@ class ContrastiveConfig:
             raise ConfigError(f"sigma_act must be > 0, got {self.sigma_act}")
         if self.steer_bins < 1:
             raise ConfigError(f"steer_bins must be >= 1, got {self.steer_bins}")
-        if self.format not in FORMATS:
-            raise ConfigError(f"format {self.format!r} is not one of {FORMATS}")
         bad = {k: v for k, v in self.dataset_weights.items() if v < 0}
         if bad:
             raise ConfigError(f"dataset_weights must be >= 0, got {bad}")
@@ -280,7 +279,7 @@ def build_contrastive(specs: list[DatasetSpec], out_dir: str | os.PathLike, cfg:
     an existing finished folder is only replaced with ``cfg.overwrite``.
     """
     cfg = cfg or ContrastiveConfig()
-    cfg.validate()
+    check(cfg)
     if not specs:
         raise ConfigError("build contrastive: no input dataset")
     names = [s.name for s in specs]

@@ -724,7 +724,7 @@ def split_answer(text: str) -> tuple[str, str]:
 
 # ----------------------------------------------------------------------------------------------- multi-frame
 
-def track_kinematics(frames: Sequence[Frame], track_id: str, policy: CriticalObjectPolicy) -> dict:
+def track_kinematics(frames: Sequence[Frame], track_id: str) -> dict:
     """Speed (m/s), acceleration (m/s²), trend and range trend of ``track_id`` over ``frames`` (oldest first).
 
     Speeds come from the objects' velocities; ``trend`` is ``accelerating`` / ``decelerating`` /
@@ -761,7 +761,7 @@ def render_multiframe_summary(frames: Sequence[Frame], contexts: Sequence[Object
         return head + " " + rng.choice(["No critical objects in the clip.", "Nothing critical over the last frames."])
     items = []
     for i, c in enumerate(contexts, 1):
-        k = track_kinematics(frames, c.obj.track_id, policy=CriticalObjectPolicy())
+        k = track_kinematics(frames, c.obj.track_id)
         c.extra.update(k)
         props = object_properties(c, rng)
         kin = f"{k.get('speed_mps', c.speed_mps):.1f} m/s, {k.get('trend', 'constant')}, {k.get('range', 'steady')}"

@@ -59,9 +59,9 @@ import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
-from workbench.builders.boxes import BOX_FORMATS, box_inside, format_point, qwen_image_tokens
+from workbench.builders.boxes import BoxFormat, box_inside, format_point, qwen_image_tokens
 from workbench.builders.describe import (
     BoxStyle,
     CriticalObjectPolicy,
@@ -72,15 +72,17 @@ from workbench.builders.describe import (
     render_multiframe_summary,
 )
 from workbench.builders.shards import ItemOutput, WorkItem, run_shards
-from workbench.config import save_config, to_dict
+from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import write_bytes_atomic
 from workbench.logs.schema import QA_KINDS, Frame
 
 log = logging.getLogger(__name__)
 
-MODES = ("multi_view", "multi_frame", "drivelm_qa")
-RESIZE_MODES = ("square", "longest")
+Mode = Literal["multi_view", "multi_frame", "drivelm_qa"]
+ResizeMode = Literal["square", "longest"]
+MODES = get_args(Mode)
+RESIZE_MODES = get_args(ResizeMode)
 IMAGE_TOKEN = "<image>"
 #: Order of views in a sample when ``cameras`` is not given (others follow in the frame's order).
 CAMERA_ORDER = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_BACK")
@@ -99,11 +101,11 @@ _QUESTIONS_MF = ["These are the last {n} frames at {hz:g} Hz; the last one is cu
 class InstructConfig:
     """Config of ``workbench build instruct`` (key=value overrides apply; ``policy.*`` for selection)."""
 
-    mode: str = "multi_view"  # multi_view | multi_frame | drivelm_qa
-    box_format: str = "qwen2.5-vl"  # qwen-vl | qwen2-vl | qwen2.5-vl | internvl
+    mode: Mode = "multi_view"  # the default for every source (DriveLM too); drivelm_qa is asked for explicitly
+    box_format: BoxFormat = "qwen2.5-vl"
     cameras: list[str] | None = None  # views per sample, in order (None: the spec's, else every camera)
     image_size: int = 448  # px of the written images (0: copy the originals unchanged)
-    resize_mode: str = "square"  # square: image_size × image_size; longest: longest side = image_size
+    resize_mode: ResizeMode = "square"  # square: image_size × image_size; longest: longest side = image_size
     image_ext: str = ".jpg"
     jpeg_quality: int = 90
     num_frames: int = 5  # multi_frame: frames per sample (the last current)
@@ -127,12 +129,6 @@ class InstructConfig:
     overwrite: bool = False
 
     def validate(self) -> None:
-        if self.mode not in MODES:
-            raise ConfigError(f"mode {self.mode!r} is not one of {MODES}")
-        if self.box_format not in BOX_FORMATS:
-            raise ConfigError(f"box_format {self.box_format!r} is not one of {BOX_FORMATS}")
-        if self.resize_mode not in RESIZE_MODES:
-            raise ConfigError(f"resize_mode {self.resize_mode!r} is not one of {RESIZE_MODES}")
         if self.image_size < 0 or (0 < self.image_size < 28):
             raise ConfigError(f"image_size must be 0 (keep) or >= 28 px, got {self.image_size}")
         if self.image_ext.lower() not in (".jpg", ".jpeg", ".png"):
@@ -448,8 +444,6 @@ def validate_row(row: dict, record: str) -> None:
     if n_img != len(row["images"]):
         raise LogError(f"{n_img} {IMAGE_TOKEN} placeholders but {len(row['images'])} images", record=record, field="messages")
     roles = [m["role"] for m in msgs if m["role"] != "system"]
-    if msgs and msgs[0]["role"] == "system":
-        pass
     if not roles or roles[-1] != "assistant" or any(r != ("user", "assistant")[i % 2] for i, r in enumerate(roles)):
         raise LogError(f"roles must alternate user/assistant and end with assistant, got {roles}", record=record,
                        field="messages")
@@ -514,7 +508,7 @@ def _fingerprint(spec: Any, cfg: InstructConfig, items: list[WorkItem]) -> str:
 def build_instruct(spec: Any, out_dir: str | os.PathLike, cfg: InstructConfig, progress: bool = True) -> dict:
     """Build the instruction dataset of ``spec`` (a :class:`~workbench.logs.spec.DatasetSpec`) into
     ``out_dir``; resumable (same arguments -> finished shards are skipped, same bytes). Returns stats."""
-    cfg.validate()
+    check(cfg)
     out = Path(out_dir)
     if cfg.overwrite and (out / "shards").is_dir():
         # Only a folder this builder made is cleared (it has shards/), so stale shards never mix in.

@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+from typing import TypeVar
 
+from workbench.config import deep_merge, from_dict, load_yaml, parse_overrides, to_dict
 from workbench.errors import ConfigError
 from workbench.logs.spec import DatasetSpec, adhoc_spec, load_spec
+
+T = TypeVar("T")
 
 SOURCES = ("nuscenes", "lyft", "carla", "drivelm", "native")
 
@@ -48,3 +53,40 @@ def split_overrides(overrides: list[str] | None) -> tuple[list[str], list[str]]:
     for o in overrides or []:
         (spec if o.split("=", 1)[0].split(".", 1)[0] in SPEC_KEYS else builder).append(o)
     return spec, builder
+
+
+def job_from_args(cls: type[T], args: argparse.Namespace, section: str, builder_overrides: list[str] = (), *,
+                  inputs_required: bool = True) -> T:
+    """The job config of a build command (``workbench.jobs``): ``--config`` (a job YAML, e.g. a saved
+    ``OUT/config.yaml``), then the log-input flags (``--spec`` or ``--source/--input``, ``--mix``: they replace
+    the file's inputs), then ``key=value`` overrides: ``SECTION.K=V`` and ``spec.K=V`` as written, a bare spec key
+    (``split.*``, ``options.*``, ...) to the (first) spec, any other bare key to ``SECTION``; then
+    ``builder_overrides`` (from flags such as ``--workers``). Unknown keys are errors (``from_dict``)."""
+    job_keys = {f.name for f in dataclasses.fields(cls)}
+    inputs = "specs" if "specs" in job_keys else "spec"
+    data = load_yaml(args.config) if getattr(args, "config", None) else {}
+    spec_over, builder_over, job_over = [], [], []
+    for o in args.overrides or []:
+        top = o.split("=", 1)[0].split(".", 1)[0].strip()
+        (job_over if top in job_keys else spec_over if top in SPEC_KEYS else builder_over).append(o)
+    cli_specs = []
+    if args.spec or args.source or args.input:
+        cli_specs.append(to_dict(spec_from_args(args, spec_over)))
+    cli_specs += [to_dict(load_spec(m)) for m in getattr(args, "mix", None) or []]
+    if cli_specs:  # the command line's inputs replace the file's
+        data[inputs] = cli_specs if inputs == "specs" else cli_specs[0]
+    elif spec_over or args.cameras:  # they apply to the file's (first) spec
+        specs = data.get(inputs) if inputs == "specs" else [data.get(inputs)]
+        if not specs or not isinstance(specs[0], dict):
+            raise ConfigError("no log input: give --spec datasets/NAME.yaml, --source SOURCE --input PATH, or "
+                              f"--config with a {inputs}: section")
+        specs[0] = deep_merge(specs[0], parse_overrides(spec_over))
+        if args.cameras:
+            specs[0]["cameras"] = args.cameras.split(",")
+        data[inputs] = specs if inputs == "specs" else specs[0]
+    if inputs_required and not data.get(inputs):
+        raise ConfigError("no log input: give --spec datasets/NAME.yaml, --source SOURCE --input PATH, or "
+                          f"--config with a {inputs}: section")
+    data[section] = deep_merge(data.get(section) or {}, parse_overrides([*builder_over, *builder_overrides]))
+    data = deep_merge(data, parse_overrides(job_over))
+    return from_dict(cls, data, getattr(args, "config", None) or "")

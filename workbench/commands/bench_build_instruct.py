@@ -6,6 +6,7 @@ import argparse
 import json
 
 HELP = "benchmark build instruct (samples/s, images/s) against the cv2 image floor at 1 and 2 workers"
+TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,7 +24,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from workbench.bench.instruct import bench_build_instruct
+    from workbench.builders.instruct import InstructConfig
+    from workbench.config import load_config
     from workbench.fileio import write_json_atomic
+
+    load_config(InstructConfig, {}, args.overrides)  # a typo fails here, before the synthetic log is written
 
     res = bench_build_instruct(args.input, workers=tuple(int(w) for w in args.workers.split(",")),
                                n_episodes=args.episodes, n_frames=args.frames, width=args.width,

@@ -6,15 +6,18 @@ import argparse
 import json
 
 HELP = "build contrastive ACT/ACC sets (frames + ego state + steer/brake labels, split by episode) for the scene encoder"
+TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from workbench.commands._common import add_log_input_arguments
 
-    add_log_input_arguments(p)
+    add_log_input_arguments(p, required=False)
     p.add_argument("--mix", action="append", default=[], metavar="SPEC",
                    help="another dataset spec to mix in (repeatable); weights: dataset_weights.NAME=W")
     p.add_argument("--out", required=True, help="output folder (built atomically; never replaced without overwrite=true)")
-    p.add_argument("--config", help="YAML with ContrastiveConfig fields (key=value overrides win)")
+    p.add_argument("--config", help="job YAML with `specs:` and `contrastive:` sections, e.g. a finished build's "
+                                    "OUT/config.yaml (flags and key=value overrides win)")
     p.epilog = ("key=value overrides: spec keys (split.val_fraction=0.3, options.X=...) go to the input spec, all "
                 "others to the builder: --cameras A,B (or cameras=[A,B]) picks the record cameras (default: the front one); stride=2 sigma_act=0.04 steer_bins=20 balance=true "
                 "balance_power=1.0 dataset_weights.carla=1 dataset_weights.nuscenes=1 format=parquet|jsonl "
@@ -23,17 +26,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from workbench.builders.contrastive import ContrastiveConfig, build_contrastive
-    from workbench.commands._common import spec_from_args, split_overrides
-    from workbench.config import load_config
-    from workbench.logs.spec import load_spec
+    from workbench.builders.contrastive import build_contrastive
+    from workbench.commands._common import job_from_args
+    from workbench.jobs import ContrastiveJob
 
-    spec_over, builder_over = split_overrides(args.overrides)
-    specs = [spec_from_args(args, spec_over)] + [load_spec(s) for s in args.mix]
-    if args.cameras:  # the reader loads these cameras and every record uses all of them, in this order
-        builder_over.append(f"cameras=[{args.cameras}]")
-    cfg = load_config(ContrastiveConfig, args.config, builder_over)
-    stats = build_contrastive(specs, args.out, cfg)
+    # The reader loads --cameras and every record uses all of them, in this order.
+    flags = [f"cameras=[{args.cameras}]"] if args.cameras else []
+    job = job_from_args(ContrastiveJob, args, "contrastive", flags)
+    stats = build_contrastive(job.specs, args.out, job.contrastive)
     for split, st in stats["splits"].items():
         print(f"{split}: {st['records']} records from {st['episodes']} episodes; positives/query ACT "
               f"{st['positive_fraction']['act']:.3f} ACC {st['positive_fraction']['acc']:.3f}; "

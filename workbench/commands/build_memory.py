@@ -6,6 +6,7 @@ import argparse
 
 HELP = ("build the memory bank (D, ego text, reasoning R, decision S) from logs with a teacher "
         "(analytic | llm | import), optionally fast-system SFT examples (--fewshot) and reflection data (--reflection)")
+TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -16,7 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="another dataset spec whose experiences join the bank (repeatable; ids are prefixed by "
                         "each spec's name, so names must differ)")
     p.add_argument("--out", required=True, help="output folder; re-run with the same arguments to resume")
-    p.add_argument("--config", help="YAML with MemoryConfig fields (key=value overrides win)")
+    p.add_argument("--config", help="job YAML with `specs:` and `memory:` sections, e.g. a finished build's "
+                                    "OUT/config.yaml (flags and key=value overrides win)")
     p.add_argument("--teacher", choices=["analytic", "llm", "import"], help="same as teacher=NAME (default analytic)")
     p.add_argument("--workers", type=int, help="same as workers=N")
     p.add_argument("--fewshot", action="store_true", help="also write SFT examples (same as fewshot.enabled=true)")
@@ -24,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also write reflection prompts + corrected memories (same as reflection.enabled=true)")
     p.epilog = (
         "key=value overrides: spec keys (split.*, options.*) go to the input spec, the rest to MemoryConfig:\n"
-        "  teacher=analytic|llm|import  teacher_options.FIELD=V (the teacher's config, e.g. for llm the endpoint)\n"
+        "  teacher=analytic|llm|import  analytic.FIELD=V llm.FIELD=V (that teacher's config; llm: the endpoint, ...)\n"
         "  import_path=FILE (teacher=import: a LeapAD memory file)  expert_labels=auto|always|never\n"
         "  stride=1 accident_horizon_s=1.0 description_key=description batch_size=32 workers=1 shard_size=8\n"
         "  policy.FIELD=V (critical objects, as in build instruct)  labels.FIELD=V (meta-action thresholds)\n"
@@ -37,30 +39,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--reflection workers=2\n"
         "LLM teacher (the key is read from the environment variable NAMED by api_key_env, never written anywhere):\n"
         "  OPENAI_API_KEY=... workbench build memory --spec datasets/X.yaml --out data/memory teacher=llm \\\n"
-        "    teacher_options.base_url=https://api.openai.com/v1 teacher_options.model=gpt-4o \\\n"
-        "    teacher_options.api_key_env=OPENAI_API_KEY teacher_options.cache_dir=data/llm-cache")
+        "    llm.base_url=https://api.openai.com/v1 llm.model=gpt-4o \\\n"
+        "    llm.api_key_env=OPENAI_API_KEY llm.cache_dir=data/llm-cache")
     p.formatter_class = argparse.RawDescriptionHelpFormatter
 
 
 def run(args: argparse.Namespace) -> int:
-    from workbench.builders.memory.bank import MemoryConfig, build_memory
-    from workbench.commands._common import spec_from_args, split_overrides
-    from workbench.config import load_config
-    from workbench.logs.spec import load_spec
+    from workbench.builders.memory.bank import build_memory
+    from workbench.commands._common import job_from_args
+    from workbench.jobs import MemoryJob
 
-    spec_over, over = split_overrides(args.overrides)
-    if args.teacher:
-        over.append(f"teacher={args.teacher}")
-    if args.workers is not None:
-        over.append(f"workers={args.workers}")
-    if args.fewshot:
-        over.append("fewshot.enabled=true")
-    if args.reflection:
-        over.append("reflection.enabled=true")
-    cfg = load_config(MemoryConfig, args.config, over)
-    spec = spec_from_args(args, spec_over)
-    mixed = [load_spec(m) for m in args.mix]
-    stats = build_memory(([spec] if spec is not None else []) + mixed or None, args.out, cfg)
+    flags = [f"teacher={args.teacher}"] if args.teacher else []
+    flags += [f"workers={args.workers}"] if args.workers is not None else []
+    flags += ["fewshot.enabled=true"] if args.fewshot else []
+    flags += ["reflection.enabled=true"] if args.reflection else []
+    job = job_from_args(MemoryJob, args, "memory", flags, inputs_required=False)
+    stats = build_memory(job.specs or None, args.out, job.memory)
     b = stats.get("build", {})
     print(f"{stats['records']} experiences {stats['splits']} in {b.get('seconds')} s ({b.get('records_per_s')} records/s); "
           f"decisions {stats['decisions']}; teacher failures {stats['teacher_failed']}")

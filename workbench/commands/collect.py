@@ -8,50 +8,59 @@ import json
 from workbench.errors import ConfigError
 
 HELP = "collect labelled expert driving episodes from the highway-env simulator (native format, resumable)"
+TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    # Flags default to None: an unset flag leaves the CollectConfig field (the library's default, or --config's).
     p.add_argument("--sim", default="highway", choices=["highway"], help="simulator (only highway-env)")
-    p.add_argument("--scenario", default="highway",
-                   help="highway | merge | roundabout | intersection, or a comma list cycled over episodes, or 'all'")
-    p.add_argument("--episodes", type=int, default=4, help="number of episodes (default 4)")
-    p.add_argument("--seed", type=int, default=0, help="base seed; episode i uses a seed derived from (seed, i)")
+    p.add_argument("--config", help="YAML with CollectConfig fields, e.g. a finished collection's "
+                                    "OUT/collect_config.yaml (flags and key=value overrides win)")
+    p.add_argument("--scenario",
+                   help="highway | merge | roundabout | intersection, or a comma list cycled over episodes, or 'all' "
+                        "(default highway)")
+    p.add_argument("--episodes", type=int, help="number of episodes (default 4)")
+    p.add_argument("--seed", type=int, help="base seed (default 0); episode i uses a seed derived from (seed, i)")
     p.add_argument("--out", required=True, help="output folder (one sub-folder per episode); re-run to resume")
     p.add_argument("--workers", type=int, default=1,
                    help="parallel worker processes (spawned); one per core is the most that helps")
-    p.add_argument("--policy", default="expert", choices=["expert", "random"], help="ego policy (default expert)")
+    p.add_argument("--policy", choices=["expert", "random"], help="ego policy (default expert)")
     p.add_argument("--steps", type=int, help="decision steps per episode (2 Hz; default 40)")
     p.add_argument("--image-size", help="WIDTHxHEIGHT of the top-down image (default 640x360)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.epilog = "key=value overrides set SimConfig fields, e.g. sim.pixels_per_metre=4 sim.vehicles=10"
+    p.epilog = ("key=value overrides set CollectConfig fields, e.g. sim.pixels_per_metre=4 sim.vehicles=10 "
+                "episodes=8. Re-collect a finished collection elsewhere: workbench collect --config "
+                "runs/sim/collect_config.yaml --out runs/sim2")
 
 
-def _sim_fields(args: argparse.Namespace) -> dict:
-    from workbench.config import parse_overrides
+def collect_config_from_args(args: argparse.Namespace):
+    """The :class:`~workbench.sim.recorder.CollectConfig` of the command line (strict: a typo is an error)."""
+    from workbench.config import load_config
+    from workbench.sim import SCENARIOS
+    from workbench.sim.recorder import CollectConfig
 
-    over = parse_overrides(args.overrides)
-    unknown = sorted(set(over) - {"sim"})
-    if unknown:
-        raise ConfigError(f"unknown override(s) {unknown}; collect takes sim.FIELD=VALUE")
-    sim = dict(over.get("sim", {}))
+    flags: list[str] = []
+    if args.scenario:
+        names = list(SCENARIOS) if args.scenario == "all" else [s.strip() for s in args.scenario.split(",") if s.strip()]
+        flags.append(f"scenarios=[{', '.join(names)}]")
+    for name in ("episodes", "seed", "policy"):
+        if getattr(args, name) is not None:
+            flags.append(f"{name}={getattr(args, name)}")
     if args.steps is not None:
-        sim["steps"] = args.steps
+        flags.append(f"sim.steps={args.steps}")
     if args.image_size:
         try:
             w, h = (int(v) for v in args.image_size.lower().split("x"))
         except ValueError:
             raise ConfigError(f"--image-size {args.image_size!r} is not WIDTHxHEIGHT") from None
-        sim["image_width"], sim["image_height"] = w, h
-    return sim
+        flags += [f"sim.image_width={w}", f"sim.image_height={h}"]
+    return load_config(CollectConfig, args.config, [*args.overrides, *flags])
 
 
 def run(args: argparse.Namespace) -> int:
-    from workbench.sim import SCENARIOS
-    from workbench.sim.recorder import CollectConfig, collect, format_stats, write_stats
+    from workbench.sim.recorder import collect, format_stats, write_stats
 
-    scenarios = list(SCENARIOS) if args.scenario == "all" else [s.strip() for s in args.scenario.split(",") if s.strip()]
-    cfg = CollectConfig(scenarios=scenarios, episodes=args.episodes, seed=args.seed, policy=args.policy,
-                        sim=_sim_fields(args))
+    cfg = collect_config_from_args(args)
     summary = collect(cfg, args.out, workers=args.workers, progress=not args.no_progress)
     print(f"collected {summary['written']} episode(s) ({summary['frames']} frames, {summary['frames_per_s']} frames/s), "
           f"{summary['skipped']} already finished, in {summary['out']}")

@@ -31,7 +31,6 @@ CAN_BLACKLIST: frozenset[int] = frozenset({
 VEHICLE_MONITOR_MISSING: frozenset[int] = frozenset({419})
 
 REQUIRED_FIELDS = ("utime", "vehicle_speed", "steering", "brake", "brake_switch", "throttle")
-CONTINUOUS = ("vehicle_speed", "steering", "brake", "throttle")
 SWITCHES = ("brake_switch",)
 _RANGES = {"steering": (-800.0, 800.0), "brake": (0.0, 200.0), "throttle": (0.0, 1000.0),
            "vehicle_speed": (-50.0, 300.0), "brake_switch": (0.0, 4.0)}

@@ -118,6 +118,8 @@ def adhoc_spec(source: str, input_path: str, cameras: list[str] | None = None,
     unless they name a spec key such as ``split.val_fraction``)."""
     over = parse_overrides(overrides)
     top = {k: over.pop(k) for k in list(over) if k in ("split", "name", "cameras")}
+    nested = over.pop("options", None) or {}
+    options = deep_merge(over, nested)  # `options.K=V` and a bare `K=V` alike
     data = deep_merge({"name": Path(input_path).name or "adhoc", "source": source, "input": str(input_path),
-                       "cameras": cameras, "options": over}, top)
+                       "cameras": cameras, "options": options}, top)
     return from_dict(DatasetSpec, data, "command line")

@@ -17,18 +17,19 @@ import multiprocessing as mp
 import time
 from collections import Counter
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
-from workbench.config import from_dict, save_config, to_dict
+from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError
 from workbench.fileio import write_json_atomic
 from workbench.logs.native import EPISODE_FILE, FRAMES_FILE, finished_episode_dirs
 from workbench.logs.schema import META_ACTIONS, Camera, Controls, Ego, Episode, Frame, Object
 from workbench.sim import SCENARIOS
+from workbench.sim.highway import SimConfig
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +45,8 @@ class CollectConfig:
     scenarios: list[str] = field(default_factory=lambda: ["highway"])
     episodes: int = 4
     seed: int = 0
-    policy: str = "expert"  # expert | random
-    sim: dict[str, Any] = field(default_factory=dict)  # SimConfig fields except scenario (steps, image_width, ...)
+    policy: Literal["expert", "random"] = "expert"
+    sim: SimConfig = field(default_factory=SimConfig)  # every episode's settings; its scenario comes from scenarios
 
     def validate(self) -> None:
         bad = [s for s in self.scenarios if s not in SCENARIOS]
@@ -53,16 +54,12 @@ class CollectConfig:
             raise ConfigError(f"scenario(s) {bad or self.scenarios} not in {SCENARIOS}")
         if self.episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
-        if "scenario" in self.sim:
-            raise ConfigError("sim.scenario is set by scenarios, not sim")
-        if self.policy not in ("expert", "random"):
-            raise ConfigError(f"policy {self.policy!r} is not one of ['expert', 'random']")
+        if self.sim.scenario != SimConfig.scenario:
+            raise ConfigError("sim.scenario is set by scenarios (--scenario), not sim")
         self.sim_config(self.scenarios[0])  # checks the sim fields
 
-    def sim_config(self, scenario: str):
-        from workbench.sim.highway import SimConfig
-
-        return from_dict(SimConfig, {**self.sim, "scenario": scenario}, "sim")
+    def sim_config(self, scenario: str) -> SimConfig:
+        return check(replace(self.sim, scenario=scenario))
 
 
 @dataclass(frozen=True)
@@ -264,10 +261,10 @@ def _exit_with_parent(parent: int) -> None:
 
 
 def _worker(args: tuple) -> dict[str, Any]:
-    task, sim_fields, out_dir, policy, write_thread = args
-    from workbench.sim.highway import HighwaySim, SimConfig
+    task, sim_cfg, out_dir, policy, write_thread = args
+    from workbench.sim.highway import HighwaySim
 
-    cfg = from_dict(SimConfig, {**sim_fields, "scenario": task.scenario}, "sim")
+    cfg = replace(sim_cfg, scenario=task.scenario)
     key = repr(cfg)  # one simulator per distinct config, reused across episodes (reset re-seeds everything)
     if key not in _WORKER_SIMS:
         _WORKER_SIMS[key] = sim = HighwaySim(cfg)
@@ -310,7 +307,7 @@ def collect(cfg: CollectConfig, out_dir: str | Path, *, workers: int = 1, progre
     """Collect ``cfg.episodes`` episodes into ``out_dir`` (skipping finished ones); returns a summary."""
     from tqdm import tqdm
 
-    cfg.validate()
+    check(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, cfg)

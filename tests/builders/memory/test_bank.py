@@ -4,7 +4,6 @@ import shutil
 import numpy as np
 import pytest
 
-from workbench.bench.memory import synthetic_episode, write_synthetic_logs
 from workbench.builders.memory.bank import MemoryBank, MemoryConfig, build_memory, ego_text, experience_dict
 from workbench.builders.memory.record import Experience
 from workbench.config import load_config
@@ -12,6 +11,7 @@ from workbench.errors import ConfigError, LogError
 from workbench.logs.native import write_episode
 from workbench.logs.schema import Ego, Frame
 from workbench.logs.spec import adhoc_spec
+from workbench.testing.drive_logs import synthetic_episode, write_synthetic_logs
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@ import json
 import numpy as np
 import pytest
 
-from workbench.bench.memory import write_synthetic_logs
 from workbench.builders.memory.bank import MemoryBank, MemoryConfig, build_memory
 from workbench.builders.memory.fewshot import (
     SYSTEM_PROMPT,
@@ -19,6 +18,7 @@ from workbench.config import load_config
 from workbench.errors import ConfigError
 from workbench.logs.schema import META_ACTIONS
 from workbench.logs.spec import adhoc_spec
+from workbench.testing.drive_logs import write_synthetic_logs
 
 
 @pytest.fixture(scope="module")

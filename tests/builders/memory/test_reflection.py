@@ -2,7 +2,6 @@ import json
 
 import pytest
 
-from workbench.bench.memory import synthetic_episode, write_synthetic_logs
 from workbench.builders.memory.bank import MemoryBank, MemoryConfig, build_memory
 from workbench.builders.memory.reflection import (
     ReflectionConfig,
@@ -16,6 +15,7 @@ from workbench.config import load_config
 from workbench.errors import ConfigError
 from workbench.logs.schema import Box3D, Ego, Frame, Object
 from workbench.logs.spec import adhoc_spec
+from workbench.testing.drive_logs import synthetic_episode, write_synthetic_logs
 
 
 def frames_at(hz, seconds):

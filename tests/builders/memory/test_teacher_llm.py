@@ -324,18 +324,18 @@ def test_key_echoed_in_a_reply_is_redacted(server, key_env, tmp_path):
 
 
 def test_build_memory_cli_with_llm_teacher(server, key_env, tmp_path, capsys, caplog):
-    """``workbench build memory teacher=llm teacher_options.…`` end to end: wiring, and no key in any file."""
-    from workbench.bench.memory import write_synthetic_logs
+    """``workbench build memory teacher=llm llm.…`` end to end: wiring, and no key in any file."""
     from workbench.builders.memory.bank import MemoryBank
     from workbench.cli import main
+    from workbench.testing.drive_logs import write_synthetic_logs
 
     caplog.set_level(logging.DEBUG)
     logs = write_synthetic_logs(tmp_path / "logs", 2, 8)
     port = server.server_address[1]
     argv = ["build", "memory", "--source", "native", "--input", str(logs), "--out", str(tmp_path / "bank"),
-            "teacher=llm", f"teacher_options.base_url=http://127.0.0.1:{port}/v1", f"teacher_options.api_key_env={KEY_ENV}",
-            "teacher_options.model=test-model", "teacher_options.max_retries=0", "teacher_options.on_disagreement=keep",
-            f"teacher_options.cache_dir={tmp_path / 'cache'}", "expert_labels=never"]
+            "teacher=llm", f"llm.base_url=http://127.0.0.1:{port}/v1", f"llm.api_key_env={KEY_ENV}",
+            "llm.model=test-model", "llm.max_retries=0", "llm.on_disagreement=keep",
+            f"llm.cache_dir={tmp_path / 'cache'}", "expert_labels=never"]
     assert main(argv) == 0
     bank = MemoryBank.load(tmp_path / "bank")
     assert len(bank) == 16 and {e.origin for e in bank} == {"llm"} and {e.decision for e in bank} == {"AC"}

@@ -45,7 +45,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -54,9 +54,10 @@ from workbench.builders.labels import LabelConfig, label_episode
 from workbench.builders.memory.fewshot import FewShotConfig
 from workbench.builders.memory.record import Experience, SourceRef
 from workbench.builders.memory.reflection import ReflectionConfig
-from workbench.builders.memory.teachers import TeachRequest, TeachResult, get_teacher
+from workbench.builders.memory.teacher_llm import LLMTeacherConfig
+from workbench.builders.memory.teachers import AnalyticTeacherConfig, TeachRequest, TeachResult, get_teacher
 from workbench.builders.shards import ItemOutput, WorkItem, run_shards
-from workbench.config import save_config, to_dict
+from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import atomic_path, write_json_atomic, write_jsonl_atomic
 from workbench.logs.schema import Episode, Frame, ego_state_vector
@@ -68,8 +69,10 @@ BANK_FILE = "bank.jsonl"
 TOKENS_FILE = "tokens.npy"
 STATS_FILE = "stats.json"
 CONFIG_FILE = "config.yaml"
-TEACHER_CHOICES = ("analytic", "llm", "import")
-EXPERT_LABEL_MODES = ("auto", "always", "never")
+TeacherName = Literal["analytic", "llm", "import"]
+ExpertLabels = Literal["auto", "always", "never"]
+TEACHER_CHOICES = get_args(TeacherName)
+EXPERT_LABEL_MODES = get_args(ExpertLabels)
 
 _NAV_TEXT = {"LEFT": "turn left at the next intersection", "RIGHT": "turn right at the next intersection",
              "STRAIGHT": "go straight at the next intersection", "LANE_FOLLOW": "follow the lane",
@@ -86,10 +89,11 @@ def _memory_policy() -> CriticalObjectPolicy:
 class MemoryConfig:
     """Options of ``workbench build memory`` (seconds, m/s)."""
 
-    teacher: str = "analytic"  # analytic | llm | import
-    teacher_options: dict[str, Any] = field(default_factory=dict)  # the teacher's own config fields
+    teacher: TeacherName = "analytic"
+    analytic: AnalyticTeacherConfig = field(default_factory=AnalyticTeacherConfig)  # teacher=analytic's config
+    llm: LLMTeacherConfig = field(default_factory=LLMTeacherConfig)  # teacher=llm's config (endpoint, model, ...)
     import_path: str | None = None  # teacher=import: the LeapAD memory file/folder to import
-    expert_labels: str = "auto"  # auto: use the expert label where the log has controls/trajectory; always; never
+    expert_labels: ExpertLabels = "auto"  # auto: use the expert label where the log has controls/trajectory; always; never
     policy: CriticalObjectPolicy = field(default_factory=_memory_policy)
     labels: LabelConfig = field(default_factory=LabelConfig)
     description_key: str = "description"  # frame.extras key of a VLM's scene summary (preferred over templates)
@@ -108,12 +112,8 @@ class MemoryConfig:
     export_leapad: bool = False
 
     def validate(self) -> None:
-        if self.teacher not in TEACHER_CHOICES:
-            raise ConfigError(f"teacher {self.teacher!r} is not one of {TEACHER_CHOICES}")
         if self.teacher == "import" and not self.import_path:
             raise ConfigError("teacher=import needs import_path=FILE (a LeapAD memory file)")
-        if self.expert_labels not in EXPERT_LABEL_MODES:
-            raise ConfigError(f"expert_labels {self.expert_labels!r} is not one of {EXPERT_LABEL_MODES}")
         for name in ("stride", "batch_size", "workers", "shard_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -213,9 +213,10 @@ _TEACHERS: dict[str, Any] = {}
 
 def _teacher(cfg: MemoryConfig):
     """One teacher per process (built lazily in each worker)."""
-    key = json.dumps([cfg.teacher, cfg.teacher_options], sort_keys=True, default=str)
+    options = getattr(cfg, cfg.teacher)  # the teacher's own section: cfg.analytic or cfg.llm
+    key = json.dumps([cfg.teacher, to_dict(options)], sort_keys=True, default=str)
     if key not in _TEACHERS:
-        _TEACHERS[key] = get_teacher(cfg.teacher, cfg.teacher_options or None)
+        _TEACHERS[key] = get_teacher(cfg.teacher, options)
     return _TEACHERS[key]
 
 
@@ -298,6 +299,9 @@ def _fingerprint(cfg: MemoryConfig, specs: list[DatasetSpec]) -> str:
     d = to_dict(cfg)
     for k in ("workers", "overwrite", "fewshot", "skip_bad", "export_leapad"):
         d.pop(k, None)
+    for k in ("analytic", "llm"):  # only the chosen teacher's section changes the rows
+        if k != cfg.teacher:
+            d.pop(k)
     if not cfg.reflection.enabled:
         d.pop("reflection", None)
     blob = json.dumps({"cfg": d, "specs": [to_dict(s) for s in specs]}, sort_keys=True, default=str)
@@ -450,8 +454,7 @@ def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os
     ``spec`` may be ``None`` only with ``teacher=import``. A finished bank (``stats.json`` present) is never
     replaced unless ``cfg.overwrite``.
     """
-    cfg = cfg or MemoryConfig()
-    cfg.validate()
+    cfg = check(cfg or MemoryConfig())
     specs = [] if spec is None else (list(spec) if isinstance(spec, (list, tuple)) else [spec])
     out = Path(out_dir)
     if (out / STATS_FILE).exists() and not cfg.overwrite:

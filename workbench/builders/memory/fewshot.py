@@ -27,7 +27,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from workbench.builders.memory.record import Experience
 from workbench.builders.memory.teachers import ACTION_WORDS, RULES
@@ -46,9 +46,9 @@ class FewShotConfig:
 
     enabled: bool = False
     k: int = 3  # retrieved experiences per example
-    key: str = "auto"  # auto | tokens | text | ego
+    key: Literal["auto", "tokens", "text", "ego"] = "auto"  # see retrieval.make_key
     tokens: str | None = None  # .npy of scene tokens aligned with bank.jsonl rows (for key=tokens/auto)
-    backend: str = "auto"  # auto | exact | faiss
+    backend: Literal["auto", "exact", "faiss"] = "auto"
     batch_size: int = 64  # text-embedding batch
     include_accidents: bool = False  # also make examples whose target decision led to an accident
     pool_splits: list[str] = field(default_factory=lambda: ["train"])  # exemplar sources (never the eval split)

@@ -48,7 +48,7 @@ import urllib.request
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 from tqdm import tqdm
 
@@ -59,7 +59,8 @@ from workbench.logs.schema import META_ACTIONS
 
 logger = logging.getLogger(__name__)
 
-ON_DISAGREEMENT = ("explain", "keep", "fail")
+OnDisagreement = Literal["explain", "keep", "fail"]
+ON_DISAGREEMENT = get_args(OnDisagreement)
 
 
 @dataclass
@@ -78,7 +79,7 @@ class LLMTeacherConfig:
     concurrency: int = 4  # requests in flight at most
     cache_dir: str | None = None  # None = no cache
     actions: list[str] = field(default_factory=lambda: list(META_ACTIONS))  # allowed decisions
-    on_disagreement: str = "explain"  # one of ON_DISAGREEMENT, see the module docstring
+    on_disagreement: OnDisagreement = "explain"  # see the module docstring
     system_prompt: str | None = None  # None = :func:`default_system_prompt` for ``actions``
 
     def validate(self) -> None:
@@ -87,8 +88,6 @@ class LLMTeacherConfig:
         bad = [a for a in self.actions if a not in META_ACTIONS]
         if bad or not self.actions:
             raise ConfigError(f"teacher.actions {self.actions!r} must be a non-empty subset of {META_ACTIONS}")
-        if self.on_disagreement not in ON_DISAGREEMENT:
-            raise ConfigError(f"teacher.on_disagreement {self.on_disagreement!r} is not one of {ON_DISAGREEMENT}")
         for name in ("timeout_s", "max_tokens", "concurrency"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"teacher.{name} must be > 0, got {getattr(self, name)!r}")

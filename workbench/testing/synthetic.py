@@ -15,7 +15,7 @@ deterministically (no pixels are read by the readers, so images are placeholders
 
 Example::
 
-    python -c "from workbench.bench.synthetic import make_nuscenes_tables as m; m('/tmp/nus', n_scenes=20)"
+    python -c "from workbench.testing.synthetic import make_nuscenes_tables as m; m('/tmp/nus', n_scenes=20)"
 """
 
 from __future__ import annotations
