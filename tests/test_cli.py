@@ -1,0 +1,47 @@
+"""Every command rejects an unknown ``key=value`` setting, naming the key and the known keys, before any work."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from workbench.cli import COMMANDS, _load, main
+
+REPO = Path(__file__).resolve().parents[1]
+SPEC = str(REPO / "datasets" / "carla-tiny.yaml")
+
+#: The smallest valid argv of each command (``{tmp}`` is a fresh folder). A new command needs a row here.
+ARGV: dict[str, list[str]] = {
+    "inspect": ["inspect", SPEC],
+    "collect": ["collect", "--out", "{tmp}/c", "--episodes", "1", "--steps", "2", "--no-progress"],
+    "build instruct": ["build", "instruct", "--spec", SPEC, "--out", "{tmp}/i"],
+    "build contrastive": ["build", "contrastive", "--spec", SPEC, "--out", "{tmp}/c"],
+    "build memory": ["build", "memory", "--spec", SPEC, "--out", "{tmp}/m"],
+    "preview": ["preview", "{tmp}/none"],
+    "bench read": ["bench", "read", "--out", "{tmp}/r.json", "--no-synthetic", "--no-projection"],
+    "bench collect": ["bench", "collect", "--out", "{tmp}/c.json", "--episodes", "1", "--steps", "2"],
+    "bench build-instruct": ["bench", "build-instruct", "--out", "{tmp}/b.json", "--work-dir", "{tmp}/w"],
+    "bench build-memory": ["bench", "build-memory", "--out", "{tmp}/m.json", "--records", "10"],
+}
+
+
+def _commands() -> list[str]:
+    out = []
+    for name, target in COMMANDS.items():
+        subs = {name: target} if isinstance(target, str) else {f"{name} {k}": v for k, v in target.items()}
+        out += [full for full, module in subs.items() if _load(module) is not None]
+    return out
+
+
+def test_every_command_has_a_row():
+    assert sorted(set(_commands()) - set(ARGV)) == []
+
+
+@pytest.mark.parametrize("command", _commands())
+def test_unknown_key_is_rejected(command, tmp_path, capsys):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in ARGV[command]] + ["typo=1"]
+    assert main(argv) != 0
+    err = capsys.readouterr().err
+    assert "typo" in err and "known" in err, err
+    assert not any(tmp_path.iterdir()), "work started before the typo was reported"
