@@ -1,4 +1,5 @@
-"""Shared fixtures: paths of the committed fixtures and a small synthetic native log."""
+"""Shared fixtures: paths of the committed fixtures, a small synthetic native log, and the tiny models of
+:mod:`workbench.testing` (each built once per test run, session-scoped, into a temporary folder)."""
 
 from __future__ import annotations
 
@@ -69,3 +70,43 @@ def native_log(tmp_path: Path) -> Path:
 def episode_factory():
     """``episode_factory(episode_id, n, ...) -> (Episode, {index: {camera: RGB array}})``."""
     return make_episode
+
+
+@pytest.fixture(scope="session")
+def tiny_qwen25vl_processor_dir(tmp_path_factory) -> Path:
+    """A tiny Qwen2.5-VL processor folder (tokenizer + image processor, pixel bounds 56²..448²)."""
+    from workbench.testing.tiny_models import build_tiny_qwen25vl_processor
+
+    out = tmp_path_factory.mktemp("tiny_qwen25vl_processor")
+    build_tiny_qwen25vl_processor(out, min_pixels=56 * 56, max_pixels=448 * 448)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_qwen25vl_dir(tmp_path_factory) -> Path:
+    """A random-weight tiny Qwen2.5-VL model + processor folder (pixel bounds 56²..112²: 16 tokens per image)."""
+    from workbench.testing.tiny_models import build_tiny_qwen25vl_model
+
+    out = tmp_path_factory.mktemp("tiny_qwen25vl")
+    build_tiny_qwen25vl_model(out, min_pixels=56 * 56, max_pixels=112 * 112)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_causal_lm_dir(tmp_path_factory) -> Path:
+    """A random-weight tiny Qwen2 causal LM + ChatML tokenizer folder (AutoModelForCausalLM / AutoTokenizer)."""
+    from workbench.testing.tiny_models import build_tiny_causal_lm
+
+    out = tmp_path_factory.mktemp("tiny_causal_lm")
+    build_tiny_causal_lm(out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_vit_dir(tmp_path_factory) -> Path:
+    """A random-weight tiny torchvision ViT (2 layers, width 64, 32 px) as config.json + model.safetensors."""
+    from workbench.testing.tiny_vision import build_tiny_vit
+
+    out = tmp_path_factory.mktemp("tiny_vit")
+    build_tiny_vit(out)
+    return out

@@ -49,10 +49,10 @@ def built(spec, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def tiny_processor(tmp_path_factory):
-    from workbench.testing.tiny_models import build_tiny_qwen25vl_processor
+def tiny_processor(tiny_qwen25vl_processor_dir):
+    from transformers import AutoProcessor
 
-    return build_tiny_qwen25vl_processor(tmp_path_factory.mktemp("tiny"), min_pixels=56 * 56, max_pixels=448 * 448)
+    return AutoProcessor.from_pretrained(tiny_qwen25vl_processor_dir)
 
 
 def test_multi_view_golden(built, log_dir):
@@ -200,9 +200,7 @@ def test_cutoff_and_processor(spec, tiny_processor, tmp_path):
 
 
 def test_carla_fixture(tmp_path):
-    src = FIXTURES / "carla_tiny"
-    if not src.exists():
-        pytest.skip("tests/fixtures/carla_tiny is not present")
+    src = FIXTURES / "carla_tiny"  # a committed fixture: missing means a broken checkout, so no skip
     spec = adhoc_spec("carla", str(src), overrides=["split.mode=lists", "split.train=[weather_1/Town03_route_02]"])
     out = tmp_path / "carla"
     build_instruct(spec, out, InstructConfig(box_format="qwen2-vl", include_empty=False), progress=False)
@@ -217,14 +215,12 @@ def test_carla_fixture(tmp_path):
 
 def test_drivelm_fixture(tmp_path):
     src = FIXTURES / "drivelm"
-    if not (src / "data").exists():
-        pytest.skip("tests/fixtures/drivelm is not present yet (DriveLM reader fixture)")
+    assert (src / "data").is_dir(), f"{src}/data is missing: a broken checkout"
     from workbench.logs.drivelm import find_ctags
 
     spec = adhoc_spec("drivelm", str(src))
     frames = [f for ep in spec.reader().iter_episodes() for f in ep.frames if "CAM_FRONT" in f.cameras]
-    if not frames:
-        pytest.skip("the DriveLM fixture has no CAM_FRONT images")
+    assert frames, "the DriveLM fixture has CAM_FRONT images"
     out = tmp_path / "dl"
     cfg = InstructConfig(mode="drivelm_qa", cameras=["CAM_FRONT"], skip_bad=True, qa_turns_per_sample=0)
     stats = build_instruct(spec, out, cfg, progress=False)
@@ -270,13 +266,13 @@ def test_bench_smoke(tmp_path):
     assert run["ratio"] == pytest.approx(run["images_per_s"] / run["floor_images_per_s"], rel=0.01)
 
 
-def test_tiny_model_trains_on_a_sample(built, tmp_path):
+def test_tiny_model_trains_on_a_sample(built, tiny_qwen25vl_dir):
     import torch
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from workbench.testing.tiny_models import build_tiny_qwen25vl_model
-
-    model, proc = build_tiny_qwen25vl_model(tmp_path / "tiny", min_pixels=56 * 56, max_pixels=112 * 112)
-    assert (tmp_path / "tiny" / "config.json").exists() and (tmp_path / "tiny" / "model.safetensors").exists()
+    assert (tiny_qwen25vl_dir / "config.json").exists() and (tiny_qwen25vl_dir / "model.safetensors").exists()
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_qwen25vl_dir)
+    proc = AutoProcessor.from_pretrained(tiny_qwen25vl_dir)
     row = next(iter_rows(built, "train"))
     enc = proc.apply_chat_template(to_hf_messages(row, built), tokenize=True, return_dict=True,
                                    return_assistant_tokens_mask=True, return_tensors="pt")
@@ -302,12 +298,7 @@ def test_overwrite_rebuilds_cleanly(spec, tmp_path):
 
 def test_nuscenes_fixture_golden(tmp_path):
     src = FIXTURES / "nuscenes_tables_scene0061"
-    try:
-        from workbench.logs import nuscenes  # noqa: F401
-    except ModuleNotFoundError:
-        pytest.skip("workbench/logs/nuscenes.py is not there yet")
-    if not src.exists():
-        pytest.skip("tests/fixtures/nuscenes_tables_scene0061 is not present")
+    assert src.is_dir(), f"{src} is missing: a broken checkout"
     spec = adhoc_spec("nuscenes", str(src), overrides=["split.mode=fraction", "split.val_fraction=0"])
     frame = next(spec.reader().iter_episodes()).frames[0]
     out = tmp_path / "nus"

@@ -336,7 +336,6 @@ def _write_nuscenes_tables(root: Path, tokens: list[str], t0_us: list[int]) -> P
 
 
 def test_join_with_nuscenes_tables(tmp_path):
-    pytest.importorskip("workbench.logs.nuscenes")
     path = _copy_fixture(tmp_path)
     data = json.loads(path.read_text())
     kf = data[SCENE]["key_frames"][WITH_IMAGES]

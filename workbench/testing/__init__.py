@@ -1,1 +1,11 @@
-"""Test helpers that ship with the package (tiny local models; see :mod:`workbench.testing.tiny_models`)."""
+"""Test assets that ship with the package, all built locally (nothing is downloaded):
+
+* :mod:`workbench.testing.tiny_models` - a locally trained tokenizer, a tiny Qwen2.5-VL (processor + model) and
+  a tiny Qwen2 causal LM with a ChatML template.
+* :mod:`workbench.testing.tiny_vision` - a tiny torchvision ViT backbone saved as safetensors.
+* :mod:`workbench.testing.synthetic` - nuScenes-scale table sets and CARLA route folders (``bench read``).
+* :mod:`workbench.testing.camera_logs` - a multi-camera native log with known geometry (instruction builder).
+* :mod:`workbench.testing.drive_logs` - image-less highway-like episodes (memory and contrastive builders).
+
+``tests/conftest.py`` builds each model once per test run (session-scoped fixtures).
+"""

@@ -14,6 +14,13 @@ processor and a random-weight Qwen2.5-VL model, all saved to disk and loaded bac
   processor; returns the reloaded processor.
 * :func:`build_tiny_qwen25vl_model(out_dir)` — processor + ``Qwen2_5_VLForConditionalGeneration`` with
   random weights (hidden 64, 2 layers; vision depth 2), saved and reloaded; returns ``(model, processor)``.
+* :func:`build_tiny_causal_lm(out_dir)` — a text-only ``Qwen2ForCausalLM`` (hidden 64, 2 layers) with its own
+  tokenizer: the same BPE, Qwen's text special tokens only (``<|endoftext|>`` pad, ``<|im_start|>``,
+  ``<|im_end|>`` eos) and a ChatML template (:data:`CHATML_TEMPLATE`, assistant turns inside
+  ``{% generation %}``); saved and reloaded through ``AutoModelForCausalLM``/``AutoTokenizer``; returns
+  ``(model, tokenizer)``.
+
+A tiny vision backbone (torchvision ViT) is in :mod:`workbench.testing.tiny_vision`.
 
 Everything is deterministic for a seed and takes a few seconds on one CPU core.
 """
@@ -25,6 +32,7 @@ from typing import Any
 
 SPECIAL_TOKENS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
                   "<|image_pad|>", "<|video_pad|>"]
+TEXT_SPECIAL_TOKENS = SPECIAL_TOKENS[:3]
 REF_TOKENS = ["<ref>", "</ref>", "<box>", "</box>"]
 
 CHAT_TEMPLATE = (
@@ -48,6 +56,22 @@ CHAT_TEMPLATE = (
     "{%- if add_generation_prompt -%}{{ '<|im_start|>assistant\\n' }}{%- endif -%}"
 )
 
+#: Qwen2's ChatML layout for text: ``<|im_start|>role\ncontent<|im_end|>\n``, a default system turn.
+CHATML_TEMPLATE = (
+    "{%- for message in messages -%}"
+    "{%- if loop.first and message['role'] != 'system' -%}"
+    "{{ '<|im_start|>system\\nYou are a helpful assistant.<|im_end|>\\n' }}"
+    "{%- endif -%}"
+    "{%- if message['role'] == 'assistant' -%}"
+    "{{ '<|im_start|>assistant\\n' }}{% generation %}{{ message['content'] + '<|im_end|>' }}{% endgeneration %}"
+    "{{ '\\n' }}"
+    "{%- else -%}"
+    "{{ '<|im_start|>' + message['role'] + '\\n' + message['content'] + '<|im_end|>\\n' }}"
+    "{%- endif -%}"
+    "{%- endfor -%}"
+    "{%- if add_generation_prompt -%}{{ '<|im_start|>assistant\\n' }}{%- endif -%}"
+)
+
 _CORPUS = """Ego is going straight at 5.0 m/s. The ego vehicle is turning left. Critical objects: a car 12 m ahead
 in the ego lane, moving in the same direction. A red traffic light ahead matters while going straight: stop before
 the stop line. A stop sign on the right matters while going straight: stop at the intersection. A pedestrian on the
@@ -59,8 +83,10 @@ car. What actions could the ego vehicle take? Brake gently to a stop. Frame 1 2 
 . : ; - _ / """
 
 
-def build_tiny_tokenizer(out_dir: str | Path, vocab_size: int = 800) -> Any:
-    """Train, save and reload the tiny tokenizer (see the module docstring); returns the reloaded one."""
+def build_tiny_tokenizer(out_dir: str | Path, vocab_size: int = 800, *, special_tokens: list[str] = SPECIAL_TOKENS,
+                         chat_template: str = CHAT_TEMPLATE) -> Any:
+    """Train, save and reload the tiny tokenizer (see the module docstring); returns the reloaded one.
+    ``special_tokens[0]`` is the pad token; ``<|im_end|>`` is the eos token."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import AutoTokenizer, PreTrainedTokenizerFast
 
@@ -69,13 +95,13 @@ def build_tiny_tokenizer(out_dir: str | Path, vocab_size: int = 800) -> Any:
     tok = Tokenizer(models.BPE())
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=SPECIAL_TOKENS, show_progress=False,
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=special_tokens, show_progress=False,
                                   initial_alphabet=pre_tokenizers.ByteLevel.alphabet())
     tok.train_from_iterator([_CORPUS] * 4, trainer)
-    fast = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>",
-                                   extra_special_tokens=SPECIAL_TOKENS[1:])
+    fast = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token=special_tokens[0],
+                                   extra_special_tokens=special_tokens[1:])
     fast.add_tokens(REF_TOKENS, special_tokens=False)
-    fast.chat_template = CHAT_TEMPLATE
+    fast.chat_template = chat_template
     fast.save_pretrained(out)
     return AutoTokenizer.from_pretrained(out)
 
@@ -124,3 +150,20 @@ def build_tiny_qwen25vl_model(out_dir: str | Path, seed: int = 0, min_pixels: in
     model = Qwen2_5_VLForConditionalGeneration(tiny_qwen25vl_config(proc.tokenizer))
     model.save_pretrained(out)
     return Qwen2_5_VLForConditionalGeneration.from_pretrained(out), proc
+
+
+def build_tiny_causal_lm(out_dir: str | Path, seed: int = 0) -> tuple[Any, Any]:
+    """Save and reload a random-weight tiny ``Qwen2ForCausalLM`` and its ChatML tokenizer; returns (model, tokenizer)."""
+    import torch
+    from transformers import AutoModelForCausalLM, AutoTokenizer, Qwen2Config, Qwen2ForCausalLM
+
+    out = Path(out_dir)
+    tok = build_tiny_tokenizer(out, special_tokens=TEXT_SPECIAL_TOKENS, chat_template=CHATML_TEMPLATE)
+    config = Qwen2Config(vocab_size=len(tok), hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=2048,
+                         rope_parameters={"rope_type": "default", "rope_theta": 10000.0}, tie_word_embeddings=True,
+                         pad_token_id=tok.pad_token_id, eos_token_id=tok.eos_token_id,
+                         bos_token_id=tok.convert_tokens_to_ids("<|endoftext|>"))
+    torch.manual_seed(seed)
+    Qwen2ForCausalLM(config).save_pretrained(out)
+    return AutoModelForCausalLM.from_pretrained(out), AutoTokenizer.from_pretrained(out)
