@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from workbench.bench.read import bench_devkit_tables, bench_synthetic
+from workbench.bench.read import bench_devkit_tables, bench_synthetic, check_devkit_python
 from workbench.cli import main
+from workbench.errors import WorkbenchError
 from workbench.logs.base import detect_source, open_reader
 from workbench.logs.check import check_episodes
 from workbench.testing.synthetic import make_carla_routes, make_nuscenes_tables
@@ -59,8 +60,20 @@ def test_cli_prints_a_table_and_writes_json(tmp_path, capsys):
     assert (r["frames"], r["episodes"], r["images_checked"], r["images_ok"]) == (30, 3, 64, 64)
 
 
-def test_devkit_tables_side_reports_a_failed_worker(tmp_path):
+def test_devkit_tables_side_fails_loudly(tmp_path):
     make_nuscenes_tables(tmp_path, n_scenes=1, samples_per_scene=2, objects_per_sample=1)
     assert (tmp_path / "v1.0-trainval" / "map.json").is_file()  # the devkit's NuScenes() needs it
-    res = bench_devkit_tables(sys.executable, tmp_path)  # this python has no nuscenes-devkit
-    assert res["skipped"].startswith("devkit worker failed (exit 1)") and "nuscenes" in res["skipped"]
+    with pytest.raises(WorkbenchError, match=r"(?s)nuscenes-devkit worker .* failed .*exit 1.*nuscenes"):
+        bench_devkit_tables(sys.executable, tmp_path)  # this python has no nuscenes-devkit
+
+
+def test_a_devkit_python_without_the_devkit_is_an_error_not_a_skip(tmp_path, capsys):
+    out = tmp_path / "read.json"
+    rc = main(["bench", "read", "--devkit-python", sys.executable, "--spec", str(REPO / "datasets" / "carla-tiny.yaml"),
+               "--no-synthetic", "--min-seconds", "0", "--out", str(out)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"--devkit-python {sys.executable} cannot import nuscenes-devkit" in err and "devkit_venv.sh" in err
+    assert not out.exists()
+    with pytest.raises(WorkbenchError, match="cannot run it"):
+        check_devkit_python(str(tmp_path / "no-such-python"))

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from workbench.bench.timing import best_of
+from workbench.errors import WorkbenchError
 from workbench.logs.spec import DatasetSpec, adhoc_spec, load_spec
 
 
@@ -137,7 +138,8 @@ def bench_devkit_tables(devkit_python: str, root: str | Path, version: str = "v1
                                str(max_scenes)],
                               capture_output=True, text=True, timeout=timeout_s, env=env)
         if proc.returncode != 0:
-            return {"skipped": f"devkit worker failed (exit {proc.returncode}): {proc.stderr.strip()[-500:]}"}
+            raise WorkbenchError(f"nuscenes-devkit worker ({devkit_python}) failed on {root} (exit "
+                                 f"{proc.returncode}): {proc.stderr.strip()[-500:]}")
         dk = json.loads(res.read_text())
     return {"load_s": round(dk["load_s"], 4), "read_s": round(dk["read_s"], 4), "samples": dk["samples"],
             "boxes_2d": dk["boxes_2d"], "scenes": dk["scenes"],
@@ -175,11 +177,36 @@ def bench_synthetic(workdir: str | Path, *, nus_scenes: int = 10, carla_routes: 
     return out
 
 
+def check_devkit_python(devkit_python: str, timeout_s: float = 120.0) -> str:
+    """The nuscenes-devkit version ``devkit_python`` imports; raises WorkbenchError (with the import error) when
+    it cannot import it, so a devkit comparison that was asked for never turns into a silent skip."""
+    import subprocess
+
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    code = ("import importlib.metadata as m, nuscenes; from nuscenes.nuscenes import NuScenes; "
+            "print(m.version('nuscenes-devkit'))")
+    try:
+        proc = subprocess.run([devkit_python, "-c", code], capture_output=True, text=True, timeout=timeout_s, env=env)
+    except OSError as e:
+        raise WorkbenchError(f"--devkit-python {devkit_python}: cannot run it ({e}); make one with "
+                             "eval/devkit_venv.sh") from None
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        raise WorkbenchError(f"--devkit-python {devkit_python} cannot import nuscenes-devkit ({last}); rebuild "
+                             "the venv with eval/devkit_venv.sh")
+    return proc.stdout.strip()
+
+
 def bench_read(specs: list[DatasetSpec], *, min_seconds: float = 1.0, projection: bool = True,
                devkit_python: str | None = None, n_boxes: int = 2000, synthetic: bool = True,
                nus_scenes: int = 10, carla_routes: int = 4, workdir: str | Path | None = None) -> dict[str, Any]:
+    """Reader timings (and with ``devkit_python`` the devkit's on the same data). A ``devkit_python`` that
+    cannot import nuscenes-devkit, or whose worker fails, raises WorkbenchError before (or instead of) a
+    result: a comparison that was asked for is never silently skipped."""
+    devkit_version = check_devkit_python(devkit_python) if devkit_python else None
     out: dict[str, Any] = {"bench": "read", "machine": platform.machine(), "python": platform.python_version(),
-                           "cpu_count": os.cpu_count(), "readers": [bench_reader(s, min_seconds) for s in specs]}
+                           "cpu_count": os.cpu_count(), "devkit_version": devkit_version,
+                           "readers": [bench_reader(s, min_seconds) for s in specs]}
     if synthetic:
         if workdir is not None:
             out["readers"] += bench_synthetic(workdir, nus_scenes=nus_scenes, carla_routes=carla_routes,
@@ -191,7 +218,10 @@ def bench_read(specs: list[DatasetSpec], *, min_seconds: float = 1.0, projection
     if projection:
         from workbench.bench.projection import bench_projection
 
-        out["projection"] = bench_projection(n_boxes=n_boxes, devkit_python=devkit_python, min_seconds=min_seconds)
+        out["projection"] = p = bench_projection(n_boxes=n_boxes, devkit_python=devkit_python, min_seconds=min_seconds)
+        if devkit_python and p.get("devkit_skipped"):
+            raise WorkbenchError(f"--devkit-python {devkit_python}: the projection comparison failed: "
+                                 f"{p['devkit_skipped']}")
     if hasattr(os, "getloadavg"):
         out["load_average"] = [round(v, 2) for v in os.getloadavg()]
     return out
@@ -208,14 +238,12 @@ def format_bench(res: dict[str, Any]) -> str:
                      f"{chk:>9}")
     for r in res["readers"]:
         dk = r.get("devkit")
-        if dk and "skipped" not in dk:
+        if dk:
             lines.append(f"{'  nuscenes-devkit (same)':<26} {'tables':<9} {len(dk['scenes']):>8} {dk['samples']:>7} "
                          f"{dk['boxes_2d']:>8} "
                          f"{dk['load_s']:>8.3f} {dk['frames_per_s'] or 0:>9.1f} "
                          f"{dk['samples'] / (dk['load_s'] + dk['read_s']):>8.1f} {'-':>9}  "
                          f"(2D boxes only; same count as ours on these scenes: {dk['same_boxes_2d_count']})")
-        elif dk:
-            lines.append(f"  nuscenes-devkit skipped: {dk['skipped']}")
     p = res.get("projection")
     if p:
         line = f"2D projection, {p['n_boxes']} boxes: ours {p['ours_boxes_per_s']:,.0f} boxes/s"
