@@ -69,13 +69,12 @@ def job_from_args(cls: type[T], args: argparse.Namespace, section: str, builder_
     for o in args.overrides or []:
         top = o.split("=", 1)[0].split(".", 1)[0].strip()
         (job_over if top in job_keys else spec_over if top in SPEC_KEYS else builder_over).append(o)
-    cli_specs = []
-    if args.spec or args.source or args.input:
-        cli_specs.append(to_dict(spec_from_args(args, spec_over)))
+    primary = bool(args.spec or args.source or args.input)  # spec_from_args applies spec_over and --cameras
+    cli_specs = [to_dict(spec_from_args(args, spec_over))] if primary else []
     cli_specs += [to_dict(load_spec(m)) for m in getattr(args, "mix", None) or []]
     if cli_specs:  # the command line's inputs replace the file's
         data[inputs] = cli_specs if inputs == "specs" else cli_specs[0]
-    elif spec_over or args.cameras:  # they apply to the file's (first) spec
+    if not primary and (spec_over or args.cameras):  # they apply to the first spec
         specs = data.get(inputs) if inputs == "specs" else [data.get(inputs)]
         if not specs or not isinstance(specs[0], dict):
             raise ConfigError("no log input: give --spec datasets/NAME.yaml, --source SOURCE --input PATH, or "

@@ -94,7 +94,7 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -157,12 +157,12 @@ class CarlaOptions:
     """Options of the CARLA frame-folder reader (``options:`` in a dataset spec)."""
 
     frame_rate_hz: float = 2.0  # saved frames per second (TransFuser/TCP: 20 Hz simulation, every 10th step)
-    pose_convention: str = "gps"  # gps (TransFuser/TCP: x north, y east, theta = compass) | carla (world x, y, yaw)
+    pose_convention: Literal["gps", "carla"] = "gps"  # gps (TransFuser/TCP: x north, y east, theta = compass) | carla (world x, y, yaw)
     camera_names: dict[str, str] = field(default_factory=dict)  # folder -> camera name; merged over the defaults
     mounts: dict[str, CameraMount] = field(default_factory=dict)  # folder -> mount; merged over DEFAULT_MOUNTS
     default_mount: CameraMount = field(default_factory=CameraMount)  # for camera folders in neither table
     trust_options_size: bool = False  # width/height from the mount instead of the image header
-    size_check: str = "first"  # first (header of each camera's first image per route) | every
+    size_check: Literal["first", "every"] = "first"  # first (header of each camera's first image per route) | every
     brake_threshold: float = 0.5  # brake_on = brake > this
     velocity_from_positions: bool = False  # (vx, vy) from central differences of positions instead of (speed, 0)
     map_name: str = ""  # CARLA town; default: "TownNN" found in the route path, else ""
@@ -170,10 +170,6 @@ class CarlaOptions:
     project_boxes: bool = True  # Object.boxes_2d: 3D boxes projected into each camera (devkit convention)
 
     def validate(self) -> None:
-        if self.pose_convention not in ("gps", "carla"):
-            raise ConfigError(f"carla.options.pose_convention {self.pose_convention!r} is not gps|carla")
-        if self.size_check not in ("first", "every"):
-            raise ConfigError(f"carla.options.size_check {self.size_check!r} is not first|every")
         if not self.frame_rate_hz > 0:
             raise ConfigError(f"carla.options.frame_rate_hz must be > 0, got {self.frame_rate_hz}")
 

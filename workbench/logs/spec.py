@@ -23,27 +23,26 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 from workbench.config import deep_merge, from_dict, load_yaml, parse_overrides
 from workbench.errors import ConfigError
 from workbench.logs.base import LogReader, open_reader
 from workbench.logs.schema import Episode
 
-SPLIT_MODES = ("source", "lists", "fraction")
+SplitMode = Literal["source", "lists", "fraction"]
+SPLIT_MODES = get_args(SplitMode)
 
 
 @dataclass
 class SplitSpec:
-    mode: str = "fraction"
+    mode: SplitMode = "fraction"
     val_fraction: float = 0.3
     seed: int = 0
     train: list[str] = field(default_factory=list)
     val: list[str] = field(default_factory=list)
 
     def validate(self) -> None:
-        if self.mode not in SPLIT_MODES:
-            raise ConfigError(f"split.mode {self.mode!r} is not one of {SPLIT_MODES}")
         if not 0.0 <= self.val_fraction <= 1.0:
             raise ConfigError(f"split.val_fraction {self.val_fraction} is outside [0, 1]")
         both = set(self.train) & set(self.val)
