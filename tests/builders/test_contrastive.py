@@ -42,7 +42,7 @@ def test_records_splits_and_files(logs, tmp_path):
     spec = adhoc_spec("native", str(logs), overrides=["split.val_fraction=0.5"])
     stats = build_contrastive([spec], tmp_path / "c", ContrastiveConfig(stride=2))
     out = tmp_path / "c"
-    assert {p.name for p in out.iterdir()} >= {"stats.json", "config.yaml", "README.md"}
+    assert {p.name for p in out.iterdir()} >= {"stats.json", "config.yaml", "README.md", "manifest.json"}
     train, val = load_contrastive(out, "train"), load_contrastive(out, "val")
     assert len(train) + len(val) == 6 * 10  # 20 frames, stride 2
     assert stats["splits"]["train"]["records"] == len(train)
@@ -51,7 +51,12 @@ def test_records_splits_and_files(logs, tmp_path):
     assert tr_eps and va_eps and not tr_eps & va_eps
     assert all(spec.split_of(e) == "val" for e in va_eps)
     row = train[0]
-    assert row["cameras"] == ["CAM_FRONT"] and row["images"][0].endswith(".png") and "CAM_FRONT" in row["images"][0]
+    # images=copy (default): re-encoded into the folder at 224x224 JPEG, resolved to absolute paths on load.
+    assert row["cameras"] == ["CAM_FRONT"]
+    assert row["images"] == [str(out.resolve() / "images" / logs.name / row["episode_id"] / "CAM_FRONT" /
+                                 f"{row['frame_index']:06d}.jpg")]
+    import cv2
+    assert cv2.imread(row["images"][0]).shape == (224, 224, 3)
     assert len(row["ego_state"]) == 9 and -1.0 <= row["steer"] <= 1.0
     assert row["frame_index"] % 2 == 0 and row["id"] == f"{row['dataset']}/{row['episode_id']}/{row['frame_index']}"
     assert np.mean(train["weight"]) == pytest.approx(1.0, rel=1e-5)

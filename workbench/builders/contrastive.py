@@ -3,15 +3,20 @@
 ``workbench build contrastive --spec datasets/X.yaml --out DIR [key=value ...]`` writes::
 
     DIR/
-      train.parquet, val.parquet   one record per frame (or .jsonl with format=jsonl); load_contrastive(DIR, split)
-      stats.json                   label histograms, positive fractions at sigma, near-duplicate rate, warnings
+      train.parquet, val.parquet   one record per frame (or .jsonl with format=jsonl)
+      images/DATASET/EPISODE/CAMERA/FRAME.jpg   the frames at the training resolution (images=copy, default)
+      stats.json                   label histograms, positive fractions, chance-level P@1, near-duplicates, warnings
       config.yaml                  the resolved ContrastiveConfig + the input specs
       README.md                    dataset card
+      manifest.json                builder, config, sources, counts, image mode/roots, sha256 of every file (last)
+      work/                        the sharded, resumable build (per-episode shards + .done markers)
 
-A record (all units in the field names or below):
+Load it with ``workbench.data.load_dataset_dir(DIR)`` (or :func:`load_contrastive`); every format is in
+``workbench/builders/FORMATS.md``. A record (all units in the field names or below):
 
-``id`` ``"<dataset>/<episode>/<frame index>"``; ``images`` absolute image paths (one per camera in ``cameras``;
-the front camera by default); ``ego_state`` the 9-value ``ego_state_vector`` (``EGO_STATE_LAYOUT``);
+``id`` ``"<dataset>/<episode>/<frame index>"``; ``images`` paths relative to the folder (``images=copy``) or
+to the dataset's image root recorded in the manifest (``images=reference``), one per camera in ``cameras``
+(the front camera by default); ``ego_state`` the 9-value ``ego_state_vector`` (``EGO_STATE_LAYOUT``);
 ``steer`` normalised [-1, 1] (positive right); ``brake_on`` bool; ``brake`` / ``throttle`` in [0, 1];
 ``speed_mps``; ``meta_action`` (``labels.meta_action_from_trajectory``); ``episode_id``, ``frame_index``,
 ``timestamp_us``; ``dataset`` (spec name), ``source`` (reader source: carla, nuscenes, ...); ``split``;
@@ -20,13 +25,18 @@ the front camera by default); ``ego_state`` the 9-value ``ego_state_vector`` (``
 Splits come from each spec's ``split`` (by episode: 70/30 by a stable hash with the default
 ``split.mode: fraction, val_fraction: 0.3``; nuScenes specs should use ``split.mode: source`` for the
 official train/val scene split). Positive rules live in :mod:`workbench.builders.positives`.
+
+Episodes are built in shards (``shard_size`` episodes each; ``workers`` processes; ``Tasks`` for a cluster
+job array), then merged: weights and statistics need every record, so they are computed at the merge.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 from collections import Counter
 from dataclasses import dataclass, field
@@ -34,18 +44,27 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
+from workbench.builders.contrastive_stats import render_card, split_stats
 from workbench.builders.labels import LabelConfig, label_episode
-from workbench.builders.positives import SIGMA_ACT, acc_positive_mask, act_positive_mask
+from workbench.builders.manifest import MANIFEST_FILE, read_manifest, write_manifest
+from workbench.builders.positives import SIGMA_ACT, steer_bin
+from workbench.builders.shards import ItemOutput, Tasks, WorkItem, sharded_build
 from workbench.config import save_config, to_dict
-from workbench.errors import ConfigError
-from workbench.logs.schema import Frame, ego_state_vector
+from workbench.errors import ConfigError, LogError
+from workbench.fileio import write_bytes_atomic, write_jsonl_atomic
+from workbench.logs.schema import Episode, Frame, ego_state_vector
 from workbench.logs.spec import DatasetSpec
 
 log = logging.getLogger(__name__)
 
+__all__ = ["ContrastiveConfig", "build_contrastive", "load_contrastive", "pick_cameras", "steer_bin"]
+
 FORMATS = ("parquet", "jsonl")
+IMAGE_MODES = ("copy", "reference")
+RESIZE_MODES = ("square", "longest")
+WORK_DIR = "work"
+IMAGES_DIR = "images"
 #: Camera names tried, in order, when no camera is configured ("the front camera").
 FRONT_CAMERAS = ("CAM_FRONT", "front", "rgb_front", "FRONT", "camera_front", "rgb")
 
@@ -66,10 +85,19 @@ class ContrastiveConfig:
     require_images: bool = True  # skip frames without the chosen camera(s) (counted in stats)
     labels: LabelConfig = field(default_factory=LabelConfig)
     format: str = "parquet"
+    # copy: re-encode every image into DIR/images at the training resolution (the folder travels alone);
+    # reference: keep paths into the source logs, relative to a per-dataset root recorded in the manifest.
+    images: str = "copy"
+    image_size: int = 224  # px of copied images (0: copy the original files unchanged)
+    resize_mode: str = "square"  # square: image_size × image_size; longest: longest side = image_size (aspect kept)
+    image_ext: str = ".jpg"  # .jpg | .png
+    jpeg_quality: int = 90
+    workers: int = 1
+    shard_size: int = 8  # episodes per shard (the unit of resumption and of a task's work)
     overwrite: bool = False
-    stats_max_queries: int = 4096  # queries sampled per split for the positive fractions
+    stats_max_queries: int = 4096  # queries sampled per split for the all-pairs positive fractions
     stats_sigmas: list[float] = field(default_factory=lambda: [0.02, 0.04, 0.08])  # ACT fractions also at these
-    degenerate_fraction: float = 0.95  # warn when one brake state / one steer bin holds at least this share
+    chance_warn_above: float = 0.7  # warn when a space's chance-level P@1 (random retrieval) exceeds this
     near_duplicate_steer: float = 1e-3  # consecutive records closer than this in steer ...
     near_duplicate_ego: float = 0.05  # ... and in every ego-state value, with equal brake_on, are near-duplicates
     seed: int = 0
@@ -81,8 +109,17 @@ class ContrastiveConfig:
             raise ConfigError(f"sigma_act must be > 0, got {self.sigma_act}")
         if self.steer_bins < 1:
             raise ConfigError(f"steer_bins must be >= 1, got {self.steer_bins}")
-        if self.format not in FORMATS:
-            raise ConfigError(f"format {self.format!r} is not one of {FORMATS}")
+        for name, value, allowed in (("format", self.format, FORMATS), ("images", self.images, IMAGE_MODES),
+                                     ("resize_mode", self.resize_mode, RESIZE_MODES),
+                                     ("image_ext", self.image_ext.lower(), (".jpg", ".jpeg", ".png"))):
+            if value not in allowed:
+                raise ConfigError(f"{name} {value!r} is not one of {allowed}")
+        if self.image_size < 0 or 0 < self.image_size < 16:
+            raise ConfigError(f"image_size must be 0 (keep) or >= 16 px, got {self.image_size}")
+        if self.workers < 1 or self.shard_size < 1:
+            raise ConfigError("workers and shard_size must be >= 1")
+        if not 0 < self.chance_warn_above <= 1:
+            raise ConfigError(f"chance_warn_above must be in (0, 1], got {self.chance_warn_above}")
         bad = {k: v for k, v in self.dataset_weights.items() if v < 0}
         if bad:
             raise ConfigError(f"dataset_weights must be >= 0, got {bad}")
@@ -107,39 +144,90 @@ def pick_cameras(frame: Frame, cameras: list[str] | None) -> list[str] | None:
     return None
 
 
-def steer_bin(steer: np.ndarray, bins: int) -> np.ndarray:
-    """Equal-width bin index in [0, bins) of normalised steer values (clipped to [-1, 1])."""
-    s = np.clip(np.asarray(steer, dtype=np.float64), -1.0, 1.0)
-    return np.minimum(((s + 1.0) / 2.0 * bins).astype(int), bins - 1)
+# ----------------------------------------------------------------------------------------- per episode
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]", "_", name)
 
 
-def _records_of_spec(spec: DatasetSpec, cfg: ContrastiveConfig, skipped: Counter) -> list[dict]:
-    out: list[dict] = []
-    for ep in tqdm(spec.reader().iter_episodes(), desc=f"contrastive {spec.name}", unit="episode"):
-        split = spec.split_of(ep)
+class ContrastiveProcessor:
+    """Records of one episode (and, with images=copy, its re-encoded images); picklable for workers."""
+
+    def __init__(self, cfg: ContrastiveConfig, out_dir: str):
+        self.cfg = cfg
+        self.out_dir = out_dir
+
+    def _image(self, dataset: str, frame: Frame, camera: str) -> str:
+        from workbench.builders.instruct import encode_resized, output_size
+
+        cam = frame.cameras[camera]
+        if self.cfg.images == "reference":
+            return str(Path(cam.image_path).resolve())  # made relative to the dataset's root at the merge
+        cfg = self.cfg
+        ext = cfg.image_ext if cfg.image_size else Path(cam.image_path).suffix
+        rel = Path(IMAGES_DIR) / _safe(dataset) / _safe(frame.episode_id) / _safe(camera) / f"{frame.index:06d}{ext}"
+        dst = Path(self.out_dir) / rel
+        if not dst.exists():  # written atomically: an existing file is complete (a resumed shard)
+            if not os.path.exists(cam.image_path):
+                raise LogError("image file is missing", file=cam.image_path,
+                               record=f"{frame.episode_id}/{frame.index}", field=f"cameras.{camera}.image_path")
+            if cfg.image_size == 0:
+                write_bytes_atomic(dst, Path(cam.image_path).read_bytes())
+            else:
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                encode_resized(cam.image_path, dst, output_size(cam.width, cam.height, cfg), cfg,
+                               expect=(cam.width, cam.height))
+        return rel.as_posix()
+
+    def __call__(self, payload: tuple[str, str, Episode]) -> ItemOutput:
+        dataset, split, ep = payload
+        cfg = self.cfg
         actions = label_episode(ep.frames, cfg.labels)
+        rows: list[dict] = []
+        counters: Counter = Counter()
         for k, f in enumerate(ep.frames):
             if k % cfg.stride:
                 continue
             if f.controls is None:
-                skipped["no_controls"] += 1
+                counters["skipped_no_controls"] += 1
                 continue
             cams = pick_cameras(f, cfg.cameras)
             if cams is None and cfg.require_images:
-                skipped["no_camera"] += 1
+                counters["skipped_no_camera"] += 1
                 continue
             cams = cams or []
-            out.append({
-                "id": f"{spec.name}/{ep.episode_id}/{f.index}",
-                "images": [f.cameras[c].image_path for c in cams], "cameras": cams,
+            steer = float(np.clip(f.controls.steer, -1.0, 1.0))
+            rows.append({
+                "id": f"{dataset}/{ep.episode_id}/{f.index}",
+                "images": [self._image(dataset, f, c) for c in cams], "cameras": cams,
                 "ego_state": [float(v) for v in ego_state_vector(f)],
-                "steer": float(np.clip(f.controls.steer, -1.0, 1.0)), "brake_on": bool(f.controls.brake_on),
+                "steer": steer, "brake_on": bool(f.controls.brake_on),
                 "brake": float(f.controls.brake), "throttle": float(f.controls.throttle),
                 "speed_mps": float(f.ego.speed), "meta_action": actions[k],
                 "episode_id": ep.episode_id, "frame_index": f.index, "timestamp_us": f.timestamp_us,
-                "dataset": spec.name, "source": ep.source, "split": split,
+                "dataset": dataset, "source": ep.source, "split": split,
+                "steer_bin": int(steer_bin(np.array([steer]), cfg.steer_bins)[0]),
             })
-    return out
+        counters["records"] += len(rows)
+        return ItemOutput(rows=rows, counters=dict(counters))
+
+
+def _work_items(specs: list[DatasetSpec]) -> list[WorkItem]:
+    items = []
+    for spec in specs:
+        for ep in spec.reader().iter_episodes():
+            split = spec.split_of(ep)
+            items.append(WorkItem(f"{spec.name}/{ep.episode_id}", split, (spec.name, split, ep)))
+    return items
+
+
+def _fingerprint(cfg: ContrastiveConfig, specs: list[DatasetSpec], items: list[WorkItem]) -> str:
+    conf = to_dict(cfg)
+    for k in ("workers", "overwrite"):
+        conf.pop(k)
+    ids = hashlib.sha256("\n".join(f"{i.split}:{i.item_id}" for i in items).encode()).hexdigest()
+    blob = json.dumps([conf, [to_dict(s) for s in specs], ids], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def _assign_weights(records: list[dict], cfg: ContrastiveConfig) -> None:
@@ -171,72 +259,6 @@ def _assign_weights(records: list[dict], cfg: ContrastiveConfig) -> None:
                 r["weight"] = float(wi)
 
 
-def _split_stats(rows: list[dict], cfg: ContrastiveConfig, rng: np.random.Generator) -> dict[str, Any]:
-    n = len(rows)
-    steer = np.array([r["steer"] for r in rows], dtype=np.float64)
-    brake = np.array([r["brake_on"] for r in rows], dtype=bool)
-    hist = np.bincount(steer_bin(steer, cfg.steer_bins), minlength=cfg.steer_bins) if n else np.zeros(cfg.steer_bins, int)
-    stats: dict[str, Any] = {
-        "records": n, "episodes": len({(r["dataset"], r["episode_id"]) for r in rows}),
-        "steer_histogram": {"edges": np.linspace(-1, 1, cfg.steer_bins + 1).round(6).tolist(), "counts": hist.tolist()},
-        "brake_on": {"true": int(brake.sum()), "false": int(n - brake.sum())},
-        "meta_action": dict(sorted(Counter(r["meta_action"] for r in rows).items())),
-        "datasets": dict(sorted(Counter(r["dataset"] for r in rows).items())),
-    }
-    # Mean fraction of positives per query (self excluded), on up to stats_max_queries sampled queries.
-    act_frac = acc_frac = 0.0
-    by_sigma: dict[str, float] = {}
-    if n >= 2:
-        q = rng.choice(n, size=min(n, cfg.stats_max_queries), replace=False)
-        sigmas = [cfg.sigma_act, *cfg.stats_sigmas]
-        act_hits = [0] * len(sigmas)
-        acc_hits = 0
-        for start in range(0, len(q), 512):
-            qi = q[start:start + 512]
-            for k, sg in enumerate(sigmas):
-                act_hits[k] += int(act_positive_mask(steer[qi], steer, sg).sum()) - len(qi)
-            acc_hits += int(acc_positive_mask(brake[qi], brake).sum()) - len(qi)
-        denom = len(q) * (n - 1)
-        act_frac, acc_frac = act_hits[0] / denom, acc_hits / denom
-        by_sigma = {f"{sg:g}": round(h / denom, 6) for sg, h in zip(sigmas[1:], act_hits[1:], strict=True)}
-    stats["positive_fraction"] = {"act": round(act_frac, 6), "acc": round(acc_frac, 6), "sigma_act": cfg.sigma_act,
-                                  "act_by_sigma": by_sigma}
-    # Near-duplicates: consecutive kept records of one episode with (almost) the same labels and ego state.
-    dup = pairs = 0
-    for a, b in zip(rows, rows[1:], strict=False):
-        if (a["dataset"], a["episode_id"]) != (b["dataset"], b["episode_id"]):
-            continue
-        pairs += 1
-        if (abs(a["steer"] - b["steer"]) < cfg.near_duplicate_steer and a["brake_on"] == b["brake_on"]
-                and max(abs(x - y) for x, y in zip(a["ego_state"], b["ego_state"], strict=True)) < cfg.near_duplicate_ego):
-            dup += 1
-    stats["near_duplicate_rate"] = round(dup / pairs, 6) if pairs else 0.0
-    warnings = []
-    if n:
-        top = max(stats["brake_on"].values()) / n
-        if top >= cfg.degenerate_fraction:
-            state = "braking" if brake.mean() >= 0.5 else "not braking"
-            warnings.append(f"ACC space is degenerate: {top:.1%} of records are {state}")
-        if hist.max() / n >= cfg.degenerate_fraction:
-            warnings.append(f"ACT space is degenerate: {hist.max() / n:.1%} of records fall in one steer bin")
-        if act_frac >= cfg.degenerate_fraction:
-            warnings.append(f"ACT space is degenerate: {act_frac:.1%} of pairs are positives at sigma={cfg.sigma_act}")
-    stats["warnings"] = warnings
-    return stats
-
-
-def _write_rows(rows: list[dict], path: Path, fmt: str) -> None:
-    if fmt == "jsonl":
-        with open(path, "w") as fh:
-            for r in rows:
-                fh.write(json.dumps(r, separators=(",", ":")) + "\n")
-        return
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    pq.write_table(pa.Table.from_pylist(rows, schema=_SCHEMA()), path)
-
-
 def _SCHEMA():  # noqa: N802 - a lazily built constant
     import pyarrow as pa
 
@@ -250,37 +272,95 @@ def _SCHEMA():  # noqa: N802 - a lazily built constant
     ])
 
 
-_CARD = """# Contrastive ACT/ACC set: {name}
+def _write_rows(rows: list[dict], path: Path, fmt: str) -> None:
+    if fmt == "jsonl":
+        write_jsonl_atomic(path, rows, compact=True)
+        return
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
-Built by `workbench build contrastive` from {datasets}. One record per frame (stride {stride}),
-cameras: {cameras}. Splits by episode/scene.
+    from workbench.fileio import atomic_path
 
-| split | records | episodes | brake_on | ACT positives/query (σ={sigma}) | ACC positives/query | near-duplicates |
-|---|---|---|---|---|---|---|
-{rows}
-
-Positive rules (`workbench.builders.positives`): ACT positive when |Δsteer| < σ (steer normalised [-1, 1],
-positive right; strict); ACC positive when both frames brake or both do not.
-
-Columns: `id`, `images` (absolute paths), `cameras`, `ego_state` (9 values: one-hot LEFT, RIGHT, STRAIGHT,
-LANE_FOLLOW, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, then vx, vy, speed in m/s), `steer`, `brake_on`, `brake`,
-`throttle`, `speed_mps`, `meta_action`, `episode_id`, `frame_index`, `timestamp_us`, `dataset`, `source`,
-`split`, `steer_bin`, `weight` (class-balanced x dataset-mixing sampling weight, mean 1 per split).
-
-Load: `workbench.builders.contrastive.load_contrastive(DIR, "train")` (a `datasets.Dataset`).
-
-Warnings: {warnings}
-"""
+    with atomic_path(path) as tmp:
+        pq.write_table(pa.Table.from_pylist(rows, schema=_SCHEMA()), tmp)
 
 
-def build_contrastive(specs: list[DatasetSpec], out_dir: str | os.PathLike, cfg: ContrastiveConfig | None = None) -> dict:
+def _image_roots(records: list[dict]) -> dict[str, str]:
+    """images=reference: per dataset, the deepest folder holding all its images (rows become relative to it)."""
+    roots: dict[str, str] = {}
+    for ds in dict.fromkeys(r["dataset"] for r in records):
+        dirs = {os.path.dirname(p) for r in records if r["dataset"] == ds for p in r["images"]}
+        if dirs:
+            roots[ds] = os.path.commonpath(sorted(dirs))
+    for r in records:
+        if r["images"]:
+            r["images"] = [Path(os.path.relpath(p, roots[r["dataset"]])).as_posix() for p in r["images"]]
+    return roots
+
+
+def _check_output(out: Path, cfg: ContrastiveConfig, tasks: Tasks) -> None:
+    """Resume only a contrastive build; replace a finished one only with overwrite; never touch other folders."""
+    if not out.exists() or not any(out.iterdir()):
+        return
+    ours = (out / WORK_DIR).is_dir() or (out / MANIFEST_FILE).exists()
+    if not ours:
+        raise ConfigError(f"{out} already exists, is not empty and is not a contrastive build; use a new folder")
+    if cfg.overwrite:
+        tasks.check_overwrite(True)
+        shutil.rmtree(out)
+    elif (out / MANIFEST_FILE).exists() and not tasks.finalize_only:
+        raise ConfigError(f"{out} already holds a finished contrastive set; pass overwrite=true to replace it")
+
+
+def _read_merged(work: Path, splits: list[str]) -> list[dict]:
+    records = []
+    for split in splits:
+        with open(work / f"{split}.jsonl") as fh:
+            records.extend(json.loads(line) for line in fh)
+    return records
+
+
+def _finalize(out: Path, specs: list[DatasetSpec], cfg: ContrastiveConfig, index: dict) -> dict:
+    names = [s.name for s in specs]
+    skipped = {k.removeprefix("skipped_"): v for k, v in index["counters"].items() if k.startswith("skipped_")}
+    records = _read_merged(out / WORK_DIR, list(index["splits"]))
+    if not records:
+        shutil.rmtree(out)  # nothing but build state: leave no half-made folder behind
+        raise ConfigError(f"build contrastive: no usable frame in {names} (skipped: {skipped})")
+    _assign_weights(records, cfg)
+    roots = _image_roots(records) if cfg.images == "reference" else {}
+    rng = np.random.default_rng(cfg.seed)
+    stats: dict[str, Any] = {"datasets": names, "skipped_frames": skipped, "splits": {}}
+    by_split = {s: [r for r in records if r["split"] == s] for s in sorted({r["split"] for r in records})}
+    for split, rows in by_split.items():
+        _write_rows(rows, out / f"{split}.{cfg.format}", cfg.format)
+        stats["splits"][split] = split_stats(rows, cfg, rng, by_split.get("train"))
+    stats["warnings"] = [f"{s}: {w}" for s, st in stats["splits"].items() for w in st["warnings"]]
+    for w in stats["warnings"]:
+        log.warning(w)
+    write_bytes_atomic(out / "stats.json", json.dumps(stats, indent=1).encode())
+    save_config({"contrastive": to_dict(cfg), "specs": [to_dict(s) for s in specs]}, out / "config.yaml")
+    write_bytes_atomic(out / "README.md", render_card(out.name, names, cfg, stats).encode())
+    write_manifest(out, builder="contrastive", config=cfg, specs=specs,
+                   counts={s: len(rows) for s, rows in by_split.items()},
+                   splits={s: f"{s}.{cfg.format}" for s in by_split},
+                   info={"images": cfg.images, "image_roots": roots, "cameras": cfg.cameras,
+                         "sigma_act": cfg.sigma_act, "skipped_frames": skipped})
+    return {"complete": True, **stats}
+
+
+def build_contrastive(specs: list[DatasetSpec], out_dir: str | os.PathLike, cfg: ContrastiveConfig | None = None,
+                      *, tasks: Tasks | None = None, progress: bool = True) -> dict:
     """Build the contrastive set of ``specs`` (one or more datasets, mixed) into ``out_dir``; returns stats.
 
-    The folder is built under a temporary name and renamed into place, so it is either complete or absent;
-    an existing finished folder is only replaced with ``cfg.overwrite``.
+    Resumable (a rerun with the same arguments redoes only unfinished shards); ``tasks`` builds one task's
+    shards of a job array (the last task to finish, or ``Tasks(finalize_only=True)``, merges), and then
+    returns that task's status (``complete: False``). A finished folder (``manifest.json``) is only
+    replaced with ``cfg.overwrite``.
     """
     cfg = cfg or ContrastiveConfig()
     cfg.validate()
+    tasks = tasks or Tasks()
     if not specs:
         raise ConfigError("build contrastive: no input dataset")
     names = [s.name for s in specs]
@@ -290,62 +370,49 @@ def build_contrastive(specs: list[DatasetSpec], out_dir: str | os.PathLike, cfg:
     if unknown:
         raise ConfigError(f"dataset_weights name unknown dataset(s) {unknown}; the inputs are {names}")
     out = Path(out_dir)
-    if out.exists() and any(out.iterdir()) and not cfg.overwrite:
-        raise ConfigError(f"{out} already exists and is not empty; pass overwrite=true to replace it")
+    _check_output(out, cfg, tasks)
     for spec in specs:
         if spec.source == "nuscenes" and spec.split.mode != "source":
             log.warning("%s: nuScenes input split by %r; the paper uses the official train/val scenes "
                         "(split.mode=source)", spec.name, spec.split.mode)
-    skipped: Counter = Counter()
-    records: list[dict] = []
-    for spec in specs:
-        records.extend(_records_of_spec(spec, cfg, skipped))
-    if not records:
-        raise ConfigError(f"build contrastive: no usable frame in {names} (skipped: {dict(skipped)})")
-    bins = steer_bin(np.array([r["steer"] for r in records]), cfg.steer_bins)
-    for r, b in zip(records, bins, strict=True):
-        r["steer_bin"] = int(b)
-    _assign_weights(records, cfg)
-
-    tmp = out.with_name(f".{out.name}.partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    rng = np.random.default_rng(cfg.seed)
-    stats: dict[str, Any] = {"datasets": names, "skipped_frames": dict(skipped), "splits": {}}
-    for split in sorted({r["split"] for r in records}):
-        rows = [r for r in records if r["split"] == split]
-        _write_rows(rows, tmp / f"{split}.{cfg.format}", cfg.format)
-        stats["splits"][split] = _split_stats(rows, cfg, rng)
-    stats["warnings"] = [f"{s}: {w}" for s, st in stats["splits"].items() for w in st["warnings"]]
-    for w in stats["warnings"]:
-        log.warning(w)
-    (tmp / "stats.json").write_text(json.dumps(stats, indent=1))
-    save_config({"contrastive": to_dict(cfg), "specs": [to_dict(s) for s in specs]}, tmp / "config.yaml")
-    table = "\n".join(
-        f"| {s} | {st['records']} | {st['episodes']} | {st['brake_on']['true']} | {st['positive_fraction']['act']:.3f} | "
-        f"{st['positive_fraction']['acc']:.3f} | {st['near_duplicate_rate']:.3f} |" for s, st in stats["splits"].items())
-    (tmp / "README.md").write_text(_CARD.format(
-        name=out.name, datasets=", ".join(f"`{n}`" for n in names), stride=cfg.stride,
-        cameras=cfg.cameras or "front", sigma=cfg.sigma_act, rows=table,
-        warnings="; ".join(stats["warnings"]) or "none"))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
-    return stats
+    items = _work_items(specs)
+    if not items:
+        raise ConfigError(f"build contrastive: no episode in {names}")
+    with sharded_build(out / WORK_DIR, items, ContrastiveProcessor(cfg, str(out)), tasks=tasks,
+                       fingerprint=_fingerprint(cfg, specs, items), shard_size=cfg.shard_size,
+                       workers=cfg.workers, progress=progress, desc="build contrastive") as run:
+        if run.index is None:
+            return run.status()
+        return _finalize(out, specs, cfg, run.index)
 
 
-def load_contrastive(out_dir: str | os.PathLike, split: str = "train"):
-    """A built split as an in-memory ``datasets.Dataset`` (parquet or jsonl, whichever the folder holds)."""
+def load_contrastive(out_dir: str | os.PathLike, split: str = "train", image_roots: dict[str, str] | None = None):
+    """A built split as an in-memory ``datasets.Dataset`` with absolute image paths (see ``workbench.data``)."""
     import datasets
 
-    out = Path(out_dir)
+    return datasets.Dataset(resolved_table(out_dir, split, image_roots))
+
+
+def resolved_table(out_dir: str | os.PathLike, split: str, image_roots: dict[str, str] | None = None) -> Any:
+    """One split as a ``pyarrow.Table`` with ``images`` resolved to absolute paths: against the folder
+    (images=copy) or the per-dataset roots (images=reference; ``image_roots`` overrides the manifest's, for
+    source logs that moved)."""
+    import pyarrow as pa
+
+    out = Path(out_dir).resolve()
+    info = read_manifest(out).get("info", {})
+    roots = {**info.get("image_roots", {}), **(image_roots or {})} if info.get("images") == "reference" else None
     if (out / f"{split}.parquet").exists():
         import pyarrow.parquet as pq
 
-        return datasets.Dataset(pq.read_table(out / f"{split}.parquet"))
-    if (out / f"{split}.jsonl").exists():
+        table = pq.read_table(out / f"{split}.parquet")
+    elif (out / f"{split}.jsonl").exists():
         with open(out / f"{split}.jsonl") as fh:
-            return datasets.Dataset.from_list([json.loads(line) for line in fh if line.strip()])
-    have = sorted(p.stem for p in out.glob("*.parquet")) + sorted(p.stem for p in out.glob("*.jsonl"))
-    raise ConfigError(f"{out}: no {split}.parquet or {split}.jsonl (splits here: {have})")
+            table = pa.Table.from_pylist([json.loads(line) for line in fh if line.strip()], schema=_SCHEMA())
+    else:
+        have = sorted(p.stem for p in out.glob("*.parquet")) + sorted(p.stem for p in out.glob("*.jsonl"))
+        raise ConfigError(f"{out}: no {split}.parquet or {split}.jsonl (splits here: {have})")
+    datasets_col, images = table.column("dataset").to_pylist(), table.column("images").to_pylist()
+    resolved = [[str((out if roots is None else Path(roots.get(ds, out))) / p) for p in paths]
+                for ds, paths in zip(datasets_col, images, strict=True)]
+    return table.set_column(table.schema.get_field_index("images"), "images", pa.array(resolved, pa.list_(pa.string())))

@@ -14,7 +14,10 @@ The builders (``stats.json``), the encoder's loss and the evaluation all import 
 cannot drift apart. Inputs may be Python sequences, numpy arrays or torch tensors (torch is only imported if
 you pass tensors); outputs are of the same kind (a bool ``np.ndarray`` or a bool ``torch.Tensor``).
 
-By default both functions are *pairwise*: 1-D inputs of lengths N and M give an [N, M] mask (entry i, j
+:func:`chance_p_at_1` is the P@1 that random retrieval scores in a space (the floor a trained encoder must
+beat): the mean over queries of the share of bank entries, the query's own episode excluded, that are positive.
+
+By default both mask functions are *pairwise*: 1-D inputs of lengths N and M give an [N, M] mask (entry i, j
 compares ``a[i]`` with ``b[j]``). ``pairwise=False`` compares element-wise with broadcasting.
 """
 
@@ -90,3 +93,63 @@ def positive_fraction(mask: Any, exclude_self: bool = True) -> float:
             return 0.0
         return float((m.sum(axis=1) - np.diag(m)).mean() / (n - 1))
     return float(m.mean())
+
+
+def _within_counts(query: np.ndarray, bank_sorted: np.ndarray, thr: float) -> np.ndarray:
+    """Per query, how many bank values ``b`` satisfy ``|q - b| < thr`` (``bank_sorted`` ascending)."""
+    return (np.searchsorted(bank_sorted, query + thr, side="left")
+            - np.searchsorted(bank_sorted, query - thr, side="right"))
+
+
+def chance_p_at_1(query_values: Any, query_groups: Any, bank_values: Any = None, bank_groups: Any = None, *,
+                  space: str = "act", sigma: float = SIGMA_ACT) -> float | None:
+    """Expected P@1 of random retrieval: the mean over queries of the share of bank entries that are positives
+    of the query, the entries of the query's own group (its episode) left out of the bank.
+
+    ``space="act"``: values are normalised steer, positive when ``|Δsteer| < sigma`` (the rule of
+    :func:`act_positive_mask`); ``space="acc"``: values are ``brake_on`` flags, positive when equal.
+    ``bank_*`` default to the queries (one split against itself). ``*_groups`` are episode keys (any
+    hashable values, e.g. ``"dataset/episode"``). Sorting and ``searchsorted`` make it O((N + M) log M), so
+    it runs on every query of a large set. Returns None when no query has a bank entry outside its group
+    (e.g. a split of one episode); such queries are left out of the mean otherwise.
+    """
+    if space not in ("act", "acc"):
+        raise ValueError(f"space must be 'act' or 'acc', got {space!r}")
+    if space == "act" and sigma <= 0:
+        raise ValueError(f"sigma must be > 0, got {sigma}")
+    kind = "float" if space == "act" else "bool"
+    q = _as_array(query_values, False, kind).astype(np.float64).ravel()
+    b = q if bank_values is None else _as_array(bank_values, False, kind).astype(np.float64).ravel()
+    qg = np.asarray(query_groups).ravel()
+    bg = qg if bank_groups is None else np.asarray(bank_groups).ravel()
+    if len(qg) != len(q) or len(bg) != len(b):
+        raise ValueError(f"values and groups differ in length: {len(q)}/{len(qg)} queries, {len(b)}/{len(bg)} bank")
+    if not len(q) or not len(b):
+        return None
+    # Booleans as 0/1 with a threshold of 0.5: "equal" is "closer than 0.5".
+    thr = sigma - BOUNDARY_EPS if space == "act" else 0.5
+    positives = _within_counts(q, np.sort(b), thr).astype(np.float64)
+    bank_size = np.full(len(q), float(len(b)))
+    codes = np.unique(np.concatenate([qg, bg]), return_inverse=True)[1]
+    q_codes, b_codes = codes[:len(qg)], codes[len(qg):]
+    b_order, q_order = np.argsort(b_codes, kind="stable"), np.argsort(q_codes, kind="stable")
+    b_codes_sorted, q_codes_sorted = b_codes[b_order], q_codes[q_order]
+    for code in np.unique(q_codes):
+        lo, hi = np.searchsorted(b_codes_sorted, [code, code + 1])
+        if lo == hi:
+            continue  # no bank entry of this group
+        own = np.sort(b[b_order[lo:hi]])
+        qlo, qhi = np.searchsorted(q_codes_sorted, [code, code + 1])
+        idx = q_order[qlo:qhi]
+        positives[idx] -= _within_counts(q[idx], own, thr)
+        bank_size[idx] -= hi - lo
+    keep = bank_size > 0
+    if not keep.any():
+        return None
+    return float(np.mean(positives[keep] / bank_size[keep]))
+
+
+def steer_bin(steer: Any, bins: int) -> np.ndarray:
+    """Equal-width bin index in [0, bins) of normalised steer values (clipped to [-1, 1])."""
+    s = np.clip(_as_array(steer, False, "float"), -1.0, 1.0)
+    return np.minimum(((s + 1.0) / 2.0 * bins).astype(int), bins - 1)

@@ -1,34 +1,43 @@
-"""A small generic sharded, parallel, resumable, atomic writer for builders.
+"""A small generic sharded, parallel, resumable, atomic writer for builders, across processes and machines.
 
 A builder turns its input into :class:`WorkItem` s (a stable ``item_id``, a ``split`` and a picklable
 ``payload``), and gives a top-level (picklable) ``process(payload) -> ItemOutput`` that returns the rows of
-that item (JSON-serialisable dicts) and integer counters. :func:`run_shards` then
+that item (JSON-serialisable dicts) and integer counters. Then
 
-* groups the items of each split, in the given order, into shards of ``shard_size`` items (so the shard
-  an item lands in depends only on the item list, never on timing or worker count);
-* processes shards in parallel (``workers`` processes; ``workers=1`` runs in-process);
-* writes each shard atomically (temp name + ``os.replace``) as ``shards/{split}-{i:05d}.jsonl`` and,
-  when a ``schema`` is given, ``data/{split}-{i:05d}.parquet``; a ``shards/{split}-{i:05d}.done`` JSON
-  marker (fingerprint, item ids digest, row count, counters, bad items) is written **last**;
-* on a restart with the same arguments skips shards whose marker matches, so a killed build ends with the
-  same bytes as an uninterrupted one. A marker with another fingerprint (different config or input) is an
-  error: a finished artifact is never overwritten silently (pass ``overwrite=True`` to rebuild);
-* concatenates the shards of each split into ``{split}.jsonl`` and writes ``manifest.json``.
+* :func:`plan_shards` groups the items of each split, in the given order, into shards of ``shard_size`` items
+  (so the shard an item lands in depends only on the item list, never on timing, workers or tasks);
+* :func:`process_shards` builds the shards one task owns (:class:`Tasks`: shard ``k`` of the plan belongs to
+  task ``k % num_tasks``; one task by default) in parallel (``workers`` processes; ``workers=1`` runs
+  in-process), each written atomically as ``shards/{split}-{i:05d}.jsonl`` and, when a ``schema`` is given,
+  ``data/{split}-{i:05d}.parquet``; a ``shards/{split}-{i:05d}.done`` JSON marker (fingerprint, item ids
+  digest, row count, counters, bad items) is written **last**. A restart with the same arguments skips shards
+  whose marker matches, so a killed build ends with the same bytes as an uninterrupted one. A marker with
+  another fingerprint (different config or input) is an error: a finished artifact is never overwritten
+  silently (pass ``overwrite=True`` to rebuild, on one task);
+* :func:`sharded_build` (what builders use) processes this task's shards and, once every shard of the plan
+  has its marker (the last task to finish sees that; or an explicit finalize), takes the finalize lock
+  ``shards/finalize.lock`` and yields the merged result: the shards of each split concatenated into
+  ``{split}.jsonl`` and the shard index ``shards/index.json``. The builder writes its own outputs and
+  manifest inside that block. Tasks on several machines need the output folder on a shared file system.
 
 Bad records: ``process`` raises :class:`~workbench.errors.LogError` (or ``OSError`` / ``ValueError`` for
 an unreadable image) naming its source; without ``skip_bad`` the build stops with that error and the
 item id; with ``skip_bad`` the item is counted in ``bad`` (with its message) and the build goes on.
 
-Everything written is deterministic given the items and ``process`` (no timestamps, no timings).
+Everything written is deterministic given the items and ``process`` (no timestamps, no timings, nothing that
+depends on the number of workers or tasks), so a 3-task build gives the bytes of a 1-task build.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing as mp
+import os
 import shutil
-from collections.abc import Callable, Sequence
+import socket
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +48,8 @@ from workbench.fileio import atomic_path, write_bytes_atomic
 
 SHARDS_DIR = "shards"
 DATA_DIR = "data"
-MANIFEST = "manifest.json"
+SHARD_INDEX = "index.json"  # under shards/: the merged shard list (the builder's manifest.json is the dataset's)
+FINALIZE_LOCK = "finalize.lock"  # under shards/: held by the one process that merges the shards
 
 
 @dataclass
@@ -149,20 +159,138 @@ def _marker(out: Path, shard: Shard) -> dict | None:
         return None  # a torn marker cannot exist (atomic writes), but treat it as unfinished anyway
 
 
-def run_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Callable[[Any], ItemOutput], *,
-               fingerprint: str, shard_size: int = 500, workers: int = 1, skip_bad: bool = False,
-               schema: Any = None, overwrite: bool = False, progress: bool = True,
-               desc: str = "shards") -> dict:
-    """Run ``process`` over ``items`` into shards under ``out_dir`` (see the module docstring).
+
+# ------------------------------------------------------------------------------------------------ tasks
+
+@dataclass(frozen=True)
+class Tasks:
+    """Which shards this process builds: shard ``k`` of the plan belongs to task ``k % num_tasks``.
+
+    ``finalize_only``: build nothing, merge the shards every task has written (an error names the missing
+    ones). A single task (the default) builds everything and merges.
+    """
+
+    num_tasks: int = 1
+    task_index: int = 0
+    finalize_only: bool = False
+
+    def __post_init__(self) -> None:
+        if self.num_tasks < 1:
+            raise ConfigError(f"--num-tasks must be >= 1, got {self.num_tasks}")
+        if not 0 <= self.task_index < self.num_tasks:
+            raise ConfigError(f"--task-index must be in [0, {self.num_tasks}), got {self.task_index}")
+
+    @classmethod
+    def resolve(cls, num_tasks: int | None = None, task_index: int | None = None, finalize: bool = False,
+                env: Mapping[str, str] | None = None) -> Tasks:
+        """From explicit values, else a Slurm job array's ``SLURM_ARRAY_TASK_COUNT`` / ``SLURM_ARRAY_TASK_ID``
+        (minus ``SLURM_ARRAY_TASK_MIN``, so ``--array=1-3`` works too), else one task."""
+        env = os.environ if env is None else env
+        if finalize:
+            return cls(1, 0, finalize_only=True)
+
+        def _env_int(name: str) -> int | None:
+            raw = env.get(name)
+            if raw in (None, ""):
+                return None
+            try:
+                return int(raw)
+            except ValueError:
+                raise ConfigError(f"environment variable {name}={raw!r} is not an integer") from None
+
+        if num_tasks is None:
+            num_tasks = _env_int("SLURM_ARRAY_TASK_COUNT")
+        if task_index is None:
+            tid = _env_int("SLURM_ARRAY_TASK_ID")
+            task_index = None if tid is None else tid - (_env_int("SLURM_ARRAY_TASK_MIN") or 0)
+        if num_tasks is None and task_index is not None:
+            raise ConfigError("--task-index needs --num-tasks (or SLURM_ARRAY_TASK_COUNT)")
+        return cls(num_tasks or 1, task_index or 0)
+
+    @property
+    def single(self) -> bool:
+        return self.num_tasks == 1 and not self.finalize_only
+
+    def owns(self, position: int) -> bool:
+        return not self.finalize_only and position % self.num_tasks == self.task_index
+
+    def check_overwrite(self, overwrite: bool) -> None:
+        """overwrite clears the folder at start, which would delete other tasks' shards."""
+        if overwrite and not self.single:
+            raise ConfigError("overwrite=true with several tasks (or --finalize) would delete other tasks' "
+                              "shards; clear the output folder first, or rebuild on one task")
+
+
+@dataclass
+class ShardState:
+    """The plan and the markers found or written by :func:`process_shards`."""
+
+    out: Path
+    shards: list[Shard]
+    markers: dict[str, dict]
+    fingerprint: str
+    num_items: int
+    shard_size: int
+    tasks: Tasks
+    built: int = 0  # shards built by this call
+
+    @property
+    def missing(self) -> list[str]:
+        return [sh.name for sh in self.shards if sh.name not in self.markers]
+
+    @property
+    def complete(self) -> bool:
+        return not self.missing
+
+    def status(self, note: str = "") -> dict:
+        """What a task reports when it does not merge (others are still running, or one of them merges)."""
+        missing = self.missing
+        return {"complete": False, "num_tasks": self.tasks.num_tasks, "task_index": self.tasks.task_index,
+                "shards_built": self.built, "shards_done": len(self.shards) - len(missing),
+                "shards_total": len(self.shards), "missing_shards": missing[:20], "note": note}
+
+
+def _sweep_temp(out: Path) -> None:
+    # Temp files of a killed run (".NAME.tmp-PID-THREAD") are garbage: the final names are only renamed into.
+    for d in (out / SHARDS_DIR, out / DATA_DIR):
+        for p in d.glob(".*.tmp-*") if d.exists() else ():
+            p.unlink(missing_ok=True)
+
+
+def _load_markers(out: Path, shards: list[Shard], fingerprint: str, overwrite: bool) -> dict[str, dict]:
+    markers: dict[str, dict] = {}
+    for sh in shards:
+        m = _marker(out, sh)
+        if m is None or overwrite:
+            continue
+        if m.get("fingerprint") != fingerprint or m.get("items_digest") != sh.digest():
+            raise ConfigError(f"{out} already holds shard {sh.name} built with other arguments or input; "
+                              "use a new output folder or overwrite=true")
+        markers[sh.name] = m
+    return markers
+
+
+def _raise_bad(res: dict) -> None:
+    info = res["error"]
+    raise LogError(f"bad record (item {info['item']}): {info['error']} — pass --skip-bad to count and continue",
+                   record=info["item"])
+
+
+def process_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Callable[[Any], ItemOutput], *,
+                   fingerprint: str, shard_size: int = 500, workers: int = 1, skip_bad: bool = False,
+                   schema: Any = None, overwrite: bool = False, progress: bool = True, desc: str = "shards",
+                   tasks: Tasks | None = None) -> ShardState:
+    """Build the unfinished shards this task owns (see the module docstring); returns the plan and markers.
 
     ``fingerprint``: a string that changes whenever the config or input changes (e.g. a hash of the
-    resolved config). ``schema``: a ``pyarrow.Schema`` for the Parquet copy (None: JSONL only).
-    Returns the manifest: ``{"fingerprint", "shards": [marker…], "splits": {split: rows}, "counters",
-    "bad"}``. Raises :class:`LogError` for a bad item (without ``skip_bad``) and :class:`ConfigError` when
-    ``out_dir`` holds a build with another fingerprint.
+    resolved config). ``schema``: a ``pyarrow.Schema`` for the Parquet copy (None: JSONL only). Raises
+    :class:`LogError` for a bad item (without ``skip_bad``) and :class:`ConfigError` when ``out_dir`` holds
+    shards built with another fingerprint.
     """
     from tqdm import tqdm
 
+    tasks = tasks or Tasks()
+    tasks.check_overwrite(overwrite)
     out = Path(out_dir)
     items = list(items)
     shards = plan_shards(items, shard_size)
@@ -174,31 +302,21 @@ def run_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Callable
         import pyarrow.parquet  # noqa: F401
 
         pa.Table.from_pylist([], schema=schema)
-    # Temp files of a killed run (".NAME.tmp-PID") are garbage: the final names are only ever renamed into.
-    for d in (out / SHARDS_DIR, out / DATA_DIR):
-        for p in d.glob(".*.tmp-*") if d.exists() else ():
-            p.unlink()
-    markers: dict[str, dict] = {}
-    todo: list[Shard] = []
-    for sh in shards:
-        m = _marker(out, sh)
-        if m is not None and not overwrite:
-            if m.get("fingerprint") != fingerprint or m.get("items_digest") != sh.digest():
-                raise ConfigError(f"{out} already holds shard {sh.name} built with other arguments or input; "
-                                  "use a new output folder or overwrite=true")
-            markers[sh.name] = m
-        else:
-            todo.append(sh)
-    if overwrite and (out / MANIFEST).exists():
-        (out / MANIFEST).unlink()
-    bar = tqdm(total=len(shards), initial=len(shards) - len(todo), desc=desc, unit="shard", disable=not progress)
+    if tasks.single:  # with several tasks another one may be writing right now
+        _sweep_temp(out)
+    markers = _load_markers(out, shards, fingerprint, overwrite)
+    if overwrite:
+        (out / SHARDS_DIR / SHARD_INDEX).unlink(missing_ok=True)
+    todo = [sh for k, sh in enumerate(shards) if tasks.owns(k) and sh.name not in markers]
+    state = ShardState(out, shards, markers, fingerprint, len(items), shard_size, tasks)
+    mine = sum(1 for k in range(len(shards)) if tasks.owns(k))
+    bar = tqdm(total=mine, initial=mine - len(todo), desc=desc, unit="shard", disable=not progress or not mine)
 
     def _accept(res: dict) -> None:
         if "error" in res:
-            info = res["error"]
-            raise LogError(f"bad record (item {info['item']}): {info['error']} — pass --skip-bad to count and "
-                           "continue", record=info["item"])
+            _raise_bad(res)
         markers[res["shard"]] = res
+        state.built += 1
         bar.update(1)
 
     try:
@@ -218,24 +336,107 @@ def run_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Callable
                     raise
     finally:
         bar.close()
-    # Concatenate shards per split in plan order (deterministic bytes).
-    splits: dict[str, int] = {}
-    counters: dict[str, int] = {}
-    bad: list[dict] = []
+    # Other tasks' shards finished meanwhile count too: the last task to finish sees them all.
+    for sh in shards:
+        if sh.name not in markers:
+            m = _marker(out, sh)
+            if m is not None and m.get("fingerprint") == fingerprint and m.get("items_digest") == sh.digest():
+                markers[sh.name] = m
+    return state
+
+
+def merge_shards(state: ShardState) -> dict:
+    """Concatenate the shards of each split (plan order) into ``{split}.jsonl``, write ``shards/index.json``;
+    returns ``{"fingerprint", "num_items", "shard_size", "splits": {split: rows}, "counters", "bad",
+    "shards"}``. Every shard must be finished."""
+    if not state.complete:
+        missing = state.missing
+        raise ConfigError(f"{state.out}: cannot merge, {len(missing)} of {len(state.shards)} shards are not built "
+                          f"yet ({', '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}); run the "
+                          "missing tasks (same arguments) first")
+    out, shards = state.out, state.shards
     for split in dict.fromkeys(sh.split for sh in shards):
         with atomic_path(out / f"{split}.jsonl") as tmp, open(tmp, "wb") as fh:
             for sh in (s for s in shards if s.split == split):
                 with open(out / SHARDS_DIR / f"{sh.name}.jsonl", "rb") as src:
                     shutil.copyfileobj(src, fh)
-    ordered = [markers[sh.name] for sh in shards]
+    splits: dict[str, int] = {}
+    counters: dict[str, int] = {}
+    bad: list[dict] = []
+    ordered = [state.markers[sh.name] for sh in shards]
     for m in ordered:
         split = m["shard"].rsplit("-", 1)[0]
         splits[split] = splits.get(split, 0) + m["rows"]
         for k, v in m["counters"].items():
             counters[k] = counters.get(k, 0) + v
         bad.extend(m["bad"])
-    manifest = {"fingerprint": fingerprint, "num_items": len(items), "shard_size": shard_size,
-                "splits": splits, "counters": dict(sorted(counters.items())), "bad": bad,
-                "shards": [{k: m[k] for k in ("shard", "items", "rows", "items_digest")} for m in ordered]}
-    write_bytes_atomic(out / MANIFEST, json.dumps(manifest, indent=1).encode())
-    return manifest
+    index = {"fingerprint": state.fingerprint, "num_items": state.num_items, "shard_size": state.shard_size,
+             "splits": splits, "counters": dict(sorted(counters.items())), "bad": bad,
+             "shards": [{k: m[k] for k in ("shard", "items", "rows", "items_digest")} for m in ordered]}
+    write_bytes_atomic(out / SHARDS_DIR / SHARD_INDEX, json.dumps(index, indent=1).encode())
+    return index
+
+
+def _lock_owner() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@contextlib.contextmanager
+def finalize_lock(out_dir: str | Path, force: bool = False) -> Iterator[bool]:
+    """Yield True when this process may merge ``out_dir`` (it created ``shards/finalize.lock``), False when
+    another one holds it. ``force`` (one task, or ``--finalize``) takes a lock left by a killed process."""
+    path = Path(out_dir) / SHARDS_DIR / FINALIZE_LOCK
+    me = _lock_owner()
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        if not force:
+            yield False
+            return
+        path.write_text(me)
+    else:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(me)
+    try:
+        yield True
+    finally:
+        with contextlib.suppress(OSError):
+            if path.read_text() == me:
+                path.unlink()
+
+
+@dataclass
+class ShardRun:
+    """What :func:`sharded_build` yields: ``index`` (the merged shards) when this process finalizes, else None."""
+
+    state: ShardState
+    index: dict | None
+
+    def status(self) -> dict:
+        note = ("another task is merging the shards (if it died, rerun with --finalize)" if self.state.complete
+                else "other tasks still have shards to build; the last one to finish merges them")
+        return self.state.status(note)
+
+
+@contextlib.contextmanager
+def sharded_build(out_dir: str | Path, items: Sequence[WorkItem], process: Callable[[Any], ItemOutput], *,
+                  tasks: Tasks | None = None, **kw: Any) -> Iterator[ShardRun]:
+    """:func:`process_shards` this task's shards; when every shard is done and this process gets the finalize
+    lock, merge them (:func:`merge_shards`) and yield them for the builder's own outputs, holding the lock."""
+    tasks = tasks or Tasks()
+    state = process_shards(out_dir, items, process, tasks=tasks, **kw)
+    if tasks.finalize_only and not state.complete:
+        merge_shards(state)  # raises, naming the missing shards
+    if not state.complete:
+        yield ShardRun(state, None)
+        return
+    with finalize_lock(out_dir, force=tasks.single or tasks.finalize_only) as mine:
+        yield ShardRun(state, merge_shards(state) if mine else None)
+
+
+def run_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Callable[[Any], ItemOutput],
+               **kw: Any) -> dict:
+    """Build (this task's) shards and merge them when complete; returns :func:`merge_shards`' index, or the
+    task's status (``complete: False``) when other tasks still have shards to build."""
+    with sharded_build(out_dir, items, process, **kw) as run:
+        return run.index if run.index is not None else run.status()
