@@ -130,8 +130,12 @@ def test_resume_and_workers_byte_identical(spec, built, tmp_path):
     out = tmp_path / "w2"
     build_instruct(spec, out, cfg, progress=False)
     ref = tree_digest(built)
-    ignore = {"config.yaml"}  # records workers=2
+    ignore = {"config.yaml", "manifest.json"}  # record workers=2 (and the config's hash)
     assert {k: v for k, v in tree_digest(out).items() if k not in ignore} == {k: v for k, v in ref.items() if k not in ignore}
+    m1, m2 = (json.loads((d / "manifest.json").read_text()) for d in (built, out))
+    assert m1["files"].keys() == m2["files"].keys() and m1["config"]["workers"] == 1 and m2["config"]["workers"] == 2
+    assert {k: v for k, v in m1["files"].items() if k != "config.yaml"} == \
+        {k: v for k, v in m2["files"].items() if k != "config.yaml"}
     # Simulate a kill: one shard unfinished (no marker, a torn temp file), the merged outputs gone.
     (out / "shards" / "train-00001.done").unlink()
     (out / "shards" / ".train-00001.jsonl.tmp-999").write_text("torn")

@@ -38,7 +38,7 @@ def test_run_resume_and_errors(tmp_path):
     assert man["splits"] == {"train": 15, "val": 4} and man["counters"]["rows"] == 19
     assert [json.loads(x)["x"] for x in (a / "val.jsonl").read_text().splitlines()] == [0, 5, 10, 15]
     run_shards(b, its, square, fingerprint="f1", shard_size=3, schema=schema, workers=2, progress=False)
-    for name in ("train.jsonl", "val.jsonl", "manifest.json", "data/train-00002.parquet"):
+    for name in ("train.jsonl", "val.jsonl", "shards/index.json", "data/train-00002.parquet"):
         assert (a / name).read_bytes() == (b / name).read_bytes()
     # Resume: a finished shard is not recomputed (its marker is trusted), a missing one is.
     (b / "shards" / "train-00001.done").unlink()

@@ -49,7 +49,7 @@ from workbench.builders.contrastive_stats import render_card, split_stats
 from workbench.builders.labels import LabelConfig, label_episode
 from workbench.builders.manifest import MANIFEST_FILE, read_manifest, write_manifest
 from workbench.builders.positives import SIGMA_ACT, steer_bin
-from workbench.builders.shards import ItemOutput, Tasks, WorkItem, sharded_build
+from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
 from workbench.config import save_config, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import write_bytes_atomic, write_jsonl_atomic
@@ -378,12 +378,12 @@ def build_contrastive(specs: list[DatasetSpec], out_dir: str | os.PathLike, cfg:
     items = _work_items(specs)
     if not items:
         raise ConfigError(f"build contrastive: no episode in {names}")
-    with sharded_build(out / WORK_DIR, items, ContrastiveProcessor(cfg, str(out)), tasks=tasks,
+    index = run_shards(out / WORK_DIR, items, ContrastiveProcessor(cfg, str(out)), tasks=tasks,
                        fingerprint=_fingerprint(cfg, specs, items), shard_size=cfg.shard_size,
-                       workers=cfg.workers, progress=progress, desc="build contrastive") as run:
-        if run.index is None:
-            return run.status()
-        return _finalize(out, specs, cfg, run.index)
+                       workers=cfg.workers, progress=progress, desc="build contrastive")
+    if not index["complete"]:
+        return index  # this task's status; another process merges
+    return _finalize(out, specs, cfg, index)
 
 
 def load_contrastive(out_dir: str | os.PathLike, split: str = "train", image_roots: dict[str, str] | None = None):

@@ -8,7 +8,8 @@
       data/{split}-NNNNN.parquet  the same rows for ``datasets.load_dataset(OUT)`` (images as relative paths)
       images/EPISODE/CAMERA/FRAME.jpg   the (re-encoded, resized) images the rows refer to
       shards/                     per-shard JSONL + ``.done`` markers (resume state)
-      stats.json, README.md, config.yaml, manifest.json
+      stats.json, README.md, config.yaml
+      manifest.json               builder, config, sources, counts, sha256 of every file (written last)
 
 Modes (``InstructConfig.mode``)
 -------------------------------
@@ -71,7 +72,8 @@ from workbench.builders.describe import (
     render_answer,
     render_multiframe_summary,
 )
-from workbench.builders.shards import ItemOutput, WorkItem, run_shards
+from workbench.builders.manifest import MANIFEST_FILE, write_manifest
+from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
 from workbench.config import save_config, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import write_bytes_atomic
@@ -511,31 +513,44 @@ def _fingerprint(spec: Any, cfg: InstructConfig, items: list[WorkItem]) -> str:
     return hashlib.sha256(json.dumps([conf, spec_d, ids], sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def build_instruct(spec: Any, out_dir: str | os.PathLike, cfg: InstructConfig, progress: bool = True) -> dict:
+def build_instruct(spec: Any, out_dir: str | os.PathLike, cfg: InstructConfig, progress: bool = True, *,
+                   tasks: Tasks | None = None) -> dict:
     """Build the instruction dataset of ``spec`` (a :class:`~workbench.logs.spec.DatasetSpec`) into
-    ``out_dir``; resumable (same arguments -> finished shards are skipped, same bytes). Returns stats."""
+    ``out_dir``; resumable (same arguments -> finished shards are skipped, same bytes). Returns stats.
+
+    ``tasks``: build only one task's shards of a job array; the last task to finish (or
+    ``Tasks(finalize_only=True)``) merges them and writes the outputs; the others return their status
+    (``complete: False``)."""
     cfg.validate()
+    tasks = tasks or Tasks()
+    tasks.check_overwrite(cfg.overwrite)
     out = Path(out_dir)
     if cfg.overwrite and (out / "shards").is_dir():
         # Only a folder this builder made is cleared (it has shards/), so stale shards never mix in.
         for name in ("shards", "data", "images", "preview"):
             shutil.rmtree(out / name, ignore_errors=True)
-        for p in out.glob("*.jsonl"):
-            p.unlink()
+        for p in [*out.glob("*.jsonl"), out / MANIFEST_FILE]:
+            p.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     cameras = cfg.cameras if cfg.cameras else (spec.cameras or None)
     items = plan_items(spec, cfg)
     if not items:
         raise LogError(f"no samples: the input has no frames usable for mode {cfg.mode}", file=str(spec.input))
     fp = _fingerprint(spec, cfg, items)
-    manifest = run_shards(out, items, InstructProcessor(cfg, str(out), cameras), fingerprint=fp,
-                          shard_size=cfg.shard_size, workers=cfg.workers, skip_bad=cfg.skip_bad,
-                          schema=parquet_schema(), overwrite=cfg.overwrite, progress=progress, desc="build instruct")
-    stats = compute_stats(out, manifest, cfg)
+    index = run_shards(out, items, InstructProcessor(cfg, str(out), cameras), tasks=tasks, fingerprint=fp,
+                       shard_size=cfg.shard_size, workers=cfg.workers, skip_bad=cfg.skip_bad,
+                       schema=parquet_schema(), overwrite=cfg.overwrite, progress=progress, desc="build instruct")
+    if not index["complete"]:
+        return index  # this task's status; another process merges
+    stats = compute_stats(out, index, cfg)
     write_bytes_atomic(out / "stats.json", json.dumps(stats, indent=1).encode())
-    write_dataset_info(out, cfg, list(manifest["splits"]))
+    write_dataset_info(out, cfg, list(index["splits"]))
     write_card(out, cfg, spec, stats)
     save_config({"instruct": cfg, "spec": spec}, out / "config.yaml")
+    write_manifest(out, builder="instruct", config=cfg, specs=[spec], counts=dict(index["splits"]),
+                   splits={s: f"{s}.jsonl" for s in index["splits"]},
+                   info={"parquet": {s: f"data/{s}-*.parquet" for s in index["splits"]},
+                         "dataset_info": "dataset_info.json", "bad": len(index["bad"])})
     return stats
 
 
@@ -643,7 +658,9 @@ LeapVAD instruction data built by `workbench build instruct` (mode `{cfg.mode}`)
 * `data/*.parquet`: the same rows for `datasets.load_dataset("<this folder>")`. `images` are **relative
   paths (strings)**, not an `Image` feature: use `workbench.builders.instruct.load_instruct_dataset(dir,
   split)`, which resolves them and casts to `List(Image())`.
-* `stats.json`, `config.yaml` (the resolved build config), `manifest.json` (shards), `images/`.
+* `stats.json`, `config.yaml` (the resolved build config), `manifest.json` (builder, config, sources, counts,
+  sha256 of every file; `workbench.data.load_dataset_dir(dir)` checks it), `images/`; `shards/` is build
+  state (resumption), not data. All formats: `workbench/builders/FORMATS.md` in the workbench.
 """
     write_bytes_atomic(out / "README.md", text.encode())
 

@@ -13,8 +13,8 @@ presence marks a finished folder. It holds (see ``workbench/builders/FORMATS.md`
     splits                      split -> the file holding it (relative)
     info                        builder-specific facts (e.g. contrastive: images copy|reference, image_roots)
     files                       every file of the folder (relative POSIX path -> sha256, bytes), except the
-                                manifest itself and the build state (shards/, work/) a finished build no
-                                longer needs
+                                manifest itself, timings.json (wall-clock times), the build state (shards/, work/) a finished build no
+                                longer needs and preview/
 
 Nothing in it depends on time, host, workers or tasks, so the manifest of a 3-task build equals a 1-task
 build's. Paths inside the folder are relative, so the folder can be moved or copied anywhere.
@@ -36,8 +36,9 @@ MANIFEST_FILE = "manifest.json"
 FORMAT = "leapvad-workbench-dataset"
 FORMAT_VERSION = 1
 BUILDERS = ("instruct", "contrastive", "memory")
-#: Build state under a dataset folder: resumption data, not part of the dataset (may be deleted).
-BUILD_STATE_DIRS = ("shards", "work")
+#: Not part of the dataset, so not in ``files``: build state (resumption data, may be deleted) and the
+#: HTML preview ``workbench preview`` may add later.
+BUILD_STATE_DIRS = ("shards", "work", "preview")
 REQUIRED_KEYS = ("format", "format_version", "builder", "workbench_version", "prompt_version", "config",
                  "sources", "counts", "splits", "files")
 
@@ -68,7 +69,7 @@ def file_table(root: str | os.PathLike) -> dict[str, dict]:
             dirnames[:] = [d for d in dirnames if d not in BUILD_STATE_DIRS]
         dirnames.sort()
         for name in sorted(filenames):
-            if name.startswith(".") or (rel_dir == Path(".") and name == MANIFEST_FILE):
+            if name.startswith(".") or (rel_dir == Path(".") and name in (MANIFEST_FILE, TIMINGS_FILE)):
                 continue
             p = Path(dirpath) / name
             out[(rel_dir / name).as_posix()] = {"sha256": _sha256(p), "bytes": p.stat().st_size}
@@ -149,3 +150,45 @@ def verify_files(root: str | os.PathLike, manifest: dict, *, hashes: bool = Fals
             more = f" and {len(names) - 10} more" if len(names) > 10 else ""
             raise LogError(f"{len(names)} file(s) listed in manifest.json are {what}: "
                            f"{', '.join(names[:10])}{more}", file=str(root / MANIFEST_FILE), field="files")
+
+
+# ------------------------------------------------------------------------------ timings, memory specifics
+
+TIMINGS_FILE = "timings.json"  # wall-clock figures of a build: kept apart, never hashed, never compared
+#: Keys of a stats dict (top level or one level down) that hold timings.
+TIMING_KEYS = ("seconds", "records_per_s", "shards_s")
+
+
+def split_timings(stats: dict) -> tuple[dict, dict]:
+    """(stats without timings, the timings) for keys in :data:`TIMING_KEYS` at depth 1 or 2."""
+    clean: dict = {}
+    timings: dict = {}
+    for k, v in stats.items():
+        if k in TIMING_KEYS:
+            timings[k] = v
+        elif isinstance(v, dict) and any(t in v for t in TIMING_KEYS):
+            clean[k] = {kk: vv for kk, vv in v.items() if kk not in TIMING_KEYS}
+            timings[k] = {kk: vv for kk, vv in v.items() if kk in TIMING_KEYS}
+        else:
+            clean[k] = v
+    return clean, timings
+
+
+def merge_timings(stats: dict, timings: dict) -> dict:
+    """The inverse of :func:`split_timings` (what a builder returns to its caller)."""
+    out = dict(stats)
+    for k, v in timings.items():
+        out[k] = {**out.get(k, {}), **v} if isinstance(v, dict) else v
+    return out
+
+
+def memory_manifest_info(out_dir: str | os.PathLike) -> dict:
+    """What a memory-bank folder holds besides ``bank.jsonl`` (paths relative to the folder)."""
+    out = Path(out_dir)
+
+    def rel(sub: str, pattern: str) -> list[str]:
+        return sorted(p.relative_to(out).as_posix() for p in (out / sub).glob(pattern)) if (out / sub).is_dir() else []
+
+    return {"tokens": "tokens.npy" if (out / "tokens.npy").exists() else None, "sft": rel("sft", "*.jsonl"),
+            "reflection": rel("reflection", "*.jsonl"), "leapad": rel("leapad", "*"),
+            "timings": TIMINGS_FILE}

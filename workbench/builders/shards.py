@@ -14,11 +14,13 @@ that item (JSON-serialisable dicts) and integer counters. Then
   whose marker matches, so a killed build ends with the same bytes as an uninterrupted one. A marker with
   another fingerprint (different config or input) is an error: a finished artifact is never overwritten
   silently (pass ``overwrite=True`` to rebuild, on one task);
-* :func:`sharded_build` (what builders use) processes this task's shards and, once every shard of the plan
-  has its marker (the last task to finish sees that; or an explicit finalize), takes the finalize lock
-  ``shards/finalize.lock`` and yields the merged result: the shards of each split concatenated into
-  ``{split}.jsonl`` and the shard index ``shards/index.json``. The builder writes its own outputs and
-  manifest inside that block. Tasks on several machines need the output folder on a shared file system.
+* :func:`run_shards` (what builders call) processes this task's shards and, once every shard of the plan
+  has its marker, merges them: the shards of each split concatenated into ``{split}.jsonl`` and the shard
+  index ``shards/index.json``; the builder then writes its own outputs and manifest. Who merges: a
+  one-task build; an explicit finalize (``Tasks(finalize_only=True)``, ``--finalize``); or, in a job
+  array, the task that finds every shard done and wins the exclusive claim ``shards/finalize.claim`` (so
+  two tasks finishing together never both merge). The others return their status (``complete: False``).
+  Tasks on several machines need the output folder on a shared file system.
 
 Bad records: ``process`` raises :class:`~workbench.errors.LogError` (or ``OSError`` / ``ValueError`` for
 an unreadable image) naming its source; without ``skip_bad`` the build stops with that error and the
@@ -30,14 +32,13 @@ depends on the number of workers or tasks), so a 3-task build gives the bytes of
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import multiprocessing as mp
 import os
 import shutil
 import socket
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,7 +50,7 @@ from workbench.fileio import atomic_path, write_bytes_atomic
 SHARDS_DIR = "shards"
 DATA_DIR = "data"
 SHARD_INDEX = "index.json"  # under shards/: the merged shard list (the builder's manifest.json is the dataset's)
-FINALIZE_LOCK = "finalize.lock"  # under shards/: held by the one process that merges the shards
+FINALIZE_CLAIM = "finalize.claim"  # under shards/: created by the one task of an array that merges the shards
 
 
 @dataclass
@@ -370,73 +371,39 @@ def merge_shards(state: ShardState) -> dict:
         for k, v in m["counters"].items():
             counters[k] = counters.get(k, 0) + v
         bad.extend(m["bad"])
-    index = {"fingerprint": state.fingerprint, "num_items": state.num_items, "shard_size": state.shard_size,
+    index = {"complete": True, "fingerprint": state.fingerprint, "num_items": state.num_items, "shard_size": state.shard_size,
              "splits": splits, "counters": dict(sorted(counters.items())), "bad": bad,
              "shards": [{k: m[k] for k in ("shard", "items", "rows", "items_digest")} for m in ordered]}
     write_bytes_atomic(out / SHARDS_DIR / SHARD_INDEX, json.dumps(index, indent=1).encode())
     return index
 
 
-def _lock_owner() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}"
-
-
-@contextlib.contextmanager
-def finalize_lock(out_dir: str | Path, force: bool = False) -> Iterator[bool]:
-    """Yield True when this process may merge ``out_dir`` (it created ``shards/finalize.lock``), False when
-    another one holds it. ``force`` (one task, or ``--finalize``) takes a lock left by a killed process."""
-    path = Path(out_dir) / SHARDS_DIR / FINALIZE_LOCK
-    me = _lock_owner()
+def claim_finalize(out_dir: str | Path) -> bool:
+    """True for the one process that creates ``shards/finalize.claim`` (exclusive create, also on NFS): it
+    merges. The claim stays (build state), so a rerun of the array never merges twice; a merge that died is
+    redone by ``--finalize`` or a one-task run, which merge without claiming."""
+    path = Path(out_dir) / SHARDS_DIR / FINALIZE_CLAIM
     try:
         fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
     except FileExistsError:
-        if not force:
-            yield False
-            return
-        path.write_text(me)
-    else:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(me)
-    try:
-        yield True
-    finally:
-        with contextlib.suppress(OSError):
-            if path.read_text() == me:
-                path.unlink()
+        return False
+    with os.fdopen(fd, "w") as fh:
+        fh.write(f"{socket.gethostname()}:{os.getpid()}\n")
+    return True
 
 
-@dataclass
-class ShardRun:
-    """What :func:`sharded_build` yields: ``index`` (the merged shards) when this process finalizes, else None."""
-
-    state: ShardState
-    index: dict | None
-
-    def status(self) -> dict:
-        note = ("another task is merging the shards (if it died, rerun with --finalize)" if self.state.complete
-                else "other tasks still have shards to build; the last one to finish merges them")
-        return self.state.status(note)
-
-
-@contextlib.contextmanager
-def sharded_build(out_dir: str | Path, items: Sequence[WorkItem], process: Callable[[Any], ItemOutput], *,
-                  tasks: Tasks | None = None, **kw: Any) -> Iterator[ShardRun]:
-    """:func:`process_shards` this task's shards; when every shard is done and this process gets the finalize
-    lock, merge them (:func:`merge_shards`) and yield them for the builder's own outputs, holding the lock."""
+def run_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Callable[[Any], ItemOutput], *,
+               tasks: Tasks | None = None, **kw: Any) -> dict:
+    """Build this task's shards (:func:`process_shards`, same keywords) and merge every shard when this
+    process is the one to (one task; ``finalize_only``; or the task that finds all shards done and claims
+    the merge). Returns :func:`merge_shards`' index (``complete: True``), else the task's status
+    (``complete: False``): the caller then writes nothing else."""
     tasks = tasks or Tasks()
     state = process_shards(out_dir, items, process, tasks=tasks, **kw)
-    if tasks.finalize_only and not state.complete:
-        merge_shards(state)  # raises, naming the missing shards
+    if tasks.single or tasks.finalize_only:
+        return merge_shards(state)  # raises, naming missing shards, when a finalize comes too early
     if not state.complete:
-        yield ShardRun(state, None)
-        return
-    with finalize_lock(out_dir, force=tasks.single or tasks.finalize_only) as mine:
-        yield ShardRun(state, merge_shards(state) if mine else None)
-
-
-def run_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Callable[[Any], ItemOutput],
-               **kw: Any) -> dict:
-    """Build (this task's) shards and merge them when complete; returns :func:`merge_shards`' index, or the
-    task's status (``complete: False``) when other tasks still have shards to build."""
-    with sharded_build(out_dir, items, process, **kw) as run:
-        return run.index if run.index is not None else run.status()
+        return state.status("other tasks still have shards to build; the last one to finish merges them")
+    if not claim_finalize(out_dir):
+        return state.status("another task claimed the merge (if it died, run the build again with --finalize)")
+    return merge_shards(state)

@@ -58,7 +58,8 @@ def test_build_records_and_round_trip(logs, tmp_path):
         near = any(0 <= c - t <= 1_000_000 for c in crash_t[x.source_ref.episode_id])
         assert x.outcome == ("accident" if near else "ok"), x.id
     on_disk = json.loads((tmp_path / "b" / "stats.json").read_text())
-    assert on_disk["records"] == len(bank) and on_disk["build"]["records_per_s"] > 0
+    timings = json.loads((tmp_path / "b" / "timings.json").read_text())  # kept out of stats.json: not reproducible
+    assert on_disk["records"] == len(bank) and timings["build"]["records_per_s"] > 0 and "seconds" not in on_disk["build"]
     assert (tmp_path / "b" / "config.yaml").exists() and (tmp_path / "b" / "README.md").exists()
     assert all(experience_dict(x) == x.to_dict() for x in bank)
     # Save/load round trip is exact.

@@ -6,7 +6,9 @@
     DIR/
       bank.jsonl        one Experience per line (record.py): D, ego text, R, S, outcome, origin, split, ...
       tokens.npy        float32 [N, D] scene tokens (row = Experience.token_index), only once attached
-      stats.json        counts per split / decision / origin / outcome, teacher failures, records/s
+      stats.json        counts per split / decision / origin / outcome, teacher failures
+      timings.json      build seconds and records/s (apart, so the other files are byte-reproducible)
+      manifest.json     builder, config, sources, counts, sha256 of every file (written last)
       config.yaml       the resolved MemoryConfig + the input spec
       README.md         dataset card
       work/             the sharded, resumable build (shards/*.jsonl + *.done markers, manifest.json)
@@ -51,11 +53,18 @@ import numpy as np
 
 from workbench.builders.describe import CriticalObjectPolicy, critical_contexts, describe_frame
 from workbench.builders.labels import LabelConfig, label_episode
+from workbench.builders.manifest import (
+    TIMINGS_FILE,
+    memory_manifest_info,
+    merge_timings,
+    split_timings,
+    write_manifest,
+)
 from workbench.builders.memory.fewshot import FewShotConfig
 from workbench.builders.memory.record import Experience, SourceRef
 from workbench.builders.memory.reflection import ReflectionConfig
 from workbench.builders.memory.teachers import TeachRequest, TeachResult, get_teacher
-from workbench.builders.shards import ItemOutput, WorkItem, run_shards
+from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
 from workbench.config import save_config, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import atomic_path, write_json_atomic, write_jsonl_atomic
@@ -444,7 +453,7 @@ state, and `token_index` into `tokens.npy` once scene tokens are attached. Load 
 
 
 def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os.PathLike,
-                 cfg: MemoryConfig | None = None) -> dict:
+                 cfg: MemoryConfig | None = None, *, tasks: Tasks | None = None) -> dict:
     """Build a memory bank (and optionally SFT examples and reflection prompts) into ``out_dir``; returns stats.
 
     ``spec`` may be ``None`` only with ``teacher=import``. A finished bank (``stats.json`` present) is never
@@ -452,6 +461,8 @@ def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os
     """
     cfg = cfg or MemoryConfig()
     cfg.validate()
+    tasks = tasks or Tasks()
+    tasks.check_overwrite(cfg.overwrite)
     specs = [] if spec is None else (list(spec) if isinstance(spec, (list, tuple)) else [spec])
     out = Path(out_dir)
     if (out / STATS_FILE).exists() and not cfg.overwrite:
@@ -476,7 +487,9 @@ def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os
             raise ConfigError(f"build memory: no episode in {[s.name for s in specs]}")
         manifest = run_shards(out / "work", items, partial(process_episode, cfg=cfg),
                               fingerprint=_fingerprint(cfg, specs), shard_size=cfg.shard_size, workers=cfg.workers,
-                              skip_bad=cfg.skip_bad, overwrite=cfg.overwrite, desc="memory")
+                              skip_bad=cfg.skip_bad, overwrite=cfg.overwrite, desc="memory", tasks=tasks)
+        if not manifest["complete"]:
+            return manifest  # this task's status; another process merges
         t_shards = time.perf_counter() - t0
         experiences, reflections, tokens = [], [], None
         for split in manifest["splits"]:
@@ -519,9 +532,14 @@ def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os
         name=out.name, datasets=", ".join(x.name for x in specs) or cfg.import_path, teacher=cfg.teacher,
         records=s["records"], splits=s["splits"], decisions=s["decisions"], outcomes=s["outcomes"],
         failed=s["teacher_failed"]))
-    # stats.json goes last (inside save): its presence marks a finished bank.
+    # Timings go to timings.json (not hashed), so stats.json and the manifest are the same bytes for any
+    # machine, worker or task count; stats.json marks a finished bank, manifest.json (last) a finished folder.
+    bank.stats, timings = split_timings(stats)
     bank.save(out, overwrite=True, config=resolved)
-    return bank.stats
+    write_json_atomic(out / TIMINGS_FILE, timings)
+    write_manifest(out, builder="memory", config=cfg, specs=specs, counts=bank.stats["splits"],
+                   splits={sp: BANK_FILE for sp in bank.stats["splits"]}, info=memory_manifest_info(out))
+    return merge_timings(bank.stats, timings)
 
 
 def _export_leapad(bank: MemoryBank, out: Path) -> dict:
