@@ -48,3 +48,29 @@ def split_overrides(overrides: list[str] | None) -> tuple[list[str], list[str]]:
     for o in overrides or []:
         (spec if o.split("=", 1)[0].split(".", 1)[0] in SPEC_KEYS else builder).append(o)
     return spec, builder
+
+
+def add_task_arguments(p: argparse.ArgumentParser) -> None:
+    """``--num-tasks/--task-index/--finalize``: one task of a cluster job array builds its shards only."""
+    g = p.add_argument_group("cluster job arrays (default: SLURM_ARRAY_TASK_COUNT / SLURM_ARRAY_TASK_ID when set)")
+    g.add_argument("--num-tasks", type=int, help="tasks sharing the build (shard k goes to task k %% N)")
+    g.add_argument("--task-index", type=int, help="this task, 0-based")
+    g.add_argument("--finalize", action="store_true",
+                   help="build nothing; merge every task's shards and write the outputs (the last task does "
+                        "this by itself)")
+
+
+def tasks_from_args(args: argparse.Namespace):
+    """The :class:`~workbench.builders.shards.Tasks` of the command line (Slurm array variables as defaults)."""
+    from workbench.builders.shards import Tasks
+
+    return Tasks.resolve(args.num_tasks, args.task_index, args.finalize)
+
+
+def print_task_status(status: dict) -> bool:
+    """Print a task's status when it did not merge; True when it did not (the command has nothing else to say)."""
+    if status.get("complete", True):
+        return False
+    print(f"task {status['task_index']}/{status['num_tasks']}: built {status['shards_built']} shard(s); "
+          f"{status['shards_done']}/{status['shards_total']} done in all; {status['note']}")
+    return True

@@ -8,9 +8,10 @@ import json
 HELP = "build contrastive ACT/ACC sets (frames + ego state + steer/brake labels, split by episode) for the scene encoder"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from workbench.commands._common import add_log_input_arguments
+    from workbench.commands._common import add_log_input_arguments, add_task_arguments
 
     add_log_input_arguments(p)
+    add_task_arguments(p)
     p.add_argument("--mix", action="append", default=[], metavar="SPEC",
                    help="another dataset spec to mix in (repeatable); weights: dataset_weights.NAME=W")
     p.add_argument("--out", required=True, help="output folder (built atomically; never replaced without overwrite=true)")
@@ -24,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from workbench.builders.contrastive import ContrastiveConfig, build_contrastive
-    from workbench.commands._common import spec_from_args, split_overrides
+    from workbench.commands._common import print_task_status, spec_from_args, split_overrides, tasks_from_args
     from workbench.config import load_config
     from workbench.logs.spec import load_spec
 
@@ -33,9 +34,13 @@ def run(args: argparse.Namespace) -> int:
     if args.cameras:  # the reader loads these cameras and every record uses all of them, in this order
         builder_over.append(f"cameras=[{args.cameras}]")
     cfg = load_config(ContrastiveConfig, args.config, builder_over)
-    stats = build_contrastive(specs, args.out, cfg)
+    stats = build_contrastive(specs, args.out, cfg, tasks=tasks_from_args(args))
+    if print_task_status(stats):
+        return 0
     for split, st in stats["splits"].items():
-        print(f"{split}: {st['records']} records from {st['episodes']} episodes; positives/query ACT "
+        ch = st["chance_p_at_1"]
+        print(f"{split}: {st['records']} records from {st['episodes']} episodes; chance-level P@1 (random "
+              f"retrieval) ACT {ch['act']} ACC {ch['acc']}; positives/query ACT "
               f"{st['positive_fraction']['act']:.3f} ACC {st['positive_fraction']['acc']:.3f}; "
               f"near-duplicates {st['near_duplicate_rate']:.3f}")
     for w in stats["warnings"]:

@@ -8,9 +8,10 @@ import json
 HELP = "build VLM instruction data (messages + images JSONL, Parquet, dataset_info.json) from driving logs"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from workbench.commands._common import add_log_input_arguments
+    from workbench.commands._common import add_log_input_arguments, add_task_arguments
 
     add_log_input_arguments(p)
+    add_task_arguments(p)
     p.add_argument("--out", required=True, help="output folder (resumable; never replaced without overwrite=true)")
     p.add_argument("--config", help="YAML with InstructConfig fields (key=value overrides win)")
     p.add_argument("--workers", type=int, help="worker processes (shards in parallel); same output for any value")
@@ -26,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from workbench.builders.instruct import InstructConfig, build_instruct
-    from workbench.commands._common import spec_from_args, split_overrides
+    from workbench.commands._common import print_task_status, spec_from_args, split_overrides, tasks_from_args
     from workbench.config import load_config, load_yaml
 
     spec_over, builder_over = split_overrides(args.overrides)
@@ -40,7 +41,9 @@ def run(args: argparse.Namespace) -> int:
     explicit = any(o.startswith("mode=") for o in builder_over) or bool(args.config and "mode" in load_yaml(args.config))
     if spec.source == "drivelm" and not explicit:
         cfg.mode = "drivelm_qa"
-    stats = build_instruct(spec, args.out, cfg)
+    stats = build_instruct(spec, args.out, cfg, tasks=tasks_from_args(args))
+    if print_task_status(stats):
+        return 0
     print(f"samples: {json.dumps(stats['samples'])}; objects: {json.dumps(stats['objects_per_category'])}")
     if stats["dropped_over_cutoff"]:
         print(f"dropped over cutoff_len={cfg.cutoff_len}: {stats['dropped_over_cutoff']}")

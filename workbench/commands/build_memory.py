@@ -9,9 +9,10 @@ HELP = ("build the memory bank (D, ego text, reasoning R, decision S) from logs 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from workbench.commands._common import add_log_input_arguments
+    from workbench.commands._common import add_log_input_arguments, add_task_arguments
 
     add_log_input_arguments(p, required=False)
+    add_task_arguments(p)
     p.add_argument("--mix", action="append", default=[], metavar="SPEC",
                    help="another dataset spec whose experiences join the bank (repeatable; ids are prefixed by "
                         "each spec's name, so names must differ)")
@@ -44,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from workbench.builders.memory.bank import MemoryConfig, build_memory
-    from workbench.commands._common import spec_from_args, split_overrides
+    from workbench.commands._common import print_task_status, spec_from_args, split_overrides, tasks_from_args
     from workbench.config import load_config
     from workbench.logs.spec import load_spec
 
@@ -60,7 +61,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(MemoryConfig, args.config, over)
     spec = spec_from_args(args, spec_over)
     mixed = [load_spec(m) for m in args.mix]
-    stats = build_memory(([spec] if spec is not None else []) + mixed or None, args.out, cfg)
+    stats = build_memory(([spec] if spec is not None else []) + mixed or None, args.out, cfg,
+                         tasks=tasks_from_args(args))
+    if print_task_status(stats):
+        return 0
     b = stats.get("build", {})
     print(f"{stats['records']} experiences {stats['splits']} in {b.get('seconds')} s ({b.get('records_per_s')} records/s); "
           f"decisions {stats['decisions']}; teacher failures {stats['teacher_failed']}")
