@@ -193,3 +193,22 @@ def test_mixing_weights_are_shares_and_names_are_checked(tmp_path):
     with pytest.raises(ConfigError, match=r"unknown dataset\(s\) \['nuscenes'\]"):
         build_contrastive([sa, sb], tmp_path / "c3", bad)
     assert not (tmp_path / "c3").exists()
+
+
+def test_chance_level_stats_and_warning(tmp_path):
+    # Episodes a, b steer 0.0, episode c steers 0.5; nobody brakes (all in train).
+    for name, steer in (("a", 0.0), ("b", 0.0), ("c", 0.5)):
+        ep = synthetic_episode(name, 4)
+        for f in ep.frames:
+            f.controls = Controls(steer=steer, brake_on=False)
+        write_episode(ep, tmp_path / "l")
+    spec = adhoc_spec("native", str(tmp_path / "l"), overrides=["split.val_fraction=0.0"])
+    stats = build_contrastive([spec], tmp_path / "c", ContrastiveConfig(require_images=False))
+    ch = json.loads((tmp_path / "c" / "stats.json").read_text())["splits"]["train"]["chance_p_at_1"]
+    # a's and b's queries: 4 positives among the 8 frames of the other two episodes; c's: none of a's and b's.
+    assert ch["act"] == pytest.approx((8 * 0.5 + 4 * 0.0) / 12, abs=1e-6) and ch["acc"] == 1.0
+    assert stats["warnings"] == ["train: ACC space is degenerate: chance-level P@1 1.000 > 0.7 (random retrieval "
+                                 "scores that); brake_on true 0, false 12"]
+    assert "ACT chance P@1" in (tmp_path / "c" / "README.md").read_text()
+    stats = build_contrastive([spec], tmp_path / "c2", ContrastiveConfig(require_images=False, chance_warn_above=0.3))
+    assert any(w.startswith("train: ACT space is degenerate: chance-level P@1 0.333 > 0.3") for w in stats["warnings"])

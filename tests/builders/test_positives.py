@@ -54,3 +54,38 @@ def test_positive_fraction_excludes_the_diagonal():
     assert positive_fraction(m) == pytest.approx(1 / 3)
     assert positive_fraction(torch.as_tensor(m)) == pytest.approx(1 / 3)
     assert positive_fraction(m, exclude_self=False) == pytest.approx(0.5)
+
+
+def test_chance_p_at_1_by_hand():
+    from workbench.builders.positives import chance_p_at_1
+
+    steer = [0.0, 0.0, 0.1, 0.0, 0.5]
+    brake = [True, False, False, False, False]
+    episodes = ["A", "A", "A", "B", "B"]
+    # ACT: A's queries see B = [0.0, 0.5]: 1/2, 1/2, 0; B's see A = [0, 0, 0.1]: 2/3, 0.
+    assert chance_p_at_1(steer, episodes) == pytest.approx((0.5 + 0.5 + 0 + 2 / 3 + 0) / 5)
+    # ACC: A0 brakes, B never: 0; A1, A2: 1; B's see A = [T, F, F]: 2/3, 2/3.
+    assert chance_p_at_1(brake, episodes, space="acc") == pytest.approx((0 + 1 + 1 + 2 / 3 + 2 / 3) / 5)
+    # One episode: no bank outside it. A separate bank: every entry counts.
+    assert chance_p_at_1([0.0, 0.1], ["A", "A"]) is None
+    assert chance_p_at_1([0.0, 0.3], ["q", "q"], [0.01, 0.26, 0.5, 0.0], ["t1", "t1", "t2", "t2"]) == \
+        pytest.approx((2 / 4 + 0 / 4) / 2)  # 0.30 - 0.26 is sigma: a negative, as in the mask
+    # sigma 0.2: A's queries 1/2 each (0.5 is too far), B0 sees all of A (3/3), B1 none.
+    assert chance_p_at_1(steer, episodes, sigma=0.2) == pytest.approx((0.5 + 0.5 + 0.5 + 1 + 0) / 5)
+    with pytest.raises(ValueError, match="space"):
+        chance_p_at_1(steer, episodes, space="steer")
+
+
+def test_chance_p_at_1_equals_brute_force_on_a_large_set():
+    from workbench.builders.positives import chance_p_at_1
+
+    rng = np.random.default_rng(3)
+    n = 3000
+    steer = np.round(rng.normal(0, 0.05, n), 3)  # many ties and exact sigma differences
+    ep = rng.integers(0, 40, n)
+    other = ep[:, None] != ep[None, :]
+    expect = ((act_positive_mask(steer) & other).sum(1) / other.sum(1)).mean()
+    assert chance_p_at_1(steer, ep) == pytest.approx(expect, abs=1e-12)
+    brake = rng.random(n) < 0.2
+    expect = ((acc_positive_mask(brake) & other).sum(1) / other.sum(1)).mean()
+    assert chance_p_at_1(brake, ep, space="acc") == pytest.approx(expect, abs=1e-12)
