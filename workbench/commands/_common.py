@@ -71,6 +71,6 @@ def print_task_status(status: dict) -> bool:
     """Print a task's status when it did not merge; True when it did not (the command has nothing else to say)."""
     if status.get("complete", True):
         return False
-    print(f"task {status['task_index']}/{status['num_tasks']}: built {status['shards_built']} shard(s); "
+    print(f"task {status['task_index']} of {status['num_tasks']} (0-based): built {status['shards_built']} shard(s); "
           f"{status['shards_done']}/{status['shards_total']} done in all; {status['note']}")
     return True

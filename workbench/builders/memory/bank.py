@@ -465,7 +465,7 @@ def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os
     tasks.check_overwrite(cfg.overwrite)
     specs = [] if spec is None else (list(spec) if isinstance(spec, (list, tuple)) else [spec])
     out = Path(out_dir)
-    if (out / STATS_FILE).exists() and not cfg.overwrite:
+    if (out / STATS_FILE).exists() and not cfg.overwrite and not tasks.finalize_only:
         raise ConfigError(f"{out} holds a finished memory bank; pass overwrite=true to rebuild it")
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
