@@ -42,7 +42,7 @@ def test_records_splits_and_files(logs, tmp_path):
     spec = adhoc_spec("native", str(logs), overrides=["split.val_fraction=0.5"])
     stats = build_contrastive([spec], tmp_path / "c", ContrastiveConfig(stride=2))
     out = tmp_path / "c"
-    assert {p.name for p in out.iterdir()} >= {"stats.json", "config.yaml", "README.md"}
+    assert {p.name for p in out.iterdir()} >= {"stats.json", "config.yaml", "README.md", "manifest.json"}
     train, val = load_contrastive(out, "train"), load_contrastive(out, "val")
     assert len(train) + len(val) == 6 * 10  # 20 frames, stride 2
     assert stats["splits"]["train"]["records"] == len(train)
@@ -51,7 +51,12 @@ def test_records_splits_and_files(logs, tmp_path):
     assert tr_eps and va_eps and not tr_eps & va_eps
     assert all(spec.split_of(e) == "val" for e in va_eps)
     row = train[0]
-    assert row["cameras"] == ["CAM_FRONT"] and row["images"][0].endswith(".png") and "CAM_FRONT" in row["images"][0]
+    # images=copy (default): re-encoded into the folder at 224x224 JPEG, resolved to absolute paths on load.
+    assert row["cameras"] == ["CAM_FRONT"]
+    assert row["images"] == [str(out.resolve() / "images" / logs.name / row["episode_id"] / "CAM_FRONT" /
+                                 f"{row['frame_index']:06d}.jpg")]
+    import cv2
+    assert cv2.imread(row["images"][0]).shape == (224, 224, 3)
     assert len(row["ego_state"]) == 9 and -1.0 <= row["steer"] <= 1.0
     assert row["frame_index"] % 2 == 0 and row["id"] == f"{row['dataset']}/{row['episode_id']}/{row['frame_index']}"
     assert np.mean(train["weight"]) == pytest.approx(1.0, rel=1e-5)
@@ -188,3 +193,22 @@ def test_mixing_weights_are_shares_and_names_are_checked(tmp_path):
     with pytest.raises(ConfigError, match=r"unknown dataset\(s\) \['nuscenes'\]"):
         build_contrastive([sa, sb], tmp_path / "c3", bad)
     assert not (tmp_path / "c3").exists()
+
+
+def test_chance_level_stats_and_warning(tmp_path):
+    # Episodes a, b steer 0.0, episode c steers 0.5; nobody brakes (all in train).
+    for name, steer in (("a", 0.0), ("b", 0.0), ("c", 0.5)):
+        ep = synthetic_episode(name, 4)
+        for f in ep.frames:
+            f.controls = Controls(steer=steer, brake_on=False)
+        write_episode(ep, tmp_path / "l")
+    spec = adhoc_spec("native", str(tmp_path / "l"), overrides=["split.val_fraction=0.0"])
+    stats = build_contrastive([spec], tmp_path / "c", ContrastiveConfig(require_images=False))
+    ch = json.loads((tmp_path / "c" / "stats.json").read_text())["splits"]["train"]["chance_p_at_1"]
+    # a's and b's queries: 4 positives among the 8 frames of the other two episodes; c's: none of a's and b's.
+    assert ch["act"] == pytest.approx((8 * 0.5 + 4 * 0.0) / 12, abs=1e-6) and ch["acc"] == 1.0
+    assert stats["warnings"] == ["train: ACC space is degenerate: chance-level P@1 1.000 > 0.7 (random retrieval "
+                                 "scores that); brake_on true 0, false 12"]
+    assert "ACT chance P@1" in (tmp_path / "c" / "README.md").read_text()
+    stats = build_contrastive([spec], tmp_path / "c2", ContrastiveConfig(require_images=False, chance_warn_above=0.3))
+    assert any(w.startswith("train: ACT space is degenerate: chance-level P@1 0.333 > 0.3") for w in stats["warnings"])

@@ -35,9 +35,13 @@ def _drop_timings(obj):
     return obj
 
 
-def _assert_reproduced(out1: Path, out2: Path, timed: tuple[str, ...] = ()) -> None:
-    """Same files, same bytes; ``timed`` files (stats.json) equal once their timing keys are dropped."""
-    h1, h2 = _hashes(out1, set(timed)), _hashes(out2, set(timed))
+def _assert_reproduced(out1: Path, out2: Path, timed: tuple[str, ...] = (), timings_only: tuple[str, ...] = ()) -> None:
+    """Same files, same bytes; ``timed`` files (stats.json) equal once their timing keys are dropped;
+    ``timings_only`` files (timings.json) hold nothing but wall-clock figures and are only required to exist."""
+    h1, h2 = _hashes(out1, set(timed) | set(timings_only)), _hashes(out2, set(timed) | set(timings_only))
+    for name in timings_only:
+        assert sorted(p.relative_to(out1) for p in out1.rglob(name)) == sorted(
+            p.relative_to(out2) for p in out2.rglob(name))
     assert h1.keys() == h2.keys()
     assert [k for k in h1 if h1[k] != h2[k]] == []
     for name in timed:
@@ -104,8 +108,8 @@ def test_memory_round_trip(drive_log, tmp_path):
     assert list(saved) == ["memory", "specs"] and saved["memory"]["analytic"]["safe_headway_s"] == 2.5
     _assert_loads_back(MemoryJob, out1 / "config.yaml", tmp_path)
     assert main(["build", "memory", "--config", str(out1 / "config.yaml"), "--out", str(out2)]) == 0
-    # stats.json holds the build's timings (build.seconds, records_per_s, shards_s, fewshot.seconds).
-    _assert_reproduced(out1, out2, timed=("stats.json",))
+    # The build's timings live apart in timings.json, so stats.json is byte-identical.
+    _assert_reproduced(out1, out2, timings_only=("timings.json",))
     assert (out2 / "sft" / "train.jsonl").exists() and (out2 / "reflection").is_dir()
 
 

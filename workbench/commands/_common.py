@@ -89,3 +89,27 @@ def job_from_args(cls: type[T], args: argparse.Namespace, section: str, builder_
     data[section] = deep_merge(data.get(section) or {}, parse_overrides([*builder_over, *builder_overrides]))
     data = deep_merge(data, parse_overrides(job_over))
     return from_dict(cls, data, getattr(args, "config", None) or "")
+def add_task_arguments(p: argparse.ArgumentParser) -> None:
+    """``--num-tasks/--task-index/--finalize``: one task of a cluster job array builds its shards only."""
+    g = p.add_argument_group("cluster job arrays (default: SLURM_ARRAY_TASK_COUNT / SLURM_ARRAY_TASK_ID when set)")
+    g.add_argument("--num-tasks", type=int, help="tasks sharing the build (shard k goes to task k %% N)")
+    g.add_argument("--task-index", type=int, help="this task, 0-based")
+    g.add_argument("--finalize", action="store_true",
+                   help="build nothing; merge every task's shards and write the outputs (the last task does "
+                        "this by itself)")
+
+
+def tasks_from_args(args: argparse.Namespace):
+    """The :class:`~workbench.builders.shards.Tasks` of the command line (Slurm array variables as defaults)."""
+    from workbench.builders.shards import Tasks
+
+    return Tasks.resolve(args.num_tasks, args.task_index, args.finalize)
+
+
+def print_task_status(status: dict) -> bool:
+    """Print a task's status when it did not merge; True when it did not (the command has nothing else to say)."""
+    if status.get("complete", True):
+        return False
+    print(f"task {status['task_index']} of {status['num_tasks']} (0-based): built {status['shards_built']} shard(s); "
+          f"{status['shards_done']}/{status['shards_total']} done in all; {status['note']}")
+    return True

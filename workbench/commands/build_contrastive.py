@@ -10,9 +10,10 @@ TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from workbench.commands._common import add_log_input_arguments
+    from workbench.commands._common import add_log_input_arguments, add_task_arguments
 
     add_log_input_arguments(p, required=False)
+    add_task_arguments(p)
     p.add_argument("--mix", action="append", default=[], metavar="SPEC",
                    help="another dataset spec to mix in (repeatable); weights: dataset_weights.NAME=W")
     p.add_argument("--out", required=True, help="output folder (built atomically; never replaced without overwrite=true)")
@@ -27,15 +28,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from workbench.builders.contrastive import build_contrastive
-    from workbench.commands._common import job_from_args
+    from workbench.commands._common import job_from_args, print_task_status, tasks_from_args
     from workbench.jobs import ContrastiveJob
 
     # The reader loads --cameras and every record uses all of them, in this order.
     flags = [f"cameras=[{args.cameras}]"] if args.cameras else []
     job = job_from_args(ContrastiveJob, args, "contrastive", flags)
-    stats = build_contrastive(job.specs, args.out, job.contrastive)
+    stats = build_contrastive(job.specs, args.out, job.contrastive, tasks=tasks_from_args(args))
+    if print_task_status(stats):
+        return 0
     for split, st in stats["splits"].items():
-        print(f"{split}: {st['records']} records from {st['episodes']} episodes; positives/query ACT "
+        ch = st["chance_p_at_1"]
+        print(f"{split}: {st['records']} records from {st['episodes']} episodes; chance-level P@1 (random "
+              f"retrieval) ACT {ch['act']} ACC {ch['acc']}; positives/query ACT "
               f"{st['positive_fraction']['act']:.3f} ACC {st['positive_fraction']['acc']:.3f}; "
               f"near-duplicates {st['near_duplicate_rate']:.3f}")
     for w in stats["warnings"]:

@@ -10,9 +10,10 @@ TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from workbench.commands._common import add_log_input_arguments
+    from workbench.commands._common import add_log_input_arguments, add_task_arguments
 
     add_log_input_arguments(p, required=False)
+    add_task_arguments(p)
     p.add_argument("--out", required=True, help="output folder (resumable; never replaced without overwrite=true)")
     p.add_argument("--config", help="job YAML with `spec:` and `instruct:` sections, e.g. a finished build's "
                                     "OUT/config.yaml (flags and key=value overrides win)")
@@ -32,13 +33,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from workbench.builders.instruct import build_instruct
-    from workbench.commands._common import job_from_args
+    from workbench.commands._common import job_from_args, print_task_status, tasks_from_args
     from workbench.jobs import InstructJob
 
     flags = [f"workers={args.workers}"] if args.workers is not None else []
     flags += ["skip_bad=true"] if args.skip_bad else []
     job = job_from_args(InstructJob, args, "instruct", flags)
-    stats = build_instruct(job.spec, args.out, job.instruct)
+    stats = build_instruct(job.spec, args.out, job.instruct, tasks=tasks_from_args(args))
+    if print_task_status(stats):
+        return 0
     print(f"samples: {json.dumps(stats['samples'])}; objects: {json.dumps(stats['objects_per_category'])}")
     if stats["dropped_over_cutoff"]:
         print(f"dropped over cutoff_len={job.instruct.cutoff_len}: {stats['dropped_over_cutoff']}")

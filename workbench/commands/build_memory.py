@@ -10,9 +10,10 @@ TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from workbench.commands._common import add_log_input_arguments
+    from workbench.commands._common import add_log_input_arguments, add_task_arguments
 
     add_log_input_arguments(p, required=False)
+    add_task_arguments(p)
     p.add_argument("--mix", action="append", default=[], metavar="SPEC",
                    help="another dataset spec whose experiences join the bank (repeatable; ids are prefixed by "
                         "each spec's name, so names must differ)")
@@ -46,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from workbench.builders.memory.bank import build_memory
-    from workbench.commands._common import job_from_args
+    from workbench.commands._common import job_from_args, print_task_status, tasks_from_args
     from workbench.jobs import MemoryJob
 
     flags = [f"teacher={args.teacher}"] if args.teacher else []
@@ -54,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
     flags += ["fewshot.enabled=true"] if args.fewshot else []
     flags += ["reflection.enabled=true"] if args.reflection else []
     job = job_from_args(MemoryJob, args, "memory", flags, inputs_required=False)
-    stats = build_memory(job.specs or None, args.out, job.memory)
+    stats = build_memory(job.specs or None, args.out, job.memory, tasks=tasks_from_args(args))
+    if print_task_status(stats):
+        return 0
     b = stats.get("build", {})
     print(f"{stats['records']} experiences {stats['splits']} in {b.get('seconds')} s ({b.get('records_per_s')} records/s); "
           f"decisions {stats['decisions']}; teacher failures {stats['teacher_failed']}")
