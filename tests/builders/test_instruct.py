@@ -219,7 +219,7 @@ def test_drivelm_fixture(tmp_path):
     src = FIXTURES / "drivelm"
     if not (src / "data").exists():
         pytest.skip("tests/fixtures/drivelm is not present yet (DriveLM reader fixture)")
-    from workbench.logs.drivelm import find_ctags
+    from workbench.runtime.vocabulary import find_ctags
 
     spec = adhoc_spec("drivelm", str(src))
     frames = [f for ep in spec.reader().iter_episodes() for f in ep.frames if "CAM_FRONT" in f.cameras]

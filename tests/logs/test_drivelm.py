@@ -15,15 +15,14 @@ from workbench.errors import LogError
 from workbench.logs.base import detect_source, open_reader
 from workbench.logs.drivelm import (
     DriveLMReader,
-    find_ctags,
     map_name_from_log,
-    parse_ctag,
     parse_image_name,
     refine_category,
 )
 from workbench.logs.native import NativeReader, write_episode
 from workbench.logs.schema import Box2D, Box3D, Camera, Ego, Frame, Object
 from workbench.logs.spec import load_spec
+from workbench.runtime.vocabulary import find_ctags, parse_ctag
 
 REPO = Path(__file__).resolve().parents[2]
 FIX = REPO / "tests" / "fixtures" / "drivelm"

@@ -103,11 +103,13 @@ def bench_memory(records: int = 20000, workers: tuple[int, ...] = (1, 2), frames
 
     With ``fewshot_key`` (``text`` | ``ego`` | ``auto``) each build also writes the SFT examples with that
     retrieval key; ``fewshot_s`` is that step alone (the text key embeds every distinct description once,
-    in the main process, so it does not scale with ``workers``; the embedding cache is cleared per run).
+    in the main process, so it does not scale with ``workers``; each build embeds with its own text key, so nothing is cached across runs).
     """
-    from workbench.builders.memory.bank import MemoryBank, MemoryConfig, build_memory
+    from workbench.builders.memory.bank import build_memory
+    from workbench.builders.memory.config import MemoryConfig
     from workbench.logs.native import write_episode
     from workbench.logs.spec import adhoc_spec
+    from workbench.runtime.memory import MemoryBank
 
     res: dict = {"records_requested": records, "frames_per_episode": frames_per_episode,
                  "cpu_count": os.cpu_count(), "runs": []}
@@ -127,9 +129,6 @@ def bench_memory(records: int = 20000, workers: tuple[int, ...] = (1, 2), frames
         for w in workers:
             cfg = MemoryConfig(workers=w, shard_size=10)
             if fewshot_key is not None:
-                from workbench.builders.memory.retrieval import TextEmbeddingKey
-
-                TextEmbeddingKey._cache.clear()
                 cfg.fewshot.enabled, cfg.fewshot.key = True, fewshot_key
             t0 = time.perf_counter()
             stats = build_memory(spec, Path(tmp) / f"bank-w{w}", cfg)

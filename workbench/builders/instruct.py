@@ -14,7 +14,7 @@ Modes (``InstructConfig.mode``)
 -------------------------------
 * ``multi_view``: one sample per frame; one image per camera of ``cameras`` (any subset of the frame's
   views, in that order); the answer is ``Summary: …`` + ``Elaboration: …`` (see
-  :mod:`workbench.builders.describe`; ``elaborate=false`` drops the elaboration).
+  :mod:`workbench.runtime.scene_text` and :mod:`workbench.builders.scene_answer`; ``elaborate=false`` drops the elaboration).
 * ``multi_frame``: one sample per frame with a full history: ``num_frames`` frames at ``frame_hz`` from one
   camera (``cameras[0]``, else ``CAM_FRONT``, else the first), the last frame current; summary only, with
   per-object velocity, trend, distance and the box in the last frame.
@@ -62,20 +62,14 @@ from pathlib import Path
 from typing import Any
 
 from workbench.builders.boxes import BOX_FORMATS, box_inside, format_point, qwen_image_tokens
-from workbench.builders.describe import (
-    BoxStyle,
-    CriticalObjectPolicy,
-    ObjectContext,
-    category_noun,
-    critical_contexts,
-    render_answer,
-    render_multiframe_summary,
-)
+from workbench.builders.scene_answer import BoxStyle, render_answer, render_multiframe_summary
 from workbench.builders.shards import ItemOutput, WorkItem, run_shards
 from workbench.config import save_config, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import write_bytes_atomic
 from workbench.logs.schema import QA_KINDS, Frame
+from workbench.runtime.scene import CriticalObjectPolicy, ObjectContext, critical_contexts
+from workbench.runtime.vocabulary import CTAG_RE, category_noun, parse_ctag
 
 log = logging.getLogger(__name__)
 
@@ -260,9 +254,6 @@ def pick_history(frames: list[Frame], idx: int, n: int, hz: float,
     return out[::-1]
 
 
-_CTAG_SUB_RE = re.compile(r"<\s*c\d+\s*,\s*[A-Za-z_]+\s*(?:,[^,<>]*)*>")
-
-
 @dataclass
 class _Payload:
     mode: str
@@ -389,8 +380,6 @@ class InstructProcessor:
                            sample_id: str) -> list[tuple[str, list[dict], list[dict]]]:
         """DriveLM QA of a frame as dialogues of at most ``qa_turns_per_sample`` Q/A pairs; c-tags rendered
         as refs with the matched object's box in the tag's camera (else the tag's point)."""
-        from workbench.logs.drivelm import parse_ctag
-
         by_id = {o.track_id: o for o in frame.objects}
 
         def render(text: str, objects: list[dict], referred: set) -> str:
@@ -403,7 +392,7 @@ class InstructProcessor:
                 obj = by_id.get(tag.id)
                 # Category noun only: the source's look ("white sedan") would give away answers to its own
                 # "What is the visual description of <c1,...>?" questions.
-                noun = category_noun(obj) if obj is not None else "object"
+                noun = category_noun(obj.category) if obj is not None else "object"
                 props = f"{'an' if noun[0] in 'aeiou' else 'a'} {noun} ({tag.id})"
                 box2d = obj.boxes_2d.get(tag.camera) if obj is not None else None
                 if box2d is not None:
@@ -418,7 +407,7 @@ class InstructProcessor:
                 else:
                     return f"<ref>In {tag.camera}, {props}</ref>"
                 return f"<ref>In {tag.camera}, {props}</ref><box>{coords}</box>"
-            return _CTAG_SUB_RE.sub(sub, text)
+            return CTAG_RE.sub(sub, text)
 
         qas = [q for q in frame.qa if q.kind in self.cfg.qa_kinds]
         step = self.cfg.qa_turns_per_sample or max(1, len(qas))

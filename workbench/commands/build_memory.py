@@ -43,7 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from workbench.builders.memory.bank import MemoryConfig, build_memory
+    from workbench.builders.memory.bank import build_memory
+    from workbench.builders.memory.config import MemoryConfig
     from workbench.commands._common import spec_from_args, split_overrides
     from workbench.config import load_config
     from workbench.logs.spec import load_spec

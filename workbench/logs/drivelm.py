@@ -81,6 +81,9 @@ from workbench.logs.base import LogReader, Problem, open_reader, register_reader
 from workbench.logs.categories import lookup
 from workbench.logs.schema import QA, QA_KINDS, Box2D, Camera, Episode, Frame, Object
 
+# The c-tag grammar is the runtime's (one definition, shared with the builders and the runner).
+from workbench.runtime.vocabulary import parse_ctag
+
 logger = logging.getLogger(__name__)
 
 MAX_QUIRKS_KEPT = 10_000  # quirk records kept for check(); the counts are always complete
@@ -95,46 +98,9 @@ QUIRK_FIELDS = {  # the JSON field of a key frame each quirk concerns
 }
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-_CTAG_RE = re.compile(r"<\s*(c\d+)\s*,\s*([A-Za-z_]+)\s*((?:,[^,<>]*)*)>")
 _FILE_RE = re.compile(r"^(?P<log>.+?)__(?P<cam>[A-Z_]+)__(?P<utime>\d+)\.[A-Za-z]+$")
 _PEEK_BYTES = 4096
 _FALLBACK_STEP_US = 500_000  # DriveLM key frames are ~0.5-3 s apart; only used when no timestamp parses
-
-
-@dataclass
-class CTag:
-    """A DriveLM object tag ``<c1,CAM_FRONT,714.3,503.6>``: id, camera, pixel point (None when unusable)."""
-
-    id: str
-    camera: str
-    point: tuple[float, float] | None
-    raw: str
-    num_coords: int  # how many coordinates the tag carried (2 when well formed)
-
-
-def parse_ctag(text: str) -> CTag | None:
-    """Parse one c-tag; None when ``text`` is not a c-tag at all. Odd coordinate counts are kept
-    (``num_coords`` says how many slots there were, empty ones included; ``point`` = the first two numbers
-    when there are ≥ 2); ``num_coords`` is -1 when a coordinate is not a number."""
-    m = _CTAG_RE.fullmatch(text.strip())
-    if not m:
-        return None
-    parts = [p.strip() for p in m.group(3).split(",")[1:]]
-    coords: list[float] = []
-    for part in parts:
-        if not part:  # "<c3,CAM_FRONT,1142.5,537.5,>": an empty slot, counted but not kept
-            continue
-        try:
-            coords.append(float(part))
-        except ValueError:
-            return CTag(m.group(1), m.group(2), None, text, -1)
-    point = (coords[0], coords[1]) if len(coords) >= 2 else None
-    return CTag(m.group(1), m.group(2), point, text, len(parts))
-
-
-def find_ctags(text: str) -> list[str]:
-    """Every c-tag substring in a QA text, in order (the text itself is never changed)."""
-    return [m.group(0) for m in _CTAG_RE.finditer(text)]
 
 
 def parse_image_name(path: str) -> tuple[str, str, int] | None:

@@ -11,7 +11,7 @@ is, as the schema defines it, the object's own velocity expressed in the ego fra
 at the ego's speed has velocity (v, 0)). The velocity relative to the ego (object velocity minus ego
 velocity, ego frame, m/s; that car: about (0, 0)) is logged per frame in
 ``Frame.extras["object_relative_velocity"]`` as ``{track_id: [forward, left]}``, for every logged object:
-``Object.velocity - Ego.velocity``, the same difference ``builders.describe`` takes. An object's velocity is
+``Object.velocity - Ego.velocity``, the same difference ``runtime.scene`` takes. An object's velocity is
 its speed along its heading; the ego's includes its slip angle (the kinematic bicycle model's), so it is
 exactly the ego's motion.
 

@@ -5,13 +5,15 @@ import numpy as np
 import pytest
 
 from workbench.bench.memory import synthetic_episode, write_synthetic_logs
-from workbench.builders.memory.bank import MemoryBank, MemoryConfig, build_memory, ego_text, experience_dict
-from workbench.builders.memory.record import Experience
+from workbench.builders.memory.bank import build_memory
+from workbench.builders.memory.config import MemoryConfig
 from workbench.config import load_config
 from workbench.errors import ConfigError, LogError
 from workbench.logs.native import write_episode
 from workbench.logs.schema import Ego, Frame
 from workbench.logs.spec import adhoc_spec
+from workbench.runtime.memory import Experience, MemoryBank, experience_dict
+from workbench.runtime.prompts import ego_text
 
 
 @pytest.fixture(scope="module")

@@ -17,8 +17,8 @@ from workbench.builders.memory.leapad import (
     leapad_user_text,
     parse_leapad_user,
 )
-from workbench.builders.memory.record import Experience
 from workbench.errors import LogError
+from workbench.runtime.memory import Experience
 
 FIX = Path(__file__).resolve().parents[2] / "fixtures" / "leapad_memory_format"
 JSON, NPY = FIX / "memory_sample.json", FIX / "memory_sample.npy"

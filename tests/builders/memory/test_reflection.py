@@ -3,9 +3,9 @@ import json
 import pytest
 
 from workbench.bench.memory import synthetic_episode, write_synthetic_logs
-from workbench.builders.memory.bank import MemoryBank, MemoryConfig, build_memory
+from workbench.builders.memory.bank import build_memory
+from workbench.builders.memory.config import MemoryConfig, ReflectionConfig
 from workbench.builders.memory.reflection import (
-    ReflectionConfig,
     accident_queue,
     collision_object,
     reflect_episode,
@@ -16,6 +16,7 @@ from workbench.config import load_config
 from workbench.errors import ConfigError
 from workbench.logs.schema import Box3D, Ego, Frame, Object
 from workbench.logs.spec import adhoc_spec
+from workbench.runtime.memory import MemoryBank
 
 
 def frames_at(hz, seconds):

@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
-from workbench.builders.memory.record import Experience, SourceRef
-from workbench.builders.memory.retrieval import (
+from workbench.errors import ConfigError, LogError
+from workbench.runtime.memory import Experience, SourceRef
+from workbench.runtime.retrieval import (
     EgoStateKey,
     Retriever,
     TextEmbeddingKey,
@@ -10,7 +11,6 @@ from workbench.builders.memory.retrieval import (
     group_of,
     make_key,
 )
-from workbench.errors import ConfigError, LogError
 
 
 def exp(i, episode, desc="d", ego=None, token=None):
@@ -92,14 +92,16 @@ def test_text_embedding_dedupes_and_caches(monkeypatch):
             calls.append(list(texts))
             return np.array([[len(t), 1.0] for t in texts], dtype=np.float32)
 
-    monkeypatch.setattr(TextEmbeddingKey, "_cache", {})
     key = TextEmbeddingKey(model_path="fake")
     key._model = FakeModel()
     v = key.encode(["aa", "b", "aa"])
     assert calls == [["aa", "b"]] and v[:, 0].tolist() == [2.0, 1.0, 2.0]
-    # A second key of the same model (e.g. the LeapAD export after the SFT step) embeds only new texts.
+    # The same key passed on (the LeapAD export after the SFT step) embeds only new texts.
+    assert key.encode(["b", "ccc"])[:, 0].tolist() == [1.0, 3.0] and calls[-1] == ["ccc"]
+    # Another key object shares nothing: no state carries from one build into the next.
     key2 = TextEmbeddingKey(model_path="fake")
     key2._model = FakeModel()
-    assert key2.encode(["b", "ccc"])[:, 0].tolist() == [1.0, 3.0] and calls[-1] == ["ccc"]
-    monkeypatch.setattr(TextEmbeddingKey, "CACHE_SIZE", 1)  # over the cap: cleared, still correct
-    assert key2.encode(["dd", "e"])[:, 0].tolist() == [2.0, 1.0]
+    assert key2.encode(["b"])[:, 0].tolist() == [1.0] and calls[-1] == ["b"] and "ccc" not in key2.cache
+    small = TextEmbeddingKey(model_path="fake", cache_size=1)  # over the cap: cleared, still correct
+    small._model = FakeModel()
+    assert small.encode(["dd", "e"])[:, 0].tolist() == [2.0, 1.0] and small.cache == {}

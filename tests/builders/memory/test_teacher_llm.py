@@ -15,8 +15,6 @@ from workbench.builders.memory.teacher_llm import (
     LLMTeacher,
     LLMTeacherConfig,
     cache_key,
-    parse_answer,
-    parse_decision,
     user_text,
 )
 from workbench.builders.memory.teachers import TeachRequest, get_teacher
@@ -281,41 +279,6 @@ def test_config_checks(monkeypatch):
     assert isinstance(t, LLMTeacher) and "LCL" not in t.system_prompt and "STOP" in t.system_prompt
 
 
-@pytest.mark.parametrize("text, decision", [
-    ("## Reasoning\nClear.\n## Decision\nAC", "AC"),
-    ("## Reasoning\nClear.\n## Decision\nAC\n", "AC"),
-    ("## reasoning\nClear.\n## decision\nac.", "AC"),
-    ("## Reasoning:\nClear.\n## Decision:\n**IDLE**", "IDLE"),
-    ("**Reasoning**: Clear.\n**Decision**: <DC>", "DC"),
-    ("Reasoning: Clear.\nDecision: `STOP`!", "STOP"),
-    ("### Reasoning\nClear.\n### Final Decision\nLCL (change to the left lane)", "LCL"),
-    ("```markdown\n## Reasoning\nClear.\n## Decision\nLCR\n```", "LCR"),
-    ("## Reasoning\nDecision making matters here. Clear.\n## Decision\nAC", "AC"),
-    ("Clear road, no hazards.\n## Decision\nAC", "AC"),  # no Reasoning heading: the text before Decision
-    ("## Reasoning\nClear.\n## Decision\nAC\n## Decision\nAC", "AC"),
-    ("## Reasoning\nClear.\n## Decision\nDC or STOP", None),
-    ("## Reasoning\nClear.\n## Decision\nSTOP, not AC", None),
-    ("## Reasoning\nClear.\n## Decision\nnot STOP", None),
-    ("## Reasoning\nClear.\n## Decision\nAC\n## Decision\nDC", None),
-    ("## Reasoning\nClear.\n## Decision\nACCELERATE", None),
-    ("## Reasoning\nClear.\n## Decision\nturn left", None),
-    ("## Reasoning\nClear.", None),
-    ("## Reasoning\n\n## Decision\nAC", None),  # no reasoning
-    ("", None),
-])
-def test_parse_decision(text, decision):
-    p = parse_answer(text)
-    assert p.decision == decision
-    assert (p.error is None) == (decision is not None)
-    if decision is not None:
-        assert parse_decision(text)[0] in ("Clear.", "Clear road, no hazards.", "Decision making matters here. Clear.")
-
-
-def test_parse_respects_allowed_actions():
-    p = parse_answer("## Reasoning\nGo left.\n## Decision\nLCL", actions=["AC", "DC", "IDLE", "STOP"])
-    assert p.decision is None and "not allowed" in p.error
-
-
 def test_key_echoed_in_a_reply_is_redacted(server, key_env, tmp_path):
     teacher = LLMTeacher(_cfg(server, cache_dir=str(tmp_path / "cache")))
     (res,) = teacher.teach([_req("echo200")])
@@ -326,8 +289,8 @@ def test_key_echoed_in_a_reply_is_redacted(server, key_env, tmp_path):
 def test_build_memory_cli_with_llm_teacher(server, key_env, tmp_path, capsys, caplog):
     """``workbench build memory teacher=llm teacher_options.…`` end to end: wiring, and no key in any file."""
     from workbench.bench.memory import write_synthetic_logs
-    from workbench.builders.memory.bank import MemoryBank
     from workbench.cli import main
+    from workbench.runtime.memory import MemoryBank
 
     caplog.set_level(logging.DEBUG)
     logs = write_synthetic_logs(tmp_path / "logs", 2, 8)

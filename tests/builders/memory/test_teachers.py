@@ -1,7 +1,6 @@
 import pytest
 
 from workbench.builders.memory.teachers import (
-    RULES,
     AnalyticTeacher,
     AnalyticTeacherConfig,
     Teacher,
@@ -11,6 +10,7 @@ from workbench.builders.memory.teachers import (
 )
 from workbench.errors import ConfigError
 from workbench.logs.schema import Box3D, Object
+from workbench.runtime.vocabulary import TRAFFIC_RULES
 
 
 def obj(tid, cat, x, y=0.0, v=(0.0, 0.0), attrs=(), lane=None):
@@ -47,7 +47,7 @@ def test_analytic_decisions(objects, speed, command, expected, rule):
     res = T.teach([req(objects, speed, command)])[0]
     assert (res.decision, res.rule) == (expected, rule)
     assert not res.failed
-    assert RULES[rule] in res.reasoning and f"({expected})" in res.reasoning
+    assert TRAFFIC_RULES[rule] in res.reasoning and f"({expected})" in res.reasoning
 
 
 def test_lane_relation_wins_over_geometry():
@@ -102,7 +102,7 @@ def test_crossing_vehicle_is_yielded_to():
     assert T.teach([req([obj("x", "car", 35, 8.0, lane="crossing")], 8.0)])[0].rule == "speed_limit"
     # An expert STOP with a crossing car is explained by the crossing car, not by a keep-lane rule.
     res = T.teach([req([obj("x", "car", 19, -3.0, v=(0.0, 6.0), lane="crossing")], 7.0, expert="STOP")])[0]
-    assert res.rule == "yield_crossing" and RULES["yield_crossing"] in res.reasoning
+    assert res.rule == "yield_crossing" and TRAFFIC_RULES["yield_crossing"] in res.reasoning
 
 
 def test_speed_limit_reasoning_is_honest():

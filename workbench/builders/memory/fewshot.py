@@ -2,14 +2,14 @@
 
 One example per usable experience (decision present, outcome ``ok`` unless ``include_accidents``)::
 
-    {"id": ..., "split": "train"|"val", "exemplar_ids": [...], "exemplar_scores": [...],
+    {"id": ..., "split": "train"|"val", "prompt_version": "fast-v1", "exemplar_ids": [...], "exemplar_scores": [...],
      "messages": [{"role": "system", "content": SYSTEM_PROMPT},
                   {"role": "user", "content": <k retrieved experiences> + <current D> + <ego state>},
                   {"role": "assistant", "content": "## Reasoning\\n...\\n## Decision\\n<ACTION>"}]}
 
 Exemplars come only from the **training split** of the bank (``pool_splits``), never from the query's own episode (so never
 the sample itself), and never have a failed teacher or an accident outcome. Retrieval uses the key of
-``FewShotConfig.key`` (see ``retrieval.make_key``: scene tokens, else all-MiniLM-L6-v2 on D, else ego state).
+``FewShotConfig.key`` (see ``workbench.runtime.retrieval.make_key``: scene tokens, else all-MiniLM-L6-v2 on D, else ego state).
 Files: ``sft/train.jsonl``, ``sft/val.jsonl``, ``sft/dataset_info.json`` (LLaMA-Factory, sharegpt),
 ``sft/config.yaml``.
 
@@ -25,69 +25,21 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-from workbench.builders.memory.record import Experience
-from workbench.builders.memory.teachers import ACTION_WORDS, RULES
+import numpy as np
+
+from workbench.builders.memory.config import FewShotConfig
 from workbench.config import save_config
-from workbench.errors import ConfigError
 from workbench.fileio import write_jsonl_atomic
-from workbench.logs.schema import META_ACTIONS
-
-if TYPE_CHECKING:
-    from workbench.builders.memory.bank import MemoryBank
-
-
-@dataclass
-class FewShotConfig:
-    """Options of the SFT-example builder (``fewshot.*`` overrides of ``workbench build memory``)."""
-
-    enabled: bool = False
-    k: int = 3  # retrieved experiences per example
-    key: str = "auto"  # auto | tokens | text | ego
-    tokens: str | None = None  # .npy of scene tokens aligned with bank.jsonl rows (for key=tokens/auto)
-    backend: str = "auto"  # auto | exact | faiss
-    batch_size: int = 64  # text-embedding batch
-    include_accidents: bool = False  # also make examples whose target decision led to an accident
-    pool_splits: list[str] = field(default_factory=lambda: ["train"])  # exemplar sources (never the eval split)
-
-    def validate(self) -> None:
-        if self.k < 0:
-            raise ConfigError(f"fewshot.k must be >= 0, got {self.k}")
-        if not self.pool_splits:
-            raise ConfigError("fewshot.pool_splits must name at least one split (e.g. [train])")
-
-
-def system_prompt() -> str:
-    """Role + traffic rules + action vocabulary of the fast system."""
-    rules = "\n".join(f"- {r}" for r in RULES.values())
-    actions = "\n".join(f"- {a}: {ACTION_WORDS[a]}" for a in META_ACTIONS)
-    return ("You are the fast system of an autonomous driving agent. Given a description of the current scene, "
-            "the ego state, and similar past experiences, decide the next meta-action.\n"
-            f"Traffic rules:\n{rules}\n"
-            f"Actions (answer with exactly one):\n{actions}\n"
-            "Answer in this format:\n## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")
-
-
-SYSTEM_PROMPT = system_prompt()
-
-
-def user_prompt(query: Experience, exemplars: list[Experience]) -> str:
-    """The user turn: the retrieved experiences, then the current scene and ego state."""
-    parts = []
-    if exemplars:
-        parts.append("Similar past experiences:")
-        for i, e in enumerate(exemplars, 1):
-            parts.append(f"### Experience {i}\nScene: {e.description}\nEgo state: {e.ego_text}\n{e.answer_text()}")
-    parts.append(f"### Current scene\nScene: {query.description}\nEgo state: {query.ego_text}")
-    parts.append("Give your reasoning and your decision.")
-    return "\n\n".join(parts)
+from workbench.runtime.memory import Experience, MemoryBank
+from workbench.runtime.prompts import PROMPT_VERSION, SYSTEM_PROMPT, user_prompt
+from workbench.runtime.retrieval import Retriever, TextEmbeddingKey, group_of, make_key
 
 
 def sft_example(query: Experience, exemplars: list[Experience], scores: list[float] | None = None) -> dict:
-    return {"id": query.id, "split": query.split, "exemplar_ids": [e.id for e in exemplars],
+    return {"id": query.id, "split": query.split, "prompt_version": PROMPT_VERSION,
+            "exemplar_ids": [e.id for e in exemplars],
             "exemplar_scores": [round(float(s), 6) for s in (scores or [])],
             "messages": [{"role": "system", "content": SYSTEM_PROMPT},
                          {"role": "user", "content": user_prompt(query, exemplars)},
@@ -98,15 +50,13 @@ def usable(e: Experience, include_accidents: bool = False) -> bool:
     return e.decision is not None and not e.teacher.get("failed") and (include_accidents or e.outcome == "ok")
 
 
-def retrieve_fewshot(bank: MemoryBank, queries: list[Experience], cfg: FewShotConfig) -> list[tuple[list[int], list[float]]]:
-    """For each query, (bank row indices of its exemplars, scores); see the module docstring for exclusions."""
-    from workbench.builders.memory.retrieval import Retriever, group_of, make_key
-
+def retrieve_fewshot(bank: MemoryBank, queries: list[Experience], cfg: FewShotConfig, *,
+                     text_key: TextEmbeddingKey | None = None) -> list[tuple[list[int], list[float]]]:
+    """For each query, (bank row indices of its exemplars, scores); see the module docstring for exclusions.
+    ``text_key``: the text key to embed with when the text key is chosen (keeps its vectors for the caller)."""
     if cfg.tokens is not None:
-        import numpy as np
-
         bank.attach_tokens(np.load(cfg.tokens))  # rows aligned with bank.jsonl
-    key = make_key(cfg.key, bank.tokens, batch_size=cfg.batch_size)
+    key = make_key(cfg.key, bank.tokens, batch_size=cfg.batch_size, text_key=text_key)
     pool_rows = [i for i, e in enumerate(bank.experiences) if e.split in cfg.pool_splits and usable(e)]
     if not pool_rows or cfg.k == 0:
         return [([], []) for _ in queries]
@@ -129,14 +79,16 @@ def retrieve_fewshot(bank: MemoryBank, queries: list[Experience], cfg: FewShotCo
     return out
 
 
-def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConfig | None = None) -> dict:
-    """Write the SFT examples of ``bank`` into ``out_dir`` (atomically per file); returns counts."""
+def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConfig | None = None, *,
+                  text_key: TextEmbeddingKey | None = None) -> dict:
+    """Write the SFT examples of ``bank`` into ``out_dir`` (atomically per file); returns counts and the
+    ``prompt_version`` (also in every example)."""
     cfg = cfg or FewShotConfig()
     cfg.validate()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     queries = [e for e in bank.experiences if usable(e, cfg.include_accidents)]
-    found = retrieve_fewshot(bank, queries, cfg)
+    found = retrieve_fewshot(bank, queries, cfg, text_key=text_key)
     by_split: dict[str, list[dict]] = {}
     short = 0
     for q, (rows, scores) in zip(queries, found, strict=True):
@@ -153,4 +105,5 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     (out / "dataset_info.json").write_text(json.dumps(info, indent=1))
     save_config(cfg, out / "config.yaml")
     return {"examples": {s: len(r) for s, r in sorted(by_split.items())}, "k": cfg.k, "fewer_than_k": short,
+            "prompt_version": PROMPT_VERSION,
             "skipped_queries": len(bank) - len(queries)}

@@ -43,10 +43,11 @@ from typing import Any
 
 import numpy as np
 
-from workbench.builders.memory.record import Experience
 from workbench.errors import LogError
 from workbench.fileio import atomic_path, write_text_atomic
-from workbench.logs.schema import EGO_STATE_DIM, META_ACTIONS, NAV_COMMANDS, Object
+from workbench.logs.schema import EGO_STATE_DIM, NAV_COMMANDS, Object
+from workbench.runtime.memory import Experience
+from workbench.runtime.prompts import parse_answer
 
 SCENE_HEAD = "## Scene Description\n The important object information from the front view: \n"
 FOCUS_HEAD = "The traffic light information from the far-sighted view: \n"
@@ -178,19 +179,12 @@ def parse_leapad_user(text: str) -> dict[str, Any]:
 
 
 def parse_leapad_answer(text: str) -> tuple[str, str]:
-    """``"## Reasoning\\nR\\n## Decision\\nS"`` -> ``(R, S)``; raises ValueError naming what is wrong."""
-    d = text.rfind("## Decision\n")
-    if d < 0:
-        raise ValueError("no '## Decision' section")
-    decision = text[d + len("## Decision\n"):].strip()
-    if decision not in META_ACTIONS:
-        raise ValueError(f"decision {decision!r} is not one of {META_ACTIONS}")
-    head = text[:d]
-    r = head.find("## Reasoning\n")
-    reasoning = (head[r + len("## Reasoning\n"):] if r >= 0 else head).rstrip("\n")
-    if not reasoning.strip():
-        raise ValueError("empty reasoning")
-    return reasoning, decision
+    """``"## Reasoning\\nR\\n## Decision\\nS"`` -> ``(R, S)`` with R verbatim (the prompts module's parser in
+    its exact mode, so a re-export gives the same bytes); raises ValueError naming what is wrong."""
+    p = parse_answer(text, exact=True)
+    if p.decision is None:
+        raise ValueError(p.error)
+    return p.reasoning, p.decision
 
 
 def _command(notices: list[str], steer: float) -> str | None:

@@ -37,47 +37,22 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
 
-from workbench.builders.memory.record import Experience, SourceRef
-from workbench.builders.memory.teachers import ACTION_WORDS, RULES
-from workbench.errors import ConfigError
+from workbench.builders.labels import label_episode
+from workbench.builders.memory.config import MemoryConfig, ReflectionConfig
+from workbench.builders.memory.experiences import experience_id, frame_request, make_experience
+from workbench.builders.memory.teachers import Teacher
 from workbench.fileio import write_jsonl_atomic
-from workbench.logs.schema import META_ACTIONS, Episode, Frame, Object, ego_state_vector
-
-if TYPE_CHECKING:
-    from workbench.builders.memory.bank import MemoryConfig
-
-
-@dataclass
-class ReflectionConfig:
-    """Options of the reflection builder (``reflection.*`` overrides of ``workbench build memory``)."""
-
-    enabled: bool = False
-    m: int = 10  # queue length (frames before the accident)
-    hz: float = 1.0  # queue rate
-    add_to_bank: bool = True  # put the corrected memories into bank.jsonl (origin=reflection)
-    comfort_decel_mps2: float = 4.0
-    margin_m: float = 2.0
-    stop_distance_m: float = 8.0
-    lane_half_width_m: float = 1.75
-    follower_headway_s: float = 2.0  # a follower closer than its speed x this makes braking the wrong action
-    reasoning_key: str = "reasoning"  # frame.extras keys of the agent's own R / S
-    decision_key: str = "decision"
-
-    def validate(self) -> None:
-        if self.m < 1:
-            raise ConfigError(f"reflection.m must be >= 1, got {self.m}")
-        if self.hz <= 0:
-            raise ConfigError(f"reflection.hz must be > 0, got {self.hz}")
-
+from workbench.logs.schema import Episode, Frame, Object, ego_state_vector
+from workbench.runtime.memory import Experience, SourceRef
+from workbench.runtime.prompts import rules_text
+from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES, VRUS
 
 REFLECTION_SYSTEM_PROMPT = (
     "You are the slow system (the reflective, heuristic process) of an autonomous driving agent. The fast system "
     "made the decisions below, one per second, and the car then had an accident. Find the decisions that led to "
-    "the accident and correct them. Traffic rules:\n" + "\n".join(f"- {r}" for r in RULES.values()) +
+    "the accident and correct them. Traffic rules:\n" + rules_text() +
     f"\nActions: {', '.join(META_ACTIONS)}.\nFor every wrong decision answer:\n### t-<seconds>s\n"
     "## Reasoning\n<corrected reasoning>\n## Decision\n<ACTION>")
 
@@ -138,7 +113,7 @@ def safe_action(frame: Frame, obj: Object | None, original: str | None, cfg: Ref
     x, y = obj.box.center[0], obj.box.center[1]
     half_len = obj.box.size[0] / 2
     noun = obj.category.replace("_", " ")
-    rule = "yield_pedestrian" if obj.category in ("pedestrian", "bicycle", "animal") else "safe_gap"
+    rule = "yield_pedestrian" if obj.category in VRUS else "safe_gap"
     off_lane = abs(y) > cfg.lane_half_width_m
     if original in ("LCL", "LCR") and off_lane and (y > 0) == (original == "LCL"):
         side = "left" if y > 0 else "right"
@@ -191,27 +166,15 @@ def _queue_entry(frame: Frame, row: dict | None, cfg: MemoryConfig) -> dict:
             "reasoning": row["reasoning"], "decision": row["decision"], "agent": False}
 
 
-def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, rows_by_index: dict[int, dict],
-                    teacher: Any) -> list[dict]:
-    """Reflection rows of an episode with an accident: one ``prompt`` row and ``corrected`` experience rows.
-
-    ``rows_by_index`` maps frame index -> the bank row (``Experience.to_dict()``) made from it; queued frames the
-    bank skipped (``stride``) are described here with ``teacher``.
-    """
-    from workbench.builders.labels import label_episode
-    from workbench.builders.memory.bank import experience_id, frame_request, make_experience
-
+def _queue(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, rows_by_index: dict[int, dict],
+           teacher: Teacher, crash: int) -> list[tuple[Frame, dict]]:
+    """(frame, entry) of each queued frame before ``frames[crash]``; frames the bank skipped (``stride``) are
+    described here with ``teacher``."""
     rc = cfg.reflection
     frames = ep.frames
-    crash = next((i for i, f in enumerate(frames) if f.crashed), None)
-    if crash is None:
-        return []
-    queue = accident_queue(frames, crash, rc.m, rc.hz)
-    obj = collision_object(frames[crash])
-    tid = None if obj is None else obj.track_id
     experts = None
     entries = []
-    for j in queue:
+    for j in accident_queue(frames, crash, rc.m, rc.hz):
         f = frames[j]
         row = rows_by_index.get(f.index)
         if row is None and f.extras.get(rc.decision_key) not in META_ACTIONS:
@@ -227,6 +190,12 @@ def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, ro
             e["id"] = experience_id(dataset, ep.episode_id, f.index)
         e["ego_text"] = e["ego_text"] or (row or {}).get("ego_text", "")
         entries.append((f, e))
+    return entries
+
+
+def _corrections(ep: Episode, split: str, entries: list[tuple[Frame, dict]], tid: str | None, crash_frame: Frame,
+                 rc: ReflectionConfig) -> tuple[list[dict], list[str]]:
+    """The ``corrected`` experience rows and the reference answers, for queued decisions that were unsafe."""
     out: list[dict] = []
     answers = []
     for f, e in entries:
@@ -237,7 +206,7 @@ def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, ro
         orig = e["decision"]
         # R_n reads as a reasoning about the scene itself (the fast system cannot know the future); the
         # look-back ("I chose X, which led to the accident") is the slow system's, kept in the reference answer.
-        reasoning = (f"{why}. My speed is {f.ego.speed:.1f} m/s. Rule: {RULES[rule]} "
+        reasoning = (f"{why}. My speed is {f.ego.speed:.1f} m/s. Rule: {TRAFFIC_RULES[rule]} "
                      f"Therefore I should {ACTION_WORDS[new]} ({new}).")
         note = (f"{e['seconds_before']:.0f} s before a collision, I chose {orig} ({ACTION_WORDS.get(orig, orig)}), "
                 "which led to the accident.")
@@ -251,9 +220,28 @@ def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, ro
             teacher={"name": "analytic", "rule": rule},
             extras={"reflection_of": e["id"], "original_decision": orig, "reflection_note": note,
                     "seconds_before_accident": e["seconds_before"],
-                    "accident_frame_index": frames[crash].index, "collision_track_id": tid})
+                    "accident_frame_index": crash_frame.index, "collision_track_id": tid})
         exp.validate()
         out.append({"kind": "corrected", **exp.to_dict()})
+    return out, answers
+
+
+def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, rows_by_index: dict[int, dict],
+                    teacher: Teacher) -> list[dict]:
+    """Reflection rows of an episode with an accident: one ``prompt`` row and ``corrected`` experience rows.
+
+    ``rows_by_index`` maps frame index -> the bank row (``Experience.to_dict()``) made from it; queued frames the
+    bank skipped (``stride``) are described here with ``teacher``.
+    """
+    rc = cfg.reflection
+    frames = ep.frames
+    crash = next((i for i, f in enumerate(frames) if f.crashed), None)
+    if crash is None:
+        return []
+    obj = collision_object(frames[crash])
+    tid = None if obj is None else obj.track_id
+    entries = _queue(ep, dataset, split, cfg, rows_by_index, teacher, crash)
+    out, answers = _corrections(ep, split, entries, tid, frames[crash], rc)
     hit = "an unknown object" if obj is None else f"a {obj.category.replace('_', ' ')} (track {tid})"
     lines = [f"The ego vehicle collided with {hit} at frame {frames[crash].index}. "
              f"The last {len(entries)} decisions before the accident ({rc.hz:g} Hz):"]

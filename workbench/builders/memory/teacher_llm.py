@@ -5,7 +5,7 @@ Works with GPT-4o, vLLM (``vllm serve``), Ollama (``/v1``), ``transformers serve
 
 Behaviour:
 
-* **Prompt**: a system prompt with the traffic rules (``RULES``) and the allowed actions, then one user turn
+* **Prompt**: a system prompt with the traffic rules (``vocabulary.TRAFFIC_RULES``) and the allowed actions, then one user turn
   with D and the ego text laid out as in the fast system's prompt (:func:`user_text`). ``temperature`` defaults to 0 so reruns are reproducible.
 * **Retries**: timeouts, connection errors, HTTP 429 and 5xx are retried up to ``max_retries`` times with
   exponential backoff (``backoff_s * 2**attempt``, capped at ``backoff_max_s``; a ``Retry-After`` header is
@@ -14,7 +14,7 @@ Behaviour:
   (model, messages, temperature, max_tokens), written atomically; a rerun with the same inputs makes no
   requests. The raw text is cached, not the parse, so a better parser re-reads old replies for free.
   Transport failures are not cached (a rerun tries again).
-* **Parsing** (:func:`parse_answer`): tolerant of markdown variations (``## Decision``, ``**Decision:**``,
+* **Parsing** (``workbench.runtime.prompts.parse_answer``, the runner's parser too): tolerant of markdown variations (``## Decision``, ``**Decision:**``,
   ``Decision: <AC>.``, case, trailing punctuation, ``<think>`` blocks, code fences) but strict about the
   label: an unknown, disallowed or ambiguous action (``DC or STOP``, two different decisions, a negation)
   gives ``failed=True`` with the raw text kept and ``decision=None`` — never a guessed label.
@@ -52,10 +52,12 @@ from typing import Any
 
 from tqdm import tqdm
 
-from workbench.builders.memory.teachers import ACTION_WORDS, RULES, TeachRequest, TeachResult
+from workbench.builders.memory.teachers import TeachRequest, TeachResult
 from workbench.errors import ConfigError, WorkbenchError
 from workbench.fileio import write_text_atomic
-from workbench.logs.schema import META_ACTIONS
+from workbench.runtime.memory import Experience
+from workbench.runtime.prompts import parse_answer, rules_text, user_prompt
+from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS
 
 logger = logging.getLogger(__name__)
 
@@ -113,7 +115,7 @@ class LLMTeachResult(TeachResult):
 def default_system_prompt(actions: list[str] | tuple[str, ...] = META_ACTIONS) -> str:
     """The teacher's system prompt: role, allowed actions, the traffic rules and the answer format."""
     acts = "\n".join(f" - {a}: {ACTION_WORDS[a]}." for a in actions)
-    rules = "\n".join(f"- {r}" for r in RULES.values())
+    rules = rules_text()
     return (
         "You are a careful driving expert. You receive a description of the current driving scene from the "
         "onboard camera and the ego vehicle's state. Reason about the scene, then choose one action.\n"
@@ -128,97 +130,10 @@ def default_system_prompt(actions: list[str] | tuple[str, ...] = META_ACTIONS) -
 
 def user_text(req: TeachRequest) -> str:
     """The user turn sent for one request: the fast system's own user turn without exemplars
-    (``fewshot.user_prompt``), so the teacher reads D and the ego state exactly as the student will."""
-    from workbench.builders.memory.fewshot import user_prompt
-    from workbench.builders.memory.record import Experience
-
+    (``runtime.prompts.user_prompt``), so the teacher reads D and the ego state exactly as the student will."""
     query = Experience(id=req.id, source_ref=None, description=req.description, ego_text=req.ego_text,
                        reasoning="", decision=None)
     return user_prompt(query, [])
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Parsing
-# ---------------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class ParsedAnswer:
-    reasoning: str
-    decision: str | None  # None when the answer cannot be trusted
-    error: str | None = None  # why decision is None
-
-
-_THINK = re.compile(r"<think>.*?(?:</think>|\Z)", re.S | re.I)
-_FENCE = re.compile(r"^[ \t]*```[\w-]*[ \t]*$", re.M)
-_HEADING = re.compile(
-    r"^[ \t>]*(?P<hash>#{1,6})?[ \t]*(?P<b1>[*_]{1,3})?[ \t]*(?:final[ \t]+)?(?P<label>reasoning|decision)"
-    r"[ \t]*(?P<c1>[:：])?[ \t]*(?P<b2>[*_]{1,3})?[ \t]*(?P<c2>[:：])?[ \t]*(?P<rest>.*?)[ \t]*$",
-    re.I | re.M,
-)
-_DECOR = " \t*_`'\"<>[]{}"
-_NEGATION = re.compile(r"\b(not|no|never|don't|do not|avoid|instead|rather|or|either|unless)\b", re.I)
-
-
-def _is_heading(m: re.Match) -> bool:
-    # "Decision making is hard" in running text is not a heading: a heading is marked by '#', bold, a colon,
-    # or stands alone on its line.
-    return bool(m.group("hash") or m.group("b1") or m.group("c1") or m.group("c2") or not m.group("rest"))
-
-
-def _action(value: str, allowed: tuple[str, ...]) -> tuple[str | None, str | None]:
-    """``(action, error)`` from the text of a decision section's first line."""
-    s = value.strip().strip(_DECOR).rstrip(".!;,").strip(_DECOR)
-    m = re.match(r"([A-Za-z_]+)(.*)$", s, re.S)
-    if not m:
-        return None, f"no action in decision {value!r}"
-    token, tail = m.group(1), m.group(2).strip().strip(_DECOR + ".!;,:-–—()")
-    action = token.upper()
-    if action not in META_ACTIONS:
-        return None, f"unknown action {token!r} (expected one of {list(allowed)})"
-    if action not in allowed:
-        return None, f"action {action!r} is not allowed here (allowed: {list(allowed)})"
-    if tail:
-        others = {a for a in META_ACTIONS if a != action and re.search(rf"\b{a}\b", tail)}
-        if others or _NEGATION.search(tail):
-            return None, f"ambiguous decision {value.strip()!r}"
-    return action, None
-
-
-def parse_answer(text: str, actions: list[str] | tuple[str, ...] = META_ACTIONS) -> ParsedAnswer:
-    """Parse ``## Reasoning … ## Decision X`` robustly; see the module docstring for what is accepted."""
-    allowed = tuple(actions)
-    body = _FENCE.sub("", _THINK.sub("", text or ""))
-    heads = [m for m in _HEADING.finditer(body) if _is_heading(m)]
-    decisions = [(i, m) for i, m in enumerate(heads) if m.group("label").lower() == "decision"]
-    if not decisions:
-        return ParsedAnswer("", None, "no '## Decision' section")
-    first_i, first_m = decisions[0]
-    reason_heads = [m for m in heads[:first_i] if m.group("label").lower() == "reasoning"]
-    if reason_heads:
-        r = reason_heads[-1]
-        reasoning = (r.group("rest") + "\n" + body[r.end():first_m.start()]).strip()
-    else:
-        reasoning = body[:first_m.start()].strip()
-    found: list[str] = []
-    for i, m in decisions:
-        end = heads[i + 1].start() if i + 1 < len(heads) else len(body)
-        value = m.group("rest") or next((ln for ln in body[m.end():end].splitlines() if ln.strip()), "")
-        action, err = _action(value, allowed)
-        if err:
-            return ParsedAnswer(reasoning, None, err)
-        found.append(action)  # type: ignore[arg-type]
-    if len(set(found)) > 1:
-        return ParsedAnswer(reasoning, None, f"conflicting decisions {found}")
-    if not reasoning:
-        return ParsedAnswer("", None, "empty reasoning")
-    return ParsedAnswer(reasoning, found[0])
-
-
-def parse_decision(text: str, actions: list[str] | tuple[str, ...] = META_ACTIONS) -> tuple[str, str | None]:
-    """``(reasoning, decision)``; ``decision`` is ``None`` when unknown, ambiguous or missing."""
-    p = parse_answer(text, actions)
-    return p.reasoning, p.decision
 
 
 # ---------------------------------------------------------------------------------------------------------

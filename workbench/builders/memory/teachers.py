@@ -17,7 +17,7 @@ when it is ``None`` the teacher also chooses the decision.
 
 The analytic teacher (:class:`AnalyticTeacher`) needs no model: it looks at the critical objects (ego frame:
 x forward, y left, metres), the ego speed (m/s) and the navigation command, picks the governing traffic rule
-(``RULES``) and fills a template. Its decisions follow a fixed priority, documented on
+(``vocabulary.TRAFFIC_RULES``) and fills a template. Its decisions follow a fixed priority, documented on
 :meth:`AnalyticTeacher.decide`.
 """
 
@@ -28,32 +28,11 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
-from workbench.builders.describe import light_state
+from workbench.config import from_dict
 from workbench.errors import ConfigError
-from workbench.logs.schema import META_ACTIONS, Object
-
-#: Traffic rules a reasoning may cite (key -> the sentence used in reasonings and in the system prompt).
-RULES: dict[str, str] = {
-    "keep_lane": "Keep your lane and follow the navigation command unless a hazard requires otherwise.",
-    "safe_gap": "Keep a safe time gap (at least 2 s) to the vehicle ahead in your lane.",
-    "yield_pedestrian": "Yield to pedestrians and cyclists on or about to enter your path.",
-    "yield_crossing": "Yield to vehicles crossing or entering your path at intersections and roundabouts.",
-    "red_light": "Stop at a red or yellow traffic light before the stop line.",
-    "stop_sign": "Stop at a stop sign, then proceed only when the way is clear.",
-    "speed_limit": "Do not exceed the speed limit; drive near it when the road is clear.",
-    "safe_lane_change": "Change lanes only when the target lane is clear beside and behind you.",
-    "smooth_speed": "Adapt your speed smoothly to the road and the traffic flow ahead.",
-}
-
-#: Human-readable names of the meta-actions, used in templates.
-ACTION_WORDS: dict[str, str] = {
-    "AC": "accelerate", "DC": "decelerate", "LCL": "change to the left lane", "LCR": "change to the right lane",
-    "IDLE": "keep the current speed and lane", "STOP": "stop",
-}
-
-_VEHICLES = {"car", "truck", "bus", "trailer", "construction_vehicle", "emergency_vehicle", "motorcycle"}
-_VULNERABLE = {"pedestrian", "bicycle", "animal"}
-_STATIC = {"traffic_cone", "barrier", "debris"}
+from workbench.logs.schema import Object
+from workbench.runtime.scene import light_state
+from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, OBSTACLES, TRAFFIC_RULES, VEHICLES, VRUS
 
 
 @dataclass
@@ -85,7 +64,7 @@ class TeachResult:
     decision: str | None
     failed: bool = False
     raw: str = ""  # the teacher's raw text (LLM output); the analytic teacher leaves it empty
-    rule: str | None = None  # key of RULES the reasoning cites, when known
+    rule: str | None = None  # key of TRAFFIC_RULES the reasoning cites, when known
     error: str | None = None  # why it failed
 
 
@@ -173,7 +152,7 @@ class AnalyticTeacher:
 
     def _lane_blocked(self, objects: list[Object], side: str) -> Object | None:
         for o in objects:
-            if o.category in _VEHICLES | _VULNERABLE | _STATIC and self._side_lane(o, side) \
+            if o.category in VEHICLES + VRUS + OBSTACLES and self._side_lane(o, side) \
                     and abs(_x(o)) < self.cfg.side_clear_m:
                 return o
         return None
@@ -192,12 +171,12 @@ class AnalyticTeacher:
                 out["red_light"] = out["red_light"] or o
             elif o.category == "stop_sign" or (o.category == "traffic_sign" and "traffic_sign.stop" in attrs):
                 out["stop_sign"] = out["stop_sign"] or o
-            elif o.category in _VULNERABLE and (self._in_lane(o) or self._entering(o)):
+            elif o.category in VRUS and (self._in_lane(o) or self._entering(o)):
                 out["pedestrian"] = out["pedestrian"] or o
-            elif o.category in _VEHICLES and o.lane_relation == "crossing":
+            elif o.category in VEHICLES and o.lane_relation == "crossing":
                 if _dist(o) <= self.cfg.yield_distance_m:
                     out["crossing"] = out["crossing"] or o
-            elif o.category in _VEHICLES | _STATIC and self._in_lane(o):
+            elif o.category in VEHICLES + OBSTACLES and self._in_lane(o):
                 out["lead"] = out["lead"] or o
         return out
 
@@ -253,7 +232,7 @@ class AnalyticTeacher:
         if o.category == "traffic_light":
             state = light_state(o)
             return f"a {state + ' ' if state else ''}traffic light {d:.0f} m {where}"
-        if o.category in _STATIC or o.category in ("stop_sign", "traffic_sign"):
+        if o.category in OBSTACLES or o.category in ("stop_sign", "traffic_sign"):
             return f"a {_name(o)} {d:.0f} m {where}"
         return f"a {_name(o)} {d:.0f} m {where}, {moving}"
 
@@ -287,7 +266,7 @@ class AnalyticTeacher:
                 parts.append(f"The speed limit is {req.speed_limit_mps:.1f} m/s.")
             else:
                 parts.append(f"No speed limit is known; I assume {self.cfg.default_speed_limit_mps:.1f} m/s.")
-        parts.append(f"Rule: {RULES[rule]}")
+        parts.append(f"Rule: {TRAFFIC_RULES[rule]}")
         parts.append(f"Therefore I should {ACTION_WORDS[decision]} ({decision}).")
         return " ".join(parts)
 
@@ -312,13 +291,13 @@ class AnalyticTeacher:
                             ("crossing", "yield_crossing"), ("lead", "safe_gap")):
                 if hz[kind] is not None:
                     return r, hz[kind]
-            crossing = [o for o in req.objects if o.category in _VEHICLES and o.lane_relation == "crossing"
+            crossing = [o for o in req.objects if o.category in VEHICLES and o.lane_relation == "crossing"
                         and self._ahead(o)]
             if crossing:  # beyond yield_distance_m for the teacher's own choice, but what the expert reacts to
                 return "yield_crossing", min(crossing, key=_dist)
             if req.speed_mps > limit:
                 return "speed_limit", None
-            near = [o for o in req.objects if o.category in _VEHICLES and abs(_x(o)) < self.cfg.side_clear_m]
+            near = [o for o in req.objects if o.category in VEHICLES and abs(_x(o)) < self.cfg.side_clear_m]
             if near:
                 return "safe_gap", min(near, key=_dist)
             # "keep lane" would contradict a change of speed: cite the smooth-speed rule instead.
@@ -352,7 +331,6 @@ def get_teacher(name: str, cfg: Any = None) -> Teacher:
                           "handled by the memory builder, not a teacher)")
     if name == "analytic":
         if isinstance(cfg, dict):
-            from workbench.config import from_dict
             cfg = from_dict(AnalyticTeacherConfig, cfg, "teacher")
         return AnalyticTeacher(cfg)
     module, cls = TEACHERS[name].split(":")

@@ -1,4 +1,5 @@
-"""Critical-object policy and templates on hand-built frames."""
+"""Critical-object policy, the summary templates and the instruction answer (elaboration, reasoning rule
+table, multi-frame summary) on hand-built frames: the whole text path from a frame to an answer."""
 
 from __future__ import annotations
 
@@ -6,22 +7,24 @@ import random
 
 import pytest
 
-from workbench.builders.describe import (
+from workbench.builders.object_reasoning import drivelm_facts, reasoning
+from workbench.builders.scene_answer import (
     BoxStyle,
-    CriticalObjectPolicy,
-    critical_contexts,
-    describe_frame,
-    drivelm_facts,
-    reasoning,
     render_answer,
     render_elaboration,
-    render_summary,
-    select_critical_objects,
     split_answer,
     track_kinematics,
 )
 from workbench.errors import ConfigError
 from workbench.logs.schema import QA, Box2D, Box3D, Camera, Ego, Frame, Object
+from workbench.runtime.scene import (
+    CriticalObjectPolicy,
+    critical_contexts,
+    lane_of,
+    motion_of,
+    select_critical_objects,
+)
+from workbench.runtime.scene_text import describe_frame, render_summary
 
 W, H = 1600, 900
 
@@ -106,7 +109,7 @@ def test_empty_scene_and_kinematics():
     assert "no critical" in render_summary(f, [], random.Random(0)).lower() or "nothing critical" in \
         render_summary(f, [], random.Random(0)).lower()
     clip = [frame([obj("lead", "car", 20.0 - 2 * k, 0.0, vx=6.0 - 1.0 * k)], index=k, ts=k * 500_000) for k in range(5)]
-    k = track_kinematics(clip, "lead", CriticalObjectPolicy())
+    k = track_kinematics(clip, "lead")
     assert k["trend"] == "decelerating" and k["range"] == "approaching"
     assert k["accel_mps2"] == pytest.approx(-2.0) and k["speed_mps"] == pytest.approx(2.0)
 
@@ -174,7 +177,7 @@ def test_range_trend_is_current():
     # An oncoming car passes ego: distance falls, then grows over the last step -> receding now.
     xs = [20.0, 12.0, 4.0, -0.5, -4.0]
     clip = [frame([obj("onc", "car", x, 3.2, vx=-8.0)], index=k, ts=k * 500_000) for k, x in enumerate(xs)]
-    k = track_kinematics(clip, "onc", CriticalObjectPolicy())
+    k = track_kinematics(clip, "onc")
     assert k["range"] == "receding" and k["trend"] == "constant" and k["speed_mps"] == pytest.approx(8.0)
     ctxs = critical_contexts(clip[-1], CriticalObjectPolicy())
     assert "has already passed ego" in reasoning(ctxs[0], clip[-1], random.Random(0)) or \
@@ -182,9 +185,6 @@ def test_range_trend_is_current():
 
 
 def test_crosser_leaving_the_path_is_not_across_it():
-    from workbench.builders.describe import CriticalObjectPolicy, lane_of, motion_of
-    from workbench.logs.schema import Box3D, Object
-
     policy = CriticalObjectPolicy()
     leaving = Object("p1", "pedestrian", box=Box3D((7.0, -3.0, 0.9), (0.6, 0.6, 1.8)), velocity=(0.0, -1.2))
     entering = Object("p2", "pedestrian", box=Box3D((7.0, -3.0, 0.9), (0.6, 0.6, 1.8)), velocity=(0.0, 1.2))
@@ -195,11 +195,6 @@ def test_crosser_leaving_the_path_is_not_across_it():
 
 
 def test_stationary_object_on_course_is_reached_by_ego():
-    import random
-
-    from workbench.builders.describe import CriticalObjectPolicy, critical_contexts, reasoning
-    from workbench.logs.schema import Box3D, Ego, Frame, Object
-
     ped = Object("p", "pedestrian", box=Box3D((18.0, 0.5, 0.9), (0.6, 0.6, 1.8)), velocity=(0.0, 0.0),
                  attributes=["pedestrian.standing"])
     frame = Frame("e", 0, 0, ego=Ego(speed=8.7, velocity=(8.7, 0.0)), command="LANE_FOLLOW", objects=[ped])

@@ -1,0 +1,70 @@
+"""How one log frame becomes an experience: the teacher request (D, ego text, critical objects, expert
+label) and the :class:`~workbench.runtime.memory.Experience` made from the teacher's answer. Shared by the
+bank builder and the reflection builder."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from workbench.builders.memory.config import MemoryConfig
+from workbench.builders.memory.teachers import TeachRequest, TeachResult
+from workbench.logs.schema import Episode, Frame, ego_state_vector
+from workbench.runtime.memory import Experience, SourceRef
+from workbench.runtime.prompts import ego_text
+from workbench.runtime.scene import critical_contexts
+from workbench.runtime.scene_text import describe_frame
+
+
+def experience_id(dataset: str, episode_id: str, frame_index: int) -> str:
+    return f"{dataset}/{episode_id}/{frame_index}"
+
+
+def frame_request(frame: Frame, exp_id: str, cfg: MemoryConfig, expert: str | None) -> tuple[TeachRequest, str]:
+    """The teacher request of one frame and where its D came from (``vlm`` | ``template``)."""
+    vlm = frame.extras.get(cfg.description_key)
+    if isinstance(vlm, str) and vlm.strip():
+        description, origin = vlm.strip(), "vlm"
+        ctxs = critical_contexts(frame, cfg.policy)
+    else:
+        description, ctxs = describe_frame(frame, cfg.policy, cfg.seed)
+        origin = "template"
+    limit = frame.extras.get("speed_limit_mps")
+    req = TeachRequest(id=exp_id, description=description, ego_text=ego_text(frame), objects=[c.obj for c in ctxs],
+                       expert_decision=expert, speed_mps=frame.ego.speed, command=frame.command,
+                       speed_limit_mps=float(limit) if isinstance(limit, (int, float)) else None,
+                       crashed=frame.crashed)
+    return req, origin
+
+
+def has_expert(ep: Episode, frame: Frame, mode: str) -> bool:
+    """Whether the frame's expert label is used (``MemoryConfig.expert_labels``)."""
+    if mode == "never":
+        return False
+    if mode == "always":
+        return True
+    return frame.meta_action is not None or frame.controls is not None or len(ep.frames) > 1
+
+
+def make_experience(req: TeachRequest, res: TeachResult, frame: Frame | None, *, source: str, split: str,
+                    teacher_name: str, outcome: str = "ok", description_origin: str = "template") -> Experience:
+    """An :class:`Experience` from a request, its teacher answer and the frame it describes."""
+    meta: dict[str, Any] = {"name": teacher_name}
+    # The LLM teacher's per-answer provenance (llm_decision, disagrees, cached, attempts, latency_s).
+    meta.update(getattr(res, "meta", None) or {})
+    if res.rule:
+        meta["rule"] = res.rule
+    if res.failed:
+        meta.update(failed=True, raw=res.raw, error=res.error)
+    extras: dict[str, Any] = {"decision_source": "expert" if req.expert_decision is not None else "teacher",
+                              "description_source": description_origin}
+    if frame is not None and frame.controls is not None:
+        extras["steer"] = round(float(frame.controls.steer), 6)  # normalised [-1, 1]; LeapAD's D carries it
+    ref = None if frame is None else SourceRef(source=source, episode_id=frame.episode_id, frame_index=frame.index,
+                                               timestamp_us=frame.timestamp_us)
+    return Experience(
+        id=req.id, source_ref=ref, description=req.description, ego_text=req.ego_text,
+        reasoning=res.reasoning, decision=None if res.failed else res.decision, outcome=outcome,
+        origin=teacher_name if teacher_name in ("analytic", "llm", "import") else "analytic", split=split,
+        ego_state=[] if frame is None else [float(v) for v in ego_state_vector(frame)], teacher=meta,
+        extras=extras,
+    )

@@ -1,0 +1,190 @@
+"""The fast system's prompt: system prompt (role, traffic rules, actions, answer format), the user turn
+(retrieved experiences, the current scene D, the ego-state text) and the parser of its answer
+``## Reasoning … ## Decision X``.
+
+``PROMPT_VERSION`` names this layout. Builders write it into their outputs (memory ``stats.json``, every SFT
+example) and the runner sends the same version, so a bundle can prove its LLM was trained on the prompt the
+runner uses. Change it whenever a change here (or in the D templates of ``scene_text``) changes a prompt.
+
+The parser is tolerant of markdown variations (``## Decision``, ``**Decision:**``, ``Decision: <AC>.``, case,
+trailing punctuation, ``<think>`` blocks, code fences) but strict about the label: an unknown, disallowed or
+ambiguous action (``DC or STOP``, two different decisions, a negation) gives ``decision=None`` with the
+reason in ``error`` — never a guessed label. ``exact=True`` accepts only the canonical layout written by
+:func:`answer_text` and keeps the reasoning verbatim (imports that must round-trip byte for byte).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+from workbench.logs.schema import Frame
+from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES
+
+PROMPT_VERSION = "fast-v1"
+
+NAV_TEXT: dict[str | None, str] = {
+    "LEFT": "turn left at the next intersection", "RIGHT": "turn right at the next intersection",
+    "STRAIGHT": "go straight at the next intersection", "LANE_FOLLOW": "follow the lane",
+    "CHANGE_LANE_LEFT": "change to the left lane", "CHANGE_LANE_RIGHT": "change to the right lane", None: "none"}
+
+
+def ego_text(frame: Frame) -> str:
+    """The ego-state text of the fast system's prompt.
+
+    ``"Your current speed is 8.3 m/s, acceleration 0.4 m/s², navigation: follow the lane."`` (speed and the
+    forward acceleration in m/s and m/s², ego frame); a speed limit in ``frame.extras["speed_limit_mps"]``
+    is appended when the source gives one.
+    """
+    text = (f"Your current speed is {frame.ego.speed:.1f} m/s, acceleration {frame.ego.acceleration[0]:.1f} m/s², "
+            f"navigation: {NAV_TEXT.get(frame.command, 'none')}.")
+    limit = frame.extras.get("speed_limit_mps")
+    if isinstance(limit, (int, float)):
+        text += f" The speed limit is {float(limit):.1f} m/s."
+    return text
+
+
+def rules_text() -> str:
+    """The traffic rules as a bullet list (shared by every system prompt)."""
+    return "\n".join(f"- {r}" for r in TRAFFIC_RULES.values())
+
+
+def system_prompt() -> str:
+    """Role + traffic rules + action vocabulary of the fast system."""
+    actions = "\n".join(f"- {a}: {ACTION_WORDS[a]}" for a in META_ACTIONS)
+    return ("You are the fast system of an autonomous driving agent. Given a description of the current scene, "
+            "the ego state, and similar past experiences, decide the next meta-action.\n"
+            f"Traffic rules:\n{rules_text()}\n"
+            f"Actions (answer with exactly one):\n{actions}\n"
+            "Answer in this format:\n## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")
+
+
+SYSTEM_PROMPT = system_prompt()
+
+
+class Shot(Protocol):
+    """What the user turn reads of an experience (``memory.Experience`` is one)."""
+
+    description: str
+    ego_text: str
+    reasoning: str
+    decision: str | None
+
+
+def answer_text(reasoning: str, decision: str | None) -> str:
+    """The assistant turn: ``## Reasoning\\n…\\n## Decision\\n<ACTION>`` (the canonical layout)."""
+    return f"## Reasoning\n{reasoning}\n## Decision\n{decision}"
+
+
+def user_prompt(query: Shot, exemplars: Sequence[Shot]) -> str:
+    """The user turn: the retrieved experiences, then the current scene and ego state."""
+    parts = []
+    if exemplars:
+        parts.append("Similar past experiences:")
+        for i, e in enumerate(exemplars, 1):
+            parts.append(f"### Experience {i}\nScene: {e.description}\nEgo state: {e.ego_text}\n"
+                         f"{answer_text(e.reasoning, e.decision)}")
+    parts.append(f"### Current scene\nScene: {query.description}\nEgo state: {query.ego_text}")
+    parts.append("Give your reasoning and your decision.")
+    return "\n\n".join(parts)
+
+
+# ----------------------------------------------------------------------------------------------- parsing
+
+@dataclass
+class ParsedAnswer:
+    """A parsed answer: ``decision`` is one of the allowed actions, or None with the reason in ``error``."""
+
+    reasoning: str
+    decision: str | None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.decision is not None
+
+
+_THINK = re.compile(r"<think>.*?(?:</think>|\Z)", re.S | re.I)
+_FENCE = re.compile(r"^[ \t]*```[\w-]*[ \t]*$", re.M)
+_HEADING = re.compile(
+    r"^[ \t>]*(?P<hash>#{1,6})?[ \t]*(?P<b1>[*_]{1,3})?[ \t]*(?:final[ \t]+)?(?P<label>reasoning|decision)"
+    r"[ \t]*(?P<c1>[:：])?[ \t]*(?P<b2>[*_]{1,3})?[ \t]*(?P<c2>[:：])?[ \t]*(?P<rest>.*?)[ \t]*$",
+    re.I | re.M,
+)
+_DECOR = " \t*_`'\"<>[]{}"
+_NEGATION = re.compile(r"\b(not|no|never|don't|do not|avoid|instead|rather|or|either|unless)\b", re.I)
+
+
+def _is_heading(m: re.Match) -> bool:
+    # "Decision making is hard" in running text is not a heading: a heading is marked by '#', bold, a colon,
+    # or stands alone on its line.
+    return bool(m.group("hash") or m.group("b1") or m.group("c1") or m.group("c2") or not m.group("rest"))
+
+
+def _action(value: str, allowed: tuple[str, ...]) -> tuple[str | None, str | None]:
+    """``(action, error)`` from the text of a decision section's first line."""
+    s = value.strip().strip(_DECOR).rstrip(".!;,").strip(_DECOR)
+    m = re.match(r"([A-Za-z_]+)(.*)$", s, re.S)
+    if not m:
+        return None, f"no action in decision {value!r}"
+    token, tail = m.group(1), m.group(2).strip().strip(_DECOR + ".!;,:-–—()")
+    action = token.upper()
+    if action not in META_ACTIONS:
+        return None, f"unknown action {token!r} (expected one of {list(allowed)})"
+    if action not in allowed:
+        return None, f"action {action!r} is not allowed here (allowed: {list(allowed)})"
+    if tail:
+        others = {a for a in META_ACTIONS if a != action and re.search(rf"\b{a}\b", tail)}
+        if others or _NEGATION.search(tail):
+            return None, f"ambiguous decision {value.strip()!r}"
+    return action, None
+
+
+def _parse_exact(text: str, allowed: tuple[str, ...]) -> ParsedAnswer:
+    """The canonical layout of :func:`answer_text`; the reasoning is kept verbatim (trailing newlines aside)."""
+    d = text.rfind("## Decision\n")
+    if d < 0:
+        return ParsedAnswer("", None, "no '## Decision' section")
+    decision = text[d + len("## Decision\n"):].strip()
+    head = text[:d]
+    r = head.find("## Reasoning\n")
+    reasoning = (head[r + len("## Reasoning\n"):] if r >= 0 else head).rstrip("\n")
+    if decision not in allowed:
+        return ParsedAnswer(reasoning, None, f"decision {decision!r} is not one of {allowed}")
+    if not reasoning.strip():
+        return ParsedAnswer("", None, "empty reasoning")
+    return ParsedAnswer(reasoning, decision)
+
+
+def parse_answer(text: str, actions: Sequence[str] = META_ACTIONS, *, exact: bool = False) -> ParsedAnswer:
+    """Parse ``## Reasoning … ## Decision X``; see the module docstring for what is accepted."""
+    allowed = tuple(actions)
+    if exact:
+        return _parse_exact(text, allowed)
+    body = _FENCE.sub("", _THINK.sub("", text or ""))
+    heads = [m for m in _HEADING.finditer(body) if _is_heading(m)]
+    decisions = [(i, m) for i, m in enumerate(heads) if m.group("label").lower() == "decision"]
+    if not decisions:
+        return ParsedAnswer("", None, "no '## Decision' section")
+    first_i, first_m = decisions[0]
+    reason_heads = [m for m in heads[:first_i] if m.group("label").lower() == "reasoning"]
+    if reason_heads:
+        r = reason_heads[-1]
+        reasoning = (r.group("rest") + "\n" + body[r.end():first_m.start()]).strip()
+    else:
+        reasoning = body[:first_m.start()].strip()
+    found: list[str] = []
+    for i, m in decisions:
+        end = heads[i + 1].start() if i + 1 < len(heads) else len(body)
+        value = m.group("rest") or next((ln for ln in body[m.end():end].splitlines() if ln.strip()), "")
+        action, err = _action(value, allowed)
+        if err:
+            return ParsedAnswer(reasoning, None, err)
+        found.append(action)  # type: ignore[arg-type]
+    if len(set(found)) > 1:
+        return ParsedAnswer(reasoning, None, f"conflicting decisions {found}")
+    if not reasoning:
+        return ParsedAnswer("", None, "empty reasoning")
+    return ParsedAnswer(reasoning, found[0])

@@ -1,0 +1,115 @@
+"""The words the fast system and its data share: meta-actions, traffic rules, category groups, object
+motions, and the DriveLM c-tag grammar. One definition each; builders, export and the runner import them."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from workbench.logs.schema import LANE_RELATIONS, META_ACTIONS
+
+__all__ = ["ACTION_WORDS", "CONTROLS", "CTAG_RE", "CTag", "LANE_RELATIONS", "META_ACTIONS", "MOTIONS", "OBSTACLES",
+           "TRAFFIC_ELEMENTS", "TRAFFIC_RULES", "VEHICLES", "VRUS", "category_group", "category_noun", "ctag_ids",
+           "find_ctags", "parse_ctag"]
+
+#: Human-readable names of the meta-actions (``schema.META_ACTIONS``), used in prompts and reasonings.
+ACTION_WORDS: dict[str, str] = {
+    "AC": "accelerate", "DC": "decelerate", "LCL": "change to the left lane", "LCR": "change to the right lane",
+    "IDLE": "keep the current speed and lane", "STOP": "stop",
+}
+assert tuple(ACTION_WORDS) == META_ACTIONS, "ACTION_WORDS must name every meta-action, in order"
+
+#: Traffic rules a reasoning may cite (key -> the sentence used in reasonings and in the system prompts).
+TRAFFIC_RULES: dict[str, str] = {
+    "keep_lane": "Keep your lane and follow the navigation command unless a hazard requires otherwise.",
+    "safe_gap": "Keep a safe time gap (at least 2 s) to the vehicle ahead in your lane.",
+    "yield_pedestrian": "Yield to pedestrians and cyclists on or about to enter your path.",
+    "yield_crossing": "Yield to vehicles crossing or entering your path at intersections and roundabouts.",
+    "red_light": "Stop at a red or yellow traffic light before the stop line.",
+    "stop_sign": "Stop at a stop sign, then proceed only when the way is clear.",
+    "speed_limit": "Do not exceed the speed limit; drive near it when the road is clear.",
+    "safe_lane_change": "Change lanes only when the target lane is clear beside and behind you.",
+    "smooth_speed": "Adapt your speed smoothly to the road and the traffic flow ahead.",
+}
+
+# ------------------------------------------------------------------------------------ category groups
+# Groups of ``schema.CATEGORIES``; ``traffic_sign`` is a traffic element but not a control (it rules nothing
+# by itself), ``other`` belongs to no group.
+VEHICLES = ("car", "truck", "bus", "trailer", "construction_vehicle", "emergency_vehicle", "motorcycle")
+VRUS = ("pedestrian", "bicycle", "animal")  # vulnerable road users
+CONTROLS = ("traffic_light", "stop_sign")
+TRAFFIC_ELEMENTS = (*CONTROLS, "traffic_sign")
+OBSTACLES = ("traffic_cone", "barrier", "debris")  # static obstacles
+
+#: Motion classes of an object relative to ego (``scene.motion_of``).
+MOTIONS = ("stationary", "same_direction", "oncoming", "crossing_left_to_right", "crossing_right_to_left", "moving",
+           "unknown")
+
+_NOUN = {"car": "car", "truck": "truck", "bus": "bus", "trailer": "trailer",
+         "construction_vehicle": "construction vehicle", "emergency_vehicle": "emergency vehicle",
+         "motorcycle": "motorcycle", "bicycle": "cyclist", "pedestrian": "pedestrian", "animal": "animal",
+         "traffic_cone": "traffic cone", "barrier": "barrier", "debris": "piece of debris",
+         "traffic_light": "traffic light", "traffic_sign": "traffic sign", "stop_sign": "stop sign",
+         "other": "object"}
+_GROUP = {"pedestrian": "pedestrian", "bicycle": "cyclist", "animal": "animal", "traffic_light": "traffic light",
+          "stop_sign": "stop sign", "traffic_sign": "traffic sign"}
+
+
+def category_noun(category: str) -> str:
+    """Human noun for a category (``bicycle`` -> ``cyclist``)."""
+    return _NOUN.get(category, category.replace("_", " "))
+
+
+def category_group(category: str) -> str:
+    """Coarse group: vehicle, pedestrian, cyclist, traffic light, stop sign, traffic sign, obstacle, animal, other."""
+    if category in VEHICLES:
+        return "vehicle"
+    return _GROUP.get(category, "obstacle" if category in OBSTACLES else "other")
+
+
+# ------------------------------------------------------------------------------------ DriveLM c-tags
+#: A DriveLM object tag ``<c1,CAM_FRONT,714.3,503.6>``: id, camera, then any number of comma-separated
+#: coordinate slots (none, empty or malformed ones included, so a reader can report them). Groups: id,
+#: camera, the coordinate slots with their leading commas.
+CTAG_RE = re.compile(r"<\s*(c\d+)\s*,\s*([A-Za-z_]+)\s*((?:,[^,<>]*)*)>")
+
+
+@dataclass
+class CTag:
+    """A parsed c-tag: id, camera, pixel point (None when unusable)."""
+
+    id: str
+    camera: str
+    point: tuple[float, float] | None
+    raw: str
+    num_coords: int  # how many coordinate slots the tag carried (2 when well formed; -1: one is not a number)
+
+
+def parse_ctag(text: str) -> CTag | None:
+    """Parse one c-tag; None when ``text`` is not a c-tag at all. Odd coordinate counts are kept
+    (``num_coords`` says how many slots there were, empty ones included; ``point`` = the first two numbers
+    when there are ≥ 2); ``num_coords`` is -1 when a coordinate is not a number."""
+    m = CTAG_RE.fullmatch(text.strip())
+    if not m:
+        return None
+    parts = [p.strip() for p in m.group(3).split(",")[1:]]
+    coords: list[float] = []
+    for part in parts:
+        if not part:  # "<c3,CAM_FRONT,1142.5,537.5,>": an empty slot, counted but not kept
+            continue
+        try:
+            coords.append(float(part))
+        except ValueError:
+            return CTag(m.group(1), m.group(2), None, text, -1)
+    point = (coords[0], coords[1]) if len(coords) >= 2 else None
+    return CTag(m.group(1), m.group(2), point, text, len(parts))
+
+
+def find_ctags(text: str) -> list[str]:
+    """Every c-tag substring in a text, in order (the text itself is never changed)."""
+    return [m.group(0) for m in CTAG_RE.finditer(text)]
+
+
+def ctag_ids(text: str) -> list[str]:
+    """The ids (``c1``, …) of every c-tag in a text, in order."""
+    return [m.group(1) for m in CTAG_RE.finditer(text)]
