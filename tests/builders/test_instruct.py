@@ -340,3 +340,20 @@ def test_pick_history_at_10hz():
     assert pick_history(frames, 15, 5, 2.0) is None  # 2 s of history needed, 1.5 s there
     gappy = [f for f in frames if f.index not in (18, 19, 20)]
     assert pick_history(gappy, len(gappy) - 1, 5, 2.0) is None  # no frame within 0.125 s of t = 1.9 s
+
+
+def test_tokenizer_belongs_to_the_processor(tmp_path):
+    import pickle
+
+    import workbench.builders.instruct as instruct
+    from workbench.builders.instruct import InstructProcessor
+    from workbench.testing.tiny_models import build_tiny_tokenizer
+
+    build_tiny_tokenizer(tmp_path / "tok")
+    p = InstructProcessor(InstructConfig(tokenizer=str(tmp_path / "tok")), str(tmp_path / "out"), None)
+    tok = p.tokenizer
+    assert tok is p.tokenizer and len(tok("a car ahead")["input_ids"]) > 0
+    copy = pickle.loads(pickle.dumps(p))
+    assert copy._tokenizer is None and copy.tokenizer is not tok
+    assert not hasattr(instruct, "_TOKENIZERS")
+

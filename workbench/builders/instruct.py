@@ -190,15 +190,12 @@ def encode_resized(src: str, dst: Path, size: tuple[int, int], cfg: InstructConf
 
 # ------------------------------------------------------------------------------------------- tokens
 
-_TOKENIZERS: dict[str, Any] = {}
+def load_tokenizer(path: str) -> Any:
+    """The tokenizer folder of ``InstructConfig.tokenizer`` (local files only; transformers imported on demand,
+    it is slow to import and only token counting needs it)."""
+    from transformers import AutoTokenizer
 
-
-def _tokenizer(path: str) -> Any:
-    if path not in _TOKENIZERS:
-        from transformers import AutoTokenizer
-
-        _TOKENIZERS[path] = AutoTokenizer.from_pretrained(path)
-    return _TOKENIZERS[path]
+    return AutoTokenizer.from_pretrained(path, local_files_only=True)
 
 
 def image_token_count(size: tuple[int, int], cfg: InstructConfig) -> int:
@@ -212,14 +209,14 @@ def image_token_count(size: tuple[int, int], cfg: InstructConfig) -> int:
     return 256 + 2
 
 
-def count_tokens(messages: list[dict], image_sizes: list[tuple[int, int]], cfg: InstructConfig) -> tuple[int, int]:
+def count_tokens(messages: list[dict], image_sizes: list[tuple[int, int]], cfg: InstructConfig,
+                 tok: Any) -> tuple[int, int]:
     """(tokens of the chat-formatted sample, image tokens included; tokens of the assistant answers).
 
     When the tokenizer has Qwen's vision tokens, each ``<image>`` is replaced by
     ``<|vision_start|><|image_pad|><|vision_end|>`` and the pad counted ``image tokens`` times, which is
     exactly what the Qwen2/2.5-VL processor feeds the model; otherwise the placeholder is dropped and
-    :func:`image_token_count` added per image."""
-    tok = _tokenizer(cfg.tokenizer)  # type: ignore[arg-type]
+    :func:`image_token_count` added per image. ``tok``: the tokenizer (:func:`load_tokenizer`)."""
     qwen = tok.convert_tokens_to_ids("<|image_pad|>") not in (None, tok.unk_token_id)
     repl = "<|vision_start|><|image_pad|><|vision_end|>" if qwen else ""
     plain = [{"role": m["role"], "content": m["content"].replace(IMAGE_TOKEN, repl)} for m in messages]
@@ -282,6 +279,16 @@ class InstructProcessor:
         self.cfg = cfg
         self.out_dir = out_dir
         self.cameras = cameras
+        self._tokenizer: Any = None  # loaded on first use; owned by this processor, never shared between builds
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_tokenizer": None}  # a worker loads its own copy
+
+    @property
+    def tokenizer(self) -> Any:
+        if self._tokenizer is None:
+            self._tokenizer = load_tokenizer(self.cfg.tokenizer)  # type: ignore[arg-type]
+        return self._tokenizer
 
     # -- images
     def _image(self, frame: Frame, camera: str) -> tuple[str, tuple[int, int]]:
@@ -367,7 +374,7 @@ class InstructProcessor:
                               "token": frame.token}, "num_tokens": None, "answer_tokens": None}
             validate_row(row, record)
             if cfg.tokenizer:
-                total, answer_tokens = count_tokens(messages, [tuple(s) for s in sizes], cfg)
+                total, answer_tokens = count_tokens(messages, [tuple(s) for s in sizes], cfg, self.tokenizer)
                 row["num_tokens"], row["answer_tokens"] = total, answer_tokens
                 if total > cfg.cutoff_len:
                     counters["dropped_over_cutoff"] = counters.get("dropped_over_cutoff", 0) + 1

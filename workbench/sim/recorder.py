@@ -16,6 +16,7 @@ import logging
 import multiprocessing as mp
 import time
 from collections import Counter
+from collections.abc import Iterator
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -146,14 +147,9 @@ def record_episode(task: EpisodeTask, sim_cfg, out_dir: str | Path, policy: Any 
     period_us = 1_000_000 // sim_cfg.policy_hz
     counts: Counter = Counter()
     end = "steps"
-    # One writer thread at most keeps frames in order. OpenCV runs single-threaded meanwhile: its thread pool
-    # spins after each tiny parallel call (cvtColor), burning the core the simulation or another worker needs.
-    import cv2
-
-    cv_threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
+    # One writer thread at most keeps frames in order.
     pending: list[Future] = []
-    with _restore_cv_threads(cv_threads), EpisodeWriter(out_dir, episode, image_ext=sim_cfg.image_ext) as writer, \
+    with episode_process_state(), EpisodeWriter(out_dir, episode, image_ext=sim_cfg.image_ext) as writer, \
             (ThreadPoolExecutor(1, thread_name_prefix="episode-writer") if write_thread else _InlineExecutor()) as pool:
         for i in range(sim_cfg.steps):
             t0 = time.perf_counter()
@@ -197,17 +193,24 @@ def _write_frame(writer, frame: Frame, image: np.ndarray) -> None:
 
 
 @contextlib.contextmanager
-def _restore_cv_threads(n: int):
-    # The cyclic GC is paused for the episode: its frames are short-lived acyclic objects, and collections
-    # triggered by them would run inside the simulator's hot loop. It runs once when the episode ends.
+def episode_process_state() -> Iterator[None]:
+    """For one recorded episode: OpenCV on one thread and the cyclic GC paused; both restored on exit (also
+    on error), to what they were before.
+
+    OpenCV's thread pool spins after each tiny parallel call (cvtColor), burning the core the simulation or
+    another worker needs. The episode's frames are short-lived acyclic objects, and collections triggered by
+    them would run inside the simulator's hot loop; one young-generation collection runs when it ends.
+    """
+    import cv2  # the sim extra; imported with the recorder's other optional dependencies, on use
+
+    threads = cv2.getNumThreads()
     gc_was_enabled = gc.isenabled()
+    cv2.setNumThreads(1)
     gc.disable()
     try:
         yield
     finally:
-        import cv2
-
-        cv2.setNumThreads(n)
+        cv2.setNumThreads(threads)
         if gc_was_enabled:
             gc.enable()
             gc.collect(0)

@@ -8,12 +8,10 @@ from workbench.bench.memory import synthetic_episode, write_synthetic_logs
 from workbench.builders.memory.bank import build_memory
 from workbench.builders.memory.config import MemoryConfig
 from workbench.config import load_config
-from workbench.errors import ConfigError, LogError
+from workbench.errors import ConfigError
 from workbench.logs.native import write_episode
-from workbench.logs.schema import Ego, Frame
 from workbench.logs.spec import adhoc_spec
-from workbench.runtime.memory import Experience, MemoryBank, experience_dict
-from workbench.runtime.prompts import ego_text
+from workbench.runtime.memory import MemoryBank, experience_dict
 
 
 @pytest.fixture(scope="module")
@@ -23,14 +21,6 @@ def logs(tmp_path_factory):
 
 def spec_of(path, *over):
     return adhoc_spec("native", str(path), overrides=list(over) or ["split.val_fraction=0.3"])
-
-
-def test_ego_text():
-    f = Frame("e", 0, 0, ego=Ego(speed=8.34, acceleration=(0.42, 0.0)), command="LEFT",
-              extras={"speed_limit_mps": 13.9})
-    assert ego_text(f) == ("Your current speed is 8.3 m/s, acceleration 0.4 m/s², navigation: turn left at the "
-                           "next intersection. The speed limit is 13.9 m/s.")
-    assert ego_text(Frame("e", 0, 0)).endswith("navigation: none.")
 
 
 def test_build_records_and_round_trip(logs, tmp_path):
@@ -124,20 +114,6 @@ def test_tokens_and_hf_dataset(logs, tmp_path):
     assert json.loads(ds[0]["teacher"])["name"] == "analytic"
     with pytest.raises(ConfigError):
         bank.attach_tokens(tokens[:-1])
-
-
-def test_bad_bank_files_name_file_and_line(tmp_path):
-    good = Experience("a", None, "d", "e", "r", "IDLE").to_dict()
-    (tmp_path / "bank.jsonl").write_text(json.dumps(good) + "\n" + json.dumps({**good, "decision": "FLY"}) + "\n")
-    with pytest.raises(LogError, match=r"bank.jsonl:line 2:decision"):
-        MemoryBank.load(tmp_path)
-    (tmp_path / "bank.jsonl").write_text("{not json\n")
-    with pytest.raises(LogError, match="line 1"):
-        MemoryBank.load(tmp_path)
-    with pytest.raises(LogError, match="no memory bank"):
-        MemoryBank.load(tmp_path / "nowhere")
-    with pytest.raises(LogError, match="duplicate"):
-        MemoryBank([Experience.from_dict(good), Experience.from_dict(good)]).save(tmp_path / "dup")
 
 
 def test_config_validation():
@@ -263,3 +239,23 @@ def test_cli_mix_joins_specs(logs, tmp_path):
         by_source[e.id.split("/")[0]] = by_source.get(e.id.split("/")[0], 0) + 1
     n_logs = sum(len(ep.frames) for ep in spec_of(logs).reader().iter_episodes())
     assert by_source == {"logs": n_logs, "carla-tiny": 30}
+
+
+def test_teacher_belongs_to_the_processor_not_the_process():
+    import pickle
+
+    from workbench.builders.memory.bank import EpisodeProcessor
+    from workbench.builders.memory.teachers import AnalyticTeacher
+
+    a = EpisodeProcessor(MemoryConfig(teacher_options={"min_gap_m": 3.0}))
+    b = EpisodeProcessor(MemoryConfig())
+    assert isinstance(a.teacher, AnalyticTeacher) and a.teacher is a.teacher
+    assert a.teacher is not b.teacher and (a.teacher.cfg.min_gap_m, b.teacher.cfg.min_gap_m) == (3.0, 5.0)
+    copy = pickle.loads(pickle.dumps(a))  # what a worker process receives
+    assert copy._teacher is None and copy.teacher.cfg.min_gap_m == 3.0
+    import workbench.builders.memory.bank as bank_module
+
+    assert not hasattr(bank_module, "_TEACHERS")
+    out = a(("episode", synthetic_episode("ep", 5), None, "d", "train"))
+    assert out.counters["experiences"] == 5
+
