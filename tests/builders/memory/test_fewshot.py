@@ -16,7 +16,7 @@ from workbench.errors import ConfigError
 from workbench.logs.schema import META_ACTIONS
 from workbench.logs.spec import adhoc_spec
 from workbench.runtime.memory import Experience, MemoryBank, SourceRef
-from workbench.runtime.prompts import SYSTEM_PROMPT
+from workbench.runtime.prompts import PROMPT_VERSION, SYSTEM_PROMPT
 from workbench.runtime.retrieval import group_of
 from workbench.runtime.vocabulary import TRAFFIC_RULES
 
@@ -58,6 +58,10 @@ def test_example_format(bank_dir):
     roles = [m["role"] for m in ex["messages"]]
     assert roles == ["system", "user", "assistant"]
     assert ex["messages"][0]["content"] == SYSTEM_PROMPT
+    # The prompt version travels with every example and the bank's stats (the runner checks it).
+    assert {r["prompt_version"] for r in rows(bank_dir / "sft" / "train.jsonl")} == {PROMPT_VERSION}
+    stats = json.loads((bank_dir / "stats.json").read_text())
+    assert stats["prompt_version"] == stats["fewshot"]["prompt_version"] == PROMPT_VERSION
     q = by_id[ex["id"]]
     assert ex["messages"][2]["content"] == q.answer_text()
     user = ex["messages"][1]["content"]
