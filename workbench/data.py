@@ -9,7 +9,7 @@ present (with ``verify_hashes=True`` also each sha256) and returns
 * :class:`ContrastiveDataset`: ``rows(split)`` (:class:`ContrastiveRow`: absolute image paths, the 9-value
   ego state, steer, brake_on, episode, split, steer bin, ...), ``arrays(split)`` (numpy columns for a
   training loop), ``hf(split)``;
-* :class:`MemoryDataset`: ``bank()`` (the :class:`~workbench.builders.memory.bank.MemoryBank`), ``sft_dir``.
+* :class:`MemoryDataset`: ``bank()`` (the :class:`~workbench.runtime.memory.MemoryBank`), ``sft_dir``.
 
 A folder that is not a finished build is rejected with a :class:`~workbench.errors.LogError` naming what is
 missing (no such folder, no manifest.json (an unfinished build says so), a key of the manifest, a listed
@@ -186,7 +186,7 @@ class MemoryDataset(BuiltDataset):
     builder = "memory"
 
     def bank(self) -> Any:
-        from workbench.builders.memory.bank import MemoryBank
+        from workbench.runtime.memory import MemoryBank
 
         return MemoryBank.load(self.root)
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 from workbench.builders.contrastive import ContrastiveConfig
 from workbench.builders.instruct import InstructConfig
-from workbench.builders.memory.bank import MemoryConfig
+from workbench.builders.memory.config import MemoryConfig
 from workbench.logs.spec import DatasetSpec
 
 

@@ -16,7 +16,8 @@ from workbench.bench.memory import synthetic_episode, write_synthetic_logs
 from workbench.builders.contrastive import ContrastiveConfig, build_contrastive
 from workbench.builders.instruct import InstructConfig, build_instruct
 from workbench.builders.manifest import PROMPT_VERSION, file_table
-from workbench.builders.memory.bank import MemoryConfig, build_memory
+from workbench.builders.memory.bank import build_memory
+from workbench.builders.memory.config import MemoryConfig
 from workbench.config import load_config
 from workbench.data import (
     ContrastiveDataset,

@@ -15,7 +15,7 @@ Modes (``InstructConfig.mode``)
 -------------------------------
 * ``multi_view``: one sample per frame; one image per camera of ``cameras`` (any subset of the frame's
   views, in that order); the answer is ``Summary: …`` + ``Elaboration: …`` (see
-  :mod:`workbench.builders.describe`; ``elaborate=false`` drops the elaboration).
+  :mod:`workbench.runtime.scene_text` and :mod:`workbench.builders.scene_answer`; ``elaborate=false`` drops the elaboration).
 * ``multi_frame``: one sample per frame with a full history: ``num_frames`` frames at ``frame_hz`` from one
   camera (``cameras[0]``, else ``CAM_FRONT``, else the first), the last frame current; summary only, with
   per-object velocity, trend, distance and the box in the last frame.
@@ -63,21 +63,15 @@ from pathlib import Path
 from typing import Any, Literal, get_args
 
 from workbench.builders.boxes import BoxFormat, box_inside, format_point, qwen_image_tokens
-from workbench.builders.describe import (
-    BoxStyle,
-    CriticalObjectPolicy,
-    ObjectContext,
-    category_noun,
-    critical_contexts,
-    render_answer,
-    render_multiframe_summary,
-)
 from workbench.builders.manifest import MANIFEST_FILE, write_manifest
+from workbench.builders.scene_answer import BoxStyle, render_answer, render_multiframe_summary
 from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
 from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import write_bytes_atomic
 from workbench.logs.schema import QA_KINDS, Frame
+from workbench.runtime.scene import CriticalObjectPolicy, ObjectContext, critical_contexts
+from workbench.runtime.vocabulary import CTAG_RE, category_noun, parse_ctag
 
 log = logging.getLogger(__name__)
 
@@ -194,15 +188,12 @@ def encode_resized(src: str, dst: Path, size: tuple[int, int], cfg: InstructConf
 
 # ------------------------------------------------------------------------------------------- tokens
 
-_TOKENIZERS: dict[str, Any] = {}
+def load_tokenizer(path: str) -> Any:
+    """The tokenizer folder of ``InstructConfig.tokenizer`` (local files only; transformers imported on demand,
+    it is slow to import and only token counting needs it)."""
+    from transformers import AutoTokenizer
 
-
-def _tokenizer(path: str) -> Any:
-    if path not in _TOKENIZERS:
-        from transformers import AutoTokenizer
-
-        _TOKENIZERS[path] = AutoTokenizer.from_pretrained(path)
-    return _TOKENIZERS[path]
+    return AutoTokenizer.from_pretrained(path, local_files_only=True)
 
 
 def image_token_count(size: tuple[int, int], cfg: InstructConfig) -> int:
@@ -216,14 +207,14 @@ def image_token_count(size: tuple[int, int], cfg: InstructConfig) -> int:
     return 256 + 2
 
 
-def count_tokens(messages: list[dict], image_sizes: list[tuple[int, int]], cfg: InstructConfig) -> tuple[int, int]:
+def count_tokens(messages: list[dict], image_sizes: list[tuple[int, int]], cfg: InstructConfig,
+                 tok: Any) -> tuple[int, int]:
     """(tokens of the chat-formatted sample, image tokens included; tokens of the assistant answers).
 
     When the tokenizer has Qwen's vision tokens, each ``<image>`` is replaced by
     ``<|vision_start|><|image_pad|><|vision_end|>`` and the pad counted ``image tokens`` times, which is
     exactly what the Qwen2/2.5-VL processor feeds the model; otherwise the placeholder is dropped and
-    :func:`image_token_count` added per image."""
-    tok = _tokenizer(cfg.tokenizer)  # type: ignore[arg-type]
+    :func:`image_token_count` added per image. ``tok``: the tokenizer (:func:`load_tokenizer`)."""
     qwen = tok.convert_tokens_to_ids("<|image_pad|>") not in (None, tok.unk_token_id)
     repl = "<|vision_start|><|image_pad|><|vision_end|>" if qwen else ""
     plain = [{"role": m["role"], "content": m["content"].replace(IMAGE_TOKEN, repl)} for m in messages]
@@ -258,9 +249,6 @@ def pick_history(frames: list[Frame], idx: int, n: int, hz: float,
     return out[::-1]
 
 
-_CTAG_SUB_RE = re.compile(r"<\s*c\d+\s*,\s*[A-Za-z_]+\s*(?:,[^,<>]*)*>")
-
-
 @dataclass
 class _Payload:
     mode: str
@@ -289,6 +277,16 @@ class InstructProcessor:
         self.cfg = cfg
         self.out_dir = out_dir
         self.cameras = cameras
+        self._tokenizer: Any = None  # loaded on first use; owned by this processor, never shared between builds
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_tokenizer": None}  # a worker loads its own copy
+
+    @property
+    def tokenizer(self) -> Any:
+        if self._tokenizer is None:
+            self._tokenizer = load_tokenizer(self.cfg.tokenizer)  # type: ignore[arg-type]
+        return self._tokenizer
 
     # -- images
     def _image(self, frame: Frame, camera: str) -> tuple[str, tuple[int, int]]:
@@ -374,7 +372,7 @@ class InstructProcessor:
                               "token": frame.token}, "num_tokens": None, "answer_tokens": None}
             validate_row(row, record)
             if cfg.tokenizer:
-                total, answer_tokens = count_tokens(messages, [tuple(s) for s in sizes], cfg)
+                total, answer_tokens = count_tokens(messages, [tuple(s) for s in sizes], cfg, self.tokenizer)
                 row["num_tokens"], row["answer_tokens"] = total, answer_tokens
                 if total > cfg.cutoff_len:
                     counters["dropped_over_cutoff"] = counters.get("dropped_over_cutoff", 0) + 1
@@ -387,8 +385,6 @@ class InstructProcessor:
                            sample_id: str) -> list[tuple[str, list[dict], list[dict]]]:
         """DriveLM QA of a frame as dialogues of at most ``qa_turns_per_sample`` Q/A pairs; c-tags rendered
         as refs with the matched object's box in the tag's camera (else the tag's point)."""
-        from workbench.logs.drivelm import parse_ctag
-
         by_id = {o.track_id: o for o in frame.objects}
 
         def render(text: str, objects: list[dict], referred: set) -> str:
@@ -401,7 +397,7 @@ class InstructProcessor:
                 obj = by_id.get(tag.id)
                 # Category noun only: the source's look ("white sedan") would give away answers to its own
                 # "What is the visual description of <c1,...>?" questions.
-                noun = category_noun(obj) if obj is not None else "object"
+                noun = category_noun(obj.category) if obj is not None else "object"
                 props = f"{'an' if noun[0] in 'aeiou' else 'a'} {noun} ({tag.id})"
                 box2d = obj.boxes_2d.get(tag.camera) if obj is not None else None
                 if box2d is not None:
@@ -416,7 +412,7 @@ class InstructProcessor:
                 else:
                     return f"<ref>In {tag.camera}, {props}</ref>"
                 return f"<ref>In {tag.camera}, {props}</ref><box>{coords}</box>"
-            return _CTAG_SUB_RE.sub(sub, text)
+            return CTAG_RE.sub(sub, text)
 
         qas = [q for q in frame.qa if q.kind in self.cfg.qa_kinds]
         step = self.cfg.qa_turns_per_sample or max(1, len(qas))

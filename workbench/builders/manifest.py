@@ -31,6 +31,7 @@ from typing import Any
 from workbench.config import to_dict
 from workbench.errors import LogError
 from workbench.fileio import write_bytes_atomic
+from workbench.runtime.prompts import PROMPT_VERSION  # the runtime layer owns the prompt template's version
 
 MANIFEST_FILE = "manifest.json"
 FORMAT = "leapvad-workbench-dataset"
@@ -42,12 +43,6 @@ BUILD_STATE_DIRS = ("shards", "work", "preview")
 REQUIRED_KEYS = ("format", "format_version", "builder", "workbench_version", "prompt_version", "config",
                  "sources", "counts", "splits", "files")
 
-try:  # the runtime layer owns the prompt template and its version
-    from workbench.runtime.prompts import PROMPT_VERSION  # type: ignore[import-not-found]
-except ImportError:
-    # Version of the fast-system prompt template (system prompt, few-shot user prompt, answer format); the
-    # runtime prompts module owns it once it exists, and this import then reads it from there.
-    PROMPT_VERSION = "fast-v1"
 
 
 def _sha256(path: Path) -> str:
