@@ -45,6 +45,7 @@ from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.graphics import VehicleGraphics  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 
+from workbench.logs.schema import Box2D, Box3D, Ego, Object  # noqa: E402
 from workbench.sim import labels  # noqa: E402
 
 CAMERA = "BEV"
@@ -249,8 +250,8 @@ class Snapshot:
     """What the logger sees at one decision time (before the decision is applied)."""
 
     image: np.ndarray  # H×W×3 uint8 RGB
-    ego: dict[str, Any]  # schema Ego fields
-    objects: list[dict[str, Any]]  # schema Object dicts
+    ego: Ego
+    objects: list[Object]
     crashed: bool
     off_road: bool
     command: str
@@ -379,16 +380,16 @@ class HighwaySim:
         w, h = surf.get_size()
         return np.frombuffer(pygame.image.tobytes(surf, "RGB"), np.uint8).reshape(h, w, 3)
 
-    def _ego_state(self) -> dict[str, Any]:
+    def _ego_state(self) -> Ego:
         v = self.ego
         h = float(v.heading)
         beta = math.atan(0.5 * math.tan(float(v.action["steering"])))
         yaw_rate_cw = v.speed * math.sin(beta) / (v.LENGTH / 2)
-        return {"position": (float(v.position[0]), -float(v.position[1]), 0.0), "heading": _wrap(-h),
-                "speed": abs(float(v.speed)),
-                "velocity": (float(v.speed * math.cos(beta)), float(-v.speed * math.sin(beta))),
-                "acceleration": (float(v.action["acceleration"]), float(v.speed * -yaw_rate_cw)),
-                "yaw_rate": float(-yaw_rate_cw)}
+        return Ego(position=(float(v.position[0]), -float(v.position[1]), 0.0), heading=_wrap(-h),
+                   speed=abs(float(v.speed)),
+                   velocity=(float(v.speed * math.cos(beta)), float(-v.speed * math.sin(beta))),
+                   acceleration=(float(v.action["acceleration"]), float(v.speed * -yaw_rate_cw)),
+                   yaw_rate=float(-yaw_rate_cw))
 
     def track_id(self, obj: Any) -> str:
         """A stable id per road object, in order of first sight (deterministic; the dict keeps the object alive)."""
@@ -427,8 +428,8 @@ class HighwaySim:
             return "right_lane"
         return "other"
 
-    def _objects(self, ego_velocity: tuple[float, float]) -> tuple[list[dict[str, Any]], dict[str, list[float]]]:
-        """Schema ``Object`` dicts of the road objects within ``object_radius_m``, and their velocities
+    def _objects(self, ego_velocity: tuple[float, float]) -> tuple[list[Object], dict[str, list[float]]]:
+        """Schema objects (``Object``) of the road objects within ``object_radius_m``, and their velocities
         relative to the ego (``track_id -> [forward, left]`` m/s, minus ``ego_velocity``: the logged
         ``Ego.velocity``, ego frame; see the module docstring)."""
         from workbench.logs.categories import HIGHWAY, map_category
@@ -464,20 +465,18 @@ class HighwaySim:
             cx2, cy2 = round(min(float(width), x2), 2), round(min(float(height), y2), 2)
             boxes = {}
             if cx2 > cx1 and cy2 > cy1 and full > 0:
-                boxes[CAMERA] = {"xyxy": [cx1, cy1, cx2, cy2],
-                                 "visibility": min(1.0, round((cx2 - cx1) * (cy2 - cy1) / full, 4)), "depth": None}
+                boxes[CAMERA] = Box2D(xyxy=(float(cx1), float(cy1), float(cx2), float(cy2)),
+                                      visibility=min(1.0, round((cx2 - cx1) * (cy2 - cy1) / full, 4)), depth=None)
             attrs = ["vehicle.moving" if speed > 0.5 else "vehicle.stopped"] if isinstance(obj, Vehicle) else []
             if getattr(obj, "crashed", False):
                 attrs.append("vehicle.crashed")
-            out.append({
-                "track_id": tid, "category": category, "source_category": type(obj).__name__,
-                "box": {"center": [round(float(d @ fwd), 4), round(float(d @ left), 4), BOX_HEIGHT_M / 2],
-                        "size": [float(obj.LENGTH), float(obj.WIDTH), BOX_HEIGHT_M],
-                        "yaw": round(_wrap(-(float(obj.heading) - h)), 6)},
-                "velocity": [round(float(v), 4) for v in vel_ego],
-                "attributes": attrs, "boxes_2d": boxes, "distance": round(dist, 4),
-                "lane_relation": self._lane_relation(obj),
-            })
+            box = Box3D(center=(round(float(d @ fwd), 4), round(float(d @ left), 4), BOX_HEIGHT_M / 2),
+                        size=(float(obj.LENGTH), float(obj.WIDTH), BOX_HEIGHT_M),
+                        yaw=round(_wrap(-(float(obj.heading) - h)), 6))
+            out.append(Object(track_id=tid, category=category, box=box,
+                              velocity=(round(float(vel_ego[0]), 4), round(float(vel_ego[1]), 4)),
+                              attributes=attrs, boxes_2d=boxes, distance=round(dist, 4),
+                              lane_relation=self._lane_relation(obj), source_category=type(obj).__name__))
         return out, rel
 
     def _command(self) -> str:
@@ -506,7 +505,7 @@ class HighwaySim:
             "speed_limit_mps": round(self.speed_limit_mps, 4),
         }
         ego_state = self._ego_state()
-        objects, extras["object_relative_velocity"] = self._objects(ego_state["velocity"])
+        objects, extras["object_relative_velocity"] = self._objects(ego_state.velocity)
         return Snapshot(image=img, ego=ego_state, objects=objects, crashed=bool(ego.crashed),
                         off_road=not ego.on_road, command=self._command(), extras=extras)
 

@@ -27,7 +27,7 @@ from workbench.config import from_dict, save_config, to_dict
 from workbench.errors import ConfigError
 from workbench.fileio import write_json_atomic
 from workbench.logs.native import EPISODE_FILE, FRAMES_FILE, finished_episode_dirs
-from workbench.logs.schema import META_ACTIONS, Camera, Controls, Ego, Episode, Frame, Object
+from workbench.logs.schema import META_ACTIONS, Camera, Controls, Episode, Frame
 from workbench.sim import SCENARIOS
 
 log = logging.getLogger(__name__)
@@ -92,10 +92,9 @@ def snapshot_frame(episode_id: str, index: int, timestamp_us: int, snap, image_p
     from workbench.sim.highway import CAMERA
 
     h, w = (snap.image.shape[:2] if snap.image.size else (0, 0))
-    objects = [Object.from_dict(o, f"objects[{i}]") for i, o in enumerate(snap.objects)]
     return Frame(episode_id=episode_id, index=index, timestamp_us=timestamp_us, token=f"{episode_id}/{index}",
                  cameras={CAMERA: Camera(name=CAMERA, image_path=image_path, width=int(w), height=int(h))},
-                 ego=Ego(**snap.ego), command=snap.command, objects=objects, crashed=snap.crashed,
+                 ego=snap.ego, command=snap.command, objects=list(snap.objects), crashed=snap.crashed,
                  off_road=snap.off_road, extras=dict(snap.extras))
 
 
