@@ -16,7 +16,7 @@ def test_collect_command_writes_episodes_stats_and_config(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "collected 2 episode(s)" in text and "merge: 1 episodes, 3 frames" in text
     stats = json.loads((out / "stats.json").read_text())
-    assert sorted(stats) == ["merge", "roundabout"]
+    assert sorted(stats) == ["all", "merge", "roundabout"]
     assert (out / "collect_config.yaml").read_text().count("vehicles: 2") == 1
     eps = list(NativeReader(out).iter_episodes())
     assert [e.episode_id for e in eps] == ["merge-3-00000", "roundabout-3-00001"]

@@ -32,8 +32,12 @@ def test_meta_action_rules():
     assert ma(20.0, 20.0, 0.0, [1, 1, 0, 0, 0]) == "LCR"
     assert ma(20.0, 21.0, 2.0, [-1] * 5) == "LCL"  # lane change wins over speed change
     assert ma(1.5, 0.5, -2.0, [-1] * 5) == "STOP"  # stopping wins over everything
-    assert ma(6.0, 3.0, -6.0, [0] * 5) == "STOP"  # 3 m/s at -6 m/s² stops within 2 s
-    assert ma(20.0, 17.0, -6.0, [0] * 5) == "DC"  # would need ~3 s: still a deceleration
+    assert ma(0.3, 0.2, 0.0, [0] * 5) == "STOP"  # holding a standstill
+    # STOP only when the logged speeds really reach a standstill within the horizon; else a deceleration.
+    assert ma(6.0, 3.0, -6.0, [0] * 5) == "DC"  # no look-ahead (closed loop): not stopped yet
+    assert ma(6.0, 3.0, -6.0, [0] * 5, future_min_speed_mps=0.0) == "STOP"
+    assert ma(6.0, 3.0, -6.0, [0] * 5, future_min_speed_mps=2.5) == "DC"  # slowed down, did not stop
+    assert ma(6.0, 6.1, 0.2, [0] * 5, future_min_speed_mps=0.0) == "IDLE"  # stops later, not braking now
 
 
 def test_turn_and_command_rules():
@@ -41,18 +45,15 @@ def test_turn_and_command_rules():
     assert labels.turn_direction(math.radians(-90)) == "LEFT"
     assert labels.turn_direction(math.radians(10)) == "STRAIGHT"
     assert labels.turn_direction(math.radians(180)) == "LEFT"
-    lane, left, right = ("a", "b", 1), ("a", "b", 0), ("a", "b", 2)
-    assert labels.nav_command(lane, lane) == "LANE_FOLLOW"
-    assert labels.nav_command(lane, left) == "CHANGE_LANE_LEFT"
-    assert labels.nav_command(lane, right) == "CHANGE_LANE_RIGHT"
-    assert labels.nav_command(lane, ("b", "c", 0)) == "LANE_FOLLOW"  # next road is not a lane change
+    # The command comes from the route only: a turn ahead, a lane that ends; never a chosen lane change.
+    assert labels.nav_command() == "LANE_FOLLOW"
     kw = {"turn": "LEFT", "on_entry_road": True, "on_exit_road": False}
-    assert labels.nav_command(lane, lane, entry_remaining_m=80.0, **kw) == "LANE_FOLLOW"
-    assert labels.nav_command(lane, lane, entry_remaining_m=30.0, **kw) == "LEFT"
-    assert labels.nav_command(lane, lane, turn="LEFT", on_entry_road=False, on_exit_road=True) == "LANE_FOLLOW"
-    assert labels.interval_command("LANE_FOLLOW", [0, -1, 0]) == "CHANGE_LANE_LEFT"
-    assert labels.interval_command("LANE_FOLLOW", [0, 1]) == "CHANGE_LANE_RIGHT"
-    assert labels.interval_command("LEFT", [-1]) == "LEFT" and labels.interval_command("LANE_FOLLOW", [0]) == "LANE_FOLLOW"
+    assert labels.nav_command(entry_remaining_m=80.0, **kw) == "LANE_FOLLOW"
+    assert labels.nav_command(entry_remaining_m=30.0, **kw) == "LEFT"
+    assert labels.nav_command(turn="LEFT", on_entry_road=False, on_exit_road=True) == "LANE_FOLLOW"
+    assert labels.nav_command(lane_drop_side=-1, lane_drop_remaining_m=80.0) == "CHANGE_LANE_LEFT"
+    assert labels.nav_command(lane_drop_side=1, lane_drop_remaining_m=10.0) == "CHANGE_LANE_RIGHT"
+    assert labels.nav_command(lane_drop_side=-1, lane_drop_remaining_m=400.0) == "LANE_FOLLOW"  # far ahead
 
 
 def _env(steps: int = 30) -> ClosedLoopEnv:
@@ -67,12 +68,17 @@ def test_scripted_lane_changes_speed_changes_and_stop_are_labelled():
         action = "LCL" if lane > 0 else "LCR"
         obs, ev = env.step(action)
         assert ev.meta_action == action
-        assert obs.frame.command in ("LANE_FOLLOW", "CHANGE_LANE_LEFT" if action == "LCL" else "CHANGE_LANE_RIGHT")
+        assert obs.frame.command == "LANE_FOLLOW"  # a chosen lane change is not in the command
         steer_sign = -1 if action == "LCL" else 1  # schema: positive = right
         assert ev.controls.steer * steer_sign > 0.001
+        seen = [action]
         for _ in range(8):
             obs, ev = env.step("IDLE")
+            seen.append(ev.meta_action)
         assert obs.frame.extras["lane_id"] == lane + (-1 if action == "LCL" else 1)
+        # The whole lateral move is labelled (3-5 frames at 2 Hz), then the ego keeps its lane.
+        n = seen.index("IDLE")
+        assert 3 <= n <= 5 and set(seen[:n]) == {action} and set(seen[n:]) == {"IDLE"}
         assert ev.meta_action == "IDLE" and obs.frame.command == "LANE_FOLLOW"
         _, ev = env.step("AC")
         assert ev.meta_action == "AC" and ev.controls.throttle > 0
@@ -89,6 +95,9 @@ def test_scripted_lane_changes_speed_changes_and_stop_are_labelled():
         # bounded deceleration: at most 6 m/s² * 0.5 s per decision, and the car really stops
         assert max(a - b for a, b in zip(speeds, speeds[1:], strict=False)) <= 3.0 + 1e-6
         assert speeds[-1] < 0.5 and labels_seen[-1] == "STOP" and labels_seen[0] == "DC"
+        for _ in range(3):  # standing still: wheels straight, whatever is commanded
+            obs, ev = env.step(ContinuousAction(steer=-1.0, acceleration=0.0))
+            assert ev.controls.steer == 0.0 and obs.ego.speed < 0.2
 
 
 def test_continuous_mode_is_bounded_and_reset_is_reproducible():
@@ -119,13 +128,13 @@ def test_policies_drive_a_recorded_episode(tmp_path):
     script = ScriptedPolicy(["AC", "STOP"], then="IDLE")
     out = record_episode(EpisodeTask(0, "highway", 9, "scripted"), cfg, tmp_path, script)
     assert out["frames"] == 4 and out["meta_actions"].get("AC") == 1
-    # A scripted lane change in a recorded log: labelled LCL / LCR with the matching interval command.
+    # A scripted lane change in a recorded log: labelled LCL / LCR; the command (the route's) stays LANE_FOLLOW.
     lane = json.loads((tmp_path / "scripted" / "frames.jsonl").read_text().splitlines()[0])["extras"]["lane_id"]
     action = "LCL" if lane > 0 else "LCR"
     record_episode(EpisodeTask(0, "highway", 9, "lc"), cfg, tmp_path, ScriptedPolicy([action]))
-    first = json.loads((tmp_path / "lc" / "frames.jsonl").read_text().splitlines()[0])
-    assert first["meta_action"] == action
-    assert first["command"] == ("CHANGE_LANE_LEFT" if action == "LCL" else "CHANGE_LANE_RIGHT")
+    frames = [json.loads(line) for line in (tmp_path / "lc" / "frames.jsonl").read_text().splitlines()]
+    assert [f["meta_action"] for f in frames[:3]] == [action] * 3
+    assert {f["command"] for f in frames} == {"LANE_FOLLOW"}
     assert record_episode(EpisodeTask(0, "highway", 9, "expert"), cfg, tmp_path, ExpertPolicy())["frames"] == 4
     r1, r2 = RandomPolicy(), RandomPolicy()
     r1.reset(4)
@@ -183,9 +192,76 @@ def test_collision_and_off_road_end_the_episode():
             if ev.done:
                 break
         assert ev.reason == "collision" and ev.collision and not ev.off_road and obs.frame.crashed and ev.step < 40
+        hit = [o for o in obs.frame.objects if "vehicle.crashed" in o.attributes]
+        assert hit and all(o.distance < 8.0 for o in hit)  # the car it hit is marked crashed
+        for _ in range(10):  # crashed cars come to a stop (highway-env: speed decays at 1/s)
+            obs, _ = env.step("IDLE")
+        assert any({"vehicle.crashed", "vehicle.stopped"} <= set(o.attributes) for o in obs.frame.objects)
         env.reset(seed=0)
         for _ in range(20):  # steer left off the road
             obs, ev = env.step(ContinuousAction(steer=-0.1, acceleration=0.0))
             if ev.done:
                 break
         assert ev.reason == "off_road" and ev.off_road and not ev.collision and obs.frame.off_road
+
+
+def test_stop_label_looks_ahead_in_recorded_logs(tmp_path):
+    """A hard stop from ~20 m/s: only the frames from which the ego really stands still within 2 s are STOP;
+    the earlier braking frames are DC. Braking that releases before a standstill stays DC throughout."""
+    cfg = SimConfig(scenario="highway", vehicles=1, image_width=64, image_height=96, hard_brake_prob=0.0, steps=12)
+    brake = ContinuousAction(steer=0.0, acceleration=-6.0)
+    record_episode(EpisodeTask(0, "highway", 5, "stop"), cfg, tmp_path, ScriptedPolicy([brake] * 12))
+    frames = [json.loads(line) for line in (tmp_path / "stop" / "frames.jsonl").read_text().splitlines()]
+    speeds = [f["ego"]["speed"] for f in frames] + [0.0]
+    for i, f in enumerate(frames):
+        stops = min(speeds[i + 1:i + 5]) < labels.STOP_SPEED_MPS
+        assert f["meta_action"] == ("STOP" if stops else "DC"), (i, speeds)
+    assert frames[0]["meta_action"] == "DC" and frames[-1]["meta_action"] == "STOP" and speeds[0] > 15
+    record_episode(EpisodeTask(0, "highway", 5, "slow"), cfg, tmp_path, ScriptedPolicy([brake] * 3, then="IDLE"))
+    frames = [json.loads(line) for line in (tmp_path / "slow" / "frames.jsonl").read_text().splitlines()]
+    assert [f["meta_action"] for f in frames[:3]] == ["DC"] * 3 and "STOP" not in {f["meta_action"] for f in frames}
+
+
+def test_teacher_policy_drives_with_its_decisions(tmp_path):
+    """``--policy teacher`` takes any ``decide(frame)``; the recorded frames carry its decisions, made from
+    the observation frame (here: keep to the speed limit), and the ego follows them as meta-actions."""
+    from workbench.sim.policies import TeacherPolicy
+
+    seen = []
+
+    def decide(frame):
+        seen.append((frame.index, frame.controls, frame.meta_action))
+        limit = frame.extras["speed_limit_mps"]
+        return "AC" if frame.ego.speed < limit - 2 else "DC" if frame.ego.speed > limit + 2 else "IDLE"
+
+    cfg = SimConfig(scenario="highway", vehicles=2, image_width=64, image_height=96, hard_brake_prob=0.0, steps=6)
+    out = record_episode(EpisodeTask(0, "highway", 9, "teacher", "teacher"), cfg, tmp_path, TeacherPolicy(decide))
+    frames = [json.loads(line) for line in (tmp_path / "teacher" / "frames.jsonl").read_text().splitlines()]
+    assert out["policy"] == "teacher" and [i for i, _, _ in seen] == list(range(out["frames"]))
+    assert all(c is None and m is None for _, c, m in seen)  # the teacher sees no labels
+    for f in frames:
+        lim, v = f["extras"]["speed_limit_mps"], f["ego"]["speed"]
+        assert f["extras"]["decision"] == ("AC" if v < lim - 2 else "DC" if v > lim + 2 else "IDLE")
+    meta = json.loads((tmp_path / "teacher" / "episode.json").read_text())
+    assert meta["extras"]["policy"] == "teacher"
+
+    class Decision:  # the rule table's result type: .action and .reasoning
+        def __init__(self, action):
+            self.action, self.reasoning = action, "test"
+
+    assert TeacherPolicy(lambda f: Decision("STOP"))(0, None) == "STOP"
+    with pytest.raises(ValueError, match="teacher returned 'BRAKE'"):
+        TeacherPolicy(lambda f: "BRAKE")(0, None)
+
+
+def test_deadlock_ends_the_episode(tmp_path):
+    cfg = SimConfig(scenario="highway", vehicles=1, image_width=64, image_height=96, hard_brake_prob=0.0, steps=40,
+                    deadlock_s=2.0)
+    out = record_episode(EpisodeTask(0, "highway", 5, "dl"), cfg, tmp_path, ScriptedPolicy([], then="STOP"))
+    frames = [json.loads(line) for line in (tmp_path / "dl" / "frames.jsonl").read_text().splitlines()]
+    assert out["end"] == "deadlock" and len(frames) < 40
+    stopped = [f for f in frames if f["ego"]["speed"] < labels.STOP_SPEED_MPS]
+    assert 3 <= len(stopped) <= 5  # 2 s at 2 Hz, then the episode ends
+    assert all(f["controls"]["steer"] == 0.0 for f in stopped)
+    meta = json.loads((tmp_path / "dl" / "episode.json").read_text())
+    assert meta["extras"]["end"] == "deadlock"

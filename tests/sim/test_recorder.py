@@ -47,6 +47,72 @@ def test_episode_seeds_are_independent_of_the_plan_size():
     assert [t.seed for t in plan(_cfg(3))] == [t.seed for t in plan(_cfg(6))][:3]
     assert len({episode_seed(11, i) for i in range(100)}) == 100
     assert [t.scenario for t in plan(_cfg(5))] == SCENARIOS + ["highway"]
+    mixed = plan(CollectConfig(scenarios=SCENARIOS, episodes=16, seed=11, policy="mix"))
+    assert [t.policy for t in mixed] == (["expert"] * 4 + ["teacher"] * 4) * 2  # every scenario gets both
+    assert [t.seed for t in mixed] == [t.seed for t in plan(_cfg(16))]
+    with pytest.raises(ConfigError, match="unknown"):
+        CollectConfig(policy="expert,human").validate()
+
+
+def test_act_chance_level_counts_other_episodes_only():
+    from workbench.sim.stats import act_chance_level
+
+    assert act_chance_level([[0.0, 0.0], [0.0, 0.5]]) == pytest.approx((0.5 + 0.5 + 1.0 + 0.0) / 4)
+    assert act_chance_level([[0.0, 0.03], [0.05]]) == pytest.approx((0.0 + 1.0 + 0.5) / 3)  # |Δ| < 0.04
+    assert act_chance_level([[0.1]]) is None
+
+
+def test_three_cluster_tasks_give_the_bytes_of_one(collected, tmp_path):
+    """``--num-tasks 3 --task-index I`` as three separate processes into one folder: the union is the
+    1-task collection byte for byte, and the last task to finish writes the same stats.json."""
+    out = tmp_path / "tasks"
+    base = [sys.executable, "-m", "workbench.cli", "collect", "--scenario", ",".join(SCENARIOS), "--episodes", "4",
+            "--seed", "11", "--out", str(out), "--no-progress", *[f"sim.{k}={v}" for k, v in SIM.items()]]
+    env = {**os.environ, "SLURM_ARRAY_TASK_COUNT": "3", "SLURM_ARRAY_TASK_ID": "2"}  # the flags win
+    procs = [subprocess.Popen([*base, "--num-tasks", "3", "--task-index", str(i)], cwd=REPO, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(3)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], outs
+    assert "task 0 of 3: episodes 0..0" in outs[0][0] and "task 2 of 3: episodes 2..3" in outs[2][0]
+    a = {d.name: _digest(d) for d in finished_episode_dirs(collected)}
+    b = {d.name: _digest(d) for d in finished_episode_dirs(out)}
+    assert a == b and len(b) == 4
+    assert (out / "stats.json").read_bytes() == (collected / "stats.json").read_bytes()
+    assert (out / "collect_config.yaml").read_bytes() == (collected / "collect_config.yaml").read_bytes()
+    # From a Slurm array's environment alone (task ids starting at 1): task 2 of 3 is the last range.
+    env = {**os.environ, "SLURM_ARRAY_TASK_COUNT": "3", "SLURM_ARRAY_TASK_ID": "3", "SLURM_ARRAY_TASK_MIN": "1"}
+    res = subprocess.run(base[:-len(SIM)] + ["--out", str(tmp_path / "slurm"), *base[-len(SIM):]], cwd=REPO,
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert sorted(d.name for d in finished_episode_dirs(tmp_path / "slurm")) == ["intersection-11-00003",
+                                                                                  "roundabout-11-00002"]
+    assert not (tmp_path / "slurm" / "stats.json").exists()  # episodes 0-1 are missing: no stats yet
+
+
+def test_plain_highway_command_carries_no_lane_change(tmp_path):
+    """On the plain highway every lane change is discretionary: the command is never CHANGE_LANE_* and so
+    says nothing about the LCL / LCR labels, though the expert does change lanes."""
+    out = tmp_path / "hw"
+    collect(CollectConfig(scenarios=["highway"], episodes=3, seed=4, sim={**SIM, "steps": 30}), out, progress=False)
+    frames = [f for ep in NativeReader(out).iter_episodes() for f in ep.frames]
+    assert {f.command for f in frames} == {"LANE_FOLLOW"}
+    assert {"LCL", "LCR"} & {f.meta_action for f in frames}
+
+
+def test_forced_merge_from_the_on_ramp_is_the_only_lane_change_command(tmp_path):
+    """Merge scenario, ego on the on-ramp: the acceleration lane ends, so the route commands
+    CHANGE_LANE_LEFT there, until the ego is in a lane that continues."""
+    out = tmp_path / "merge"
+    collect(CollectConfig(scenarios=["merge"], episodes=2, seed=3, sim={**SIM, "steps": 30, "merge_ramp_prob": 1.0}),
+            out, progress=False)
+    saw = 0
+    for ep in NativeReader(out).iter_episodes():
+        assert ep.extras["params"]["ramp_start_m"] is not None
+        for f in ep.frames:
+            lane = tuple(f.extras["lane_index"])
+            assert (f.command == "CHANGE_LANE_LEFT") == (lane == ("b", "c", 2)), (f.token, lane, f.command)
+            saw += f.command == "CHANGE_LANE_LEFT"
+    assert saw >= 2
 
 
 def test_same_seed_same_bytes_and_parallel_equals_serial(collected, tmp_path):
@@ -117,16 +183,27 @@ def test_inspect_check_passes(collected, capsys):
     assert "check: 0 error(s)" in capsys.readouterr().out
 
 
-def test_boxes_cover_the_rendered_vehicles(collected):
+@pytest.fixture(scope="module")
+def collected_world(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sim_world") / "c"
+    collect(CollectConfig(scenarios=["highway", "roundabout"], episodes=2, seed=11, sim={**SIM, "view": "world"}),
+            out, progress=False)
+    return out
+
+
+def test_world_view_boxes_cover_the_rendered_vehicles(collected_world):
+    """sim.view=world: highway-env's own render; boxes from the renderer's transform, checked pixel-exactly."""
     import cv2
     from highway_env.vehicle.graphics import VehicleGraphics as VG
 
     colours = [VG.BLUE, VG.YELLOW, VG.RED]
     colours += [tuple(VG.lighten(c)) for c in colours]  # headlights
     checked = 0
-    for ep_dir in finished_episode_dirs(collected):
+    for ep_dir in finished_episode_dirs(collected_world):
+        assert json.loads((ep_dir / "episode.json").read_text())["extras"]["cameras"]["BEV"]["view"] == "world"
         for line in (ep_dir / "frames.jsonl").read_text().splitlines():
             f = json.loads(line)
+            assert "bev_origin" in f["extras"]
             img = cv2.imread(str(ep_dir / f["cameras"]["BEV"]["image_path"]))[:, :, ::-1]
             mask = np.zeros(img.shape[:2], bool)
             for c in colours:
@@ -152,9 +229,58 @@ def test_boxes_cover_the_rendered_vehicles(collected):
     assert checked >= 10
 
 
+def test_ego_view_boxes_match_the_projected_positions(collected):
+    """Default view: ego-centred, heading-up. Every object's box centre is its ego-frame position projected
+    with the documented formula (u = u0 - left * s, v = v0 - forward * s), and a car is drawn there."""
+    import cv2
+
+    checked = drawn = 0
+    for ep_dir in finished_episode_dirs(collected):
+        cam = json.loads((ep_dir / "episode.json").read_text())["extras"]["cameras"]["BEV"]
+        assert cam["view"] == "ego" and cam["ego_pixel"] == [160.0, 144.0]  # centering (0.5, 0.8) of 320x180
+        s = cam["pixels_per_metre"]
+        for line in (ep_dir / "frames.jsonl").read_text().splitlines():
+            f = json.loads(line)
+            assert "bev_origin" not in f["extras"]
+            img = cv2.imread(str(ep_dir / f["cameras"]["BEV"]["image_path"])).astype(int)
+            for o in f["objects"]:
+                b = o["boxes_2d"].get("BEV")
+                fwd, left = o["box"]["center"][:2]
+                u, v = 160.0 - left * s, 144.0 - fwd * s
+                if b is None:  # outside the image
+                    assert not (0 <= u < 320 and 0 <= v < 180) or max(o["box"]["size"][:2]) * s < 2
+                    continue
+                if b["visibility"] < 1.0:
+                    continue
+                x1, y1, x2, y2 = b["xyxy"]
+                assert (x1 + x2) / 2 == pytest.approx(u, abs=0.02) and (y1 + y2) / 2 == pytest.approx(v, abs=0.02)
+                length, width = o["box"]["size"][:2]
+                assert width * s - 0.1 <= min(x2 - x1, y2 - y1) and max(x2 - x1, y2 - y1) <= length * s * 1.5 + 0.1
+                checked += 1
+                drawn += int(np.abs(img[int(v), int(u)] - 100).max() > 40)  # not road grey at the centre
+        ego_px = img[144, 160][::-1]  # BGR -> RGB
+        assert ego_px[1] > 150 and ego_px[0] < 150  # the green ego at the documented pixel
+    assert checked >= 10 and drawn >= 0.9 * checked
+
+
+def test_default_view_shows_the_road_ahead_at_encoder_resolution():
+    from workbench.sim.highway import SimConfig
+
+    cfg = SimConfig()
+    assert (cfg.view, cfg.image_width, cfg.image_height, cfg.pixels_per_metre) == ("ego", 160, 352, 5.0)
+    ahead_m, behind_m, side_m = 0.8 * 352 / 5.0, 0.2 * 352 / 5.0, 80 / 5.0
+    assert 50 <= ahead_m <= 60 and 10 <= behind_m <= 20 and 15 <= side_m <= 20
+    car_px_at_128 = 5.0 * cfg.pixels_per_metre * 128 / max(cfg.image_width, cfg.image_height)
+    assert car_px_at_128 >= 6  # a 5 m car, at any distance, when the frame is squeezed into 128 x 128
+    world = SimConfig(view="world")
+    assert (world.image_width, world.image_height, world.pixels_per_metre) == (640, 360, 5.5)
+
+
 def test_stats_show_diverse_labels(collected):
     stats = collection_stats(collected)
-    assert sorted(stats) == sorted(SCENARIOS)
+    assert sorted(stats) == sorted(SCENARIOS + ["all"])
+    assert stats["all"]["frames"] == sum(stats[sc]["frames"] for sc in SCENARIOS)
+    assert 0.0 < stats["all"]["act_chance_level"] < 1.0
     for s in stats.values():
         assert sum(s["meta_action"].values()) == s["frames"] == sum(s["steer"].values()) == sum(s["brake"].values())
     seen = {a for s in stats.values() for a, n in s["meta_action"].items() if n}

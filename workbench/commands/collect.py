@@ -1,13 +1,15 @@
-"""``workbench collect --sim highway``: record labelled expert driving episodes into the native format."""
+"""``workbench collect --sim highway``: record labelled driving episodes (expert, teacher or both) into the native format."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+from pathlib import Path
 
 from workbench.errors import ConfigError
 
-HELP = "collect labelled expert driving episodes from the highway-env simulator (native format, resumable)"
+HELP = "collect labelled driving episodes from the highway-env simulator (native format, resumable, parallel)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,11 +21,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (one sub-folder per episode); re-run to resume")
     p.add_argument("--workers", type=int, default=1,
                    help="parallel worker processes (spawned); one per core is the most that helps")
-    p.add_argument("--policy", default="expert", choices=["expert", "random"], help="ego policy (default expert)")
+    p.add_argument("--policy", default="expert",
+                   help="ego policy: expert (IDM + MOBIL), teacher (the rule table's meta-actions), random, "
+                        "mix (= expert,teacher) or a comma list cycled over episodes (default expert)")
+    p.add_argument("--num-tasks", type=int, default=None,
+                   help="cluster tasks sharing this collection (default $SLURM_ARRAY_TASK_COUNT or 1)")
+    p.add_argument("--task-index", type=int, default=None,
+                   help="this task's index in [0, num-tasks): it collects only its range of episodes "
+                        "(default $SLURM_ARRAY_TASK_ID or 0)")
     p.add_argument("--steps", type=int, help="decision steps per episode (2 Hz; default 40)")
     p.add_argument("--image-size", help="WIDTHxHEIGHT of the top-down image (default 640x360)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.epilog = "key=value overrides set SimConfig fields, e.g. sim.pixels_per_metre=4 sim.vehicles=10"
+    p.epilog = ("key=value overrides set SimConfig fields, e.g. sim.view=world sim.pixels_per_metre=4 sim.vehicles=10 "
+                "sim.deadlock_s=5")
 
 
 def _sim_fields(args: argparse.Namespace) -> dict:
@@ -45,17 +55,42 @@ def _sim_fields(args: argparse.Namespace) -> dict:
     return sim
 
 
+def _task(args: argparse.Namespace) -> tuple[int, int]:
+    """(num_tasks, task_index) from the flags, else from a Slurm job array's environment, else (1, 0)."""
+    def env_int(name: str) -> int | None:
+        v = os.environ.get(name)
+        if v in (None, ""):
+            return None
+        try:
+            return int(v)
+        except ValueError:
+            raise ConfigError(f"${name}={v!r} is not an integer") from None
+
+    n = args.num_tasks if args.num_tasks is not None else env_int("SLURM_ARRAY_TASK_COUNT") or 1
+    i = args.task_index if args.task_index is not None else env_int("SLURM_ARRAY_TASK_ID") or 0
+    if args.task_index is None and args.num_tasks is None and n > 1:
+        i -= env_int("SLURM_ARRAY_TASK_MIN") or 0  # arrays may start at 1
+    return n, i
+
+
 def run(args: argparse.Namespace) -> int:
     from workbench.sim import SCENARIOS
-    from workbench.sim.recorder import CollectConfig, collect, format_stats, write_stats
+    from workbench.sim.recorder import STATS_FILE, CollectConfig, collect, format_stats
 
     scenarios = list(SCENARIOS) if args.scenario == "all" else [s.strip() for s in args.scenario.split(",") if s.strip()]
     cfg = CollectConfig(scenarios=scenarios, episodes=args.episodes, seed=args.seed, policy=args.policy,
                         sim=_sim_fields(args))
-    summary = collect(cfg, args.out, workers=args.workers, progress=not args.no_progress)
-    print(f"collected {summary['written']} episode(s) ({summary['frames']} frames, {summary['frames_per_s']} frames/s), "
-          f"{summary['skipped']} already finished, in {summary['out']}")
-    stats = write_stats(args.out)
+    num_tasks, task_index = _task(args)
+    summary = collect(cfg, args.out, workers=args.workers, progress=not args.no_progress, num_tasks=num_tasks,
+                      task_index=task_index)
+    lo, hi = summary["episode_range"]
+    task = f" (task {task_index} of {num_tasks}: episodes {lo}..{hi - 1})" if num_tasks > 1 else ""
+    print(f"collected {summary['written']} episode(s){task} ({summary['frames']} frames, {summary['frames_per_s']} "
+          f"frames/s), {summary['skipped']} already finished, in {summary['out']}")
+    if not summary["complete"]:
+        print(f"{STATS_FILE} is written by the task that finishes the last episode")
+        return 0
+    stats = json.loads((Path(args.out) / STATS_FILE).read_text())
     print(format_stats(stats))
     if getattr(args, "verbose", False):
         print(json.dumps(summary, indent=1))

@@ -19,13 +19,12 @@ Speed limit. ``Frame.extras["speed_limit_mps"]`` is the road's posted speed in t
 expert cruises at, drawn per episode and changed mid-episode at ``TrafficParams.speed_changes`` (the same for
 every policy, so a runner's log says the limit the expert would have kept).
 
-Image. One top-down camera, ``BEV``: the highway-env render, **north-up and world-aligned** (not rotated
-with the ego), image x = highway-env x, image y = highway-env y; ``SimConfig.pixels_per_metre`` pixels per
-metre; the ego is drawn at ``centering`` of the image (fractions of width, height). A world point (x, y)
-projects to ``u = (x - ox) * s``, ``v = (y - oy) * s`` with (ox, oy) the view origin logged per frame as
-``extras.bev_origin`` (highway-env coordinates, metres). Object boxes use the renderer's own transform
-(vehicle centres truncated to whole pixels, headings under 2° drawn unrotated), so a logged 2D box covers
-the vehicle's drawn rectangle to within a pixel.
+Image. One top-down camera, ``BEV``, ego-centred and heading-up by default (``SimConfig.view``); the
+projection and the 2D boxes are documented in :mod:`workbench.sim.view`.
+
+Episode ends: collision, off-road, the end of the road, or a **deadlock** (the ego has stood still for
+``SimConfig.deadlock_s`` with no moving traffic ahead, crossing or oncoming within
+:data:`DEADLOCK_CLEAR_M` that it could be waiting for, e.g. blocked by crashed cars).
 """
 
 from __future__ import annotations
@@ -56,6 +55,8 @@ HARD_BRAKE_RANGE_M = 50.0  # a hard-braking leader is chosen only this close ahe
 HARD_BRAKE_HOLD_S = 3.0  # a hard-braking leader waits this long once stopped, then drives off
 LEADER_STOPPED_MPS = 0.5  # the hard-braking leader counts as stopped below this speed
 MERGE_SPACING_M = 15.0  # extra merge traffic is placed at least this far from every vehicle
+DEADLOCK_CLEAR_M = 30.0  # a stop is required while moving traffic ahead / crossing / oncoming is this close
+RAMP_START_M = (30.0, 90.0)  # merge scenario: where on the on-ramp an ego that starts there is placed
 
 # The intersection scenario overwrites these IDMVehicle *class* attributes; restore them before every reset
 # so an episode's traffic never depends on which scenario ran before it in the same worker.
@@ -89,16 +90,35 @@ class SimConfig:
     steps: int = 40  # decision steps (frames) per episode, at most; an episode ends early on crash / off-road / road end
     policy_hz: int = 2  # decisions (= logged frames) per second
     sim_hz: int = 10  # simulation sub-steps per second
-    image_width: int = 640  # px
-    image_height: int = 360  # px
-    pixels_per_metre: float = 5.5
-    centering: tuple[float, float] | None = None  # ego position in the image (fractions); None: per scenario
+    view: str = "ego"  # ego: ego-centred, heading-up; world: highway-env's north-up world-fixed render
+    image_width: int | None = None  # px; None: 160 (ego view) / 640 (world view)
+    image_height: int | None = None  # px; None: 352 (ego view) / 360 (world view)
+    pixels_per_metre: float | None = None  # None: 5.0 (ego view) / 5.5 (world view)
+    centering: tuple[float, float] | None = None  # ego position in the image (fractions); None: per view / scenario
     vehicles: int | None = None  # other vehicles at reset; None: drawn per episode (highway, merge, intersection)
     hard_brake_prob: float = 0.5  # chance an episode has its lead vehicle brake to a stop (highway, merge)
     object_radius_m: float = 60.0  # objects logged within this distance of the ego
     image_ext: str = ".png"
+    deadlock_s: float = 5.0  # a stop this long with nothing to wait for ends the episode (end "deadlock")
+    merge_ramp_prob: float = 0.5  # chance a merge episode starts the ego on the on-ramp (a forced merge)
+
+    def __post_init__(self) -> None:
+        ego = self.view == "ego"
+        if self.image_width is None:
+            self.image_width = 160 if ego else 640
+        if self.image_height is None:
+            self.image_height = 352 if ego else 360
+        if self.pixels_per_metre is None:
+            self.pixels_per_metre = 5.0 if ego else 5.5
 
     def validate(self) -> None:
+        from workbench.sim.view import VIEWS
+
+        if self.view not in VIEWS:
+            raise ConfigError(f"sim.view {self.view!r} is not one of {VIEWS}")
+        if self.deadlock_s <= 0 or not 0.0 <= self.merge_ramp_prob <= 1.0:
+            raise ConfigError(f"sim.deadlock_s ({self.deadlock_s}) must be > 0 and sim.merge_ramp_prob "
+                              f"({self.merge_ramp_prob}) in [0, 1]")
         if self.scenario not in SCENARIOS:
             raise ConfigError(f"sim.scenario {self.scenario!r} is not one of {SCENARIOS}")
         if self.steps < 1:
@@ -133,6 +153,7 @@ class EpisodeParams:
     hard_brake_step: int | None  # from this decision step, the first vehicle ahead of the ego brakes to a stop
     speed_changes: list[tuple[int, float]] = field(default_factory=list)  # (step, new expert target speed m/s)
     lane_change_gain: float | None = None  # the ego's MOBIL LANE_CHANGE_MIN_ACC_GAIN (m/s²); None: stock 0.2
+    ramp_start_m: float | None = None  # merge: the ego starts this far along the on-ramp; None: on the main road
 
     @classmethod
     def draw(cls, cfg: SimConfig, seed: int) -> EpisodeParams:
@@ -154,9 +175,12 @@ class EpisodeParams:
             for _ in range(int(rng.integers(1, 4))):
                 changes.append((int(rng.integers(2, cfg.steps)), round(float(rng.uniform(*r["target_speed"])), 3)))
         gain = round(float(rng.uniform(*r["lane_change_gain"])), 4) if r.get("lane_change_gain") else None
+        ramp = None  # drawn last, so the other draws do not depend on it
+        if cfg.scenario == "merge" and rng.uniform() < cfg.merge_ramp_prob:
+            ramp = round(float(rng.uniform(*RAMP_START_M)), 3)
         return cls(seed=seed, vehicles=vehicles, density=density, lanes=lanes, ego_target_speed=round(target, 3),
                    speed_delta=float(r["speed_delta"]), destination=dest, hard_brake_step=hard,
-                   speed_changes=sorted(changes), lane_change_gain=gain)
+                   speed_changes=sorted(changes), lane_change_gain=gain, ramp_start_m=ramp)
 
 
 @dataclass
@@ -238,6 +262,8 @@ class EgoVehicle(IDMVehicle):
         acc = float(np.clip(acc, -labels.BRAKE_FULL_MPS2, labels.THROTTLE_FULL_MPS2))
         acc = max(acc, -self.speed / self.dt)  # stop, never reverse
         steer = float(np.clip(steer, -labels.STEER_MAX_RAD, labels.STEER_MAX_RAD))
+        if self.speed < labels.STANDSTILL_MPS:
+            steer = 0.0  # a standing car's wheel angle does nothing; no full lock held at zero speed
         Vehicle.act(self, {"steering": steer, "acceleration": acc})
 
 
@@ -268,6 +294,7 @@ class StepRecord:
     v_end_mps: float
     lane_change_sides: list[int]
     road_end: bool  # the ego reached the end of a road with no successor
+    deadlock: bool = False  # stopped for SimConfig.deadlock_s with nothing to wait for
 
 
 class HighwaySim:
@@ -276,15 +303,18 @@ class HighwaySim:
     def __init__(self, config: SimConfig):
         config.validate()
         self.cfg = config
+        from workbench.sim.view import BevView
+
         self.speed_limit_mps = 0.0  # set by reset()
-        centering = config.centering or ((0.3, 0.5) if config.scenario in ("highway", "merge") else (0.5, 0.5))
+        centering = config.centering or ((0.5, 0.8) if config.view == "ego" else
+                                         (0.3, 0.5) if config.scenario in ("highway", "merge") else (0.5, 0.5))
+        self.centering = tuple(float(c) for c in centering)
+        self.view = BevView(config.view, config.image_width, config.image_height, config.pixels_per_metre,
+                            self.centering)
         env_config = {
-            "simulation_frequency": config.sim_hz, "policy_frequency": config.policy_hz,
-            "screen_width": config.image_width, "screen_height": config.image_height,
-            "scaling": config.pixels_per_metre, "centering_position": list(centering),
+            "simulation_frequency": config.sim_hz, "policy_frequency": config.policy_hz, **self.view.env_config(),
             "offscreen_rendering": True, "show_trajectories": False, "render_agent": False,
         }
-        self.centering = tuple(float(c) for c in centering)
         self.env = _ENV_CLASSES[config.scenario](config=env_config, render_mode="rgb_array")
         self.params: EpisodeParams | None = None
         self.step_index = 0
@@ -296,6 +326,8 @@ class HighwaySim:
         self._leader_done = False
         self._leader_resume: tuple[float, bool] = (0.0, True)
         self._leader_stopped_at: int | None = None
+        self._lane_change = 0  # side of the lane change under way (-1 left, +1 right), until settled
+        self._stopped_s = 0.0  # how long the ego has stood still
 
     # -- episode set-up -------------------------------------------------------------------------------------
     def reset(self, seed: int) -> None:
@@ -313,6 +345,8 @@ class HighwaySim:
         self.env.configure(extra)
         self.env.reset(seed=int(seed) % 2**32)
         old = self.env.vehicle
+        if p.ramp_start_m is not None:
+            self._place_on_ramp(old, p.ramp_start_m)
         ego = EgoVehicle.create_from(old)
         ego.speed_delta = p.speed_delta
         ego.dt = 1.0 / self.cfg.sim_hz
@@ -331,7 +365,19 @@ class HighwaySim:
         self.step_index = 0
         self._track_ids = {}
         self._leader, self._leader_done, self._leader_stopped_at = None, False, None
+        self._lane_change, self._stopped_s = 0, 0.0
         self._setup_route(ego)
+
+    def _place_on_ramp(self, vehicle: Any, along_m: float) -> None:
+        """Move the (stock) ego onto the merge scenario's on-ramp, ``along_m`` metres from its start, at 22 m/s:
+        it then has to merge left before the acceleration lane ends (the route's forced lane change)."""
+        lane_index = ("j", "k", 0)
+        lane = self.env.road.network.get_lane(lane_index)
+        vehicle.position = lane.position(along_m, 0.0)
+        vehicle.heading = lane.heading_at(along_m)
+        vehicle.speed = 22.0
+        vehicle.lane_index = vehicle.target_lane_index = lane_index
+        vehicle.lane = lane
 
     def _add_merge_traffic(self, count: int, seed: int) -> None:
         """Extra IDM cars on the merge scenario's two-lane main road (stock: 3 cars and 1 merging), from the
@@ -367,8 +413,8 @@ class HighwaySim:
 
     # -- observation ----------------------------------------------------------------------------------------
     def render(self) -> np.ndarray:
-        """The top-down image, H×W×3 uint8 RGB (read-only); pixel-identical to ``env.render()``, but read
-        from the surface as RGB bytes in one call instead of a transposed copy (about 1 ms less per frame)."""
+        """The camera image, H×W×3 uint8 RGB (:mod:`workbench.sim.view`). highway-env's surface is read as RGB
+        bytes in one call instead of ``env.render()``'s transposed copy (about 1 ms less per frame)."""
         import pygame
 
         env = self.env
@@ -378,7 +424,7 @@ class HighwaySim:
             env.viewer.display()
         surf = env.viewer.sim_surface
         w, h = surf.get_size()
-        return np.frombuffer(pygame.image.tobytes(surf, "RGB"), np.uint8).reshape(h, w, 3)
+        return self.view.image(env, np.frombuffer(pygame.image.tobytes(surf, "RGB"), np.uint8).reshape(h, w, 3))
 
     def _ego_state(self) -> Ego:
         v = self.ego
@@ -400,15 +446,8 @@ class HighwaySim:
         return self._track_ids[key][1]
 
     def pixel_box(self, obj: Any) -> tuple[float, float, float, float]:
-        """The unclipped xyxy pixel box of ``obj``'s drawn rectangle, with the renderer's transform."""
-        surf = self.env.viewer.sim_surface
-        cx, cy = surf.pos2pix(obj.position[0], obj.position[1])
-        h = obj.heading if abs(obj.heading) > 2 * math.pi / 180 else 0.0
-        s = surf.scaling
-        c, sn = abs(math.cos(h)), abs(math.sin(h))
-        ex = (obj.LENGTH / 2 * c + obj.WIDTH / 2 * sn) * s
-        ey = (obj.LENGTH / 2 * sn + obj.WIDTH / 2 * c) * s
-        return (cx - ex, cy - ey, cx + ex, cy + ey)
+        """The unclipped xyxy pixel box of ``obj``'s drawn rectangle in the camera image."""
+        return self.view.pixel_box(self.env, obj)
 
     def _lane_relation(self, obj: Any) -> str:
         ego = self.ego
@@ -480,14 +519,21 @@ class HighwaySim:
         return out, rel
 
     def _command(self) -> str:
+        """The route's command (``labels.nav_command``): the junction turn, or the lane drop ahead."""
         ego = self.ego
-        li, ti = ego.lane_index, ego.target_lane_index
+        li = ego.lane_index
+        long_m = ego.lane.local_coordinates(ego.position)[0]
+        drop, drop_m = 0, math.inf
+        successors = self.env.road.network.graph.get(li[1], {})
+        if li[2] > 0 and successors and all(li[2] >= len(lanes) for lanes in successors.values()):
+            drop, drop_m = -1, ego.lane.length - long_m  # the lanes that continue have lower ids: left
         if self._turn is None:
-            return labels.nav_command(li, ti)
+            return labels.nav_command(lane_drop_side=drop, lane_drop_remaining_m=drop_m)
         on_entry = tuple(li[:2]) == self._entry_road
-        remaining = ego.lane.length - ego.lane.local_coordinates(ego.position)[0] if on_entry else math.inf
-        return labels.nav_command(li, ti, turn=self._turn, on_entry_road=on_entry, entry_remaining_m=remaining,
-                                  on_exit_road=tuple(li[:2]) == self._exit_road)
+        remaining = ego.lane.length - long_m if on_entry else math.inf
+        return labels.nav_command(turn=self._turn, on_entry_road=on_entry, entry_remaining_m=remaining,
+                                  on_exit_road=tuple(li[:2]) == self._exit_road, lane_drop_side=drop,
+                                  lane_drop_remaining_m=drop_m)
 
     def observe(self, *, image: bool = True) -> Snapshot:
         """Render and read the current state (call before :meth:`advance`)."""
@@ -495,15 +541,16 @@ class HighwaySim:
             raise RuntimeError("observe(image=False) needs render() first: 2D boxes use the renderer's transform")
         img = self.render() if image else np.zeros((0, 0, 3), np.uint8)
         ego = self.ego
-        origin = self.env.viewer.sim_surface.origin if self.env.viewer is not None else np.zeros(2)
         extras = {
             "scenario": self.cfg.scenario, "lane_index": [str(ego.lane_index[0]), str(ego.lane_index[1]), int(ego.lane_index[2])],
             "target_lane_index": [str(ego.target_lane_index[0]), str(ego.target_lane_index[1]), int(ego.target_lane_index[2])],
             "lane_id": int(ego.lane_index[2]), "target_lane_id": int(ego.target_lane_index[2]),
             "target_speed_mps": round(float(ego.target_speed), 4), "sim_time_s": round(self.step_index / self.cfg.policy_hz, 6),
-            "bev_origin": [round(float(origin[0]), 4), round(float(origin[1]), 4)],
-            "speed_limit_mps": round(self.speed_limit_mps, 4),
         }
+        origin = self.view.origin(self.env)
+        if origin is not None:
+            extras["bev_origin"] = [round(origin[0], 4), round(origin[1], 4)]
+        extras["speed_limit_mps"] = round(self.speed_limit_mps, 4)
         ego_state = self._ego_state()
         objects, extras["object_relative_velocity"] = self._objects(ego_state.velocity)
         return Snapshot(image=img, ego=ego_state, objects=objects, crashed=bool(ego.crashed),
@@ -564,7 +611,7 @@ class HighwaySim:
             road.act()
             steer.append(float(ego.action["steering"]))
             acc.append(float(ego.action["acceleration"]))
-            sides.append(labels.lane_change_side(ego.lane_index, ego.target_lane_index))
+            sides.append(self._lane_change_side())
             road.step(dt)
             self.env.steps += 1
         self.env.time += 1.0 / self.cfg.policy_hz
@@ -575,8 +622,38 @@ class HighwaySim:
         lane = ego.lane
         net = road.network
         road_end = (not net.graph.get(ego.lane_index[1])) and lane.local_coordinates(ego.position)[0] >= lane.length - 5.0
+        self._stopped_s = self._stopped_s + 1.0 / self.cfg.policy_hz if ego.speed < labels.STOP_SPEED_MPS else 0.0
+        deadlock = self._stopped_s >= self.cfg.deadlock_s and not self._stop_required()
         return StepRecord(mean_steer_rad=float(np.mean(steer)), mean_accel_mps2=float(np.mean(acc)), v_start_mps=v0,
-                          v_end_mps=float(ego.speed), lane_change_sides=sides, road_end=bool(road_end))
+                          v_end_mps=float(ego.speed), lane_change_sides=sides, road_end=bool(road_end),
+                          deadlock=bool(deadlock))
+
+    def _lane_change_side(self) -> int:
+        """-1 / +1 while a lane change to the left / right is under way: from the decision (target lane beside
+        the current one) until the ego is within ``labels.LANE_SETTLED_M`` of the new lane's centre line."""
+        ego = self.ego
+        side = labels.lane_change_side(ego.lane_index, ego.target_lane_index)
+        if side:
+            self._lane_change = side
+        elif self._lane_change:
+            if abs(ego.lane.local_coordinates(ego.position)[1]) <= labels.LANE_SETTLED_M:
+                self._lane_change = 0
+        return side or self._lane_change
+
+    def _stop_required(self) -> bool:
+        """Whether moving traffic the stopped ego may be waiting for is near: ahead in its lane, crossing or
+        oncoming, within ``DEADLOCK_CLEAR_M`` (crashed and standing cars are nothing to wait for)."""
+        ego = self.ego
+        for v in self.env.road.vehicles:
+            if v is ego or v.crashed or v.speed < LEADER_STOPPED_MPS:
+                continue
+            if np.linalg.norm(v.position - ego.position) > DEADLOCK_CLEAR_M:
+                continue
+            rel = self._lane_relation(v)
+            ahead = float((v.position - ego.position) @ np.array([math.cos(ego.heading), math.sin(ego.heading)])) > 0
+            if rel in ("crossing", "oncoming") or (rel == "ego_lane" and ahead):
+                return True
+        return False
 
     def episode_extras(self) -> dict[str, Any]:
         """Metadata for the episode's ``episode.json``: parameters, units, image scale and orientation."""
@@ -585,13 +662,7 @@ class HighwaySim:
         return {
             "scenario": self.cfg.scenario, "params": asdict(self.params) if self.params else None,
             "decision_hz": self.cfg.policy_hz, "simulation_hz": self.cfg.sim_hz,
-            "cameras": {CAMERA: {"kind": "top-down render", "pixels_per_metre": self.cfg.pixels_per_metre,
-                                 "width": self.cfg.image_width, "height": self.cfg.image_height,
-                                 "orientation": "north-up, world-aligned: image x = highway-env x, image y = highway-env y "
-                                                "(= -world y); not rotated with the ego",
-                                 "ego_centering": list(self.centering),
-                                 "projection": "u = (x - bev_origin[0]) * pixels_per_metre, v = (y - bev_origin[1]) * "
-                                               "pixels_per_metre, x/y in highway-env coordinates (world x, -world y)"}},
+            "cameras": {CAMERA: self.view.describe()},
             "controls": {"steer_max_rad": labels.STEER_MAX_RAD, "throttle_full_mps2": labels.THROTTLE_FULL_MPS2,
                          "brake_full_mps2": labels.BRAKE_FULL_MPS2, "brake_on_mps2": labels.BRAKE_ON_MPS2},
             "coordinates": "world = (highway x, -highway y, 0), heading = -highway heading (CCW+); ego frame x forward, "

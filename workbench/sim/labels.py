@@ -13,26 +13,35 @@ Controls (``schema.Controls``)
       physical 6 m/s² emergency stop. ``brake_on`` = a < -:data:`BRAKE_ON_MPS2`.
 
 Meta-action (``schema.META_ACTIONS``), first rule that matches:
-    1. ``STOP``: speed at the end of the interval < :data:`STOP_SPEED_MPS`, or the ego is braking
-       (a < -BRAKE_ON_MPS2) hard enough to stop within :data:`STOP_HORIZON_S` (v_end <= -a * horizon).
-    2. ``LCL`` / ``LCR``: at some sub-step the ego's target lane was a lane of the same road to the left /
-       right of the lane it was in (highway-env lane ids grow to the right). A lane change is therefore
-       labelled from its decision until the ego's reference point crosses into the target lane.
+    1. ``STOP``: the ego comes to, or holds, a standstill: its speed at the end of the interval is below
+       :data:`STOP_SPEED_MPS`, or it is decelerating (speed change < -:data:`SPEED_CHANGE_MPS`) and the
+       logged speeds fall below STOP_SPEED_MPS within :data:`STOP_HORIZON_S` of the frame (recorded logs
+       look ahead; the closed-loop ``Events`` label has no future and uses the first clause only). A
+       deceleration that does not end in a stop is ``DC``.
+    2. ``LCL`` / ``LCR``: a lane change to the left / right is under way at some sub-step: from the decision
+       (the ego's target lane is a lane of the same road left / right of its lane; highway-env lane ids grow
+       to the right) until the ego has settled in the new lane (within :data:`LANE_SETTLED_M` of its centre
+       line). The whole lateral move is labelled (about 2 s, 4 frames at 2 Hz), not only the frames before
+       the ego's reference point crosses the lane line.
     3. ``AC`` / ``DC``: speed change over the interval > +:data:`SPEED_CHANGE_MPS` / < -SPEED_CHANGE_MPS
        (0.25 m/s per 0.5 s = a mean 0.5 m/s²).
     4. ``IDLE`` otherwise.
 
-Navigation command (``schema.NAV_COMMANDS``):
+Standstill. Below :data:`STANDSTILL_MPS` the ego's wheel angle is 0 (``EgoVehicle``): a stationary frame
+has steer 0, never a full lock held at zero speed (the angle has no effect on a car that does not move).
+
+Navigation command (``schema.NAV_COMMANDS``) comes from the **route**, never from a lane change the driver
+chose (the expert's MOBIL or the teacher's LCL/LCR are discretionary: a command derived from them would put
+the answer in the input):
     * On a route through a junction (roundabout, intersection): the turn (``LEFT``/``RIGHT``/``STRAIGHT``,
       from the heading change between the entry lane's end and the exit lane's start: |Δ| < 30° straight,
       a U-turn counts as LEFT) from :data:`TURN_COMMAND_DISTANCE_M` before the junction until the ego is on
       the exit road.
-    * Otherwise ``CHANGE_LANE_LEFT`` / ``CHANGE_LANE_RIGHT`` while the target lane is left / right of the
-      current lane on the same road, else ``LANE_FOLLOW``.
-    * In recorded logs a ``LANE_FOLLOW`` frame whose interval contains a lane change (the meta-action rule 2)
-      gets the lane-change command (:func:`interval_command`): at highway speeds the ego crosses into the
-      target lane within one 0.5 s interval, so without this the instruction would almost never be seen
-      before the manoeuvre. The closed-loop observation carries the instantaneous command only.
+    * In a lane that ends (a lane drop: the next road has no lane with this id, e.g. the merge scenario's
+      acceleration lane), ``CHANGE_LANE_LEFT`` / ``CHANGE_LANE_RIGHT`` towards the lanes that continue, from
+      :data:`LANE_DROP_COMMAND_DISTANCE_M` before its end until the ego's lane is one that continues.
+    * Otherwise ``LANE_FOLLOW``: on the plain highway scenario every lane change is discretionary, so the
+      command there is always ``LANE_FOLLOW``.
 """
 
 from __future__ import annotations
@@ -49,7 +58,10 @@ BRAKE_ON_MPS2 = 0.3  # a deceleration above this counts as braking
 STOP_SPEED_MPS = 1.0
 STOP_HORIZON_S = 2.0
 SPEED_CHANGE_MPS = 0.25
+STANDSTILL_MPS = 0.2  # below this the ego's wheels are straight
+LANE_SETTLED_M = 0.4  # a lane change ends when the ego is this close to the new lane's centre line
 TURN_COMMAND_DISTANCE_M = 40.0
+LANE_DROP_COMMAND_DISTANCE_M = 150.0
 STRAIGHT_TOLERANCE_RAD = math.radians(30.0)
 
 LaneIndex = tuple[str, str, int]
@@ -72,16 +84,20 @@ def lane_change_side(lane_index: Sequence, target_lane_index: Sequence) -> int:
     return (d > 0) - (d < 0)
 
 
-def meta_action(v_start_mps: float, v_end_mps: float, mean_accel_mps2: float, lane_change_sides: Sequence[int]) -> str:
-    """The meta-action label of one decision interval (rules in the module docstring)."""
-    braking = mean_accel_mps2 < -BRAKE_ON_MPS2
-    if v_end_mps < STOP_SPEED_MPS or (braking and v_end_mps <= -mean_accel_mps2 * STOP_HORIZON_S):
+def meta_action(v_start_mps: float, v_end_mps: float, mean_accel_mps2: float, lane_change_sides: Sequence[int],
+                future_min_speed_mps: float | None = None) -> str:
+    """The meta-action label of one decision interval (rules in the module docstring).
+
+    ``future_min_speed_mps``: the lowest logged speed within :data:`STOP_HORIZON_S` after the frame (None:
+    unknown, as in closed loop)."""
+    dv = v_end_mps - v_start_mps
+    stops = future_min_speed_mps is not None and future_min_speed_mps < STOP_SPEED_MPS
+    if v_end_mps < STOP_SPEED_MPS or (dv < -SPEED_CHANGE_MPS and stops):
         return "STOP"
     if any(s < 0 for s in lane_change_sides):
         return "LCL"
     if any(s > 0 for s in lane_change_sides):
         return "LCR"
-    dv = v_end_mps - v_start_mps
     if dv > SPEED_CHANGE_MPS:
         return "AC"
     if dv < -SPEED_CHANGE_MPS:
@@ -99,25 +115,14 @@ def turn_direction(heading_change_rad: float) -> str:
     return "RIGHT" if d > 0 else "LEFT"
 
 
-def nav_command(lane_index: Sequence, target_lane_index: Sequence, *, turn: str | None = None,
-                on_entry_road: bool = False, entry_remaining_m: float = math.inf, on_exit_road: bool = True) -> str:
-    """The navigation command at one frame (rules in the module docstring)."""
+def nav_command(*, turn: str | None = None, on_entry_road: bool = False, entry_remaining_m: float = math.inf,
+                on_exit_road: bool = True, lane_drop_side: int = 0, lane_drop_remaining_m: float = math.inf) -> str:
+    """The navigation command at one frame, from the route only (rules in the module docstring).
+
+    ``lane_drop_side``: -1 / +1 when the ego's lane ends and the lanes that continue are to its left / right,
+    ``lane_drop_remaining_m`` metres ahead."""
     if turn is not None and not on_exit_road and (not on_entry_road or entry_remaining_m <= TURN_COMMAND_DISTANCE_M):
         return turn
-    side = lane_change_side(lane_index, target_lane_index)
-    if side < 0:
-        return "CHANGE_LANE_LEFT"
-    if side > 0:
-        return "CHANGE_LANE_RIGHT"
+    if lane_drop_side and lane_drop_remaining_m <= LANE_DROP_COMMAND_DISTANCE_M:
+        return "CHANGE_LANE_LEFT" if lane_drop_side < 0 else "CHANGE_LANE_RIGHT"
     return "LANE_FOLLOW"
-
-
-def interval_command(command: str | None, lane_change_sides: Sequence[int]) -> str | None:
-    """The logged command: a LANE_FOLLOW frame whose interval changes lane gets that lane-change command."""
-    if command != "LANE_FOLLOW":
-        return command
-    if any(x < 0 for x in lane_change_sides):
-        return "CHANGE_LANE_LEFT"
-    if any(x > 0 for x in lane_change_sides):
-        return "CHANGE_LANE_RIGHT"
-    return command

@@ -1,22 +1,26 @@
 """Record simulated episodes into the native frame-folder format; parallel, resumable collection; stats.
 
-Episode ``i`` of a collection with base seed ``S`` has its own seed ``episode_seed(S, i)`` and scenario
-``scenarios[i % len(scenarios)]``, so a result never depends on the number of workers or on resuming.
-Each episode is written atomically (``EpisodeWriter``: temp folder + rename); a re-run skips finished
-episodes and redoes unfinished ones. ``collect_config.yaml`` beside the episodes records the settings; a
-re-run with different settings into the same folder is refused rather than mixing two datasets.
+Episode ``i`` of a collection with base seed ``S`` has its own seed ``episode_seed(S, i)``, scenario
+``scenarios[i % len(scenarios)]`` and policy ``policies[(i // len(scenarios)) % len(policies)]`` (so every
+scenario gets every policy), so a result never depends on the number of workers, on the cluster tasks
+(``num_tasks`` / ``task_index``: task I of N collects only the I-th contiguous range of episodes) or on
+resuming. Each episode is written atomically (``EpisodeWriter``: temp folder + rename); a re-run skips
+finished episodes and redoes unfinished ones. ``collect_config.yaml`` beside the episodes records the
+settings; a re-run with different settings into the same folder is refused rather than mixing two datasets.
+``stats.json`` is written by whichever task finds every planned episode finished.
+
+Every policy drives through :class:`~workbench.sim.env.ClosedLoopEnv`, the interface the closed-loop runner
+uses: the policy sees exactly the runner's observation frame.
 """
 
 from __future__ import annotations
 
 import contextlib
 import gc
-import json
 import logging
-import multiprocessing as mp
 import time
 from collections import Counter
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,15 +29,15 @@ import numpy as np
 
 from workbench.config import from_dict, save_config, to_dict
 from workbench.errors import ConfigError
-from workbench.fileio import write_json_atomic
-from workbench.logs.native import EPISODE_FILE, FRAMES_FILE, finished_episode_dirs
-from workbench.logs.schema import META_ACTIONS, Camera, Controls, Episode, Frame
+from workbench.logs.native import FRAMES_FILE, finished_episode_dirs
+from workbench.logs.schema import Camera, Episode, Frame
 from workbench.sim import SCENARIOS
+from workbench.sim.stats import STATS_FILE, collection_stats, format_stats, write_stats  # noqa: F401 (re-exported)
+from workbench.sim.workers import WorkerPool, WorkerState, available_cpus  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
 CONFIG_FILE = "collect_config.yaml"
-STATS_FILE = "stats.json"
 SOURCE = "highway"
 
 
@@ -44,7 +48,7 @@ class CollectConfig:
     scenarios: list[str] = field(default_factory=lambda: ["highway"])
     episodes: int = 4
     seed: int = 0
-    policy: str = "expert"  # expert | random
+    policy: str = "expert"  # expert | teacher | random | mix (= expert,teacher) | a comma list, cycled
     sim: dict[str, Any] = field(default_factory=dict)  # SimConfig fields except scenario (steps, image_width, ...)
 
     def validate(self) -> None:
@@ -55,14 +59,20 @@ class CollectConfig:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if "scenario" in self.sim:
             raise ConfigError("sim.scenario is set by scenarios, not sim")
-        if self.policy not in ("expert", "random"):
-            raise ConfigError(f"policy {self.policy!r} is not one of ['expert', 'random']")
+        from workbench.sim.policies import policy_cycle
+
+        policy_cycle(self.policy)
         self.sim_config(self.scenarios[0])  # checks the sim fields
 
     def sim_config(self, scenario: str):
-        from workbench.sim.highway import SimConfig
+        return sim_config(self.sim, scenario)
 
-        return from_dict(SimConfig, {**self.sim, "scenario": scenario}, "sim")
+
+def sim_config(sim_fields: dict[str, Any], scenario: str):
+    """The :class:`~workbench.sim.highway.SimConfig` of one scenario from a collection's ``sim`` fields."""
+    from workbench.sim.highway import SimConfig
+
+    return from_dict(SimConfig, {**sim_fields, "scenario": scenario}, "sim")
 
 
 @dataclass(frozen=True)
@@ -71,6 +81,7 @@ class EpisodeTask:
     scenario: str
     seed: int
     episode_id: str
+    policy: str = "expert"
 
 
 def episode_seed(base_seed: int, index: int) -> int:
@@ -79,12 +90,22 @@ def episode_seed(base_seed: int, index: int) -> int:
 
 
 def plan(cfg: CollectConfig) -> list[EpisodeTask]:
+    from workbench.sim.policies import policy_cycle
+
+    policies = policy_cycle(cfg.policy)
     out = []
     for i in range(cfg.episodes):
         sc = cfg.scenarios[i % len(cfg.scenarios)]
-        s = episode_seed(cfg.seed, i)
-        out.append(EpisodeTask(i, sc, s, f"{sc}-{cfg.seed}-{i:05d}"))
+        pol = policies[(i // len(cfg.scenarios)) % len(policies)]
+        out.append(EpisodeTask(i, sc, episode_seed(cfg.seed, i), f"{sc}-{cfg.seed}-{i:05d}", pol))
     return out
+
+
+def task_range(episodes: int, num_tasks: int = 1, task_index: int = 0) -> range:
+    """The episodes cluster task ``task_index`` of ``num_tasks`` collects: the task_index-th contiguous range."""
+    if num_tasks < 1 or not 0 <= task_index < num_tasks:
+        raise ConfigError(f"task index {task_index} is not in [0, num_tasks={num_tasks})")
+    return range(task_index * episodes // num_tasks, (task_index + 1) * episodes // num_tasks)
 
 
 def snapshot_frame(episode_id: str, index: int, timestamp_us: int, snap, image_path: str = "") -> Frame:
@@ -98,13 +119,14 @@ def snapshot_frame(episode_id: str, index: int, timestamp_us: int, snap, image_p
                  off_road=snap.off_road, extras=dict(snap.extras))
 
 
-def label_frame(frame: Frame, step, decision: Any) -> None:
-    """Fill ``controls``, ``meta_action``, the interval command and the decision from what happened in the interval."""
+def label_frame(frame: Frame, step, decision: Any, future_min_speed_mps: float | None = None) -> None:
+    """Fill ``controls``, ``meta_action`` and the decision from what happened in the interval
+    (``future_min_speed_mps``: the lowest speed within the STOP horizon after the frame, when known)."""
     from workbench.sim import labels
 
     frame.controls = labels.controls_from(step.mean_steer_rad, step.mean_accel_mps2)
-    frame.meta_action = labels.meta_action(step.v_start_mps, step.v_end_mps, step.mean_accel_mps2, step.lane_change_sides)
-    frame.command = labels.interval_command(frame.command, step.lane_change_sides)
+    frame.meta_action = labels.meta_action(step.v_start_mps, step.v_end_mps, step.mean_accel_mps2,
+                                           step.lane_change_sides, future_min_speed_mps)
     frame.extras["decision"] = decision if isinstance(decision, str) else {"steer": decision.steer,
                                                                           "acceleration": decision.acceleration}
     frame.extras["steer_rad"] = round(step.mean_steer_rad, 6)
@@ -112,12 +134,17 @@ def label_frame(frame: Frame, step, decision: Any) -> None:
 
 
 def record_episode(task: EpisodeTask, sim_cfg, out_dir: str | Path, policy: Any = "expert",
-                   *, sim=None, timings: dict[str, float] | None = None, write_thread: bool = False) -> dict[str, Any]:
+                   *, env=None, sim=None, timings: dict[str, float] | None = None,
+                   write_thread: bool = False) -> dict[str, Any]:
     """Simulate one episode and write it atomically to ``out_dir/EPISODE_ID``; returns a small summary.
 
-    ``sim`` may be a reusable :class:`HighwaySim` of the same config; ``timings`` (seconds) accumulates
-    ``simulate``, ``render``, ``observe`` (objects, labels) and ``write`` for the benchmark. ``policy`` is a
-    name (``expert``, ``random``) or a :class:`~workbench.sim.policies.Policy`.
+    ``env`` may be a reusable :class:`~workbench.sim.env.ClosedLoopEnv` of the same config (or ``sim`` a
+    :class:`~workbench.sim.highway.HighwaySim`); ``timings`` (seconds) accumulates ``simulate``, ``render``,
+    ``observe`` (objects, labels, the policy's decision) and ``write`` for the benchmark. ``policy`` is a
+    name (``expert``, ``teacher``, ``random``) or a :class:`~workbench.sim.policies.Policy`.
+
+    A frame is written once the STOP rule's look-ahead (``labels.STOP_HORIZON_S``) is known, so at most
+    that many frames wait in memory.
 
     ``write_thread``: encode and write frames on one background thread (``timings["write"]`` is then only
     the time the loop waits for the writer) instead of inline. cv2 releases the GIL while encoding, but the
@@ -127,64 +154,83 @@ def record_episode(task: EpisodeTask, sim_cfg, out_dir: str | Path, policy: Any 
     same either way.
     """
     from workbench.logs.native import EpisodeWriter
-    from workbench.sim.highway import HighwaySim
+    from workbench.sim.env import ClosedLoopEnv
     from workbench.sim.policies import make_policy
 
-    sim = sim or HighwaySim(sim_cfg)
+    own_env = env is None
+    env = env if env is not None else ClosedLoopEnv(config=sim_cfg, sim=sim)
     policy = make_policy(policy) if isinstance(policy, str) else policy
-    policy_name = policy.name
-    sim.reset(task.seed)
-    policy.reset(task.seed)
     t = timings if timings is not None else {}
     for k in ("simulate", "render", "observe", "write"):
         t.setdefault(k, 0.0)
-    extras = sim.episode_extras()
-    extras.update({"episode_index": task.index, "seed": task.seed, "policy": policy_name})
+    env.timings = t
+    obs = env.reset(task.seed, episode_id=task.episode_id)
+    policy.reset(task.seed)
+    extras = env.sim.episode_extras()
+    extras.update({"episode_index": task.index, "seed": task.seed, "policy": policy.name})
     episode = Episode(episode_id=task.episode_id, source=SOURCE, map_name=task.scenario,
                       frame_rate_hz=float(sim_cfg.policy_hz), extras=extras)
-    period_us = 1_000_000 // sim_cfg.policy_hz
-    counts: Counter = Counter()
-    end = "steps"
     # One writer thread at most keeps frames in order. OpenCV runs single-threaded meanwhile: its thread pool
     # spins after each tiny parallel call (cvtColor), burning the core the simulation or another worker needs.
     import cv2
 
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
+    try:
+        with _single_cv_thread_no_gc(cv_threads), EpisodeWriter(out_dir, episode, image_ext=sim_cfg.image_ext) as writer, \
+                (ThreadPoolExecutor(1, thread_name_prefix="episode-writer") if write_thread else _InlineExecutor()) as pool:
+            counts, end = _drive(env, policy, sim_cfg, writer, pool, t, obs)
+            writer.episode.extras["end"] = end
+    finally:
+        env.timings = None
+        if own_env:
+            env.close()
+    return {"episode_id": task.episode_id, "scenario": task.scenario, "policy": policy.name,
+            "frames": writer.num_frames, "end": end, "meta_actions": dict(counts)}
+
+
+def _drive(env, policy, sim_cfg, writer, pool, t: dict[str, float], obs) -> tuple[Counter, str]:
+    """The episode loop: decide, step, label (STOP with look-ahead), write; returns label counts and the end."""
+    from workbench.sim import labels
+
+    horizon = max(1, round(labels.STOP_HORIZON_S * sim_cfg.policy_hz))
+    waiting: list[tuple[Frame, Any, Any, Any]] = []  # (frame, image, step record, decision), oldest first
     pending: list[Future] = []
-    with _restore_cv_threads(cv_threads), EpisodeWriter(out_dir, episode, image_ext=sim_cfg.image_ext) as writer, \
-            (ThreadPoolExecutor(1, thread_name_prefix="episode-writer") if write_thread else _InlineExecutor()) as pool:
-        for i in range(sim_cfg.steps):
-            t0 = time.perf_counter()
-            image = sim.render()
-            t1 = time.perf_counter()
-            snap = sim.observe(image=False)
-            snap.image = image
-            frame = snapshot_frame(task.episode_id, i, i * period_us, snap)
-            decision = policy(i, snap)
-            t2 = time.perf_counter()
-            step = sim.advance(decision)
-            t3 = time.perf_counter()
-            label_frame(frame, step, decision)
+    counts: Counter = Counter()
+
+    def flush(final: bool) -> None:
+        while waiting and (final or len(waiting) > horizon):
+            frame, image, rec, decision = waiting.pop(0)
+            future = min([rec.v_end_mps] + [r.v_end_mps for _, _, r, _ in waiting[:horizon - 1]])
+            label_frame(frame, rec, decision, future)
+            counts[frame.meta_action] += 1
             pending.append(pool.submit(_write_frame, writer, frame, image))
             if len(pending) > 4:  # bound memory; surfaces a write error early
                 pending.pop(0).result()
-            t4 = time.perf_counter()
-            t["render"] += t1 - t0
-            t["observe"] += t2 - t1
-            t["simulate"] += t3 - t2
-            t["write"] += t4 - t3
-            counts[frame.meta_action] += 1
-            if frame.crashed or frame.off_road or step.road_end:
-                end = "crashed" if frame.crashed else ("off_road" if frame.off_road else "road_end")
-                break
-        t4 = time.perf_counter()
-        for f in pending:
-            f.result()
-        t["write"] += time.perf_counter() - t4
-        writer.episode.extras["end"] = end
-    return {"episode_id": task.episode_id, "scenario": task.scenario, "frames": writer.num_frames, "end": end,
-            "meta_actions": dict(counts)}
+
+    end = "steps"
+    for i in range(sim_cfg.steps):
+        t0 = time.perf_counter()
+        decision = policy(i, obs.frame)
+        t["observe"] += time.perf_counter() - t0
+        _, ev = env.step(decision, observe=False)
+        t1 = time.perf_counter()
+        frame, rec = obs.frame, ev.record
+        waiting.append((frame, obs.image, rec, decision))
+        flush(False)
+        t["write"] += time.perf_counter() - t1
+        if frame.crashed or frame.off_road or rec.road_end or rec.deadlock:
+            end = ("crashed" if frame.crashed else "off_road" if frame.off_road else
+                   "road_end" if rec.road_end else "deadlock")
+            break
+        if i + 1 < sim_cfg.steps:
+            obs = env.observe()
+    t1 = time.perf_counter()
+    flush(True)
+    for f in pending:
+        f.result()
+    t["write"] += time.perf_counter() - t1
+    return counts, end
 
 
 def _write_frame(writer, frame: Frame, image: np.ndarray) -> None:
@@ -196,7 +242,7 @@ def _write_frame(writer, frame: Frame, image: np.ndarray) -> None:
 
 
 @contextlib.contextmanager
-def _restore_cv_threads(n: int):
+def _single_cv_thread_no_gc(n: int):
     # The cyclic GC is paused for the episode: its frames are short-lived acyclic objects, and collections
     # triggered by them would run inside the simulator's hot loop. It runs once when the episode ends.
     gc_was_enabled = gc.isenabled()
@@ -227,67 +273,6 @@ class _InlineExecutor:
         return fut
 
 
-_WORKER_SIMS: dict[str, Any] = {}
-
-
-def _init_worker() -> None:
-    import faulthandler
-    import os
-    import sys
-
-    if os.environ.get("WORKBENCH_DEBUG_WORKERS"):
-        faulthandler.dump_traceback_later(20, file=sys.stderr)
-    _exit_with_parent(os.getppid())
-
-
-def _exit_with_parent(parent: int) -> None:
-    """A worker whose collection was killed (SIGKILL, OOM) exits too, instead of finishing its episode
-    as an orphan that would race a resumed run over the same temp folder."""
-    import os
-    import signal
-    import threading
-
-    try:  # Linux: the kernel signals us when the parent dies
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-    def watch() -> None:  # elsewhere (and a race-free backstop): poll the parent id
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-def _worker(args: tuple) -> dict[str, Any]:
-    task, sim_fields, out_dir, policy, write_thread = args
-    from workbench.sim.highway import HighwaySim, SimConfig
-
-    cfg = from_dict(SimConfig, {**sim_fields, "scenario": task.scenario}, "sim")
-    key = repr(cfg)  # one simulator per distinct config, reused across episodes (reset re-seeds everything)
-    if key not in _WORKER_SIMS:
-        _WORKER_SIMS[key] = sim = HighwaySim(cfg)
-        sim.reset(task.seed)  # creates the viewer (pygame, fonts) outside the timed episode; reset re-seeds
-        sim.render()
-    t0 = time.perf_counter()
-    out = record_episode(task, cfg, out_dir, policy, sim=_WORKER_SIMS[key], write_thread=write_thread)
-    out["seconds"] = time.perf_counter() - t0
-    return out
-
-
-def available_cpus() -> int:
-    """Cores this process may run on."""
-    import os
-
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 def _check_config(out: Path, cfg: CollectConfig) -> None:
     path = out / CONFIG_FILE
     if not path.exists():
@@ -305,92 +290,54 @@ def _check_config(out: Path, cfg: CollectConfig) -> None:
                           "use another --out or the same settings to resume")
 
 
-def collect(cfg: CollectConfig, out_dir: str | Path, *, workers: int = 1, progress: bool = True) -> dict[str, Any]:
-    """Collect ``cfg.episodes`` episodes into ``out_dir`` (skipping finished ones); returns a summary."""
+def collect(cfg: CollectConfig, out_dir: str | Path, *, workers: int = 1, progress: bool = True,
+            num_tasks: int = 1, task_index: int = 0, pool: WorkerPool | None = None) -> dict[str, Any]:
+    """Collect this task's range of ``cfg.episodes`` episodes into ``out_dir`` (skipping finished ones) and,
+    once every planned episode is finished, ``stats.json``; returns a summary.
+
+    ``pool``: warm workers to use (``workers`` is then ignored); otherwise ``workers`` > 1 starts a pool for
+    this call and 1 runs in this process."""
     from tqdm import tqdm
 
     cfg.validate()
+    mine = task_range(cfg.episodes, num_tasks, task_index)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, cfg)
     save_config(cfg, out / CONFIG_FILE)
     tasks = plan(cfg)
     done = {d.name for d in finished_episode_dirs(out)} if not (out / FRAMES_FILE).exists() else set()
-    todo = [t for t in tasks if t.episode_id not in done]
-    skipped = len(tasks) - len(todo)
+    todo = [t for t in tasks[mine.start:mine.stop] if t.episode_id not in done]
+    skipped = len(mine) - len(todo)
     if skipped:
-        log.info("resuming: %d of %d episodes already finished in %s", skipped, len(tasks), out)
+        log.info("resuming: %d of %d episodes already finished in %s", skipped, len(mine), out)
     results = []
-    workers = max(1, min(workers, len(todo)))
-    args = [(t, cfg.sim, str(out), cfg.policy, False) for t in todo]  # inline writing (see record_episode)
+    jobs = [(t, cfg.sim, str(out), False) for t in todo]  # inline writing (see record_episode)
     t0 = time.perf_counter()
     bar = tqdm(total=len(todo), desc="collect", unit="ep", disable=not progress)
-    if workers == 1:
-        for a in args:
-            results.append(_worker(a))
+    workers = max(1, min(workers, len(todo)))
+    with contextlib.ExitStack() as stack:
+        if pool is None and workers > 1:
+            pool = stack.enter_context(WorkerPool(workers))
+        runner = pool.map if pool is not None else _in_process(stack.enter_context(WorkerState()))
+        for res in runner(jobs):
+            results.append(res)
             bar.update(1)
-    else:
-        # spawn: pygame/SDL state does not survive fork reliably. A worker that dies raises BrokenProcessPool
-        # (finished episodes stay; a re-run resumes) instead of hanging like multiprocessing.Pool would.
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                 initializer=_init_worker) as pool:
-            for fut in as_completed([pool.submit(_worker, a) for a in args]):
-                results.append(fut.result())
-                bar.update(1)
     bar.close()
     wall = time.perf_counter() - t0
     frames = sum(r["frames"] for r in results)
+    finished = {d.name for d in finished_episode_dirs(out)}
+    complete = all(t.episode_id in finished for t in tasks)
+    if complete:
+        write_stats(out)
     return {"out": str(out), "written": len(results), "skipped": skipped, "frames": frames, "seconds": round(wall, 3),
-            "frames_per_s": round(frames / wall, 3) if wall > 0 else None, "episodes": sorted(results, key=lambda r: r["episode_id"])}
+            "frames_per_s": round(frames / wall, 3) if wall > 0 else None, "task": [task_index, num_tasks],
+            "episode_range": [mine.start, mine.stop], "complete": complete,
+            "episodes": sorted(results, key=lambda r: r["episode_id"])}
 
 
-STEER_BINS = (-1.0, -0.1, -0.02, -0.005, 0.005, 0.02, 0.1, 1.0)
-BRAKE_BINS = (0.0, 1e-6, 0.1, 0.3, 0.6, 1.0)
-
-
-def _hist(values: list[float], edges: tuple[float, ...]) -> dict[str, int]:
-    counts, _ = np.histogram(np.clip(values, edges[0], edges[-1]), bins=np.array(edges))
-    return {f"[{edges[i]:g},{edges[i + 1]:g})": int(c) for i, c in enumerate(counts)}
-
-
-def collection_stats(out_dir: str | Path) -> dict[str, Any]:
-    """Steer / brake / meta-action / command histograms per scenario over the finished episodes in ``out_dir``."""
-    per: dict[str, dict[str, Any]] = {}
-    for d in finished_episode_dirs(out_dir):
-        meta = json.loads((d / EPISODE_FILE).read_text())
-        sc = meta.get("map_name", "?")
-        s = per.setdefault(sc, {"episodes": 0, "frames": 0, "crashed": 0, "steer": [], "brake": [],
-                                "meta_action": Counter(), "command": Counter()})
-        s["episodes"] += 1
-        with open(d / FRAMES_FILE) as fh:
-            for line in fh:
-                f = json.loads(line)
-                s["frames"] += 1
-                c = f.get("controls") or Controls().to_dict()
-                s["steer"].append(c["steer"])
-                s["brake"].append(c["brake"])
-                s["meta_action"][f.get("meta_action")] += 1
-                s["command"][f.get("command")] += 1
-                s["crashed"] += bool(f.get("crashed"))
-    out = {}
-    for sc, s in sorted(per.items()):
-        out[sc] = {"episodes": s["episodes"], "frames": s["frames"], "crashed_frames": s["crashed"],
-                   "steer": _hist(s["steer"], STEER_BINS), "brake": _hist(s["brake"], BRAKE_BINS),
-                   "meta_action": {a: s["meta_action"].get(a, 0) for a in META_ACTIONS},
-                   "command": dict(sorted(s["command"].items(), key=lambda kv: str(kv[0])))}
-    return out
-
-
-def format_stats(stats: dict[str, Any]) -> str:
-    lines = []
-    for sc, s in stats.items():
-        lines.append(f"{sc}: {s['episodes']} episodes, {s['frames']} frames, {s['crashed_frames']} crashed frames")
-        for key in ("meta_action", "steer", "brake", "command"):
-            lines.append(f"  {key:<11} " + "  ".join(f"{k}:{v}" for k, v in s[key].items()))
-    return "\n".join(lines)
-
-
-def write_stats(out_dir: str | Path) -> dict[str, Any]:
-    stats = collection_stats(out_dir)
-    write_json_atomic(Path(out_dir) / STATS_FILE, stats)
-    return stats
+def _in_process(state: WorkerState):
+    def run(jobs):
+        for job in jobs:
+            yield state.run(job)
+    return run
