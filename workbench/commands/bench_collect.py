@@ -6,7 +6,9 @@ writing inline (what ``collect`` does). Runs are interleaved episode by episode 
 each episode keeps its fastest of ``--repeats`` runs, so a burst of load from other processes on a shared
 machine hits all three alike. Overheads are per frame against (a), in wall-clock and in CPU time (this
 process, all threads). The time shares come from (c), where every part runs on the measured thread.
-Finally ``collect`` runs ``--workers`` spawned workers (wall clock, and per worker inside the workers).
+Finally ``collect`` runs ``--parallel-episodes`` episodes with 1 and with ``--workers`` warm workers
+(``WorkerPool``: started and their simulators built before the clock starts; alternated, best of
+``--parallel-repeats``), the speed-up of N over 1, and once cold (spawning the workers inside the clock).
 """
 
 from __future__ import annotations
@@ -27,10 +29,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="highway", help="scenario (default highway)")
     p.add_argument("--episodes", type=int, default=3, help="episodes per measurement (default 3)")
     p.add_argument("--steps", type=int, default=20, help="decision steps per episode (default 20)")
-    p.add_argument("--image-size", default="640x360", help="WIDTHxHEIGHT (default 640x360)")
+    p.add_argument("--image-size", default=None, help="WIDTHxHEIGHT (default: the simulator's, 160x352 ego view)")
     p.add_argument("--workers", type=int, default=2, help="workers for the parallel measurement (default 2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeats", type=int, default=5, help="runs per episode and mode, keep the fastest (default 5)")
+    p.add_argument("--parallel-episodes", type=int, default=16,
+                   help="episodes of the 1-worker vs N-worker collection (default 16)")
+    p.add_argument("--parallel-repeats", type=int, default=2, help="alternated runs of each, keep the best (default 2)")
     p.add_argument("--out", default="bench/collect.json", help="JSON output path")
 
 
@@ -59,11 +64,21 @@ def _load() -> float | None:
 def run(args: argparse.Namespace) -> int:
     from workbench.config import from_dict
     from workbench.sim.highway import HighwaySim, SimConfig
-    from workbench.sim.recorder import CollectConfig, available_cpus, collect, plan, record_episode
+    from workbench.sim.recorder import (
+        CollectConfig,
+        WorkerPool,
+        available_cpus,
+        collect,
+        plan,
+        record_episode,
+    )
 
-    w, h = (int(v) for v in args.image_size.lower().split("x"))
-    fields = {"steps": args.steps, "image_width": w, "image_height": h}
+    fields: dict = {"steps": args.steps}
+    if args.image_size:
+        w, h = (int(v) for v in args.image_size.lower().split("x"))
+        fields.update(image_width=w, image_height=h)
     sim_cfg = from_dict(SimConfig, {**fields, "scenario": args.scenario}, "sim")
+    w, h = sim_cfg.image_width, sim_cfg.image_height
     tasks = plan(CollectConfig(scenarios=[args.scenario], episodes=args.episodes, seed=args.seed, sim=fields))
     load_before = _load()
     # best[(episode, mode)] = (wall s, cpu s, frames, timings)
@@ -86,8 +101,17 @@ def run(args: argparse.Namespace) -> int:
                     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
                     if wall < best.get((t.index, mode), (float("inf"),))[0]:
                         best[(t.index, mode)] = (wall, cpu, frames, timings)
-        par = collect(CollectConfig(scenarios=[args.scenario], episodes=args.episodes * args.workers, seed=args.seed,
-                                    sim=fields), Path(tmp) / "par", workers=args.workers, progress=False)
+        par_cfg = CollectConfig(scenarios=[args.scenario], episodes=args.parallel_episodes, seed=args.seed, sim=fields)
+        par = collect(par_cfg, Path(tmp) / "cold", workers=args.workers, progress=False)  # spawn inside the clock
+        warm: dict[int, dict] = {}
+        with WorkerPool(1) as one, WorkerPool(args.workers) as many:
+            for pool in (one, many):
+                pool.warm(fields, [args.scenario])
+            for r in range(max(1, args.parallel_repeats)):
+                for name, pool in (("one", one), ("many", many)):
+                    got = collect(par_cfg, Path(tmp) / f"warm-{name}-{r}", pool=pool, progress=False)
+                    if pool.size not in warm or got["seconds"] < warm[pool.size]["seconds"]:
+                        warm[pool.size] = got
 
     def total(mode: str, i: int) -> float:
         return sum(best[(t.index, mode)][i] for t in tasks)
@@ -112,7 +136,12 @@ def run(args: argparse.Namespace) -> int:
         "recorder_thread_frames_per_s_1_worker": round(n / total("recorder_thread", 0), 2),
         "recorder_thread_overhead_vs_bare": round(total("recorder_thread", 0) / total("bare", 0) - 1.0, 4),
         "recorder_thread_cpu_overhead_vs_bare": round(total("recorder_thread", 1) / total("bare", 1) - 1.0, 4),
-        # wall clock, including spawning the workers and importing highway-env in each (a few seconds)
+        # collect with warm workers, same episodes: 1 vs N, and the speed-up
+        "parallel_episodes": args.parallel_episodes, "parallel_frames": warm[1]["frames"],
+        "collect_frames_per_s_1_worker_warm": warm[1]["frames_per_s"],
+        f"collect_frames_per_s_{args.workers}_workers_warm": warm[args.workers]["frames_per_s"],
+        f"speedup_{args.workers}_workers_vs_1": round(warm[args.workers]["frames_per_s"] / warm[1]["frames_per_s"], 3),
+        # wall clock, including spawning the workers and importing highway-env in each (about a second)
         f"recorder_frames_per_s_{args.workers}_workers_wall": par["frames_per_s"],
         # inside the workers: what each worker sustains while they all run
         f"recorder_frames_per_s_per_worker_with_{args.workers}": round(

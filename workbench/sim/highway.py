@@ -55,6 +55,7 @@ HARD_BRAKE_RANGE_M = 50.0  # a hard-braking leader is chosen only this close ahe
 HARD_BRAKE_HOLD_S = 3.0  # a hard-braking leader waits this long once stopped, then drives off
 LEADER_STOPPED_MPS = 0.5  # the hard-braking leader counts as stopped below this speed
 MERGE_SPACING_M = 15.0  # extra merge traffic is placed at least this far from every vehicle
+KEEP_RIGHT_MPS2 = 1.0  # the expert's keep-right bias on multi-lane roads (highway, merge, roundabout ring)
 DEADLOCK_CLEAR_M = 30.0  # a stop is required while moving traffic ahead / crossing / oncoming is this close
 RAMP_START_M = (30.0, 90.0)  # merge scenario: where on the on-ramp an ego that starts there is placed
 
@@ -203,6 +204,7 @@ class EgoVehicle(IDMVehicle):
 
     mode: str = "expert"
     speed_delta: float = 5.0
+    keep_right_mps2: float = 0.0  # MOBIL's keep-right bias (asymmetric MOBIL): a move right needs this much less gain
 
     # Always drawn green, so the ego is told apart in the image (RegulatedRoad recolours and then deletes the
     # colour of yielding vehicles, which would turn an IDM ego blue like the traffic).
@@ -241,11 +243,27 @@ class EgoVehicle(IDMVehicle):
             _from, _to, _id = self.target_lane_index
             n = len(self.road.network.graph[_from][_to])
             lane = (_from, _to, int(np.clip(_id + (1 if decision == "LCR" else -1), 0, n - 1)))
-            if self.road.network.get_lane(lane).is_reachable_from(self.position):
-                self.target_lane_index = lane
+            target = self.road.network.get_lane(lane)
+            if target.is_reachable_from(self.position) and not getattr(target, "forbidden", False):
+                self.target_lane_index = lane  # (never into the merge's ending acceleration lane)
         elif decision != "IDLE":
             raise ValueError(f"unknown decision {decision!r}; expected one of AC, DC, LCL, LCR, IDLE, STOP, "
                              f"{EXPERT!r} or a ContinuousAction")
+
+    def mobil(self, lane_index: tuple) -> bool:
+        """highway-env's MOBIL, with the keep-right bias of asymmetric MOBIL (Kesting et al. 2007): changing
+        to a lane on the right needs ``keep_right_mps2`` less acceleration gain, so the expert returns right
+        after overtaking (real LCR decisions, not only LCL)."""
+        if getattr(self.road.network.get_lane(lane_index), "forbidden", False):
+            return False  # never into the merge scenario's acceleration lane, which ends
+        if self.keep_right_mps2 <= 0 or lane_index[2] <= self.lane_index[2]:
+            return super().mobil(lane_index)
+        gain = self.LANE_CHANGE_MIN_ACC_GAIN
+        self.LANE_CHANGE_MIN_ACC_GAIN = gain - self.keep_right_mps2
+        try:
+            return super().mobil(lane_index)
+        finally:
+            self.LANE_CHANGE_MIN_ACC_GAIN = gain
 
     def act(self, action: dict | str | None = None) -> None:
         if self.crashed:
@@ -355,6 +373,8 @@ class HighwaySim:
         self.speed_limit_mps = float(p.ego_target_speed)
         if p.lane_change_gain is not None:
             ego.LANE_CHANGE_MIN_ACC_GAIN = p.lane_change_gain
+        if self.cfg.scenario != "intersection":
+            ego.keep_right_mps2 = KEEP_RIGHT_MPS2
         if self.cfg.scenario == "roundabout" and p.destination:
             ego.plan_route_to(p.destination)
         road = self.env.road
@@ -545,6 +565,8 @@ class HighwaySim:
             "scenario": self.cfg.scenario, "lane_index": [str(ego.lane_index[0]), str(ego.lane_index[1]), int(ego.lane_index[2])],
             "target_lane_index": [str(ego.target_lane_index[0]), str(ego.target_lane_index[1]), int(ego.target_lane_index[2])],
             "lane_id": int(ego.lane_index[2]), "target_lane_id": int(ego.target_lane_index[2]),
+            # lanes of the ego's road (ids 0 = leftmost .. lane_count - 1), so a rule knows which neighbours exist
+            "lane_count": len(self.env.road.network.graph[ego.lane_index[0]][ego.lane_index[1]]),
             "target_speed_mps": round(float(ego.target_speed), 4), "sim_time_s": round(self.step_index / self.cfg.policy_hz, 6),
         }
         origin = self.view.origin(self.env)
@@ -621,7 +643,10 @@ class HighwaySim:
         self.step_index += 1
         lane = ego.lane
         net = road.network
-        road_end = (not net.graph.get(ego.lane_index[1])) and lane.local_coordinates(ego.position)[0] >= lane.length - 5.0
+        near_end = lane.local_coordinates(ego.position)[0] >= lane.length - 5.0
+        # The end of a road with no successor, or of the route's exit road (the intersection's network loops
+        # on into the oncoming lane: an ego driving on would U-turn off the road at full lock).
+        road_end = near_end and (not net.graph.get(ego.lane_index[1]) or tuple(ego.lane_index[:2]) == self._exit_road)
         self._stopped_s = self._stopped_s + 1.0 / self.cfg.policy_hz if ego.speed < labels.STOP_SPEED_MPS else 0.0
         deadlock = self._stopped_s >= self.cfg.deadlock_s and not self._stop_required()
         return StepRecord(mean_steer_rad=float(np.mean(steer)), mean_accel_mps2=float(np.mean(acc)), v_start_mps=v0,
