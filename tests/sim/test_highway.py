@@ -14,7 +14,7 @@ def test_episode_params_are_reproducible_and_diverse():
     hard = np.mean([p.hard_brake_step is not None for p in draws])
     assert 0.4 < hard < 0.6  # hard_brake_prob = 0.5
     assert all(1 <= len(p.speed_changes) <= 3 for p in draws)
-    assert all(20.0 <= p.ego_target_speed <= 32.0 and 0.02 <= p.lane_change_gain <= 0.2 for p in draws)
+    assert all(20.0 <= p.ego_target_speed <= 32.0 and 0.0 <= p.lane_change_gain <= 0.1 for p in draws)
     assert np.mean([p.ego_target_speed > 25.0 for p in draws]) > 0.5  # mostly faster than the traffic
     assert len({p.vehicles for p in draws}) > 10 and len({p.lanes for p in draws}) == 2
     none = [EpisodeParams.draw(SimConfig(scenario="highway", hard_brake_prob=0.0), s) for s in range(20)]

@@ -3,8 +3,11 @@
 * :mod:`workbench.sim.highway` - scenario construction (:class:`SimConfig`), the bounded-acceleration ego
   vehicle, world <-> ego <-> pixel transforms, :class:`HighwaySim` (one simulation: observe / advance).
 * :mod:`workbench.sim.labels` - the documented rules for controls, meta-action and navigation command.
-* :mod:`workbench.sim.policies` - :class:`ExpertPolicy` (IDM + MOBIL), :class:`RandomPolicy`, :class:`ScriptedPolicy`.
-* :mod:`workbench.sim.recorder` - frames in the native log format, parallel resumable collection, stats.
+* :mod:`workbench.sim.policies` - :class:`ExpertPolicy` (IDM + MOBIL), :class:`TeacherPolicy`, :class:`RandomPolicy`, :class:`ScriptedPolicy`.
+* :mod:`workbench.sim.view` - the top-down camera: ego-centred heading-up (default) or world-fixed, exact boxes.
+* :mod:`workbench.sim.recorder` - frames in the native log format, resumable collection, cluster tasks.
+* :mod:`workbench.sim.workers` - explicit per-process simulator state and the warm worker pool.
+* :mod:`workbench.sim.stats` - `stats.json`: histograms, episode ends, ACT chance level.
 * :mod:`workbench.sim.env` - :class:`ClosedLoopEnv`, the adapter the closed-loop runner drives.
 
 Importing this package does not import highway-env or pygame; the submodules that need them do, after
