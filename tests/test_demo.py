@@ -14,7 +14,7 @@ def test_demo_pipeline_end_to_end(tmp_path, capsys):
     for marker in [s.done_marker for s in stages(out, episodes=4, workers=1) if s.done_marker]:
         assert Path(marker).exists(), marker
     sim = json.loads((out / "sim" / "stats.json").read_text())
-    assert sum(v["episodes"] for v in sim.values() if isinstance(v, dict) and "episodes" in v) == 4
+    assert sim["all"]["episodes"] == sum(v["episodes"] for k, v in sim.items() if k != "all") == 4
     mem = json.loads((out / "memory" / "stats.json").read_text())
     assert mem["records"] > 0 and mem["fewshot"]["k"] == 3
     # A second run keeps finished stages instead of redoing them.
