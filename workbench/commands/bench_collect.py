@@ -141,6 +141,10 @@ def run(args: argparse.Namespace) -> int:
         "collect_frames_per_s_1_worker_warm": warm[1]["frames_per_s"],
         f"collect_frames_per_s_{args.workers}_workers_warm": warm[args.workers]["frames_per_s"],
         f"speedup_{args.workers}_workers_vs_1": round(warm[args.workers]["frames_per_s"] / warm[1]["frames_per_s"], 3),
+        # CPU per frame inside the workers: equal for 1 and N means the pool adds no work, so on N idle cores
+        # the speed-up is N x their ratio (the wall-clock figure above needs N cores free of other load)
+        "collect_worker_cpu_ms_per_frame": {str(n): round(1e3 * sum(e["cpu_seconds"] for e in r["episodes"])
+                                                          / max(1, r["frames"]), 3) for n, r in sorted(warm.items())},
         # wall clock, including spawning the workers and importing highway-env in each (about a second)
         f"recorder_frames_per_s_{args.workers}_workers_wall": par["frames_per_s"],
         # inside the workers: what each worker sustains while they all run

@@ -48,9 +48,10 @@ class WorkerState:
 
         task, sim_fields, out_dir, write_thread = job
         cfg = sim_config(sim_fields, task.scenario)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = record_episode(task, cfg, out_dir, task.policy, env=self.env(cfg), write_thread=write_thread)
         out["seconds"] = time.perf_counter() - t0
+        out["cpu_seconds"] = time.process_time() - c0  # this process; the load-independent cost of the episode
         return out
 
     def warm(self, sim_fields: dict[str, Any], scenarios: Iterable[str]) -> None:
