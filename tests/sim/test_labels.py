@@ -249,7 +249,12 @@ def test_teacher_policy_drives_with_its_decisions(tmp_path):
         def __init__(self, action):
             self.action, self.reasoning = action, "test"
 
-    assert TeacherPolicy(lambda f: Decision("STOP"))(0, None) == "STOP"
+    teacher = TeacherPolicy(lambda f: Decision("STOP"))
+    assert teacher(0, None) == "STOP" and teacher.reasoning == "test"
+    assert "reasoning" not in frames[0]["extras"]  # a bare string decision has no reasoning to log
+    record_episode(EpisodeTask(0, "highway", 9, "why", "teacher"), cfg, tmp_path, TeacherPolicy(lambda f: Decision("IDLE")))
+    first = json.loads((tmp_path / "why" / "frames.jsonl").read_text().splitlines()[0])
+    assert first["extras"]["decision"] == "IDLE" and first["extras"]["reasoning"] == "test"
     with pytest.raises(ValueError, match="teacher returned 'BRAKE'"):
         TeacherPolicy(lambda f: "BRAKE")(0, None)
 

@@ -50,12 +50,15 @@ class TeacherPolicy(Policy):
 
     def __init__(self, decide: Callable[[Any], Any] | None = None):
         self._decide = decide
+        self.reasoning: str | None = None  # the last decision's ``.reasoning``, logged as ``extras.reasoning``
 
     def __call__(self, step: int, frame: Any) -> str:
         if self._decide is None:
             self._decide = _rule_table()
         out = self._decide(frame)
         action = getattr(out, "action", out)
+        reasoning = getattr(out, "reasoning", None)
+        self.reasoning = reasoning if isinstance(reasoning, str) else None
         if action not in META_ACTIONS:
             raise ValueError(f"teacher returned {action!r} for {getattr(frame, 'token', '?')}; "
                              f"expected one of {META_ACTIONS}")

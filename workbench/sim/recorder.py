@@ -212,6 +212,9 @@ def _drive(env, policy, sim_cfg, writer, pool, t: dict[str, float], obs) -> tupl
     for i in range(sim_cfg.steps):
         t0 = time.perf_counter()
         decision = policy(i, obs.frame)
+        reasoning = getattr(policy, "reasoning", None)  # the teacher's R: reflection queues cite it with its S
+        if reasoning is not None:
+            obs.frame.extras["reasoning"] = reasoning
         t["observe"] += time.perf_counter() - t0
         _, ev = env.step(decision, observe=False)
         t1 = time.perf_counter()
