@@ -7,7 +7,9 @@ writing inline (what ``collect`` does). Runs are interleaved episode by episode 
 each episode keeps its fastest of ``repeats`` runs, so a burst of load from other processes on a shared
 machine hits all three alike. Overheads are per frame against (a), in wall-clock and in CPU time (this
 process, all threads). The time shares come from (c), where every part runs on the measured thread.
-Finally ``collect`` runs ``workers`` spawned workers (wall clock, and per worker inside the workers).
+Finally ``collect`` runs ``parallel_episodes`` episodes with 1 and with ``workers`` warm workers
+(``WorkerPool``: started and their simulators built before the clock starts; alternated, best of
+``parallel_repeats``), the speed-up of N over 1, and once cold (spawning the workers inside the clock).
 """
 
 from __future__ import annotations
@@ -44,17 +46,43 @@ def _load() -> float | None:
         return None
 
 
-def bench_collect(scenario: str = "highway", *, episodes: int = 3, steps: int = 20, image_size: tuple[int, int] = (640, 360),
-                  workers: int = 2, seed: int = 0, repeats: int = 5) -> dict[str, Any]:
-    """Frames/s of the bare loop and of the recorder (1 worker, inline and threaded) and of ``collect`` with
-    ``workers`` workers, overheads against the bare loop and the recorder's time shares (see the module docstring)."""
+def _warm_collects(par_cfg, tmp: Path, workers: int, repeats: int, pool_cls, collect) -> dict[int, dict[str, Any]]:
+    """``collect`` summaries keyed by pool size (1 and ``workers``), the fastest of ``repeats`` alternated runs
+    on pools whose workers started and built their simulators before the clock."""
+    warm: dict[int, dict[str, Any]] = {}
+    sim_cfgs = [par_cfg.sim_config(sc) for sc in par_cfg.scenarios]
+    with pool_cls(1) as one, pool_cls(workers) as many:
+        for pool in (one, many):
+            pool.warm(sim_cfgs)
+        for r in range(max(1, repeats)):
+            for name, pool in (("one", one), ("many", many)):
+                got = collect(par_cfg, tmp / f"warm-{name}-{r}", pool=pool, progress=False)
+                if pool.size not in warm or got["seconds"] < warm[pool.size]["seconds"]:
+                    warm[pool.size] = got
+    return warm
+
+
+def bench_collect(scenario: str = "highway", *, episodes: int = 3, steps: int = 20,
+                  image_size: tuple[int, int] | None = None, workers: int = 2, seed: int = 0, repeats: int = 5,
+                  parallel_episodes: int = 16, parallel_repeats: int = 2) -> dict[str, Any]:
+    """Frames/s of the bare loop and of the recorder (1 worker, inline and threaded), of ``collect`` with 1 and
+    ``workers`` warm workers (and the speed-up) and cold, overheads against the bare loop and the recorder's
+    time shares (see the module docstring). ``image_size`` (width, height): None is the simulator's default."""
     from workbench.config import check
     from workbench.sim.highway import HighwaySim, SimConfig
-    from workbench.sim.recorder import CollectConfig, available_cpus, collect, plan, record_episode
+    from workbench.sim.recorder import (
+        CollectConfig,
+        WorkerPool,
+        available_cpus,
+        collect,
+        plan,
+        record_episode,
+    )
 
-    w, h = image_size
-    sim_fields = check(SimConfig(steps=steps, image_width=w, image_height=h))
+    size = {} if image_size is None else {"image_width": image_size[0], "image_height": image_size[1]}
+    sim_fields = check(SimConfig(steps=steps, **size))
     sim_cfg = replace(sim_fields, scenario=scenario)
+    w, h = sim_cfg.image_width, sim_cfg.image_height
     tasks = plan(CollectConfig(scenarios=[scenario], episodes=episodes, seed=seed, sim=sim_fields))
     load_before = _load()
     # best[(episode, mode)] = (wall s, cpu s, frames, timings)
@@ -77,8 +105,9 @@ def bench_collect(scenario: str = "highway", *, episodes: int = 3, steps: int = 
                     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
                     if wall < best.get((t.index, mode), (float("inf"),))[0]:
                         best[(t.index, mode)] = (wall, cpu, frames, timings)
-        par = collect(CollectConfig(scenarios=[scenario], episodes=episodes * workers, seed=seed,
-                                    sim=sim_fields), Path(tmp) / "par", workers=workers, progress=False)
+        par_cfg = CollectConfig(scenarios=[scenario], episodes=parallel_episodes, seed=seed, sim=sim_fields)
+        par = collect(par_cfg, Path(tmp) / "cold", workers=workers, progress=False)  # spawn inside the clock
+        warm = _warm_collects(par_cfg, Path(tmp), workers, parallel_repeats, WorkerPool, collect)
 
     def total(mode: str, i: int) -> float:
         return sum(best[(t.index, mode)][i] for t in tasks)
@@ -103,7 +132,16 @@ def bench_collect(scenario: str = "highway", *, episodes: int = 3, steps: int = 
         "recorder_thread_frames_per_s_1_worker": round(n / total("recorder_thread", 0), 2),
         "recorder_thread_overhead_vs_bare": round(total("recorder_thread", 0) / total("bare", 0) - 1.0, 4),
         "recorder_thread_cpu_overhead_vs_bare": round(total("recorder_thread", 1) / total("bare", 1) - 1.0, 4),
-        # wall clock, including spawning the workers and importing highway-env in each (a few seconds)
+        # collect with warm workers, same episodes: 1 vs N, and the speed-up
+        "parallel_episodes": parallel_episodes, "parallel_frames": warm[1]["frames"],
+        "collect_frames_per_s_1_worker_warm": warm[1]["frames_per_s"],
+        f"collect_frames_per_s_{workers}_workers_warm": warm[workers]["frames_per_s"],
+        f"speedup_{workers}_workers_vs_1": round(warm[workers]["frames_per_s"] / warm[1]["frames_per_s"], 3),
+        # CPU per frame inside the workers: equal for 1 and N means the pool adds no work, so on N idle cores
+        # the speed-up is N x their ratio (the wall-clock figure above needs N cores free of other load)
+        "collect_worker_cpu_ms_per_frame": {str(k): round(1e3 * sum(e["cpu_seconds"] for e in r["episodes"])
+                                                          / max(1, r["frames"]), 3) for k, r in sorted(warm.items())},
+        # wall clock, including spawning the workers and importing highway-env in each (about a second)
         f"recorder_frames_per_s_{workers}_workers_wall": par["frames_per_s"],
         # inside the workers: what each worker sustains while they all run
         f"recorder_frames_per_s_per_worker_with_{workers}": round(
