@@ -42,14 +42,18 @@ def test_build_records_and_round_trip(logs, tmp_path):
     assert e.split == spec.split_of(e.source_ref.episode_id)
     assert e.decision in ("AC", "DC", "LCL", "LCR", "IDLE", "STOP") and e.reasoning and e.description
     assert e.ego_text.startswith("Your current speed is") and len(e.ego_state) == 9
-    assert e.origin == "analytic" and e.extras["decision_source"] == "expert"
-    assert e.teacher["name"] == "analytic" and e.teacher["rule"]
-    # The expert label is kept: decisions equal the source labels / trajectory labels.
+    assert e.origin == "analytic" and e.extras["decision_source"] == "teacher"
+    assert e.teacher["name"] == "analytic" and e.teacher["rule"] and e.teacher["rule_id"]
+    # The teacher decides; the expert label is kept as its own field (source labels / trajectory labels).
     from workbench.builders.labels import label_episode
+    from workbench.runtime.rules import decide_frame
 
     ep = next(iter(spec.reader().iter_episodes()))
     labels = label_episode(ep.frames)
-    assert [x.decision for x in bank if x.source_ref.episode_id == ep.episode_id] == labels
+    mine = [x for x in bank if x.source_ref.episode_id == ep.episode_id]
+    assert [x.expert_action for x in mine] == labels
+    assert [x.decision for x in mine] == [decide_frame(f).action for f in ep.frames]
+    assert all(x.reasoning.endswith(f"({x.decision}).") for x in bank)
     # Accidents: frames within 1 s before a crash are "accident", the rest "ok".
     assert stats["outcomes"]["accident"] > 0 and stats["outcomes"]["ok"] > 0
     crash_t = {e.episode_id: [f.timestamp_us for f in e.frames if f.crashed] for e in spec.reader().iter_episodes()}
@@ -83,6 +87,21 @@ def test_teacher_decides_without_expert_labels(logs, tmp_path):
     bank = MemoryBank.load(tmp_path / "b")
     assert all(e.extras["decision_source"] == "teacher" for e in bank)
     assert stats["records"] == len(bank) and len(bank) < 8 * 30 / 4
+    assert all(e.expert_action is None for e in bank)
+
+
+def test_explain_expert_mode_keeps_the_expert_label(logs, tmp_path):
+    from workbench.builders.labels import label_episode
+
+    spec = spec_of(logs)
+    build_memory(spec, tmp_path / "b", load_config(MemoryConfig, {}, ["teacher_mode=explain_expert"]))
+    bank = MemoryBank.load(tmp_path / "b")
+    ep = next(iter(spec.reader().iter_episodes()))
+    mine = [x for x in bank if x.source_ref.episode_id == ep.episode_id]
+    assert [x.decision for x in mine] == [x.expert_action for x in mine] == label_episode(ep.frames)
+    assert all(x.extras["decision_source"] == "expert" for x in bank)
+    with pytest.raises(ConfigError, match="teacher_mode"):
+        load_config(MemoryConfig, {}, ["teacher_mode=copy"]).validate()
 
 
 def test_parallel_equals_serial_and_resume(logs, tmp_path):

@@ -25,6 +25,14 @@ def req(objects=(), speed=10.0, command="LANE_FOLLOW", expert=None, limit=None):
 T = AnalyticTeacher()
 
 
+def legacy(r):
+    """The older priority chain (``AnalyticTeacher.decide`` + ``explain``), which still picks the rule an expert
+    label is explained by (``teacher_mode=explain_expert``); without an expert label the teacher now decides by
+    the rule table (tests/runtime/test_rules.py)."""
+    decision, rule, o = T.decide(r)
+    return TeachResult(T.explain(r, decision, rule, o), decision, rule=rule)
+
+
 @pytest.mark.parametrize("objects,speed,command,expected,rule", [
     ([obj("tl", "traffic_light", 10, 4, attrs=["traffic_light.red"])], 8.0, "LANE_FOLLOW", "STOP", "red_light"),
     ([obj("tl", "traffic_light", 30, 4, attrs=["traffic_light.red"])], 8.0, "LANE_FOLLOW", "DC", "red_light"),
@@ -44,7 +52,7 @@ T = AnalyticTeacher()
     ([obj("c", "car", 2, 3.5, v=(10, 0))], 13.0, "CHANGE_LANE_RIGHT", "LCR", "safe_lane_change"),
 ])
 def test_analytic_decisions(objects, speed, command, expected, rule):
-    res = T.teach([req(objects, speed, command)])[0]
+    res = legacy(req(objects, speed, command))
     assert (res.decision, res.rule) == (expected, rule)
     assert not res.failed
     assert RULES[rule] in res.reasoning and f"({expected})" in res.reasoning
@@ -52,7 +60,7 @@ def test_analytic_decisions(objects, speed, command, expected, rule):
 
 def test_lane_relation_wins_over_geometry():
     far_left = obj("c", "car", 10, 3.0, v=(5, 0), lane="ego_lane")
-    assert T.teach([req([far_left])])[0].decision == "DC"
+    assert legacy(req([far_left])).decision == "DC"
 
 
 def test_expert_decision_is_kept_and_explained():
@@ -75,8 +83,10 @@ def test_expert_decision_is_kept_and_explained():
 
 
 def test_batch_order_and_protocol():
-    out = T.teach([req([], 5.0), req([], 16.0), req([], 13.0, "CHANGE_LANE_RIGHT")])
-    assert [r.decision for r in out] == ["AC", "DC", "LCR"]
+    out = T.teach([req([], 5.0, limit=13.9), req([], 16.0, limit=13.9), req([], 13.0, "CHANGE_LANE_RIGHT", limit=13.9)])
+    # Without an expert label the rule table decides; the right lane of a bare request is not known to exist.
+    assert [r.decision for r in out] == ["AC", "DC", "IDLE"]
+    assert [r.rule_id for r in out] == ["below_limit", "over_limit", "route_wait"]
     assert all(isinstance(r, TeachResult) for r in out)
     assert isinstance(T, Teacher)
 
@@ -85,7 +95,7 @@ def test_registry():
     assert isinstance(get_teacher("analytic"), AnalyticTeacher)
     t = get_teacher("analytic", {"default_speed_limit_mps": 30.0})
     assert t.cfg == AnalyticTeacherConfig(default_speed_limit_mps=30.0)
-    assert t.teach([req([], 16.0)])[0].decision == "AC"
+    assert legacy(req([], 16.0)).decision == "DC" and t.decide(req([], 16.0))[0] == "AC"
     with pytest.raises(ConfigError, match="unknown teacher"):
         get_teacher("oracle")
     with pytest.raises(ConfigError):
@@ -94,12 +104,12 @@ def test_registry():
 
 def test_crossing_vehicle_is_yielded_to():
     near = obj("x", "car", 9, 2.0, v=(0.0, -8.0), lane="crossing")
-    res = T.teach([req([near], 8.0)])[0]
+    res = legacy(req([near], 8.0))
     assert (res.decision, res.rule) == ("STOP", "yield_crossing") and "crossing my path" in res.reasoning
-    res = T.teach([req([obj("x", "car", 20, 5.0, v=(0.0, -8.0), lane="crossing")], 8.0)])[0]
+    res = legacy(req([obj("x", "car", 20, 5.0, v=(0.0, -8.0), lane="crossing")], 8.0))
     assert (res.decision, res.rule) == ("DC", "yield_crossing")
     # Farther than yield_distance_m (25 m) it does not matter yet.
-    assert T.teach([req([obj("x", "car", 35, 8.0, lane="crossing")], 8.0)])[0].rule == "speed_limit"
+    assert legacy(req([obj("x", "car", 35, 8.0, lane="crossing")], 8.0)).rule == "speed_limit"
     # An expert STOP with a crossing car is explained by the crossing car, not by a keep-lane rule.
     res = T.teach([req([obj("x", "car", 19, -3.0, v=(0.0, 6.0), lane="crossing")], 7.0, expert="STOP")])[0]
     assert res.rule == "yield_crossing" and RULES["yield_crossing"] in res.reasoning
@@ -107,9 +117,9 @@ def test_crossing_vehicle_is_yielded_to():
 
 def test_speed_limit_reasoning_is_honest():
     # Unknown limit: the assumed one is named as an assumption, never as a fact.
-    res = T.teach([req([], 16.0)])[0]
+    res = legacy(req([], 16.0))
     assert res.decision == "DC" and "No speed limit is known; I assume 13.9 m/s." in res.reasoning
-    res = T.teach([req([], 16.0, limit=20.0)])[0]
+    res = legacy(req([], 16.0, limit=20.0))
     assert res.decision == "AC" and "The speed limit is 20.0 m/s." in res.reasoning
     # An expert AC above the (assumed) limit is not justified by the limit.
     res = T.teach([req([], 18.0, expert="AC")])[0]
@@ -119,13 +129,13 @@ def test_speed_limit_reasoning_is_honest():
 
 def test_pedestrian_about_to_enter_the_path():
     # 3 m right of the lane centre, walking left at 1.2 m/s: in the lane in about 1 s -> yield.
-    res = T.teach([req([obj("p", "pedestrian", 10, -3.0, v=(0.0, 1.2))], 6.0)])[0]
+    res = legacy(req([obj("p", "pedestrian", 10, -3.0, v=(0.0, 1.2))], 6.0))
     assert (res.decision, res.rule) == ("STOP", "yield_pedestrian")
     # The same pedestrian walking away (or standing) is no hazard.
     for v in ((0.0, -1.2), (0.0, 0.0)):
-        assert T.teach([req([obj("p", "pedestrian", 10, -3.0, v=v)], 6.0)])[0].rule != "yield_pedestrian"
+        assert legacy(req([obj("p", "pedestrian", 10, -3.0, v=v)], 6.0)).rule != "yield_pedestrian"
     # Far to the side and slow: not within 3 s.
-    assert T.teach([req([obj("p", "pedestrian", 10, -8.0, v=(0.0, 1.0))], 6.0)])[0].rule != "yield_pedestrian"
+    assert legacy(req([obj("p", "pedestrian", 10, -8.0, v=(0.0, 1.0))], 6.0)).rule != "yield_pedestrian"
 
 
 def test_expert_braking_for_a_far_crossing_vehicle_is_explained_by_it():

@@ -21,9 +21,15 @@ One experience per kept frame (every ``stride``-th frame):
   ``<box>`` coordinates).
 * **ego text**: :func:`ego_text` ("Your current speed is 8.3 m/s, acceleration 0.4 m/s², navigation: follow
   the lane.").
-* **S**: the expert label (the frame's own ``meta_action``, else ``labels.meta_action_from_trajectory``) when
-  ``expert_labels`` allows it, else the teacher's choice. **R**: the teacher's reasoning (``teacher=analytic``
-  or ``llm``; ``teacher=import`` loads a LeapAD memory file through ``workbench.builders.memory.leapad``).
+  D rendered from templates is ``workbench.runtime.facts.describe_facts`` of the frame's scene facts: every
+  fact the rule table cites, never the manoeuvre the ego is about to make.
+* **S**: the teacher's own decision (``teacher_mode=decide``, the default: the slow system decides, the analytic
+  teacher by the rule table ``workbench.runtime.rules``); the expert label (the frame's own ``meta_action``, else
+  ``labels.meta_action_from_trajectory``, when ``expert_labels`` allows it) is kept in ``Experience.expert_action``.
+  ``teacher_mode=explain_expert`` restores the older behaviour: S is the expert label and the teacher explains it.
+  **R**: the teacher's reasoning (``teacher=analytic`` or ``llm``; ``teacher=import`` loads a LeapAD memory file
+  through ``workbench.builders.memory.leapad``). ``stats.json["quality"]`` checks R against D and S
+  (``workbench.builders.memory.quality``).
 * **outcome**: ``accident`` when the log crashes within ``accident_horizon_s`` after the frame, else ``ok``.
 * **split**: the spec's split of the episode (retrieval never takes exemplars from the evaluation split).
 
@@ -38,6 +44,7 @@ import hashlib
 import json
 import logging
 import os
+import random
 import shutil
 import time
 from collections import Counter
@@ -49,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from workbench.builders.describe import CriticalObjectPolicy, critical_contexts, describe_frame
+from workbench.builders.describe import CriticalObjectPolicy, critical_contexts
 from workbench.builders.labels import LabelConfig, label_episode
 from workbench.builders.memory.fewshot import FewShotConfig
 from workbench.builders.memory.record import Experience, SourceRef
@@ -61,6 +68,7 @@ from workbench.errors import ConfigError, LogError
 from workbench.fileio import atomic_path, write_json_atomic, write_jsonl_atomic
 from workbench.logs.schema import Episode, Frame, ego_state_vector
 from workbench.logs.spec import DatasetSpec
+from workbench.runtime.facts import describe_facts, facts_from_frame, facts_vector
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +77,7 @@ TOKENS_FILE = "tokens.npy"
 STATS_FILE = "stats.json"
 CONFIG_FILE = "config.yaml"
 TEACHER_CHOICES = ("analytic", "llm", "import")
+TEACHER_MODES = ("decide", "explain_expert")
 EXPERT_LABEL_MODES = ("auto", "always", "never")
 
 _NAV_TEXT = {"LEFT": "turn left at the next intersection", "RIGHT": "turn right at the next intersection",
@@ -90,6 +99,7 @@ class MemoryConfig:
     teacher_options: dict[str, Any] = field(default_factory=dict)  # the teacher's own config fields
     import_path: str | None = None  # teacher=import: the LeapAD memory file/folder to import
     expert_labels: str = "auto"  # auto: use the expert label where the log has controls/trajectory; always; never
+    teacher_mode: str = "decide"  # decide: S is the teacher's; explain_expert: S is the expert label, R explains it
     policy: CriticalObjectPolicy = field(default_factory=_memory_policy)
     labels: LabelConfig = field(default_factory=LabelConfig)
     description_key: str = "description"  # frame.extras key of a VLM's scene summary (preferred over templates)
@@ -112,6 +122,8 @@ class MemoryConfig:
             raise ConfigError(f"teacher {self.teacher!r} is not one of {TEACHER_CHOICES}")
         if self.teacher == "import" and not self.import_path:
             raise ConfigError("teacher=import needs import_path=FILE (a LeapAD memory file)")
+        if self.teacher_mode not in TEACHER_MODES:
+            raise ConfigError(f"teacher_mode {self.teacher_mode!r} is not one of {TEACHER_MODES}")
         if self.expert_labels not in EXPERT_LABEL_MODES:
             raise ConfigError(f"expert_labels {self.expert_labels!r} is not one of {EXPERT_LABEL_MODES}")
         for name in ("stride", "batch_size", "workers", "shard_size"):
@@ -149,7 +161,8 @@ def experience_dict(e: Experience) -> dict:
                                                                  "timestamp_us": ref.timestamp_us},
             "description": e.description, "ego_text": e.ego_text, "reasoning": e.reasoning, "decision": e.decision,
             "outcome": e.outcome, "origin": e.origin, "split": e.split, "ego_state": list(e.ego_state),
-            "token_index": e.token_index, "teacher": dict(e.teacher), "extras": dict(e.extras)}
+            "token_index": e.token_index, "teacher": dict(e.teacher), "extras": dict(e.extras),
+            "expert_action": e.expert_action}
 
 
 def experience_id(dataset: str, episode_id: str, frame_index: int) -> str:
@@ -157,19 +170,22 @@ def experience_id(dataset: str, episode_id: str, frame_index: int) -> str:
 
 
 def frame_request(frame: Frame, exp_id: str, cfg: MemoryConfig, expert: str | None) -> tuple[TeachRequest, str]:
-    """The teacher request of one frame and where its D came from (``vlm`` | ``template``)."""
+    """The teacher request of one frame and where its D came from (``vlm`` | ``template``). The expert label is
+    binding (``expert_decision``) only with ``teacher_mode=explain_expert``."""
+    facts = facts_from_frame(frame)
     vlm = frame.extras.get(cfg.description_key)
     if isinstance(vlm, str) and vlm.strip():
         description, origin = vlm.strip(), "vlm"
-        ctxs = critical_contexts(frame, cfg.policy)
     else:
-        description, ctxs = describe_frame(frame, cfg.policy, cfg.seed)
-        origin = "template"
+        rng = random.Random(f"{cfg.seed}:{frame.episode_id}:{frame.index}")
+        description, origin = describe_facts(facts, rng), "template"
+    ctxs = critical_contexts(frame, cfg.policy)
     limit = frame.extras.get("speed_limit_mps")
     req = TeachRequest(id=exp_id, description=description, ego_text=ego_text(frame), objects=[c.obj for c in ctxs],
-                       expert_decision=expert, speed_mps=frame.ego.speed, command=frame.command,
+                       expert_decision=expert if cfg.teacher_mode == "explain_expert" else None,
+                       speed_mps=frame.ego.speed, command=frame.command,
                        speed_limit_mps=float(limit) if isinstance(limit, (int, float)) else None,
-                       crashed=frame.crashed)
+                       crashed=frame.crashed, facts=facts)
     return req, origin
 
 
@@ -182,19 +198,24 @@ def _has_expert(ep: Episode, frame: Frame, mode: str) -> bool:
 
 
 def make_experience(req: TeachRequest, res: TeachResult, frame: Frame | None, *, source: str, split: str,
-                    teacher_name: str, outcome: str = "ok", description_origin: str = "template") -> Experience:
+                    teacher_name: str, outcome: str = "ok", description_origin: str = "template",
+                    expert_action: str | None = None) -> Experience:
     """An :class:`Experience` from a request, its teacher answer and the frame it describes."""
     meta: dict[str, Any] = {"name": teacher_name}
     # The LLM teacher's per-answer provenance (llm_decision, disagrees, cached, attempts, latency_s).
     meta.update(getattr(res, "meta", None) or {})
     if res.rule:
         meta["rule"] = res.rule
+    if getattr(res, "rule_id", None):
+        meta["rule_id"] = res.rule_id
     if res.failed:
         meta.update(failed=True, raw=res.raw, error=res.error)
     extras: dict[str, Any] = {"decision_source": "expert" if req.expert_decision is not None else "teacher",
                               "description_source": description_origin}
     if frame is not None and frame.controls is not None:
         extras["steer"] = round(float(frame.controls.steer), 6)  # normalised [-1, 1]; LeapAD's D carries it
+    if req.facts is not None:  # what the quality stats' facts classifier reads (runtime.facts.FACT_FEATURES)
+        extras["facts_vector"] = [round(float(v), 3) for v in facts_vector(req.facts.to_dict())]
     ref = None if frame is None else SourceRef(source=source, episode_id=frame.episode_id, frame_index=frame.index,
                                                timestamp_us=frame.timestamp_us)
     return Experience(
@@ -202,7 +223,7 @@ def make_experience(req: TeachRequest, res: TeachResult, frame: Frame | None, *,
         reasoning=res.reasoning, decision=None if res.failed else res.decision, outcome=outcome,
         origin=teacher_name if teacher_name in ("analytic", "llm", "import") else "analytic", split=split,
         ego_state=[] if frame is None else [float(v) for v in ego_state_vector(frame)], teacher=meta,
-        extras=extras,
+        extras=extras, expert_action=expert_action if expert_action is not None else req.expert_decision,
     )
 
 
@@ -237,9 +258,11 @@ def process_episode(payload: Any, cfg: MemoryConfig) -> ItemOutput:
     horizon_us = int(cfg.accident_horizon_s * 1e6)
     kept = [k for k in range(0, len(frames), cfg.stride)]
     reqs: list[tuple[Frame, TeachRequest, str]] = []
+    expert_of: dict[int, str | None] = {}
     for k in kept:
         f = frames[k]
         expert = experts[k] if _has_expert(ep, f, cfg.expert_labels) else None
+        expert_of[f.index] = expert
         req, origin = frame_request(f, experience_id(dataset, ep.episode_id, f.index), cfg, expert)
         reqs.append((f, req, origin))
     results: list[TeachResult] = []
@@ -255,7 +278,8 @@ def process_episode(payload: Any, cfg: MemoryConfig) -> ItemOutput:
     for (f, req, origin), res in zip(reqs, results, strict=True):
         accident = any(0 <= t - f.timestamp_us <= horizon_us for t in crash_times)
         exp = make_experience(req, res, f, source=ep.source, split=split, teacher_name=teacher.name,
-                              outcome="accident" if accident else "ok", description_origin=origin)
+                              outcome="accident" if accident else "ok", description_origin=origin,
+                              expert_action=expert_of[f.index])
         rows.append({"kind": "experience", **experience_dict(exp)})
         counters["experiences"] += 1
         counters["teacher_failed"] += int(res.failed)

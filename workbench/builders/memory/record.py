@@ -43,6 +43,7 @@ class Experience:
     token_index: int | None = None  # row in tokens.npy
     teacher: dict[str, Any] = field(default_factory=dict)  # e.g. {"name": "llm", "failed": true, "raw": "..."}
     extras: dict[str, Any] = field(default_factory=dict)
+    expert_action: str | None = None  # the expert's own meta-action (simulator expert, trajectory label), when known
 
     def validate(self) -> None:
         if self.decision is not None and self.decision not in META_ACTIONS:
@@ -51,6 +52,9 @@ class Experience:
             raise LogError(f"outcome {self.outcome!r} is not one of {OUTCOMES}", record=self.id, field="outcome")
         if self.origin not in ORIGINS:
             raise LogError(f"origin {self.origin!r} is not one of {ORIGINS}", record=self.id, field="origin")
+        if self.expert_action is not None and self.expert_action not in META_ACTIONS:
+            raise LogError(f"expert_action {self.expert_action!r} is not one of {META_ACTIONS}", record=self.id,
+                           field="expert_action")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

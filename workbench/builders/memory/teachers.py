@@ -12,13 +12,17 @@ bad answer: it returns ``failed=True`` (with ``raw`` holding what it got) and th
 ``Experience.teacher`` and ``stats.json``. It raises :class:`~workbench.errors.ConfigError` for a bad config
 and :class:`~workbench.errors.WorkbenchError` when it cannot work at all (endpoint down for every retry).
 
-When ``TeachRequest.expert_decision`` is given, a teacher must keep it as the decision (it only explains it);
-when it is ``None`` the teacher also chooses the decision.
+When ``TeachRequest.expert_decision`` is given, a teacher must keep it as the decision (it only explains it:
+the memory builder's ``teacher_mode=explain_expert``); when it is ``None`` (the default ``teacher_mode=decide``)
+the teacher chooses the decision itself, and the builder keeps the expert's action apart
+(``Experience.expert_action``).
 
-The analytic teacher (:class:`AnalyticTeacher`) needs no model: it looks at the critical objects (ego frame:
-x forward, y left, metres), the ego speed (m/s) and the navigation command, picks the governing traffic rule
-(``RULES``) and fills a template. Its decisions follow a fixed priority, documented on
-:meth:`AnalyticTeacher.decide`.
+The analytic teacher (:class:`AnalyticTeacher`) needs no model. When it decides, it applies the slow system's
+rule table (:mod:`workbench.runtime.rules`) to the request's scene facts (``TeachRequest.facts``, a
+``SceneFacts``; built from ``objects`` when absent): S is the rule's action, R its reasoning. When it explains
+an expert label it keeps the older behaviour: it looks at the critical objects (ego frame: x forward, y left,
+metres), the ego speed (m/s) and the navigation command, picks the governing traffic rule (``RULES``) and fills
+a template (:meth:`AnalyticTeacher.decide` documents the priority it explains with).
 """
 
 from __future__ import annotations
@@ -35,14 +39,26 @@ from workbench.logs.schema import META_ACTIONS, Object
 #: Traffic rules a reasoning may cite (key -> the sentence used in reasonings and in the system prompt).
 RULES: dict[str, str] = {
     "keep_lane": "Keep your lane and follow the navigation command unless a hazard requires otherwise.",
-    "safe_gap": "Keep a safe time gap (at least 2 s) to the vehicle ahead in your lane.",
+    "safe_gap": "Keep a safe time gap (at least 2 s) to the vehicle ahead in your lane, and slow down when the time "
+                "to collision with it is under 6 s.",
     "yield_pedestrian": "Yield to pedestrians and cyclists on or about to enter your path.",
-    "yield_crossing": "Yield to vehicles crossing or entering your path at intersections and roundabouts.",
-    "red_light": "Stop at a red or yellow traffic light before the stop line.",
-    "stop_sign": "Stop at a stop sign, then proceed only when the way is clear.",
-    "speed_limit": "Do not exceed the speed limit; drive near it when the road is clear.",
+    "yield_crossing": "Yield to vehicles crossing or entering your path at intersections and roundabouts: slow down "
+                      "when one passes close to you within 5 s, stop when within 2 s.",
+    "red_light": "Stop at a red or yellow traffic light before the stop line: slow down on the approach and brake "
+                 "to a standstill once stopping short of it needs 2 m/s² or more.",
+    "stop_sign": "Stop at a stop sign (brake to a standstill once stopping short of it needs 2 m/s² or more), then "
+                 "proceed only when the way is clear.",
+    "speed_limit": "Do not exceed the speed limit by more than 1 m/s; drive near it when the road is clear (no "
+                   "vehicle ahead within a 3 s time gap or a 10 s time to collision).",
     "safe_lane_change": "Change lanes only when the target lane is clear beside and behind you.",
     "smooth_speed": "Adapt your speed smoothly to the road and the traffic flow ahead.",
+    "obstacle": "Never drive into a stopped or crashed vehicle, an obstacle or a road user in your lane: pass it "
+                "through a free lane while it is at least 1.5 s away, else slow down and brake to a standstill once "
+                "stopping short of it needs 2 m/s² or more (braking is limited to 6 m/s²); standing within 10 m "
+                "of it, hold.",
+    "overtake": "Overtake a vehicle ahead that is at least 2 m/s slower than your target speed and within a 3 s time "
+                "gap: on the left, else on the right, only through a lane that is free ahead and behind.",
+    "route_lane_change": "Change lanes where the route requires it (merge, exit) once the target lane is free.",
 }
 
 #: Human-readable names of the meta-actions, used in templates.
@@ -74,6 +90,7 @@ class TeachRequest:
     command: str | None = None  # one of NAV_COMMANDS
     speed_limit_mps: float | None = None  # when the source knows it
     crashed: bool = False  # the frame is (or leads to) an accident; reflection requests set it
+    facts: Any = None  # the frame's workbench.runtime.facts.SceneFacts (what D states), when known
     context: dict[str, Any] = field(default_factory=dict)  # anything else (e.g. reflection history)
 
 
@@ -87,6 +104,7 @@ class TeachResult:
     raw: str = ""  # the teacher's raw text (LLM output); the analytic teacher leaves it empty
     rule: str | None = None  # key of RULES the reasoning cites, when known
     error: str | None = None  # why it failed
+    rule_id: str | None = None  # the row of the rule table that decided (workbench.runtime.rules), when one did
 
 
 @runtime_checkable
@@ -292,6 +310,8 @@ class AnalyticTeacher:
         return " ".join(parts)
 
     def teach_one(self, req: TeachRequest) -> TeachResult:
+        if req.expert_decision is None:
+            return self._decide_by_rules(req)
         decision, rule, obj = self.decide(req)
         if req.expert_decision is not None:
             if req.expert_decision not in META_ACTIONS:
@@ -302,6 +322,23 @@ class AnalyticTeacher:
                 decision = req.expert_decision
                 rule, obj = self._rule_for(req, decision, rule, obj)
         return TeachResult(self.explain(req, decision, rule, obj), decision, rule=rule)
+
+    def _decide_by_rules(self, req: TeachRequest) -> TeachResult:
+        """S and R from the rule table on the request's facts (or facts of its objects)."""
+        # Imported here: runtime.rules reads this module's RULES / ACTION_WORDS (until they move to the runtime layer).
+        from workbench.runtime.facts import facts_from_frame
+        from workbench.runtime.rules import decide
+
+        facts = req.facts
+        if facts is None:
+            from workbench.logs.schema import Ego, Frame
+
+            frame = Frame(req.id, 0, 0, ego=Ego(speed=req.speed_mps, velocity=(req.speed_mps, 0.0)),
+                          command=req.command, objects=list(req.objects),
+                          extras={} if req.speed_limit_mps is None else {"speed_limit_mps": req.speed_limit_mps})
+            facts = facts_from_frame(frame)
+        d = decide(facts)
+        return TeachResult(d.reasoning, d.action, rule=d.traffic_rule, rule_id=d.rule_id)
 
     def _rule_for(self, req: TeachRequest, decision: str, rule: str, obj: Object | None) -> tuple[str, Object | None]:
         """The rule (and object) that best explains an expert decision the teacher would not have chosen."""

@@ -1,0 +1,1 @@
+"""The runtime layer shared by builders, training, export and the runner."""
