@@ -212,6 +212,17 @@ def _object_fact(o, frame: Frame, cfg: FactsConfig, policy: CriticalObjectPolicy
                       round(closing, 1), stopped, crashed, None if conflict is None else round(conflict, 1))
 
 
+def object_fact(o, frame: Frame, cfg: FactsConfig | None = None) -> ObjectFact | None:
+    """The :class:`ObjectFact` of one object of ``frame`` (None without a 3-D box)."""
+    cfg = cfg or FactsConfig()
+    return _object_fact(o, frame, cfg, _policy(cfg))
+
+
+def _policy(cfg: FactsConfig) -> CriticalObjectPolicy:
+    return CriticalObjectPolicy(require_box_2d=False, lane_half_width_m=cfg.lane_half_width_m,
+                                adjacent_lane_m=cfg.adjacent_lane_m, stationary_speed_mps=cfg.stopped_speed_mps)
+
+
 def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfig) -> LaneFacts:
     mine = [o for o in objs if o.lane == f"{side}_lane"]
     given = frame.extras.get("adjacent_lanes")
@@ -247,8 +258,7 @@ def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfi
 def facts_from_frame(frame: Frame, cfg: FactsConfig | None = None) -> SceneFacts:
     """The :class:`SceneFacts` of one frame (see the module docstring for every definition)."""
     cfg = cfg or FactsConfig()
-    policy = CriticalObjectPolicy(require_box_2d=False, lane_half_width_m=cfg.lane_half_width_m,
-                                  adjacent_lane_m=cfg.adjacent_lane_m, stationary_speed_mps=cfg.stopped_speed_mps)
+    policy = _policy(cfg)
     v = round(max(float(frame.ego.speed), 0.0), 1)
     objs = [f for f in (_object_fact(o, frame, cfg, policy) for o in frame.objects
                         if o.category not in CONTROLS and o.category != "traffic_sign") if f is not None]
@@ -385,9 +395,10 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
 
 FACT_FEATURES: tuple[str, ...] = (
     "speed_mps", "limit_known", "over_limit_mps", "lead", "lead_gap_m", "lead_closing_mps", "lead_time_gap_s",
-    "lead_ttc_s", "lead_stopped", "obstacle", "obstacle_gap_m", "stop_need_mps2", "left_exists", "left_free",
+    "lead_ttc_s", "lead_stopped", "lead_speed_mps", "lead_below_target_mps", "obstacle", "obstacle_gap_m",
+    "obstacle_time_gap_s", "stop_need_mps2", "left_exists", "left_free",
     "right_exists", "right_free", "left_ahead_gap_m", "left_ahead_speed_mps", "right_ahead_gap_m",
-    "right_ahead_speed_mps", "crossing_conflict_s", "oncoming_conflict_s", "light_red", "light_need_mps2",
+    "right_ahead_speed_mps", "left_gain_mps", "left_gain_m", "right_gain_mps", "right_gain_m", "crossing_conflict_s", "oncoming_conflict_s", "light_red", "light_need_mps2",
     *(f"cmd_{c}" for c in NAV_COMMANDS))
 _BIG = 999.0
 
@@ -411,14 +422,22 @@ def facts_vector(d: dict) -> list[float]:
         return [float(lf["exists"] is True), float(lf["free"]), fin(a["gap_m"] if a else None),
                 fin(a["speed_mps"] if a else None)]
     left, right = lane("left"), lane("right")
+
+    def gain(side):  # how much faster / farther the target lane's vehicle ahead is than the lead (overtaking)
+        a = d[side]["ahead"]
+        if lead is None:
+            return [0.0, 0.0]
+        return [_BIG if a is None else a["speed_mps"] - lead["speed_mps"], _BIG if a is None else a["gap_m"] - lead["gap_m"]]
     conflicts = [o["conflict_ttc_s"] for o in d["crossing"] if o["conflict_ttc_s"] is not None]
     onc = [o["conflict_ttc_s"] for o in d["oncoming"] if o["conflict_ttc_s"] is not None]
     light = d["light"]
     return [v, float(lim is not None), (v - lim) if lim is not None else 0.0, float(lead is not None),
             fin(lead["gap_m"] if lead else None), lead["closing_mps"] if lead else 0.0,
             fin(round(lead["gap_m"] / v, 1) if lead and v > 0.5 else None), fin(ttc(lead)), float(bool(lead and lead["stopped"])),
-            float(obs is not None), fin(obs["gap_m"] if obs else None), fin(d["stop_need_mps2"]),
-            left[0], left[1], right[0], right[1], left[2], left[3], right[2], right[3],
+            fin(lead["speed_mps"] if lead else None), ((lim if lim is not None else v) - lead["speed_mps"]) if lead else -_BIG,
+            float(obs is not None), fin(obs["gap_m"] if obs else None),
+            fin(round(obs["gap_m"] / v, 1) if obs and v > 0.5 else None), fin(d["stop_need_mps2"]),
+            left[0], left[1], right[0], right[1], left[2], left[3], right[2], right[3], *gain("left"), *gain("right"),
             fin(min(conflicts) if conflicts else None), fin(min(onc) if onc else None),
             float(bool(light and light["state"] in ("red", "yellow", "stop"))), fin(light["stop_need_mps2"] if light else None),
             *(float(d["command"] == c) for c in NAV_COMMANDS)]

@@ -91,7 +91,11 @@ def test_reflect_episode_prompt_and_corrections():
         f.extras["reasoning"] = "Go."
     rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
     assert all(q["decision"] == "AC" and q["agent"] for q in rows[0]["queue"])
-    assert len(rows) - 1 == len(rows[0]["queue"])  # accelerating into the lead car is always wrong
+    # Accelerating into the lead car is always wrong, but 1 s before the crash (10 m behind a car 5.5 m/s
+    # slower) not even 6 m/s² braking avoids it: that frame gets no correction.
+    assert [c["extras"]["seconds_before_accident"] for c in rows[1:]] == [5.0, 4.0, 3.0, 2.0]
+    assert rows[1]["extras"]["earliest_avoidable"] and not rows[2]["extras"]["earliest_avoidable"]
+    assert all(c["extras"]["reflection_physics"]["required_decel_mps2"] <= 6.0 for c in rows[1:])
     assert reflect_episode(synthetic_episode("ok", 20), "ds", "train", cfg, {}, AnalyticTeacher()) == []
     # A non-action "decision" (the simulator logs the policy name there) is ignored, not a hole in the queue.
     for f in ep.frames:
@@ -159,7 +163,61 @@ def test_corrected_reasoning_does_not_know_the_future():
     prompt, corrected = rows[0], rows[1:]
     assert corrected
     for c in corrected:
-        assert "collision" not in c["reasoning"] and "accident" not in c["reasoning"]
+        assert "a collision" not in c["reasoning"] and "accident" not in c["reasoning"]
         assert c["reasoning"].endswith(f"({c['decision']}).") and "Rule: " in c["reasoning"]
         assert "which led to the accident" in c["extras"]["reflection_note"]
         assert f"Reflection: {c['extras']['reflection_note']} {c['reasoning']}" in prompt["reference"]
+
+
+def _straight_episode(v0, obstacle_x, seconds, *, hz=2.0, left_free=False, crash_at=None):
+    """Ego at v0 m/s along world x (never braking) towards a crashed car standing at world x = obstacle_x;
+    frames at ``hz``; the last frame is the crash. With ``left_free`` the left lane is known and empty."""
+    from workbench.logs.schema import Episode
+
+    frames = []
+    n = int(seconds * hz)
+    for i in range(n + 1):
+        x = v0 * i / hz if crash_at is None else crash_at - v0 * (n - i) / hz
+        car = Object("c", "car", Box3D((obstacle_x - x, 0.0, 0.75), (5.0, 2.0, 1.5)), attributes=["vehicle.crashed"],
+                     lane_relation="ego_lane")
+        extras = {"speed_limit_mps": v0, "adjacent_lanes": {"left": left_free, "right": False}}
+        frames.append(Frame("s", i, int(i * 1e6 / hz), ego=Ego(position=(x, 0.0, 0.0), speed=v0, velocity=(v0, 0.0)),
+                            objects=[car] if obstacle_x - x <= 70.0 else [], command="LANE_FOLLOW",
+                            meta_action="IDLE", crashed=i == n, extras=extras))
+    return Episode("s", "sim", "straight", hz, frames)
+
+
+def test_corrections_respect_the_braking_bound():
+    # 20 m/s towards a crashed car, crash after 12 s; D states it from a 60 m gap (t-3 s). Stopping from 20 m/s
+    # takes 33 m at 6 m/s², so t-3 s (60 m) and t-2 s (40 m) can be corrected, t-1 s (20 m) cannot.
+    ep = _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9)
+    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    prompt, corrected = rows[0], rows[1:]
+    assert len(prompt["queue"]) == 10 and prompt["queue_complete"]
+    assert corrected, "the car is seen at 60 m: braking at <= 6 m/s² can stop the ego"
+    for c in corrected:
+        gap = 20.0 * c["extras"]["seconds_before_accident"]  # bumper gap at that frame
+        assert c["extras"]["reflection_physics"]["required_decel_mps2"] <= 6.0
+        assert 20.0 ** 2 / (2 * 6.0) < gap, "a STOP the brakes cannot deliver is no correction"
+        assert c["decision"] == "STOP" and c["extras"]["original_decision"] == "IDLE"
+        assert "In my way is a crashed car" in c["reasoning"] and "a crashed car" in c["description"]
+    assert [c["extras"]["seconds_before_accident"] for c in corrected] == [3.0, 2.0]
+    assert corrected[0]["extras"]["earliest_avoidable"]
+    # A free left lane is taken (the rule table's evade row) while the car is >= 1.5 s away.
+    ep = _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9, left_free=True)
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    assert [c["decision"] for c in rows[1:]] == ["LCL", "LCL"] and "Left lane: no vehicle within range" in rows[1]["reasoning"]
+
+
+def test_short_episode_says_so_and_unavoidable_accidents_are_not_corrected():
+    ep = _straight_episode(25.0, 40.0, 1.5, crash_at=40.0 - 4.9)  # 37 m of room at 25 m/s: nothing avoids it
+    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    prompt = rows[0]
+    assert len(rows) == 1 and len(prompt["queue"]) == 1 and not prompt["queue_complete"]
+    assert "only 1 of 10 frames" in prompt["queue_note"] and prompt["queue_note"] in prompt["messages"][1]["content"]
+    assert prompt["reference"].startswith("No queued decision could have avoided the accident")
+    # The queued frame carries D, R and S: the bank's D, the executed IDLE and a reasoning (never empty).
+    q = prompt["queue"][0]
+    assert q["description"] and q["reasoning"] and q["decision"] == "IDLE"

@@ -59,6 +59,7 @@ import numpy as np
 from workbench.builders.describe import CriticalObjectPolicy, critical_contexts
 from workbench.builders.labels import LabelConfig, label_episode
 from workbench.builders.memory.fewshot import FewShotConfig
+from workbench.builders.memory.quality import memory_quality
 from workbench.builders.memory.record import Experience, SourceRef
 from workbench.builders.memory.reflection import ReflectionConfig
 from workbench.builders.memory.teachers import TeachRequest, TeachResult, get_teacher
@@ -523,6 +524,7 @@ def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os
         from workbench.builders.memory.reflection import write_reflection
 
         stats["reflection"] = write_reflection(reflections, out / "reflection")
+    stats["quality"] = memory_quality(bank.experiences)
     if cfg.fewshot.enabled:
         from workbench.builders.memory.fewshot import build_fewshot
 

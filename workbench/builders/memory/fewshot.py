@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from workbench.builders.memory.quality import fewshot_agreement
 from workbench.builders.memory.record import Experience
 from workbench.builders.memory.teachers import ACTION_WORDS, RULES
 from workbench.config import save_config
@@ -98,8 +99,10 @@ def usable(e: Experience, include_accidents: bool = False) -> bool:
     return e.decision is not None and not e.teacher.get("failed") and (include_accidents or e.outcome == "ok")
 
 
-def retrieve_fewshot(bank: MemoryBank, queries: list[Experience], cfg: FewShotConfig) -> list[tuple[list[int], list[float]]]:
-    """For each query, (bank row indices of its exemplars, scores); see the module docstring for exclusions."""
+def retrieve_fewshot(bank: MemoryBank, queries: list[Experience], cfg: FewShotConfig,
+                     info: dict | None = None) -> list[tuple[list[int], list[float]]]:
+    """For each query, (bank row indices of its exemplars, scores); see the module docstring for exclusions.
+    ``info`` (when given) receives ``key``: the name of the retrieval key used."""
     from workbench.builders.memory.retrieval import Retriever, group_of, make_key
 
     if cfg.tokens is not None:
@@ -107,6 +110,8 @@ def retrieve_fewshot(bank: MemoryBank, queries: list[Experience], cfg: FewShotCo
 
         bank.attach_tokens(np.load(cfg.tokens))  # rows aligned with bank.jsonl
     key = make_key(cfg.key, bank.tokens, batch_size=cfg.batch_size)
+    if info is not None:
+        info["key"] = key.name
     pool_rows = [i for i, e in enumerate(bank.experiences) if e.split in cfg.pool_splits and usable(e)]
     if not pool_rows or cfg.k == 0:
         return [([], []) for _ in queries]
@@ -136,7 +141,8 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     queries = [e for e in bank.experiences if usable(e, cfg.include_accidents)]
-    found = retrieve_fewshot(bank, queries, cfg)
+    used: dict = {}
+    found = retrieve_fewshot(bank, queries, cfg, used)
     by_split: dict[str, list[dict]] = {}
     short = 0
     for q, (rows, scores) in zip(queries, found, strict=True):
@@ -152,5 +158,8 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
                      "system_tag": "system"}}
     (out / "dataset_info.json").write_text(json.dumps(info, indent=1))
     save_config(cfg, out / "config.yaml")
+    # Do the exemplars share the query's decision? (per retrieval key; the only key of this build)
+    agree = fewshot_agreement(queries, [[bank.experiences[j] for j in rows] for rows, _ in found])
     return {"examples": {s: len(r) for s, r in sorted(by_split.items())}, "k": cfg.k, "fewer_than_k": short,
-            "skipped_queries": len(bank) - len(queries)}
+            "skipped_queries": len(bank) - len(queries), "key": used.get("key"),
+            "exemplar_decisions": {used.get("key") or cfg.key: agree}}

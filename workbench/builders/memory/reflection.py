@@ -9,28 +9,38 @@ For the first crashed frame of an episode (``Frame.crashed``) at time t_c:
 2. **Prompt** (a) for the slow system: a ``messages`` list (system + user) that lists the queue, names the
    collision and asks which decisions were wrong and what the corrected reasoning and decision are, plus a
    ``reference`` answer from the analytic correction below.
-3. **Corrected memories** (b) R_n / S_n, analytic: the collision object is ``extras["collision_track_id"]`` of the
-   crash frame, else the nearest object there. For each queued frame (ego frame: x forward, y left; v the ego
-   speed in m/s; stopping need = v²/(2·``comfort_decel_mps2``) + ``margin_m``), see :func:`safe_action`:
+3. **Corrected memories** (b) R_n / S_n, analytic, checked against the physics: the collision object is
+   ``extras["collision_track_id"]`` of the crash frame, else the object marked ``vehicle.crashed`` there, else the
+   nearest one. For each queued frame where that object is seen (:func:`avoiding_action`):
 
-   * a lane change (original LCL/LCR) towards the object's side (|y| > ``lane_half_width_m``) -> ``IDLE``
-     (abort the change);
-   * object ahead in the ego lane: ``STOP`` when the gap to its rear <= the stopping need or
-     <= ``stop_distance_m``, otherwise ``DC``;
-   * object ahead off the ego lane (it later entered the path): the same test on the box-to-box clearance
-     (rule ``yield_crossing`` for vehicles);
-   * object beside (overlapping the ego's length) -> ``DC``;
-   * object behind: ``IDLE`` when the original was DC/STOP and the follower was within its
-     ``follower_headway_s`` time gap (do not brake into a follower); otherwise the original stands;
-   * object not in the frame (or unknown): ``DC`` when moving, else ``STOP``.
+   * it is ahead: **braking** is tested on the logged future. The ego brakes at a constant a from this frame
+     (v t - a t²/2, never reversing); the object moves as logged up to the crash (its positions projected on the
+     ego's heading of this frame) and stands at its crash position afterwards. ``required_decel`` is the least a
+     that keeps a positive bumper gap throughout; braking avoids the accident only when it is within
+     ``max_brake_mps2`` (6 m/s², the simulator's bound): a STOP at 25 m/s with the obstacle closer than the
+     54 m it takes is no correction. The correction is ``STOP`` when the object stands (stopped / crashed in this
+     frame, or slower than 0.5 m/s just before the crash) — the ego must come to a standstill behind it — else
+     ``DC``. A **lane change** (left first, as in the rule table) avoids it when the object is in the ego lane,
+     that lane is free (``runtime.facts``) and the object is at least the rule table's ``evade_min_time_s`` away;
+     it is preferred to braking, like the table's ``evade_*`` rows.
+   * it is beside or behind: an original LCL/LCR towards its side -> ``IDLE`` (abort the change); rear-ended while
+     braking with the follower inside its ``follower_headway_s`` -> ``IDLE`` (:func:`safe_action`).
 
-   An original decision at least as cautious as the safe one (STOP > DC > IDLE/LCL/LCR > AC) is kept: a STOP
-   is never "corrected" to DC. A corrected memory is written only where the safe action differs from the
-   original S. Its reasoning R_n is about the scene (present tense, no mention of the later collision, since
-   it trains and prompts the fast system); the look-back sentence is in ``extras["reflection_note"]`` and in
-   the prompt's ``reference``. It is an ``Experience`` with ``origin="reflection"``, ``outcome="ok"``, id
-   ``<original id>#reflection`` and ``extras`` naming the original decision, the accident frame and the
-   seconds before it.
+   Corrections are written from the **earliest** queued frame at which an avoiding action exists on (the first
+   carries ``extras["earliest_avoidable"]``), for each frame whose original decision differs. Frames where no
+   action would have avoided it get none, and the prompt's ``reference`` says so. R_n states only facts D holds
+   (the fact sentences of ``runtime.facts``), the traffic rule and the decision — present tense, no mention of
+   the later collision; the physics (required deceleration) is in ``extras["reflection_physics"]`` and in the
+   reference's look-back note. It is an ``Experience`` with ``origin="reflection"``, ``outcome="ok"``, id
+   ``<original id>#reflection`` and ``extras`` naming the original decision, the accident frame and the seconds
+   before it.
+
+The queue entry of a frame is the agent's own D / R / S when it logged a reasoning with its decision; else the
+bank's D, with the decision that was executed (the frame's logged policy decision, else its ``meta_action``, else
+the expert label the bank recorded) and the
+bank's R when the bank's S is that decision, else a sentence saying no reasoning was logged. A queue shorter than
+``m`` (the episode starts less than m seconds before the accident) says so in the prompt row
+(``queue_note``).
 """
 
 from __future__ import annotations
@@ -64,6 +74,7 @@ class ReflectionConfig:
     stop_distance_m: float = 8.0
     lane_half_width_m: float = 1.75
     follower_headway_s: float = 2.0  # a follower closer than its speed x this makes braking the wrong action
+    max_brake_mps2: float = 6.0  # the deceleration bound a braking correction must stay within
     reasoning_key: str = "reasoning"  # frame.extras keys of the agent's own R / S
     decision_key: str = "decision"
 
@@ -176,19 +187,182 @@ def _keep_cautious(original: str | None, new: str, rule: str, why: str) -> tuple
     return new, rule, why
 
 
+def _world_xy(frame: Frame, obj: Object) -> tuple[float, float]:
+    """World (x, y) of an object's box centre from the ego pose of its frame."""
+    h = frame.ego.heading
+    x, y = obj.box.center[0], obj.box.center[1]
+    return (frame.ego.position[0] + x * math.cos(h) - y * math.sin(h),
+            frame.ego.position[1] + x * math.sin(h) + y * math.cos(h))
+
+
+def _object_track(frames: list[Frame], j: int, crash: int, tid: str) -> list[tuple[float, float]]:
+    """(t - t_j in s, bumper gap along the heading of frame j in m) of track ``tid`` from frame j to the crash."""
+    f0 = frames[j]
+    h = f0.ego.heading
+    out = []
+    for f in frames[j:crash + 1]:
+        o = next((o for o in f.objects if o.track_id == tid and o.box is not None), None)
+        if o is None:
+            continue
+        wx, wy = _world_xy(f, o)
+        along = (wx - f0.ego.position[0]) * math.cos(h) + (wy - f0.ego.position[1]) * math.sin(h)
+        out.append(((f.timestamp_us - f0.timestamp_us) / 1e6, along - o.box.size[0] / 2 - _EGO_HALF_LENGTH_M))
+    return out
+
+
+def _ego_travel(v: float, a: float, t: float) -> float:
+    t_stop = v / a if a > 0 else math.inf
+    return v * t - a * t * t / 2 if t < t_stop else v * v / (2 * a)
+
+
+def braking_avoids(v_mps: float, track: list[tuple[float, float]], decel_mps2: float) -> bool:
+    """Whether braking at ``decel_mps2`` from now keeps a positive gap to an object moving as ``track`` (then
+    standing at its last position: the crash)."""
+    if not track:
+        return False
+    if any(gap - _ego_travel(v_mps, decel_mps2, t) <= 0 for t, gap in track):
+        return False
+    return track[-1][1] - _ego_travel(v_mps, decel_mps2, math.inf) > 0
+
+
+def required_decel(v_mps: float, track: list[tuple[float, float]], max_mps2: float) -> float | None:
+    """The least constant deceleration (m/s², 0.05 resolution) that avoids the object; None above ``max_mps2``."""
+    if not braking_avoids(v_mps, track, max_mps2):
+        return None
+    lo, hi = 0.0, max_mps2
+    while hi - lo > 0.05:
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if braking_avoids(v_mps, track, mid) else (mid, hi)
+    return round(hi, 2)
+
+
+def avoiding_action(frames: list[Frame], j: int, crash: int, tid: str | None, original: str | None,
+                    cfg: ReflectionConfig) -> tuple[str, str, dict] | None:
+    """``(action, rule_id, physics)`` that would have avoided the collision from queued frame ``j`` (module
+    docstring), or None when the object is not seen there or nothing would have avoided it."""
+    from workbench.runtime.facts import facts_from_frame, object_fact, time_gap_s
+    from workbench.runtime.rules import RuleConfig
+
+    f = frames[j]
+    obj = next((o for o in f.objects if o.track_id == tid and o.box is not None), None) if tid else None
+    if obj is None:
+        return None
+    of = object_fact(obj, f)
+    facts = facts_from_frame(f)
+    v = facts.ego_speed_mps
+    if not _stated(facts, tid):
+        return None  # D does not state it (out of range): a correction could not cite it
+    if of.position != "ahead":
+        new, rule, why = safe_action(f, obj, original, cfg)
+        return (new, "abort_lane_change" if rule == "safe_lane_change" else "keep_lane", {"why": why}) \
+            if why else None
+    if of.lane == "ego_lane":
+        for side in ("left", "right"):
+            tg = time_gap_s(of, v)
+            if facts.lane(side).free and (tg is None or tg >= RuleConfig().evade_min_time_s):
+                return ("LCL" if side == "left" else "LCR"), f"evade_{side}", {"lane_free": side}
+    need = required_decel(v, _object_track(frames, j, crash, tid), cfg.max_brake_mps2)
+    if need is None:
+        return None
+    physics = {"required_decel_mps2": need, "max_brake_mps2": cfg.max_brake_mps2,
+               "stopping_distance_m": round(v * v / (2 * cfg.max_brake_mps2), 1)}
+    # STOP only where the rule table's own facts call for a standstill now (an obstacle that needs >= 2 m/s²),
+    # so the corrected S agrees with what D states; farther out, slowing down (DC) is the correction.
+    standing = facts.obstacle is not None and facts.obstacle.track_id == tid
+    if standing and (facts.stop_need_mps2 or 0.0) >= RuleConfig().stop_brake_mps2:
+        return "STOP", "obstacle_stop", physics
+    return "DC", ("obstacle_approach" if standing else "headway"), physics
+
+
+def _stated(facts: Any, tid: str) -> bool:
+    """Whether D (``describe_facts``) names the object ``tid``."""
+    named = [facts.lead, facts.obstacle, *facts.crossing, *facts.oncoming, *facts.stationary]
+    named += [x for lf in (facts.left, facts.right) for x in (lf.ahead, lf.behind, lf.beside)]
+    return any(o is not None and o.track_id == tid for o in named)
+
+
+def _corrected_reasoning(f: Frame, tid: str, action: str, rule_id: str) -> tuple[str, str]:
+    """(R_n, traffic-rule key): the facts D states about the object and the lanes, the rule and the decision."""
+    from workbench.runtime.facts import facts_from_frame, fmt_mps, lane_sentence, object_fact
+
+    facts = facts_from_frame(f)
+    obj = next(o for o in f.objects if o.track_id == tid)
+    of = object_fact(obj, f)
+    speed = f"I drive at {fmt_mps(facts.ego_speed_mps)}."
+    if action in ("LCL", "LCR"):
+        side = "left" if action == "LCL" else "right"
+        if rule_id.startswith("evade"):
+            why, rule = f"In my way is {of.phrase()}. {speed} {lane_sentence(facts.lane(side))}", "obstacle"
+        else:
+            why, rule = f"{of.phrase()[0].upper()}{of.phrase()[1:]}. {speed}", "safe_lane_change"
+    elif action == "IDLE":
+        why = f"{of.phrase()[0].upper()}{of.phrase()[1:]}. {speed}"
+        rule = "safe_lane_change" if rule_id == "abort_lane_change" else "keep_lane"
+    else:
+        lead = facts.lead if facts.lead is not None and facts.lead.track_id == tid else None
+        from workbench.runtime.facts import lead_sentence, obstacle_sentence
+
+        if facts.obstacle is not None and facts.obstacle.track_id == tid:
+            why = f"In my way is {obstacle_sentence(facts)}. {speed}"
+        elif lead is not None:
+            why = f"The lead vehicle is {lead_sentence(facts)}. {speed}"
+        else:
+            why = f"{of.phrase()[0].upper()}{of.phrase()[1:]}, at {fmt_mps(of.speed_mps)}. {speed}"
+        rule = ("obstacle" if facts.obstacle is not None and facts.obstacle.track_id == tid
+                else "safe_gap" if of.lane == "ego_lane" else "yield_crossing")
+    return f"{why} Rule: {RULES[rule]} Therefore I should {ACTION_WORDS[action]} ({action}).", rule
+
+
 def _queue_entry(frame: Frame, row: dict | None, cfg: MemoryConfig) -> dict:
+    """D / R / S of a queued frame (module docstring: the agent's own when it logged a reasoning, else the bank's
+    D and R with the executed decision)."""
     rc = cfg.reflection
     d = frame.extras.get(cfg.description_key)
     r = frame.extras.get(rc.reasoning_key)
     s = frame.extras.get(rc.decision_key)
-    if isinstance(s, str) and s in META_ACTIONS:
+    executed = s if isinstance(s, str) and s in META_ACTIONS else frame.meta_action
+    if isinstance(s, str) and s in META_ACTIONS and isinstance(r, str) and r.strip():
         return {"id": row["id"] if row else None, "description": d if isinstance(d, str) else (row or {}).get("description", ""),
-                "ego_text": (row or {}).get("ego_text", ""), "reasoning": r if isinstance(r, str) else "",
-                "decision": s, "agent": True}
+                "ego_text": (row or {}).get("ego_text", ""), "reasoning": r, "decision": s, "agent": True}
     if row is None:
         return {}
+    executed = executed or row.get("expert_action")
+    if executed is None or executed == row["decision"]:
+        return {"id": row["id"], "description": row["description"], "ego_text": row["ego_text"],
+                "reasoning": row["reasoning"], "decision": row["decision"], "agent": False}
+    who = "the driving policy" if isinstance(s, str) and s in META_ACTIONS else "the expert driver"
     return {"id": row["id"], "description": row["description"], "ego_text": row["ego_text"],
-            "reasoning": row["reasoning"], "decision": row["decision"], "agent": False}
+            "reasoning": f"No reasoning was logged: {who} chose {executed} ({ACTION_WORDS[executed]}).",
+            "decision": executed, "agent": False, "teacher_decision": row["decision"]}
+
+
+def _queue(ep: Episode, crash: int, dataset: str, split: str, cfg: MemoryConfig, rows_by_index: dict[int, dict],
+           teacher: Any) -> list[tuple[int, dict]]:
+    from workbench.builders.labels import label_episode
+    from workbench.builders.memory.bank import experience_id, frame_request, make_experience
+
+    rc = cfg.reflection
+    frames = ep.frames
+    experts = None
+    entries = []
+    for j in accident_queue(frames, crash, rc.m, rc.hz):
+        f = frames[j]
+        row = rows_by_index.get(f.index)
+        if row is None:
+            experts = experts or label_episode(frames, cfg.labels)
+            req, origin = frame_request(f, experience_id(dataset, ep.episode_id, f.index), cfg, experts[j])
+            row = make_experience(req, teacher.teach([req])[0], f, source=ep.source, split=split,
+                                  teacher_name=teacher.name, description_origin=origin,
+                                  expert_action=experts[j]).to_dict()
+        e = _queue_entry(f, row, cfg)
+        if not e:
+            continue
+        e.update(frame_index=f.index, seconds_before=round((frames[crash].timestamp_us - f.timestamp_us) / 1e6, 3))
+        if e.get("id") is None:
+            e["id"] = experience_id(dataset, ep.episode_id, f.index)
+        e["ego_text"] = e["ego_text"] or (row or {}).get("ego_text", "")
+        entries.append((j, e))
+    return entries
 
 
 def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, rows_by_index: dict[int, dict],
@@ -198,49 +372,33 @@ def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, ro
     ``rows_by_index`` maps frame index -> the bank row (``Experience.to_dict()``) made from it; queued frames the
     bank skipped (``stride``) are described here with ``teacher``.
     """
-    from workbench.builders.labels import label_episode
-    from workbench.builders.memory.bank import experience_id, frame_request, make_experience
-
     rc = cfg.reflection
     frames = ep.frames
     crash = next((i for i, f in enumerate(frames) if f.crashed), None)
     if crash is None:
         return []
-    queue = accident_queue(frames, crash, rc.m, rc.hz)
+    entries = _queue(ep, crash, dataset, split, cfg, rows_by_index, teacher)
     obj = collision_object(frames[crash])
     tid = None if obj is None else obj.track_id
-    experts = None
-    entries = []
-    for j in queue:
-        f = frames[j]
-        row = rows_by_index.get(f.index)
-        if row is None and f.extras.get(rc.decision_key) not in META_ACTIONS:
-            experts = experts or label_episode(frames, cfg.labels)
-            req, origin = frame_request(f, experience_id(dataset, ep.episode_id, f.index), cfg, experts[j])
-            row = make_experience(req, teacher.teach([req])[0], f, source=ep.source, split=split,
-                                  teacher_name=teacher.name, description_origin=origin).to_dict()
-        e = _queue_entry(f, row, cfg)
-        if not e:
-            continue
-        e.update(frame_index=f.index, seconds_before=round((frames[crash].timestamp_us - f.timestamp_us) / 1e6, 3))
-        if e.get("id") is None:
-            e["id"] = experience_id(dataset, ep.episode_id, f.index)
-        e["ego_text"] = e["ego_text"] or (row or {}).get("ego_text", "")
-        entries.append((f, e))
     out: list[dict] = []
-    answers = []
-    for f, e in entries:
-        fo = next((o for o in f.objects if o.track_id == tid), None) if tid is not None else None
-        new, rule, why = safe_action(f, fo, e["decision"], rc)
+    answers, started = [], False
+    for j, e in entries:
+        found = avoiding_action(frames, j, crash, tid, e["decision"], rc)
+        if found is None:
+            continue
+        new, rule_id, physics = found
+        first = not started
+        started = True
         if new == e["decision"]:
             continue
-        orig = e["decision"]
-        # R_n reads as a reasoning about the scene itself (the fast system cannot know the future); the
-        # look-back ("I chose X, which led to the accident") is the slow system's, kept in the reference answer.
-        reasoning = (f"{why}. My speed is {f.ego.speed:.1f} m/s. Rule: {RULES[rule]} "
-                     f"Therefore I should {ACTION_WORDS[new]} ({new}).")
+        f, orig = frames[j], e["decision"]
+        reasoning, rule = _corrected_reasoning(f, tid, new, rule_id)
+        how = (f"braking at {physics['required_decel_mps2']:.1f} m/s² (of at most {rc.max_brake_mps2:.0f}) would "
+               "have avoided it" if "required_decel_mps2" in physics else
+               f"the free {physics['lane_free']} lane would have avoided it" if "lane_free" in physics else
+               physics.get("why", ""))
         note = (f"{e['seconds_before']:.0f} s before a collision, I chose {orig} ({ACTION_WORDS.get(orig, orig)}), "
-                "which led to the accident.")
+                f"which led to the accident; {how}.")
         answers.append(f"### t-{e['seconds_before']:.0f}s\n## Reasoning\nReflection: {note} {reasoning}\n"
                        f"## Decision\n{new}")
         exp = Experience(
@@ -248,27 +406,44 @@ def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, ro
             source_ref=SourceRef(ep.source, ep.episode_id, f.index, f.timestamp_us),
             description=e["description"], ego_text=e["ego_text"], reasoning=reasoning, decision=new, outcome="ok",
             origin="reflection", split=split, ego_state=[float(v) for v in ego_state_vector(f)],
-            teacher={"name": "analytic", "rule": rule},
+            teacher={"name": "analytic", "rule": rule, "rule_id": rule_id},
             extras={"reflection_of": e["id"], "original_decision": orig, "reflection_note": note,
-                    "seconds_before_accident": e["seconds_before"],
-                    "accident_frame_index": frames[crash].index, "collision_track_id": tid})
+                    "seconds_before_accident": e["seconds_before"], "earliest_avoidable": first,
+                    "reflection_physics": physics, "accident_frame_index": frames[crash].index,
+                    "collision_track_id": tid})
         exp.validate()
         out.append({"kind": "corrected", **exp.to_dict()})
+    return [_prompt_row(ep, dataset, split, crash, tid, obj, entries, answers, rc, started), *out]
+
+
+def _prompt_row(ep: Episode, dataset: str, split: str, crash: int, tid: str | None, obj: Object | None,
+                entries: list[tuple[int, dict]], answers: list[str], rc: ReflectionConfig, avoidable: bool) -> dict:
+    frames = ep.frames
     hit = "an unknown object" if obj is None else f"a {obj.category.replace('_', ' ')} (track {tid})"
+    short = len(entries) < rc.m
+    note = (f"only {len(entries)} of {rc.m} frames: the episode starts "
+            f"{(frames[crash].timestamp_us - frames[0].timestamp_us) / 1e6:.1f} s before the accident") if short else ""
     lines = [f"The ego vehicle collided with {hit} at frame {frames[crash].index}. "
-             f"The last {len(entries)} decisions before the accident ({rc.hz:g} Hz):"]
+             f"The last {len(entries)} decisions before the accident ({rc.hz:g} Hz)" + (f" ({note})" if note else "")
+             + ":"]
     for _, e in entries:
         lines.append(f"### t-{e['seconds_before']:.0f}s\nScene: {e['description']}\nEgo state: {e['ego_text']}\n"
                      f"## Reasoning\n{e['reasoning']}\n## Decision\n{e['decision']}")
     lines.append("Which decisions led to the accident? Give the corrected reasoning and decision for each.")
-    prompt = {"kind": "prompt", "id": f"{dataset}/{ep.episode_id}/accident@{frames[crash].index}",
-              "dataset": dataset, "episode_id": ep.episode_id, "split": split,
-              "accident_frame_index": frames[crash].index, "collision_track_id": tid,
-              "queue": [e for _, e in entries],
-              "messages": [{"role": "system", "content": REFLECTION_SYSTEM_PROMPT},
-                           {"role": "user", "content": "\n\n".join(lines)}],
-              "reference": "\n\n".join(answers) or "No decision needs correcting."}
-    return [prompt, *out]
+    if answers:
+        reference = "\n\n".join(answers)
+    elif avoidable:
+        reference = "No decision needs correcting."
+    else:
+        reference = ("No queued decision could have avoided the accident: the collision object was not in view, or "
+                     f"neither a free lane nor braking within {rc.max_brake_mps2:.0f} m/s² would have avoided it.")
+    return {"kind": "prompt", "id": f"{dataset}/{ep.episode_id}/accident@{frames[crash].index}",
+            "dataset": dataset, "episode_id": ep.episode_id, "split": split,
+            "accident_frame_index": frames[crash].index, "collision_track_id": tid,
+            "queue": [e for _, e in entries], "queue_complete": not short, "queue_note": note,
+            "messages": [{"role": "system", "content": REFLECTION_SYSTEM_PROMPT},
+                         {"role": "user", "content": "\n\n".join(lines)}],
+            "reference": reference}
 
 
 def write_reflection(rows: list[dict], out_dir: str | os.PathLike) -> dict:

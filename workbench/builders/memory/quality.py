@@ -1,0 +1,177 @@
+"""Checks every memory build writes into ``stats.json["quality"]``: are the records learnable and consistent?
+
+* ``r_ends_in_s``: share of records whose R ends in ``(<S>).`` (must be 1.0).
+* ``r_cites_absent``: share of records whose R cites a number or an object that D does not contain (must be 0.0),
+  with up to 5 ``examples``. :func:`unsupported_mentions` is the check: the traffic-rule sentences (``RULES``,
+  stated in the system prompt) are removed from R first; then every number in R must be a number of D; every
+  object noun (``car``, ``traffic light`` ...) and every ``crashed`` / ``stopped`` qualifier with it must occur in D;
+  every lane named (``left lane`` ...) must occur in D; and a noun with a distance in one clause of R
+  (``a car 23 m ahead``) must have that distance in a clause of D naming that noun.
+* ``heldout``: accuracy of predicting S on **held-out episodes** (``GroupKFold`` over episodes, up to 5 folds,
+  scikit-learn) from (a) the navigation command alone (a decision tree on its one-hot), (b) D's structured facts
+  (a decision tree on ``extras["facts_vector"]``, ``runtime.facts.FACT_FEATURES``; the analytic teacher's S is a
+  function of them — the tree fits them exactly in-sample — so with enough episodes this approaches 1; measured
+  0.89 on 32 simulator episodes, limited by the few boundary cases per rule; single-threaded on purpose:
+  OpenMP-based boosting stalls on a loaded machine), (c) TF-IDF of D + logistic regression, next to ``majority`` (the training
+  folds' most common decision). Each with per-class recall. Reflection records are left out.
+* ``teacher_expert``: where the expert's action is known, the share of agreement overall and per expert class,
+  and the confusion ``{expert: {teacher: n}}``.
+* ``decisions`` / ``rules``: the decision histogram (counts and shares) and the rule-table rows that decided.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from collections.abc import Sequence
+
+from workbench.builders.memory.record import Experience
+from workbench.builders.memory.teachers import RULES
+from workbench.logs.schema import META_ACTIONS, NAV_COMMANDS
+
+_NUM = re.compile(r"(?<![\w.])\d+(?:\.\d+)?")
+_ACTION_END = re.compile(r"\((AC|DC|LCL|LCR|IDLE|STOP)\)\.?\s*$")
+NOUNS = ("car", "truck", "bus", "trailer", "construction vehicle", "emergency vehicle", "motorcycle", "cyclist",
+         "pedestrian", "animal", "traffic cone", "barrier", "debris", "traffic light", "traffic sign", "stop sign")
+_NOUN_RE = re.compile(r"\b(?:(crashed|stopped) )?(" + "|".join(sorted(NOUNS, key=len, reverse=True)) + r")s?\b")
+_LANE_RE = re.compile(r"\b(left|right|ego) lane\b")
+_CLAUSE = re.compile(r";|\.(?=\s|$)")
+_DIST = re.compile(r"(?<![\w.])(\d+) m\b")
+
+
+def ends_in_decision(reasoning: str, decision: str | None) -> bool:
+    m = _ACTION_END.search(reasoning or "")
+    return decision is not None and m is not None and m.group(1) == decision
+
+
+def _strip_rules(text: str) -> str:
+    for r in RULES.values():
+        text = text.replace(r, " ")
+    return text
+
+
+def unsupported_mentions(reasoning: str, description: str) -> list[str]:
+    """What R cites that D does not contain (see the module docstring); empty when R is supported."""
+    r, d = _strip_rules(reasoning).lower(), description.lower()
+    missing = [f"number {n}" for n in sorted(set(_NUM.findall(r)) - set(_NUM.findall(d)))]
+    d_nouns = {(q or "", n) for q, n in _NOUN_RE.findall(d)}
+    for q, n in sorted(set(_NOUN_RE.findall(r))):
+        if (q or "", n) not in d_nouns:
+            missing.append(f"object {(q + ' ' if q else '') + n}")
+    missing += [f"lane {x}" for x in sorted(set(_LANE_RE.findall(r)) - set(_LANE_RE.findall(d)))]
+    d_clauses = _CLAUSE.split(d)
+    for clause in _CLAUSE.split(r):
+        for m in _NOUN_RE.finditer(clause):
+            dist = _DIST.search(clause, m.end())
+            if dist is None:
+                continue
+            noun, metres = m.group(2), dist.group(1)
+            if not any(re.search(rf"\b{noun}\b", c) and re.search(rf"(?<![\w.]){metres} m\b", c) for c in d_clauses):
+                missing.append(f"{noun} at {metres} m")
+    return missing
+
+
+def _recalls(y: Sequence[str], pred: Sequence[str]) -> dict[str, float]:
+    out = {}
+    for c in sorted(set(y)):
+        idx = [i for i, t in enumerate(y) if t == c]
+        out[str(c)] = round(sum(pred[i] == c for i in idx) / len(idx), 4)
+    return out
+
+
+def heldout_accuracy(exps: Sequence[Experience], max_folds: int = 5) -> dict:
+    """Held-out-episode accuracy of S from the command, from D's facts and from D's text (module docstring)."""
+    rows = [e for e in exps if e.decision is not None and e.source_ref is not None and e.origin != "reflection"]
+    groups = [f"{e.source_ref.source}/{e.source_ref.episode_id}" for e in rows]
+    folds = min(max_folds, len(set(groups)))
+    if folds < 2 or len(set(e.decision for e in rows)) < 2:
+        return {"skipped": f"needs >= 2 episodes and >= 2 decisions (have {len(set(groups))}, "
+                           f"{len(set(e.decision for e in rows))})"}
+    import numpy as np
+    from sklearn.feature_extraction.text import TfidfVectorizer
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.model_selection import GroupKFold
+    from sklearn.pipeline import make_pipeline
+    from sklearn.tree import DecisionTreeClassifier
+
+    y = np.array([e.decision for e in rows])
+    cmd = np.array([[float(e.ego_state[k]) if len(e.ego_state) > k else 0.0 for k in range(len(NAV_COMMANDS))]
+                    for e in rows])
+    has_facts = all("facts_vector" in e.extras for e in rows)
+    facts = np.array([e.extras["facts_vector"] for e in rows]) if has_facts else None
+    text = np.array([e.description for e in rows], dtype=object)
+    preds: dict[str, np.ndarray] = {k: np.empty(len(rows), dtype=object) for k in ("majority", "command", "facts",
+                                                                                   "description_tfidf")}
+    for train, test in GroupKFold(n_splits=folds).split(cmd, y, groups):
+        preds["majority"][test] = Counter(y[train]).most_common(1)[0][0]
+        preds["command"][test] = DecisionTreeClassifier(random_state=0).fit(cmd[train], y[train]).predict(cmd[test])
+        if facts is not None:
+            model = DecisionTreeClassifier(random_state=0).fit(facts[train], y[train])
+            preds["facts"][test] = model.predict(facts[test])
+        if len(set(y[train])) > 1:
+            model = make_pipeline(TfidfVectorizer(token_pattern=r"(?u)\b\w[\w.]*\b", ngram_range=(1, 2), min_df=1),
+                                  LogisticRegression(max_iter=2000))
+            preds["description_tfidf"][test] = model.fit(text[train], y[train]).predict(text[test])
+        else:
+            preds["description_tfidf"][test] = y[train][0]
+    out: dict = {"records": len(rows), "episodes": len(set(groups)), "folds": folds}
+    for name, p in preds.items():
+        if name == "facts" and facts is None:
+            out[name] = {"skipped": "records carry no extras.facts_vector (D from a VLM or an imported bank)"}
+            continue
+        out[name] = {"accuracy": round(float(np.mean(p == y)), 4), "recall": _recalls(list(y), list(p))}
+    return out
+
+
+def teacher_expert_agreement(exps: Sequence[Experience]) -> dict:
+    pairs = [(e.expert_action, e.decision) for e in exps if e.expert_action is not None and e.decision is not None
+             and e.origin != "reflection"]
+    if not pairs:
+        return {"records": 0}
+    conf: dict[str, Counter] = {}
+    for ex, te in pairs:
+        conf.setdefault(ex, Counter())[te] += 1
+    per = {ex: round(c[ex] / sum(c.values()), 4) for ex, c in sorted(conf.items())}
+    return {"records": len(pairs), "agreement": round(sum(a == b for a, b in pairs) / len(pairs), 4),
+            "per_expert_class": per, "confusion": {ex: dict(sorted(c.items())) for ex, c in sorted(conf.items())}}
+
+
+def memory_quality(exps: Sequence[Experience], classifiers: bool = True) -> dict:
+    """The ``stats.json["quality"]`` section of a bank (module docstring)."""
+    with_s = [e for e in exps if e.decision is not None]
+    n = max(len(with_s), 1)
+    bad_end = [e.id for e in with_s if not ends_in_decision(e.reasoning, e.decision)]
+    absent = [(e.id, m) for e in with_s if (m := unsupported_mentions(e.reasoning, e.description))]
+    counts = Counter(e.decision for e in with_s)
+    out = {
+        "records": len(with_s),
+        "r_ends_in_s": round(1 - len(bad_end) / n, 4), "r_ends_in_s_failures": bad_end[:5],
+        "r_cites_absent": round(len(absent) / n, 4),
+        "r_cites_absent_examples": [{"id": i, "missing": m[:5]} for i, m in absent[:5]],
+        "decisions": {a: counts.get(a, 0) for a in META_ACTIONS},
+        "decision_shares": {a: round(counts.get(a, 0) / n, 4) for a in META_ACTIONS},
+        "rules": dict(sorted(Counter(e.teacher.get("rule_id") for e in with_s if e.teacher.get("rule_id")).items())),
+        "teacher_expert": teacher_expert_agreement(exps),
+    }
+    if classifiers:
+        out["heldout"] = heldout_accuracy(exps)
+    return out
+
+
+def fewshot_agreement(queries: Sequence[Experience], exemplars: Sequence[Sequence[Experience]]) -> dict:
+    """How often the retrieved exemplars share the query's decision: the mean share per query and the share of
+    queries whose exemplars' majority decision is the query's, overall and per query class, per split."""
+    out: dict = {}
+    by_split: dict[str, list[tuple[str, list[str]]]] = {}
+    for q, ex in zip(queries, exemplars, strict=True):
+        if ex:
+            by_split.setdefault(q.split, []).append((q.decision, [e.decision for e in ex]))
+    for split, items in sorted(by_split.items()):
+        def summary(sel):
+            share = sum(sum(d == s for d in ds) / len(ds) for s, ds in sel) / len(sel)
+            major = sum(Counter(ds).most_common(1)[0][0] == s for s, ds in sel) / len(sel)
+            return {"queries": len(sel), "exemplar_share": round(share, 4), "majority_match": round(major, 4)}
+        out[split] = {"all": summary(items),
+                      "per_class": {c: summary([it for it in items if it[0] == c])
+                                    for c in META_ACTIONS if any(it[0] == c for it in items)}}
+    return out
