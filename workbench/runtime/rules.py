@@ -24,7 +24,7 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
                                      free and the obstacle is at least ``evade_min_time_s`` away (gap / v)
  4    evade_right            LCR     the same through the right lane (left not free)
  5    obstacle_stop          STOP    obstacle (as 3, or a pedestrian / cyclist / animal) in the ego lane with
-                                     a_stop >= ``stop_brake_mps2``, or the ego stands within ``hold_gap_m``
+                                     a_stop >= ``stop_brake_mps2``, or it is within ``hold_gap_m``
  6    obstacle_approach      DC      an obstacle ahead in the ego lane (farther), ego moving
  7    yield_stop             STOP    crossing / oncoming traffic passes close within ``yield_stop_ttc_s`` and the
                                      ego can stop before (v / 6 m/s² <= that time)
@@ -79,7 +79,7 @@ class RuleConfig:
     """Thresholds of the rule table (m/s², s, m, m/s)."""
 
     stop_brake_mps2: float = 2.0  # an obstacle that needs this much to stop short of it: brake to a stop now
-    hold_gap_m: float = 10.0  # a standing ego this close behind an obstacle holds
+    hold_gap_m: float = 10.0  # this close behind an obstacle the ego stops (or holds)
     evade_min_time_s: float = 1.5  # a lane change around an obstacle needs it at least this far in time
     yield_stop_ttc_s: float = 2.0
     yield_ttc_s: float = 5.0
@@ -146,9 +146,7 @@ def _evade(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
 def _obstacle_stop(f: SceneFacts, c: RuleConfig) -> bool:
     if f.obstacle is None:
         return False
-    if f.ego_speed_mps <= 0.5:
-        return f.obstacle.gap_m <= c.hold_gap_m
-    return (f.stop_need_mps2 or 0.0) >= c.stop_brake_mps2
+    return f.obstacle.gap_m <= c.hold_gap_m or (f.ego_speed_mps > 0.5 and (f.stop_need_mps2 or 0.0) >= c.stop_brake_mps2)
 
 
 def _conflict(f: SceneFacts) -> float:
@@ -246,6 +244,8 @@ def _evade_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
 def _stop_text(f: SceneFacts, c: RuleConfig) -> str:
     if f.ego_speed_mps <= 0.5:
         return f"In my way is {obstacle_sentence(f)}. I stand close behind it and hold."
+    if f.obstacle.gap_m <= c.hold_gap_m:
+        return f"{_obstacle_text(f, c)} I am close behind it and stop."
     lanes = " ".join(lane_sentence(lf) for lf in (f.left, f.right)) if _blocking(f) else ""
     return f"{_obstacle_text(f, c)} {lanes} I must brake to a standstill now."
 

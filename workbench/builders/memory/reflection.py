@@ -23,6 +23,8 @@ For the first crashed frame of an episode (``Frame.crashed``) at time t_c:
      ``DC``. A **lane change** (left first, as in the rule table) avoids it when the object is in the ego lane,
      that lane is free (``runtime.facts``) and the object is at least the rule table's ``evade_min_time_s`` away;
      it is preferred to braking, like the table's ``evade_*`` rows.
+   * it is ahead but outside the ego lane: braking only when D states it on a collision course (crossing /
+     oncoming with a close approach), the same test; an original LCL/LCR towards its lane -> ``IDLE``.
    * it is beside or behind: an original LCL/LCR towards its side -> ``IDLE`` (abort the change); rear-ended while
      braking with the follower inside its ``follower_headway_s`` -> ``IDLE`` (:func:`safe_action`).
 
@@ -252,7 +254,9 @@ def avoiding_action(frames: list[Frame], j: int, crash: int, tid: str | None, or
     v = facts.ego_speed_mps
     if not _stated(facts, tid):
         return None  # D does not state it (out of range): a correction could not cite it
-    if of.position != "ahead":
+    toward = original in ("LCL", "LCR") and of.lane in ("left_lane", "right_lane") and \
+        (of.lane == "left_lane") == (original == "LCL")
+    if of.position != "ahead" or toward:
         new, rule, why = safe_action(f, obj, original, cfg)
         return (new, "abort_lane_change" if rule == "safe_lane_change" else "keep_lane", {"why": why}) \
             if why else None
@@ -261,6 +265,8 @@ def avoiding_action(frames: list[Frame], j: int, crash: int, tid: str | None, or
             tg = time_gap_s(of, v)
             if facts.lane(side).free and (tg is None or tg >= RuleConfig().evade_min_time_s):
                 return ("LCL" if side == "left" else "LCR"), f"evade_{side}", {"lane_free": side}
+    if of.lane != "ego_lane" and of.conflict_ttc_s is None:
+        return None  # beside the path and, as D states, not on a collision course: no rule calls for braking
     need = required_decel(v, _object_track(frames, j, crash, tid), cfg.max_brake_mps2)
     if need is None:
         return None
@@ -396,7 +402,7 @@ def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, ro
         how = (f"braking at {physics['required_decel_mps2']:.1f} m/s² (of at most {rc.max_brake_mps2:.0f}) would "
                "have avoided it" if "required_decel_mps2" in physics else
                f"the free {physics['lane_free']} lane would have avoided it" if "lane_free" in physics else
-               physics.get("why", ""))
+               (physics.get("why", "")[:1].lower() + physics.get("why", "")[1:]))
         note = (f"{e['seconds_before']:.0f} s before a collision, I chose {orig} ({ACTION_WORDS.get(orig, orig)}), "
                 f"which led to the accident; {how}.")
         answers.append(f"### t-{e['seconds_before']:.0f}s\n## Reasoning\nReflection: {note} {reasoning}\n"

@@ -54,8 +54,8 @@ RULES: dict[str, str] = {
     "smooth_speed": "Adapt your speed smoothly to the road and the traffic flow ahead.",
     "obstacle": "Never drive into a stopped or crashed vehicle, an obstacle or a road user in your lane: pass it "
                 "through a free lane while it is at least 1.5 s away, else slow down and brake to a standstill once "
-                "stopping short of it needs 2 m/s² or more (braking is limited to 6 m/s²); standing within 10 m "
-                "of it, hold.",
+                "stopping short of it needs 2 m/s² or more (braking is limited to 6 m/s²); within 10 m of it, stop "
+                "and hold.",
     "overtake": "Overtake a vehicle ahead that is at least 2 m/s slower than your target speed and within a 3 s time "
                 "gap: on the left, else on the right, only through a lane that is free ahead and behind.",
     "route_lane_change": "Change lanes where the route requires it (merge, exit) once the target lane is free.",
