@@ -18,7 +18,7 @@ from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RUL
 
 
 def test_prompt_version_and_system_prompt():
-    assert isinstance(PROMPT_VERSION, str) and PROMPT_VERSION == "fast-v1"
+    assert isinstance(PROMPT_VERSION, str) and PROMPT_VERSION == "fast-v2"
     assert all(r in SYSTEM_PROMPT for r in TRAFFIC_RULES.values())
     assert all(f"- {a}: {ACTION_WORDS[a]}" in SYSTEM_PROMPT for a in META_ACTIONS)
     assert SYSTEM_PROMPT.endswith("## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")

@@ -59,6 +59,7 @@ class Experience:
     token_index: int | None = None  # row in tokens.npy
     teacher: dict[str, Any] = field(default_factory=dict)  # e.g. {"name": "llm", "failed": true, "raw": "..."}
     extras: dict[str, Any] = field(default_factory=dict)
+    expert_action: str | None = None  # the expert's own meta-action (simulator expert, trajectory label), when known
 
     def validate(self) -> None:
         if self.decision is not None and self.decision not in META_ACTIONS:
@@ -67,6 +68,9 @@ class Experience:
             raise LogError(f"outcome {self.outcome!r} is not one of {OUTCOMES}", record=self.id, field="outcome")
         if self.origin not in ORIGINS:
             raise LogError(f"origin {self.origin!r} is not one of {ORIGINS}", record=self.id, field="origin")
+        if self.expert_action is not None and self.expert_action not in META_ACTIONS:
+            raise LogError(f"expert_action {self.expert_action!r} is not one of {META_ACTIONS}", record=self.id,
+                           field="expert_action")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -98,7 +102,8 @@ def experience_dict(e: Experience) -> dict:
                                                                  "timestamp_us": ref.timestamp_us},
             "description": e.description, "ego_text": e.ego_text, "reasoning": e.reasoning, "decision": e.decision,
             "outcome": e.outcome, "origin": e.origin, "split": e.split, "ego_state": list(e.ego_state),
-            "token_index": e.token_index, "teacher": dict(e.teacher), "extras": dict(e.extras)}
+            "token_index": e.token_index, "teacher": dict(e.teacher), "extras": dict(e.extras),
+            "expert_action": e.expert_action}
 
 
 def load_experiences(path: str | os.PathLike) -> list[Experience]:

@@ -23,7 +23,7 @@ from typing import Protocol
 from workbench.logs.schema import Frame
 from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES
 
-PROMPT_VERSION = "fast-v1"
+PROMPT_VERSION = "fast-v2"  # v2: the rule table's traffic-rule sentences, D from scene facts
 
 NAV_TEXT: dict[str | None, str] = {
     "LEFT": "turn left at the next intersection", "RIGHT": "turn right at the next intersection",

@@ -19,17 +19,30 @@ ACTION_WORDS: dict[str, str] = {
 }
 assert tuple(ACTION_WORDS) == META_ACTIONS, "ACTION_WORDS must name every meta-action, in order"
 
-#: Traffic rules a reasoning may cite (key -> the sentence used in reasonings and in the system prompts).
+#: Traffic rules a reasoning may cite (key -> the sentence used in reasonings and in the system prompts). The
+#: thresholds are those of the slow system's rule table (``runtime.rules``), which quotes these sentences.
 TRAFFIC_RULES: dict[str, str] = {
     "keep_lane": "Keep your lane and follow the navigation command unless a hazard requires otherwise.",
-    "safe_gap": "Keep a safe time gap (at least 2 s) to the vehicle ahead in your lane.",
+    "safe_gap": "Keep a safe time gap (at least 2 s) to the vehicle ahead in your lane, and slow down when the time "
+                "to collision with it is under 6 s.",
     "yield_pedestrian": "Yield to pedestrians and cyclists on or about to enter your path.",
-    "yield_crossing": "Yield to vehicles crossing or entering your path at intersections and roundabouts.",
-    "red_light": "Stop at a red or yellow traffic light before the stop line.",
-    "stop_sign": "Stop at a stop sign, then proceed only when the way is clear.",
-    "speed_limit": "Do not exceed the speed limit; drive near it when the road is clear.",
+    "yield_crossing": "Yield to vehicles crossing or entering your path at intersections and roundabouts: slow down "
+                      "when one passes close to you within 5 s, stop when within 2 s.",
+    "red_light": "Stop at a red or yellow traffic light before the stop line: slow down on the approach and brake "
+                 "to a standstill once stopping short of it needs 2 m/s² or more.",
+    "stop_sign": "Stop at a stop sign (brake to a standstill once stopping short of it needs 2 m/s² or more), then "
+                 "proceed only when the way is clear.",
+    "speed_limit": "Do not exceed the speed limit by more than 1 m/s; drive near it when the road is clear (no "
+                   "vehicle ahead within a 3 s time gap or a 10 s time to collision).",
     "safe_lane_change": "Change lanes only when the target lane is clear beside and behind you.",
     "smooth_speed": "Adapt your speed smoothly to the road and the traffic flow ahead.",
+    "obstacle": "Never drive into a stopped or crashed vehicle, an obstacle or a road user in your lane: pass it "
+                "through a free lane while it is at least 1.5 s away, else slow down and brake to a standstill once "
+                "stopping short of it needs 2 m/s² or more (braking is limited to 6 m/s²); within 10 m of it, stop "
+                "and hold.",
+    "overtake": "Overtake a vehicle ahead that is at least 2 m/s slower than your target speed and within a 3 s time "
+                "gap: on the left, else on the right, only through a lane that is free ahead and behind.",
+    "route_lane_change": "Change lanes where the route requires it (merge, exit) once the target lane is free.",
 }
 
 # ------------------------------------------------------------------------------------ category groups

@@ -18,15 +18,18 @@ runtime's, ``workbench.runtime.memory``).
 
 One experience per kept frame (every ``stride``-th frame):
 
-* **D** (scene description): the frame's VLM summary ``frame.extras[description_key]`` when present, else the
-  summary rendered from the ground-truth objects by ``workbench.runtime.scene_text.describe_frame`` (the same
-  critical-object policy and templates as the instruction builder; ``policy`` below; box refs without
-  ``<box>`` coordinates).
-* **ego text**: ``workbench.runtime.prompts.ego_text`` ("Your current speed is 8.3 m/s, acceleration 0.4 m/s², navigation: follow
-  the lane.").
-* **S**: the expert label (the frame's own ``meta_action``, else ``labels.meta_action_from_trajectory``) when
-  ``expert_labels`` allows it, else the teacher's choice. **R**: the teacher's reasoning (``teacher=analytic``
-  or ``llm``; ``teacher=import`` loads a LeapAD memory file through ``workbench.builders.memory.leapad``).
+* **D** (scene description): the frame's VLM summary ``frame.extras[description_key]`` when present, else
+  ``workbench.runtime.facts.describe_facts`` of the frame's scene facts: every fact the rule table cites, never
+  the manoeuvre the ego is about to make (the critical objects of ``policy`` below go to the teacher).
+* **ego text**: ``workbench.runtime.prompts.ego_text`` ("Your current speed is 8.3 m/s, acceleration 0.4 m/s²,
+  navigation: follow the lane.").
+* **S**: the teacher's own decision (``teacher_mode=decide``, the default: the slow system decides, the analytic
+  teacher by the rule table ``workbench.runtime.rules``); the expert label (the frame's own ``meta_action``, else
+  ``labels.meta_action_from_trajectory``, when ``expert_labels`` allows it) is kept in ``Experience.expert_action``.
+  ``teacher_mode=explain_expert`` restores the older behaviour: S is the expert label and the teacher explains it.
+  **R**: the teacher's reasoning (``teacher=analytic`` or ``llm``; ``teacher=import`` loads a LeapAD memory file
+  through ``workbench.builders.memory.leapad``). ``stats.json["quality"]`` checks R against D and S
+  (``workbench.builders.memory.quality``).
 * **outcome**: ``accident`` when the log crashes within ``accident_horizon_s`` after the frame, else ``ok``.
 * **split**: the spec's split of the episode (retrieval never takes exemplars from the evaluation split).
 
@@ -62,6 +65,7 @@ from workbench.builders.memory.config import MemoryConfig
 from workbench.builders.memory.experiences import experience_id, frame_request, has_expert, make_experience
 from workbench.builders.memory.fewshot import build_fewshot
 from workbench.builders.memory.leapad import export_leapad, import_leapad
+from workbench.builders.memory.quality import memory_quality
 from workbench.builders.memory.reflection import reflect_episode, write_reflection
 from workbench.builders.memory.teachers import Teacher, TeachRequest, TeachResult, get_teacher
 from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
@@ -111,21 +115,22 @@ class EpisodeProcessor:
         cfg, teacher = self.cfg, self.teacher
         frames = ep.frames
         experts = label_episode(frames, cfg.labels) if frames else []
-        reqs: list[tuple[Frame, TeachRequest, str]] = []
+        reqs: list[tuple[Frame, TeachRequest, str, str | None]] = []
         for k in range(0, len(frames), cfg.stride):
             f = frames[k]
             expert = experts[k] if has_expert(ep, f, cfg.expert_labels) else None
             req, origin = frame_request(f, experience_id(dataset, ep.episode_id, f.index), cfg, expert)
-            reqs.append((f, req, origin))
-        results = self._teach(ep, [r for _, r, _ in reqs])
+            reqs.append((f, req, origin, expert))
+        results = self._teach(ep, [r for _, r, _, _ in reqs])
         crash_times = [f.timestamp_us for f in frames if f.crashed]
         horizon_us = int(cfg.accident_horizon_s * 1e6)
         rows: list[dict] = []
         counters: Counter = Counter()
-        for (f, req, origin), res in zip(reqs, results, strict=True):
+        for (f, req, origin, expert), res in zip(reqs, results, strict=True):
             accident = any(0 <= t - f.timestamp_us <= horizon_us for t in crash_times)
             exp = make_experience(req, res, f, source=ep.source, split=split, teacher_name=teacher.name,
-                                  outcome="accident" if accident else "ok", description_origin=origin)
+                                  outcome="accident" if accident else "ok", description_origin=origin,
+                                  expert_action=expert)
             rows.append({"kind": "experience", **experience_dict(exp)})
             counters["experiences"] += 1
             counters["teacher_failed"] += int(res.failed)
@@ -268,6 +273,7 @@ def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os
         stats["reflection"] = write_reflection(reflections, out / "reflection")
     # One text key for the SFT step and the LeapAD export: the export re-uses the vectors the SFT step embedded.
     text_key = TextEmbeddingKey(batch_size=cfg.fewshot.batch_size) if TextEmbeddingKey.available() else None
+    stats["quality"] = memory_quality(bank.experiences)
     if cfg.fewshot.enabled:
         t1 = time.perf_counter()
         stats["fewshot"] = build_fewshot(bank, out / "sft", cfg.fewshot, text_key=text_key)

@@ -15,8 +15,10 @@ from workbench.runtime.scene import CriticalObjectPolicy
 
 TeacherName = Literal["analytic", "llm", "import"]
 ExpertLabels = Literal["auto", "always", "never"]
+TeacherMode = Literal["decide", "explain_expert"]
 TEACHER_CHOICES = get_args(TeacherName)
 EXPERT_LABEL_MODES = get_args(ExpertLabels)
+TEACHER_MODES = get_args(TeacherMode)
 
 
 @dataclass
@@ -52,6 +54,7 @@ class ReflectionConfig:
     stop_distance_m: float = 8.0
     lane_half_width_m: float = 1.75
     follower_headway_s: float = 2.0  # a follower closer than its speed x this makes braking the wrong action
+    max_brake_mps2: float = 6.0  # the deceleration bound a braking correction must stay within
     reasoning_key: str = "reasoning"  # frame.extras keys of the agent's own R / S
     decision_key: str = "decision"
 
@@ -76,6 +79,7 @@ class MemoryConfig:
     llm: LLMTeacherConfig = field(default_factory=LLMTeacherConfig)  # teacher=llm's config (endpoint, model, ...)
     import_path: str | None = None  # teacher=import: the LeapAD memory file/folder to import
     expert_labels: ExpertLabels = "auto"  # auto: use the expert label where the log has controls/trajectory; always; never
+    teacher_mode: TeacherMode = "decide"  # decide: S is the teacher's; explain_expert: S is the expert label, R explains it
     policy: CriticalObjectPolicy = field(default_factory=_memory_policy)
     labels: LabelConfig = field(default_factory=LabelConfig)
     description_key: str = "description"  # frame.extras key of a VLM's scene summary (preferred over templates)

@@ -2,7 +2,7 @@
 
 One example per usable experience (decision present, outcome ``ok`` unless ``include_accidents``)::
 
-    {"id": ..., "split": "train"|"val", "prompt_version": "fast-v1", "exemplar_ids": [...], "exemplar_scores": [...],
+    {"id": ..., "split": "train"|"val", "prompt_version": "fast-v2", "exemplar_ids": [...], "exemplar_scores": [...],
      "messages": [{"role": "system", "content": SYSTEM_PROMPT},
                   {"role": "user", "content": <k retrieved experiences> + <current D> + <ego state>},
                   {"role": "assistant", "content": "## Reasoning\\n...\\n## Decision\\n<ACTION>"}]}
@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from workbench.builders.memory.config import FewShotConfig
+from workbench.builders.memory.quality import fewshot_agreement
 from workbench.config import save_config
 from workbench.fileio import write_jsonl_atomic
 from workbench.runtime.memory import Experience, MemoryBank
@@ -51,12 +52,16 @@ def usable(e: Experience, include_accidents: bool = False) -> bool:
 
 
 def retrieve_fewshot(bank: MemoryBank, queries: list[Experience], cfg: FewShotConfig, *,
-                     text_key: TextEmbeddingKey | None = None) -> list[tuple[list[int], list[float]]]:
+                     text_key: TextEmbeddingKey | None = None,
+                     info: dict | None = None) -> list[tuple[list[int], list[float]]]:
     """For each query, (bank row indices of its exemplars, scores); see the module docstring for exclusions.
-    ``text_key``: the text key to embed with when the text key is chosen (keeps its vectors for the caller)."""
+    ``text_key``: the text key to embed with when the text key is chosen (keeps its vectors for the caller);
+    ``info`` (when given) receives ``key``: the name of the retrieval key used."""
     if cfg.tokens is not None:
         bank.attach_tokens(np.load(cfg.tokens))  # rows aligned with bank.jsonl
     key = make_key(cfg.key, bank.tokens, batch_size=cfg.batch_size, text_key=text_key)
+    if info is not None:
+        info["key"] = key.name
     pool_rows = [i for i, e in enumerate(bank.experiences) if e.split in cfg.pool_splits and usable(e)]
     if not pool_rows or cfg.k == 0:
         return [([], []) for _ in queries]
@@ -88,7 +93,8 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     queries = [e for e in bank.experiences if usable(e, cfg.include_accidents)]
-    found = retrieve_fewshot(bank, queries, cfg, text_key=text_key)
+    used: dict = {}
+    found = retrieve_fewshot(bank, queries, cfg, text_key=text_key, info=used)
     by_split: dict[str, list[dict]] = {}
     short = 0
     for q, (rows, scores) in zip(queries, found, strict=True):
@@ -104,6 +110,9 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
                      "system_tag": "system"}}
     (out / "dataset_info.json").write_text(json.dumps(info, indent=1))
     save_config(cfg, out / "config.yaml")
+    # Do the exemplars share the query's decision? (per retrieval key; the only key of this build)
+    agree = fewshot_agreement(queries, [[bank.experiences[j] for j in rows] for rows, _ in found])
     return {"examples": {s: len(r) for s, r in sorted(by_split.items())}, "k": cfg.k, "fewer_than_k": short,
             "prompt_version": PROMPT_VERSION,
-            "skipped_queries": len(bank) - len(queries)}
+            "skipped_queries": len(bank) - len(queries), "key": used.get("key"),
+            "exemplar_decisions": {used.get("key") or cfg.key: agree}}

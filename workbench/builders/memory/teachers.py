@@ -12,13 +12,18 @@ bad answer: it returns ``failed=True`` (with ``raw`` holding what it got) and th
 ``Experience.teacher`` and ``stats.json``. It raises :class:`~workbench.errors.ConfigError` for a bad config
 and :class:`~workbench.errors.WorkbenchError` when it cannot work at all (endpoint down for every retry).
 
-When ``TeachRequest.expert_decision`` is given, a teacher must keep it as the decision (it only explains it);
-when it is ``None`` the teacher also chooses the decision.
+When ``TeachRequest.expert_decision`` is given, a teacher must keep it as the decision (it only explains it:
+the memory builder's ``teacher_mode=explain_expert``); when it is ``None`` (the default ``teacher_mode=decide``)
+the teacher chooses the decision itself, and the builder keeps the expert's action apart
+(``Experience.expert_action``).
 
-The analytic teacher (:class:`AnalyticTeacher`) needs no model: it looks at the critical objects (ego frame:
-x forward, y left, metres), the ego speed (m/s) and the navigation command, picks the governing traffic rule
-(``vocabulary.TRAFFIC_RULES``) and fills a template. Its decisions follow a fixed priority, documented on
-:meth:`AnalyticTeacher.decide`.
+The analytic teacher (:class:`AnalyticTeacher`) needs no model. When it decides, it applies the slow system's
+rule table (:mod:`workbench.runtime.rules`) to the request's scene facts (``TeachRequest.facts``, a
+``SceneFacts``; built from ``objects`` when absent): S is the rule's action, R its reasoning. When it explains
+an expert label it keeps the older behaviour: it looks at the critical objects (ego frame: x forward, y left,
+metres), the ego speed (m/s) and the navigation command, picks the governing traffic rule
+(``vocabulary.TRAFFIC_RULES``) and fills a template (:meth:`AnalyticTeacher.decide` documents the priority it
+explains with).
 """
 
 from __future__ import annotations
@@ -30,7 +35,9 @@ from typing import Any, Protocol, runtime_checkable
 
 from workbench.config import from_dict
 from workbench.errors import ConfigError
-from workbench.logs.schema import Object
+from workbench.logs.schema import Ego, Frame, Object
+from workbench.runtime.facts import facts_from_frame
+from workbench.runtime.rules import decide as decide_by_table
 from workbench.runtime.scene import light_state
 from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, OBSTACLES, TRAFFIC_RULES, VEHICLES, VRUS
 
@@ -53,6 +60,7 @@ class TeachRequest:
     command: str | None = None  # one of NAV_COMMANDS
     speed_limit_mps: float | None = None  # when the source knows it
     crashed: bool = False  # the frame is (or leads to) an accident; reflection requests set it
+    facts: Any = None  # the frame's workbench.runtime.facts.SceneFacts (what D states), when known
     context: dict[str, Any] = field(default_factory=dict)  # anything else (e.g. reflection history)
 
 
@@ -66,6 +74,7 @@ class TeachResult:
     raw: str = ""  # the teacher's raw text (LLM output); the analytic teacher leaves it empty
     rule: str | None = None  # key of TRAFFIC_RULES the reasoning cites, when known
     error: str | None = None  # why it failed
+    rule_id: str | None = None  # the row of the rule table that decided (workbench.runtime.rules), when one did
 
 
 @runtime_checkable
@@ -271,6 +280,8 @@ class AnalyticTeacher:
         return " ".join(parts)
 
     def teach_one(self, req: TeachRequest) -> TeachResult:
+        if req.expert_decision is None:
+            return self._decide_by_rules(req)
         decision, rule, obj = self.decide(req)
         if req.expert_decision is not None:
             if req.expert_decision not in META_ACTIONS:
@@ -281,6 +292,17 @@ class AnalyticTeacher:
                 decision = req.expert_decision
                 rule, obj = self._rule_for(req, decision, rule, obj)
         return TeachResult(self.explain(req, decision, rule, obj), decision, rule=rule)
+
+    def _decide_by_rules(self, req: TeachRequest) -> TeachResult:
+        """S and R from the rule table on the request's facts (or facts of its objects)."""
+        facts = req.facts
+        if facts is None:
+            frame = Frame(req.id, 0, 0, ego=Ego(speed=req.speed_mps, velocity=(req.speed_mps, 0.0)),
+                          command=req.command, objects=list(req.objects),
+                          extras={} if req.speed_limit_mps is None else {"speed_limit_mps": req.speed_limit_mps})
+            facts = facts_from_frame(frame)
+        d = decide_by_table(facts)
+        return TeachResult(d.reasoning, d.action, rule=d.traffic_rule, rule_id=d.rule_id)
 
     def _rule_for(self, req: TeachRequest, decision: str, rule: str, obj: Object | None) -> tuple[str, Object | None]:
         """The rule (and object) that best explains an expert decision the teacher would not have chosen."""
