@@ -56,3 +56,29 @@ def test_speed_limit_is_logged_and_follows_speed_changes():
     for step, speed in changes.items():
         if step + 1 < len(limits):
             assert limits[step + 1] == round(speed, 4)
+
+
+def test_adjacent_lanes_follow_the_lane_index_and_skip_the_merge_lane():
+    """Frames log which neighbour lanes a lane change may enter (runtime.facts reads it): by the ego's lane id
+    among lane_count lanes, never the merge's ending acceleration lane."""
+    from workbench.runtime.facts import lane_exists
+
+    sim = HighwaySim(SimConfig(scenario="merge", vehicles=2, image_width=64, image_height=48))
+    try:
+        sim.reset(3)
+        seen = set()
+        for _ in range(30):
+            ex = sim.observe().extras
+            lane_id, count, adj = ex["lane_id"], ex["lane_count"], ex["adjacent_lanes"]
+            assert adj["left"] == (lane_id > 0)
+            _from, _to, _ = sim.ego.lane_index
+            lanes = sim.env.road.network.graph[_from][_to]
+            right_ok = lane_id + 1 < count and not getattr(lanes[lane_id + 1], "forbidden", False)
+            assert adj["right"] == right_ok
+            assert lane_exists("left", ex) == adj["left"] and lane_exists("right", ex) == adj["right"]
+            seen.add((tuple(sim.ego.lane_index[:2]), lane_id, count, adj["right"]))
+            sim.advance("EXPERT")
+        # On the merge road section the main road's right lane next to the acceleration lane is not enterable.
+        assert any(count == 3 and lane_id == 1 and not right for _, lane_id, count, right in seen), seen
+    finally:
+        sim.close()

@@ -18,9 +18,11 @@ Definitions
   ``vehicle.crashed`` or slower than ``stopped_speed_mps``, a static obstacle (cone, barrier, debris), or a
   pedestrian / cyclist / animal in the lane. ``stop_need_mps2`` = v² / (2 (gap - ``stop_margin_m``)), the
   constant deceleration that stops the ego ``stop_margin_m`` short of it (inf when already that close).
-* **adjacent lane** (left / right): ``exists`` from ``frame.extras["adjacent_lanes"]`` (``{"left": bool,
-  "right": bool}``, when the source gives it), else True when an object is seen in that lane or, for the left
-  lane, when ``extras["lane_id"] > 0`` (highway-env counts lanes from the left), else unknown (None).
+* **adjacent lane** (left / right): ``exists`` (:func:`lane_exists`) from ``frame.extras["adjacent_lanes"]``
+  (``{"left": bool, "right": bool}``, when the source gives it: the simulator logs it, leaving out the merge's
+  ending acceleration lane), else from the ego's lane index ``extras["lane_id"]`` among ``extras["lane_count"]``
+  lanes of its road (0 = leftmost, as highway-env counts), else True when an object is seen in that lane or, for
+  the left lane, when ``lane_id > 0``, else unknown (None).
   It is **free** for a lane change when it exists, nothing is beside the ego there, the gap to the vehicle
   ahead in it is >= max(``lc_min_gap_m``, ``lc_front_time_gap_s`` x ego speed) and it is not reached within
   ``lc_ttc_s``, and the gap to the vehicle behind is >= ``lc_min_gap_m`` and the follower does not reach the
@@ -215,17 +217,26 @@ def _policy(cfg: FactsConfig) -> CriticalObjectPolicy:
                                 adjacent_lane_m=cfg.adjacent_lane_m, stationary_speed_mps=cfg.stopped_speed_mps)
 
 
+def lane_exists(side: str, extras: dict, seen: bool = False) -> bool | None:
+    """Whether the ``side`` (left | right) lane exists for a lane change (module docstring): the source's
+    ``adjacent_lanes``, else its lane index among ``lane_count`` lanes (0 = leftmost), else True when an object
+    was ``seen`` in it, else unknown (None)."""
+    given = extras.get("adjacent_lanes")
+    if isinstance(given, dict) and isinstance(given.get(side), bool):
+        return given[side]
+    lane_id, count = extras.get("lane_id"), extras.get("lane_count")
+    if isinstance(lane_id, int) and isinstance(count, int) and 0 <= lane_id < count:
+        return lane_id > 0 if side == "left" else lane_id < count - 1
+    if seen:
+        return True
+    if side == "left" and isinstance(lane_id, int) and lane_id > 0:
+        return True  # highway-env counts lanes from the left
+    return None
+
+
 def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfig) -> LaneFacts:
     mine = [o for o in objs if o.lane == f"{side}_lane"]
-    given = frame.extras.get("adjacent_lanes")
-    if isinstance(given, dict) and isinstance(given.get(side), bool):
-        exists: bool | None = given[side]
-    elif mine:
-        exists = True
-    elif side == "left" and isinstance(frame.extras.get("lane_id"), int):
-        exists = frame.extras["lane_id"] > 0 or None
-    else:
-        exists = None
+    exists = lane_exists(side, frame.extras, bool(mine))
     lf = LaneFacts(side, exists)
     ahead = [o for o in mine if o.position == "ahead" and o.gap_m <= cfg.range_ahead_m]
     behind = [o for o in mine if o.position == "behind" and o.gap_m <= cfg.range_behind_m]
@@ -390,8 +401,13 @@ FACT_FEATURES: tuple[str, ...] = (
     "lead_ttc_s", "lead_stopped", "lead_speed_mps", "lead_below_target_mps", "obstacle", "obstacle_gap_m",
     "obstacle_time_gap_s", "stop_need_mps2", "left_exists", "left_free",
     "right_exists", "right_free", "left_ahead_gap_m", "left_ahead_speed_mps", "right_ahead_gap_m",
-    "right_ahead_speed_mps", "left_gain_mps", "left_gain_m", "right_gain_mps", "right_gain_m", "crossing_conflict_s", "oncoming_conflict_s", "light_red", "light_need_mps2",
-    *(f"cmd_{c}" for c in NAV_COMMANDS))
+    "right_ahead_speed_mps", "left_gain_mps", "left_gain_m", "right_gain_mps", "right_gain_m", "crossing_conflict_s",
+    "oncoming_conflict_s", "light_red", "light_need_mps2",
+    *(f"cmd_{c}" for c in NAV_COMMANDS),
+    # Derived quantities the rule table thresholds on (so a classifier's splits can mirror its predicates).
+    "time_to_stop_s", "conflict_s", "conflict_minus_stop_s", "obstacle_vru", "obstacle_blocking",
+    "left_better", "right_better", "right_ahead_time_gap_s", "right_ahead_below_target_mps", "light_yellow",
+    "light_stop_sign", "lead_pulling_away")
 _BIG = 999.0
 
 
@@ -423,6 +439,21 @@ def facts_vector(d: dict) -> list[float]:
     conflicts = [o["conflict_ttc_s"] for o in d["crossing"] if o["conflict_ttc_s"] is not None]
     onc = [o["conflict_ttc_s"] for o in d["oncoming"] if o["conflict_ttc_s"] is not None]
     light = d["light"]
+    target = lim if lim is not None else v
+    conflict = min(conflicts + onc) if conflicts or onc else None
+    stop_s = v / d["max_brake_mps2"]
+
+    def better(side):  # rules._better: the target lane's vehicle ahead is faster or farther than the lead
+        a = d[side]["ahead"]
+        return float(lead is not None and (a is None or a["speed_mps"] >= lead["speed_mps"] + 1.0
+                                           or a["gap_m"] >= lead["gap_m"] + 10.0))
+    ra = d["right"]["ahead"]
+    state = light["state"] if light else None
+    derived = [stop_s, fin(conflict), fin(conflict - stop_s if conflict is not None else None),
+               float(bool(obs and obs["category"] in VRUS)), float(bool(obs and obs["category"] not in VRUS)),
+               better("left"), better("right"), fin(round(ra["gap_m"] / v, 1) if ra and v > 0.5 else None),
+               (target - ra["speed_mps"]) if ra else -_BIG, float(state == "yellow"), float(state == "stop"),
+               float(bool(lead and lead["closing_mps"] <= -1.0))]
     return [v, float(lim is not None), (v - lim) if lim is not None else 0.0, float(lead is not None),
             fin(lead["gap_m"] if lead else None), lead["closing_mps"] if lead else 0.0,
             fin(round(lead["gap_m"] / v, 1) if lead and v > 0.5 else None), fin(ttc(lead)), float(bool(lead and lead["stopped"])),
@@ -432,4 +463,4 @@ def facts_vector(d: dict) -> list[float]:
             left[0], left[1], right[0], right[1], left[2], left[3], right[2], right[3], *gain("left"), *gain("right"),
             fin(min(conflicts) if conflicts else None), fin(min(onc) if onc else None),
             float(bool(light and light["state"] in ("red", "yellow", "stop"))), fin(light["stop_need_mps2"] if light else None),
-            *(float(d["command"] == c) for c in NAV_COMMANDS)]
+            *(float(d["command"] == c) for c in NAV_COMMANDS), *derived]

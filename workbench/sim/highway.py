@@ -452,6 +452,14 @@ class HighwaySim:
                                   on_exit_road=tuple(li[:2]) == self._exit_road, lane_drop_side=drop,
                                   lane_drop_remaining_m=drop_m)
 
+    def _adjacent_lanes(self) -> dict[str, bool]:
+        """Which neighbour lanes of the ego's road a lane change may enter (``runtime.facts.lane_exists``): they
+        exist and are not the merge's ending acceleration lane (``forbidden``, which ``EgoVehicle`` never enters)."""
+        _from, _to, lane_id = self.ego.lane_index
+        lanes = self.env.road.network.graph[_from][_to]
+        ok = {i: not getattr(lanes[i], "forbidden", False) for i in range(len(lanes))}
+        return {"left": ok.get(lane_id - 1, False), "right": ok.get(lane_id + 1, False)}
+
     def observe(self, *, image: bool = True) -> Snapshot:
         """Render and read the current state (call before :meth:`advance`)."""
         if not image and self.env.viewer is None:
@@ -464,6 +472,7 @@ class HighwaySim:
             "lane_id": int(ego.lane_index[2]), "target_lane_id": int(ego.target_lane_index[2]),
             # lanes of the ego's road (ids 0 = leftmost .. lane_count - 1), so a rule knows which neighbours exist
             "lane_count": len(self.env.road.network.graph[ego.lane_index[0]][ego.lane_index[1]]),
+            "adjacent_lanes": self._adjacent_lanes(),
             "target_speed_mps": round(float(ego.target_speed), 4), "sim_time_s": round(self.step_index / self.cfg.policy_hz, 6),
         }
         origin = self.view.origin(self.env)
