@@ -17,6 +17,13 @@ def test_demo_pipeline_end_to_end(tmp_path, capsys):
     assert sim["all"]["episodes"] == sum(v["episodes"] for k, v in sim.items() if k != "all") == 4
     mem = json.loads((out / "memory" / "stats.json").read_text())
     assert mem["records"] > 0 and mem["fewshot"]["k"] == 3
+    # --policy mix collects accidents, so the demo builds reflection examples from them.
+    # (policies cycle per round of the four scenarios: these 4 episodes are expert ones, the default 8 mix both)
+    assert sum(sim["all"]["policy"].values()) == 4 and sim["all"]["crashed_frames"] > 0
+    assert "--policy" in stages(out, episodes=4, workers=1)[0].argv and "mix" in stages(out, episodes=4, workers=1)[0].argv
+    assert mem["reflection"]["prompts"] > 0 and mem["reflection"]["queued_frames"] > 0
+    prompts = (out / "memory" / "reflection" / "prompts.jsonl").read_text().splitlines()
+    assert len(prompts) == mem["reflection"]["prompts"] and all(json.loads(p)["queue"] for p in prompts)
     row = json.loads((out / "instruct_drivelm" / "train.jsonl").read_text().splitlines()[0])
     assert row["mode"] == "drivelm_qa"  # asked for explicitly: the library default is multi_view
     # A second run keeps finished stages instead of redoing them.

@@ -32,9 +32,13 @@ def stages(out: Path, *, episodes: int, workers: int) -> list[Stage]:
     ds = REPO / "datasets"
     sim = out / "sim"
     return [
-        Stage("collect: highway-env expert driving (native logs)",
-              ["collect", "--sim", "highway", "--scenario", "all", "--episodes", str(episodes), "--seed", "0",
-               "--out", str(sim), "--workers", str(workers), "--no-progress"], str(sim / "stats.json")),
+        # --policy mix: expert (IDM + MOBIL) and teacher (rule table) episodes alternate, so the bank holds the
+        # teacher's own decisions and its accidents, and --reflection below has accidents to reflect on (seed 5:
+        # 2 of the first 4 episodes and 3 of the first 8 end in a collision).
+        Stage("collect: highway-env driving, expert and teacher episodes (native logs)",
+              ["collect", "--sim", "highway", "--scenario", "all", "--episodes", str(episodes), "--seed", "5",
+               "--policy", "mix", "--out", str(sim), "--workers", str(workers), "--no-progress"],
+              str(sim / "stats.json")),
         Stage("inspect --check: simulated logs", ["inspect", str(sim), "--check", "--no-decode"]),
         Stage("inspect --check: bundled DriveLM sample", ["inspect", str(ds / "drivelm-sample.yaml"), "--check"]),
         Stage("inspect --check: bundled nuScenes scene-0061 sample",

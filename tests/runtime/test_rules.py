@@ -47,6 +47,7 @@ SCENES = {
     "overtake_right": frame(22.0, [SLOW], left=False, right=True),
     "headway": frame(22.0, [SLOW], left=False, right=False),
     "over_limit": frame(28.0, []),
+    "keep_right": frame(25.0, [car("r", 80.0, y=-3.5, vx=20.0, lane="right_lane")], right=True),  # 3.0 s ahead
     "route_wait": frame(20.0, [car("b", 0.0, y=3.5, vx=20.0, lane="left_lane")], command="CHANGE_LANE_LEFT"),
     "below_limit": frame(20.0, []),
     "keep": frame(25.0, []),
@@ -117,3 +118,41 @@ def test_analytic_teacher_decides_with_the_table():
     req = TeachRequest(id="r", description="", ego_text="", objects=list(f.objects), speed_mps=22.0,
                        command="LANE_FOLLOW", speed_limit_mps=25.0)
     assert AnalyticTeacher().teach([req])[0].rule_id == "headway"  # no lane is known to exist
+
+
+def test_keep_right_only_into_a_lane_that_is_no_worse():
+    # The car ahead in the right lane is 1.4 s away and slower than the lead: staying is right (no re-overtake).
+    near_slow = car("r", 40.0, y=-3.5, vx=15.0, lane="right_lane")
+    lead = car("l", 60.0, vx=25.0, lane="ego_lane")
+    assert decide_frame(frame(25.0, [near_slow, lead], right=True)).action != "LCR"
+    # As fast as the lead and 2 s or more away: return right.
+    same = car("r", 57.0, y=-3.5, vx=25.0, lane="right_lane")
+    d = decide_frame(frame(25.0, [same, lead], right=True))
+    assert (d.action, d.rule_id) == ("LCR", "keep_right")
+    # No right lane, or a route lane change asked for: no keep-right.
+    assert decide_frame(frame(25.0, [], right=False)).rule_id == "keep"
+    assert decide_frame(frame(25.0, [], right=True, command="CHANGE_LANE_LEFT")).rule_id != "keep_right"
+
+
+def test_yielding_at_a_standstill_holds_it():
+    # Standing with crossing traffic passing close within 5 s: STOP (hold), never DC at 0 m/s.
+    crossing = car("x", 8.0, y=12.0, vx=-2.0, vy=-3.0, lane="crossing")  # heads at ego: close in 4 s
+    d = decide_frame(frame(0.0, [crossing], limit=10.0))
+    assert (d.action, d.rule_id) == ("STOP", "yield_stop")
+    assert decide_frame(frame(8.0, [car("x", 30.0, y=14.0, vy=-3.7, lane="crossing")], limit=10.0)).action == "DC"
+
+
+def test_lane_existence_from_the_lane_index():
+    # The simulator logs the ego's lane id (0 = leftmost) among lane_count lanes of its road.
+    def lanes(lane_id, count):
+        f = facts_from_frame(Frame("e", 0, 0, ego=Ego(speed=20.0, velocity=(20.0, 0.0)), command="LANE_FOLLOW",
+                                   extras={"lane_id": lane_id, "lane_count": count, "speed_limit_mps": 25.0}))
+        return f.left.exists, f.right.exists, f.left.free, f.right.free
+
+    assert lanes(0, 3) == (False, True, False, True)
+    assert lanes(1, 3) == (True, True, True, True)
+    assert lanes(2, 3) == (True, False, True, False)
+    assert lanes(0, 1) == (False, False, False, False)
+    # From the leftmost of two free lanes on a clear road the teacher keeps right.
+    ex = {"lane_id": 0, "lane_count": 2, "speed_limit_mps": 25.0}
+    assert decide_frame(Frame("e", 0, 0, ego=Ego(speed=25.0, velocity=(25.0, 0.0)), extras=ex)).action == "LCR"

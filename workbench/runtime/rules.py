@@ -27,7 +27,8 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
                                      a_stop >= ``stop_brake_mps2``, or it is within ``hold_gap_m``
  6    obstacle_approach      DC      an obstacle ahead in the ego lane (farther), ego moving
  7    yield_stop             STOP    crossing / oncoming traffic passes close within ``yield_stop_ttc_s`` and the
-                                     ego can stop before (v / 6 m/s² <= that time)
+                                     ego can stop before (v / 6 m/s² <= that time), or, with the ego standing
+                                     (v <= 0.5), within ``yield_ttc_s`` (it holds the standstill)
  8    yield                  DC      crossing / oncoming traffic passes close within ``yield_ttc_s``
  9    route_left/right       LCL/R   the route command is CHANGE_LANE_LEFT/RIGHT and that lane is free
  10   overtake_left          LCL     the lead is slower than ego's target (the limit, else ego's speed) by
@@ -38,6 +39,10 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
  12   headway                DC      lead time gap < ``min_time_gap_s`` (2 s) unless it pulls away at > 1 m/s,
                                      or time to collision < ``ttc_dc_s``
  13   over_limit             DC      v > limit + ``limit_tolerance_mps``
+ 13a  keep_right             LCR     the right lane is free and no worse: nothing ahead there within
+                                     ``clear_time_gap_s``, or that vehicle is >= ``min_time_gap_s`` away and no
+                                     slower than the lead (no lead: than the target less ``overtake_gain_mps``);
+                                     no route lane change asked for; ego moving
  14   route_wait             IDLE    the route command asks for a lane change that is not free
  15   below_limit            AC      v < limit - ``limit_tolerance_mps`` and the way ahead is clear (no lead, or
                                      time gap >= ``clear_time_gap_s`` and no time to collision under ``clear_ttc_s``)
@@ -82,8 +87,8 @@ class RuleConfig:
     evade_min_time_s: float = 1.5  # a lane change around an obstacle needs it at least this far in time
     yield_stop_ttc_s: float = 2.0
     yield_ttc_s: float = 5.0
-    overtake_gain_mps: float = 2.0
-    overtake_time_gap_s: float = 3.0
+    overtake_gain_mps: float = 1.0  # 1 m/s and 4 s: teacher-driven highway episodes overtake (and return right)
+    overtake_time_gap_s: float = 4.0
     min_time_gap_s: float = 2.0
     ttc_dc_s: float = 6.0
     limit_tolerance_mps: float = 1.0
@@ -155,6 +160,8 @@ def _conflict(f: SceneFacts) -> float:
 
 def _yield_stop(f: SceneFacts, c: RuleConfig) -> bool:
     t = _conflict(f)
+    if f.ego_speed_mps <= 0.5:  # standing: yielding is holding the standstill (STOP), not slowing down
+        return t <= c.yield_ttc_s
     return t <= c.yield_stop_ttc_s and f.ego_speed_mps / f.max_brake_mps2 <= t
 
 
@@ -184,6 +191,19 @@ def _overtake(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
             return False
         return side == "left" or not (f.left.free and _better(f.left, f))
     return when
+
+
+def _keep_right(f: SceneFacts, c: RuleConfig) -> bool:
+    """The right lane is free and no worse: nothing ahead there within ``clear_time_gap_s``, or its vehicle ahead
+    is at least ``min_time_gap_s`` away and no slower than the lead (without a lead: than ego's target less
+    ``overtake_gain_mps``), so the ego would not have to overtake it again."""
+    if not f.right.free or f.ego_speed_mps <= 0.5 or f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT"):
+        return False
+    a = f.right.ahead
+    if a is None or time_gap_s(a, f.ego_speed_mps) >= c.clear_time_gap_s:
+        return True
+    ref = f.lead.speed_mps if f.lead is not None else _target(f) - c.overtake_gain_mps
+    return a.speed_mps >= ref and time_gap_s(a, f.ego_speed_mps) >= c.min_time_gap_s
 
 
 def _headway(f: SceneFacts, c: RuleConfig) -> bool:
@@ -267,6 +287,10 @@ def _overtake_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
     return why
 
 
+def _keep_right_text(f: SceneFacts, c: RuleConfig) -> str:
+    return f"{_lead_text(f)} {_speed(f)} {lane_sentence(f.right)}"
+
+
 def _headway_text(f: SceneFacts, c: RuleConfig) -> str:
     free = [lf for lf in (f.left, f.right) if not lf.free]
     lanes = " ".join(lane_sentence(lf) for lf in free) if _slow_lead(f, c) else ""
@@ -315,12 +339,24 @@ TABLE: tuple[Rule, ...] = (
     Rule("overtake_right", "LCR", "overtake", _overtake("right"), _overtake_text("right")),
     Rule("headway", "DC", "safe_gap", _headway, _headway_text),
     Rule("over_limit", "DC", "speed_limit", _over, _over_text),
+    Rule("keep_right", "LCR", "keep_right", _keep_right, _keep_right_text),
     Rule("route_wait", "IDLE", "safe_lane_change",
          lambda f, c: f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT"), _wait_text),
     Rule("below_limit", "AC", "speed_limit", _below, _below_text),
     Rule("keep", "IDLE", "keep_lane", lambda f, c: True, _keep_text),
 )
 RULE_IDS: tuple[str, ...] = tuple(r.rule_id for r in TABLE)
+
+
+#: One feature per rule row but the last (``keep`` always fires): does its condition hold? What a classifier of
+#: S from the facts needs to mirror the table's compound predicates (builders.memory.quality).
+PREDICATE_FEATURES: tuple[str, ...] = tuple(f"when_{r.rule_id}" for r in TABLE[:-1])
+
+
+def predicate_vector(facts: SceneFacts, cfg: RuleConfig | None = None) -> list[float]:
+    """1.0 / 0.0 per :data:`PREDICATE_FEATURES`: each row's condition on these facts, whichever row decides."""
+    cfg = cfg or RuleConfig()
+    return [float(bool(r.when(facts, cfg))) for r in TABLE[:-1]]
 
 
 def decide(facts: SceneFacts, cfg: RuleConfig | None = None) -> Decision:
@@ -338,4 +374,5 @@ def decide_frame(frame: Frame, cfg: RuleConfig | None = None, facts_cfg: FactsCo
     return decide(facts_from_frame(frame, facts_cfg), cfg)
 
 
-__all__ = ["TABLE", "RULE_IDS", "Decision", "Rule", "RuleConfig", "decide", "decide_frame"]
+__all__ = ["PREDICATE_FEATURES", "RULE_IDS", "TABLE", "Decision", "Rule", "RuleConfig", "decide", "decide_frame",
+           "predicate_vector"]

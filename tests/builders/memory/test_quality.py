@@ -10,6 +10,7 @@ from workbench.builders.memory.quality import (
     unsupported_mentions,
 )
 from workbench.config import load_config
+from workbench.logs.schema import NAV_COMMANDS
 from workbench.logs.spec import adhoc_spec
 from workbench.runtime.memory import Experience, MemoryBank, SourceRef
 from workbench.runtime.vocabulary import TRAFFIC_RULES
@@ -78,3 +79,43 @@ def test_every_build_writes_quality(tmp_path):
     assert set(few) >= {"train"} and 0.0 <= few["train"]["all"]["exemplar_share"] <= 1.0
     bank = MemoryBank.load(tmp_path / "b")
     assert all(len(e.extras["facts_vector"]) == len(bank[0].extras["facts_vector"]) for e in bank)
+
+
+def test_plain_highway_command_alone_predicts_lane_changes_at_chance(tmp_path, capsys):
+    """The plain highway scenario has no junction, merge or lane drop: every lane change there is discretionary,
+    so a navigation command derived from the driver's own lane change (the answer in the input) would let the
+    command alone predict lane changes above chance. The route-only command must not."""
+    from workbench.cli import main
+    from workbench.logs.native import NativeReader
+
+    sim = tmp_path / "sim"
+    assert main(["collect", "--sim", "highway", "--scenario", "highway", "--episodes", "4", "--seed", "21",
+                 "--policy", "mix", "--out", str(sim), "--image-size", "64x64", "--no-progress", "--workers", "1"]) == 0
+    frames = [f for ep in NativeReader(sim).iter_episodes() for f in ep.frames]
+    assert {f.command for f in frames} == {"LANE_FOLLOW"}
+    assert sum(f.meta_action in ("LCL", "LCR") for f in frames) >= 4  # the drivers do change lanes
+    stats = build_memory(adhoc_spec("native", str(sim)), tmp_path / "b", MemoryConfig())
+    lc = stats["quality"]["lane_change_from_command"]
+    assert lc["all"]["records"] == lc["discretionary"]["records"] == len(frames)
+    assert lc["discretionary"]["lane_changes"] >= 2  # the teacher's own lane changes (overtake, keep right)
+    assert lc["discretionary"]["balanced_accuracy"] == lc["chance_balanced_accuracy"] == 0.5
+    held = stats["quality"]["heldout"]
+    assert held["command"]["recall"].get("LCL", 0.0) <= held["majority"]["recall"].get("LCL", 0.0) + 1e-9
+    assert held["command"]["recall"].get("LCR", 0.0) <= held["majority"]["recall"].get("LCR", 0.0) + 1e-9
+
+
+def test_lane_change_from_command_sees_a_leaked_command():
+    """The measure can fail: a command that is the lane change itself scores far above chance."""
+    from workbench.builders.memory.quality import lane_change_from_command
+
+    def exp(i, ep, decision, cmd):
+        state = [0.0] * 9
+        state[NAV_COMMANDS.index(cmd)] = 1.0
+        return Experience(id=f"x/{ep}/{i}", source_ref=SourceRef("sim", ep, i, i), description="", ego_text="",
+                          reasoning="", decision=decision, ego_state=state)
+
+    exps = [exp(i, f"e{i // 4 % 4}", d, c) for i, (d, c) in enumerate(
+        [("LCL", "CHANGE_LANE_LEFT"), ("AC", "LANE_FOLLOW"), ("IDLE", "LANE_FOLLOW"), ("LCR", "CHANGE_LANE_RIGHT")] * 8)]
+    lc = lane_change_from_command(exps)
+    assert lc["all"]["balanced_accuracy"] == 1.0 and lc["all"]["lane_changes"] == 16
+    assert lc["discretionary"]["lane_changes"] == 0 and "skipped" in lc["discretionary"]

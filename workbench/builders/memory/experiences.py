@@ -13,6 +13,7 @@ from workbench.logs.schema import Episode, Frame, ego_state_vector
 from workbench.runtime.facts import describe_facts, facts_from_frame, facts_vector
 from workbench.runtime.memory import Experience, SourceRef
 from workbench.runtime.prompts import ego_text
+from workbench.runtime.rules import predicate_vector
 from workbench.runtime.scene import critical_contexts
 
 
@@ -69,6 +70,7 @@ def make_experience(req: TeachRequest, res: TeachResult, frame: Frame | None, *,
         extras["steer"] = round(float(frame.controls.steer), 6)  # normalised [-1, 1]; LeapAD's D carries it
     if req.facts is not None:  # what the quality stats' facts classifier reads (runtime.facts.FACT_FEATURES)
         extras["facts_vector"] = [round(float(v), 3) for v in facts_vector(req.facts.to_dict())]
+        extras["rule_predicates"] = predicate_vector(req.facts)  # runtime.rules.PREDICATE_FEATURES
     ref = None if frame is None else SourceRef(source=source, episode_id=frame.episode_id, frame_index=frame.index,
                                                timestamp_us=frame.timestamp_us)
     return Experience(

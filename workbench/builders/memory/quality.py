@@ -9,11 +9,15 @@
   (``a car 23 m ahead``) must have that distance in a clause of D naming that noun.
 * ``heldout``: accuracy of predicting S on **held-out episodes** (``GroupKFold`` over episodes, up to 5 folds,
   scikit-learn) from (a) the navigation command alone (a decision tree on its one-hot), (b) D's structured facts
-  (a decision tree on ``extras["facts_vector"]``, ``runtime.facts.FACT_FEATURES``; the analytic teacher's S is a
-  function of them — the tree fits them exactly in-sample — so with enough episodes this approaches 1; measured
-  0.89 on 32 simulator episodes, limited by the few boundary cases per rule; single-threaded on purpose:
+  (``facts``: a decision tree on ``extras["facts_vector"]``, ``runtime.facts.FACT_FEATURES``: the facts and the
+  derived quantities the rules threshold on; ``facts_predicates``: the same plus ``extras["rule_predicates"]``,
+  each rule row's condition on those facts, ``runtime.rules.PREDICATE_FEATURES``, so the tree's splits can mirror
+  the table's compound conditions; the analytic teacher's S is a function of them, so this approaches 1 — measured
+  0.96 on 16 simulator episodes, limited by rules that fire in one episode only; single-threaded on purpose:
   OpenMP-based boosting stalls on a loaded machine), (c) TF-IDF of D + logistic regression, next to ``majority`` (the training
   folds' most common decision). Each with per-class recall. Reflection records are left out.
+* ``lane_change_from_command``: can the command alone tell lane changes apart (:func:`lane_change_from_command`):
+  held-out balanced accuracy (chance 0.5) on all records and on the discretionary ones (no lane-change command).
 * ``teacher_expert``: where the expert's action is known, the share of agreement overall and per expert class,
   and the confusion ``{expert: {teacher: n}}``.
 * ``decisions`` / ``rules``: the decision histogram (counts and shares) and the rule-table rows that decided.
@@ -99,15 +103,21 @@ def heldout_accuracy(exps: Sequence[Experience], max_folds: int = 5) -> dict:
                     for e in rows])
     has_facts = all("facts_vector" in e.extras for e in rows)
     facts = np.array([e.extras["facts_vector"] for e in rows]) if has_facts else None
+    has_preds = has_facts and all("rule_predicates" in e.extras for e in rows)
+    facts_preds = np.array([e.extras["facts_vector"] + e.extras["rule_predicates"] for e in rows]) if has_preds \
+        else None
     text = np.array([e.description for e in rows], dtype=object)
-    preds: dict[str, np.ndarray] = {k: np.empty(len(rows), dtype=object) for k in ("majority", "command", "facts",
-                                                                                   "description_tfidf")}
+    preds: dict[str, np.ndarray] = {k: np.empty(len(rows), dtype=object) for k in (
+        "majority", "command", "facts", "facts_predicates", "description_tfidf")}
     for train, test in GroupKFold(n_splits=folds).split(cmd, y, groups):
         preds["majority"][test] = Counter(y[train]).most_common(1)[0][0]
         preds["command"][test] = DecisionTreeClassifier(random_state=0).fit(cmd[train], y[train]).predict(cmd[test])
         if facts is not None:
             model = DecisionTreeClassifier(random_state=0).fit(facts[train], y[train])
             preds["facts"][test] = model.predict(facts[test])
+        if facts_preds is not None:
+            model = DecisionTreeClassifier(random_state=0).fit(facts_preds[train], y[train])
+            preds["facts_predicates"][test] = model.predict(facts_preds[test])
         if len(set(y[train])) > 1:
             model = make_pipeline(TfidfVectorizer(token_pattern=r"(?u)\b\w[\w.]*\b", ngram_range=(1, 2), min_df=1),
                                   LogisticRegression(max_iter=2000))
@@ -119,8 +129,63 @@ def heldout_accuracy(exps: Sequence[Experience], max_folds: int = 5) -> dict:
         if name == "facts" and facts is None:
             out[name] = {"skipped": "records carry no extras.facts_vector (D from a VLM or an imported bank)"}
             continue
+        if name == "facts_predicates" and facts_preds is None:
+            out[name] = {"skipped": "records carry no extras.rule_predicates"}
+            continue
         out[name] = {"accuracy": round(float(np.mean(p == y)), 4), "recall": _recalls(list(y), list(p))}
     return out
+
+
+_LANE_CHANGES = ("LCL", "LCR")
+_ROUTE_CHANGES = ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT")
+
+
+def lane_change_from_command(exps: Sequence[Experience], max_folds: int = 5) -> dict:
+    """Can the navigation command alone tell a lane change (S in LCL / LCR) from the rest, on held-out episodes?
+
+    ``all``: every record; ``discretionary``: the records whose command asks for no lane change (every
+    lane change there is the driver's own choice, e.g. the plain highway scenario). Each gives the lane-change
+    share and the held-out **balanced accuracy** (mean over folds) of a class-balanced decision tree on the command
+    one-hot predicting "lane change": chance is 0.5 whatever the share (a constant command scores exactly 0.5).
+    Above chance on ``discretionary`` means the command carries the answer."""
+    rows = [e for e in exps if e.decision is not None and e.source_ref is not None and e.origin != "reflection"]
+    cmd_of = {e.id: next((c for k, c in enumerate(NAV_COMMANDS) if len(e.ego_state) > k and e.ego_state[k] > 0.5),
+                         None) for e in rows}
+    out = {"chance_balanced_accuracy": 0.5}
+    for name, sel in (("all", rows), ("discretionary", [e for e in rows if cmd_of[e.id] not in _ROUTE_CHANGES])):
+        out[name] = _command_lane_change(sel, max_folds)
+    return out
+
+
+def _command_lane_change(rows: Sequence[Experience], max_folds: int) -> dict:
+    y = [e.decision in _LANE_CHANGES for e in rows]
+    groups = [f"{e.source_ref.source}/{e.source_ref.episode_id}" for e in rows]
+    n_lc = sum(y)
+    res: dict = {"records": len(rows), "lane_changes": n_lc, "lane_change_share": round(n_lc / max(len(rows), 1), 4)}
+    folds = min(max_folds, len(set(groups)))
+    if folds < 2 or n_lc == 0 or n_lc == len(rows):
+        return {**res, "skipped": "needs >= 2 episodes and both lane changes and other decisions"}
+    import numpy as np
+    from sklearn.model_selection import GroupKFold
+    from sklearn.tree import DecisionTreeClassifier
+
+    x = np.array([[float(e.ego_state[k]) if len(e.ego_state) > k else 0.0 for k in range(len(NAV_COMMANDS))]
+                  for e in rows])
+    yy = np.array(y)
+    scores = []  # balanced accuracy per held-out fold (folds whose test episodes hold both classes)
+    for train, test in GroupKFold(n_splits=folds).split(x, yy, groups):
+        if len(set(yy[test])) < 2:
+            continue
+        if len(set(yy[train])) < 2:
+            pred = np.full(len(test), yy[train][0])
+        else:
+            pred = DecisionTreeClassifier(random_state=0, class_weight="balanced").fit(x[train], yy[train]).predict(
+                x[test])
+        t = yy[test]
+        scores.append((np.mean(pred[t]) + np.mean(~pred[~t])) / 2)
+    if not scores:
+        return {**res, "skipped": "no held-out fold holds both lane changes and other decisions"}
+    return {**res, "balanced_accuracy": round(float(np.mean(scores)), 4), "folds_scored": len(scores)}
 
 
 def teacher_expert_agreement(exps: Sequence[Experience]) -> dict:
@@ -155,6 +220,7 @@ def memory_quality(exps: Sequence[Experience], classifiers: bool = True) -> dict
     }
     if classifiers:
         out["heldout"] = heldout_accuracy(exps)
+        out["lane_change_from_command"] = lane_change_from_command(exps)
     return out
 
 
