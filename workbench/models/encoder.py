@@ -1,0 +1,233 @@
+"""The scene encoder: camera image(s) + 9-value ego state -> a 256-d scene token (g_act ⊕ g_acc).
+
+::
+
+    images [B, (V,) 3, H, W] -> backbone patch features [B, V*T, C] -> pooling (max | attention) -> scene 256
+    ego_state [B, 9]          -> MLP -> ego 256
+    concat(scene, ego)        -> g_act (128, L2-normalised) ⊕ g_acc (128, L2-normalised) = token [B, 256]
+
+Backbones (torchvision, random init unless ``pretrained`` names a local file or folder; nothing is downloaded):
+``vit_small`` (a ``VisionTransformer`` of ``vit_layers`` x ``vit_width``, for CPU at 112-128 px), ``vit_b_16``
+(the GPU recipe), ``resnet18`` / ``resnet50`` (layer-4 cells as patch tokens). Several cameras share the
+backbone and their patch tokens are pooled together. ``use_ego=false`` and ``pooling`` give the paper's
+ablation rows. ``freeze_backbone`` keeps the backbone fixed (and in eval mode) so the recipe can cache its
+patch features once (:meth:`SceneEncoder.from_patches` takes them).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from workbench.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+BACKBONES = ("vit_small", "vit_b_16", "resnet18", "resnet50")
+POOLINGS = ("max", "attention")
+EGO_DIM = 9  # workbench.logs.schema.EGO_STATE_DIM: command one-hot (6), vx, vy, speed (m/s)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class EncoderConfig:
+    """Architecture of the scene encoder (saved in every checkpoint, so a run rebuilds its model alone)."""
+
+    backbone: str = "vit_small"  # vit_small | vit_b_16 | resnet18 | resnet50
+    image_size_px: int = 128  # square input side (the recipe resizes frames to it)
+    patch_size_px: int = 16  # ViT patch side
+    vit_layers: int = 4  # vit_small only
+    vit_width: int = 128
+    vit_heads: int = 4
+    vit_mlp_dim: int = 512
+    pooling: str = "max"  # max | attention (a learned query)
+    scene_dim: int = 256
+    use_ego: bool = True
+    ego_dim: int = 256
+    head_dim: int = 128  # per space; the token is 2 * head_dim
+    pretrained: str | None = None  # local safetensors / torchvision state dict (file or folder) for the backbone
+    freeze_backbone: bool = False
+    speed_scale_mps: float = 10.0  # ego velocities are divided by this before the MLP
+
+    def validate(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise ConfigError(f"model.backbone {self.backbone!r} is not one of {BACKBONES}")
+        if self.pooling not in POOLINGS:
+            raise ConfigError(f"model.pooling {self.pooling!r} is not one of {POOLINGS}")
+        if self.backbone.startswith("vit") and self.image_size_px % self.patch_size_px:
+            raise ConfigError(f"model.image_size_px {self.image_size_px} is not a multiple of patch_size_px "
+                              f"{self.patch_size_px}")
+        if min(self.scene_dim, self.ego_dim, self.head_dim, self.image_size_px) < 1:
+            raise ConfigError("model dimensions must be positive")
+
+    @property
+    def token_dim(self) -> int:
+        return 2 * self.head_dim
+
+
+class PatchBackbone(nn.Module):
+    """A torchvision backbone returning patch tokens [B, T, C] (``out_dim`` = C)."""
+
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        import torchvision.models as tvm
+        from torchvision.models.vision_transformer import VisionTransformer
+
+        self.kind = "vit" if cfg.backbone.startswith("vit") else "resnet"
+        if cfg.backbone == "vit_small":
+            net = VisionTransformer(image_size=cfg.image_size_px, patch_size=cfg.patch_size_px,
+                                    num_layers=cfg.vit_layers, num_heads=cfg.vit_heads, hidden_dim=cfg.vit_width,
+                                    mlp_dim=cfg.vit_mlp_dim)
+        elif cfg.backbone == "vit_b_16":
+            net = tvm.vit_b_16(weights=None, image_size=cfg.image_size_px)
+        else:
+            net = getattr(tvm, cfg.backbone)(weights=None)
+        if self.kind == "vit":
+            net.heads = nn.Identity()  # classification head unused
+            self.out_dim = net.hidden_dim
+        else:
+            net.fc = nn.Identity()
+            self.out_dim = net.inplanes
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n = self.net
+        if self.kind == "vit":
+            t = n._process_input(x)
+            t = torch.cat([n.class_token.expand(t.shape[0], -1, -1), t], dim=1)
+            return n.encoder(t)[:, 1:]
+        t = n.maxpool(n.relu(n.bn1(n.conv1(x))))
+        t = n.layer4(n.layer3(n.layer2(n.layer1(t))))
+        return t.flatten(2).transpose(1, 2)
+
+
+def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
+    if path.is_dir():
+        files = sorted(path.glob("*.safetensors")) or sorted(path.glob("*.pth")) + sorted(path.glob("*.pt"))
+        if not files:
+            raise ConfigError(f"{path}: no *.safetensors, *.pth or *.pt weights in this folder")
+        path = files[0]
+    if not path.exists():
+        raise ConfigError(f"{path}: no such pretrained weights file")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    sd = torch.load(path, map_location="cpu", weights_only=True)
+    return sd.get("state_dict", sd) if isinstance(sd, dict) else sd
+
+
+def load_backbone_weights(backbone: PatchBackbone, path: str | Path, image_size_px: int, patch_size_px: int) -> None:
+    """Load a local state dict into ``backbone.net`` (classifier keys ignored; a ViT position embedding is
+    interpolated to ``image_size_px``). Missing or mis-shaped backbone keys are errors naming the file."""
+    path = Path(path)
+    sd = {k.removeprefix("backbone.net.").removeprefix("backbone.").removeprefix("module."): v
+          for k, v in _read_state_dict(path).items()}
+    sd = {k: v for k, v in sd.items() if not k.startswith(("heads.", "fc."))}
+    if backbone.kind == "vit" and "encoder.pos_embedding" in sd:
+        want = backbone.net.encoder.pos_embedding.shape
+        if sd["encoder.pos_embedding"].shape != want:
+            from torchvision.models.vision_transformer import interpolate_embeddings
+
+            sd = interpolate_embeddings(image_size_px, patch_size_px, sd)
+    own = backbone.net.state_dict()
+    bad = [k for k, v in sd.items() if k in own and own[k].shape != v.shape]
+    missing = [k for k in own if k not in sd]
+    if bad or missing:
+        raise ConfigError(f"{path}: weights do not fit the backbone (missing {missing[:5]}, "
+                          f"shape mismatch {bad[:5]})")
+    backbone.net.load_state_dict({k: v for k, v in sd.items() if k in own})
+    log.info("loaded backbone weights from %s", path)
+
+
+class AttentionPool(nn.Module):
+    """One learned query attends over the patch tokens."""
+
+    def __init__(self, dim: int, heads: int = 4):
+        super().__init__()
+        self.query = nn.Parameter(torch.randn(1, 1, dim) * dim ** -0.5)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        out, _ = self.attn(self.query.expand(tokens.shape[0], -1, -1), tokens, tokens, need_weights=False)
+        return self.norm(out[:, 0])
+
+
+def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
+
+
+class SceneEncoder(nn.Module):
+    """Images (+ ego state) -> token [B, 2 * head_dim]: L2-normalised g_act ⊕ L2-normalised g_acc."""
+
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        self.backbone = PatchBackbone(cfg)
+        if cfg.pretrained:
+            load_backbone_weights(self.backbone, cfg.pretrained, cfg.image_size_px, cfg.patch_size_px)
+        if cfg.freeze_backbone:
+            self.backbone.requires_grad_(False)
+        self.proj = nn.Linear(self.backbone.out_dim, cfg.scene_dim)
+        self.pool = AttentionPool(cfg.scene_dim) if cfg.pooling == "attention" else None
+        self.ego = _mlp(EGO_DIM, cfg.ego_dim, cfg.ego_dim) if cfg.use_ego else None
+        fused = cfg.scene_dim + (cfg.ego_dim if cfg.use_ego else 0)
+        self.g_act = _mlp(fused, cfg.scene_dim, cfg.head_dim)
+        self.g_acc = _mlp(fused, cfg.scene_dim, cfg.head_dim)
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def train(self, mode: bool = True) -> SceneEncoder:
+        super().train(mode)
+        if self.cfg.freeze_backbone:
+            self.backbone.eval()  # frozen: no dropout, BatchNorm statistics stay as loaded
+        return self
+
+    def patch_features(self, images: torch.Tensor) -> torch.Tensor:
+        """``images`` float [B, 3, H, W] or [B, V, 3, H, W] in [0, 1] -> patch tokens [B, V*T, C]."""
+        if images.dim() == 4:
+            images = images[:, None]
+        b, v = images.shape[:2]
+        x = (images.flatten(0, 1) - self.pixel_mean) / self.pixel_std
+        t = self.backbone(x)
+        return t.reshape(b, v * t.shape[1], t.shape[2])
+
+    def from_patches(self, patches: torch.Tensor, ego_state: torch.Tensor | None) -> torch.Tensor:
+        """Patch tokens [B, T, C] (+ ego [B, 9]) -> token [B, 2 * head_dim]."""
+        t = self.proj(patches.float())
+        scene = self.pool(t) if self.pool is not None else t.max(dim=1).values
+        feats = [scene]
+        if self.ego is not None:
+            if ego_state is None:
+                raise ValueError("this encoder uses the ego state (model.use_ego=true) but none was given")
+            e = ego_state.float().clone()
+            e[:, 6:] = e[:, 6:] / self.cfg.speed_scale_mps
+            feats.append(self.ego(e))
+        h = torch.cat(feats, dim=1)
+        return torch.cat([F.normalize(self.g_act(h), dim=1), F.normalize(self.g_acc(h), dim=1)], dim=1)
+
+    def forward(self, images: torch.Tensor, ego_state: torch.Tensor | None = None) -> torch.Tensor:
+        if self.cfg.freeze_backbone:
+            with torch.no_grad():
+                patches = self.patch_features(images)
+        else:
+            patches = self.patch_features(images)
+        return self.from_patches(patches, ego_state)
+
+
+def split_token(token: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(g_act, g_acc) halves of tokens [..., 2 * head_dim]."""
+    h = token.shape[-1] // 2
+    return token[..., :h], token[..., h:]
+
+
+def build_encoder(cfg: EncoderConfig) -> SceneEncoder:
+    return SceneEncoder(cfg)

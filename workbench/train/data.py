@@ -1,0 +1,182 @@
+"""Contrastive frames for the scene encoder: rows, decoded images, label-preserving augmentation, sampling.
+
+Everything that reads a built contrastive set goes through :func:`load_contrastive_split` (one place to point
+at a new dataset layout). Images are decoded once, resized to a square of ``size_px`` and kept as uint8.
+
+Augmentations never change a label unless they change it consistently: colour jitter (brightness, contrast,
+saturation) and small random crops keep steer and brake; a horizontal flip mirrors the scene, so it negates
+steer and swaps LEFT/RIGHT and CHANGE_LANE_LEFT/RIGHT in the ego vector and negates its lateral velocity.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from workbench.errors import ConfigError
+
+#: Ego-vector index pairs a mirror image swaps (EGO_STATE_LAYOUT: LEFT, RIGHT, STRAIGHT, LANE_FOLLOW,
+#: CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, vx, vy, speed) and the lateral velocity it negates.
+EGO_MIRROR_SWAPS = ((0, 1), (4, 5))
+EGO_VY = 7
+
+
+@dataclass
+class FrameRows:
+    """Columns of one split of a contrastive set (row i of every field is the same frame)."""
+
+    ids: list[str]
+    images: list[list[str]]  # absolute paths, one per camera
+    ego: np.ndarray  # float32 [N, 9]
+    steer: np.ndarray  # float32 [N], normalised [-1, 1], positive right
+    brake_on: np.ndarray  # bool [N]
+    groups: list[str]  # "dataset/episode_id": retrieval never crosses into the query's own group
+    weight: np.ndarray  # float32 [N] sampling weight (mean 1)
+    frame_index: np.ndarray  # int [N]
+    dataset_dir: str
+    split: str
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def subset(self, idx: np.ndarray) -> FrameRows:
+        idx = np.asarray(idx, dtype=int)
+        return FrameRows([self.ids[i] for i in idx], [self.images[i] for i in idx], self.ego[idx], self.steer[idx],
+                         self.brake_on[idx], [self.groups[i] for i in idx], self.weight[idx],
+                         self.frame_index[idx], self.dataset_dir, self.split)
+
+
+def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
+    """``"DIR:split"`` or ``"DIR"`` -> (dir, split)."""
+    head, sep, tail = ref.rpartition(":")
+    if sep and tail and "/" not in tail and head:
+        return head, tail
+    return ref, default_split
+
+
+def load_contrastive_split(dataset_dir: str | os.PathLike, split: str) -> FrameRows:
+    """One split of a contrastive set (``workbench build contrastive`` output); relative image paths are
+    resolved against ``dataset_dir``."""
+    from workbench.builders.contrastive import load_contrastive
+
+    root = Path(dataset_dir)
+    ds = load_contrastive(root, split)
+    cols = ds.to_dict()
+    n = len(ds)
+    if n == 0:
+        raise ConfigError(f"{root}: split {split!r} has no records")
+    for name in ("id", "images", "ego_state", "steer", "brake_on", "episode_id"):
+        if name not in cols:
+            raise ConfigError(f"{root}/{split}: records have no {name!r} field")
+    images = [[p if os.path.isabs(p) else str(root / p) for p in ims] for ims in cols["images"]]
+    ego = np.asarray(cols["ego_state"], dtype=np.float32)
+    if ego.shape != (n, 9):
+        raise ConfigError(f"{root}/{split}: ego_state must have 9 values per record, got shape {ego.shape}")
+    datasets_col = cols.get("dataset") or [root.name] * n
+    return FrameRows(
+        ids=list(cols["id"]), images=images, ego=ego, steer=np.asarray(cols["steer"], dtype=np.float32),
+        brake_on=np.asarray(cols["brake_on"], dtype=bool),
+        groups=[f"{d}/{e}" for d, e in zip(datasets_col, cols["episode_id"])],
+        weight=np.asarray(cols.get("weight") or [1.0] * n, dtype=np.float32),
+        frame_index=np.asarray(cols.get("frame_index") or list(range(n)), dtype=np.int64),
+        dataset_dir=str(root), split=split)
+
+
+def decode_images(rows: FrameRows, size_px: int, progress: bool = False) -> torch.Tensor:
+    """uint8 [N, V, 3, size, size]: every camera image of every row, decoded and squashed to a square."""
+    import cv2
+    from tqdm import tqdm
+
+    views = {len(p) for p in rows.images}
+    if len(views) != 1:
+        raise ConfigError(f"{rows.dataset_dir}/{rows.split}: rows have different camera counts {sorted(views)}")
+    out = np.zeros((len(rows), views.pop(), 3, size_px, size_px), dtype=np.uint8)
+    for i, paths in enumerate(tqdm(rows.images, desc="decode", unit="frame", disable=not progress)):
+        for v, p in enumerate(paths):
+            im = cv2.imread(p, cv2.IMREAD_COLOR)
+            if im is None:
+                raise ConfigError(f"{p}: image missing or undecodable (record {rows.ids[i]}, field images)")
+            im = cv2.resize(im, (size_px, size_px), interpolation=cv2.INTER_AREA)
+            out[i, v] = im[:, :, ::-1].transpose(2, 0, 1)
+    return torch.from_numpy(out)
+
+
+@dataclass
+class AugmentConfig:
+    crop_margin: float = 0.1  # frames are stored (1 + margin) x the input size and cropped back at random
+    brightness: float = 0.3  # factors drawn from [1 - x, 1 + x]
+    contrast: float = 0.3
+    saturation: float = 0.3
+    flip_prob: float = 0.5  # horizontal mirror with steer negation and left/right command swap
+
+    def validate(self) -> None:
+        if not 0.0 <= self.flip_prob <= 1.0 or self.crop_margin < 0:
+            raise ConfigError("augment.flip_prob must be in [0, 1] and augment.crop_margin >= 0")
+
+
+def stored_size(input_px: int, crop_margin: float) -> int:
+    return int(round(input_px * (1.0 + crop_margin)))
+
+
+def center_crop(images: torch.Tensor, size: int) -> torch.Tensor:
+    h, w = images.shape[-2:]
+    top, left = (h - size) // 2, (w - size) // 2
+    return images[..., top:top + size, left:left + size]
+
+
+def mirror_ego(ego: torch.Tensor) -> torch.Tensor:
+    out = ego.clone()
+    for a, b in EGO_MIRROR_SWAPS:
+        out[:, a], out[:, b] = ego[:, b], ego[:, a]
+    out[:, EGO_VY] = -ego[:, EGO_VY]
+    return out
+
+
+def augment(images: torch.Tensor, ego: torch.Tensor, steer: torch.Tensor, size: int, cfg: AugmentConfig,
+            gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One random view of a batch: uint8 [B, V, 3, S0, S0] -> float [B, V, 3, size, size] in [0, 1], with the
+    ego state and steer of that view (a mirrored view negates steer). Brake labels never change."""
+    b, _, _, h, w = images.shape
+    top = torch.randint(0, h - size + 1, (b,), generator=gen)
+    left = torch.randint(0, w - size + 1, (b,), generator=gen)
+    x = torch.stack([images[i, ..., top[i]:top[i] + size, left[i]:left[i] + size] for i in range(b)]).float() / 255
+
+    def factor(amount: float) -> torch.Tensor:
+        return (1.0 + (torch.rand(b, generator=gen) * 2 - 1) * amount).view(b, 1, 1, 1, 1)
+
+    x = x * factor(cfg.brightness)
+    mean = x.mean(dim=(2, 3, 4), keepdim=True)
+    x = (x - mean) * factor(cfg.contrast) + mean
+    grey = (0.299 * x[:, :, 0:1] + 0.587 * x[:, :, 1:2] + 0.114 * x[:, :, 2:3])
+    x = (x - grey) * factor(cfg.saturation) + grey
+    x = x.clamp(0.0, 1.0)
+    flip = torch.rand(b, generator=gen) < cfg.flip_prob
+    if flip.any():
+        x[flip] = x[flip].flip(-1)
+        ego = torch.where(flip[:, None], mirror_ego(ego), ego)
+        steer = torch.where(flip, -steer, steer)
+    return x, ego, steer
+
+
+def epoch_order(n: int, weights: np.ndarray | None, seed: int, epoch: int) -> torch.Tensor:
+    """The sample order of one epoch, a function of (seed, epoch) alone, so a resumed run replays it:
+    a permutation, or ``n`` weighted draws with replacement (class-balanced sampling)."""
+    g = torch.Generator().manual_seed(seed * 100_003 + epoch)
+    if weights is None:
+        return torch.randperm(n, generator=g)
+    return torch.multinomial(torch.as_tensor(weights, dtype=torch.float64), n, replacement=True, generator=g)
+
+
+def rank_batches(order: torch.Tensor, batch_size: int, rank: int, world_size: int) -> list[torch.Tensor]:
+    """This rank's batches of an epoch (every rank gets the same number; the last batch may be short)."""
+    per_rank = math.ceil(len(order) / world_size)
+    mine = order[rank::world_size]
+    if len(mine) < per_rank:  # pad by wrapping around, like DistributedSampler, so no rank gets an empty batch
+        mine = torch.cat([mine, order[: per_rank - len(mine)]])
+    n_batches = math.ceil(per_rank / batch_size)
+    return [mine[i * batch_size:(i + 1) * batch_size] for i in range(n_batches)]

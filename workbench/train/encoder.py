@@ -1,0 +1,270 @@
+"""Recipe ``scene_encoder``: the dual-space (ACT / ACC) MoCo training of :class:`SceneEncoder`.
+
+``workbench train recipes/scene_encoder_cpu.yaml [key=value ...]`` (multi-GPU: ``torchrun --nproc_per_node N
+-m workbench.cli train ...``). Data: a built contrastive set (``data.dataset``), class-balanced sampling by the
+builder's ``weight`` column, two independently augmented views per frame (the query view for the encoder,
+the key view for the momentum encoder), labels per view. One checkpoint per epoch (and every
+``run.checkpoint_every_steps``) holds the model, momentum encoder, queue, optimizer, scheduler, augmentation
+RNG and the sampler position, so a resumed run's loss curve equals an uninterrupted one. At the end the query
+encoder goes to ``RUN/encoder.safetensors`` + ``RUN/encoder.yaml``; :func:`load_encoder` reads a run folder.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from workbench.builders.positives import acc_positive_mask, act_positive_mask
+from workbench.config import load_config, save_config
+from workbench.errors import ConfigError
+from workbench.models.encoder import EncoderConfig, SceneEncoder
+from workbench.models.moco import MoCo, MoCoConfig, labelled_contrastive_loss
+from workbench.train import data as D
+from workbench.train.harness import Run, RunConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DataConfig:
+    dataset: str = ""  # a contrastive set folder (workbench build contrastive --out)
+    train_split: str = "train"
+    val_split: str = "val"  # "" for none; used for the per-epoch retrieval check
+    weighted_sampling: bool = True  # draw by the builder's class-balancing weight column
+    val_max_queries: int = 300  # per-epoch P@1 check (0: off): queries from val, bank from train
+    val_max_bank: int = 1500
+
+
+@dataclass
+class OptimConfig:
+    optimizer: str = "sgd"  # sgd | adamw
+    lr: float = 0.03
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    batch_size: int = 128
+    epochs: int = 12
+    schedule: str = "cosine"  # cosine | constant
+    warmup_steps: int = 0
+
+    def validate(self) -> None:
+        if self.optimizer not in ("sgd", "adamw") or self.schedule not in ("cosine", "constant"):
+            raise ConfigError("optim.optimizer must be sgd|adamw and optim.schedule cosine|constant")
+        if self.batch_size < 1 or self.epochs < 1:
+            raise ConfigError("optim.batch_size and optim.epochs must be >= 1")
+
+
+@dataclass
+class Config:
+    recipe: str = "scene_encoder"
+    run: RunConfig = field(default_factory=lambda: RunConfig(output_dir="runs/scene_encoder"))
+    data: DataConfig = field(default_factory=DataConfig)
+    model: EncoderConfig = field(default_factory=EncoderConfig)
+    moco: MoCoConfig = field(default_factory=MoCoConfig)
+    augment: D.AugmentConfig = field(default_factory=D.AugmentConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+
+def _optimizer(params, cfg: OptimConfig) -> torch.optim.Optimizer:
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def _schedule(opt: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int):
+    def factor(step: int) -> float:
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        if cfg.schedule == "constant":
+            return 1.0
+        t = (step - cfg.warmup_steps) / max(1, total_steps - cfg.warmup_steps)
+        return 0.5 * (1.0 + math.cos(math.pi * min(t, 1.0)))
+
+    return torch.optim.lr_scheduler.LambdaLR(opt, factor)
+
+
+@torch.no_grad()
+def embed_images(encoder: SceneEncoder, images_u8: torch.Tensor, ego: np.ndarray, batch_size: int = 64,
+                 device: torch.device | str = "cpu") -> np.ndarray:
+    """Tokens float32 [N, 256] of uint8 frames (center crop to the encoder's input size, no augmentation)."""
+    was = encoder.training
+    encoder.eval()
+    out = []
+    size = encoder.cfg.image_size_px
+    for s in range(0, len(images_u8), batch_size):
+        x = D.center_crop(images_u8[s:s + batch_size], size).float().div(255).to(device)
+        e = torch.as_tensor(ego[s:s + batch_size]).to(device)
+        out.append(encoder(x, e).float().cpu().numpy())
+    encoder.train(was)
+    return np.concatenate(out) if out else np.zeros((0, encoder.cfg.token_dim), np.float32)
+
+
+def quick_p_at_1(q_tok: np.ndarray, q_rows: D.FrameRows, b_tok: np.ndarray, b_rows: D.FrameRows,
+                 sigma: float) -> dict[str, float]:
+    """Per-epoch check: P@1 per space (top-1 by each space's own half of the token, other episodes only)."""
+    h = q_tok.shape[1] // 2
+    same = np.asarray(q_rows.groups)[:, None] == np.asarray(b_rows.groups)[None, :]
+    out = {}
+    for name, sl in (("act", slice(0, h)), ("acc", slice(h, 2 * h))):
+        sims = q_tok[:, sl] @ b_tok[:, sl].T
+        sims[same] = -np.inf
+        top = sims.argmax(1)
+        if name == "act":
+            hit = act_positive_mask(q_rows.steer, b_rows.steer[top], sigma, pairwise=False)
+        else:
+            hit = acc_positive_mask(q_rows.brake_on, b_rows.brake_on[top], pairwise=False)
+        out[f"val_p_at_1_{name}"] = float(np.mean(hit))
+    return out
+
+
+def _subsample(rows: D.FrameRows, images: torch.Tensor, n: int, seed: int) -> tuple[D.FrameRows, torch.Tensor]:
+    if n <= 0 or len(rows) <= n:
+        return rows, images
+    idx = np.sort(np.random.default_rng(seed).choice(len(rows), n, replace=False))
+    return rows.subset(idx), images[torch.as_tensor(idx)]
+
+
+def _batch(images, rows, idx, cfg: Config, gen, device):
+    """Query and key views of one batch, with per-view labels."""
+    ego = torch.as_tensor(rows.ego[idx])
+    steer = torch.as_tensor(rows.steer[idx])
+    brake = torch.as_tensor(rows.brake_on[idx])
+    ims = images[idx]
+    size = cfg.model.image_size_px
+    xq, eq, sq = D.augment(ims, ego, steer, size, cfg.augment, gen)
+    xk, ek, sk = D.augment(ims, ego, steer, size, cfg.augment, gen)
+    return ([t.to(device) for t in (xq, eq, sq)], [t.to(device) for t in (xk, ek, sk)], brake.to(device))
+
+
+def train(cfg: Config, run: Run) -> dict:
+    """Train the scene encoder in ``run``; returns a summary (steps, last metrics, output paths)."""
+    ds_dir = cfg.data.dataset
+    if not ds_dir:
+        raise ConfigError("data.dataset: name the contrastive set to train on (data.dataset=DIR)")
+    rows = D.load_contrastive_split(ds_dir, cfg.data.train_split)
+    s0 = D.stored_size(cfg.model.image_size_px, cfg.augment.crop_margin)
+    images = D.decode_images(rows, s0, progress=run.is_main and run.run_cfg.progress)
+    val = None
+    if cfg.data.val_split and cfg.data.val_max_queries > 0:
+        vrows = D.load_contrastive_split(ds_dir, cfg.data.val_split)
+        vimages = D.decode_images(vrows, s0)
+        val = (*_subsample(vrows, vimages, cfg.data.val_max_queries, cfg.run.seed),
+               *_subsample(rows, images, cfg.data.val_max_bank, cfg.run.seed + 1))
+
+    device = run.device
+    encoder = SceneEncoder(cfg.model)
+    moco = MoCo(encoder, cfg.model.token_dim, cfg.moco.queue_size, cfg.moco.momentum).to(device)
+    model = moco
+    if run.world_size > 1:
+        if device.type == "cuda":
+            moco = torch.nn.SyncBatchNorm.convert_sync_batchnorm(moco)
+        model = torch.nn.parallel.DistributedDataParallel(moco, broadcast_buffers=False)
+    params = [p for p in moco.encoder_q.parameters() if p.requires_grad]
+    opt = _optimizer(params, cfg.optim)
+    weights = rows.weight if cfg.data.weighted_sampling else None
+    n_batches = len(D.rank_batches(torch.arange(len(rows)), cfg.optim.batch_size, run.rank, run.world_size))
+    total = n_batches * cfg.optim.epochs
+    sched = _schedule(opt, cfg.optim, total)
+    gen = torch.Generator().manual_seed(cfg.run.seed * 7919 + run.rank)
+
+    step, epoch, start_batch = 0, 0, 0
+    state = run.load_checkpoint()
+    if state is not None:
+        moco.load_state_dict(state["moco"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        gen.set_state(state["augment_rng"])
+        step, epoch, start_batch = state["step"], state["epoch"], state["batch_in_epoch"]
+
+    def checkpoint(ep: int, b: int) -> None:
+        run.save_checkpoint({"moco": moco.state_dict(), "optimizer": opt.state_dict(),
+                             "scheduler": sched.state_dict(), "augment_rng": gen.get_state(),
+                             "epoch": ep, "batch_in_epoch": b, "model_config": cfg.model}, step)
+
+    bar = run.progress(total, initial=step)
+    last: dict[str, float] = {}
+    stop = False
+    moco.train()
+    while epoch < cfg.optim.epochs and not stop:
+        batches = D.rank_batches(D.epoch_order(len(rows), weights, cfg.run.seed, epoch), cfg.optim.batch_size,
+                                 run.rank, run.world_size)
+        for b in range(start_batch, len(batches)):
+            (xq, eq, sq), (xk, ek, sk), brake = _batch(images, rows, batches[b].numpy(), cfg, gen, device)
+            q, keys = model((xq, eq), (xk, ek), sk, brake)
+            loss, last = labelled_contrastive_loss(q, sq, brake, keys, cfg.moco)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{last['loss']:.3f}")
+            if step % cfg.run.log_every_steps == 0:
+                run.log(step, {**last, "lr": sched.get_last_lr()[0]}, epoch=epoch)
+            at_limit = cfg.run.max_steps and step >= cfg.run.max_steps
+            if (cfg.run.checkpoint_every_steps and step % cfg.run.checkpoint_every_steps == 0) or at_limit:
+                checkpoint(epoch, b + 1) if b + 1 < len(batches) else checkpoint(epoch + 1, 0)
+            if at_limit:
+                stop = True
+                break
+        if stop:
+            break
+        epoch, start_batch = epoch + 1, 0
+        checkpoint(epoch, 0)
+        if val is not None and run.is_main:
+            vr, vi, br, bi = val
+            qt = embed_images(moco.encoder_q, vi, vr.ego, device=device)
+            bt = embed_images(moco.encoder_q, bi, br.ego, device=device)
+            m = quick_p_at_1(qt, vr, bt, br, cfg.moco.sigma_act)
+            run.log(step, m, epoch=epoch)
+            log.info("epoch %d: %s", epoch, {k: round(v, 3) for k, v in m.items()})
+    bar.close()
+    out = {}
+    if run.is_main and not stop:
+        out = save_encoder(moco.encoder_q, run.dir)
+    if run.world_size > 1:
+        torch.distributed.barrier()
+    return {"steps": step, "epochs": epoch, "last": last, "run_dir": str(run.dir), **out}
+
+
+def save_encoder(encoder: SceneEncoder, run_dir: str | os.PathLike) -> dict[str, str]:
+    from safetensors.torch import save_file
+
+    from workbench.fileio import atomic_path
+
+    path = Path(run_dir) / "encoder.safetensors"
+    with atomic_path(path) as tmp:
+        save_file({k: v.contiguous() for k, v in encoder.state_dict().items()}, str(tmp))
+    save_config(encoder.cfg, Path(run_dir) / "encoder.yaml")
+    return {"encoder": str(path)}
+
+
+def load_encoder(run_dir: str | os.PathLike, map_location: str = "cpu") -> SceneEncoder:
+    """The query encoder of a run folder: ``encoder.safetensors`` when training finished, else the latest
+    checkpoint's. The architecture comes from the run alone (``encoder.yaml`` / the checkpoint)."""
+    run_dir = Path(run_dir)
+    final = run_dir / "encoder.safetensors"
+    if final.exists():
+        from safetensors.torch import load_file
+
+        cfg = load_config(EncoderConfig, run_dir / "encoder.yaml")
+        cfg.pretrained = None  # the weights below replace any initial backbone weights
+        enc = SceneEncoder(cfg)
+        enc.load_state_dict(load_file(str(final), device=map_location))
+        return enc.eval()
+    latest = run_dir / "checkpoints" / "latest.txt"
+    if not latest.exists():
+        raise ConfigError(f"{run_dir}: not a scene-encoder run (no encoder.safetensors, no checkpoints/latest.txt)")
+    state = torch.load(run_dir / "checkpoints" / latest.read_text().strip(), map_location=map_location,
+                       weights_only=False)
+    cfg = state["model_config"]
+    cfg.pretrained = None
+    enc = SceneEncoder(cfg)
+    enc.load_state_dict({k.removeprefix("encoder_q."): v for k, v in state["moco"].items()
+                         if k.startswith("encoder_q.")})
+    return enc.eval()
