@@ -1,0 +1,65 @@
+"""A tiny learnable contrastive set for tests and benchmarks (``build contrastive``'s jsonl layout).
+
+Each frame is a small grey image with a white vertical bar whose horizontal position encodes steer and a red
+square in the top-left corner when braking, so an encoder can learn both spaces from pixels in seconds.
+Image paths are relative to the set folder (as relocatable datasets store them).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+STEER_LEVELS = (-0.6, -0.3, 0.0, 0.3, 0.6)
+
+
+def _image(steer: float, brake: bool, size: int, rng: np.random.Generator) -> np.ndarray:
+    im = np.full((size, size, 3), 90, np.uint8) + rng.integers(0, 20, (size, size, 3), dtype=np.uint8)
+    x = int(round(size / 2 + steer * size * 0.6))
+    im[size // 4:, max(0, x - 2):x + 2] = 255
+    if brake:
+        im[1:size // 4, 1:size // 4] = (220, 30, 30)
+    return im
+
+
+def make_tiny_contrastive(root: str | os.PathLike, episodes: dict[str, int] | None = None, frames: int = 12,
+                          size_px: int = 40, seed: int = 0) -> Path:
+    """Write ``root/{split}.jsonl`` + PNGs; ``episodes`` maps split -> episode count (default 4 train, 2 val)."""
+    import cv2
+
+    root = Path(root)
+    rng = np.random.default_rng(seed)
+    for split, n_ep in (episodes or {"train": 4, "val": 2}).items():
+        rows = []
+        for e in range(n_ep):
+            ep = f"{split}-ep{e}"
+            (root / "images" / ep).mkdir(parents=True, exist_ok=True)
+            for i in range(frames):
+                steer = float(rng.choice(STEER_LEVELS) + rng.uniform(-0.01, 0.01))
+                brake = bool(rng.random() < 0.4)
+                rel = f"images/{ep}/{i:04d}.png"
+                cv2.imwrite(str(root / rel), _image(steer, brake, size_px, rng)[:, :, ::-1])
+                speed = float(rng.uniform(2.0, 12.0))
+                rows.append({"id": f"tiny/{ep}/{i}", "images": [rel], "cameras": ["front"],
+                             "ego_state": [0, 0, 0, 1, 0, 0, speed, 0.0, speed], "steer": steer, "brake_on": brake,
+                             "episode_id": ep, "frame_index": i, "dataset": "tiny", "split": split, "weight": 1.0})
+        with open(root / f"{split}.jsonl", "w") as fh:
+            fh.writelines(json.dumps(r) + "\n" for r in rows)
+    return root
+
+
+#: A recipe for the tiny set: a 2-layer ViT at 32 px, a few seconds per epoch on one core.
+TINY_RECIPE = {
+    "recipe": "scene_encoder",
+    "run": {"seed": 0, "log_every_steps": 1, "progress": False, "tensorboard": False, "device": "cpu"},
+    "data": {"val_max_queries": 0},
+    "model": {"backbone": "vit_small", "image_size_px": 32, "patch_size_px": 8, "vit_layers": 2, "vit_width": 32,
+              "vit_heads": 2, "vit_mlp_dim": 64, "scene_dim": 64, "ego_dim": 32, "head_dim": 32},
+    "moco": {"queue_size": 40, "momentum": 0.9, "temperature": 0.1},
+    "augment": {"crop_margin": 0.1, "flip_prob": 0.5},
+    "optim": {"optimizer": "adamw", "lr": 0.003, "weight_decay": 0.0, "batch_size": 16, "epochs": 2,
+              "schedule": "constant"},
+}
