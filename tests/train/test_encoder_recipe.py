@@ -1,0 +1,102 @@
+"""The scene-encoder recipe on a tiny learnable set: loss falls, P@1 beats chance, exact resume, augmentation."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from workbench.testing.tiny_contrastive import TINY_RECIPE, make_tiny_contrastive
+from workbench.train import data as D
+from workbench.train.harness import read_metrics, train
+
+
+def _recipe(tmp, data, name, **over):
+    r = copy.deepcopy(TINY_RECIPE)
+    r["run"]["output_dir"] = str(tmp / name)
+    r["data"]["dataset"] = str(data)
+    for k, v in over.items():
+        sec, key = k.split("__")
+        r[sec][key] = v
+    return r
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory):
+    return make_tiny_contrastive(tmp_path_factory.mktemp("tiny") / "con")
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_set, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("runs")
+    summary = train(_recipe(tmp, tiny_set, "fit", optim__epochs=8))
+    return summary, tmp / "fit"
+
+
+def test_loss_falls_and_retrieval_beats_chance(trained, tiny_set):
+    from workbench.train.encoder import embed_images, load_encoder, quick_p_at_1
+
+    summary, run_dir = trained
+    losses = [m["loss"] for m in read_metrics(run_dir) if "loss" in m]
+    assert len(losses) == summary["steps"] == 8 * 3
+    assert np.mean(losses[-4:]) < np.mean(losses[:4]) - 0.3
+    assert (run_dir / "encoder.safetensors").exists() and (run_dir / "config.yaml").exists()
+    enc = load_encoder(run_dir)
+    q, b = D.load_contrastive_split(tiny_set, "val"), D.load_contrastive_split(tiny_set, "train")
+    qt = embed_images(enc, D.decode_images(q, 32), q.ego)
+    bt = embed_images(enc, D.decode_images(b, 32), b.ego)
+    p = quick_p_at_1(qt, q, bt, b, 0.04)
+    chance_act = np.mean(np.abs(q.steer[:, None] - b.steer[None, :]) < 0.04)
+    chance_acc = np.mean(q.brake_on[:, None] == b.brake_on[None, :])
+    assert p["val_p_at_1_act"] > chance_act + 0.2
+    assert p["val_p_at_1_acc"] > chance_acc + 0.2
+
+
+def test_resumed_run_equals_uninterrupted_run(tiny_set, tmp_path):
+    full = train(_recipe(tmp_path, tiny_set, "full", optim__epochs=2))
+    part = _recipe(tmp_path, tiny_set, "part", optim__epochs=2)
+    part["run"]["max_steps"] = 4  # stops mid-epoch 2 (3 batches per epoch)
+    train(part)
+    part["run"]["max_steps"] = 0
+    resumed = train(part)
+    a = [(m["step"], m["loss"]) for m in read_metrics(tmp_path / "full")]
+    b = [(m["step"], m["loss"]) for m in read_metrics(tmp_path / "part")]
+    assert resumed["steps"] == full["steps"] == 6
+    assert [s for s, _ in b] == [1, 2, 3, 4, 5, 6]
+    assert [s for s, _ in a] == [s for s, _ in b]
+    assert [v for _, v in b] == pytest.approx([v for _, v in a], abs=1e-6)
+    from safetensors.torch import load_file
+
+    wa, wb = load_file(str(tmp_path / "full" / "encoder.safetensors")), load_file(str(tmp_path / "part" / "encoder.safetensors"))
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+
+
+def test_flip_negates_steer_and_swaps_left_right_in_the_ego_vector():
+    gen = torch.Generator().manual_seed(0)
+    images = torch.zeros(2, 1, 3, 10, 10, dtype=torch.uint8)
+    images[:, :, :, :, :3] = 255  # bright left edge
+    ego = torch.tensor([[1, 0, 0, 0, 1, 0, 5.0, 1.5, 5.2], [0, 1, 0, 0, 0, 1, 3.0, -0.5, 3.0]])
+    steer = torch.tensor([0.3, -0.1])
+    cfg = D.AugmentConfig(crop_margin=0.0, brightness=0.0, contrast=0.0, saturation=0.0, flip_prob=1.0)
+    x, e, s = D.augment(images, ego, steer, 10, cfg, gen)
+    assert s.tolist() == pytest.approx([-0.3, 0.1])
+    assert e[0].tolist() == pytest.approx([0, 1, 0, 0, 0, 1, 5.0, -1.5, 5.2])
+    assert e[1].tolist() == pytest.approx([1, 0, 0, 0, 1, 0, 3.0, 0.5, 3.0])
+    assert x[..., -3:].min() == 1.0 and x[..., :3].max() == 0.0  # the bright edge moved right
+    keep = D.AugmentConfig(flip_prob=0.0)
+    x2, e2, s2 = D.augment(images.repeat(1, 1, 1, 1, 1), ego, steer, 8, keep, gen)
+    assert x2.shape == (2, 1, 3, 8, 8) and torch.equal(e2, ego) and torch.equal(s2, steer)
+
+
+def test_relative_image_paths_resolve_against_the_dataset(tiny_set):
+    rows = D.load_contrastive_split(tiny_set, "train")
+    assert rows.images[0][0].startswith(str(tiny_set)) and len(set(rows.groups)) == 4
+    assert D.parse_data_ref(f"{tiny_set}:val", "train") == (str(tiny_set), "val")
+    assert D.parse_data_ref(str(tiny_set), "train") == (str(tiny_set), "train")
+
+
+def test_rank_batches_cover_the_epoch_with_equal_counts():
+    order = torch.arange(11)
+    b0, b1 = D.rank_batches(order, 4, 0, 2), D.rank_batches(order, 4, 1, 2)
+    assert len(b0) == len(b1) == 2 and all(len(b) > 0 for b in b0 + b1)
+    assert set(torch.cat(b0 + b1).tolist()) == set(range(11))

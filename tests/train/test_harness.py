@@ -1,0 +1,65 @@
+"""The training harness: recipe dispatch, strict configs, a saved config that reloads unchanged, run folders."""
+
+import copy
+from pathlib import Path
+
+import pytest
+
+from workbench.config import to_dict
+from workbench.errors import ConfigError
+from workbench.train.harness import Run, load_recipe_config, read_metrics
+
+REPO = Path(__file__).resolve().parents[2]
+RECIPES = sorted((REPO / "recipes").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", RECIPES, ids=[p.name for p in RECIPES])
+def test_every_recipe_loads_strictly_and_opens_with_its_launch_command(path):
+    mod, cfg = load_recipe_config(path)
+    assert cfg.recipe and hasattr(mod, "train")
+    first = path.read_text().splitlines()[0]
+    assert first.startswith("# ") and ("workbench train" in first or "torchrun" in first), first
+
+
+def test_saved_config_reloads_unchanged(tmp_path):
+    _, cfg = load_recipe_config(REPO / "recipes" / "scene_encoder_cpu.yaml",
+                                [f"run.output_dir={tmp_path / 'run'}", "model.pooling=attention", "optim.lr=2e-4",
+                                 "data.dataset=some/where"])
+    run = Run.open(cfg)
+    _, again = load_recipe_config(run.dir / "config.yaml")
+    assert to_dict(again) == to_dict(cfg)
+    assert again.model.pooling == "attention" and again.optim.lr == pytest.approx(2e-4)
+
+
+def test_unknown_keys_and_recipes_are_errors(tmp_path):
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_recipe_config(REPO / "recipes" / "scene_encoder_cpu.yaml", ["model.poolin=max"])
+    with pytest.raises(ConfigError, match="unknown recipe"):
+        load_recipe_config({"recipe": "no_such_recipe"})
+    with pytest.raises(ConfigError, match="recipe"):
+        load_recipe_config({"run": {}})
+
+
+def test_run_folder_is_not_silently_reused_and_resume_checks_the_config(tmp_path):
+    _, cfg = load_recipe_config({"recipe": "scene_encoder", "run": {"output_dir": str(tmp_path / "r"),
+                                                                     "tensorboard": False}})
+    run = Run.open(cfg)
+    run.log(1, {"loss": 2.0})
+    run.save_checkpoint({"x": 1}, 1)
+    run.log(2, {"loss": 1.5})
+    never = copy.deepcopy(cfg)
+    never.run.resume = "never"
+    with pytest.raises(ConfigError, match="already holds a run"):
+        Run.open(never)
+    changed = copy.deepcopy(cfg)
+    changed.optim.lr = 0.5
+    with pytest.raises(ConfigError, match="different config"):
+        Run.open(changed)
+    resumed = Run.open(cfg)
+    state = resumed.load_checkpoint()
+    assert state["x"] == 1 and state["step"] == 1
+    assert [m["step"] for m in read_metrics(run.dir)] == [1]  # metrics after the checkpoint are cut back
+    must = copy.deepcopy(cfg)
+    must.run.output_dir, must.run.resume = str(tmp_path / "empty"), "must"
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        Run.open(must)
