@@ -1,7 +1,8 @@
 """A tiny learnable contrastive set for tests and benchmarks (``build contrastive``'s jsonl layout).
 
 Each frame is a small grey image with a white vertical bar whose horizontal position encodes steer and a red
-square in the top-left corner when braking, so an encoder can learn both spaces from pixels in seconds.
+square in the top-left corner when braking, over a random background level with random distractor blocks,
+so an encoder can learn both spaces from pixels in seconds while raw pixel similarity cannot.
 Image paths are relative to the set folder (as relocatable datasets store them).
 """
 
@@ -17,7 +18,11 @@ STEER_LEVELS = (-0.6, -0.3, 0.0, 0.3, 0.6)
 
 
 def _image(steer: float, brake: bool, size: int, rng: np.random.Generator) -> np.ndarray:
-    im = np.full((size, size, 3), 90, np.uint8) + rng.integers(0, 20, (size, size, 3), dtype=np.uint8)
+    # Background level and distractor blocks vary at random, so raw pixel similarity does not find the labels.
+    im = np.full((size, size, 3), rng.integers(40, 140), np.uint8) + rng.integers(0, 20, (size, size, 3), dtype=np.uint8)
+    for _ in range(3):
+        y0, x0 = rng.integers(0, size - 8, 2)
+        im[y0:y0 + 8, x0:x0 + 8] = rng.integers(0, 256, 3)
     x = int(round(size / 2 + steer * size * 0.6))
     im[size // 4:, max(0, x - 2):x + 2] = 255
     if brake:
