@@ -100,3 +100,20 @@ def test_rank_batches_cover_the_epoch_with_equal_counts():
     b0, b1 = D.rank_batches(order, 4, 0, 2), D.rank_batches(order, 4, 1, 2)
     assert len(b0) == len(b1) == 2 and all(len(b) > 0 for b in b0 + b1)
     assert set(torch.cat(b0 + b1).tolist()) == set(range(11))
+
+
+def test_frozen_backbone_trains_on_cached_patch_features(tiny_set, tmp_path):
+    from workbench.models.encoder import SceneEncoder
+    from workbench.train.encoder import load_encoder
+
+    r = _recipe(tmp_path, tiny_set, "frozen", model__freeze_backbone=True, optim__epochs=2)
+    summary = train(r)
+    run_dir = tmp_path / "frozen"
+    cache = np.load(run_dir / "cache" / "patches-train.npy")
+    assert cache.shape == (48, 16, 32) and cache.dtype == np.float16  # 48 frames, (32/8)^2 patches, width 32
+    enc = load_encoder(run_dir)
+    torch.manual_seed(0)  # the run's seed: the backbone it started from
+    init = SceneEncoder(enc.cfg)
+    assert all(torch.equal(v, init.backbone.state_dict()[k]) for k, v in enc.backbone.state_dict().items())
+    assert not torch.equal(enc.g_act[0].weight, init.g_act[0].weight)
+    assert summary["steps"] == 6

@@ -39,6 +39,7 @@ class DataConfig:
     weighted_sampling: bool = True  # draw by the builder's class-balancing weight column
     val_max_queries: int = 300  # per-epoch P@1 check (0: off): queries from val, bank from train
     val_max_bank: int = 1500
+    cache_patch_features: bool = True  # with model.freeze_backbone: backbone features computed once (RUN/cache/)
 
 
 @dataclass
@@ -141,6 +142,53 @@ def _batch(images, rows, idx, cfg: Config, gen, device):
     return ([t.to(device) for t in (xq, eq, sq)], [t.to(device) for t in (xk, ek, sk)], brake.to(device))
 
 
+def patch_cache(encoder: SceneEncoder, images_u8: torch.Tensor, path: Path, device, batch_size: int = 64
+                ) -> torch.Tensor:
+    """Frozen-backbone patch features [N, T, C] (float16) of center-cropped frames, computed once into
+    ``path`` (.npy) and memory-mapped on later runs, so only pooling, ego MLP and heads train."""
+    if path.exists():
+        return torch.from_numpy(np.load(path, mmap_mode="r")[:].copy())
+    from workbench.fileio import atomic_path
+
+    size = encoder.cfg.image_size_px
+    feats = []
+    with torch.no_grad():
+        encoder.eval()
+        for s in range(0, len(images_u8), batch_size):
+            x = D.center_crop(images_u8[s:s + batch_size], size).float().div(255).to(device)
+            feats.append(encoder.patch_features(x).half().cpu())
+    out = torch.cat(feats)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.save(fh, out.numpy())
+    return out
+
+
+def _setup(cfg: Config, run: Run, n_rows: int):
+    """Model (MoCo, DDP-wrapped when distributed), optimizer, schedule, augmentation RNG, total steps."""
+    device = run.device
+    moco = MoCo(SceneEncoder(cfg.model), cfg.model.token_dim, cfg.moco.queue_size, cfg.moco.momentum).to(device)
+    model = moco
+    if run.world_size > 1:
+        if device.type == "cuda":
+            moco = torch.nn.SyncBatchNorm.convert_sync_batchnorm(moco)
+        model = torch.nn.parallel.DistributedDataParallel(moco, broadcast_buffers=False)
+    opt = _optimizer([p for p in moco.encoder_q.parameters() if p.requires_grad], cfg.optim)
+    n_batches = len(D.rank_batches(torch.arange(n_rows), cfg.optim.batch_size, run.rank, run.world_size))
+    total = n_batches * cfg.optim.epochs
+    sched = _schedule(opt, cfg.optim, total)
+    gen = torch.Generator().manual_seed(cfg.run.seed * 7919 + run.rank)
+    return moco, model, opt, sched, gen, total
+
+
+def _validate(moco: MoCo, val, cfg: Config, run: Run, step: int, epoch: int) -> None:
+    vr, vi, br, bi = val
+    qt = embed_images(moco.encoder_q, vi, vr.ego, device=run.device)
+    bt = embed_images(moco.encoder_q, bi, br.ego, device=run.device)
+    m = quick_p_at_1(qt, vr, bt, br, cfg.moco.sigma_act)
+    run.log(step, m, epoch=epoch)
+    log.info("epoch %d: %s", epoch, {k: round(v, 3) for k, v in m.items()})
+
+
 def train(cfg: Config, run: Run) -> dict:
     """Train the scene encoder in ``run``; returns a summary (steps, last metrics, output paths)."""
     ds_dir = cfg.data.dataset
@@ -152,26 +200,13 @@ def train(cfg: Config, run: Run) -> dict:
     val = None
     if cfg.data.val_split and cfg.data.val_max_queries > 0:
         vrows = D.load_contrastive_split(ds_dir, cfg.data.val_split)
-        vimages = D.decode_images(vrows, s0)
-        val = (*_subsample(vrows, vimages, cfg.data.val_max_queries, cfg.run.seed),
+        val = (*_subsample(vrows, D.decode_images(vrows, s0), cfg.data.val_max_queries, cfg.run.seed),
                *_subsample(rows, images, cfg.data.val_max_bank, cfg.run.seed + 1))
-
-    device = run.device
-    encoder = SceneEncoder(cfg.model)
-    moco = MoCo(encoder, cfg.model.token_dim, cfg.moco.queue_size, cfg.moco.momentum).to(device)
-    model = moco
-    if run.world_size > 1:
-        if device.type == "cuda":
-            moco = torch.nn.SyncBatchNorm.convert_sync_batchnorm(moco)
-        model = torch.nn.parallel.DistributedDataParallel(moco, broadcast_buffers=False)
-    params = [p for p in moco.encoder_q.parameters() if p.requires_grad]
-    opt = _optimizer(params, cfg.optim)
-    weights = rows.weight if cfg.data.weighted_sampling else None
-    n_batches = len(D.rank_batches(torch.arange(len(rows)), cfg.optim.batch_size, run.rank, run.world_size))
-    total = n_batches * cfg.optim.epochs
-    sched = _schedule(opt, cfg.optim, total)
-    gen = torch.Generator().manual_seed(cfg.run.seed * 7919 + run.rank)
-
+    moco, model, opt, sched, gen, total = _setup(cfg, run, len(rows))
+    cached = None
+    if cfg.model.freeze_backbone and cfg.data.cache_patch_features:
+        cached = patch_cache(moco.encoder_q, images, run.dir / "cache" / f"patches-{cfg.data.train_split}.npy",
+                             run.device)
     step, epoch, start_batch = 0, 0, 0
     state = run.load_checkpoint()
     if state is not None:
@@ -186,50 +221,54 @@ def train(cfg: Config, run: Run) -> dict:
                              "scheduler": sched.state_dict(), "augment_rng": gen.get_state(),
                              "epoch": ep, "batch_in_epoch": b, "model_config": cfg.model}, step)
 
-    bar = run.progress(total, initial=step)
-    last: dict[str, float] = {}
-    stop = False
+    bar, last, stop = run.progress(total, initial=step), {}, False
     moco.train()
+    weights = rows.weight if cfg.data.weighted_sampling else None
     while epoch < cfg.optim.epochs and not stop:
         batches = D.rank_batches(D.epoch_order(len(rows), weights, cfg.run.seed, epoch), cfg.optim.batch_size,
                                  run.rank, run.world_size)
         for b in range(start_batch, len(batches)):
-            (xq, eq, sq), (xk, ek, sk), brake = _batch(images, rows, batches[b].numpy(), cfg, gen, device)
-            q, keys = model((xq, eq), (xk, ek), sk, brake)
-            loss, last = labelled_contrastive_loss(q, sq, brake, keys, cfg.moco)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
+            last = _step(model, moco, opt, sched, cfg, rows, images, cached, batches[b].numpy(), gen, run.device)
             step += 1
             bar.update(1)
             bar.set_postfix(loss=f"{last['loss']:.3f}")
             if step % cfg.run.log_every_steps == 0:
                 run.log(step, {**last, "lr": sched.get_last_lr()[0]}, epoch=epoch)
-            at_limit = cfg.run.max_steps and step >= cfg.run.max_steps
-            if (cfg.run.checkpoint_every_steps and step % cfg.run.checkpoint_every_steps == 0) or at_limit:
+            stop = bool(cfg.run.max_steps and step >= cfg.run.max_steps)
+            if (cfg.run.checkpoint_every_steps and step % cfg.run.checkpoint_every_steps == 0) or stop:
                 checkpoint(epoch, b + 1) if b + 1 < len(batches) else checkpoint(epoch + 1, 0)
-            if at_limit:
-                stop = True
+            if stop:
                 break
         if stop:
             break
         epoch, start_batch = epoch + 1, 0
         checkpoint(epoch, 0)
         if val is not None and run.is_main:
-            vr, vi, br, bi = val
-            qt = embed_images(moco.encoder_q, vi, vr.ego, device=device)
-            bt = embed_images(moco.encoder_q, bi, br.ego, device=device)
-            m = quick_p_at_1(qt, vr, bt, br, cfg.moco.sigma_act)
-            run.log(step, m, epoch=epoch)
-            log.info("epoch %d: %s", epoch, {k: round(v, 3) for k, v in m.items()})
+            _validate(moco, val, cfg, run, step, epoch)
     bar.close()
-    out = {}
-    if run.is_main and not stop:
-        out = save_encoder(moco.encoder_q, run.dir)
+    out = save_encoder(moco.encoder_q, run.dir) if run.is_main and not stop else {}
     if run.world_size > 1:
         torch.distributed.barrier()
     return {"steps": step, "epochs": epoch, "last": last, "run_dir": str(run.dir), **out}
+
+
+def _step(model, moco, opt, sched, cfg: Config, rows, images, cached, idx, gen, device) -> dict[str, float]:
+    """One optimizer step on batch ``idx`` (augmented views, or cached patch features as both views)."""
+    if cached is None:
+        (xq, eq, sq), (xk, ek, sk), brake = _batch(images, rows, idx, cfg, gen, device)
+        q, keys = model((xq, eq), (xk, ek), sk, brake)
+    else:  # frozen backbone: the same (unaugmented) patch features feed both encoders
+        p = cached[torch.as_tensor(idx)].to(device)
+        eq = torch.as_tensor(rows.ego[idx]).to(device)
+        sq = torch.as_tensor(rows.steer[idx]).to(device)
+        brake = torch.as_tensor(rows.brake_on[idx]).to(device)
+        q, keys = model((p, eq), (p, eq), sq, brake, method="from_patches")
+    loss, stats = labelled_contrastive_loss(q, sq, brake, keys, cfg.moco)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    sched.step()
+    return stats
 
 
 def save_encoder(encoder: SceneEncoder, run_dir: str | os.PathLike) -> dict[str, str]:
