@@ -22,8 +22,9 @@ from workbench.bench.timing import best_of
 from workbench.evaluate.search import VectorIndex, normalise
 
 
-def clustered_tokens(n: int, dim: int, clusters: int, spread: float, rng: np.random.Generator) -> np.ndarray:
-    centres = normalise(rng.standard_normal((clusters, dim), dtype=np.float32))
+def clustered_tokens(n: int, centres: np.ndarray, spread: float, rng: np.random.Generator) -> np.ndarray:
+    """``n`` unit vectors, each a random centre plus Gaussian noise of norm about ``spread``."""
+    clusters, dim = centres.shape
     out = np.empty((n, dim), np.float32)
     for s in range(0, n, 65536):  # in chunks: a 1M x 256 float32 bank is 1 GB already
         m = min(65536, n - s)
@@ -51,8 +52,9 @@ def bench_retrieval(sizes: tuple[int, ...] = (18_100, 1_000_000), dim: int = 256
     rng = np.random.default_rng(seed)
     out: dict = {"dim": dim, "k": k, "queries": queries, "clusters": clusters, "spread": spread, "sizes": {}}
     for n in sizes:
-        bank = clustered_tokens(n, dim, clusters, spread, rng)
-        qs = clustered_tokens(queries, dim, clusters, spread, rng)
+        centres = normalise(rng.standard_normal((clusters, dim), dtype=np.float32))
+        bank = clustered_tokens(n, centres, spread, rng)
+        qs = clustered_tokens(queries, centres, spread, rng)
         row: dict = {}
 
         def bare(q, bank=bank):
@@ -62,22 +64,23 @@ def bench_retrieval(sizes: tuple[int, ...] = (18_100, 1_000_000), dim: int = 256
 
         row["numpy_ms_per_query"], _ = _per_query(bare, qs, min_seconds)
         index = VectorIndex(bank)
-        row["exact_ms_per_query"], exact_res = _per_query(lambda q: index.search(q, k)[0][0], qs, min_seconds)
+        row["exact_ms_per_query"], exact_res = _per_query(lambda q, ix=index: ix.search(q, k)[0][0], qs,
+                                                          min_seconds)
         row["exact_over_numpy"] = round(row["exact_ms_per_query"] / row["numpy_ms_per_query"], 3)
         if n >= faiss_min_size:
             t0 = time.perf_counter()
             fi = VectorIndex(bank, backend="faiss", faiss_index="ivf", nlist=nlist, nprobe=nprobe, seed=seed)
             row["faiss_build_s"] = round(time.perf_counter() - t0, 2)
-            row["faiss_ms_per_query"], f_res = _per_query(lambda q: fi.search(q, k)[0][0], qs, min_seconds)
+            row["faiss_ms_per_query"], f_res = _per_query(lambda q, ix=fi: ix.search(q, k)[0][0], qs,
+                                                              min_seconds)
             row["faiss_speedup_over_exact"] = round(row["exact_ms_per_query"] / row["faiss_ms_per_query"], 2)
             row["faiss_recall_at_k"] = float(np.mean([len(set(a.tolist()) & set(b.tolist())) / k
                                                       for a, b in zip(exact_res, f_res)]))
             row["faiss"] = {"index": "IVFFlat", "nlist": fi.index.nlist, "nprobe": nprobe}
-            del fi
         for key in [k_ for k_ in row if k_.endswith("_ms_per_query")]:
             row[key] = round(row[key], 4)
         out["sizes"][str(n)] = row
-        del bank, index
+        bank = index = None  # free the large size before the next one
     big = out["sizes"].get(str(max(sizes)), {})
     small = out["sizes"].get(str(min(sizes)), {})
     out["goals"] = {

@@ -109,11 +109,21 @@ class _Images:
         return self.cache[size]
 
 
-def encoder_vectors(encoder, images: _Images, q: FrameRows, b: FrameRows, cfg: RetrievalEvalConfig):
+def crop_margin_of(run_dir: str | Path) -> float:
+    """The run's ``augment.crop_margin``: eval frames are stored as in training and center-cropped."""
+    from workbench.config import load_yaml
+
+    p = Path(run_dir) / "config.yaml"
+    return float(load_yaml(p).get("augment", {}).get("crop_margin", 0.0)) if p.exists() else 0.0
+
+
+def encoder_vectors(encoder, images: _Images, q: FrameRows, b: FrameRows, cfg: RetrievalEvalConfig,
+                    crop_margin: float = 0.0):
+    from workbench.train.data import stored_size
     from workbench.train.encoder import embed_images
 
     encoder = encoder.to(cfg.device)
-    qi, bi = images.get(encoder.cfg.image_size_px)
+    qi, bi = images.get(stored_size(encoder.cfg.image_size_px, crop_margin))
     return (embed_images(encoder, qi, q.ego, cfg.batch_size, cfg.device),
             embed_images(encoder, bi, b.ego, cfg.batch_size, cfg.device))
 
@@ -160,7 +170,7 @@ def _methods(cfg: RetrievalEvalConfig, q: FrameRows, b: FrameRows, skipped: dict
         name = Path(run).name or "encoder"
         while name in encoders or name in BASELINES:
             name += "_"
-        encoders[name] = load_encoder(run)
+        encoders[name] = (load_encoder(run), crop_margin_of(run))
     if "random" in cfg.baselines:
         yield "random", _split(rng.standard_normal((len(q), 64)), False), _split(rng.standard_normal((len(b), 64)), False), None
     if "ego" in cfg.baselines:
@@ -173,13 +183,14 @@ def _methods(cfg: RetrievalEvalConfig, q: FrameRows, b: FrameRows, skipped: dict
             skipped["text"] = str(e)
             log.warning("text baseline skipped: %s", e)
     if "untrained" in cfg.baselines:
-        arch = next(iter(encoders.values())).cfg if encoders else EncoderConfig()
+        first = next(iter(encoders.values()), None)
+        arch = first[0].cfg if first else EncoderConfig()
         torch.manual_seed(cfg.seed)
         arch = EncoderConfig(**{**arch.__dict__, "pretrained": None})
-        vq, vb = encoder_vectors(SceneEncoder(arch).eval(), images, q, b, cfg)
+        vq, vb = encoder_vectors(SceneEncoder(arch).eval(), images, q, b, cfg, first[1] if first else 0.0)
         yield "untrained", _split(vq, True), _split(vb, True), None
-    for name, enc in encoders.items():
-        vq, vb = encoder_vectors(enc, images, q, b, cfg)
+    for name, (enc, margin) in encoders.items():
+        vq, vb = encoder_vectors(enc, images, q, b, cfg, margin)
         yield name, _split(vq, True), _split(vb, True), (vq, vb)
 
 

@@ -101,7 +101,9 @@ class VectorIndex:
         idx = np.full((len(q), k), -1, np.int64)
         sc = np.full((len(q), k), -np.inf, np.float32)
         for s in range(0, len(q), chunk):
-            sims = q[s:s + chunk] @ self.bank.T
+            # bank @ q.T is a matrix-vector product for a single query (the runner's case), which BLAS runs
+            # faster than q @ bank.T; the transpose back is free for one query.
+            sims = np.ascontiguousarray((self.bank @ q[s:s + chunk].T).T)
             if query_groups is not None:
                 sims[self.group_codes[None, :] == qcodes[s:s + chunk, None]] = -np.inf
             idx[s:s + chunk], sc[s:s + chunk] = top_k(sims, k)
