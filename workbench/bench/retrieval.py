@@ -18,7 +18,6 @@ import time
 
 import numpy as np
 
-from workbench.bench.timing import best_of
 from workbench.evaluate.search import VectorIndex, normalise
 
 
@@ -34,21 +33,23 @@ def clustered_tokens(n: int, centres: np.ndarray, spread: float, rng: np.random.
 
 
 def _per_query(fn, queries: np.ndarray, min_seconds: float) -> tuple[float, list]:
-    """Best ms/query over passes through ``queries`` one at a time, and the results of one pass."""
-    results: list = []
-
-    def one_pass():
-        results.clear()
-        for q in queries:
-            results.append(fn(q[None, :]))
-
-    best, _, _ = best_of(one_pass, min_seconds)
-    return 1000.0 * best / len(queries), list(results)
+    """Mean over queries of each query's best time (ms), over passes for at least ``min_seconds``: the call
+    least disturbed by other load on a shared machine; and the results of one pass."""
+    best = np.full(len(queries), np.inf)
+    results: list = [None] * len(queries)
+    start = time.perf_counter()
+    while True:
+        for i, q in enumerate(queries):
+            t0 = time.perf_counter()
+            results[i] = fn(q[None, :])
+            best[i] = min(best[i], time.perf_counter() - t0)
+        if time.perf_counter() - start >= min_seconds:
+            return 1000.0 * float(best.mean()), results
 
 
 def bench_retrieval(sizes: tuple[int, ...] = (18_100, 1_000_000), dim: int = 256, k: int = 3, queries: int = 32,
                     clusters: int = 8192, spread: float = 0.5, nlist: int = 1024, nprobe: int = 16,
-                    faiss_min_size: int = 100_000, min_seconds: float = 2.0, seed: int = 0) -> dict:
+                    faiss_min_size: int = 100_000, min_seconds: float = 2.0, rounds: int = 3, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     out: dict = {"dim": dim, "k": k, "queries": queries, "clusters": clusters, "spread": spread, "sizes": {}}
     for n in sizes:
@@ -62,10 +63,14 @@ def bench_retrieval(sizes: tuple[int, ...] = (18_100, 1_000_000), dim: int = 256
             part = np.argpartition(-s, k - 1)[:k]
             return part[np.argsort(-s[part])]
 
-        row["numpy_ms_per_query"], _ = _per_query(bare, qs, min_seconds)
         index = VectorIndex(bank)
-        row["exact_ms_per_query"], exact_res = _per_query(lambda q, ix=index: ix.search(q, k)[0][0], qs,
-                                                          min_seconds)
+        # Alternate the two in rounds and keep each one's best, so a burst of load hits neither alone.
+        row["numpy_ms_per_query"] = row["exact_ms_per_query"] = float("inf")
+        for _ in range(rounds):
+            t_np, _ = _per_query(bare, qs, min_seconds / rounds)
+            t_ex, exact_res = _per_query(lambda q, ix=index: ix.search(q, k)[0][0], qs, min_seconds / rounds)
+            row["numpy_ms_per_query"] = min(row["numpy_ms_per_query"], t_np)
+            row["exact_ms_per_query"] = min(row["exact_ms_per_query"], t_ex)
         row["exact_over_numpy"] = round(row["exact_ms_per_query"] / row["numpy_ms_per_query"], 3)
         if n >= faiss_min_size:
             t0 = time.perf_counter()

@@ -101,9 +101,10 @@ class VectorIndex:
         idx = np.full((len(q), k), -1, np.int64)
         sc = np.full((len(q), k), -np.inf, np.float32)
         for s in range(0, len(q), chunk):
-            # bank @ q.T is a matrix-vector product for a single query (the runner's case), which BLAS runs
-            # faster than q @ bank.T; the transpose back is free for one query.
-            sims = np.ascontiguousarray((self.bank @ q[s:s + chunk].T).T)
+            qc = q[s:s + chunk]
+            # One query (the runner's case) is a matrix-vector product: BLAS runs bank @ v much faster than
+            # v @ bank.T or bank @ v[:, None].
+            sims = (self.bank @ qc[0])[None, :] if len(qc) == 1 else qc @ self.bank.T
             if query_groups is not None:
                 sims[self.group_codes[None, :] == qcodes[s:s + chunk, None]] = -np.inf
             idx[s:s + chunk], sc[s:s + chunk] = top_k(sims, k)
