@@ -17,10 +17,20 @@ import time
 
 import torch
 
-from workbench.bench.timing import best_of
 from workbench.models.encoder import EncoderConfig, SceneEncoder
 from workbench.models.moco import MoCo, MoCoConfig, labelled_contrastive_loss
 from workbench.train import data as D
+
+
+def best_of(fn, min_seconds: float, min_calls: int = 5) -> tuple[float, int, None]:
+    """Best wall time of ``fn`` over at least ``min_calls`` calls and ``min_seconds``."""
+    best, calls, start = float("inf"), 0, time.perf_counter()
+    while calls < min_calls or time.perf_counter() - start < min_seconds:
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+        calls += 1
+    return best, calls, None
 
 
 def _peak_rss_mb() -> float:

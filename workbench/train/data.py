@@ -144,7 +144,10 @@ def augment(images: torch.Tensor, ego: torch.Tensor, steer: torch.Tensor, size: 
     b, _, _, h, w = images.shape
     top = torch.randint(0, h - size + 1, (b,), generator=gen)
     left = torch.randint(0, w - size + 1, (b,), generator=gen)
-    x = torch.stack([images[i, ..., top[i]:top[i] + size, left[i]:left[i] + size] for i in range(b)]).float() / 255
+    # One gather for all crops: per-sample slicing + stack of strided uint8 views is ~30x slower on CPU.
+    r = torch.arange(size)
+    rows, cols = (top[:, None] + r)[:, :, None], (left[:, None] + r)[:, None, :]
+    x = images[torch.arange(b)[:, None, None], :, :, rows, cols].permute(0, 3, 4, 1, 2).float() / 255
 
     def factor(amount: float) -> torch.Tensor:
         return (1.0 + (torch.rand(b, generator=gen) * 2 - 1) * amount).view(b, 1, 1, 1, 1)
