@@ -25,7 +25,7 @@ COMMANDS: dict[str, str | dict[str, str]] = {
     "export": "export",
     "drive": "drive",
     "bench": {"read": "bench_read", "collect": "bench_collect", "build-instruct": "bench_build_instruct",
-              "build-memory": "bench_build_memory"},
+              "build-memory": "bench_build_memory", "train-llm": "bench_train_llm"},
 }
 
 

@@ -1,10 +1,11 @@
-"""``workbench eval KIND ...``: evaluations. ``retrieval``: scene-encoder retrieval vs baselines."""
+"""``workbench eval KIND ...``: evaluations. ``retrieval``: scene-encoder retrieval vs baselines; ``llm``: the
+fast-system LLM's decisions and its memory ablation."""
 
 from __future__ import annotations
 
 import argparse
 
-HELP = "evaluate: retrieval (scene encoder P@k, balanced P@1, PR/AP, t-SNE vs baselines)"
+HELP = "evaluate: retrieval (scene encoder P@k, balanced P@1, PR/AP, t-SNE vs baselines), llm (decision accuracy, memory ablation)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -22,6 +23,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.epilog = ("key=value overrides: baselines=[random,ego,text,untrained] ks=[1,3,5] sigma_act=0.04 "
                 "steer_bins=20 max_pairs=1000000 tsne=false device=cpu")
     r.set_defaults(_eval=_run_retrieval)
+    m = sub.add_parser("llm", help="fast-system LLM: decision accuracy, per-class P/R, parse failures, latency, "
+                                   "memory ablation (k=0 / text / ego / tokens / random)",
+                       description="Generate answers on held-out SFT examples (or score --predictions), parse "
+                                   "'## Decision X', write results.json + report.md + confusion.png.")
+    m.add_argument("--model", default="", help="fast_llm run folder, its model/, or an exported model folder")
+    m.add_argument("--data", required=True, help="SFT folder DIR[:split] (default split val)")
+    m.add_argument("--out", required=True, help="output folder")
+    m.add_argument("--predictions", help="JSONL {id, prediction[, setting]} of answers produced elsewhere")
+    m.epilog = ("key=value overrides: bank=DIR tokens=FILE.npy ablation=[k0,k3_text,k3_ego,k3_tokens,k3_random] "
+                "max_examples=0 batch_size=8 latency_examples=32 max_new_tokens=192 device=cpu")
+    m.set_defaults(_eval=_run_llm)
 
 
 def _run_retrieval(args: argparse.Namespace) -> int:
@@ -33,6 +45,20 @@ def _run_retrieval(args: argparse.Namespace) -> int:
             "encoders": list(base.get("encoders", [])) + args.encoder}
     cfg = load_config(RetrievalEvalConfig, base, args.overrides)
     evaluate_retrieval(cfg)
+    print((__import__("pathlib").Path(args.out) / "report.md").read_text())
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _run_llm(args: argparse.Namespace) -> int:
+    from workbench.config import load_config
+    from workbench.errors import ConfigError
+    from workbench.evaluate.llm import LLMEvalConfig, evaluate_llm
+
+    if not args.model and not args.predictions:
+        raise ConfigError("eval llm: pass --model RUN_OR_DIR or --predictions FILE")
+    base = {"model": args.model, "data": args.data, "out": args.out, "predictions": args.predictions}
+    evaluate_llm(load_config(LLMEvalConfig, base, args.overrides))
     print((__import__("pathlib").Path(args.out) / "report.md").read_text())
     print(f"wrote {args.out}")
     return 0

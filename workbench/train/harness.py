@@ -38,7 +38,7 @@ from workbench.errors import ConfigError
 log = logging.getLogger(__name__)
 
 #: Recipe names -> modules (any other name is looked up as workbench.train.<name>).
-RECIPES = {"scene_encoder": "workbench.train.encoder"}
+RECIPES = {"scene_encoder": "workbench.train.encoder", "fast_llm": "workbench.train.llm"}
 RESUME = ("auto", "never", "must")
 #: Keys that may change between a run and its resumption.
 RESUME_FREE_KEYS = ("resume", "progress", "overwrite", "max_steps")
@@ -57,6 +57,9 @@ class RunConfig:
     tensorboard: bool = True
     progress: bool = True  # tqdm bar
     device: str = "auto"  # auto | cpu | cuda
+    # torch CPU threads (0: torch's default, one per core). On a machine shared with other jobs, 1 avoids
+    # OpenMP oversubscription, which made 2-thread steps 5-10x slower than 1-thread ones here.
+    threads: int = 0
 
     def validate(self) -> None:
         if self.resume not in RESUME:
@@ -131,6 +134,7 @@ class Run:
         self.rank, self.world_size = rank, world_size
         self.is_main = rank == 0
         self._tb = None
+        self._threads_before = 0
         rc = self.run_cfg
         self.device = torch.device("cuda" if rc.device == "auto" and torch.cuda.is_available()
                                    else ("cpu" if rc.device == "auto" else rc.device))
@@ -165,6 +169,9 @@ class Run:
         if ws > 1:
             torch.distributed.barrier()
         seed_everything(rc.seed + rank)
+        if rc.threads > 0:
+            run._threads_before = torch.get_num_threads()  # restored by close(): no process-wide side effect
+            torch.set_num_threads(rc.threads)
         return run
 
     # ---- logging -------------------------------------------------------------------------------------
@@ -199,6 +206,8 @@ class Run:
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+        if self._threads_before:
+            torch.set_num_threads(self._threads_before)
 
     # ---- checkpoints ---------------------------------------------------------------------------------
     def latest_checkpoint(self) -> Path | None:
@@ -232,11 +241,27 @@ class Run:
         if self.rank:  # each rank had its own seed offset; keep them apart after resume too
             torch.manual_seed(self.run_cfg.seed + self.rank + state["step"])
         if self.is_main:
-            self._cut_metrics(state["step"])
+            self.cut_metrics(state["step"])
         log.info("resumed from %s (step %d)", path, state["step"])
         return state
 
-    def _cut_metrics(self, step: int) -> None:
+    # For recipes whose trainer writes its own checkpoint folders (HF Trainer's checkpoint-N/): the harness
+    # only keeps latest.txt pointing at the newest, so Run.open's resume rules apply to them unchanged.
+    def mark_checkpoint(self, name: str) -> None:
+        """Point ``checkpoints/latest.txt`` at ``checkpoints/NAME`` (a file or folder the recipe wrote)."""
+        if self.is_main:
+            from workbench.fileio import write_text_atomic
+
+            write_text_atomic(self.ckpt_dir / "latest.txt", name)
+
+    def resume_point(self) -> Path | None:
+        """The latest checkpoint to resume from (None under run.resume=never or when there is none)."""
+        return self.latest_checkpoint() if self.run_cfg.resume != "never" else None
+
+    def cut_metrics(self, step: int) -> None:
+        """Drop metrics.jsonl rows after ``step`` (a resumed run logs them again)."""
+        if not self.is_main:
+            return
         p = self.dir / "metrics.jsonl"
         if p.exists():
             from workbench.fileio import write_text_atomic

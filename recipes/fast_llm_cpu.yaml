@@ -1,0 +1,46 @@
+# workbench train recipes/fast_llm_cpu.yaml data.dataset=data/memory/sft run.output_dir=runs/fast_llm_cpu
+# The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (3 layers, width 128,
+# about 0.55 M parameters) trained from scratch with a BPE learnt on the training split's text (Qwen's special
+# tokens, ChatML template), full fine-tuning on the memory builder's few-shot SFT examples, loss on the
+# answer only. Sized for <= 15 min on 2 CPU cores on ~500-800 examples of ~1,000 tokens; no weights needed.
+recipe: fast_llm
+run:
+  output_dir: runs/fast_llm_cpu
+  seed: 0
+  log_every_steps: 10
+  checkpoint_every_steps: 50
+  keep_checkpoints: 2
+  device: cpu
+model:
+  from_scratch: true
+  dtype: float32
+  scratch:
+    vocab_size: 1024
+    hidden_size: 128
+    intermediate_size: 256
+    num_hidden_layers: 3
+    num_attention_heads: 4
+    num_key_value_heads: 2
+    max_position_embeddings: 2048
+    tie_word_embeddings: true
+lora:
+  enabled: false
+data:
+  dataset: ""
+  train_split: train
+  eval_split: ""
+  max_length: 2048
+optim:
+  lr: 0.003
+  adam_beta1: 0.9
+  adam_beta2: 0.95
+  weight_decay: 0.01
+  schedule: cosine
+  warmup_steps: 20
+  global_batch_size: 8
+  per_device_batch_size: 8
+  epochs: 3
+  max_grad_norm: 1.0
+train:
+  bf16: false
+  gradient_checkpointing: false

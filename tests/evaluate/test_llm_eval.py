@@ -1,0 +1,100 @@
+"""``workbench eval llm``: metrics of a predictions file checked by hand; a trained tiny model evaluated with
+the memory ablation (exemplars never from the query's episode)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.cli import main
+from workbench.evaluate.decision_metrics import score
+from workbench.evaluate.llm import LLMEvalConfig, evaluate_llm
+from workbench.runtime.prompts import answer_text
+from workbench.testing.tiny_sft import make_tiny_sft, train_tiny_fast_llm
+from workbench.train.sft_data import answer, load_sft_rows
+
+
+@pytest.fixture(scope="module")
+def sft(tmp_path_factory) -> Path:
+    return make_tiny_sft(tmp_path_factory.mktemp("mem"), k=1)
+
+
+def test_score_by_hand():
+    t = ["AC", "AC", "DC", "STOP", "IDLE", "IDLE"]
+    p = ["AC", "DC", "DC", None, "IDLE", "AC"]
+    m = score(t, p)
+    assert m["accuracy"] == pytest.approx(3 / 6) and m["parse_failure_rate"] == pytest.approx(1 / 6)
+    assert m["majority_class_rate"] == pytest.approx(2 / 6)
+    assert m["per_class"]["AC"] == {"precision": 0.5, "recall": 0.5, "support": 2, "predicted": 2}
+    assert m["per_class"]["DC"]["precision"] == 0.5 and m["per_class"]["DC"]["recall"] == 1.0
+    assert m["per_class"]["STOP"]["recall"] == 0.0 and m["per_class"]["LCL"]["support"] == 0
+    mat = np.asarray(m["confusion"]["matrix"])
+    assert mat.sum() == 6 and mat[m["confusion"]["rows"].index("STOP"), -1] == 1  # INVALID column
+
+
+def test_predictions_file_is_scored_with_the_shared_parser(sft, tmp_path):
+    rows = load_sft_rows(sft, "val")
+    preds = []
+    for i, r in enumerate(rows):
+        target = answer(r).rsplit("\n", 1)[1]
+        if i < 12:
+            text = answer(r)  # exact answer
+        elif i < 16:
+            text = f"**Reasoning:** because.\n**Decision:** {'AC' if target != 'AC' else 'DC'}"  # wrong, parseable
+        elif i < 18:
+            text = answer_text("unsure", "DC or STOP")  # ambiguous -> failure
+        elif i < 20:
+            text = "I would slow down."  # no decision section -> failure
+        else:
+            continue  # missing -> failure
+        preds.append({"id": r["id"], "prediction": text})
+    preds.append({"id": rows[0]["id"], "setting": "k0", "prediction": "## Reasoning\nx\n## Decision\nLCR"})
+    pf = tmp_path / "preds.jsonl"
+    pf.write_text("".join(json.dumps(p) + "\n" for p in preds))
+    out = tmp_path / "eval"
+    assert main(["eval", "llm", "--data", f"{sft}:val", "--predictions", str(pf), "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    n = len(rows)
+    assert res["n"] == n == 24
+    assert res["accuracy"] == pytest.approx(12 / n)
+    assert res["parse_failure_rate"] == pytest.approx((2 + 2 + (n - 20)) / n)
+    assert res["missing_predictions"] == n - 20
+    assert set(res["per_class"]) == {"AC", "DC", "LCL", "LCR", "IDLE", "STOP"}
+    assert sum(c["support"] for c in res["per_class"].values()) == n
+    assert res["memory_ablation"]["k0"] == {"accuracy": 0.0, "parse_failure_rate": pytest.approx((n - 1) / n), "n": n}
+    assert "skipped" in res["memory_ablation"]["k3_ego"]
+    assert (out / "confusion.png").read_bytes()[:4] == b"\x89PNG"
+    assert "decision accuracy" in (out / "report.md").read_text()
+
+
+def test_trained_model_with_memory_ablation(sft, tmp_path):
+    run = train_tiny_fast_llm(tmp_path / "run", sft)
+    bank_rows = sum(1 for _ in (sft.parent / "bank.jsonl").open())
+    tokens = tmp_path / "tokens.npy"
+    np.save(tokens, np.random.default_rng(0).normal(size=(bank_rows, 8)).astype(np.float32))
+    from workbench.runtime.memory import MemoryBank
+
+    bank = MemoryBank.load(sft.parent)
+    bank.attach_tokens(np.load(tokens))
+    bank.save(sft.parent, overwrite=True)  # token_index per experience, as the encoder's export writes it
+    out = tmp_path / "eval"
+    res = evaluate_llm(LLMEvalConfig(model=str(run), data=f"{sft}:val", out=str(out), tokens=str(tokens),
+                                     max_new_tokens=64, batch_size=8, latency_examples=4))
+    assert res["n"] == 24 and res["latency_ms"]["n"] == 4 and res["latency_ms"]["p95"] >= res["latency_ms"]["mean"] > 0
+    assert 5 < res["tokens_per_decision"] <= 64
+    assert res["parse_failure_rate"] <= 0.2, res  # it learnt the answer format on the tiny set
+    assert res["accuracy"] > res["majority_class_rate"]
+    abl = res["memory_ablation"]
+    assert set(abl) == {"k0", "k3_text", "k3_ego", "k3_tokens", "k3_random"}
+    assert all("accuracy" in v and v["n"] == 24 for v in abl.values()), abl
+    episode = {e.id: e.source_ref.episode_id for e in bank.experiences}
+    split = {e.id: e.split for e in bank.experiences}
+    preds = [json.loads(ln) for ln in (out / "predictions.jsonl").read_text().splitlines()]
+    assert len(preds) == 24 * 6
+    for p in preds:
+        ex = p["exemplar_ids"]
+        assert len(ex) == (0 if p["setting"] == "k0" else 3 if p["setting"] else 1)
+        assert all(episode[e] != episode[p["id"]] and split[e] == "train" for e in ex)

@@ -1,0 +1,149 @@
+"""``workbench export model RUN [--merge] --out DIR``: the fast-system LLM as a folder that loads with plain
+``AutoModelForCausalLM.from_pretrained(DIR)`` / ``AutoTokenizer.from_pretrained(DIR)``.
+
+Contents: weights in safetensors — merged into the base with ``--merge`` (or a full fine-tune's own), else the
+LoRA adapter alone with its base's local path in ``adapter_config.json`` (transformers loads it through PEFT);
+the tokenizer with its chat template; ``generation_config.json`` (greedy, stops at ``<|im_end|>``);
+``workbench_export.json`` with the prompt version the model was trained on, the source run and the smoke check.
+
+The smoke check reloads the folder from disk, compares its next-token logits on a sample prompt with the
+in-memory source model (a broken merge or a wrong file shows here), generates an answer and parses it with
+the shared parser. A failed load, non-finite or mismatching logits or a failing generation raise
+:class:`ExportError`; an unparseable answer is reported, and raises too with ``require_parse``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from workbench.errors import ConfigError, WorkbenchError
+from workbench.fileio import write_json_atomic
+from workbench.runtime.prompts import PROMPT_VERSION, SYSTEM_PROMPT, parse_answer, user_prompt
+from workbench.train import sft_data
+from workbench.train.llm import MODEL_INFO, resolve_model_dir
+
+EXPORT_INFO = "workbench_export.json"
+ADAPTER_FILES = ("adapter_config.json", "adapter_model.safetensors")
+
+
+class ExportError(WorkbenchError):
+    """The exported folder does not load or does not behave like the model it was made from."""
+
+
+class _Shot:
+    description = "The ego vehicle is following the lane at 10.0 m/s. There are no critical objects; the way ahead is clear."
+    ego_text = "Your current speed is 10.0 m/s, acceleration 0.0 m/s², navigation: follow the lane."
+    reasoning = ""
+    decision = None
+
+
+def sample_messages(smoke_data: str | None) -> list[dict]:
+    """The smoke check's prompt: the first example of ``smoke_data`` (SFT DIR[:split]), else a built-in scene."""
+    if smoke_data:
+        d, split = sft_data.parse_data_ref(smoke_data, "val")
+        return sft_data.prompt_messages(sft_data.load_sft_rows(d, split, 1)[0])
+    return [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": user_prompt(_Shot(), [])}]
+
+
+def _load_source(path: Path) -> Any:
+    from transformers import AutoModelForCausalLM
+
+    if (path / "adapter_config.json").exists():
+        from peft import AutoPeftModelForCausalLM
+
+        return AutoPeftModelForCausalLM.from_pretrained(path, local_files_only=True, dtype="auto")
+    return AutoModelForCausalLM.from_pretrained(path, local_files_only=True, dtype="auto")
+
+
+def _write_weights(src_dir: Path, model: Any, out: Path, merge: bool) -> tuple[Any, bool]:
+    """Write the weights; returns (the in-memory reference model, merged?)."""
+    is_adapter = (src_dir / "adapter_config.json").exists()
+    if is_adapter and merge:
+        model = model.merge_and_unload()
+        model.save_pretrained(out, safe_serialization=True)
+        return model, True
+    if is_adapter:
+        for name in ADAPTER_FILES:
+            shutil.copy2(src_dir / name, out / name)
+        return model, False
+    model.save_pretrained(out, safe_serialization=True)
+    return model, True
+
+
+def _generation_config(model: Any, tok: Any, max_new_tokens: int) -> Any:
+    from transformers import GenerationConfig
+
+    base = getattr(model, "generation_config", None)
+    gen = GenerationConfig.from_dict(base.to_dict()) if base is not None else GenerationConfig()
+    gen.eos_token_id, gen.pad_token_id = tok.eos_token_id, tok.pad_token_id
+    gen.do_sample, gen.max_new_tokens = False, max_new_tokens
+    for k in ("temperature", "top_p", "top_k"):  # sampling knobs contradict greedy decoding
+        setattr(gen, k, None)
+    return gen
+
+
+def smoke_check(out: Path, reference: Any, messages: list[dict], max_new_tokens: int, atol: float) -> dict:
+    """Reload ``out`` and check it against ``reference`` (see the module docstring)."""
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    try:
+        tok = AutoTokenizer.from_pretrained(out, local_files_only=True)
+        model = AutoModelForCausalLM.from_pretrained(out, local_files_only=True, dtype="auto").eval()
+    except Exception as e:  # any load failure means a broken export
+        raise ExportError(f"{out}: the export does not load with from_pretrained: {type(e).__name__}: {e}") from e
+    if not tok.chat_template:
+        raise ExportError(f"{out}: the exported tokenizer has no chat template")
+    enc = tok(sft_data.render_prompt(tok, messages), return_tensors="pt", add_special_tokens=False)
+    with torch.inference_mode():
+        got = model(**enc).logits[0, -1].float()
+        want = reference.eval()(**enc).logits[0, -1].float()
+        if not torch.isfinite(got).all():
+            raise ExportError(f"{out}: the reloaded model gives non-finite logits")
+        diff = float((got - want).abs().max())
+        if diff > atol:
+            raise ExportError(f"{out}: reloaded logits differ from the source model by {diff:.3g} (> {atol:g})")
+        try:
+            ids = model.generate(**enc, max_new_tokens=max_new_tokens, do_sample=False)[0, enc["input_ids"].shape[1]:]
+        except Exception as e:
+            raise ExportError(f"{out}: generation fails: {type(e).__name__}: {e}") from e
+    text = tok.decode(ids, skip_special_tokens=True)
+    parsed = parse_answer(text)
+    return {"max_logit_diff": diff, "generated_tokens": int(len(ids)), "answer": text, "parsed": parsed.ok,
+            "decision": parsed.decision, "parse_error": parsed.error,
+            "stopped": bool(len(ids) and int(ids[-1]) == tok.eos_token_id)}
+
+
+def export_model(run: str, out_dir: str, merge: bool = False, *, overwrite: bool = False,
+                 smoke_data: str | None = None, require_parse: bool = False, max_new_tokens: int = 192,
+                 atol: float | None = None) -> dict:
+    """Export the model of ``run`` (run folder or model folder) to ``out_dir``; returns the export info."""
+    from transformers import AutoTokenizer
+
+    src = resolve_model_dir(run)
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ConfigError(f"{out} is not empty; pass --overwrite to replace it")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    info = json.loads((src / MODEL_INFO).read_text()) if (src / MODEL_INFO).exists() else {}
+    tok = AutoTokenizer.from_pretrained(src, local_files_only=True)
+    model, merged = _write_weights(src, _load_source(src), out, merge)
+    tok.save_pretrained(out)
+    _generation_config(model, tok, max_new_tokens).save_pretrained(out)
+    dtype = next(model.parameters()).dtype
+    tol = atol if atol is not None else (1e-4 if dtype == torch.float32 else 5e-2)
+    smoke = smoke_check(out, model, sample_messages(smoke_data), max_new_tokens, tol)
+    export = {"prompt_version": info.get("prompt_version", PROMPT_VERSION), "source": str(src), "merged": merged,
+              "adapter_only": not merged, "base_model": info.get("base_model"), "dtype": str(dtype).removeprefix("torch."),
+              "recipe": info.get("recipe"), "smoke": smoke}
+    write_json_atomic(out / EXPORT_INFO, export)
+    if require_parse and not smoke["parsed"]:
+        raise ExportError(f"{out}: the exported model's answer does not parse ({smoke['parse_error']}): "
+                          f"{smoke['answer'][:200]!r}")
+    return export

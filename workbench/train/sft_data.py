@@ -1,0 +1,131 @@
+"""Fast-system SFT rows (``workbench build memory --fewshot``: ``OUT/sft/{split}.jsonl``) and the
+prompt/completion view the LLM recipe trains on.
+
+A row is ``{"id", "split", "prompt_version", "exemplar_ids", "messages": [system?, user, assistant]}``
+(see ``workbench/builders/memory/fewshot.py``). :func:`load_sft_rows` reads one split strictly (errors name
+file, line and field).
+
+**Loss on the answer only, with any chat template.** :func:`prompt_completion` renders the prompt messages
+with the tokenizer's own chat template and ``add_generation_prompt=True`` — exactly the text the model sees
+when it generates — and makes the completion ``answer + eos``. TRL's SFTTrainer masks the prompt tokens of a
+prompt/completion dataset (``completion_only_loss``), so the loss covers the answer and the stop token and
+nothing else, whether or not the template has ``{% generation %}`` markers and whether or not it closes the
+last assistant turn (Qwen1.5-Chat's does not: trained on its rendering, a model never learns to stop).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from workbench.errors import ConfigError, LogError
+
+
+def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
+    """``"DIR:split"`` or ``"DIR"`` -> (dir, split)."""
+    head, sep, tail = str(ref).rpartition(":")
+    if sep and tail and "/" not in tail and head:
+        return head, tail
+    return str(ref), default_split
+
+
+def sft_file(dataset_dir: str | os.PathLike, split: str) -> Path:
+    """``DIR/{split}.jsonl``; ``DIR`` may also be a memory build folder holding ``sft/``."""
+    root = Path(dataset_dir)
+    if not (root / f"{split}.jsonl").exists() and (root / "sft" / f"{split}.jsonl").exists():
+        root = root / "sft"
+    path = root / f"{split}.jsonl"
+    if not path.exists():
+        raise ConfigError(f"{path}: no SFT split {split!r} here (build one with workbench build memory --fewshot)")
+    return path
+
+
+def _check_row(row: Any, path: Path, lineno: int) -> dict:
+    rec = f"line {lineno}"
+    if not isinstance(row, dict):
+        raise LogError("an SFT row must be a JSON object", file=str(path), record=rec)
+    msgs = row.get("messages")
+    if not isinstance(msgs, list) or len(msgs) < 2:
+        raise LogError("needs a 'messages' list (system?, user, assistant)", file=str(path), record=rec,
+                       field="messages")
+    for i, m in enumerate(msgs):
+        if not isinstance(m, dict) or not isinstance(m.get("content"), str) or m.get("role") not in (
+                "system", "user", "assistant"):
+            raise LogError("each message needs a role (system|user|assistant) and a string content",
+                           file=str(path), record=rec, field=f"messages[{i}]")
+    roles = [m["role"] for m in msgs]
+    body = roles[1:] if roles[0] == "system" else roles
+    if body[-1] != "assistant" or any(r != ("user" if k % 2 == 0 else "assistant") for k, r in enumerate(body)):
+        raise LogError(f"roles must be [system,] user, assistant, ... ending with assistant, got {roles}",
+                       file=str(path), record=rec, field="messages")
+    if "id" not in row:
+        raise LogError("missing 'id'", file=str(path), record=rec, field="id")
+    return row
+
+
+def load_sft_rows(dataset_dir: str | os.PathLike, split: str, max_rows: int = 0) -> list[dict]:
+    """The rows of one SFT split (``max_rows`` > 0: the first that many)."""
+    path = sft_file(dataset_dir, split)
+    rows = []
+    with open(path, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise LogError(f"malformed JSON: {e.msg}", file=str(path), record=f"line {lineno}") from None
+            rows.append(_check_row(row, path, lineno))
+            if max_rows and len(rows) >= max_rows:
+                break
+    if not rows:
+        raise ConfigError(f"{path}: no SFT rows")
+    return rows
+
+
+def prompt_messages(row: dict) -> list[dict]:
+    """Every message before the final assistant turn."""
+    return [{"role": m["role"], "content": m["content"]} for m in row["messages"][:-1]]
+
+
+def answer(row: dict) -> str:
+    return row["messages"][-1]["content"]
+
+
+def render_prompt(tokenizer: Any, messages: list[dict]) -> str:
+    """The generation prompt in the tokenizer's chat template (what the model sees at inference)."""
+    if not getattr(tokenizer, "chat_template", None):
+        raise ConfigError(f"tokenizer {getattr(tokenizer, 'name_or_path', '')!r} has no chat template")
+    return tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+
+
+def prompt_completion(rows: list[dict], tokenizer: Any) -> list[dict]:
+    """``{"id", "prompt", "completion"}`` per row: the rendered prompt and ``answer + eos``."""
+    eos = tokenizer.eos_token
+    if not eos:
+        raise ConfigError(f"tokenizer {tokenizer.name_or_path!r} has no eos token; the model could not learn to stop")
+    return [{"id": str(r["id"]), "prompt": render_prompt(tokenizer, prompt_messages(r)),
+             "completion": answer(r) + eos} for r in rows]
+
+
+def drop_overlong(examples: list[dict], tokenizer: Any, max_length: int | None) -> tuple[list[dict], list[int]]:
+    """(examples whose prompt + completion fit ``max_length`` tokens, every example's token count).
+    Over-long examples are dropped, never truncated (a cut answer teaches a wrong format)."""
+    if not examples:
+        return [], []
+    lengths = [len(a) + len(b) for a, b in zip(
+        tokenizer([e["prompt"] for e in examples], add_special_tokens=False)["input_ids"],
+        tokenizer([e["completion"] for e in examples], add_special_tokens=False)["input_ids"], strict=True)]
+    if not max_length:
+        return examples, lengths
+    return [e for e, n in zip(examples, lengths, strict=True) if n <= max_length], lengths
+
+
+def prompt_version(rows: list[dict]) -> str | None:
+    """The one ``prompt_version`` of the rows (None when they carry none); mixed versions are an error."""
+    versions = {r.get("prompt_version") for r in rows}
+    if len(versions) > 1:
+        raise ConfigError(f"SFT rows mix prompt versions {sorted(map(str, versions))}")
+    return versions.pop()
