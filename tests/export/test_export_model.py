@@ -41,14 +41,15 @@ def lora_run(tmp_path_factory, sft, scratch_run) -> Path:
 
 
 def _generate(model_dir: Path, sft: Path) -> str:
-    from transformers import AutoModelForCausalLM, AutoTokenizer
+    from transformers import AutoModelForCausalLM, AutoTokenizer, GenerationConfig
 
     tok = AutoTokenizer.from_pretrained(model_dir)
     model = AutoModelForCausalLM.from_pretrained(model_dir).eval()
     row = sft_data.load_sft_rows(sft, "val", 1)[0]
     enc = tok(sft_data.render_prompt(tok, sft_data.prompt_messages(row)), return_tensors="pt",
               add_special_tokens=False)
-    out = model.generate(**enc)  # generation_config.json: greedy, stops at <|im_end|>
+    # generation_config.json: greedy, stops at <|im_end|> (read explicitly: an adapter folder loads its base's)
+    out = model.generate(**enc, generation_config=GenerationConfig.from_pretrained(model_dir))
     return tok.decode(out[0, enc["input_ids"].shape[1]:], skip_special_tokens=True)
 
 

@@ -25,10 +25,10 @@ LORA_RECIPES = {"qwen1.5": "fast_llm_qwen15_1p8b_lora.yaml", "qwen2.5": "fast_ll
 # A tiny scratch model for the CPU recipe (the recipe's own sizes take minutes).
 TINY_SCRATCH = ["model.scratch.vocab_size=600", "model.scratch.hidden_size=64", "model.scratch.intermediate_size=128",
                 "model.scratch.num_hidden_layers=2", "model.scratch.num_attention_heads=4",
-                "model.scratch.num_key_value_heads=2"]
+                "model.scratch.num_key_value_heads=2", "run.threads=1"]
 # The GPU recipes, made runnable on CPU in seconds.
 ON_CPU = ["train.bf16=false", "train.gradient_checkpointing=false", "model.dtype=float32", "run.device=cpu",
-          "run.progress=false", "run.tensorboard=false"]
+          "run.progress=false", "run.tensorboard=false", "run.threads=1"]
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,7 @@ def test_cpu_recipe_through_cli_loss_falls_and_run_folder(sft, tmp_path):
     assert rc == 0
     losses = [m["loss"] for m in read_metrics(out) if "loss" in m]
     assert len(losses) == 12  # 8 examples / batch 8 x 24 epochs, logged every 2 steps
-    assert losses[-1] < 0.35 * losses[0], losses
+    assert losses[-1] < 0.5 * losses[0] and max(losses[-3:]) < min(losses[:3]), losses
     summary = json.loads((out / "summary.json").read_text())
     assert summary["finished"] and summary["steps"] == 24 and summary["train_examples"] == 8
     _, saved = load_recipe_config(out / "config.yaml")

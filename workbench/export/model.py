@@ -5,6 +5,8 @@ Contents: weights in safetensors — merged into the base with ``--merge`` (or a
 LoRA adapter alone with its base's local path in ``adapter_config.json`` (transformers loads it through PEFT);
 the tokenizer with its chat template; ``generation_config.json`` (greedy, stops at ``<|im_end|>``);
 ``workbench_export.json`` with the prompt version the model was trained on, the source run and the smoke check.
+(An adapter folder loaded through ``from_pretrained`` takes its base's generation config; pass
+``GenerationConfig.from_pretrained(DIR)`` to ``generate`` to use the exported one.)
 
 The smoke check reloads the folder from disk, compares its next-token logits on a sample prompt with the
 in-memory source model (a broken merge or a wrong file shows here), generates an answer and parses it with

@@ -87,7 +87,7 @@ def train_tiny_fast_llm(out: str | os.PathLike, sft_dir: str | os.PathLike, epoc
 
     recipe = Path(__file__).resolve().parents[2] / "recipes" / "fast_llm_cpu.yaml"
     rc = main(["train", str(recipe), f"data.dataset={sft_dir}", f"run.output_dir={out}", *TINY_SCRATCH,
-               f"optim.epochs={epochs}", "optim.lr=0.01", "optim.warmup_steps=5", "run.progress=false", "run.threads=1",
+               f"optim.epochs={epochs}", "optim.lr=0.005", "optim.warmup_steps=5", "run.progress=false", "run.threads=1",
                "run.tensorboard=false", "run.checkpoint_every_steps=0", *(extra or [])])
     if rc != 0:
         raise RuntimeError(f"training the tiny fast_llm failed (exit {rc})")
