@@ -91,6 +91,7 @@ def test_trained_model_with_memory_ablation(sft, tmp_path):
     abl = res["memory_ablation"]
     assert set(abl) == {"k0", "k3_text", "k3_ego", "k3_tokens", "k3_random"}
     assert all("accuracy" in v and v["n"] == 24 for v in abl.values()), abl
+    assert abl["k0"]["exemplar_vote_accuracy"] is None and 0 <= abl["k3_ego"]["exemplar_vote_accuracy"] <= 1
     episode = {e.id: e.source_ref.episode_id for e in bank.experiences}
     split = {e.id: e.split for e in bank.experiences}
     preds = [json.loads(ln) for ln in (out / "predictions.jsonl").read_text().splitlines()]

@@ -1,9 +1,11 @@
 """``workbench bench train-llm``: where the fast-system LLM's training time goes, side by side for the CPU
 recipe (from scratch, full fine-tuning) and a tiny LoRA run: data collation time per optimizer step against the
-whole step (goal: collation <= 10 %), tokens/s (non-padding input tokens), peak memory.
+whole step (goal: collation <= 10 %), tokens/s (non-padding input tokens), peak memory (CUDA: per run; CPU: the
+process peak RSS so far, so the second run's figure includes the first's).
 
 Both runs go through the recipe's own trainer (``workbench.train.llm.build_trainer``) with the collator wrapped
-by a timer, ``steps`` optimizer steps each, on ``data`` (an SFT folder) or, by default, a tiny generated set.
+by a timer (in-process: ``train.dataloader_workers=0``), ``steps`` optimizer steps each, on ``data`` (an SFT
+folder) or, by default, a tiny generated set.
 """
 
 from __future__ import annotations
@@ -69,12 +71,14 @@ def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
             "tokens_mean": counts["tokens_mean"], "step_s": round(step_s, 4), "collate_s_per_step": round(collate_s, 5),
             "collate_share": round(collate_s / step_s, 4) if step_s else None,
             "tokens_per_s": round(timed.tokens / wall, 1) if wall else None,
-            "peak_rss_mb": round(_peak_rss_mb(), 1),
+            "process_peak_rss_mb": round(_peak_rss_mb(), 1),
             "peak_cuda_mb": round(torch.cuda.max_memory_allocated() / 2**20, 1) if torch.cuda.is_available() else None}
 
 
-def bench_train_llm(data: str | None = None, steps: int = 4, cpu_overrides: list[str] | None = None) -> dict:
-    """Both runs on ``data`` (default: ``make_tiny_sft`` with k=3); ``cpu_overrides`` shrink the CPU recipe."""
+def bench_train_llm(data: str | None = None, steps: int = 4, cpu_overrides: list[str] | None = None,
+                    threads: int = 0) -> dict:
+    """Both runs on ``data`` (default: ``make_tiny_sft`` with k=3); ``cpu_overrides`` shrink the CPU recipe;
+    ``threads`` > 0 sets torch's CPU threads in both (``run.threads``)."""
     from workbench.testing.tiny_sft import make_tiny_sft, sft_texts
     from workbench.train.llm_scratch import save_family_tiny_lm
 
@@ -82,15 +86,18 @@ def bench_train_llm(data: str | None = None, steps: int = 4, cpu_overrides: list
         sft = Path(data) if data else make_tiny_sft(Path(tmp) / "mem", k=3)
         base = save_family_tiny_lm(Path(tmp) / "tiny_qwen25", sft_texts(sft) if not data else
                                    _sample_texts(sft), "qwen2.5")
-        cpu = bench_one(REPO / "recipes" / "fast_llm_cpu.yaml", [f"data.dataset={sft}", *(cpu_overrides or [])], steps)
+        common = [f"data.dataset={sft}", f"run.threads={threads}"]
+        cpu = bench_one(REPO / "recipes" / "fast_llm_cpu.yaml", [*common, *(cpu_overrides or [])], steps)
         lora = bench_one(REPO / "recipes" / "fast_llm_qwen25_0p5b_lora.yaml",
-                         [f"data.dataset={sft}", f"model.path={base}", "model.dtype=float32", "train.bf16=false",
-                          "train.gradient_checkpointing=false", "run.device=cpu", "data.eval_split="], steps)
+                         [*common, f"model.path={base}", "model.dtype=float32", "train.bf16=false",
+                          "train.gradient_checkpointing=false", "run.device=cpu", "data.eval_split=",
+                          "train.dataloader_workers=0"], steps)  # collation in-process, so it is timed
     return {"data": str(data or "tiny generated set (k=3)"), "steps": steps, "cpu_recipe": cpu, "tiny_lora": lora,
             "ratios": {"cpu_collate_share": cpu["collate_share"], "lora_collate_share": lora["collate_share"],
                        "cpu_vs_lora_tokens_per_s": round(cpu["tokens_per_s"] / lora["tokens_per_s"], 3)
                        if lora["tokens_per_s"] else None},
-            "device": "cuda" if torch.cuda.is_available() else "cpu", "torch_threads": torch.get_num_threads()}
+            "device": "cuda" if torch.cuda.is_available() else "cpu",
+            "torch_threads": threads or torch.get_num_threads()}
 
 
 def _sample_texts(sft: Path) -> list[str]:

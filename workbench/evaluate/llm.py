@@ -18,8 +18,8 @@ Outputs in ``out``: ``results.json`` (schema below), ``report.md``, ``confusion.
     {"n", "accuracy", "majority_class_rate", "majority_class", "parse_failure_rate", "missing_predictions",
      "per_class": {"<ACTION>": {"precision", "recall", "support", "predicted"}},
      "confusion": {"rows", "cols", "matrix"}, "latency_ms": {"mean", "p95", "n", "batch_size"},
-     "tokens_per_decision": float, "memory_ablation": {"<setting>": {"accuracy", "parse_failure_rate", "n"}
-     or {"skipped": reason}}, "model", "data", "split", "prompt_version"}
+     "tokens_per_decision": float, "memory_ablation": {"<setting>": {"accuracy", "parse_failure_rate", "n",
+     "exemplar_vote_accuracy"} or {"skipped": reason}}, "model", "data", "split", "prompt_version"}
 
 Latency is measured per decision at batch size 1 on the first ``latency_examples`` queries (the runner's
 case); the rest are generated in batches of ``batch_size``.
@@ -254,7 +254,8 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
         msgs, ex_ids = ablation_prompts(cfg, rows, s, bank_dir)
         got, _, _ = gen.answer_all([sft_data.render_prompt(tok, m) for m in msgs], cfg.batch_size)
         m = score(targets, [decision_of(g) for g in got])
-        ablation[s] = {"accuracy": m["accuracy"], "parse_failure_rate": m["parse_failure_rate"], "n": m["n"]}
+        ablation[s] = {"accuracy": m["accuracy"], "parse_failure_rate": m["parse_failure_rate"], "n": m["n"],
+                       "exemplar_vote_accuracy": _vote_accuracy(ex_ids, targets, bank_dir) if s != "k0" else None}
         pred_rows += [{"id": r["id"], "setting": s, "prediction": g, "target": t, "exemplar_ids": e}
                       for r, g, t, e in zip(rows, got, targets, ex_ids, strict=True)]
         log.info("ablation %s: accuracy %.3f", s, m["accuracy"])
@@ -264,6 +265,23 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
                               "p95": float(np.percentile(ms, 95)) if len(ms) else None, "n": len(ms), "batch_size": 1},
                "tokens_per_decision": float(np.mean(lengths)) if lengths else 0.0}
     return answers, ablation, results, pred_rows
+
+
+def _vote_accuracy(ex_ids: list[list[str]], targets: list[str], bank_dir: Path) -> float:
+    """Accuracy of answering with the majority decision of the retrieved exemplars (ties: the best-ranked of the
+    tied), the retrieval-only baseline the LLM should beat."""
+    from collections import Counter
+
+    from workbench.runtime.memory import load_experiences
+
+    decision = {e.id: e.decision for e in load_experiences(bank_dir)}
+    hits = 0
+    for ids, t in zip(ex_ids, targets, strict=True):
+        votes = Counter(decision[i] for i in ids)
+        if votes:
+            top = max(votes.values())
+            hits += next(decision[i] for i in ids if votes[decision[i]] == top) == t
+    return hits / len(targets) if targets else 0.0
 
 
 def report_md(r: dict, cfg: LLMEvalConfig) -> str:
@@ -282,11 +300,14 @@ def report_md(r: dict, cfg: LLMEvalConfig) -> str:
     lines += [f"| {a} | {c['precision']:.3f} | {c['recall']:.3f} | {c['support']} | {c['predicted']} |"
               for a, c in r["per_class"].items()]
     lines += ["", "## Memory ablation (same model, same queries; exemplars never from the query's episode)", "",
-              "| setting | accuracy | parse-failure rate | n |", "|---|---|---|---|",
-              f"| as built (the SFT file's prompts) | {r['accuracy']:.3f} | {r['parse_failure_rate']:.3f} | {r['n']} |"]
+              "| setting | accuracy | parse-failure rate | n | exemplar-vote accuracy |", "|---|---|---|---|---|",
+              f"| as built (the SFT file's prompts) | {r['accuracy']:.3f} | {r['parse_failure_rate']:.3f} | {r['n']} | |"]
     for s, v in r["memory_ablation"].items():
-        lines.append(f"| {s} | skipped: {v['skipped']} | | |" if "skipped" in v else
-                     f"| {s} | {v['accuracy']:.3f} | {v['parse_failure_rate']:.3f} | {v['n']} |")
+        vote = v.get("exemplar_vote_accuracy")
+        lines.append(f"| {s} | skipped: {v['skipped']} | | | |" if "skipped" in v else
+                     f"| {s} | {v['accuracy']:.3f} | {v['parse_failure_rate']:.3f} | {v['n']} | "
+                     f"{'' if vote is None else f'{vote:.3f}'} |")
+    lines += ["", "Exemplar vote: answering with the majority decision of the retrieved exemplars alone (no LLM)."]
     lines += ["", "Confusion matrix: `confusion.png` (rows: target, columns: predicted, INVALID = no parseable "
               "decision). Answers: `predictions.jsonl`."]
     return "\n".join(lines) + "\n"
