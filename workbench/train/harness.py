@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 RECIPES = {"scene_encoder": "workbench.train.encoder", "fast_llm": "workbench.train.llm"}
 RESUME = ("auto", "never", "must")
 #: Keys that may change between a run and its resumption.
-RESUME_FREE_KEYS = ("resume", "progress", "overwrite", "max_steps")
+RESUME_FREE_KEYS = ("resume", "progress", "overwrite", "max_steps", "threads")
 
 
 @dataclass

@@ -338,12 +338,13 @@ def load_trained(ref: str | Path, device: str = "cpu", merge: bool = True) -> tu
     info_file = path / MODEL_INFO
     info = json.loads(info_file.read_text()) if info_file.exists() else {}
     tok = AutoTokenizer.from_pretrained(path, local_files_only=True)
+    dtype = torch.float32 if device == "cpu" else "auto"  # CPU kernels are fastest (and exact) in float32
     if (path / "adapter_config.json").exists():
         from peft import AutoPeftModelForCausalLM
 
-        model = AutoPeftModelForCausalLM.from_pretrained(path, local_files_only=True, dtype=torch.float32)
+        model = AutoPeftModelForCausalLM.from_pretrained(path, local_files_only=True, dtype=dtype)
         if merge:
             model = model.merge_and_unload()
     else:
-        model = AutoModelForCausalLM.from_pretrained(path, local_files_only=True, dtype=torch.float32)
+        model = AutoModelForCausalLM.from_pretrained(path, local_files_only=True, dtype=dtype)
     return model.to(device).eval(), tok, {**info, "path": str(path)}
