@@ -23,6 +23,12 @@ ARGV: dict[str, list[str]] = {
     "bench collect": ["bench", "collect", "--out", "{tmp}/c.json", "--episodes", "1", "--steps", "2"],
     "bench build-instruct": ["bench", "build-instruct", "--out", "{tmp}/b.json", "--work-dir", "{tmp}/w"],
     "bench build-memory": ["bench", "build-memory", "--out", "{tmp}/m.json", "--records", "10"],
+    "train": ["train", str(REPO / "recipes" / "scene_encoder_cpu.yaml"), "run.output_dir={tmp}/t"],
+    "eval": ["eval", "retrieval", "--bank", "{tmp}/none", "--queries", "{tmp}/none", "--out", "{tmp}/e"],
+    "export": ["export", "model", "{tmp}/none", "--out", "{tmp}/x"],
+    "bench train-encoder": ["bench", "train-encoder", "--out", "{tmp}/t.json"],
+    "bench retrieval": ["bench", "retrieval", "--out", "{tmp}/r.json", "--sizes", "100"],
+    "bench train-llm": ["bench", "train-llm", "--out", "{tmp}/l.json", "--steps", "1"],
 }
 
 

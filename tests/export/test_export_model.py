@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from workbench.cli import main
-from workbench.runtime.prompts import parse_answer
+from workbench.runtime.prompts import PROMPT_VERSION, parse_answer
 from workbench.testing.tiny_sft import make_tiny_sft, train_tiny_fast_llm
 from workbench.train import sft_data
 
@@ -58,7 +58,7 @@ def test_merged_lora_export_reloads_and_generates_a_parseable_answer(lora_run, s
     assert main(["export", "model", str(lora_run), "--merge", "--out", str(out), "--smoke-data", f"{sft}:val",
                  "--require-parse"]) == 0
     info = json.loads((out / "workbench_export.json").read_text())
-    assert info["merged"] and info["prompt_version"] == "fast-v1" and info["smoke"]["parsed"]
+    assert info["merged"] and info["prompt_version"] == PROMPT_VERSION and info["smoke"]["parsed"]
     assert info["smoke"]["max_logit_diff"] < 1e-4 and info["smoke"]["stopped"]
     assert (out / "model.safetensors").exists() and not (out / "adapter_config.json").exists()
     from safetensors import safe_open

@@ -15,10 +15,11 @@ RECIPES = sorted((REPO / "recipes").glob("*.yaml"))
 
 @pytest.mark.parametrize("path", RECIPES, ids=[p.name for p in RECIPES])
 def test_every_recipe_loads_strictly_and_opens_with_its_launch_command(path):
-    mod, cfg = load_recipe_config(path)
-    assert cfg.recipe and hasattr(mod, "train")
     first = path.read_text().splitlines()[0]
     assert first.startswith("# ") and ("workbench train" in first or "torchrun" in first), first
+    # The launch line's key=value settings (e.g. the paper recipes' model.path=DIR) are what the recipe needs.
+    mod, cfg = load_recipe_config(path, [w for w in first.split() if "=" in w and not w.startswith("-")])
+    assert cfg.recipe and hasattr(mod, "train")
 
 
 def test_saved_config_reloads_unchanged(tmp_path):

@@ -15,6 +15,7 @@ import yaml
 from workbench.cli import main
 from workbench.config import load_yaml
 from workbench.errors import ConfigError
+from workbench.runtime.prompts import PROMPT_VERSION
 from workbench.testing.tiny_sft import make_tiny_sft, sft_texts
 from workbench.train.harness import Run, load_recipe_config, read_metrics
 from workbench.train.llm_scratch import family_chat_template, save_family_tiny_lm
@@ -91,7 +92,7 @@ def test_cpu_recipe_through_cli_loss_falls_and_run_folder(sft, tmp_path):
     model = AutoModelForCausalLM.from_pretrained(out / "model")
     tok = AutoTokenizer.from_pretrained(out / "model")
     assert model.config.model_type == "qwen2" and tok.eos_token == "<|im_end|>" and tok.chat_template
-    assert json.loads((out / "model" / "workbench_model.json").read_text())["prompt_version"] == "fast-v1"
+    assert json.loads((out / "model" / "workbench_model.json").read_text())["prompt_version"] == PROMPT_VERSION
 
 
 def test_resume_continues_the_same_loss_curve(family_models, sft, tmp_path):

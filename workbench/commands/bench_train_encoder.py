@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 HELP = "benchmark a scene-encoder MoCo step vs backbone forward+backward on the same batch (ratio, images/s, peak memory)"
 
 

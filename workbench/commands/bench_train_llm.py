@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 HELP = "benchmark LLM SFT training: collation time per step vs step time, tokens/s, peak memory (CPU recipe, tiny LoRA)"
 
 

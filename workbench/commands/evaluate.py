@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 
+TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 HELP = "evaluate: retrieval (scene encoder P@k, balanced P@1, PR/AP, t-SNE vs baselines), llm (decision accuracy, memory ablation)"
 
 

@@ -25,11 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _run_model(args: argparse.Namespace) -> int:
-    from workbench.errors import ConfigError
     from workbench.export.model import export_model
 
-    if args.overrides:
-        raise ConfigError(f"export model takes no key=value settings: {args.overrides}")
     info = export_model(args.run, args.out, args.merge, overwrite=args.overwrite, smoke_data=args.smoke_data,
                         require_parse=args.require_parse)
     print(json.dumps(info, indent=1))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 HELP = "train a recipe: workbench train recipes/NAME.yaml [key=value ...] (resumes a run folder that has checkpoints)"
 
 

@@ -32,11 +32,18 @@ def _image(steer: float, brake: bool, size: int, rng: np.random.Generator) -> np
 
 def make_tiny_contrastive(root: str | os.PathLike, episodes: dict[str, int] | None = None, frames: int = 12,
                           size_px: int = 40, seed: int = 0) -> Path:
-    """Write ``root/{split}.jsonl`` + PNGs; ``episodes`` maps split -> episode count (default 4 train, 2 val)."""
+    """Write ``root/{split}.jsonl`` + PNGs + ``manifest.json`` (a finished ``build contrastive`` folder in its jsonl
+    format, loadable with ``load_dataset_dir``); ``episodes`` maps split -> episode count (default 4 train, 2 val)."""
     import cv2
+
+    from workbench.builders.contrastive import ContrastiveConfig
+    from workbench.builders.manifest import write_manifest
+    from workbench.builders.positives import steer_bin
 
     root = Path(root)
     rng = np.random.default_rng(seed)
+    cfg = ContrastiveConfig(format="jsonl", image_size=size_px, image_ext=".png")
+    counts, splits = {}, {}
     for split, n_ep in (episodes or {"train": 4, "val": 2}).items():
         rows = []
         for e in range(n_ep):
@@ -50,9 +57,15 @@ def make_tiny_contrastive(root: str | os.PathLike, episodes: dict[str, int] | No
                 speed = float(rng.uniform(2.0, 12.0))
                 rows.append({"id": f"tiny/{ep}/{i}", "images": [rel], "cameras": ["front"],
                              "ego_state": [0, 0, 0, 1, 0, 0, speed, 0.0, speed], "steer": steer, "brake_on": brake,
-                             "episode_id": ep, "frame_index": i, "dataset": "tiny", "split": split, "weight": 1.0})
+                             "brake": float(brake), "throttle": 0.0 if brake else 0.3, "speed_mps": speed,
+                             "meta_action": "DC" if brake else "IDLE", "episode_id": ep, "frame_index": i,
+                             "timestamp_us": i * 500_000, "dataset": "tiny", "source": "native", "split": split,
+                             "steer_bin": int(steer_bin(np.array([steer]), cfg.steer_bins)[0]), "weight": 1.0})
         with open(root / f"{split}.jsonl", "w") as fh:
             fh.writelines(json.dumps(r) + "\n" for r in rows)
+        counts[split], splits[split] = len(rows), f"{split}.jsonl"
+    write_manifest(root, builder="contrastive", config=cfg, specs=[], counts=counts, splits=splits,
+                   info={"images": "copy"})
     return root
 
 

@@ -60,30 +60,28 @@ def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
 
 
 def load_contrastive_split(dataset_dir: str | os.PathLike, split: str) -> FrameRows:
-    """One split of a contrastive set (``workbench build contrastive`` output); relative image paths are
-    resolved against ``dataset_dir``."""
-    from workbench.builders.contrastive import load_contrastive
+    """One split of a contrastive set (``workbench build contrastive`` output), read through the one loader
+    of built datasets (``workbench.data.load_dataset_dir``: manifest checked, image paths made absolute)."""
+    from workbench.data import ContrastiveDataset, load_dataset_dir
 
     root = Path(dataset_dir)
-    ds = load_contrastive(root, split)
-    cols = ds.to_dict()
-    n = len(ds)
+    ds = load_dataset_dir(root)
+    if not isinstance(ds, ContrastiveDataset):
+        raise ConfigError(f"{root}: a {ds.builder!r} dataset, not a contrastive set (workbench build contrastive)")
+    if split not in ds.splits:
+        raise ConfigError(f"{root}: no split {split!r}; it has {ds.splits}")
+    cols = ds.arrays(split)
+    n = len(cols["id"])
     if n == 0:
         raise ConfigError(f"{root}: split {split!r} has no records")
-    for name in ("id", "images", "ego_state", "steer", "brake_on", "episode_id"):
-        if name not in cols:
-            raise ConfigError(f"{root}/{split}: records have no {name!r} field")
-    images = [[p if os.path.isabs(p) else str(root / p) for p in ims] for ims in cols["images"]]
-    ego = np.asarray(cols["ego_state"], dtype=np.float32)
-    if ego.shape != (n, 9):
-        raise ConfigError(f"{root}/{split}: ego_state must have 9 values per record, got shape {ego.shape}")
-    datasets_col = cols.get("dataset") or [root.name] * n
+    table = ds.table(split)
+    frame_index = (table.column("frame_index").to_numpy().astype(np.int64) if "frame_index" in table.column_names
+                   else np.arange(n, dtype=np.int64))
     return FrameRows(
-        ids=list(cols["id"]), images=images, ego=ego, steer=np.asarray(cols["steer"], dtype=np.float32),
-        brake_on=np.asarray(cols["brake_on"], dtype=bool),
-        groups=[f"{d}/{e}" for d, e in zip(datasets_col, cols["episode_id"])],
-        weight=np.asarray(cols.get("weight") or [1.0] * n, dtype=np.float32),
-        frame_index=np.asarray(cols.get("frame_index") or list(range(n)), dtype=np.int64),
+        ids=list(cols["id"]), images=[list(ims) for ims in cols["images"]], ego=cols["ego_state"],
+        steer=cols["steer"], brake_on=cols["brake_on"],
+        groups=[f"{d}/{e}" for d, e in zip(cols["dataset"], cols["episode_id"])],
+        weight=cols["weight"], frame_index=frame_index,
         dataset_dir=str(root), split=split)
 
 
