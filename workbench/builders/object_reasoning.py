@@ -126,6 +126,14 @@ def _is(reason: str, extra: Callable[[Facts], bool] = lambda f: True) -> Callabl
 
 #: First match wins. Traffic lights and stop signs are described by their category whatever rule fired.
 REASONING_RULES: tuple[ReasoningRule, ...] = (
+    # A wreck stays where it is and may shed debris or people: it is never "traffic" to follow.
+    ReasoningRule("crashed_in_path", lambda f: f.ctx.status == "crashed" and f.lane in ("ego_lane", "crossing"), (
+        "the crashed {noun} {where} blocks ego's lane: slow down, keep clear and change lanes or stop before it.",
+        "a wrecked {noun} lies in ego's path {where}; ego must brake and steer around it only with a free "
+        "neighbouring lane.")),
+    ReasoningRule("crashed", lambda f: f.ctx.status == "crashed", (
+        "the crashed {noun} {where} will not move: pass it slowly with a wide gap, watching for people or debris.",
+        "a wrecked {noun} {where}: ego should slow down while passing it and not count on it moving.")),
     ReasoningRule("light_stop", lambda f: f.cat == "traffic_light" and f.state in ("red", "yellow"), (
         "a {state} traffic light {where} matters while {cmd}: {light_act}.",
         "the light {where} is {state} and ego is {cmd}, so ego must {light_act}.")),

@@ -49,6 +49,15 @@ nuScenes object is then dropped from the list so nothing is counted twice. ``Fra
 (in c-tag order), then the unmatched nuScenes objects. Tokens the tables do not have fall back, with a
 warning, to DriveLM-alone frames.
 
+DriveLM alone with the CAN bus (``Options.can_bus_scenes`` + ``can_bus_root``)
+----------------------------------------------------------------------------
+DriveLM scenes are nuScenes scenes, so the nuScenes CAN bus expansion has their ego speed even without the
+tables: ``can_bus_scenes: {DRIVELM_SCENE_TOKEN: scene-0368}`` names the ``scene-XXXX_vehicle_monitor.json``
+of each scene (the mapping is the user's: e.g. found by matching the key frames' timestamps to the CAN time
+ranges). Each key frame then gets ``ego.speed``/``velocity`` (forward), the longitudinal ``acceleration``
+and ``controls`` (the nuScenes reader's conversion) at its CAM_FRONT timestamp, ``extras["ego_known"] = True``
+and ``extras["ego_source"]``; position and heading stay unknown (zero).
+
 Quirks tolerated (a ``logging`` warning per record, counted in ``warning_counts`` / ``summary_extras()``)
 -------------------------------------------------------------------------------------------------------
 c-tags with an odd number of coordinates (the first two are kept when there are ≥ 2), unparsable c-tags
@@ -94,7 +103,7 @@ QUIRK_FIELDS = {  # the JSON field of a key frame each quirk concerns
     "timestamp_not_cam_front": "image_paths", "no_timestamp": "image_paths",
     "bad_key_object_infos": "key_object_infos", "bad_ctag": "key_object_infos", "ctag_coords": "key_object_infos",
     "unknown_category": "key_object_infos", "bad_2d_bbox": "key_object_infos", "duplicate_ctag": "key_object_infos",
-    "join_unmatched": "key_object_infos", "bad_qa": "QA", "unknown_qa_kind": "QA",
+    "join_unmatched": "key_object_infos", "bad_qa": "QA", "unknown_qa_kind": "QA", "can_gap": "image_paths",
 }
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -202,6 +211,13 @@ class DriveLMOptions:
     can_bus_root: str = ""  # passed to the nuScenes reader (controls) when joining
     nuscenes_options: dict[str, Any] = field(default_factory=dict)  # more options for the nuScenes reader
     join_iou: float = 0.5  # minimum 2D IoU to match a DriveLM key object to a nuScenes object
+    # DriveLM alone + the nuScenes CAN bus: {DriveLM scene token: nuScenes scene name}, files under can_bus_root
+    can_bus_scenes: dict[str, str] = field(default_factory=dict)
+    can_max_gap_s: float = 0.5  # a key frame farther than this from every CAN message gets no ego state
+    steer_deg_full_scale: float = 780.0  # steering-wheel degrees at |steer| = 1 (as for nuScenes)
+    steer_sign: float = -1.0  # nuScenes wheel degrees are + for left turns; schema steer is + right
+    brake_pressure_threshold: float = 1.0  # bar: brake_on above this (or brake_switch >= 2)
+    brake_pressure_full_scale: float = 126.0  # bar at brake = 1
 
 
 @register_reader
@@ -266,9 +282,51 @@ class DriveLMReader(LogReader):
     # -- reading ------------------------------------------------------------------------------------
     def iter_episodes(self) -> Iterator[Episode]:
         data = self._load()
-        nus = self._nuscenes_frames(data) if self.options.nuscenes_root else None
+        o = self.options
+        if o.can_bus_scenes and (o.nuscenes_root or not o.can_bus_root):
+            raise LogError("options.can_bus_scenes needs options.can_bus_root and no nuscenes_root (a join with "
+                           "the nuScenes tables takes its CAN bus from can_bus_root)", field="options.can_bus_scenes")
+        nus = self._nuscenes_frames(data) if o.nuscenes_root else None
         for scene_token, scene in data.items():
-            yield self._episode(scene_token, scene, nus)
+            ep = self._episode(scene_token, scene, nus)
+            if scene_token in o.can_bus_scenes:
+                self._apply_can(ep, o.can_bus_scenes[scene_token])
+            yield ep
+
+    def _apply_can(self, ep: Episode, scene_name: str) -> None:
+        """Ego speed, longitudinal acceleration and controls of DriveLM-alone frames from the scene's CAN bus
+        ``vehicle_monitor`` (speed interpolated at the key frame's CAM_FRONT time; acceleration the speed
+        difference over ±0.5 s). Frames with no message within ``can_max_gap_s`` keep no ego state."""
+        from workbench.logs import canbus
+        from workbench.logs.schema import Controls, Ego
+
+        o = self.options
+        path = canbus.find_file(o.can_bus_root, scene_name)
+        if path is None:
+            raise LogError(f"no {scene_name}_vehicle_monitor.json under options.can_bus_root", file=o.can_bus_root,
+                           field=f"options.can_bus_scenes.{ep.episode_id}")
+        vm = canbus.load_vehicle_monitor(path)
+        ts = np.array([f.timestamp_us for f in ep.frames], dtype=np.int64)
+        now = canbus.align(vm, ts, o.can_max_gap_s)
+        before, after = (canbus.align(vm, ts + d, o.can_max_gap_s) for d in (-500_000, 500_000))
+        for i, f in enumerate(ep.frames):
+            f.extras["can_gap_s"] = float(now.gap_s[i])
+            if not now.ok[i]:
+                self._warn("can_gap", f"{ep.episode_id}/{f.token}", f"no CAN message within {o.can_max_gap_s} s")
+                continue
+            v = {k: float(a[i]) for k, a in now.values.items()}
+            speed = abs(v["vehicle_speed"]) / 3.6
+            ok_acc = before.ok[i] and after.ok[i]
+            acc = (after.values["vehicle_speed"][i] - before.values["vehicle_speed"][i]) / 3.6 if ok_acc else 0.0
+            f.ego = Ego(speed=speed, velocity=(speed, 0.0), acceleration=(float(acc), 0.0))
+            bar = v["brake"]
+            f.controls = Controls(
+                steer=float(np.clip(o.steer_sign * v["steering"] / o.steer_deg_full_scale, -1.0, 1.0)),
+                throttle=float(np.clip(v["throttle"] / 1000.0, 0.0, 1.0)),
+                brake=float(np.clip(bar / o.brake_pressure_full_scale, 0.0, 1.0)),
+                brake_on=bool(v["brake_switch"] >= 2 or bar > o.brake_pressure_threshold))
+            f.extras.update(ego_known=True, ego_source=f"can_bus:{scene_name}", steering_deg=v["steering"])
+        ep.extras["can_bus_scene"] = scene_name
 
     def _episode(self, scene_token: str, scene: Any, nus: dict[str, Frame] | None) -> Episode:
         if not isinstance(scene, dict) or not isinstance(scene.get("key_frames"), dict):

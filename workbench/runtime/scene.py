@@ -98,6 +98,7 @@ class ObjectContext:
     ttc_s: float | None  # time to closest approach when a collision risk, s
     light_state: str | None = None  # "red" | "yellow" | "green" for traffic lights, when known
     appearance: str | None = None  # the source's short visual description ("white SUV", DriveLM), when known
+    status: str | None = None  # "crashed" | "stopped" from the source's attributes (``vehicle.crashed`` ...)
     extra: dict = field(default_factory=dict)  # e.g. multi-frame kinematics
 
     @property
@@ -115,6 +116,17 @@ def light_state(obj: Object) -> str | None:
             return tail
         if tail == "amber":
             return "yellow"
+    return None
+
+
+def status_of(obj: Object) -> str | None:
+    """``crashed`` / ``stopped`` when the source says so (``vehicle.crashed``, ``vehicle.stopped``; the
+    simulator marks vehicles that collided or stand still in traffic), else None."""
+    tails = {a.rsplit(".", 1)[-1].lower() for a in obj.attributes}
+    if "crashed" in tails:
+        return "crashed"
+    if "stopped" in tails:
+        return "stopped"
     return None
 
 
@@ -155,7 +167,7 @@ def motion_of(obj: Object, policy: CriticalObjectPolicy) -> tuple[str, float]:
     """(motion class, own speed m/s) from the object's ego-frame velocity."""
     vx, vy = obj.velocity
     speed = math.hypot(vx, vy)
-    if any(a.endswith(("parked", "stopped", "standing")) for a in obj.attributes) and speed < 1.0:
+    if any(a.endswith(("parked", "stopped", "standing", "crashed")) for a in obj.attributes) and speed < 1.0:
         return "stationary", speed
     if speed < policy.stationary_speed_mps:
         if obj.box is not None or obj.velocity != (0.0, 0.0):
@@ -298,7 +310,7 @@ def assess_object(obj: Object, frame: Frame, policy: CriticalObjectPolicy) -> Ob
                          distance_m=dist, x_m=None if xy is None else xy[0], y_m=None if xy is None else xy[1],
                          lane=lane, side=side, motion=motion, speed_mps=speed, ttc_s=ttc,
                          light_state=light_state(obj) if obj.category == "traffic_light" else None,
-                         appearance=appearance_of(obj, frame))
+                         appearance=appearance_of(obj, frame), status=status_of(obj))
 
 
 def appearance_of(obj: Object, frame: Frame, max_words: int = 5) -> str | None:

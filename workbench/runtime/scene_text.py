@@ -31,6 +31,11 @@ MOTION_TEXT = {"stationary": ["stationary", "not moving", "standing still"],
                "crossing_right_to_left": ["crossing from right to left"],
                "moving": ["moving", "in motion"],
                "unknown": ["with unknown motion"]}
+STOPPED_TEXT = ["stopped in traffic", "waiting, stopped"]
+#: Scene layouts a source names (native simulator logs: ``frame.extras["scenario"]``), as a noun phrase.
+LAYOUT_TEXT = {"highway": "a highway", "merge": "a highway with a merging on-ramp", "roundabout": "a roundabout",
+               "intersection": "an intersection", "parking": "a parking lot", "racetrack": "a winding road",
+               "two-way": "a two-way road"}
 #: Motions that say nothing about speed (no "at X m/s" after them).
 SPEEDLESS_MOTIONS = ("stationary", "moving", "unknown")
 
@@ -83,10 +88,14 @@ def object_properties(ctx: ObjectContext, rng: random.Random) -> str:
         # "No entry" names a sign, not a thing: keep the category noun for traffic elements.
         if cat in TRAFFIC_ELEMENTS and not any(w in noun.lower() for w in ("sign", "light")):
             noun = f"{noun} {ctx.noun}"
+    if ctx.status == "crashed":
+        noun = f"crashed {noun}"  # a wreck, not a car "standing still" in traffic
     text = f"{article(noun)} {noun} {where_text(ctx)}"
     if cat not in TRAFFIC_ELEMENTS and ctx.lane != "other":
         text += f" {LANE_TEXT[ctx.lane]}"
-    if cat not in TRAFFIC_ELEMENTS + OBSTACLES and ctx.motion != "unknown":
+    if ctx.status == "stopped" and ctx.motion == "stationary":
+        text += f", {rng.choice(STOPPED_TEXT)}"
+    elif cat not in TRAFFIC_ELEMENTS + OBSTACLES and ctx.motion != "unknown" and ctx.status != "crashed":
         text += f", {rng.choice(MOTION_TEXT[ctx.motion])}"
     return text
 
@@ -101,10 +110,12 @@ def render_ref(ctx: ObjectContext, box_style: BoxRenderer | None, properties: st
 
 
 def ego_sentence(frame: Frame, rng: random.Random) -> str:
+    """Ego's speed and next manoeuvre; ``""`` when the source has no ego state (nothing is said about what
+    is unknown: a model should not learn to announce missing inputs)."""
     speed = frame.ego.speed
     cmd = command_text(frame.command)
     if not ego_known(frame):
-        return rng.choice(["The ego vehicle's own state is not given.", "Ego's speed is not known."])
+        return ""
     if speed < 0.3:
         return rng.choice([f"Ego is stopped ({speed:.1f} m/s); next it is {cmd}.",
                            f"The ego vehicle stands still ({speed:.1f} m/s) and is {cmd} next."])
@@ -117,11 +128,47 @@ def render_summary(frame: Frame, contexts: Sequence[ObjectContext], rng: random.
     """The summary: ego state + every critical object as a ref (what the closed loop uses)."""
     head = ego_sentence(frame, rng)
     if not contexts:
-        return head + " " + rng.choice(["No critical objects are in view.", "There are no critical objects; "
-                                        "the way ahead is clear.", "Nothing critical is in view."])
+        return join_sentences(head, rng.choice(["No critical objects are in view.", "There are no critical objects; "
+                                                "the way ahead is clear.", "Nothing critical is in view."]))
     lead = rng.choice(["Critical objects:", "The critical objects are:", "Objects that matter:"])
     items = [f"{i}. {render_ref(c, box_style, rng=rng)}" for i, c in enumerate(contexts, 1)]
-    return f"{head} {lead} " + "; ".join(items) + "."
+    return join_sentences(head, f"{lead} " + "; ".join(items) + ".")
+
+
+def join_sentences(*parts: str) -> str:
+    """Sentences joined by one space, empty ones left out."""
+    return " ".join(p for p in parts if p)
+
+
+def ego_motion_sentence(frame: Frame, rng: random.Random, min_accel_mps2: float = 0.5,
+                        min_yaw_rate: float = 0.1) -> str:
+    """How ego's speed and heading change now (``It is slowing down (-2.1 m/s²)``), from the log's ego
+    acceleration (m/s², ego frame) and yaw rate (rad/s); ``""`` when steady or when the ego state is unknown."""
+    if not ego_known(frame):
+        return ""
+    ax = frame.ego.acceleration[0]
+    bits = []
+    if ax <= -min_accel_mps2 and frame.ego.speed >= 0.3:
+        bits.append(rng.choice([f"slowing down ({ax:.1f} m/s²)", f"braking at {-ax:.1f} m/s²"]))
+    elif ax >= min_accel_mps2:
+        bits.append(rng.choice([f"speeding up (+{ax:.1f} m/s²)", f"accelerating at {ax:.1f} m/s²"]))
+    if abs(frame.ego.yaw_rate) >= min_yaw_rate and frame.ego.speed >= 0.3:
+        bits.append(f"turning {'left' if frame.ego.yaw_rate > 0 else 'right'}")
+    if not bits:
+        return ""
+    return rng.choice(["It is ", "Ego is "]) + " and ".join(bits) + "."
+
+
+def layout_sentence(layout: str | None, lanes: int | None, rng: random.Random) -> str:
+    """``The scene is a three-lane highway.`` from a source's named layout (``LAYOUT_TEXT`` keys) and lane
+    count; ``""`` when the source names none."""
+    place = LAYOUT_TEXT.get(layout or "")
+    if place is None:
+        return ""
+    if lanes and layout in ("highway", "merge"):
+        words = {2: "two", 3: "three", 4: "four", 5: "five"}.get(lanes, str(lanes))
+        place = place.replace("a highway", f"a {words}-lane highway")
+    return rng.choice([f"The scene is {place}.", f"Ego is on {place}.", f"Setting: {place}."])
 
 
 def describe_frame(frame: Frame, policy: CriticalObjectPolicy | None = None, seed: int = 0,
