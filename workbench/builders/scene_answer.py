@@ -41,7 +41,7 @@ from workbench.runtime.scene_text import (
     object_properties,
     render_ref,
 )
-from workbench.runtime.vocabulary import TRAFFIC_ELEMENTS, category_group
+from workbench.runtime.vocabulary import OBSTACLES, TRAFFIC_ELEMENTS, category_group
 
 
 @dataclass
@@ -179,6 +179,8 @@ def _trend_class(seen: list, k: dict, last_obj) -> str:
     """The paper's per-object trend over the clip (module docstring), most telling first."""
     tails = {a.rsplit(".", 1)[-1].lower() for a in last_obj.attributes}
     v0 = math.hypot(*seen[0][1].velocity)
+    if last_obj.category in TRAFFIC_ELEMENTS + OBSTACLES:
+        return "static"
     if "crashed" in tails:
         return "crashed"
     if k["speed_mps"] < 0.5 and v0 < 0.5:
@@ -255,8 +257,8 @@ def _distance_text(k: dict, c: ObjectContext) -> str:
 
 def _kin_line(i: int, c: ObjectContext, k: dict, frame: Frame, rng: random.Random, box_style: BoxStyle | None) -> str:
     trend = k.get("trend_class", "keeping its distance")
-    vel = f"{k.get('speed_mps', c.speed_mps):.1f} m/s"
-    if trend not in ("crashed", "stopped") and k.get("trend") != "constant":
+    vel = "none (static)" if trend == "static" else f"{k.get('speed_mps', c.speed_mps):.1f} m/s"
+    if trend not in ("crashed", "stopped", "static") and k.get("trend", "constant") != "constant":
         vel += f", {k['trend']} ({k['accel_mps2']:+.1f} m/s²)"
     ref = render_ref(c, box_style, properties=object_properties(c, rng))
     return (f"Object {i}: {ref}; velocity: {vel}; trend: {trend}; distance: {_distance_text(k, c)}; "
