@@ -38,26 +38,43 @@ CHAT_TEMPLATE = (
     "{%- endfor -%}{%- endif -%}{{ '<|im_end|>\\n' }}"
     "{%- endfor -%}{%- if add_generation_prompt -%}{{ '<|im_start|>assistant\\n' }}{%- endif -%}"
 )
-QWEN_SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>", "<|image_pad|>",
-                "<|video_pad|>"]
+# Qwen2's special tokens in id order from 151643: ms-swift's Qwen2-VL template hard-codes the image pad id
+# 151655, so the tiny tokenizer puts them at Qwen's real ids (the vocabulary is filled up to there).
+QWEN_SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|object_ref_start|>", "<|object_ref_end|>",
+                "<|box_start|>", "<|box_end|>", "<|quad_start|>", "<|quad_end|>", "<|vision_start|>", "<|vision_end|>",
+                "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>"]
+QWEN_FIRST_SPECIAL_ID = 151643
 INTERNVL_SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<img>", "</img>", "<IMG_CONTEXT>", "<video>"]
 CORPUS = ("Summary: Ego is following the lane at 5.0 m/s. Critical objects: <ref>In CAM_FRONT, a car 12 m ahead "
           "in the ego lane</ref><box>[1, 2, 3, 4]</box>. Elaboration: Object 1: semantic spatial motion reasoning "
           "0123456789 What are objects to the back of the ego car? Frame (current) [[ ]] ( ) , . : ; - _ / ")
 
 
-def _tokenizer(corpus: list[str], special: list[str], named: dict[str, str] | None = None):
+def _tokenizer(corpus: list[str], special: list[str], named: dict[str, str] | None = None,
+               first_special_id: int | None = None):
     """A BPE tokenizer fitted to the builds' own text (8k vocabulary, digits split one by one as Qwen2 and
-    InternVL2.5/3 tokenizers do), so sample lengths are close to a real tokenizer's on this data."""
+    InternVL2.5/3 tokenizers do), so sample lengths are close to a real tokenizer's on this data. With
+    ``first_special_id`` the special tokens get consecutive ids from there (unused filler entries before)."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
-    tok = Tokenizer(models.BPE())
-    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Digits(individual_digits=True),
-                                                 pre_tokenizers.ByteLevel(add_prefix_space=False)])
-    tok.decoder = decoders.ByteLevel()
-    tok.train_from_iterator([CORPUS] * 4 + corpus, trainers.BpeTrainer(vocab_size=8000, special_tokens=special,
-                            show_progress=False, initial_alphabet=pre_tokenizers.ByteLevel.alphabet()))
+    def fresh(model):
+        tok = Tokenizer(model)
+        tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Digits(individual_digits=True),
+                                                     pre_tokenizers.ByteLevel(add_prefix_space=False)])
+        tok.decoder = decoders.ByteLevel()
+        return tok
+
+    tok = fresh(models.BPE())
+    tok.train_from_iterator([CORPUS] * 4 + corpus, trainers.BpeTrainer(
+        vocab_size=8000, show_progress=False, initial_alphabet=pre_tokenizers.ByteLevel.alphabet()))
+    if first_special_id is not None:
+        state = json.loads(tok.to_str())["model"]
+        vocab = dict(state["vocab"])
+        vocab.update({f"<|unused_{i}|>": i for i in range(len(vocab), first_special_id)})
+        merges = [tuple(m.split(" ")) if isinstance(m, str) else tuple(m) for m in state["merges"]]
+        tok = fresh(models.BPE(vocab=vocab, merges=merges))
+    tok.add_special_tokens(special)
     # Named extra special tokens become attributes (tokenizer.start_image_token, ..._id), as InternVL's need.
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token=special[0],
                                    extra_special_tokens=named or special[1:])
@@ -89,7 +106,8 @@ def make_processors(root: Path, builds: list[Path]) -> None:
 
     corpus = build_corpus(builds)
     q = root / "qwen25vl"
-    tok = _tokenizer(corpus, QWEN_SPECIAL)
+    tok = _tokenizer(corpus, QWEN_SPECIAL, first_special_id=QWEN_FIRST_SPECIAL_ID)
+    assert tok.convert_tokens_to_ids("<|image_pad|>") == 151655
     size = {"shortest_edge": 56 * 56, "longest_edge": 448 * 448}
     proc = Qwen2_5_VLProcessor(image_processor=Qwen2VLImageProcessor(size=size), tokenizer=tok,
                                video_processor=Qwen2VLVideoProcessor(size=size),
@@ -174,11 +192,39 @@ def check_llamafactory(build: Path, procs: Path) -> list[str]:
 
 
 def check_swift(build: Path, procs: Path) -> list[str]:
+    """ms-swift's own path: ``load_dataset`` (row preprocessor: deletes rows it rejects, e.g. a malformed
+    ``objects`` column) then ``EncodePreprocessor`` with the card's template and ``max_length`` (the default
+    ``truncation_strategy`` deletes rows over it). Relative image paths resolve against the current directory,
+    so this runs from the build folder, as the card says."""
     import os
 
-    from swift_shim import encode_split  # noqa: F401  (replaced below)
+    from swift.dataset import EncodePreprocessor, load_dataset
+    from swift.model import get_processor
+    from swift.template import get_template
 
-    return [build.name, str(procs), os.getcwd()]
+    f = build_facts(build)
+    model_type, template_type = {"internvl": ("internvl", "internvl_hf"), "qwen2.5-vl": ("qwen2_5_vl", "qwen2_5_vl"),
+                                 "qwen2-vl": ("qwen2_vl", "qwen2_vl")}[f["cfg"]["box_format"]]
+    model_dir = str(procs / ("internvl" if f["family"] == "internvl" else "qwen25vl"))
+    os.environ["MAX_PIXELS"] = str(f["cfg"]["max_pixels"])  # what --max_pixels sets
+    proc = get_processor(model_dir, model_type=model_type, download_model=False)
+    template = get_template(proc, max_length=f["cutoff"], template_type=template_type,
+                            max_pixels=f["cfg"]["max_pixels"], truncation_strategy="delete")
+    template.set_mode("train")
+    tok = proc.tokenizer if hasattr(proc, "tokenizer") else proc
+    errors: list[str] = []
+    here = os.getcwd()
+    os.chdir(build)
+    try:
+        for split in f["splits"]:
+            loaded, _ = load_dataset([f"{split}.jsonl"], num_proc=1, load_from_cache_file=False)
+            if len(loaded) != len(f["rows"][split]):
+                errors.append(f"{split}: {len(f['rows'][split])} rows written, {len(loaded)} after load_dataset")
+            encoded = EncodePreprocessor(template)(loaded, num_proc=1, load_from_cache_file=False)
+            errors += _check_encoded(split, list(encoded), f["rows"][split], tok, f["family"])
+    finally:
+        os.chdir(here)
+    return errors
 
 
 def main(argv: list[str] | None = None) -> int:

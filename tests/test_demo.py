@@ -17,8 +17,11 @@ def test_demo_pipeline_end_to_end(tmp_path, capsys):
     assert sum(v["episodes"] for v in sim.values() if isinstance(v, dict) and "episodes" in v) == 4
     mem = json.loads((out / "memory" / "stats.json").read_text())
     assert mem["records"] > 0 and mem["fewshot"]["k"] == 3
-    row = json.loads((out / "instruct_drivelm" / "train.jsonl").read_text().splitlines()[0])
+    row = json.loads((out / "instruct_drivelm_qa" / "train.jsonl").read_text().splitlines()[0])
     assert row["mode"] == "drivelm_qa"  # asked for explicitly: the library default is multi_view
+    mv = json.loads((out / "instruct_drivelm_multiview" / "train.jsonl").read_text().splitlines()[0])
+    assert mv["mode"] == "multi_view" and len(mv["images"]) == 6
+    assert "Elaboration:" in mv["messages"][-1]["content"] and " m/s" in mv["messages"][-1]["content"]
     # A second run keeps finished stages instead of redoing them.
     capsys.readouterr()
     assert run_demo(out, episodes=4, workers=1) == 0

@@ -40,14 +40,18 @@ def stages(out: Path, *, episodes: int, workers: int) -> list[Stage]:
         Stage("inspect --check: bundled nuScenes scene-0061 sample",
               ["inspect", str(ds / "nuscenes-scene0061.yaml"), "--check"]),
         Stage("inspect: bundled CARLA-style sample", ["inspect", str(ds / "carla-tiny.yaml")]),
-        Stage("build instruct: DriveLM QA dialogues (qwen2.5-vl boxes)",
-              ["build", "instruct", "--spec", str(ds / "drivelm-sample.yaml"), "--out", str(out / "instruct_drivelm"),
-               "mode=drivelm_qa", "box_format=qwen2.5-vl"], str(out / "instruct_drivelm" / "stats.json")),
+        Stage("build instruct: multi-view summary + elaboration on DriveLM (6 cameras, CAN-bus ego speed)",
+              ["build", "instruct", "--spec", str(ds / "drivelm-sample.yaml"), "--out",
+               str(out / "instruct_drivelm_multiview"), "mode=multi_view", "box_format=qwen2.5-vl"],
+              str(out / "instruct_drivelm_multiview" / "stats.json")),
+        Stage("build instruct: DriveLM QA dialogues, every c-tag a ref + box (qwen2.5-vl boxes)",
+              ["build", "instruct", "--spec", str(ds / "drivelm-sample.yaml"), "--out", str(out / "instruct_drivelm_qa"),
+               "mode=drivelm_qa", "box_format=qwen2.5-vl"], str(out / "instruct_drivelm_qa" / "stats.json")),
         Stage("build instruct: multi-frame VLM data from the simulator",
               ["build", "instruct", "--source", "native", "--input", str(sim), "--out", str(out / "instruct_sim"),
                "mode=multi_frame", "box_format=internvl"], str(out / "instruct_sim" / "stats.json")),
-        Stage("preview: instruction samples with boxes drawn",
-              ["preview", str(out / "instruct_drivelm"), "--n", "8", "--out", str(out / "preview")],
+        Stage("preview: multi-view instruction samples with boxes drawn",
+              ["preview", str(out / "instruct_drivelm_multiview"), "--n", "8", "--out", str(out / "preview")],
               str(out / "preview" / "index.html")),
         Stage("build contrastive: ACT/ACC sets for the scene encoder",
               ["build", "contrastive", "--source", "native", "--input", str(sim), "--out", str(out / "contrastive")],
@@ -78,7 +82,8 @@ def run_demo(out: Path, *, episodes: int = 8, workers: int = 2, fresh: bool = Fa
     summary = {"out": str(out), "total_seconds": round(time.time() - t_start, 1), "stages": timings}
     (out / "demo_summary.json").write_text(json.dumps(summary, indent=1))
     print(f"\n=== demo finished in {summary['total_seconds']} s")
-    for name, rel in (("simulated logs", "sim"), ("instruction data (DriveLM QA)", "instruct_drivelm"),
+    for name, rel in (("simulated logs", "sim"), ("instruction data (DriveLM multi-view)", "instruct_drivelm_multiview"),
+                      ("instruction data (DriveLM QA)", "instruct_drivelm_qa"),
                       ("instruction data (sim, multi-frame)", "instruct_sim"), ("label preview (open in a browser)",
                       "preview/index.html"), ("contrastive sets", "contrastive"), ("memory bank", "memory")):
         if (out / rel).exists():

@@ -115,8 +115,8 @@ def test_instruct_moves_without_its_logs(tmp_path):
         rows = list(ds.rows(split))
         assert len(rows) == ds.counts[split]
         for r in rows:
-            assert all(cv2.imread(p).shape == (64, 64, 3) for p in r["images"])
-    assert ds.hf("val")[0]["images"][0].size == (64, 64)
+            assert all(cv2.imread(p).shape == (36, 64, 3) for p in r["images"])  # 160x90, aspect kept
+    assert ds.hf("val")[0]["images"][0].size == (64, 36)
 
 
 def test_memory_moves_and_loads(tmp_path):

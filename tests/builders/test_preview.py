@@ -22,7 +22,7 @@ def test_preview_and_decoded_boxes(tmp_path, box_format):
     build_instruct(adhoc_spec("native", str(log)), out, InstructConfig(box_format=box_format), progress=False)
     row = next(iter_rows(out, "train"))
     answer = row["messages"][-1]["content"]
-    lead = next(o for o in row["objects"] if o["track_id"] == "lead")
+    lead = next(o for o in row["referred_objects"] if o["track_id"] == "lead")
     w, h = row["image_sizes"][lead["image_index"]]
     text = re.search(r"<ref>In CAM_FRONT, a car [^<]*</ref><box>(.*?)</box>", answer).group(1)
     got = decode_box(text, box_format, (w, h), 3136, 448 * 448)
@@ -34,7 +34,7 @@ def test_preview_and_decoded_boxes(tmp_path, box_format):
     pngs = sorted(index.parent.glob("sample_*.png"))
     assert len(pngs) == 2
     img = cv2.imread(str(pngs[0]))
-    assert img.shape == (448, 3 * 448, 3)  # three 448-px views side by side
+    assert img.shape == (448, 3 * 796, 3)  # three 448x252 views side by side, each shown 448 px high
     page = index.read_text()
     assert "ep000/000000" in page and "class='ref'" in page and box_format in page
     # The refs are listed beside the image, numbered like the red labels, with their box text.

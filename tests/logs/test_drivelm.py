@@ -237,8 +237,31 @@ def test_dataset_spec():
     spec = load_spec(REPO / "datasets" / "drivelm-sample.yaml")
     r = spec.reader()
     [ep] = list(r.iter_episodes())
-    assert len(ep) == 5 and all(list(f.cameras) == ["CAM_FRONT"] for f in ep)
+    assert len(ep) == 5 and all(len(f.cameras) == 6 for f in ep)  # every camera of every key frame
     assert r.warning_counts["missing_image"] == 0
+
+
+def test_can_bus_scene_gives_ego_state():
+    """DriveLM alone + scene-0368's CAN bus (named in the spec): speed, acceleration and controls per key frame.
+    CAN speeds at the key frames (fixture PROVENANCE): 20.04, 11.41, 0, 0, 0 km/h; brake 0, 0, 5, 25, 25 bar."""
+    spec = load_spec(REPO / "datasets" / "drivelm-sample.yaml")
+    [ep] = list(spec.reader().iter_episodes())
+    assert ep.extras["can_bus_scene"] == "scene-0368"
+    speeds = [f.ego.speed for f in ep.frames]
+    assert speeds == pytest.approx([20.04 / 3.6, 11.41 / 3.6, 0.0, 0.0, 0.0], abs=0.35)
+    assert all(f.extras["ego_known"] and f.extras["ego_source"] == "can_bus:scene-0368" for f in ep.frames)
+    assert ep.frames[0].ego.acceleration[0] < -0.5  # slowing down for the light
+    assert [f.controls.brake_on for f in ep.frames][2:] == [True, True, True]
+    assert ep.frames[0].controls.brake_on is False
+    # Alone, without the CAN bus, the ego state stays unknown (and the descriptions say nothing about it).
+    plain = load_spec(REPO / "datasets" / "drivelm-sample.yaml")
+    plain.options = {}
+    [ep2] = list(plain.reader().iter_episodes())
+    assert not any(f.extras["ego_known"] for f in ep2.frames) and all(f.controls is None for f in ep2.frames)
+    bad = load_spec(REPO / "datasets" / "drivelm-sample.yaml")
+    bad.options = {**bad.options, "can_bus_scenes": {ep.episode_id: "scene-9999"}}
+    with pytest.raises(LogError, match="scene-9999_vehicle_monitor.json"):
+        list(bad.reader().iter_episodes())
 
 
 def _nuscenes_like_frame(cam: Camera) -> Frame:

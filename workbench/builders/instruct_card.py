@@ -141,11 +141,13 @@ def _commands(cfg: Any, splits: list[str], cutoff: int) -> str:
     if "val" in names:
         lf.append(f"eval_dataset: {names['val']}")
     lf += [f"template: {lf_template}", f"cutoff_len: {cutoff}", f"image_max_pixels: {cfg.max_pixels}"]
+    if cfg.box_format == "internvl":  # tiles by aspect ratio, as the image tokens were counted (and ms-swift does)
+        lf.append("crop_to_patches: true")
     swift = ["swift sft", f"--model {MODELS[cfg.box_format]}", f"--template {swift_template}"]
     swift += [f"--dataset {s}.jsonl" for s in splits if s != "val"]
     if "val" in names:
         swift.append("--val_dataset val.jsonl")
-    swift += [f"--max_length {cutoff}", f"--max_pixels {cfg.max_pixels}", "--truncation_strategy raise"]
+    swift += [f"--max_length {cutoff}", f"--max_pixels {cfg.max_pixels}"]
     lf_text = ("LLaMA-Factory has no Qwen-VL (v1) template: use ms-swift for this format.\n" if lf_template is None
                else "```yaml\n" + "\n".join(lf) + "\n```\n")
     return (f"**LLaMA-Factory** (`dataset_info.json` is here; image paths resolve against this folder):\n\n{lf_text}\n"

@@ -2,7 +2,7 @@
 
 For each previewed sample one PNG shows its images side by side with
 
-* **green** boxes: the ``objects`` field (pixel boxes on the original image, scaled to the written image),
+* **green** boxes: the ``referred_objects`` field (``objects`` in builds before it was renamed) (pixel boxes on the original image, scaled to the written image),
   labelled ``track_id category`` (below the box);
 * **red** boxes: every ``<ref>…</ref><box>…</box>`` in the messages, decoded back from the text with the
   build's ``box_format`` (and Qwen2.5-VL min/max pixels), labelled with the ref's number and first words
@@ -114,7 +114,7 @@ def render_sample(row: dict, data_dir: Path, cfg: dict) -> np.ndarray:
             raise ConfigError(f"cannot read {data_dir / rel} (referenced by sample {row['id']})")
         img = np.ascontiguousarray(img[:, :, ::-1])
         w, h = row["image_sizes"][k]
-        for o in row["objects"]:
+        for o in row.get("referred_objects", row.get("objects", [])):
             if o["image_index"] != k:
                 continue
             ow, oh = o["image_size"]

@@ -6,7 +6,8 @@ Resize (``InstructConfig.resize_mode``)
   rounded to the target family's **patch multiple** (:data:`PATCH_MULTIPLE`: 28 px for Qwen2-VL / Qwen2.5-VL,
   whose 14-px patches are merged 2×2; 28 px for InternVL, 14-px patches with a 0.5 pixel shuffle; 14 px for
   Qwen-VL), so the processor feeds the file as written and the boxes rendered for it are exact. A 1600×900
-  nuScenes frame becomes 448×252 (ratio 1.778, the source's 1.778).
+  nuScenes frame becomes 448×252 (ratio 1.778, the source's 1.778). When snapping would change the ratio by
+  more than 2 % (small ``image_size``), the exact longest-side size is written instead.
 * ``square``: ``image_size`` × ``image_size`` (the aspect ratio is lost; kept as an option for models trained
   that way).
 * ``longest``: longest side exactly ``image_size``, not rounded (the contrastive builder's mode).
@@ -33,9 +34,11 @@ from workbench.fileio import write_bytes_atomic
 
 #: Side multiple the processor of each box format's family works in (px).
 PATCH_MULTIPLE = {"qwen-vl": 14, "qwen2-vl": 28, "qwen2.5-vl": 28, "internvl": 28}
-#: Template names per box format: (LLaMA-Factory ``template``, ms-swift ``--template``).
-TEMPLATES = {"qwen-vl": ("qwen", "qwen"), "qwen2-vl": ("qwen2_vl", "qwen2_vl"),
+#: Template names per box format: (LLaMA-Factory ``template``, ms-swift ``--template``); LLaMA-Factory 0.9.5
+#: has no Qwen-VL (v1) template.
+TEMPLATES = {"qwen-vl": (None, "qwen_vl"), "qwen2-vl": ("qwen2_vl", "qwen2_vl"),
              "qwen2.5-vl": ("qwen2_vl", "qwen2_5_vl"), "internvl": ("intern_vl", "internvl_hf")}
+MAX_SNAP_ASPECT_ERROR = 0.02  # aspect mode snaps to the patch multiple only within this ratio change
 INTERNVL_TILE = 448
 INTERNVL_TILE_TOKENS = 256
 
@@ -50,8 +53,12 @@ def output_size(width: int, height: int, cfg: Any) -> tuple[int, int]:
     s = cfg.image_size / max(width, height)
     if cfg.resize_mode == "longest":
         return max(1, round(width * s)), max(1, round(height * s))
+    exact = max(1, round(width * s)), max(1, round(height * s))
     m = PATCH_MULTIPLE.get(getattr(cfg, "box_format", ""), 28)
-    return max(m, round(width * s / m) * m), max(m, round(height * s / m) * m)
+    snapped = max(m, round(width * s / m) * m), max(m, round(height * s / m) * m)
+    # Small targets cannot always be snapped without bending the ratio: then the exact size is written and
+    # the processor's own rounding applies (the boxes follow it, see boxes.qwen25_pixels).
+    return snapped if aspect_error(snapped, (width, height)) <= MAX_SNAP_ASPECT_ERROR else exact
 
 
 def encode_resized(src: str, dst: Path, size: tuple[int, int], cfg: Any,
