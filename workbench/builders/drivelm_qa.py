@@ -25,7 +25,7 @@ from typing import Any
 
 from workbench.builders.instruct_rows import IMAGE_TOKEN, object_row
 from workbench.logs.schema import Frame
-from workbench.runtime.vocabulary import CTAG_RE, category_noun, parse_ctag
+from workbench.runtime.vocabulary import CTAG_RE, TRAFFIC_ELEMENTS, category_noun, parse_ctag
 
 #: Questions about the tagged object's own look or kind: the ref must not carry its appearance.
 NEUTRAL_QUESTION = re.compile(r"visual description of|what kind of|what does .* mean|a traffic sign or a road "
@@ -69,9 +69,14 @@ class _Renderer:
 
     def _name(self, track_id: str, category: str | None) -> str:
         desc = str((self.infos.get(track_id) or {}).get("visual_description") or "").strip().rstrip(".").strip()
-        if desc:
-            return "the " + desc[0].lower() + desc[1:]
-        return "the " + category_noun(category or "other")
+        noun = category_noun(category or "other")
+        if not desc:
+            return f"the {noun}"
+        desc = desc[0].lower() + desc[1:]
+        # "No entry." names a sign's message, not a thing: keep the category noun for traffic elements.
+        if category in TRAFFIC_ELEMENTS and not any(w in desc.lower() for w in ("sign", "light", "signal")):
+            desc = f"{desc} {noun}"
+        return f"the {desc}"
 
     def _ref(self, camera: str, name: str, xyxy: Sequence[float], key: tuple, row: dict) -> str:
         cam = self.frame.cameras[camera]

@@ -137,7 +137,7 @@ def _commands(cfg: Any, splits: list[str], cutoff: int) -> str:
     lf_template, swift_template = TEMPLATES[cfg.box_format]
     names = dataset_names(cfg, splits)
     train = [n for s, n in names.items() if s != "val"]
-    lf = [f"dataset_dir: {{THIS_FOLDER}}", f"dataset: {','.join(train)}"]
+    lf = ["dataset_dir: PATH/TO/THIS/FOLDER", f"dataset: {','.join(train)}"]
     if "val" in names:
         lf.append(f"eval_dataset: {names['val']}")
     lf += [f"template: {lf_template}", f"cutoff_len: {cutoff}", f"image_max_pixels: {cfg.max_pixels}"]

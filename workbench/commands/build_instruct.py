@@ -22,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.epilog = ("key=value overrides: spec keys (split.val_fraction=0.3, options.X=...) go to the input spec, all "
                 "others to the builder (instruct.KEY=V works too): mode=multi_view|multi_frame|drivelm_qa (default "
                 "multi_view for every source; DriveLM's QA dialogues are mode=drivelm_qa) box_format=qwen-vl|qwen2-vl|"
-                "qwen2.5-vl|internvl cameras=[CAM_FRONT,CAM_FRONT_LEFT] image_size=448 resize_mode=square|longest "
+                "qwen2.5-vl|internvl cameras=[CAM_FRONT,CAM_FRONT_LEFT] image_size=448 resize_mode=aspect|square|longest max_empty_share=0.2 "
                 "num_frames=5 frame_hz=2 tokenizer=PATH cutoff_len=4096 min_pixels=3136 max_pixels=200704 seed=0 "
                 "shard_size=200 elaborate=true include_empty=true policy.max_objects=5 policy.ttc_s=4 "
                 "qa_turns_per_sample=12 overwrite=true. Example: workbench build instruct --spec "

@@ -36,6 +36,7 @@ STOPPED_TEXT = ["stopped in traffic", "waiting, stopped"]
 LAYOUT_TEXT = {"highway": "a highway", "merge": "a highway with a merging on-ramp", "roundabout": "a roundabout",
                "intersection": "an intersection", "parking": "a parking lot", "racetrack": "a winding road",
                "two-way": "a two-way road"}
+_LAYOUT_PREP = {"roundabout": "in", "intersection": "at", "parking": "in"}  # else "on"
 #: Motions that say nothing about speed (no "at X m/s" after them).
 SPEEDLESS_MOTIONS = ("stationary", "moving", "unknown")
 
@@ -116,6 +117,11 @@ def ego_sentence(frame: Frame, rng: random.Random) -> str:
     cmd = command_text(frame.command)
     if not ego_known(frame):
         return ""
+    if frame.command is None:  # speed known, route not (DriveLM with the CAN bus): no manoeuvre is invented
+        if speed < 0.3:
+            return rng.choice([f"Ego is stopped ({speed:.1f} m/s).", f"The ego vehicle stands still ({speed:.1f} m/s)."])
+        return rng.choice([f"Ego drives at {speed:.1f} m/s.", f"The ego vehicle moves at {speed:.1f} m/s.",
+                           f"Ego's speed is {speed:.1f} m/s."])
     if speed < 0.3:
         return rng.choice([f"Ego is stopped ({speed:.1f} m/s); next it is {cmd}.",
                            f"The ego vehicle stands still ({speed:.1f} m/s) and is {cmd} next."])
@@ -168,7 +174,8 @@ def layout_sentence(layout: str | None, lanes: int | None, rng: random.Random) -
     if lanes and layout in ("highway", "merge"):
         words = {2: "two", 3: "three", 4: "four", 5: "five"}.get(lanes, str(lanes))
         place = place.replace("a highway", f"a {words}-lane highway")
-    return rng.choice([f"The scene is {place}.", f"Ego is on {place}.", f"Setting: {place}."])
+    prep = _LAYOUT_PREP.get(layout or "", "on")
+    return rng.choice([f"The scene is {place}.", f"Ego is {prep} {place}.", f"Setting: {place}."])
 
 
 def describe_frame(frame: Frame, policy: CriticalObjectPolicy | None = None, seed: int = 0,
