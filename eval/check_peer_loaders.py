@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{a.tool}: {build}: {'OK' if not errors else 'FAILED'} ({n} rows, {f['cfg']['mode']}, "
               f"{f['cfg']['box_format']}, cutoff {f['cutoff']})")
         for e in errors[:20]:
-            print("   ", e)
+            print("   !", e)
         failed += bool(errors)
     return 1 if failed else 0
 

@@ -40,7 +40,7 @@ case "${1:-}" in
         HF_HUB_OFFLINE=1 "$venv/bin/python" "$here/check_peer_loaders.py" --make-processors "$procs/$tool" "$@" >/dev/null
         HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 "$venv/bin/python" "$here/check_peer_loaders.py" --tool $tool \
             --processors "$procs/$tool" "$@" > "$procs/$tool.log" 2>&1 || status=1
-        grep -A 20 "^$tool: " "$procs/$tool.log" | grep -E "^$tool: |^    " || { tail -20 "$procs/$tool.log"; status=1; }
+        grep -A 20 "^$tool: " "$procs/$tool.log" | grep -E "^$tool: |^   ! " || { tail -20 "$procs/$tool.log"; status=1; }
     done
     exit $status
     ;;
