@@ -148,8 +148,9 @@ def join_sentences(*parts: str) -> str:
 
 def ego_motion_sentence(frame: Frame, rng: random.Random, min_accel_mps2: float = 0.5,
                         min_yaw_rate: float = 0.1) -> str:
-    """How ego's speed and heading change now (``It is slowing down (-2.1 m/s²)``), from the log's ego
-    acceleration (m/s², ego frame) and yaw rate (rad/s); ``""`` when steady or when the ego state is unknown."""
+    """How ego's speed (and, without a command, heading) changes now (``It is slowing down (-2.1 m/s²)``),
+    from the log's ego acceleration (m/s², ego frame) and yaw rate (rad/s); ``""`` when steady or when the
+    ego state is unknown."""
     if not ego_known(frame):
         return ""
     ax = frame.ego.acceleration[0]
@@ -158,7 +159,8 @@ def ego_motion_sentence(frame: Frame, rng: random.Random, min_accel_mps2: float 
         bits.append(rng.choice([f"slowing down ({ax:.1f} m/s²)", f"braking at {-ax:.1f} m/s²"]))
     elif ax >= min_accel_mps2:
         bits.append(rng.choice([f"speeding up (+{ax:.1f} m/s²)", f"accelerating at {ax:.1f} m/s²"]))
-    if abs(frame.ego.yaw_rate) >= min_yaw_rate and frame.ego.speed >= 0.3:
+    # A turn shows only when the command does not name one (its yaw can briefly swing the other way).
+    if frame.command is None and abs(frame.ego.yaw_rate) >= min_yaw_rate and frame.ego.speed >= 0.3:
         bits.append(f"turning {'left' if frame.ego.yaw_rate > 0 else 'right'}")
     if not bits:
         return ""
