@@ -24,8 +24,11 @@ def test_demo_pipeline_end_to_end(tmp_path, capsys):
     assert mem["reflection"]["prompts"] > 0 and mem["reflection"]["queued_frames"] > 0
     prompts = (out / "memory" / "reflection" / "prompts.jsonl").read_text().splitlines()
     assert len(prompts) == mem["reflection"]["prompts"] and all(json.loads(p)["queue"] for p in prompts)
-    row = json.loads((out / "instruct_drivelm" / "train.jsonl").read_text().splitlines()[0])
+    row = json.loads((out / "instruct_drivelm_qa" / "train.jsonl").read_text().splitlines()[0])
     assert row["mode"] == "drivelm_qa"  # asked for explicitly: the library default is multi_view
+    mv = json.loads((out / "instruct_drivelm_multiview" / "train.jsonl").read_text().splitlines()[0])
+    assert mv["mode"] == "multi_view" and len(mv["images"]) == 6
+    assert "Elaboration:" in mv["messages"][-1]["content"] and " m/s" in mv["messages"][-1]["content"]
     # A second run keeps finished stages instead of redoing them.
     capsys.readouterr()
     assert run_demo(out, episodes=4, workers=1) == 0
