@@ -1,4 +1,5 @@
-"""``make demo``: the whole pipeline that exists so far, on bundled samples and freshly simulated logs.
+"""``make demo``: the whole pipeline that exists so far (collect -> build -> train -> eval -> export), on bundled
+samples and freshly simulated logs.
 
 Each stage is a plain CLI invocation (the same ``workbench.cli.main`` a user runs), so the demo doubles as
 documentation of the commands. Outputs go to ``demo_out/``; a finished stage's output is kept and the
@@ -63,6 +64,33 @@ def stages(out: Path, *, episodes: int, workers: int) -> list[Stage]:
         Stage("build memory: memory bank + fast-system SFT examples + reflection",
               ["build", "memory", "--source", "native", "--input", str(sim), "--out", str(out / "memory"),
                "--teacher", "analytic", "--fewshot", "--reflection"], str(out / "memory" / "stats.json")),
+        *learning_stages(out),
+    ]
+
+
+def learning_stages(out: Path) -> list[Stage]:
+    """train -> eval -> export at demo size (seconds, not the recipes' minutes): the same commands and recipes as
+    the full CPU runs in the README, cut short with key=value settings."""
+    recipes = REPO / "recipes"
+    enc, llm = out / "runs" / "scene_encoder", out / "runs" / "fast_llm"
+    return [
+        Stage("train: scene encoder, MoCo in the ACT/ACC spaces (demo size: 2 epochs)",
+              ["train", str(recipes / "scene_encoder_cpu.yaml"), f"data.dataset={out / 'contrastive'}",
+               f"run.output_dir={enc}", "optim.epochs=2", "run.progress=false"], str(enc / "encoder.safetensors")),
+        Stage("eval retrieval: precision@k, PR curves, t-SNE vs random / ego / text / untrained baselines",
+              ["eval", "retrieval", "--bank", f"{out / 'contrastive'}:train", "--queries", f"{out / 'contrastive'}:val",
+               "--encoder", str(enc), "--out", str(out / "eval" / "retrieval")],
+              str(out / "eval" / "retrieval" / "results.json")),
+        Stage("train: fast-system LLM from scratch on the memory SFT examples (demo size: 12 steps)",
+              ["train", str(recipes / "fast_llm_cpu.yaml"), f"data.dataset={out / 'memory' / 'sft'}",
+               f"run.output_dir={llm}", "run.max_steps=12", "run.progress=false"], str(llm / "summary.json")),
+        Stage("eval llm: decision accuracy with and without memories (first 6 held-out queries)",
+              ["eval", "llm", "--model", str(llm), "--data", f"{out / 'memory' / 'sft'}:val", "--out",
+               str(out / "eval" / "llm"), "max_examples=6", "ablation=[k0,k3_ego]", "max_new_tokens=64",
+               "latency_examples=2"], str(out / "eval" / "llm" / "results.json")),
+        Stage("export model: the fast LLM as a from_pretrained folder (reload + generate smoke check)",
+              ["export", "model", str(llm), "--out", str(out / "export" / "fast_llm")],
+              str(out / "export" / "fast_llm" / "config.json")),
     ]
 
 
@@ -89,7 +117,10 @@ def run_demo(out: Path, *, episodes: int = 8, workers: int = 2, fresh: bool = Fa
     for name, rel in (("simulated logs", "sim"), ("instruction data (DriveLM multi-view)", "instruct_drivelm_multiview"),
                       ("instruction data (DriveLM QA)", "instruct_drivelm_qa"),
                       ("instruction data (sim, multi-frame)", "instruct_sim"), ("label preview (open in a browser)",
-                      "preview/index.html"), ("contrastive sets", "contrastive"), ("memory bank", "memory")):
+                      "preview/index.html"), ("contrastive sets", "contrastive"), ("memory bank", "memory"),
+                      ("scene-encoder run", "runs/scene_encoder"), ("retrieval report", "eval/retrieval/report.md"),
+                      ("fast-LLM run", "runs/fast_llm"), ("decision-accuracy report", "eval/llm/report.md"),
+                      ("exported fast LLM", "export/fast_llm")):
         if (out / rel).exists():
             print(f"  {name:<36} {out / rel}")
     print(f"  {'stage timings':<36} {out / 'demo_summary.json'}")

@@ -68,6 +68,23 @@ def ego_vectors(rows: FrameRows, speed_scale_mps: float = 10.0) -> np.ndarray:
     return v
 
 
+def _native_episode_dir(rows: FrameRows, image: str, row: int) -> Path | None:
+    """The native episode folder of a row: above its image (images=reference), else the source log the
+    contrastive manifest names for the row's dataset (images=copy keeps only resized copies)."""
+    found = next((p for p in Path(image).parents if (p / "episode.json").exists()), None)
+    if found is not None:
+        return found
+    from workbench.builders.manifest import read_manifest
+
+    dataset, episode = rows.groups[row].split("/", 1)
+    for src in read_manifest(rows.dataset_dir).get("sources", []):
+        if src.get("source") == "native" and src.get("name") == dataset and src.get("input"):
+            cand = Path(src["input"]) / episode
+            if (cand / "episode.json").exists():
+                return cand
+    return None
+
+
 def describe_rows(rows: FrameRows) -> list[str]:
     """Scene descriptions of native frames (``describe_frame``); raises WorkbenchError when not possible."""
     from workbench.logs.native import read_episode_dir
@@ -75,10 +92,11 @@ def describe_rows(rows: FrameRows) -> list[str]:
 
     episodes: dict[Path, dict[int, object]] = {}
     texts = []
-    for paths, idx, rid in zip(rows.images, rows.frame_index, rows.ids):
-        ep_dir = next((p for p in Path(paths[0]).parents if (p / "episode.json").exists()), None)
+    for i, (paths, idx, rid) in enumerate(zip(rows.images, rows.frame_index, rows.ids)):
+        ep_dir = _native_episode_dir(rows, paths[0], i)
         if ep_dir is None:
-            raise WorkbenchError(f"record {rid}: not a native frame folder (no episode.json above {paths[0]})")
+            raise WorkbenchError(f"record {rid}: no native frame folder for it (none above {paths[0]}, and the "
+                                 "manifest's native source logs are not where it says)")
         if ep_dir not in episodes:
             episodes[ep_dir] = {f.index: f for f in read_episode_dir(ep_dir).frames}
         frame = episodes[ep_dir].get(int(idx))
