@@ -57,3 +57,24 @@ def write_jsonl_atomic(path: str | os.PathLike, rows: Iterable[dict], *, compact
         for r in rows:
             fh.write(json.dumps(r, ensure_ascii=False, separators=seps) + "\n")
     return Path(path)
+
+
+def iter_jsonl(path: str | os.PathLike) -> Iterator[tuple[int, Any]]:
+    """``(line number, parsed value)`` of each non-blank line of a JSONL file; a missing file or a malformed
+    line raises :class:`~workbench.errors.LogError` naming the file and line (the one reader every JSONL input
+    goes through, so every one reports bad input the same way)."""
+    from workbench.errors import LogError
+
+    p = Path(path)
+    try:
+        fh = open(p, encoding="utf-8")
+    except FileNotFoundError:
+        raise LogError(f"missing {p.name}", file=str(p)) from None
+    with fh:
+        for lineno, line in enumerate(fh, 1):
+            if not line.strip():
+                continue
+            try:
+                yield lineno, json.loads(line)
+            except json.JSONDecodeError as e:
+                raise LogError(f"malformed JSON: {e.msg}", file=str(p), record=f"line {lineno}") from None

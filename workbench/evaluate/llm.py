@@ -27,7 +27,6 @@ case); the rest are generated in batches of ``batch_size``.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -37,7 +36,7 @@ import numpy as np
 
 from workbench.errors import ConfigError, LogError
 from workbench.evaluate.decision_metrics import decision_of, plot_confusion, score
-from workbench.fileio import write_json_atomic, write_jsonl_atomic, write_text_atomic
+from workbench.fileio import iter_jsonl, write_json_atomic, write_jsonl_atomic, write_text_atomic
 from workbench.train import sft_data
 
 log = logging.getLogger(__name__)
@@ -115,13 +114,7 @@ def load_predictions(path: str) -> dict[tuple[str, str], str]:
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"{p}: no such predictions file")
-    for lineno, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise LogError(f"malformed JSON: {e.msg}", file=str(p), record=f"line {lineno}") from None
+    for lineno, row in iter_jsonl(p):
         for key in ("id", "prediction"):
             if key not in row:
                 raise LogError(f"missing {key!r}", file=str(p), record=f"line {lineno}", field=key)

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from workbench.errors import LogError
+from workbench.fileio import iter_jsonl
 from workbench.logs.base import LogReader, register_reader
 from workbench.logs.schema import SCHEMA_VERSION, Episode, Frame
 
@@ -176,28 +177,17 @@ def read_episode_dir(ep_dir: Path, cameras: list[str] | None = None) -> Episode:
                        file=str(meta_path), field="schema_version")
     frames_path = ep_dir / FRAMES_FILE
     frames: list[Frame] = []
-    try:
-        fh = open(frames_path)
-    except FileNotFoundError:
-        raise LogError("missing frames.jsonl", file=str(frames_path)) from None
-    with fh:
-        for lineno, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            try:
-                d = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise LogError(f"malformed JSON: {e.msg}", file=str(frames_path), record=f"line {lineno}") from None
-            try:
-                frame = Frame.from_dict(d)
-            except LogError as e:
-                raise LogError(e.reason, file=str(frames_path), record=f"line {lineno}", field=e.field) from None
-            for cam in frame.cameras.values():
-                if not os.path.isabs(cam.image_path):
-                    cam.image_path = str(ep_dir / cam.image_path)
-            if cameras is not None:
-                frame.cameras = {k: v for k, v in frame.cameras.items() if k in cameras}
-            frames.append(frame)
+    for lineno, d in iter_jsonl(frames_path):
+        try:
+            frame = Frame.from_dict(d)
+        except LogError as e:
+            raise LogError(e.reason, file=str(frames_path), record=f"line {lineno}", field=e.field) from None
+        for cam in frame.cameras.values():
+            if not os.path.isabs(cam.image_path):
+                cam.image_path = str(ep_dir / cam.image_path)
+        if cameras is not None:
+            frame.cameras = {k: v for k, v in frame.cameras.items() if k in cameras}
+        frames.append(frame)
     episode_id = meta.get("episode_id", frames[0].episode_id if frames else ep_dir.name)
     return Episode(episode_id=episode_id, source=meta.get("source", "native"), map_name=meta.get("map_name", ""),
                    frame_rate_hz=float(meta.get("frame_rate_hz", 0.0)), frames=frames, split=meta.get("split"),

@@ -21,7 +21,7 @@ import numpy as np
 
 from workbench.config import save_config
 from workbench.errors import ConfigError, LogError
-from workbench.fileio import atomic_path, write_json_atomic, write_jsonl_atomic
+from workbench.fileio import atomic_path, iter_jsonl, write_json_atomic, write_jsonl_atomic
 from workbench.runtime.prompts import PROMPT_VERSION, answer_text
 from workbench.runtime.vocabulary import META_ACTIONS
 
@@ -113,18 +113,13 @@ def load_experiences(path: str | os.PathLike) -> list[Experience]:
     if not bank_file.exists():
         raise LogError("no memory bank here", file=str(bank_file))
     exps = []
-    with open(bank_file) as fh:
-        for lineno, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            try:
-                exps.append(Experience.from_dict(json.loads(line)))
-            except json.JSONDecodeError as e:
-                raise LogError(f"malformed JSON: {e.msg}", file=str(bank_file), record=f"line {lineno}") from None
-            except LogError as e:
-                raise LogError(e.reason, file=str(bank_file), record=f"line {lineno}", field=e.field) from None
-            except TypeError as e:
-                raise LogError(f"bad experience: {e}", file=str(bank_file), record=f"line {lineno}") from None
+    for lineno, d in iter_jsonl(bank_file):
+        try:
+            exps.append(Experience.from_dict(d))
+        except LogError as e:
+            raise LogError(e.reason, file=str(bank_file), record=f"line {lineno}", field=e.field) from None
+        except TypeError as e:
+            raise LogError(f"bad experience: {e}", file=str(bank_file), record=f"line {lineno}") from None
     return exps
 
 

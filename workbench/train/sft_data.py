@@ -15,12 +15,12 @@ last assistant turn (Qwen1.5-Chat's does not: trained on its rendering, a model 
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
 
 from workbench.errors import ConfigError, LogError
+from workbench.fileio import iter_jsonl
 
 
 def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
@@ -69,17 +69,10 @@ def load_sft_rows(dataset_dir: str | os.PathLike, split: str, max_rows: int = 0)
     """The rows of one SFT split (``max_rows`` > 0: the first that many)."""
     path = sft_file(dataset_dir, split)
     rows = []
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise LogError(f"malformed JSON: {e.msg}", file=str(path), record=f"line {lineno}") from None
-            rows.append(_check_row(row, path, lineno))
-            if max_rows and len(rows) >= max_rows:
-                break
+    for lineno, row in iter_jsonl(path):
+        rows.append(_check_row(row, path, lineno))
+        if max_rows and len(rows) >= max_rows:
+            break
     if not rows:
         raise ConfigError(f"{path}: no SFT rows")
     return rows
