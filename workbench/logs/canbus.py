@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from workbench.errors import LogError
+from workbench.logs.schema import Controls
 
 #: Scenes without CAN bus data, from nuscenes-devkit ``python-sdk/nuscenes/can_bus/can_bus_api.py``
 #: (``NuScenesCanBus.can_blacklist``, "Define blacklist for scenes without CAN bus data"; devkit 1.2.0).
@@ -112,6 +113,20 @@ def load_vehicle_monitor(path: str | Path) -> VehicleMonitor:
     keep = np.concatenate([[True], np.diff(utime) > 0])
     values = {k: np.asarray(v, dtype=float)[order][keep] for k, v in cols.items()}
     return VehicleMonitor(utime=utime[keep], values=values, file=str(path), warnings=tuple(warnings))
+
+
+
+def controls_from_can(v: dict[str, float], *, steer_sign: float, steer_deg_full_scale: float,
+                      brake_pressure_full_scale: float, brake_pressure_threshold: float) -> Controls:
+    """Schema controls of one aligned ``vehicle_monitor`` sample (the one conversion every CAN-bus reader uses):
+    steer = steer_sign * wheel degrees / full scale in [-1, 1] (schema steer is + right, nuScenes degrees + left),
+    throttle = throttle / 1000, brake = bar / full scale in [0, 1], brake_on = switch >= 2 or bar > threshold."""
+    bar = v["brake"]
+    return Controls(
+        steer=float(np.clip(steer_sign * v["steering"] / steer_deg_full_scale, -1.0, 1.0)),
+        throttle=float(np.clip(v["throttle"] / 1000.0, 0.0, 1.0)),
+        brake=float(np.clip(bar / brake_pressure_full_scale, 0.0, 1.0)),
+        brake_on=bool(v["brake_switch"] >= 2 or bar > brake_pressure_threshold))
 
 
 @dataclass

@@ -298,7 +298,7 @@ class DriveLMReader(LogReader):
         ``vehicle_monitor`` (speed interpolated at the key frame's CAM_FRONT time; acceleration the speed
         difference over ±0.5 s). Frames with no message within ``can_max_gap_s`` keep no ego state."""
         from workbench.logs import canbus
-        from workbench.logs.schema import Controls, Ego
+        from workbench.logs.schema import Ego
 
         o = self.options
         path = canbus.find_file(o.can_bus_root, scene_name)
@@ -319,12 +319,10 @@ class DriveLMReader(LogReader):
             ok_acc = before.ok[i] and after.ok[i]
             acc = (after.values["vehicle_speed"][i] - before.values["vehicle_speed"][i]) / 3.6 if ok_acc else 0.0
             f.ego = Ego(speed=speed, velocity=(speed, 0.0), acceleration=(float(acc), 0.0))
-            bar = v["brake"]
-            f.controls = Controls(
-                steer=float(np.clip(o.steer_sign * v["steering"] / o.steer_deg_full_scale, -1.0, 1.0)),
-                throttle=float(np.clip(v["throttle"] / 1000.0, 0.0, 1.0)),
-                brake=float(np.clip(bar / o.brake_pressure_full_scale, 0.0, 1.0)),
-                brake_on=bool(v["brake_switch"] >= 2 or bar > o.brake_pressure_threshold))
+            f.controls = canbus.controls_from_can(
+                v, steer_sign=o.steer_sign, steer_deg_full_scale=o.steer_deg_full_scale,
+                brake_pressure_full_scale=o.brake_pressure_full_scale,
+                brake_pressure_threshold=o.brake_pressure_threshold)
             f.extras.update(ego_known=True, ego_source=f"can_bus:{scene_name}", steering_deg=v["steering"])
         ep.extras["can_bus_scene"] = scene_name
 

@@ -57,7 +57,7 @@ from workbench.logs.geometry import (
     transform_matrix,
     yaw_of,
 )
-from workbench.logs.schema import NAV_COMMANDS, Box2D, Box3D, Camera, Controls, Ego, Episode, Frame, Object
+from workbench.logs.schema import NAV_COMMANDS, Box2D, Box3D, Camera, Ego, Episode, Frame, Object
 
 REQUIRED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
                    "sample_annotation", "instance", "category", "log")
@@ -481,12 +481,10 @@ class NuScenesReader(LogReader):
             if not al.ok[i]:
                 continue
             v = {k: float(a[i]) for k, a in al.values.items()}
-            bar = v["brake"]
-            f.controls = Controls(
-                steer=float(np.clip(o.steer_sign * v["steering"] / o.steer_deg_full_scale, -1.0, 1.0)),
-                throttle=float(np.clip(v["throttle"] / 1000.0, 0.0, 1.0)),
-                brake=float(np.clip(bar / o.brake_pressure_full_scale, 0.0, 1.0)),
-                brake_on=bool(v["brake_switch"] >= 2 or bar > o.brake_pressure_threshold))
+            f.controls = canbus.controls_from_can(
+                v, steer_sign=o.steer_sign, steer_deg_full_scale=o.steer_deg_full_scale,
+                brake_pressure_full_scale=o.brake_pressure_full_scale,
+                brake_pressure_threshold=o.brake_pressure_threshold)
             speed = abs(v["vehicle_speed"]) / 3.6
             # The CAN speed is the measured one: keep the pose-derived direction of travel, take its magnitude
             # from CAN (forward when the poses give none, e.g. a one-sample scene), so speed == |velocity|.
