@@ -11,8 +11,6 @@ import numpy as np
 import pytest
 
 from workbench import __version__
-from workbench.bench.instruct import make_synthetic_log
-from workbench.bench.memory import synthetic_episode, write_synthetic_logs
 from workbench.builders.contrastive import ContrastiveConfig, build_contrastive
 from workbench.builders.instruct import InstructConfig, build_instruct
 from workbench.builders.manifest import PROMPT_VERSION, file_table
@@ -30,6 +28,8 @@ from workbench.errors import LogError
 from workbench.logs.native import write_episode
 from workbench.logs.schema import Camera
 from workbench.logs.spec import adhoc_spec
+from workbench.testing.camera_logs import make_synthetic_log
+from workbench.testing.drive_logs import synthetic_episode, write_synthetic_logs
 
 
 def contrastive_logs(root: Path, n: int = 4, size: tuple[int, int] = (64, 36)) -> Path:

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workbench.bench.instruct import make_synthetic_log
-from workbench.bench.memory import synthetic_episode, write_synthetic_logs
 from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
 from workbench.errors import ConfigError
 from workbench.logs.native import write_episode
 from workbench.logs.schema import Camera
+from workbench.testing.camera_logs import make_synthetic_log
+from workbench.testing.drive_logs import synthetic_episode, write_synthetic_logs
 
 REPO = Path(__file__).resolve().parents[2]
 # Build state that only a job array writes (who claimed the merge) and wall-clock timings differ by design.

@@ -23,9 +23,9 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from workbench.testing.camera_logs import SYNTH_CAMERAS, make_synthetic_log, project_box, synthetic_episode
+from workbench.testing.camera_logs import make_synthetic_log
 
-__all__ = ["SYNTH_CAMERAS", "bench_build_instruct", "make_synthetic_log", "project_box", "synthetic_episode"]
+__all__ = ["bench_build_instruct"]
 
 
 def _floor_one(job: tuple[str, str, int, int, int, bool]) -> int:

@@ -9,9 +9,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from workbench.testing.drive_logs import synthetic_episode, write_synthetic_logs
+from workbench.testing.drive_logs import synthetic_episode
 
-__all__ = ["bench_memory", "synthetic_episode", "write_synthetic_logs"]
+__all__ = ["bench_memory"]
 
 
 def bench_memory(records: int = 20000, workers: tuple[int, ...] = (1, 2), frames_per_episode: int = 100,
