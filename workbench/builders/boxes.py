@@ -16,11 +16,18 @@ image's size ``(width, height)``. They are rendered into text per target model a
 
 Normalised values are rounded half-to-even (Python ``round``) and clipped to ``[0, 1000]``; Qwen2.5-VL
 pixel values are rounded and clipped to the resized image.
+
+The inverse, :func:`parse_box` (box text -> pixel xyxy on the original image), lives here too, so one module
+owns both directions: ``format_box(parse_box(t, ...), ...) == t`` for every text :func:`format_box` writes, and
+a pixel box comes back within half a quantisation step (``size / 1000 / 2`` px, or half a resized pixel).
+Parsing is strict about the format's shape (a ``qwen2.5-vl`` model answering ``(x1,y1),(x2,y2)`` is
+malformed output) but tolerant of spaces and decimals.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from typing import Literal, get_args
 
@@ -133,3 +140,54 @@ def box_inside(xyxy: Sequence[float], size: tuple[int, int], tol: float = 0.5) -
     x1, y1, x2, y2 = xyxy
     w, h = size
     return (-tol <= x1 < x2 <= w + tol) and (-tol <= y1 < y2 <= h + tol)
+
+
+_NUM = r"\s*(-?\d+(?:\.\d+)?)\s*"
+#: The text inside ``<box>…</box>`` per format (whole-string match; spaces and decimals tolerated).
+BOX_TEXT_RE: dict[str, re.Pattern] = {
+    "qwen-vl": re.compile(rf"\s*\({_NUM},{_NUM}\)\s*,\s*\({_NUM},{_NUM}\)\s*"),
+    "qwen2-vl": re.compile(rf"\s*\({_NUM},{_NUM}\)\s*,\s*\({_NUM},{_NUM}\)\s*"),
+    "qwen2.5-vl": re.compile(rf"\s*\[{_NUM},{_NUM},{_NUM},{_NUM}\]\s*"),
+    "internvl": re.compile(rf"\s*\[\s*\[{_NUM},{_NUM},{_NUM},{_NUM}\]\s*\]\s*"),
+}
+
+
+def parse_box_text(text: str, box_format: str) -> tuple[float, float, float, float] | None:
+    """The four numbers of a ``<box>`` text in ``box_format``'s own coordinates (0–1000, or resized pixels for
+    ``qwen2.5-vl``); None when the text does not have the format's shape or the box is empty (x2 <= x1 or
+    y2 <= y1)."""
+    if box_format not in BOX_TEXT_RE:
+        raise ValueError(f"unknown box_format {box_format!r}; expected one of {BOX_FORMATS}")
+    m = BOX_TEXT_RE[box_format].fullmatch(text)
+    if m is None:
+        return None
+    x1, y1, x2, y2 = (float(v) for v in m.groups())
+    return (x1, y1, x2, y2) if x2 > x1 and y2 > y1 else None
+
+
+def unformat_box(coords: Sequence[float], size: tuple[int, int], box_format: str, *,
+                 fed_size: tuple[int, int] | None = None, min_pixels: int = QWEN_DEFAULT_MIN_PIXELS,
+                 max_pixels: int = QWEN_DEFAULT_MAX_PIXELS) -> list[float]:
+    """A box in ``box_format``'s coordinates -> pixel xyxy on the original image of ``size = (width,
+    height)``; the inverse of the scaling :func:`format_box` applies (same ``fed_size``/pixel bounds)."""
+    w, h = size
+    x1, y1, x2, y2 = coords
+    if box_format in ("qwen-vl", "qwen2-vl", "internvl"):
+        sx, sy = w / 1000.0, h / 1000.0
+    elif box_format == "qwen2.5-vl":
+        fw, fh = fed_size or size
+        rh, rw = smart_resize(fh, fw, QWEN_FACTOR, min_pixels, max_pixels)
+        sx, sy = w / rw, h / rh
+    else:
+        raise ValueError(f"unknown box_format {box_format!r}; expected one of {BOX_FORMATS}")
+    return [x1 * sx, y1 * sy, x2 * sx, y2 * sy]
+
+
+def parse_box(text: str, size: tuple[int, int], box_format: str, *, fed_size: tuple[int, int] | None = None,
+              min_pixels: int = QWEN_DEFAULT_MIN_PIXELS, max_pixels: int = QWEN_DEFAULT_MAX_PIXELS) -> list[float] | None:
+    """The inverse of :func:`format_box`: ``<box>`` text -> pixel xyxy on the original image of ``size``, or
+    None for malformed text (:func:`parse_box_text`)."""
+    coords = parse_box_text(text, box_format)
+    if coords is None:
+        return None
+    return unformat_box(coords, size, box_format, fed_size=fed_size, min_pixels=min_pixels, max_pixels=max_pixels)

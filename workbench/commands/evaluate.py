@@ -1,12 +1,13 @@
 """``workbench eval KIND ...``: evaluations. ``retrieval``: scene-encoder retrieval vs baselines; ``llm``: the
-fast-system LLM's decisions and its memory ablation."""
+fast-system LLM's decisions and its memory ablation; ``vlm``: the VLM's grounded answers (P/R/F1, ROUGE-L)."""
 
 from __future__ import annotations
 
 import argparse
 
 TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
-HELP = "evaluate: retrieval (scene encoder P@k, balanced P@1, PR/AP, t-SNE vs baselines), llm (decision accuracy, memory ablation)"
+HELP = ("evaluate: retrieval (scene encoder P@k, balanced P@1, PR/AP, t-SNE vs baselines), llm (decision accuracy, "
+        "memory ablation), vlm (grounding P/R/F1, ROUGE-L)")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,6 +36,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.epilog = ("key=value overrides: bank=DIR tokens=FILE.npy ablation=[k0,k3_text,k3_ego,k3_tokens,k3_random] "
                 "max_examples=0 batch_size=8 latency_examples=32 max_new_tokens=192 device=cpu")
     m.set_defaults(_eval=_run_llm)
+    v = sub.add_parser("vlm", help="VLM grounding: precision / recall / F1 of <ref>/<box> objects (IoU >= 0.5, "
+                                   "Hungarian, per camera), ROUGE-L, unparseable rate, latency",
+                       description="Generate answers on held-out instruction samples (or score --predictions), "
+                                   "parse every <ref>In CAMERA, ...</ref><box>...</box> back to pixels, match to "
+                                   "the reference answer's objects, write results.json + report.md.")
+    v.add_argument("--model", default="", help="VLM run folder, its model/, or an exported / HF VLM folder")
+    v.add_argument("--data", required=True, help="instruction set DIR[:split] (default split val)")
+    v.add_argument("--out", required=True, help="output folder")
+    v.add_argument("--predictions", help="JSONL {id, prediction} of answers produced elsewhere")
+    v.epilog = ("key=value overrides: turns=last|all iou_threshold=0.5 max_examples=0 batch_size=4 "
+                "max_new_tokens=512 processor_pixels=dataset|model device=cpu threads=0")
+    v.set_defaults(_eval=_run_vlm)
 
 
 def _run_retrieval(args: argparse.Namespace) -> int:
@@ -60,6 +73,20 @@ def _run_llm(args: argparse.Namespace) -> int:
         raise ConfigError("eval llm: pass --model RUN_OR_DIR or --predictions FILE")
     base = {"model": args.model, "data": args.data, "out": args.out, "predictions": args.predictions}
     evaluate_llm(load_config(LLMEvalConfig, base, args.overrides))
+    print((__import__("pathlib").Path(args.out) / "report.md").read_text())
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _run_vlm(args: argparse.Namespace) -> int:
+    from workbench.config import load_config
+    from workbench.errors import ConfigError
+    from workbench.evaluate.vlm import VLMEvalConfig, evaluate_vlm
+
+    if not args.model and not args.predictions:
+        raise ConfigError("eval vlm: pass --model RUN_OR_DIR or --predictions FILE")
+    base = {"model": args.model, "data": args.data, "out": args.out, "predictions": args.predictions}
+    evaluate_vlm(load_config(VLMEvalConfig, base, args.overrides))
     print((__import__("pathlib").Path(args.out) / "report.md").read_text())
     print(f"wrote {args.out}")
     return 0
