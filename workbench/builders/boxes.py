@@ -154,15 +154,15 @@ BOX_TEXT_RE: dict[str, re.Pattern] = {
 
 def parse_box_text(text: str, box_format: str) -> tuple[float, float, float, float] | None:
     """The four numbers of a ``<box>`` text in ``box_format``'s own coordinates (0–1000, or resized pixels for
-    ``qwen2.5-vl``); None when the text does not have the format's shape or the box is empty (x2 <= x1 or
-    y2 <= y1)."""
+    ``qwen2.5-vl``); None when the text does not have the format's shape or the box is inverted (x2 < x1 or
+    y2 < y1). A zero-width box is kept: :func:`format_box` writes one for an object under one output unit."""
     if box_format not in BOX_TEXT_RE:
         raise ValueError(f"unknown box_format {box_format!r}; expected one of {BOX_FORMATS}")
     m = BOX_TEXT_RE[box_format].fullmatch(text)
     if m is None:
         return None
     x1, y1, x2, y2 = (float(v) for v in m.groups())
-    return (x1, y1, x2, y2) if x2 > x1 and y2 > y1 else None
+    return (x1, y1, x2, y2) if x2 >= x1 and y2 >= y1 else None
 
 
 def unformat_box(coords: Sequence[float], size: tuple[int, int], box_format: str, *,

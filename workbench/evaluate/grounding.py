@@ -8,7 +8,7 @@ in the user turn; a multi-frame row's boxes are all on its last, current frame).
 with the same box (the multi-frame summary and elaboration both do) is one object. A bare ``<box>`` with no
 ref before it (the multi-view elaboration repeats the summary's boxes that way) is checked for its shape but
 is no object. *Malformed* (:attr:`ParsedAnswer.malformed`): a ``<box>`` whose text does not have the format's
-shape or is empty, a ref + box whose ref names no camera, or unbalanced ``<ref>``/``<box>`` tags. A camera
+shape or is inverted, a ref + box whose ref names no camera, or unbalanced ``<ref>``/``<box>`` tags. A camera
 the sample has no image of is a wrong prediction (it matches nothing), not a malformed one.
 
 **Matching** (:func:`match`). Within one (camera, image), predicted and reference objects are paired
@@ -121,7 +121,7 @@ def parse_answer(text: str, geo: SampleGeometry) -> ParsedAnswer:
 
 
 def iou_matrix(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]]) -> np.ndarray:
-    """IoU [len(a), len(b)] of pixel xyxy boxes."""
+    """IoU [len(a), len(b)] of pixel xyxy boxes (two identical zero-area boxes: 1)."""
     if not len(a) or not len(b):
         return np.zeros((len(a), len(b)))
     p, q = np.asarray(a, float)[:, None, :], np.asarray(b, float)[None, :, :]
@@ -130,7 +130,9 @@ def iou_matrix(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]]) -> np
     inter = iw * ih
     area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])  # noqa: E731
     union = area(p) + area(q) - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+    # Zero-area boxes (an object under one output unit) overlap only an identical box, at IoU 1.
+    same = np.all(p == q, axis=-1)
+    return np.where(union > 0, inter / np.where(union > 0, union, 1), same.astype(float))
 
 
 def hungarian_pairs(iou: np.ndarray, threshold: float = 0.5) -> list[tuple[int, int, float]]:
