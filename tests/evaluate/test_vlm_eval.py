@@ -188,3 +188,31 @@ def test_cli_rejects_typos_and_needs_model_or_predictions(mv, tmp_path, capsys):
     assert "typo" in capsys.readouterr().err and not (tmp_path / "x").exists()
     assert main(["eval", "vlm", "--data", str(mv), "--out", str(tmp_path / "x")]) != 0
     assert "--model" in capsys.readouterr().err
+
+
+def test_lora_run_folder_is_merged_onto_its_base(mv, tiny_qwen25vl_dir, tmp_path):
+    """A run folder whose model/ is a LoRA adapter (base_model_name_or_path: a local folder) generates too."""
+    import torch
+    from peft import LoraConfig, get_peft_model
+    from transformers import AutoModelForImageTextToText
+
+    base = AutoModelForImageTextToText.from_pretrained(tiny_qwen25vl_dir)
+    peft_model = get_peft_model(base, LoraConfig(r=2, lora_alpha=4, target_modules=["q_proj", "v_proj"]))
+    with torch.no_grad():  # a non-zero update, so merging changes the weights
+        for n, p in peft_model.named_parameters():
+            if "lora_B" in n:
+                p.fill_(0.01)
+    peft_model.save_pretrained(tmp_path / "run" / "model")
+    cfg = json.loads((tmp_path / "run" / "model" / "adapter_config.json").read_text())
+    assert Path(cfg["base_model_name_or_path"]) == Path(tiny_qwen25vl_dir)
+    from workbench.evaluate.vlm_generate import load_vlm
+
+    merged, _, info = load_vlm(str(tmp_path / "run"))
+    names = dict(merged.named_parameters())
+    assert not any("lora" in n for n in names) and info["path"] == str(tmp_path / "run" / "model")
+    q = next(n for n in names if n.endswith("layers.0.self_attn.q_proj.weight"))
+    fresh = dict(AutoModelForImageTextToText.from_pretrained(tiny_qwen25vl_dir).named_parameters())[q]
+    assert not torch.equal(names[q], fresh)  # the update is merged in
+    r = evaluate_vlm(VLMEvalConfig(model=str(tmp_path / "run"), data=f"{mv}:val", out=str(tmp_path / "o"),
+                                   max_examples=1, max_new_tokens=4, threads=1))
+    assert r["n"] == 1 and r["model"] == str(tmp_path / "run" / "model") and r["latency_s_per_sample"] > 0

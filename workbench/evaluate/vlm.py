@@ -10,7 +10,7 @@ the same way, and no model is loaded.
 **What is scored.** The last assistant turn of each row (``turns=last``, default): multi-view and multi-frame
 rows have one; a DriveLM QA dialogue is answered after its earlier turns, given with their reference answers.
 ``turns=all`` scores every assistant turn, each after the reference history, as items ``ROW_ID#K`` (K: the
-1-based assistant turn), also the ids a predictions file then uses.
+1-based assistant turn; rows with one turn too), also the ids a predictions file then uses.
 
 **Reference objects** are parsed from the reference answer text with the same parser as the prediction
 (:mod:`workbench.evaluate.grounding`), not taken from ``referred_objects``: the text is what the model learns
@@ -96,7 +96,7 @@ def eval_items(rows: list[dict], turns: str) -> list[Item]:
     out = []
     for r in rows:
         answers = [i for i, m in enumerate(r["messages"]) if m["role"] == "assistant"]
-        if turns == "last" or len(answers) == 1:
+        if turns == "last":
             out.append(Item(r["id"], r, answers[-1]))
         else:
             out += [Item(f"{r['id']}#{k}", r, i) for k, i in enumerate(answers, 1)]
