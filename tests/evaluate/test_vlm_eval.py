@@ -61,7 +61,8 @@ def _write(path: Path, rows: list) -> Path:
 
 def _reference_predictions(data: Path, split: str, tmp: Path, turns: str = "last", edit=lambda s: s) -> Path:
     items = eval_items(list(load_dataset_dir(data).rows(split)), turns)
-    return _write(tmp / f"pred_{split}_{turns}.jsonl", [{"id": it.id, "prediction": edit(it.reference)} for it in items])
+    rows = [{"id": it.id, "prediction": edit(it.reference)} for it in items]
+    return _write(tmp / f"pred_{split}_{turns}.jsonl", rows)
 
 
 def _eval(data: Path, split: str, preds: Path, out: Path, **kw) -> dict:
@@ -216,3 +217,16 @@ def test_lora_run_folder_is_merged_onto_its_base(mv, tiny_qwen25vl_dir, tmp_path
     r = evaluate_vlm(VLMEvalConfig(model=str(tmp_path / "run"), data=f"{mv}:val", out=str(tmp_path / "o"),
                                    max_examples=1, max_new_tokens=4, threads=1))
     assert r["n"] == 1 and r["model"] == str(tmp_path / "run" / "model") and r["latency_s_per_sample"] > 0
+
+
+def test_batched_generation_equals_one_by_one(drivelm_qa, tiny_qwen25vl_dir, tmp_path):
+    """Left padding: dialogues of different lengths answered in one batch get the answers they get alone."""
+    answers = []
+    for b in (1, 3):
+        evaluate_vlm(VLMEvalConfig(model=str(tiny_qwen25vl_dir), data=f"{drivelm_qa}:train",
+                                   out=str(tmp_path / f"b{b}"), max_examples=3, batch_size=b, max_new_tokens=6,
+                                   threads=1))
+        answers.append([json.loads(x)["prediction"] for x in (tmp_path / f"b{b}" / "predictions.jsonl").open()])
+    assert len(answers[0]) == 3 and answers[0] == answers[1]
+    prompts = eval_items(list(load_dataset_dir(drivelm_qa).rows("train")), "last")[:3]
+    assert len({sum(len(m["content"]) for m in it.prompt) for it in prompts}) > 1  # padding was needed

@@ -184,7 +184,8 @@ def unformat_box(coords: Sequence[float], size: tuple[int, int], box_format: str
 
 
 def parse_box(text: str, size: tuple[int, int], box_format: str, *, fed_size: tuple[int, int] | None = None,
-              min_pixels: int = QWEN_DEFAULT_MIN_PIXELS, max_pixels: int = QWEN_DEFAULT_MAX_PIXELS) -> list[float] | None:
+              min_pixels: int = QWEN_DEFAULT_MIN_PIXELS,
+              max_pixels: int = QWEN_DEFAULT_MAX_PIXELS) -> list[float] | None:
     """The inverse of :func:`format_box`: ``<box>`` text -> pixel xyxy on the original image of ``size``, or
     None for malformed text (:func:`parse_box_text`)."""
     coords = parse_box_text(text, box_format)

@@ -57,7 +57,8 @@ class VLMEvalConfig:
     max_examples: int = 0  # first N items (0: all)
     batch_size: int = 4
     max_new_tokens: int = 512
-    processor_pixels: Literal["dataset", "model"] = "dataset"  # Qwen2/2.5-VL resize bounds: the build's (its boxes' frame) or the processor's
+    # Qwen2/2.5-VL resize bounds: the build's (the frame of its qwen2.5-vl boxes) or the processor's own
+    processor_pixels: Literal["dataset", "model"] = "dataset"
     device: str = "cpu"
     threads: int = 0  # torch CPU threads (0: default)
 

@@ -46,7 +46,8 @@ def load_vlm(ref: str, device: str = "cpu") -> tuple[Any, Any, dict]:
                               "downloaded); export a merged model or fix the path")
         model = AutoModelForImageTextToText.from_pretrained(base, local_files_only=True, dtype=dtype)
         model = PeftModel.from_pretrained(model, path, local_files_only=True).merge_and_unload()
-        proc_dir = path if (path / "preprocessor_config.json").exists() or (path / "processor_config.json").exists() else Path(base)
+        has_proc = any((path / f).exists() for f in ("preprocessor_config.json", "processor_config.json"))
+        proc_dir = path if has_proc else Path(base)
     else:
         model = AutoModelForImageTextToText.from_pretrained(path, local_files_only=True, dtype=dtype)
         proc_dir = path
@@ -95,7 +96,8 @@ class VLMGenerator:
         return self.proc.batch_decode(gen, skip_special_tokens=True), seconds
 
 
-def generate_answers(cfg: Any, items: list, box_format: str, min_pixels: int, max_pixels: int) -> tuple[list[str], dict]:
+def generate_answers(cfg: Any, items: list, box_format: str, min_pixels: int,
+                     max_pixels: int) -> tuple[list[str], dict]:
     """(answers, info for results.json: ``model``, ``latency_s_per_sample``, ``batch_size``, ``generate_s``,
     ``processor_pixels``) of every item."""
     import torch
