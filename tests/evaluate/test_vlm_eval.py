@@ -230,3 +230,12 @@ def test_batched_generation_equals_one_by_one(drivelm_qa, tiny_qwen25vl_dir, tmp
     assert len(answers[0]) == 3 and answers[0] == answers[1]
     prompts = eval_items(list(load_dataset_dir(drivelm_qa).rows("train")), "last")[:3]
     assert len({sum(len(m["content"]) for m in it.prompt) for it in prompts}) > 1  # padding was needed
+
+
+def test_reference_in_another_format_is_an_error(mv, tmp_path):
+    """A manifest whose box_format does not match the rows' text is reported with the file and the sample."""
+    items = eval_items(list(load_dataset_dir(mv).rows("val")), "last")
+    from workbench.evaluate.vlm import score_items
+
+    with pytest.raises(LogError, match=r"val\.jsonl:.*000000:messages: the reference answer has \d+ malformed"):
+        score_items(items[:1], [""], "qwen2-vl", 3136, 200704, data_file=str(mv / "val.jsonl"))

@@ -141,8 +141,9 @@ def strip_boxes(text: str) -> str:
 
 
 def score_items(items: list[Item], answers: list[str], box_format: str, min_pixels: int, max_pixels: int,
-                iou_threshold: float = 0.5) -> tuple[dict, list[dict]]:
-    """(metrics, one record per item) of ``answers`` against the items' reference turns."""
+                iou_threshold: float = 0.5, data_file: str | None = None) -> tuple[dict, list[dict]]:
+    """(metrics, one record per item) of ``answers`` against the items' reference turns (``data_file``: where
+    the rows come from, for errors)."""
     from rouge_score import rouge_scorer
 
     logging.getLogger("absl").setLevel(logging.WARNING)  # rouge-score logs its tokenizer choice at INFO
@@ -156,7 +157,7 @@ def score_items(items: list[Item], answers: list[str], box_format: str, min_pixe
         pred, ref = grounding.parse_answer(ans, geo), grounding.parse_answer(it.reference, geo)
         if ref.malformed:
             raise LogError(f"the reference answer has {ref.malformed} malformed box(es) for box_format "
-                           f"{box_format!r}", record=it.id, field="messages")
+                           f"{box_format!r} (the manifest's)", file=data_file, record=it.id, field="messages")
         m = grounding.match(pred.objects, ref.objects, iou_threshold)
         matches.append(m)
         bad = pred.malformed > 0 or (bool(ref.objects) and not pred.objects)
@@ -231,7 +232,8 @@ def evaluate_vlm(cfg: VLMEvalConfig) -> dict:
 
         answers, gen_info = generate_answers(cfg, items, box_format, min_px, max_px)
         extra.update(gen_info)
-    metrics, records = score_items(items, answers, box_format, min_px, max_px, cfg.iou_threshold)
+    metrics, records = score_items(items, answers, box_format, min_px, max_px, cfg.iou_threshold,
+                                   str(ds.root / ds.manifest["splits"][split]))
     results = {**metrics, **extra, "data": str(ds.root), "split": split, "turns": cfg.turns,
                "box_format": box_format, "modes": sorted({it.row["mode"] for it in items})}
     out = Path(cfg.out)

@@ -76,7 +76,12 @@ class VLMGenerator:
         self.model, self.proc, self.max_new, self.device = model, processor, max_new_tokens, device
         tok = processor.tokenizer
         tok.padding_side = "left"  # generation continues every row from its own last token
-        self.eos = tok.eos_token_id
+        # Stop on the tokenizer's eos (the chat template's end of turn) and on every id the model's generation
+        # config names (Qwen: <|im_end|> and <|endoftext|>), those inside the vocabulary.
+        gc = getattr(model, "generation_config", None)
+        ids = getattr(gc, "eos_token_id", None)
+        ids = [ids] if isinstance(ids, int) else list(ids or [])
+        self.eos = [i for i in dict.fromkeys([tok.eos_token_id, *ids]) if i is not None and 0 <= i < len(tok)]
         self.pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
 
     def __call__(self, conversations: list[list[dict]]) -> tuple[list[str], float]:
