@@ -18,7 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--out", required=True, help="output folder (must be empty unless --overwrite)")
     m.add_argument("--merge", action="store_true", help="merge a LoRA adapter into its base weights")
     m.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
-    m.add_argument("--smoke-data", help="SFT DIR[:split] whose first example is the smoke-check prompt")
+    m.add_argument("--smoke-data", help="SFT DIR[:split] (a VLM run: instruct DIR[:split]) whose first example is "
+                                        "the smoke-check prompt")
     m.add_argument("--require-parse", action="store_true",
                    help="fail when the smoke check's answer does not parse as '## Reasoning ... ## Decision X'")
     m.set_defaults(_export=_run_model)

@@ -1,5 +1,6 @@
 """``workbench export model RUN [--merge] --out DIR``: the fast-system LLM as a folder that loads with plain
-``AutoModelForCausalLM.from_pretrained(DIR)`` / ``AutoTokenizer.from_pretrained(DIR)``.
+``AutoModelForCausalLM.from_pretrained(DIR)`` / ``AutoTokenizer.from_pretrained(DIR)``; a ``vlm`` run (its
+``workbench_model.json`` says so) goes to :mod:`workbench.export.vlm` (weights, processor, box format).
 
 Contents: weights in safetensors — merged into the base with ``--merge`` (or a full fine-tune's own), else the
 LoRA adapter alone with its base's local path in ``adapter_config.json`` (transformers loads it through PEFT);
@@ -134,6 +135,12 @@ def export_model(run: str, out_dir: str, merge: bool = False, *, overwrite: bool
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     info = json.loads((src / MODEL_INFO).read_text()) if (src / MODEL_INFO).exists() else {}
+    if info.get("recipe") == "vlm":  # a VLM run: weights + processor + box format (workbench/export/vlm.py)
+        from workbench.export.vlm import export_vlm
+
+        export = export_vlm(src, out, info, merge, smoke_data, max_new_tokens, atol)
+        write_json_atomic(out / EXPORT_INFO, export)
+        return export
     tok = AutoTokenizer.from_pretrained(src, local_files_only=True)
     model, merged = _write_weights(src, _load_source(src), out, merge)
     tok.save_pretrained(out)

@@ -84,9 +84,10 @@ car. What actions could the ego vehicle take? Brake gently to a stop. Frame 1 2 
 
 
 def build_tiny_tokenizer(out_dir: str | Path, vocab_size: int = 800, *, special_tokens: list[str] = SPECIAL_TOKENS,
-                         chat_template: str = CHAT_TEMPLATE) -> Any:
+                         chat_template: str = CHAT_TEMPLATE, named_tokens: dict[str, str] | None = None) -> Any:
     """Train, save and reload the tiny tokenizer (see the module docstring); returns the reloaded one.
-    ``special_tokens[0]`` is the pad token; ``<|im_end|>`` is the eos token."""
+    ``special_tokens[0]`` is the pad token; ``<|im_end|>`` is the eos token; ``named_tokens`` (attribute ->
+    token, e.g. InternVL's ``start_image_token``) become named special tokens of the saved tokenizer."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import AutoTokenizer, PreTrainedTokenizerFast
 
@@ -99,7 +100,7 @@ def build_tiny_tokenizer(out_dir: str | Path, vocab_size: int = 800, *, special_
                                   initial_alphabet=pre_tokenizers.ByteLevel.alphabet())
     tok.train_from_iterator([_CORPUS] * 4, trainer)
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token=special_tokens[0],
-                                   extra_special_tokens=special_tokens[1:])
+                                   extra_special_tokens=special_tokens[1:], **(named_tokens or {}))
     fast.add_tokens(REF_TOKENS, special_tokens=False)
     fast.chat_template = chat_template
     fast.save_pretrained(out)
@@ -121,13 +122,15 @@ def build_tiny_qwen25vl_processor(out_dir: str | Path, min_pixels: int = 56 * 56
     return AutoProcessor.from_pretrained(out)
 
 
-def tiny_qwen25vl_config(tokenizer: Any) -> Any:
-    """A Qwen2.5-VL config of a few hundred thousand parameters matching ``tokenizer``'s ids."""
+def tiny_qwen25vl_config(tokenizer: Any, init_std: float | None = None) -> Any:
+    """A Qwen2.5-VL config of a few hundred thousand parameters matching ``tokenizer``'s ids (``init_std``:
+    the text model's ``initializer_range``; see :data:`LEARNABLE_INIT_STD`)."""
     from transformers import Qwen2_5_VLConfig
 
     text = {"vocab_size": len(tokenizer), "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
             "num_attention_heads": 4, "num_key_value_heads": 2, "max_position_embeddings": 4096,
-            "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]}}
+            "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]},
+            **_text_ids(tokenizer, init_std)}
     vision = {"depth": 2, "hidden_size": 32, "intermediate_size": 64, "num_heads": 2, "out_hidden_size": 64,
               "fullatt_block_indexes": [1], "patch_size": 14, "spatial_merge_size": 2, "temporal_patch_size": 2,
               "window_size": 56}
@@ -137,8 +140,20 @@ def tiny_qwen25vl_config(tokenizer: Any) -> Any:
     return Qwen2_5_VLConfig(text_config=text, vision_config=vision, **ids)
 
 
+def _text_ids(tok: Any, init_std: float | None) -> dict:
+    """Text-config token ids from the tokenizer (not Qwen's 151k defaults) and the init scale."""
+    ids = {"pad_token_id": tok.pad_token_id, "eos_token_id": tok.convert_tokens_to_ids("<|im_end|>"),
+           "bos_token_id": None}
+    return {**ids, **({"initializer_range": init_std} if init_std else {})}
+
+
+#: ``initializer_range`` that makes a tiny random model learnable by LoRA in a few steps: at transformers'
+#: default 0.02 its logits are nearly uniform (std ~0.2), and LoRA on the layers cannot move them far.
+LEARNABLE_INIT_STD = 0.25
+
+
 def build_tiny_qwen25vl_model(out_dir: str | Path, seed: int = 0, min_pixels: int = 56 * 56,
-                              max_pixels: int = 224 * 224) -> tuple[Any, Any]:
+                              max_pixels: int = 224 * 224, init_std: float | None = None) -> tuple[Any, Any]:
     """Save and reload a random-weight tiny Qwen2.5-VL model and its processor; returns (model, processor)."""
     import torch
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
@@ -147,7 +162,7 @@ def build_tiny_qwen25vl_model(out_dir: str | Path, seed: int = 0, min_pixels: in
     build_tiny_qwen25vl_processor(out, min_pixels, max_pixels)
     proc = AutoProcessor.from_pretrained(out)
     torch.manual_seed(seed)
-    model = Qwen2_5_VLForConditionalGeneration(tiny_qwen25vl_config(proc.tokenizer))
+    model = Qwen2_5_VLForConditionalGeneration(tiny_qwen25vl_config(proc.tokenizer, init_std))
     model.save_pretrained(out)
     return Qwen2_5_VLForConditionalGeneration.from_pretrained(out), proc
 
@@ -167,3 +182,113 @@ def build_tiny_causal_lm(out_dir: str | Path, seed: int = 0) -> tuple[Any, Any]:
     torch.manual_seed(seed)
     Qwen2ForCausalLM(config).save_pretrained(out)
     return AutoModelForCausalLM.from_pretrained(out), AutoTokenizer.from_pretrained(out)
+
+
+# ---------------------------------------------------------------------------------------------- Qwen2-VL
+def build_tiny_qwen2vl_model(out_dir: str | Path, seed: int = 0, min_pixels: int = 56 * 56,
+                             max_pixels: int = 224 * 224, init_std: float | None = None) -> tuple[Any, Any]:
+    """Save and reload a random-weight tiny ``Qwen2VLForConditionalGeneration`` (hidden 64, 2 layers; vision
+    depth 2, width 32) with a ``Qwen2VLProcessor`` over the tiny tokenizer (Qwen's vision tokens, the same
+    ChatML template); returns (model, processor)."""
+    import torch
+    from transformers import (
+        AutoProcessor,
+        Qwen2VLConfig,
+        Qwen2VLForConditionalGeneration,
+        Qwen2VLImageProcessor,
+        Qwen2VLProcessor,
+        Qwen2VLVideoProcessor,
+    )
+
+    out = Path(out_dir)
+    tok = build_tiny_tokenizer(out / "_tokenizer")
+    size = {"shortest_edge": min_pixels, "longest_edge": max_pixels}
+    proc = Qwen2VLProcessor(image_processor=Qwen2VLImageProcessor(size=size, patch_size=14, merge_size=2,
+                                                                  temporal_patch_size=2),
+                            video_processor=Qwen2VLVideoProcessor(size=size, patch_size=14, merge_size=2,
+                                                                  temporal_patch_size=2),
+                            tokenizer=tok, chat_template=CHAT_TEMPLATE)
+    proc.save_pretrained(out)
+    proc = AutoProcessor.from_pretrained(out)
+    tok = proc.tokenizer
+    text = {"vocab_size": len(tok), "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
+            "num_attention_heads": 4, "num_key_value_heads": 2, "max_position_embeddings": 4096,
+            "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]},
+            **_text_ids(tok, init_std)}
+    vision = {"depth": 2, "embed_dim": 32, "hidden_size": 64, "mlp_ratio": 2, "num_heads": 2, "patch_size": 14,
+              "spatial_merge_size": 2, "temporal_patch_size": 2}
+    ids = {k: tok.convert_tokens_to_ids(t) for k, t in
+           (("image_token_id", "<|image_pad|>"), ("video_token_id", "<|video_pad|>"),
+            ("vision_start_token_id", "<|vision_start|>"), ("vision_end_token_id", "<|vision_end|>"))}
+    torch.manual_seed(seed)
+    Qwen2VLForConditionalGeneration(Qwen2VLConfig(text_config=text, vision_config=vision, **ids)).save_pretrained(out)
+    return Qwen2VLForConditionalGeneration.from_pretrained(out), proc
+
+
+# ---------------------------------------------------------------------------------------------- InternVL
+#: The native (``-hf``) InternVL tokenizer's named special tokens (``InternVLProcessor`` reads them).
+INTERNVL_NAMED_TOKENS = {"start_image_token": "<img>", "end_image_token": "</img>",
+                         "context_image_token": "<IMG_CONTEXT>", "video_token": "<video>"}
+INTERNVL_SPECIAL_TOKENS = [*TEXT_SPECIAL_TOKENS, *INTERNVL_NAMED_TOKENS.values()]
+
+#: InternVL-hf's ChatML layout: an image part becomes ``<IMG_CONTEXT>\n`` (the processor expands it to
+#: ``<img>`` + image_seq_length x tiles ``<IMG_CONTEXT>`` + ``</img>``); assistant turns inside generation.
+INTERNVL_CHAT_TEMPLATE = (
+    "{%- for message in messages -%}"
+    "{%- if message['content'] is string -%}{%- set content = message['content'] -%}"
+    "{%- else -%}{%- set content = namespace(t='') -%}"
+    "{%- for part in message['content'] -%}"
+    "{%- if part['type'] == 'image' -%}{%- set content.t = content.t + '<IMG_CONTEXT>\\n' -%}"
+    "{%- elif part['type'] == 'video' -%}{%- set content.t = content.t + '<video>\\n' -%}"
+    "{%- elif part['type'] == 'text' -%}{%- set content.t = content.t + part['text'] -%}{%- endif -%}"
+    "{%- endfor -%}{%- set content = content.t -%}{%- endif -%}"
+    "{%- if message['role'] == 'assistant' -%}"
+    "{{ '<|im_start|>assistant\\n' }}{% generation %}{{ content + '<|im_end|>' }}{% endgeneration %}{{ '\\n' }}"
+    "{%- else -%}"
+    "{{ '<|im_start|>' + message['role'] + '\\n' + content + '<|im_end|>\\n' }}"
+    "{%- endif -%}"
+    "{%- endfor -%}"
+    "{%- if add_generation_prompt -%}{{ '<|im_start|>assistant\\n' }}{%- endif -%}"
+)
+
+
+def build_tiny_internvl_model(out_dir: str | Path, seed: int = 0, tile_px: int = 56,
+                              init_std: float | None = None) -> tuple[Any, Any]:
+    """Save and reload a random-weight tiny native ``InternVLForConditionalGeneration`` (Qwen2 text, hidden 64,
+    2 layers; vision 2 layers, width 32, ``tile_px`` tiles of 14-px patches, pixel shuffle 0.5) with an
+    ``InternVLProcessor`` (``GotOcr2ImageProcessor``) over a tokenizer carrying InternVL's named image tokens;
+    returns (model, processor). ``image_seq_length`` = (tile_px/14)² / 4 tokens per tile."""
+    import torch
+    from transformers import (
+        AutoProcessor,
+        GotOcr2ImageProcessor,
+        InternVLConfig,
+        InternVLForConditionalGeneration,
+        InternVLProcessor,
+        InternVLVideoProcessor,
+    )
+
+    out = Path(out_dir)
+    tok = build_tiny_tokenizer(out / "_tokenizer", special_tokens=INTERNVL_SPECIAL_TOKENS,
+                               chat_template=INTERNVL_CHAT_TEMPLATE, named_tokens=INTERNVL_NAMED_TOKENS)
+    seq = (tile_px // 14) ** 2 // 4
+    size = {"height": tile_px, "width": tile_px}
+    proc = InternVLProcessor(image_processor=GotOcr2ImageProcessor(size=size, crop_to_patches=False),
+                             video_processor=InternVLVideoProcessor(size=size), tokenizer=tok,
+                             image_seq_length=seq, chat_template=INTERNVL_CHAT_TEMPLATE)
+    proc.save_pretrained(out)
+    proc = AutoProcessor.from_pretrained(out)
+    tok = proc.tokenizer
+    text = {"model_type": "qwen2", "vocab_size": len(tok), "hidden_size": 64, "intermediate_size": 128,
+            "num_hidden_layers": 2, "num_attention_heads": 4, "num_key_value_heads": 2,
+            "max_position_embeddings": 4096, "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0},
+            "tie_word_embeddings": False, **_text_ids(tok, init_std)}
+    vision = {"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64,
+              "image_size": [tile_px, tile_px], "patch_size": [14, 14]}
+    cfg = InternVLConfig(text_config=text, vision_config=vision, image_token_id=proc.image_token_id,
+                         image_seq_length=seq, downsample_ratio=0.5, tie_word_embeddings=False)
+    torch.manual_seed(seed)
+    InternVLForConditionalGeneration(cfg).save_pretrained(out)
+    return InternVLForConditionalGeneration.from_pretrained(out), proc
+
+

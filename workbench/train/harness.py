@@ -38,7 +38,7 @@ from workbench.errors import ConfigError
 log = logging.getLogger(__name__)
 
 #: Recipe names -> modules (any other name is looked up as workbench.train.<name>).
-RECIPES = {"scene_encoder": "workbench.train.encoder", "fast_llm": "workbench.train.llm"}
+RECIPES = {"scene_encoder": "workbench.train.encoder", "fast_llm": "workbench.train.llm", "vlm": "workbench.train.vlm"}
 RESUME = ("auto", "never", "must")
 #: Keys that may change between a run and its resumption.
 RESUME_FREE_KEYS = ("resume", "progress", "overwrite", "max_steps", "threads")

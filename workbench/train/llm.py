@@ -287,9 +287,10 @@ def save_final(trainer: Any, run: Run, cfg: Config, counts: dict) -> Path:
     return out
 
 
-def train(cfg: Config, run: Run) -> dict:
-    """Train in ``run``; returns the summary also written to ``RUN/summary.json``."""
-    trainer, cb, counts = build_trainer(cfg, run)
+def train(cfg: Config, run: Run, *, build: Any = None, save: Any = None) -> dict:
+    """Train in ``run``; returns the summary also written to ``RUN/summary.json``. ``build``/``save`` replace
+    :func:`build_trainer`/:func:`save_final` (the VLM recipe shares this loop)."""
+    trainer, cb, counts = (build or build_trainer)(cfg, run)
     resume = run.resume_point()
     if resume is not None:
         state = json.loads((resume / "trainer_state.json").read_text())
@@ -307,7 +308,7 @@ def train(cfg: Config, run: Run) -> dict:
                "last": {k: v for k, v in (trainer.state.log_history[-1] if trainer.state.log_history else {}).items()},
                **counts}
     if run.is_main:
-        summary["model_dir"] = str(save_final(trainer, run, cfg, counts))
+        summary["model_dir"] = str((save or save_final)(trainer, run, cfg, counts))
         write_json_atomic(run.dir / "summary.json", summary)
     if run.world_size > 1:
         torch.distributed.barrier()

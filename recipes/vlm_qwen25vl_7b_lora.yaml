@@ -1,0 +1,54 @@
+# workbench train recipes/vlm_qwen25vl_7b_lora.yaml model.path=models/Qwen2.5-VL-7B-Instruct data.dataset=data/instruct
+# Multi-GPU: accelerate launch --config_file recipes/accelerate/ddp.yaml -m workbench.cli train recipes/vlm_qwen25vl_7b_lora.yaml ...
+# (zero2.yaml / zero3.yaml / fsdp.yaml likewise; multi-node: sbatch recipes/slurm/train_multinode.sbatch recipes/vlm_qwen25vl_7b_lora.yaml ...)
+# The default slow-system VLM: LoRA SFT of Qwen2.5-VL-7B-Instruct on `workbench build instruct` output built
+# with box_format=qwen2.5-vl (the default) and the same pixel bounds (min_pixels 56x56, max_pixels 448x448 =
+# the builder's defaults: boxes are pixels of the resized image, a mismatch is an error). The paper's
+# settings: AdamW beta 0.9/0.95, cosine from lr 1e-5, global batch 8 (per-device batch x accumulation x GPUs;
+# the accumulation is derived), 5 epochs, 448 px input, bf16, gradient checkpointing; vision tower frozen and
+# never a LoRA target (targets are restricted to model.language_model), projector frozen (model.train_projector=true
+# trains it). Samples longer than data.max_length after image expansion stop the run before training.
+recipe: vlm
+run:
+  output_dir: runs/vlm_qwen25vl_7b_lora
+  seed: 0
+  log_every_steps: 10
+  checkpoint_every_steps: 200
+  keep_checkpoints: 2
+  device: auto
+model:
+  family: qwen2.5-vl
+  path: ""
+  dtype: bfloat16
+  attn_implementation: sdpa
+  min_pixels: 3136
+  max_pixels: 200704
+  freeze_vision: true
+  train_projector: false
+lora:
+  enabled: true
+  r: 16
+  alpha: 32
+  dropout: 0.05
+  target_modules: [q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_proj]
+data:
+  dataset: ""
+  train_split: train
+  eval_split: val
+  eval_max_examples: 128
+  max_length: 4096
+optim:
+  lr: 1.0e-5
+  adam_beta1: 0.9
+  adam_beta2: 0.95
+  weight_decay: 0.0
+  schedule: cosine
+  warmup_steps: 0.03
+  global_batch_size: 8
+  per_device_batch_size: 1
+  epochs: 5
+  max_grad_norm: 1.0
+train:
+  bf16: true
+  gradient_checkpointing: true
+  dataloader_workers: 4

@@ -1,0 +1,62 @@
+"""Tiny VLM fixtures for tests and ``workbench bench train-vlm``: a small instruct dataset built by the real
+instruction builder from the synthetic camera log (:mod:`workbench.testing.camera_logs`), and the tiny model
+of each family (:mod:`workbench.testing.tiny_models`) whose processor matches it.
+
+* :func:`make_tiny_instruct(root, box_format)` — ``build instruct`` over 2 synthetic episodes (train
+  ``ep000``, val ``ep001``) × ``n_frames`` frames, front camera only, images written at 112 px (aspect kept),
+  Qwen pixel bounds 56²..112² (so Qwen2.5-VL boxes are exact for the tiny processor). Returns ``root/out``.
+* :func:`build_tiny_vlm(family, out_dir)` — the family's tiny random model + processor, saved; returns the
+  folder. :data:`TINY_MIN_PIXELS` / :data:`TINY_MAX_PIXELS` are the bounds both sides use.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+TINY_MIN_PIXELS = 56 * 56
+TINY_MAX_PIXELS = 112 * 112
+BOX_FORMAT = {"qwen2.5-vl": "qwen2.5-vl", "qwen2-vl": "qwen2-vl", "internvl": "internvl"}
+RECIPE = {"qwen2.5-vl": "vlm_qwen25vl_7b_lora.yaml", "qwen2-vl": "vlm_qwen2vl_7b_lora.yaml",
+          "internvl": "vlm_internvl_8b_lora.yaml"}
+#: Overrides that run a GPU recipe on the tiny models on CPU in seconds.
+ON_CPU = ["train.bf16=false", "train.gradient_checkpointing=false", "model.dtype=float32", "run.device=cpu",
+          "run.progress=false", "run.tensorboard=false", "run.threads=1", "train.dataloader_workers=0",
+          "data.eval_split=", f"model.min_pixels={TINY_MIN_PIXELS}", f"model.max_pixels={TINY_MAX_PIXELS}"]
+
+
+def make_tiny_instruct(root: str | os.PathLike, box_format: str = "qwen2.5-vl", n_frames: int = 4,
+                       image_size: int = 112) -> Path:
+    """Build a tiny instruct dataset under ``root`` (module docstring); returns its folder."""
+    from workbench.builders.instruct import InstructConfig, build_instruct
+    from workbench.config import load_config
+    from workbench.logs.spec import adhoc_spec
+    from workbench.testing.camera_logs import make_synthetic_log
+
+    root = Path(root)
+    log = make_synthetic_log(root / "log", n_episodes=2, n_frames=n_frames, cameras=("CAM_FRONT",))
+    spec = adhoc_spec("native", str(log), overrides=["split.mode=lists", "split.train=[ep000]", "split.val=[ep001]"])
+    out = root / f"instruct_{box_format}"
+    cfg = load_config(InstructConfig, {}, [f"box_format={box_format}", f"image_size={image_size}",
+                                           f"min_pixels={TINY_MIN_PIXELS}", f"max_pixels={TINY_MAX_PIXELS}",
+                                           "cameras=[CAM_FRONT]", "max_empty_share=1.0", "shard_size=50"])
+    build_instruct(spec, out, cfg, progress=False)
+    return out
+
+
+def build_tiny_vlm(family: str, out_dir: str | os.PathLike, seed: int = 0) -> Path:
+    """The tiny model + processor of ``family`` saved under ``out_dir`` (initialised at
+    ``tiny_models.LEARNABLE_INIT_STD`` so a few LoRA steps visibly lower the loss); returns it."""
+    from workbench.testing import tiny_models
+
+    out = Path(out_dir)
+    std = tiny_models.LEARNABLE_INIT_STD
+    if family == "qwen2.5-vl":
+        tiny_models.build_tiny_qwen25vl_model(out, seed, TINY_MIN_PIXELS, TINY_MAX_PIXELS, init_std=std)
+    elif family == "qwen2-vl":
+        tiny_models.build_tiny_qwen2vl_model(out, seed, TINY_MIN_PIXELS, TINY_MAX_PIXELS, init_std=std)
+    elif family == "internvl":
+        tiny_models.build_tiny_internvl_model(out, seed, init_std=std)
+    else:
+        raise ValueError(f"no tiny model for family {family!r}")
+    return out
