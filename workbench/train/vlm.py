@@ -32,7 +32,15 @@ from workbench.errors import ConfigError
 from workbench.fileio import write_json_atomic
 from workbench.train import llm, vlm_data
 from workbench.train.harness import Run, RunConfig
-from workbench.train.llm import DTYPES, MODEL_DIR, MODEL_INFO, HarnessCallback, LoraConfig, OptimConfig, TrainConfig
+from workbench.train.llm import (
+    DTYPES,
+    MODEL_DIR,
+    MODEL_INFO,
+    HarnessCallback,
+    LoraConfig,
+    OptimConfig,
+    TrainConfig,
+)
 
 log = logging.getLogger(__name__)
 
@@ -184,8 +192,9 @@ def prepare_data(cfg: Config) -> tuple[Any, Any, dict, list[dict], list[dict] | 
 
 def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
     """(SFTTrainer, its harness callback, data counts) for ``cfg`` in ``run``."""
-    import datasets
     from trl import SFTTrainer
+
+    import datasets
 
     proc, fam, counts, rows, erows = prepare_data(cfg)
     model = load_model(cfg.model, fam)
