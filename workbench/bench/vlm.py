@@ -1,0 +1,86 @@
+"""``workbench bench train-vlm``: where the VLM recipe's training time goes, side by side for each family's tiny
+model (or one real checkpoint with ``model`` + ``family``): data collation time per optimizer step (image
+decode, chat template, processor, labels) against the whole step (goal: collation <= 10 %), samples/s and
+tokens/s, peak memory (CUDA: per run; CPU: the process peak RSS so far, so a later run's figure includes the
+earlier ones').
+
+Each run goes through the recipe's own trainer (``workbench.train.vlm.build_trainer``, the family's recipe
+YAML) with the collator wrapped by a timer (in-process: ``train.dataloader_workers=0``, so it is the serial
+cost a worker pool would hide), ``steps`` optimizer steps, on a tiny built instruct set
+(``workbench.testing.tiny_vlm.make_tiny_instruct``) or ``data``.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from workbench.bench.llm import TimedCollator, _peak_rss_mb
+
+REPO = Path(__file__).resolve().parents[2]
+FAMILIES = ("qwen2.5-vl", "qwen2-vl", "internvl")
+GOAL_COLLATE_SHARE = 0.10
+
+
+def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
+    """Train ``steps`` optimizer steps of ``recipe`` in a temporary run folder and time them."""
+    from workbench.train.harness import Run, load_recipe_config
+    from workbench.train.vlm import build_trainer
+
+    with tempfile.TemporaryDirectory() as tmp:
+        _, cfg = load_recipe_config(recipe, [*overrides, f"run.output_dir={tmp}/run", f"run.max_steps={steps}",
+                                             "run.progress=false", "run.tensorboard=false",
+                                             "run.checkpoint_every_steps=100000", "train.dataloader_workers=0"])
+        run = Run.open(cfg)
+        trainer, cb, counts = build_trainer(cfg, run)
+        timed = TimedCollator(trainer.data_collator)
+        trainer.data_collator = timed
+        if torch.cuda.is_available():
+            torch.cuda.reset_peak_memory_stats()
+        t0 = time.perf_counter()
+        trainer.train()
+        wall = time.perf_counter() - t0
+        done = trainer.state.global_step
+        params = sum(p.numel() for p in trainer.model.parameters())
+        run.close()
+    step_s, collate_s = wall / max(done, 1), timed.seconds / max(done, 1)
+    samples = timed.calls * cfg.optim.per_device_batch_size
+    return {"family": cfg.model.family, "steps": done, "global_batch": cfg.optim.global_batch_size,
+            "params": params, "trainable": counts["trainable_params"], "tokens_mean": counts["tokens_mean"],
+            "images_per_sample": round(counts["images"] / counts["train_examples"], 2),
+            "step_s": round(step_s, 4), "collate_s_per_step": round(collate_s, 5),
+            "collate_share": round(collate_s / step_s, 4) if step_s else None,
+            "collate_ms_per_sample": round(1000 * timed.seconds / max(samples, 1), 2),
+            "samples_per_s": round(samples / wall, 2) if wall else None,
+            "tokens_per_s": round(timed.tokens / wall, 1) if wall else None,
+            "process_peak_rss_mb": round(_peak_rss_mb(), 1),
+            "peak_cuda_mb": round(torch.cuda.max_memory_allocated() / 2**20, 1) if torch.cuda.is_available() else None}
+
+
+def bench_train_vlm(families: tuple[str, ...] = FAMILIES, steps: int = 4, batch: int = 2, threads: int = 0,
+                    data: str | None = None, model: str | None = None, overrides: list[str] | None = None) -> dict:
+    """One run per family on its tiny model (``model`` given: that checkpoint, ``families`` = its one family,
+    on ``data``); ``overrides`` go to every run's recipe."""
+    from workbench.testing.tiny_vlm import BOX_FORMAT, ON_CPU, RECIPE, build_tiny_vlm, make_tiny_instruct
+
+    if model and (len(families) != 1 or not data):
+        raise ValueError("--model needs exactly one --family and --data")
+    on_device = [] if model else ON_CPU  # a real checkpoint runs its recipe as written (plus ``overrides``)
+    runs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for fam in families:
+            ds = data or str(make_tiny_instruct(Path(tmp) / fam, BOX_FORMAT[fam], n_frames=steps * batch))
+            path = model or str(build_tiny_vlm(fam, Path(tmp) / f"model_{fam}"))
+            runs[fam] = bench_one(REPO / "recipes" / RECIPE[fam],
+                                  [f"model.path={path}", f"data.dataset={ds}", *on_device, f"run.threads={threads}",
+                                   f"optim.per_device_batch_size={batch}", f"optim.global_batch_size={batch}",
+                                   "data.eval_split=", *(overrides or [])], steps)
+    shares = {f: r["collate_share"] for f, r in runs.items()}
+    return {"data": data or "tiny built instruct set (front camera, 112 px)", "model": model or "tiny random models",
+            "steps": steps, "batch": batch, "runs": runs,
+            "ratios": {"collate_share": shares, "goal_collate_share": GOAL_COLLATE_SHARE,
+                       "within_goal": {f: s is not None and s <= GOAL_COLLATE_SHARE for f, s in shares.items()}},
+            "device": "cuda" if torch.cuda.is_available() else "cpu", "torch_threads": threads or torch.get_num_threads()}
