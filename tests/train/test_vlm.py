@@ -23,9 +23,9 @@ FAMILIES = ["qwen2.5-vl", "qwen2-vl", "internvl"]
 # Overfit: 4 training samples, batch 2, 3 epochs = 6 steps at a high constant-ish rate.
 FAST = ["optim.lr=0.02", "optim.global_batch_size=2", "optim.per_device_batch_size=2", "optim.epochs=3",
         "optim.warmup_steps=0", "run.log_every_steps=1", "run.checkpoint_every_steps=2", "lora.r=8", "lora.alpha=16"]
-# Per family, one more recipe option exercised: InternVL's vision attention also has q_proj (all-linear must
+# Per family, one more recipe option exercised: Qwen2.5-VL with a held-out loss each epoch; InternVL's vision attention also has q_proj (all-linear must
 # still miss it) with the projector trained; Qwen2-VL with gradient checkpointing (LoRA needs input grads).
-EXTRA = {"qwen2.5-vl": [], "qwen2-vl": ["train.gradient_checkpointing=true"],
+EXTRA = {"qwen2.5-vl": ["data.eval_split=val"], "qwen2-vl": ["train.gradient_checkpointing=true"],
          "internvl": ["lora.target_modules=[all-linear]", "model.train_projector=true"]}
 
 
@@ -117,6 +117,13 @@ def test_recipe_trains_resumes_and_exports(family, assets, tmp_path):
     with safe_open(out / "model.safetensors", "pt") as fh:
         assert not [k for k in fh.keys() if "lora" in k]
     _reload_and_generate(family, out, data)
+    if family == "qwen2.5-vl":
+        assert [m["step"] for m in read_metrics(full) if "eval_loss" in m] == [2, 4, 6]
+        adapter_out = tmp_path / "adapter"  # without --merge: the adapter + processor, loading onto its base
+        assert main(["export", "model", str(full), "--out", str(adapter_out)]) == 0
+        exp = json.loads((adapter_out / "workbench_export.json").read_text())
+        assert exp["adapter_only"] and not (adapter_out / "model.safetensors").exists()
+        assert exp["smoke"]["max_logit_diff"] < 1e-4 and exp["smoke"]["prompt_id"] == "smoke"
 
 
 def _reload_and_generate(family: str, out: Path, data: Path) -> None:
@@ -198,3 +205,23 @@ def test_every_vlm_recipe_loads_with_the_papers_settings():
             assert (cfg.model.min_pixels, cfg.model.max_pixels) == (56 * 56, 448 * 448)
     with pytest.raises(ConfigError, match="family"):
         load_recipe_config(RECIPES / RECIPE["internvl"], ["model.family=llava"])
+
+
+@pytest.mark.slow
+def test_two_process_gloo_run_ends_with_identical_weights(assets, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    model_dir, data = assets["qwen2.5-vl"]
+    out = tmp_path / "ddp"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29541",
+           "-m", "workbench.cli", "train", str(RECIPES / RECIPE["qwen2.5-vl"]), f"model.path={model_dir}",
+           f"data.dataset={data}", f"run.output_dir={out}", *ON_CPU, "optim.per_device_batch_size=1",
+           "optim.global_batch_size=2", "optim.epochs=1"]
+    proc = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["steps"] == 2  # 4 samples / global batch 2
+    assert summary["ranks_identical"] is True and len(summary["rank_param_digests"]) == 2
