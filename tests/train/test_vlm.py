@@ -72,6 +72,33 @@ def test_labels_cover_exactly_the_answer_and_budget_is_exact(family, assets, tmp
 
 
 @pytest.mark.parametrize("family", FAMILIES)
+def test_labels_multi_turn_multi_image(family, assets, tmp_path):
+    """A DriveLM-style dialogue with two images: every assistant turn is labelled, nothing else."""
+    from workbench.train import vlm, vlm_data
+
+    cfg = _cfg(family, assets, tmp_path / "run")
+    proc, fam, _, rows, _ = vlm.prepare_data(cfg)
+    kw = vlm.processor_kwargs(cfg.model)
+    img = rows[0]["images"][0]
+    answers = ["<ref>In CAM_FRONT, a car</ref><box>[1, 2, 3, 4]</box> ahead.", "Brake gently to a stop."]
+    row = {"id": "dialogue", "_where": "crafted", "images": [img, img], "messages": [
+        {"role": "system", "content": "Drive."}, {"role": "user", "content": "<image>\n<image>\nWhat is ahead?"},
+        {"role": "assistant", "content": answers[0]}, {"role": "user", "content": "What should ego do?"},
+        {"role": "assistant", "content": answers[1]}]}
+    batch = vlm_data.VLMCollator(proc, fam, kw)(vlm_data.train_items([row, rows[1]]))
+    tok = proc.tokenizer
+    end = tok.convert_tokens_to_ids("<|im_end|>")
+    want = [i for a in answers for i in tok(a, add_special_tokens=False)["input_ids"] + [end]]
+    assert [x for x in batch["labels"][0].tolist() if x != -100] == want
+    assert int(batch["attention_mask"][0].sum()) == vlm_data.sample_lengths([row], proc, fam, kw)[0]
+    n_img = int((batch["input_ids"][0] == proc.image_token_id).sum())
+    assert n_img == 2 * (vlm_data.image_token_counts(proc, fam, [img], kw)[0] - fam.image_wrap_tokens)
+    # the shorter (crafted) row is padded on the right, and padding is never labelled
+    pad = batch["attention_mask"] == 0
+    assert bool(pad[0].any()) and not bool(pad[0, 0]) and bool((batch["labels"][pad] == -100).all())
+
+
+@pytest.mark.parametrize("family", FAMILIES)
 def test_recipe_trains_resumes_and_exports(family, assets, tmp_path):
     from safetensors import safe_open
 

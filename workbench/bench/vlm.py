@@ -61,9 +61,12 @@ def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
 
 
 def bench_train_vlm(families: tuple[str, ...] = FAMILIES, steps: int = 4, batch: int = 2, threads: int = 0,
-                    data: str | None = None, model: str | None = None, overrides: list[str] | None = None) -> dict:
+                    data: str | None = None, model: str | None = None, overrides: list[str] | None = None,
+                    image_size: int = 112, cameras: int = 1) -> dict:
     """One run per family on its tiny model (``model`` given: that checkpoint, ``families`` = its one family,
-    on ``data``); ``overrides`` go to every run's recipe."""
+    on ``data``); ``overrides`` go to every run's recipe. The tiny set's images are written at ``image_size``
+    px with ``cameras`` views per sample (448 and 3: the decode cost of real data; the tiny processors still
+    feed the model at most 112 px)."""
     from workbench.testing.tiny_vlm import BOX_FORMAT, ON_CPU, RECIPE, build_tiny_vlm, make_tiny_instruct
 
     if model and (len(families) != 1 or not data):
@@ -72,14 +75,16 @@ def bench_train_vlm(families: tuple[str, ...] = FAMILIES, steps: int = 4, batch:
     runs = {}
     with tempfile.TemporaryDirectory() as tmp:
         for fam in families:
-            ds = data or str(make_tiny_instruct(Path(tmp) / fam, BOX_FORMAT[fam], n_frames=steps * batch))
+            ds = data or str(make_tiny_instruct(Path(tmp) / fam, BOX_FORMAT[fam], n_frames=steps * batch,
+                                                image_size=image_size, cameras=cameras))
             path = model or str(build_tiny_vlm(fam, Path(tmp) / f"model_{fam}"))
             runs[fam] = bench_one(REPO / "recipes" / RECIPE[fam],
                                   [f"model.path={path}", f"data.dataset={ds}", *on_device, f"run.threads={threads}",
                                    f"optim.per_device_batch_size={batch}", f"optim.global_batch_size={batch}",
                                    "data.eval_split=", *(overrides or [])], steps)
     shares = {f: r["collate_share"] for f, r in runs.items()}
-    return {"data": data or "tiny built instruct set (front camera, 112 px)", "model": model or "tiny random models",
+    return {"data": data or f"tiny built instruct set ({cameras} camera(s), {image_size} px)",
+            "model": model or "tiny random models",
             "steps": steps, "batch": batch, "runs": runs,
             "ratios": {"collate_share": shares, "goal_collate_share": GOAL_COLLATE_SHARE,
                        "within_goal": {f: s is not None and s <= GOAL_COLLATE_SHARE for f, s in shares.items()}},

@@ -18,6 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default; 1 on a shared machine)")
     p.add_argument("--model", help="a real checkpoint folder (needs one --family and --data)")
     p.add_argument("--data", help="instruct folder to train on (default: a tiny built set per family)")
+    p.add_argument("--image-size", type=int, default=112, help="px of the tiny set's written images (default 112)")
+    p.add_argument("--cameras", type=int, default=1, choices=[1, 2, 3], help="views per tiny sample (default 1)")
     p.add_argument("--out", default="bench/train-vlm.json", help="JSON output path")
     p.epilog = "key=value overrides apply to every run's recipe, e.g. lora.r=4 train.gradient_checkpointing=true"
 
@@ -31,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
     families = tuple(args.family or FAMILIES)
     for fam in families:  # a typo in an override is reported before any model is built
         load_recipe_config(REPO / "recipes" / RECIPE[fam], [*args.overrides, "model.path=/x"])
-    res = bench_train_vlm(families, args.steps, args.batch, args.threads, args.data, args.model, args.overrides)
+    res = bench_train_vlm(families, args.steps, args.batch, args.threads, args.data, args.model, args.overrides,
+                          args.image_size, args.cameras)
     print(json.dumps(res, indent=1))
     print(f"wrote {write_json_atomic(args.out, res)}")
     return 0

@@ -35,17 +35,11 @@ def _error(msg: str) -> Exception:
     return ExportError(msg)
 
 
-def load_source(src: Path, fam: vlm_data.Family) -> Any:
-    """The trained model in memory: base + adapter (PEFT) or the full weights."""
-    cls = vlm_data.model_class(fam)
-    if (src / "adapter_config.json").exists():
-        import json
+def load_source(src: Path) -> Any:
+    """The trained model in memory (base + adapter as a PeftModel, or the full weights), in its saved dtype."""
+    from workbench.train.vlm import load_trained
 
-        from peft import PeftModel
-
-        base = json.loads((src / "adapter_config.json").read_text())["base_model_name_or_path"]
-        return PeftModel.from_pretrained(cls.from_pretrained(base, local_files_only=True, dtype="auto"), src)
-    return cls.from_pretrained(src, local_files_only=True, dtype="auto")
+    return load_trained(src, device="cpu", merge=False, dtype="auto")[0]
 
 
 def smoke_sample(smoke_data: str | None, tmp: Path) -> dict:
@@ -121,7 +115,7 @@ def export_vlm(src: Path, out: Path, info: dict, merge: bool, smoke_data: str | 
     from workbench.export.model import _generation_config
 
     fam = vlm_data.family(info["family"])
-    model = load_source(src, fam)
+    model = load_source(src)
     is_adapter = (src / "adapter_config.json").exists()
     if is_adapter and merge:
         model = model.merge_and_unload()

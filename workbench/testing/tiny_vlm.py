@@ -26,20 +26,24 @@ ON_CPU = ["train.bf16=false", "train.gradient_checkpointing=false", "model.dtype
 
 
 def make_tiny_instruct(root: str | os.PathLike, box_format: str = "qwen2.5-vl", n_frames: int = 4,
-                       image_size: int = 112) -> Path:
-    """Build a tiny instruct dataset under ``root`` (module docstring); returns its folder."""
+                       image_size: int = 112, cameras: int = 1) -> Path:
+    """Build a tiny instruct dataset under ``root`` (module docstring; ``cameras`` 1-3 synthetic views per
+    sample, source frames 16:9 of at least 320 px and ``image_size`` wide); returns its folder."""
     from workbench.builders.instruct import InstructConfig, build_instruct
     from workbench.config import load_config
     from workbench.logs.spec import adhoc_spec
-    from workbench.testing.camera_logs import make_synthetic_log
+    from workbench.testing.camera_logs import SYNTH_CAMERAS, make_synthetic_log
 
     root = Path(root)
-    log = make_synthetic_log(root / "log", n_episodes=2, n_frames=n_frames, cameras=("CAM_FRONT",))
+    views = SYNTH_CAMERAS[:cameras]
+    width = max(320, image_size)
+    log = make_synthetic_log(root / "log", n_episodes=2, n_frames=n_frames, cameras=views, width=width,
+                             height=width * 9 // 16)
     spec = adhoc_spec("native", str(log), overrides=["split.mode=lists", "split.train=[ep000]", "split.val=[ep001]"])
     out = root / f"instruct_{box_format}"
     cfg = load_config(InstructConfig, {}, [f"box_format={box_format}", f"image_size={image_size}",
                                            f"min_pixels={TINY_MIN_PIXELS}", f"max_pixels={TINY_MAX_PIXELS}",
-                                           "cameras=[CAM_FRONT]", "max_empty_share=1.0", "shard_size=50"])
+                                           f"cameras=[{', '.join(views)}]", "max_empty_share=1.0", "shard_size=50"])
     build_instruct(spec, out, cfg, progress=False)
     return out
 

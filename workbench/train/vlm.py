@@ -241,3 +241,37 @@ def save_final(trainer: Any, run: Run, cfg: Config, counts: dict) -> Path:
 def train(cfg: Config, run: Run) -> dict:
     """Train in ``run`` (the fast_llm loop: resume, early stop, digests, summary.json)."""
     return llm.train(cfg, run, build=build_trainer, save=save_final)
+
+
+# ------------------------------------------------------------------------------------------- loading
+def load_trained(ref: str | Path, device: str = "cpu", merge: bool = True, dtype: Any = None) -> tuple[Any, Any, dict]:
+    """(model in eval mode, processor, model info) of a ``vlm`` run or model/export folder; a LoRA adapter is
+    loaded onto its base (``base_model_name_or_path``, a local path) and, with ``merge``, merged in memory.
+    ``info`` carries ``family``, ``box_format`` and ``processor_kwargs`` (what generation must pass)."""
+    import json
+
+    from transformers import AutoProcessor
+
+    path = llm.resolve_model_dir(ref)
+    info = {}
+    for name in (MODEL_INFO, "workbench_export.json"):
+        if (path / name).exists():
+            info = {**json.loads((path / name).read_text()), **info}
+    if "family" not in info:
+        raise ConfigError(f"{path}: no {MODEL_INFO} / workbench_export.json naming the VLM family")
+    fam = vlm_data.family(info["family"])
+    cls = vlm_data.model_class(fam)
+    if dtype is None:  # CPU kernels are fastest (and exact) in float32; "auto" keeps the saved dtype
+        dtype = torch.float32 if device == "cpu" else "auto"
+    if (path / "adapter_config.json").exists():
+        from peft import PeftModel
+
+        base = json.loads((path / "adapter_config.json").read_text())["base_model_name_or_path"]
+        model = PeftModel.from_pretrained(cls.from_pretrained(base, local_files_only=True, dtype=dtype), path)
+        if merge:
+            model = model.merge_and_unload()
+    else:
+        model = cls.from_pretrained(path, local_files_only=True, dtype=dtype)
+    proc = AutoProcessor.from_pretrained(path, local_files_only=True)
+    return model.to(device).eval(), proc, {**info, "path": str(path)}
+
