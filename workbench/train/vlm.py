@@ -153,6 +153,11 @@ def lora_target_regex(model: torch.nn.Module, fam: vlm_data.Family, targets: lis
 def prepare_model(model: Any, cfg: Config, fam: vlm_data.Family) -> Any:
     """Freeze the vision tower (and the projector unless trained); returns the PEFT config (or None)."""
     m = cfg.model
+    names = [n for n, _ in model.named_parameters()]
+    for prefix in (fam.vision, fam.projector, fam.language):  # a changed module layout must not go unnoticed
+        if not any(_under(n, prefix) for n in names):
+            raise ConfigError(f"{cfg.model.path}: no parameters under {prefix!r}; this transformers version lays "
+                              f"out {fam.model_class} differently from what the recipe freezes and targets")
     for name, p in model.named_parameters():
         if (m.freeze_vision and _under(name, fam.vision) and not _under(name, fam.projector)) or (
                 not m.train_projector and _under(name, fam.projector)):
