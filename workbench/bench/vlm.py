@@ -6,7 +6,7 @@ earlier ones').
 
 Each run goes through the recipe's own trainer (``workbench.train.vlm.build_trainer``, the family's recipe
 YAML) with the collator wrapped by a timer (in-process: ``train.dataloader_workers=0``, so it is the serial
-cost a worker pool would hide), ``steps`` optimizer steps, on a tiny built instruct set
+cost a worker pool would hide; one untimed warm-up batch first), ``steps`` optimizer steps, on a tiny built instruct set
 (``workbench.testing.tiny_vlm.make_tiny_instruct``) or ``data``.
 """
 
@@ -36,6 +36,8 @@ def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
                                              "run.checkpoint_every_steps=100000", "train.dataloader_workers=0"])
         run = Run.open(cfg)
         trainer, cb, counts = build_trainer(cfg, run)
+        # one untimed batch first: the first processor call and template compile are one-off costs
+        trainer.data_collator([trainer.train_dataset[i] for i in range(cfg.optim.per_device_batch_size)])
         timed = TimedCollator(trainer.data_collator)
         trainer.data_collator = timed
         if torch.cuda.is_available():
