@@ -1,7 +1,10 @@
 """Test assets that ship with the package, all built locally (nothing is downloaded):
 
-* :mod:`workbench.testing.tiny_models` - a locally trained tokenizer, a tiny Qwen2.5-VL (processor + model) and
-  a tiny Qwen2 causal LM with a ChatML template.
+* :mod:`workbench.testing.tiny_models` - a locally trained tokenizer, tiny Qwen2.5-VL, Qwen2-VL and native
+  InternVL models (processor + model, each family's special tokens) and a tiny Qwen2 causal LM with a ChatML
+  template.
+* :mod:`workbench.testing.tiny_vlm` - a tiny instruct set built by the real builder + the matching tiny VLM of
+  each family (VLM recipe tests, ``bench train-vlm``).
 * :mod:`workbench.testing.tiny_vision` - a tiny torchvision ViT backbone saved as safetensors.
 * :mod:`workbench.testing.synthetic` - nuScenes-scale table sets and CARLA route folders (``bench read``).
 * :mod:`workbench.testing.camera_logs` - a multi-camera native log with known geometry (instruction builder).

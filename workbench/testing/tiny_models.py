@@ -14,6 +14,13 @@ processor and a random-weight Qwen2.5-VL model, all saved to disk and loaded bac
   processor; returns the reloaded processor.
 * :func:`build_tiny_qwen25vl_model(out_dir)` — processor + ``Qwen2_5_VLForConditionalGeneration`` with
   random weights (hidden 64, 2 layers; vision depth 2), saved and reloaded; returns ``(model, processor)``.
+* :func:`build_tiny_qwen2vl_model(out_dir)` — ``Qwen2VLProcessor`` over the same tokenizer +
+  ``Qwen2VLForConditionalGeneration`` (hidden 64, 2 layers; vision depth 2, ``embed_dim`` 32).
+* :func:`build_tiny_internvl_model(out_dir)` — native ``InternVLProcessor`` (``GotOcr2ImageProcessor``, 56-px
+  tiles, 4 tokens per tile) over a tokenizer with InternVL's named image tokens (``<img>``, ``</img>``,
+  ``<IMG_CONTEXT>``, ``<video>``) + ``InternVLForConditionalGeneration`` (Qwen2 text, hidden 64, 2 layers).
+  ``init_std`` (all VLM builders): the text ``initializer_range``; :data:`LEARNABLE_INIT_STD` makes a few
+  LoRA steps visibly lower the loss.
 * :func:`build_tiny_causal_lm(out_dir)` — a text-only ``Qwen2ForCausalLM`` (hidden 64, 2 layers) with its own
   tokenizer: the same BPE, Qwen's text special tokens only (``<|endoftext|>`` pad, ``<|im_start|>``,
   ``<|im_end|>`` eos) and a ChatML template (:data:`CHATML_TEMPLATE`, assistant turns inside
