@@ -206,9 +206,10 @@ def test_lora_run_folder_is_merged_onto_its_base(mv, tiny_qwen25vl_dir, tmp_path
     peft_model.save_pretrained(tmp_path / "run" / "model")
     cfg = json.loads((tmp_path / "run" / "model" / "adapter_config.json").read_text())
     assert Path(cfg["base_model_name_or_path"]) == Path(tiny_qwen25vl_dir)
-    from workbench.evaluate.vlm_generate import load_vlm
+    from workbench.train.vlm import load_trained
 
-    merged, _, info = load_vlm(str(tmp_path / "run"))
+    merged, _, info = load_trained(str(tmp_path / "run"))  # no workbench_model.json: family from the base
+    assert info["family"] == "qwen2.5-vl" and info["processor_kwargs"] == {}
     names = dict(merged.named_parameters())
     assert not any("lora" in n for n in names) and info["path"] == str(tmp_path / "run" / "model")
     q = next(n for n in names if n.endswith("layers.0.self_attn.q_proj.weight"))

@@ -41,12 +41,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                        description="Generate answers on held-out instruction samples (or score --predictions), "
                                    "parse every <ref>In CAMERA, ...</ref><box>...</box> back to pixels, match to "
                                    "the reference answer's objects, write results.json + report.md.")
-    v.add_argument("--model", default="", help="VLM run folder, its model/, or an exported / HF VLM folder")
+    v.add_argument("--model", default="", help="VLM run folder, its model/, an export, or a Qwen2.5-VL / Qwen2-VL / InternVL checkpoint")
     v.add_argument("--data", required=True, help="instruction set DIR[:split] (default split val)")
     v.add_argument("--out", required=True, help="output folder")
     v.add_argument("--predictions", help="JSONL {id, prediction} of answers produced elsewhere")
     v.epilog = ("key=value overrides: turns=last|all iou_threshold=0.5 max_examples=0 batch_size=4 "
-                "max_new_tokens=512 processor_pixels=dataset|model device=cpu threads=0")
+                "max_new_tokens=512 processor_pixels=auto|dataset|model device=cpu threads=0")
     v.set_defaults(_eval=_run_vlm)
 
 

@@ -1,9 +1,10 @@
 """``workbench eval vlm``: grounded scene understanding of the VLM (the slow system) on held-out instruction data.
 
-The model (a VLM recipe's run folder, its ``model/``, an exported / merged folder, or any transformers VLM
-folder; a LoRA adapter is merged onto its local base) answers each sample's prompt (``AutoProcessor`` +
-``AutoModelForImageTextToText``, no remote code): the row's messages up to the scored assistant turn, with
-its images, through the processor's chat template, greedy. ``--predictions FILE`` (JSONL
+The model (a VLM recipe's run folder, its ``model/``, an exported / merged folder, or a plain Qwen2.5-VL /
+Qwen2-VL / InternVL checkpoint; a LoRA adapter is merged onto its local base) is loaded by the training
+side's loader and answers each sample's prompt built as training builds it, with the processor settings it
+was trained with (:mod:`workbench.evaluate.vlm_generate`): the row's messages up to the scored assistant
+turn, with its images, through the processor's chat template, greedy. ``--predictions FILE`` (JSONL
 ``{"id": <sample id>, "prediction": <answer text>}``) scores answers produced elsewhere (vLLM on the cluster)
 the same way, and no model is loaded.
 
@@ -41,6 +42,7 @@ from typing import Literal
 from workbench.errors import ConfigError, LogError
 from workbench.evaluate import grounding
 from workbench.fileio import iter_jsonl, write_json_atomic, write_jsonl_atomic, write_text_atomic
+from workbench.train.sft_data import parse_data_ref
 
 log = logging.getLogger(__name__)
 ROUGE_BETA = 1.0  # rouge-score's F-measure (pycocoevalcap: 1.2)
@@ -57,8 +59,9 @@ class VLMEvalConfig:
     max_examples: int = 0  # first N items (0: all)
     batch_size: int = 4
     max_new_tokens: int = 512
-    # Qwen2/2.5-VL resize bounds: the build's (the frame of its qwen2.5-vl boxes) or the processor's own
-    processor_pixels: Literal["dataset", "model"] = "dataset"
+    # Qwen2/2.5-VL resize bounds: the trained ones (a workbench run/export; else the build's), the build's
+    # (the frame of its qwen2.5-vl boxes) or the processor's own (workbench/evaluate/vlm_generate.py)
+    processor_pixels: Literal["auto", "dataset", "model"] = "auto"
     device: str = "cpu"
     threads: int = 0  # torch CPU threads (0: default)
 
@@ -82,14 +85,6 @@ class Item:
     @property
     def reference(self) -> str:
         return self.row["messages"][self.turn]["content"]
-
-
-def parse_data_ref(ref: str, default_split: str = "val") -> tuple[str, str]:
-    """``"DIR:split"`` or ``"DIR"`` -> (dir, split)."""
-    head, sep, tail = str(ref).rpartition(":")
-    if sep and tail and "/" not in tail and head:
-        return head, tail
-    return str(ref), default_split
 
 
 def eval_items(rows: list[dict], turns: str) -> list[Item]:
@@ -230,7 +225,7 @@ def evaluate_vlm(cfg: VLMEvalConfig) -> dict:
     else:
         from workbench.evaluate.vlm_generate import generate_answers
 
-        answers, gen_info = generate_answers(cfg, items, box_format, min_px, max_px)
+        answers, gen_info = generate_answers(cfg, items, box_format, min_px, max_px, str(ds.root / "manifest.json"))
         extra.update(gen_info)
     metrics, records = score_items(items, answers, box_format, min_px, max_px, cfg.iou_threshold,
                                    str(ds.root / ds.manifest["splits"][split]))

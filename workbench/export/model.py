@@ -90,6 +90,25 @@ def _generation_config(model: Any, tok: Any, max_new_tokens: int) -> Any:
     return gen
 
 
+def compare_and_generate(out: Path, model: Any, reference: Any, enc: Any, atol: float,
+                         **generate_kwargs: Any) -> tuple[float, Any]:
+    """(max abs next-token logit difference, generated ids) of the reloaded ``model`` against the in-memory
+    ``reference`` on input ``enc``; non-finite or differing logits and a failing generation raise ExportError."""
+    with torch.inference_mode():
+        got = model(**enc).logits[0, -1].float()
+        want = reference.eval()(**enc).logits[0, -1].float()
+        if not torch.isfinite(got).all():
+            raise ExportError(f"{out}: the reloaded model gives non-finite logits")
+        diff = float((got - want).abs().max())
+        if diff > atol:
+            raise ExportError(f"{out}: reloaded logits differ from the source model by {diff:.3g} (> {atol:g})")
+        try:
+            ids = model.generate(**enc, **generate_kwargs)[0, enc["input_ids"].shape[1]:]
+        except Exception as e:
+            raise ExportError(f"{out}: generation fails: {type(e).__name__}: {e}") from e
+    return diff, ids
+
+
 def smoke_check(out: Path, reference: Any, messages: list[dict], max_new_tokens: int, atol: float) -> dict:
     """Reload ``out`` and check it against ``reference`` (see the module docstring)."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
@@ -102,18 +121,7 @@ def smoke_check(out: Path, reference: Any, messages: list[dict], max_new_tokens:
     if not tok.chat_template:
         raise ExportError(f"{out}: the exported tokenizer has no chat template")
     enc = tok(sft_data.render_prompt(tok, messages), return_tensors="pt", add_special_tokens=False)
-    with torch.inference_mode():
-        got = model(**enc).logits[0, -1].float()
-        want = reference.eval()(**enc).logits[0, -1].float()
-        if not torch.isfinite(got).all():
-            raise ExportError(f"{out}: the reloaded model gives non-finite logits")
-        diff = float((got - want).abs().max())
-        if diff > atol:
-            raise ExportError(f"{out}: reloaded logits differ from the source model by {diff:.3g} (> {atol:g})")
-        try:
-            ids = model.generate(**enc, max_new_tokens=max_new_tokens, do_sample=False)[0, enc["input_ids"].shape[1]:]
-        except Exception as e:
-            raise ExportError(f"{out}: generation fails: {type(e).__name__}: {e}") from e
+    diff, ids = compare_and_generate(out, model, reference, enc, atol, max_new_tokens=max_new_tokens, do_sample=False)
     text = tok.decode(ids, skip_special_tokens=True)
     parsed = parse_answer(text)
     return {"max_logit_diff": diff, "generated_tokens": int(len(ids)), "answer": text, "parsed": parsed.ok,

@@ -35,13 +35,6 @@ def _error(msg: str) -> Exception:
     return ExportError(msg)
 
 
-def load_source(src: Path) -> Any:
-    """The trained model in memory (base + adapter as a PeftModel, or the full weights), in its saved dtype."""
-    from workbench.train.vlm import load_trained
-
-    return load_trained(src, device="cpu", merge=False, dtype="auto")[0]
-
-
 def smoke_sample(smoke_data: str | None, tmp: Path) -> dict:
     """A row in the instruct format: the first of ``smoke_data`` (DIR[:split]), else one synthetic frame."""
     if smoke_data:
@@ -64,18 +57,15 @@ def smoke_sample(smoke_data: str | None, tmp: Path) -> dict:
 
 
 def _inputs(processor: Any, row: dict, proc_kwargs: dict) -> Any:
-    from PIL import Image
-
-    prompt = vlm_data.hf_messages({**row, "messages": row["messages"][:-1]})
-    text = processor.apply_chat_template(prompt, tokenize=False, add_generation_prompt=True)
-    images = [Image.open(p).convert("RGB") for p in row["images"]]
-    return processor(text=[text], images=images or None, return_tensors="pt", **proc_kwargs)
+    return vlm_data.encode(processor, [{**row, "messages": row["messages"][:-1]}], proc_kwargs, generation=True)
 
 
 def smoke_check(out: Path, reference: Any, fam: vlm_data.Family, row: dict, proc_kwargs: dict,
                 max_new_tokens: int, atol: float) -> dict:
     """Reload ``out``, compare with ``reference`` on ``row``'s prompt and generate (module docstring)."""
     from transformers import AutoProcessor, GenerationConfig
+
+    from workbench.export.model import compare_and_generate
 
     try:
         proc = AutoProcessor.from_pretrained(out, local_files_only=True)
@@ -86,19 +76,7 @@ def smoke_check(out: Path, reference: Any, fam: vlm_data.Family, row: dict, proc
     if not proc.chat_template:
         raise _error(f"{out}: the exported processor has no chat template")
     enc = _inputs(proc, row, proc_kwargs)
-    with torch.inference_mode():
-        got = model(**enc).logits[0, -1].float()
-        want = reference.eval()(**enc).logits[0, -1].float()
-        if not torch.isfinite(got).all():
-            raise _error(f"{out}: the reloaded model gives non-finite logits")
-        diff = float((got - want).abs().max())
-        if diff > atol:
-            raise _error(f"{out}: reloaded logits differ from the source model by {diff:.3g} (> {atol:g})")
-        try:
-            ids = model.generate(**enc, generation_config=gen)
-        except Exception as e:
-            raise _error(f"{out}: generation fails: {type(e).__name__}: {e}") from e
-    new = ids[0, enc["input_ids"].shape[1]:]
+    diff, new = compare_and_generate(out, model, reference, enc, atol, generation_config=gen)
     eos = gen.eos_token_id if isinstance(gen.eos_token_id, list) else [gen.eos_token_id]
     text = proc.tokenizer.decode(new, skip_special_tokens=True)
     return {"max_logit_diff": diff, "generated_tokens": int(len(new)), "answer": text,
@@ -110,12 +88,12 @@ def smoke_check(out: Path, reference: Any, fam: vlm_data.Family, row: dict, proc
 def export_vlm(src: Path, out: Path, info: dict, merge: bool, smoke_data: str | None, max_new_tokens: int,
                atol: float | None) -> dict:
     """Write the VLM export of model folder ``src`` (with its ``workbench_model.json`` ``info``) to ``out``."""
-    from transformers import AutoProcessor
-
     from workbench.export.model import _generation_config
+    from workbench.train.vlm import load_trained
 
     fam = vlm_data.family(info["family"])
-    model = load_source(src)
+    # the trained model as it is in memory (base + adapter unmerged, or the full weights), in its saved dtype
+    model, proc, _ = load_trained(src, device="cpu", merge=False, dtype="auto")
     is_adapter = (src / "adapter_config.json").exists()
     if is_adapter and merge:
         model = model.merge_and_unload()
@@ -124,7 +102,6 @@ def export_vlm(src: Path, out: Path, info: dict, merge: bool, smoke_data: str | 
             shutil.copy2(src / name, out / name)
     else:
         model.save_pretrained(out, safe_serialization=True)
-    proc = AutoProcessor.from_pretrained(src, local_files_only=True)
     proc.save_pretrained(out)
     tok = proc.tokenizer
     gen = _generation_config(model, tok, max_new_tokens)

@@ -109,9 +109,14 @@ def load_processor(cfg: VLMModelConfig) -> Any:
                           "(nothing is downloaded; point it at the downloaded model)")
     proc = AutoProcessor.from_pretrained(path, local_files_only=True)
     if cfg.family != "internvl" and cfg.max_pixels:
-        # size is what transformers 5 reads (min_pixels / max_pixels are deprecated aliases of it)
-        proc.image_processor.size = {"shortest_edge": cfg.min_pixels, "longest_edge": cfg.max_pixels}
+        set_pixel_bounds(proc, cfg.min_pixels, cfg.max_pixels)
     return proc
+
+
+def set_pixel_bounds(proc: Any, min_pixels: int, max_pixels: int) -> None:
+    """Qwen2/2.5-VL resize bounds (total pixels); ``size`` is what transformers 5 reads (``min_pixels`` /
+    ``max_pixels`` are deprecated aliases of it)."""
+    proc.image_processor.size = {"shortest_edge": int(min_pixels), "longest_edge": int(max_pixels)}
 
 
 def pixel_bounds(proc: Any) -> tuple[int, int]:
@@ -249,34 +254,72 @@ def train(cfg: Config, run: Run) -> dict:
 
 
 # ------------------------------------------------------------------------------------------- loading
+EXPORT_INFO = "workbench_export.json"  # written by ``workbench export model`` (workbench/export/model.py)
+
+
+def _family_of_checkpoint(path: Path) -> str:
+    """The family of a folder without workbench info, from its ``config.json`` (an adapter's: its base's)."""
+    import json
+
+    cfg = path / "config.json"
+    if not cfg.exists() and (path / "adapter_config.json").exists():
+        cfg = Path(json.loads((path / "adapter_config.json").read_text()).get("base_model_name_or_path") or "")
+        cfg = cfg / "config.json"
+    mtype = json.loads(cfg.read_text()).get("model_type") if cfg.is_file() else None
+    for name, fam in vlm_data.FAMILIES.items():
+        if mtype in fam.model_types:
+            return name
+    raise ConfigError(f"{path}: no {MODEL_INFO} / {EXPORT_INFO}, and config.json model_type {mtype!r} is none of "
+                      f"the VLM families {sorted(vlm_data.FAMILIES)}")
+
+
+def model_info(ref: str | Path) -> tuple[Path, dict]:
+    """(model folder, info) of a ``vlm`` run, its ``model/``, an export or a plain checkpoint of a family, read
+    without loading weights. ``info``: ``family``, ``box_format``, ``processor_kwargs`` (what every processor
+    call must pass: training's, generation's, the export smoke check's) and, for Qwen, the trained
+    ``min_pixels``/``max_pixels`` (absent for a checkpoint the workbench did not train: its processor's own)."""
+    import json
+
+    path = llm.resolve_model_dir(ref)
+    info: dict = {}
+    for name in (MODEL_INFO, EXPORT_INFO):
+        if (path / name).exists():
+            info = {**json.loads((path / name).read_text()), **info}
+    info.setdefault("family", _family_of_checkpoint(path))
+    fam = vlm_data.family(info["family"])
+    info.setdefault("box_format", fam.box_format)
+    info.setdefault("processor_kwargs", {})
+    return path, {**info, "path": str(path)}
+
+
 def load_trained(ref: str | Path, device: str = "cpu", merge: bool = True, dtype: Any = None) -> tuple[Any, Any, dict]:
-    """(model in eval mode, processor, model info) of a ``vlm`` run or model/export folder; a LoRA adapter is
-    loaded onto its base (``base_model_name_or_path``, a local path) and, with ``merge``, merged in memory.
-    ``info`` carries ``family``, ``box_format`` and ``processor_kwargs`` (what generation must pass)."""
+    """(model in eval mode, processor, :func:`model_info`) of a run, model, export or checkpoint folder: the one
+    loader of training's output (``eval vlm``, ``export model``). A LoRA adapter is loaded onto its base
+    (``base_model_name_or_path``, a local path) and, with ``merge``, merged in memory; the processor is the
+    folder's (the one trained with), else the adapter's base's."""
     import json
 
     from transformers import AutoProcessor
 
-    path = llm.resolve_model_dir(ref)
-    info = {}
-    for name in (MODEL_INFO, "workbench_export.json"):
-        if (path / name).exists():
-            info = {**json.loads((path / name).read_text()), **info}
-    if "family" not in info:
-        raise ConfigError(f"{path}: no {MODEL_INFO} / workbench_export.json naming the VLM family")
-    fam = vlm_data.family(info["family"])
-    cls = vlm_data.model_class(fam)
+    path, info = model_info(ref)
+    cls = vlm_data.model_class(vlm_data.family(info["family"]))
     if dtype is None:  # CPU kernels are fastest (and exact) in float32; "auto" keeps the saved dtype
         dtype = torch.float32 if device == "cpu" else "auto"
-    if (path / "adapter_config.json").exists():
+    proc_dir = path
+    adapter = path / "adapter_config.json"
+    if adapter.exists():
         from peft import PeftModel
 
-        base = json.loads((path / "adapter_config.json").read_text())["base_model_name_or_path"]
+        base = json.loads(adapter.read_text()).get("base_model_name_or_path")
+        if not base or not Path(base).is_dir():
+            raise ConfigError(f"{adapter}: base_model_name_or_path {base!r} is not a local folder (nothing is "
+                              "downloaded); export a merged model or fix the path")
         model = PeftModel.from_pretrained(cls.from_pretrained(base, local_files_only=True, dtype=dtype), path)
         if merge:
             model = model.merge_and_unload()
+        if not any((path / f).exists() for f in ("preprocessor_config.json", "processor_config.json")):
+            proc_dir = Path(base)
     else:
         model = cls.from_pretrained(path, local_files_only=True, dtype=dtype)
-    proc = AutoProcessor.from_pretrained(path, local_files_only=True)
-    return model.to(device).eval(), proc, {**info, "path": str(path)}
-
+    proc = AutoProcessor.from_pretrained(proc_dir, local_files_only=True)
+    return model.to(device).eval(), proc, info

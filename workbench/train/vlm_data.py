@@ -148,8 +148,26 @@ def image_token_counts(processor: Any, fam: Family, paths: list[str], proc_kwarg
     return [int(n) + fam.image_wrap_tokens for n in data["num_image_tokens"]]
 
 
-def render(processor: Any, messages: list[dict]) -> str:
-    return processor.apply_chat_template(messages, tokenize=False)
+def render(processor: Any, messages: list[dict], generation: bool = False) -> str:
+    return processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=generation)
+
+
+def encode(processor: Any, rows: list[dict], proc_kwargs: dict, *, generation: bool = False,
+           padding_side: str = "right") -> Any:
+    """The model input of ``rows`` (instruct rows, images absolute): every processor call goes through here
+    (the training collator, ``eval vlm``'s generation, the export smoke check), so all of them render the
+    chat template and process the images alike, with the model's ``proc_kwargs`` (InternVL's tiling).
+    ``generation``: the rows' messages end before the answer and the generation prompt is added."""
+    from PIL import Image
+
+    texts = [render(processor, hf_messages(r), generation) for r in rows]
+    images = []
+    for r in rows:
+        for p in r["images"]:
+            with Image.open(p) as im:
+                images.append(im.convert("RGB"))
+    return processor(text=texts, images=images or None, padding=True, padding_side=padding_side,
+                     return_tensors="pt", **proc_kwargs)
 
 
 def sample_lengths(rows: list[dict], processor: Any, fam: Family, proc_kwargs: dict) -> list[int]:
@@ -217,19 +235,10 @@ class VLMCollator:
         self.seconds = 0.0
 
     def __call__(self, examples: list[dict]) -> dict[str, torch.Tensor]:
-        from PIL import Image
-
         t0 = time.perf_counter()
         rows = [{**e, "messages": json.loads(e["messages"]) if isinstance(e["messages"], str) else e["messages"]}
                 for e in examples]
-        texts = [render(self.processor, hf_messages(r)) for r in rows]
-        images = []
-        for r in rows:
-            for p in r["images"]:
-                with Image.open(p) as im:
-                    images.append(im.convert("RGB"))
-        enc = self.processor(text=texts, images=images or None, padding=True, padding_side="right",
-                             return_tensors="pt", **self.proc_kwargs)
+        enc = encode(self.processor, rows, self.proc_kwargs)
         labels = []
         for r, ids, mask in zip(rows, enc["input_ids"].tolist(), enc["attention_mask"].tolist(), strict=True):
             lab, turns = assistant_labels(ids, self.header, self.end_id, self.ignore_ids)
