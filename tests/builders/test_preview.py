@@ -7,8 +7,9 @@ import re
 import cv2
 import pytest
 
+from workbench.builders.boxes import parse_box
 from workbench.builders.instruct import InstructConfig, build_instruct, iter_rows
-from workbench.builders.preview import decode_box, render_preview
+from workbench.builders.preview import render_preview
 from workbench.cli import main
 from workbench.errors import ConfigError
 from workbench.logs.spec import adhoc_spec
@@ -25,7 +26,7 @@ def test_preview_and_decoded_boxes(tmp_path, box_format):
     lead = next(o for o in row["referred_objects"] if o["track_id"] == "lead")
     w, h = row["image_sizes"][lead["image_index"]]
     text = re.search(r"<ref>In CAM_FRONT, a car [^<]*</ref><box>(.*?)</box>", answer).group(1)
-    got = decode_box(text, box_format, (w, h), 3136, 448 * 448)
+    got = parse_box(text, (w, h), box_format, fed_size=(w, h), min_pixels=3136, max_pixels=448 * 448)
     ow, oh = lead["image_size"]
     want = [lead["xyxy"][0] * w / ow, lead["xyxy"][1] * h / oh, lead["xyxy"][2] * w / ow, lead["xyxy"][3] * h / oh]
     assert got == pytest.approx(want, abs=1.0)  # rounding of the rendered integers only

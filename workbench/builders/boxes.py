@@ -142,6 +142,11 @@ def box_inside(xyxy: Sequence[float], size: tuple[int, int], tol: float = 0.5) -
     return (-tol <= x1 < x2 <= w + tol) and (-tol <= y1 < y2 <= h + tol)
 
 
+#: One grounded mention, ``<ref>TEXT</ref><box>COORDS</box>`` (groups: ref text, box text). Tempered: a ref's
+#: text never spans another ref tag, a box's never another box tag, so a ref without a box cannot swallow the
+#: next ref.
+REF_BOX_RE = re.compile(r"<ref>((?:(?!</?ref>).)*?)</ref>\s*<box>((?:(?!</?box>).)*?)</box>", re.S)
+
 _NUM = r"\s*(-?\d+(?:\.\d+)?)\s*"
 #: The text inside ``<box>…</box>`` per format (whole-string match; spaces and decimals tolerated).
 BOX_TEXT_RE: dict[str, re.Pattern] = {

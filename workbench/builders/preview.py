@@ -5,8 +5,9 @@ For each previewed sample one PNG shows its images side by side with
 * **green** boxes: the ``referred_objects`` field (``objects`` in builds before it was renamed) (pixel boxes on the original image, scaled to the written image),
   labelled ``track_id category`` (below the box);
 * **red** boxes: every ``<ref>…</ref><box>…</box>`` in the messages, decoded back from the text with the
-  build's ``box_format`` (and Qwen2.5-VL min/max pixels), labelled with the ref's number and first words
-  (above the box).
+  build's ``box_format`` (and Qwen2.5-VL min/max pixels) by :func:`workbench.builders.boxes.parse_box`, the
+  parser ``workbench eval vlm`` scores with (a box text it rejects is not drawn), labelled with the ref's
+  number and first words (above the box).
 
 Labels sit on filled boxes of their colour so they stay legible on any image; each tile is captioned with
 its camera (or frame). A red box sitting on its green box means the text says what the annotation says.
@@ -27,27 +28,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from workbench.builders.boxes import smart_resize
+from workbench.builders.boxes import REF_BOX_RE, parse_box
 from workbench.errors import ConfigError
 
-_REF_BOX_RE = re.compile(r"<ref>(.*?)</ref><box>(.*?)</box>", re.S)
-_NUM_RE = re.compile(r"-?\d+(?:\.\d+)?")
 _GREEN, _RED = (40, 200, 40), (230, 40, 40)  # RGB
-
-
-def decode_box(text: str, box_format: str, fed_size: tuple[int, int], min_pixels: int, max_pixels: int) -> list[float] | None:
-    """Box text (inside ``<box>``) -> pixel xyxy on the written image of ``fed_size`` = (w, h); None for points."""
-    nums = [float(v) for v in _NUM_RE.findall(text)]
-    if len(nums) != 4:
-        return None
-    w, h = fed_size
-    if box_format == "qwen2.5-vl":
-        rh, rw = smart_resize(h, w, 28, min_pixels, max_pixels)
-        sx, sy = w / rw, h / rh
-    else:
-        sx, sy = w / 1000.0, h / 1000.0
-    x1, y1, x2, y2 = nums
-    return [x1 * sx, y1 * sy, x2 * sx, y2 * sy]
 
 
 def _build_config(data_dir: Path) -> dict:
@@ -97,7 +81,7 @@ def _refs(row: dict) -> list[tuple[str, str]]:
     """(ref text, box text) of every ``<ref>…</ref><box>…</box>`` in the dialogue, first mention only (a
     DriveLM dialogue names one object many times), numbered in this order in the PNG and the HTML."""
     found = [(m.group(1), m.group(2)) for x in row["messages"] if x["role"] != "system"
-             for m in _REF_BOX_RE.finditer(x["content"])]
+             for m in REF_BOX_RE.finditer(x["content"])]
     return list(dict.fromkeys(found))
 
 
@@ -130,8 +114,9 @@ def render_sample(row: dict, data_dir: Path, cfg: dict) -> np.ndarray:
                     continue
             elif cam is not None and ref_cam != cam:
                 continue
-            xyxy = decode_box(box, cfg.get("box_format", "qwen2-vl"), (w, h), int(cfg.get("min_pixels", 3136)),
-                              int(cfg.get("max_pixels", 200704)))
+            # pixels on the written image: it is both the "original" and the image the processor is fed
+            xyxy = parse_box(box, (w, h), cfg.get("box_format", "qwen2-vl"), fed_size=(w, h),
+                             min_pixels=int(cfg.get("min_pixels", 3136)), max_pixels=int(cfg.get("max_pixels", 200704)))
             if xyxy is not None:
                 _draw(img, xyxy, _RED, f"{n_ref} " + " ".join(words.split()[:4]), 1)
         if img.shape[0] != 448:

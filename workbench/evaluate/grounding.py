@@ -30,13 +30,11 @@ import numpy as np
 from workbench.builders.boxes import (
     QWEN_DEFAULT_MAX_PIXELS,
     QWEN_DEFAULT_MIN_PIXELS,
+    REF_BOX_RE,
     parse_box,
     parse_box_text,
 )
 
-# Tempered: a ref's text never spans another ref tag, a box's never another box tag, so a ref without a box
-# cannot swallow the next ref.
-REF_BOX_RE = re.compile(r"<ref>((?:(?!</?ref>).)*?)</ref>\s*<box>((?:(?!</?box>).)*?)</box>", re.S)
 BOX_RE = re.compile(r"<box>((?:(?!</?box>).)*?)</box>", re.S)
 REF_CAMERA_RE = re.compile(r"\s*In\s+([A-Za-z][A-Za-z0-9_]*)\s*,")
 VIEW_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*): <image>", re.M)
