@@ -240,3 +240,47 @@ def test_reference_in_another_format_is_an_error(mv, tmp_path):
 
     with pytest.raises(LogError, match=r"val\.jsonl:.*000000:messages: the reference answer has \d+ malformed"):
         score_items(items[:1], [""], "qwen2-vl", 3136, 200704, data_file=str(mv / "val.jsonl"))
+
+
+def _unloadable_copy(model_dir: Path, dest: Path, info: dict | None = None) -> Path:
+    """The model folder with weights that cannot load (so a check that passes reaches a load error)."""
+    import shutil
+
+    shutil.copytree(model_dir, dest)
+    (dest / "model.safetensors").write_bytes(b"not safetensors")
+    if info is not None:
+        (dest / "workbench_model.json").write_text(json.dumps(info))
+    return dest
+
+
+def test_model_checks_come_before_the_weights(mv, mf, tiny_qwen25vl_dir, tmp_path):
+    from workbench.errors import ConfigError
+
+    broken = _unloadable_copy(tiny_qwen25vl_dir, tmp_path / "plain")
+    with pytest.raises(ConfigError, match=r"writes box_format 'qwen2.5-vl' \(qwen2.5-vl\), but .*manifest.json has "
+                                          r"'internvl'"):
+        evaluate_vlm(VLMEvalConfig(model=str(broken), data=f"{mf}:val", out=str(tmp_path / "o1")))
+    # a Qwen2.5-VL run trained at other resize bounds than the set's would answer in another pixel frame
+    info = {"recipe": "vlm", "family": "qwen2.5-vl", "min_pixels": 3136, "max_pixels": 12544}
+    trained = _unloadable_copy(tiny_qwen25vl_dir, tmp_path / "trained", info)
+    with pytest.raises(ConfigError, match=r"trained with min_pixels/max_pixels \(3136, 12544\), but .* built with "
+                                          r"\(3136, 200704\)"):
+        evaluate_vlm(VLMEvalConfig(model=str(trained), data=f"{mv}:val", out=str(tmp_path / "o2")))
+    with pytest.raises(Exception, match="safetensors|header|deserializ|load"):  # forced: past the checks
+        evaluate_vlm(VLMEvalConfig(model=str(trained), data=f"{mv}:val", out=str(tmp_path / "o3"),
+                                   processor_pixels="dataset"))
+
+
+def test_resize_bounds_follow_training():
+    from workbench.evaluate.vlm_generate import resize_bounds
+
+    data = (3136, 200704)
+    plain = {"family": "qwen2-vl", "path": "m"}
+    trained = {**plain, "min_pixels": 3136, "max_pixels": 12544}
+    assert resize_bounds("auto", plain, "qwen2-vl", data, "x") == data  # not trained here: the build's
+    assert resize_bounds("auto", trained, "qwen2-vl", data, "x") == (3136, 12544)  # normalised boxes: as trained
+    assert resize_bounds("dataset", trained, "qwen2-vl", data, "x") == data
+    assert resize_bounds("model", trained, "qwen2-vl", data, "x") is None
+    assert resize_bounds("auto", {"family": "internvl", "path": "m"}, "internvl", data, "x") is None
+    same = {**trained, "family": "qwen2.5-vl", "max_pixels": 200704}
+    assert resize_bounds("auto", same, "qwen2.5-vl", data, "x") == data

@@ -144,6 +144,7 @@ def test_recipe_trains_resumes_and_exports(family, assets, tmp_path):
     with safe_open(out / "model.safetensors", "pt") as fh:
         assert not [k for k in fh.keys() if "lora" in k]
     _reload_and_generate(family, out, data)
+    _eval_run_and_export(family, full, out, data, tmp_path)
     if family == "qwen2.5-vl":
         assert [m["step"] for m in read_metrics(full) if "eval_loss" in m] == [2, 4, 6]
         adapter_out = tmp_path / "adapter"  # without --merge: the adapter + processor, loading onto its base
@@ -151,6 +152,46 @@ def test_recipe_trains_resumes_and_exports(family, assets, tmp_path):
         exp = json.loads((adapter_out / "workbench_export.json").read_text())
         assert exp["adapter_only"] and not (adapter_out / "model.safetensors").exists()
         assert exp["smoke"]["max_logit_diff"] < 1e-4 and exp["smoke"]["prompt_id"] == "smoke"
+
+
+RESULT_KEYS = {"n": int, "precision": float, "recall": float, "f1": float, "rouge_l": float, "unparseable_rate": float}
+
+
+def _eval_run_and_export(family: str, run: Path, export: Path, data: Path, tmp_path: Path) -> None:
+    """``eval vlm`` on the run folder and on its merged export: the results.json schema, the processor settings
+    and resize bounds the model was trained with, exactly the image tokens training fed, the same answers."""
+    from workbench.testing.tiny_vlm import TINY_MAX_PIXELS, TINY_MIN_PIXELS
+    from workbench.train import vlm, vlm_data
+
+    results, answers = {}, {}
+    for name, model in (("run", run), ("export", export)):
+        out = tmp_path / f"eval_{name}"
+        assert main(["eval", "vlm", "--model", str(model), "--data", f"{data}:val", "--out", str(out),
+                     "max_examples=2", "batch_size=2", "max_new_tokens=6", "threads=1"]) == 0
+        r = results[name] = json.loads((out / "results.json").read_text())
+        answers[name] = [json.loads(x)["prediction"] for x in (out / "predictions.jsonl").open()]
+        assert all(isinstance(r[k], t) for k, t in RESULT_KEYS.items()) and r["n"] == 2, r
+        assert r["per_camera"] and all(isinstance(v[k], float) for v in r["per_camera"].values()
+                                       for k in ("precision", "recall", "f1"))
+        assert r["family"] == family and r["box_format"] == BOX_FORMAT[family] and r["latency_s_per_sample"] > 0
+        assert (out / "report.md").exists()
+    assert results["run"]["model"] == str(run / "model") and results["export"]["model"] == str(export)
+    _, proc, info = vlm.load_trained(run)
+    assert info["processor_kwargs"] == ({"crop_to_patches": False, "max_patches": 12} if family == "internvl" else {})
+    for r in results.values():
+        assert r["processor_kwargs"] == info["processor_kwargs"]
+        assert r["processor_pixels"] == (None if family == "internvl" else [TINY_MIN_PIXELS, TINY_MAX_PIXELS])
+    # the image tokens generation fed are the ones training counts (InternVL: one tile, not the processor's tiling)
+    fam = vlm_data.family(family)
+    rows = vlm_data.split_rows(vlm_data.load_instruct(str(data), fam), "val", 2)
+    trained = sum(n - fam.image_wrap_tokens for r in rows
+                  for n in vlm_data.image_token_counts(proc, fam, r["images"], info["processor_kwargs"]))
+    assert results["run"]["image_tokens_per_item"] == results["export"]["image_tokens_per_item"] == trained / 2
+    if family == "internvl":
+        tiled = sum(n - fam.image_wrap_tokens for r in rows for n in vlm_data.image_token_counts(
+            proc, fam, r["images"], {}))
+        assert tiled > trained  # what the processor's defaults (tiling) would have fed
+    assert answers["run"] == answers["export"]  # the merged export answers as the run does (greedy)
 
 
 def _reload_and_generate(family: str, out: Path, data: Path) -> None:
