@@ -194,6 +194,25 @@ def _eval_run_and_export(family: str, run: Path, export: Path, data: Path, tmp_p
     assert answers["run"] == answers["export"]  # the merged export answers as the run does (greedy)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("family", ["qwen2-vl", "internvl"])
+def test_overfit_model_answers_with_parseable_grounded_boxes(family, assets, tmp_path):
+    """50 steps on one sample, then ``eval vlm`` on it: the tiny model writes that sample's refs and boxes. For
+    InternVL this needs generation to feed the image as training did (one tile, not the processor's tiling):
+    with the processor's defaults the same run answers garbage."""
+    model_dir, data = assets[family]
+    run, out = tmp_path / "run", tmp_path / "eval"
+    assert main(["train", str(RECIPES / RECIPE[family]), f"model.path={model_dir}", f"data.dataset={data}", *ON_CPU,
+                 f"run.output_dir={run}", "data.max_examples=1", "optim.global_batch_size=1",
+                 "optim.per_device_batch_size=1", "optim.epochs=50", "optim.warmup_steps=0", "optim.schedule=constant",
+                 "optim.lr=0.01", "run.checkpoint_every_steps=1000", "run.log_every_steps=10"]) == 0
+    assert main(["eval", "vlm", "--model", str(run), "--data", f"{data}:train", "--out", str(out), "max_examples=1",
+                 "max_new_tokens=400", "threads=1"]) == 0
+    r = json.loads((out / "results.json").read_text())
+    assert r["unparseable_rate"] == 0.0 and r["objects"]["reference"] > 0, r
+    assert (r["precision"], r["recall"], r["f1"]) == (1.0, 1.0, 1.0) and r["rouge_l"] > 0.5
+
+
 def _reload_and_generate(family: str, out: Path, data: Path) -> None:
     """The merged folder through plain from_pretrained: the family's class + AutoProcessor, one image."""
     import torch
