@@ -7,7 +7,8 @@ import json
 import os
 import sys
 
-HELP = "summarise a log source (auto-detected path or dataset spec); --check validates it"
+HELP = ("summarise a log source (auto-detected path or dataset spec) or an export bundle; --check validates it "
+        "(for a bundle: every file's sha256)")
 TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 
 
@@ -35,6 +36,8 @@ def run(args: argparse.Namespace) -> int:
     if len(given) != 1:
         raise ConfigError("inspect takes one of TARGET, --spec SPEC or --input PATH")
     args.target = given[0]
+    if os.path.isfile(os.path.join(args.target, "manifest.json")) and os.path.isdir(os.path.join(args.target, "llm")):
+        return _inspect_bundle(args)
     cameras = args.cameras.split(",") if args.cameras else None
     res = inspect(args.target, source=args.source, cameras=cameras, check=args.check,
                   decode_images=not args.no_decode, overrides=args.overrides, progress=not args.json)
@@ -49,3 +52,20 @@ def run(args: argparse.Namespace) -> int:
                 print(format_problems(res["problems"]))
             print(f"check: {res['errors']} error(s), {res['warnings']} warning(s)")
     return 1 if args.check and res["errors"] else 0
+
+
+def _inspect_bundle(args: argparse.Namespace) -> int:
+    """An export bundle (``workbench export bundle``): the manifest summary; ``--check`` verifies every hash."""
+    from workbench.errors import ConfigError
+    from workbench.export.bundle import summary_text, verify_bundle
+
+    if args.overrides:
+        raise ConfigError(f"inspect BUNDLE takes no key=value settings, got {args.overrides}")
+    manifest = verify_bundle(args.target, check_hashes=args.check)
+    if args.json:
+        json.dump({k: v for k, v in manifest.items() if k != "files"}, sys.stdout, indent=1, default=str)
+        print()
+    else:
+        print(summary_text(manifest, args.target))
+        print(f"check: {'every file matches its sha256' if args.check else 'sizes, versions and dimensions verified'}")
+    return 0
