@@ -229,6 +229,12 @@ class LLMTeacher:
                     sum(bool(r.meta.get("disagrees")) for r in out), time.monotonic() - t0, self.stats["latency_s_max"])
         return list(out)
 
+    def complete(self, messages: list[dict]) -> tuple[str | None, str | None]:
+        """``(reply text, None)`` or ``(None, error)`` for one chat completion (cache, retries and redaction as
+        above); the closed-loop runner's endpoint client."""
+        reply = self._ask(messages)
+        return reply.content, reply.error
+
     # -- one request -----------------------------------------------------------------------------------
     def _teach_one(self, req: TeachRequest) -> LLMTeachResult:
         expert = req.expert_decision

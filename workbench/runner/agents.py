@@ -1,0 +1,187 @@
+"""The agents one drive compares: each turns an observation into a :class:`StepDecision` with its stage latencies.
+
+Every agent renders D first (so every step log and every reflection queue has it): the memory builder's own
+``frame_request`` — the frame's ground truth through ``runtime.facts.describe_facts``, with the bank's
+description seed and object policy — i.e. exactly the D and ego text the bank's experiences carry. A VLM is
+not used (the results say ``perception: ground_truth_templates``).
+
+The fast agent then embeds the frame (the bundle's encoder), retrieves the top-k memories by cosine similarity
+through the shared :class:`~workbench.runtime.retrieval.Retriever` (scene token, or the text embedding of D),
+and asks the fast system (:mod:`workbench.runner.fast`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from workbench.logs.schema import ego_state_vector
+from workbench.runner.config import AgentConfig
+from workbench.runtime.memory import Experience
+from workbench.runtime.retrieval import Retriever, TextEmbeddingKey, group_of
+from workbench.sim.policies import EXPERT, RandomPolicy
+
+
+@dataclass
+class StepDecision:
+    decision: str  # a meta-action, or EXPERT
+    description: str
+    ego_text: str
+    reasoning: str | None = None
+    retrieved: list[tuple[str, float]] = field(default_factory=list)
+    fallback: str | None = None
+    fallback_detail: str | None = None
+    raw: str | None = None
+    token: np.ndarray | None = None
+    latency_s: dict[str, float] = field(default_factory=dict)
+
+
+class Perception:
+    """D + ego text of a frame, as the memory builder writes them."""
+
+    def __init__(self, memory_config):
+        self.cfg = memory_config
+
+    def __call__(self, frame) -> tuple[str, str]:
+        from workbench.builders.memory.experiences import frame_request
+
+        req, _ = frame_request(frame, frame.token, self.cfg, None)
+        return req.description, req.ego_text
+
+
+class MemoryIndex:
+    """The pool of usable experiences (a decision, outcome ok, no failed teacher) with one retrieval key."""
+
+    def __init__(self, bundle, key: str, include_appended: bool, text_key: TextEmbeddingKey | None = None):
+        from workbench.builders.memory.fewshot import usable
+
+        exps, tokens = bundle.memory(include_appended)
+        keep = [i for i, e in enumerate(exps) if usable(e)]
+        self.experiences = [exps[i] for i in keep]
+        self.key = key
+        self.text_key = text_key
+        if key == "tokens":
+            vecs = tokens[keep] if keep else np.zeros((0, tokens.shape[1]), np.float32)
+        else:
+            vecs = text_key.vectors(self.experiences) if keep else np.zeros((0, 384), np.float32)
+        backend = "faiss" if bundle.index == "faiss" else "exact"
+        self.retriever = Retriever(vecs, [group_of(e) for e in self.experiences], [e.id for e in self.experiences],
+                                   backend=backend)
+
+    def __len__(self) -> int:
+        return len(self.experiences)
+
+    def query(self, token: np.ndarray | None, description: str, k: int) -> list[tuple[Experience, float]]:
+        if k == 0 or not self.experiences:
+            return []
+        q = token[None] if self.key == "tokens" else self.text_key.encode([description])
+        idx, sc = self.retriever.search(q, k)
+        return [(self.experiences[j], float(s)) for j, s in zip(idx[0], sc[0], strict=True) if j >= 0]
+
+
+class Agent:
+    name = "agent"
+    uses_memory = False
+
+    def __init__(self, perception: Perception):
+        self.perception = perception
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def refresh(self) -> None:
+        """Re-read the memory (after reflection appended to it)."""
+
+    @property
+    def bank_size(self) -> int:
+        return 0
+
+    def act(self, obs) -> StepDecision:
+        t0 = time.perf_counter()
+        d, ego = self.perception(obs.frame)
+        out = self._decide(obs, d, ego)
+        out.latency_s["perceive"] = time.perf_counter() - t0 - sum(out.latency_s.values())
+        return out
+
+    def _decide(self, obs, d: str, ego: str) -> StepDecision:
+        raise NotImplementedError
+
+
+class ExpertAgent(Agent):
+    name = "expert"
+
+    def _decide(self, obs, d, ego):
+        return StepDecision(EXPERT, d, ego)
+
+
+class TeacherAgent(Agent):
+    name = "teacher"
+
+    def _decide(self, obs, d, ego):
+        from workbench.runtime.rules import decide_frame
+
+        t0 = time.perf_counter()
+        dec = decide_frame(obs.frame)
+        return StepDecision(dec.action, d, ego, reasoning=dec.reasoning, latency_s={"decide": time.perf_counter() - t0})
+
+
+class RandomAgent(Agent):
+    name = "random"
+
+    def __init__(self, perception: Perception):
+        super().__init__(perception)
+        self.policy = RandomPolicy()
+
+    def reset(self, seed: int) -> None:
+        self.policy.reset(seed)
+
+    def _decide(self, obs, d, ego):
+        return StepDecision(self.policy(0, obs.frame), d, ego)
+
+
+class FastAgent(Agent):
+    """Scene token -> top-k memories -> fast LLM (module docstring)."""
+
+    name = "fast"
+    uses_memory = True
+
+    def __init__(self, perception: Perception, bundle, fast_system, k: int, key: str, include_appended: bool):
+        super().__init__(perception)
+        self.bundle, self.fast, self.k, self.key, self.include_appended = bundle, fast_system, k, key, include_appended
+        self.text_key = TextEmbeddingKey() if key == "text" else None
+        self.index = MemoryIndex(bundle, key, include_appended, self.text_key)
+
+    def refresh(self) -> None:
+        self.index = MemoryIndex(self.bundle, self.key, self.include_appended, self.text_key)
+
+    @property
+    def bank_size(self) -> int:
+        return len(self.index)
+
+    def _decide(self, obs, d, ego):
+        lat = {}
+        t0 = time.perf_counter()
+        token = self.bundle.embedder.embed([obs.image], ego_state_vector(obs.frame))
+        t1 = time.perf_counter()
+        hits = self.index.query(token, d, self.k)
+        t2 = time.perf_counter()
+        query = Experience(id=obs.frame.token, source_ref=None, description=d, ego_text=ego, reasoning="",
+                           decision=None)
+        ans = self.fast.decide(query, [e for e, _ in hits])
+        t3 = time.perf_counter()
+        lat.update(embed=t1 - t0, retrieve=t2 - t1, llm=ans.latency_s, prompt=t3 - t2 - ans.latency_s)
+        return StepDecision(ans.decision, d, ego, reasoning=ans.reasoning,
+                            retrieved=[(e.id, round(s, 5)) for e, s in hits], fallback=ans.fallback,
+                            fallback_detail=ans.detail, raw=ans.raw, token=token, latency_s=lat)
+
+
+def make_agent(cfg: AgentConfig, perception: Perception, bundle=None, fast_system=None, k: int = 3) -> Agent:
+    if cfg.policy == "expert":
+        return ExpertAgent(perception)
+    if cfg.policy == "teacher":
+        return TeacherAgent(perception)
+    if cfg.policy == "random":
+        return RandomAgent(perception)
+    return FastAgent(perception, bundle, fast_system, cfg.k if cfg.k is not None else k, cfg.key, cfg.reflection)

@@ -1,0 +1,103 @@
+"""Settings of ``workbench drive``: the run (``DriveConfig``), the fast LLM's backend (``LLMConfig``) and the
+named driving configurations compared on the same seeds (``PRESETS``).
+
+Configurations (``--configs a,b,...``; default :data:`DEFAULT_CONFIGS`):
+
+=======================  ===============================================================================
+``expert``               highway-env's IDM + MOBIL drives the ego (the simulator's expert)
+``teacher``              the slow system drives directly: the analytic rule table (the paper's config i)
+``random``               uniformly random meta-actions (seeded per episode)
+``fast_k0``              the fast LLM with no memories (k = 0)
+``fast_tokens``          the fast LLM with the top-k memories by scene token (the bundle's encoder), reflection off
+``fast_text``            the same, memories by all-MiniLM-L6-v2 embedding of D (LeapAD's key), reflection off
+``fast_tokens_reflect``  ``fast_tokens`` with reflection on: each accident's corrected experiences are appended
+                         durably to the bank and retrieved from the next decision on
+=======================  ===============================================================================
+
+Reflection-off configurations retrieve from the exported bank only; reflection-on ones also from every
+experience appended to the bundle's log (``BUNDLE/memory/appended.jsonl``, or ``memory_log``), earlier runs'
+included — continual learning across runs. Point ``memory_log`` at a fresh file for an experiment that starts
+from the exported bank.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from workbench.errors import ConfigError
+from workbench.sim import SCENARIOS
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    policy: str  # expert | teacher | random | fast
+    k: int | None = None  # memories per decision (None: the bundle's k)
+    key: str = "tokens"  # tokens | text
+    reflection: bool = False
+
+
+PRESETS: dict[str, AgentConfig] = {
+    "expert": AgentConfig("expert"),
+    "teacher": AgentConfig("teacher"),
+    "random": AgentConfig("random"),
+    "fast_k0": AgentConfig("fast", k=0),
+    "fast_tokens": AgentConfig("fast"),
+    "fast_text": AgentConfig("fast", key="text"),
+    "fast_tokens_reflect": AgentConfig("fast", reflection=True),
+}
+DEFAULT_CONFIGS = list(PRESETS)
+
+
+@dataclass
+class LLMConfig:
+    """How the fast system's LLM is asked (seconds)."""
+
+    backend: Literal["inprocess", "endpoint"] = "inprocess"
+    base_url: str = "http://127.0.0.1:8000/v1"  # endpoint: the server's OpenAI-compatible root
+    model: str = "fast-llm"  # endpoint: the served model's name
+    api_key_env: str = ""  # endpoint: NAME of the env var holding the key
+    max_new_tokens: int = 160
+    # The decision deadline. Simulated time stands still while the model thinks, so this bounds wall-clock
+    # latency, not the 0.5 s sim period: 2 CPU cores need seconds per answer for the CPU recipe's model.
+    deadline_s: float = 10.0
+    threads: int = 1  # torch threads for in-process generation (0: torch's default)
+
+    def validate(self) -> None:
+        if self.deadline_s <= 0 or self.max_new_tokens < 1:
+            raise ConfigError("llm.deadline_s must be > 0 and llm.max_new_tokens >= 1")
+
+
+@dataclass
+class DriveConfig:
+    bundle: str = ""
+    out: str = ""
+    scenarios: list[str] = field(default_factory=lambda: ["highway"])  # cycled over the episodes
+    episodes: int = 4  # per configuration, the same seeds for every configuration
+    seed: int = 0  # base seed; episode i has seed episode_seed(seed, i) (as `workbench collect`)
+    steps: int = 40  # decision steps (2 Hz) per episode at most
+    configs: list[str] = field(default_factory=lambda: list(DEFAULT_CONFIGS))
+    k: int | None = None  # memories per decision for the fast configs (None: the bundle's retrieval.k)
+    memory_log: str | None = None  # where appended experiences go (None: BUNDLE/memory/appended.jsonl)
+    check_hashes: bool = True  # verify every bundle file's sha256 at load (sizes are always checked)
+    queue_m: int = 10  # reflection queue: the last m frames ...
+    queue_hz: float = 1.0  # ... at this rate
+    plots: bool = True
+    llm: LLMConfig = field(default_factory=LLMConfig)
+
+    def validate(self) -> None:
+        if not self.bundle or not self.out:
+            raise ConfigError("drive needs --bundle BUNDLE and --out RUN")
+        bad = [s for s in self.scenarios if s not in SCENARIOS]
+        if bad or not self.scenarios:
+            raise ConfigError(f"scenario(s) {bad or self.scenarios} not in {SCENARIOS}")
+        unknown = [c for c in self.configs if c not in PRESETS]
+        if unknown or not self.configs:
+            raise ConfigError(f"unknown configuration(s) {unknown or self.configs}; known: {list(PRESETS)}")
+        if len(set(self.configs)) != len(self.configs):
+            raise ConfigError(f"configs repeat a name: {self.configs}")
+        if self.episodes < 1 or self.steps < 1 or self.queue_m < 1 or self.queue_hz <= 0:
+            raise ConfigError("episodes, steps and queue_m must be >= 1 and queue_hz > 0")
+        if self.k is not None and self.k < 0:
+            raise ConfigError(f"k must be >= 0, got {self.k}")
+        self.llm.validate()

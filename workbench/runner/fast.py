@@ -1,0 +1,126 @@
+"""The fast system in the loop: the bundle's LLM, in-process or behind an OpenAI-compatible endpoint, asked with
+exactly the few-shot prompt of its SFT data, answering ``## Reasoning … ## Decision X``.
+
+The prompt is built by the memory builder's own ``fewshot.sft_example`` (system prompt, retrieved experiences,
+current D + ego state) minus its answer turn (``train.sft_data.prompt_messages``), and rendered in-process with
+the tokenizer's chat template by ``sft_data.render_prompt`` — the text the model was trained on and the one
+``workbench eval llm`` scores. An endpoint gets the same messages and applies its own template.
+
+Any failure becomes the **fallback** action (``DC``: slow down, the safe choice in every scene of the rule
+table but a stop) with its reason counted: an error or no reply (``error``), an answer the shared parser rejects
+— unparseable, out of vocabulary, ambiguous (``unparseable``) — or a reply later than ``deadline_s``
+(``deadline``; in-process generation is also cut at that time by ``generate(max_time=...)``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+from workbench.runtime.memory import Experience
+from workbench.runtime.prompts import parse_answer
+
+FALLBACK_ACTION = "DC"
+
+
+class ChatClient(Protocol):
+    name: str
+
+    def complete(self, messages: list[dict]) -> tuple[str | None, str | None]: ...
+
+
+def prompt_messages(query: Experience, exemplars: list[Experience]) -> list[dict]:
+    """The SFT example's messages without the answer: the memory builder's rendering, not a copy of it."""
+    from workbench.builders.memory.fewshot import sft_example
+    from workbench.train.sft_data import prompt_messages as without_answer
+
+    return without_answer(sft_example(query, exemplars))
+
+
+class InProcessLLM:
+    """transformers ``generate`` (greedy, the export's generation config) with the chat template."""
+
+    name = "inprocess"
+
+    def __init__(self, model_dir: str | Path, max_new_tokens: int = 160, max_time_s: float | None = None,
+                 threads: int = 0):
+        import torch
+        from transformers import AutoModelForCausalLM, AutoTokenizer, GenerationConfig
+
+        if threads:
+            torch.set_num_threads(threads)
+        self.tok = AutoTokenizer.from_pretrained(model_dir, local_files_only=True)
+        self.model = AutoModelForCausalLM.from_pretrained(model_dir, local_files_only=True, dtype="auto").eval()
+        self.gen = GenerationConfig.from_pretrained(model_dir)
+        self.gen.max_new_tokens = max_new_tokens
+        self.gen.max_time = max_time_s  # generation stops at the deadline (the answer is then late or cut)
+        self.last_tokens = 0
+
+    def complete(self, messages: list[dict]) -> tuple[str | None, str | None]:
+        import torch
+
+        from workbench.train.sft_data import render_prompt
+
+        enc = self.tok(render_prompt(self.tok, messages), return_tensors="pt", add_special_tokens=False)
+        with torch.inference_mode():
+            ids = self.model.generate(**enc, generation_config=self.gen)
+        new = ids[0, enc["input_ids"].shape[1]:]
+        self.last_tokens = int(len(new))
+        return self.tok.decode(new, skip_special_tokens=True), None
+
+
+class EndpointLLM:
+    """Any OpenAI-compatible chat-completions server (vLLM, ...), through the memory builder's HTTP client
+    (``LLMTeacher``: no retries here — a late answer is a missed deadline, not something to wait for)."""
+
+    name = "endpoint"
+
+    def __init__(self, base_url: str, model: str, timeout_s: float, max_tokens: int = 160, api_key_env: str = ""):
+        from workbench.builders.memory.teacher_llm import LLMTeacher, LLMTeacherConfig
+
+        self.client = LLMTeacher(LLMTeacherConfig(base_url=base_url, model=model, timeout_s=timeout_s, max_retries=0,
+                                                  max_tokens=max_tokens, api_key_env=api_key_env))
+
+    def complete(self, messages: list[dict]) -> tuple[str | None, str | None]:
+        return self.client.complete(messages)
+
+
+@dataclass
+class FastAnswer:
+    decision: str
+    reasoning: str
+    raw: str | None
+    fallback: str | None  # None | "error" | "unparseable" | "deadline"
+    detail: str | None
+    latency_s: float
+
+
+class FastSystem:
+    def __init__(self, client: ChatClient, deadline_s: float, fallback_action: str = FALLBACK_ACTION):
+        self.client = client
+        self.deadline_s = deadline_s
+        self.fallback_action = fallback_action
+
+    def decide(self, query: Experience, exemplars: list[Experience]) -> FastAnswer:
+        """Never raises for a bad model or endpoint: every failure is a counted fallback (module docstring)."""
+        messages = prompt_messages(query, exemplars)
+        t0 = time.perf_counter()
+        try:
+            raw, err = self.client.complete(messages)
+        except Exception as e:  # a broken model or client must not end the episode
+            raw, err = None, f"{type(e).__name__}: {e}"
+        dt = time.perf_counter() - t0
+        if raw is None:
+            return self._fallback("error", err or "no reply", None, dt)
+        if dt > self.deadline_s:
+            return self._fallback("deadline", f"answered after {dt:.2f} s (deadline {self.deadline_s:g} s)", raw, dt)
+        parsed = parse_answer(raw)
+        if not parsed.ok:
+            return self._fallback("unparseable", parsed.error, raw, dt)
+        return FastAnswer(parsed.decision, parsed.reasoning, raw, None, None, dt)
+
+    def _fallback(self, kind: str, detail: str | None, raw: str | None, dt: float) -> FastAnswer:
+        return FastAnswer(self.fallback_action, f"Fallback ({kind}: {detail}); I slow down, the safe action.",
+                          raw, kind, detail, dt)

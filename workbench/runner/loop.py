@@ -1,0 +1,175 @@
+"""``workbench drive``: the closed loop at 2 Hz of simulated time, every configuration on the same seeds.
+
+Per step: D (ground truth through the bank's templates) -> scene token (the bundle's encoder) -> top-k memories
+(shared Retriever) -> fast LLM -> meta-action -> control. Control is highway-env's own meta-action controller
+(``sim.ego.EgoVehicle``: AC/DC move the target speed by 5 m/s, LCL/LCR pick the neighbouring lane, STOP targets
+0; steering and speed P-controllers, acceleration bounded to [-6, +3] m/s²), the default because it is the
+controller the bank's teacher episodes were recorded with, so a decision means in the loop what it meant in
+the training data. (The paper's PID gains are not implemented: see the README.)
+
+The last ``queue_m`` frames at ``queue_hz`` with their D / R / S are kept; on a collision the analytic slow
+system reflects on them (:mod:`workbench.runner.reflect`) for configurations with reflection on.
+
+Outputs in ``RUN/``: ``config.yaml``; ``episodes.jsonl`` (one durable line per finished episode, so a killed
+run restarted with the same arguments redoes only unfinished episodes); ``steps/<config>/<episode>.jsonl``
+(per-step log); ``results.json``, ``report.md`` and the figures (:mod:`workbench.runner.report`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+from workbench.config import check, load_yaml, save_config, to_dict
+from workbench.errors import ConfigError
+from workbench.fileio import write_jsonl_atomic
+from workbench.runner.agents import Agent, Perception, make_agent
+from workbench.runner.config import PRESETS, DriveConfig
+from workbench.runner.durable import DurableLog
+from workbench.runner.reflect import FrameQueue, reflect
+from workbench.sim.policies import EXPERT
+
+log = logging.getLogger(__name__)
+
+
+def plan(cfg: DriveConfig) -> list[dict]:
+    from workbench.sim.recorder import episode_seed
+
+    return [{"index": i, "seed": episode_seed(cfg.seed, i), "scenario": cfg.scenarios[i % len(cfg.scenarios)]}
+            for i in range(cfg.episodes)]
+
+
+def make_fast_system(cfg: DriveConfig, bundle):
+    from workbench.runner.fast import EndpointLLM, FastSystem, InProcessLLM
+
+    c = cfg.llm
+    if c.backend == "endpoint":
+        client = EndpointLLM(c.base_url, c.model, c.deadline_s, c.max_new_tokens, c.api_key_env)
+    else:
+        client = InProcessLLM(bundle.llm_dir, c.max_new_tokens, c.deadline_s, c.threads)
+    return FastSystem(client, c.deadline_s)
+
+
+def _step_row(i: int, frame, out, ev, dt_sim: float) -> dict:
+    lat = {k: round(v * 1000, 3) for k, v in {**out.latency_s, "simulate": dt_sim}.items()}
+    return {"step": i, "frame": frame.token, "t_s": frame.timestamp_us / 1e6, "speed_mps": round(frame.ego.speed, 3),
+            "description": out.description, "retrieved": [{"id": a, "similarity": s} for a, s in out.retrieved],
+            "decision": out.decision, "reasoning": out.reasoning, "fallback": out.fallback,
+            "fallback_detail": out.fallback_detail, "executed_label": ev.meta_action, "latency_ms": lat,
+            "collision": ev.collision, "off_road": ev.off_road}
+
+
+def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, episode_id: str, bundle=None,
+                reflect_on: bool = False, memory_config=None) -> tuple[dict, list[dict]]:
+    """One episode: (its result row, its step rows)."""
+    obs = env.reset(task["seed"], episode_id=episode_id)
+    agent.reset(task["seed"])
+    queue = FrameQueue(cfg.queue_m, cfg.queue_hz, env.config.policy_hz)
+    bank_size = agent.bank_size
+    rows, speeds, fallbacks = [], [], {}
+    ev, t_start = None, time.perf_counter()
+    for i in range(cfg.steps):
+        out = agent.act(obs)
+        frame = obs.frame
+        queue.push(frame, obs.image, ev_label(out.decision), out.reasoning, out.description)
+        t0 = time.perf_counter()
+        obs, ev = env.step(out.decision)
+        dt_sim = time.perf_counter() - t0
+        rows.append(_step_row(i, frame, out, ev, dt_sim))
+        speeds.append(frame.ego.speed)
+        if out.fallback:
+            fallbacks[out.fallback] = fallbacks.get(out.fallback, 0) + 1
+        if ev.done:
+            break
+    accident = bool(ev.collision or ev.off_road)
+    refl = None
+    if accident:
+        queue.push(obs.frame, obs.image, "IDLE", None, "")
+        if reflect_on and bundle is not None:
+            refl = reflect(bundle, queue, episode_id, task["scenario"], memory_config, cfg.queue_m, cfg.queue_hz,
+                           {"config": name, "episode_id": episode_id, "seed": task["seed"]})
+            if refl["appended"]:
+                agent.refresh()
+    period_s = 1.0 / env.config.policy_hz
+    steps = len(rows)
+    lat_keys = sorted({k for r in rows for k in r["latency_ms"]})
+    result = {"key": f"{name}/{task['index']}", "config": name, "index": task["index"], "seed": task["seed"],
+              "scenario": task["scenario"], "episode_id": episode_id, "end": ev.reason if ev else "",
+              "success": not accident and (ev is None or ev.reason in ("max_steps", "road_end", "")),
+              "collisions": int(bool(ev and ev.collision)), "off_road": bool(ev and ev.off_road), "steps": steps,
+              "distance_m": round(sum(speeds) * period_s, 2),
+              "mean_speed_mps": round(sum(speeds) / steps, 3) if steps else 0.0,
+              "fallbacks": sum(fallbacks.values()), "fallback_kinds": fallbacks, "bank_size": bank_size,
+              "reflection": refl, "wall_s": round(time.perf_counter() - t_start, 3),
+              "latency_ms": {k: round(sum(r["latency_ms"].get(k, 0.0) for r in rows) / steps, 3) for k in lat_keys}}
+    return result, rows
+
+
+def ev_label(decision: str) -> str:
+    """The S a queued frame carries: the commanded meta-action (the expert's interval is labelled later)."""
+    return "IDLE" if decision == EXPERT else decision
+
+
+def _check_resume(out: Path, cfg: DriveConfig) -> None:
+    path = out / "config.yaml"
+    if not path.exists():
+        return
+    old, new = load_yaml(path), to_dict(cfg)
+    skip = {"episodes", "configs", "plots"}  # growing a run is a resume
+    diff = sorted(k for k in set(old) | set(new) if k not in skip and old.get(k) != new.get(k))
+    if diff:
+        raise ConfigError(f"{path}: {out} holds a drive with different settings ({', '.join(diff)}); use another --out")
+
+
+def drive(cfg: DriveConfig, progress: bool = True) -> dict:
+    """Run every configuration of ``cfg`` (module docstring); returns the results (also in RUN/results.json)."""
+    from tqdm import tqdm
+
+    from workbench.runner.bundle import load_bundle
+    from workbench.runner.report import write_results
+    from workbench.sim.env import ClosedLoopEnv
+    from workbench.sim.highway import SimConfig
+
+    check(cfg)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_resume(out, cfg)
+    save_config(cfg, out / "config.yaml")
+    bundle = load_bundle(cfg.bundle, memory_log=cfg.memory_log, check_hashes=cfg.check_hashes)
+    mem_cfg = bundle.memory_config()
+    perception = Perception(mem_cfg)
+    k = cfg.k if cfg.k is not None else bundle.k
+    tasks = plan(cfg)
+    envs: dict[str, ClosedLoopEnv] = {}
+    fast = None
+    try:
+        with DurableLog(out / "episodes.jsonl", key_field="key") as done:
+            todo = [(n, t) for n in cfg.configs for t in tasks if f"{n}/{t['index']}" not in done.keys]
+            bar = tqdm(total=len(todo), desc="drive", unit="ep", disable=not progress)
+            for name in cfg.configs:
+                preset = PRESETS[name]
+                if not any(n == name for n, _ in todo):
+                    continue
+                if preset.policy == "fast" and fast is None:
+                    fast = make_fast_system(cfg, bundle)
+                agent = make_agent(preset, perception, bundle, fast, k)
+                for task in tasks:
+                    if f"{name}/{task['index']}" in done.keys:
+                        continue
+                    sc = task["scenario"]
+                    env = envs.get(sc) or envs.setdefault(sc, ClosedLoopEnv(config=SimConfig(scenario=sc,
+                                                                                             steps=cfg.steps)))
+                    episode_id = f"{out.name}.{name}.{task['index']:04d}"
+                    res, rows = run_episode(env, agent, task, cfg, name, episode_id, bundle, preset.reflection,
+                                            mem_cfg)
+                    write_jsonl_atomic(out / "steps" / name / f"{task['index']:04d}.jsonl", rows)
+                    done.append(res)  # last: the episode counts as finished once its steps are on disk
+                    bar.update(1)
+            bar.close()
+            records = list(done.records)
+    finally:
+        for env in envs.values():
+            env.close()
+        bundle.close()
+    return write_results(out, cfg, records, bundle.manifest)

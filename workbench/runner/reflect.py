@@ -1,0 +1,66 @@
+"""Reflection in the loop: on an accident, the slow system reads the queue of the last m frames (1 Hz, each with
+its D / R / S) and writes corrected experiences, which are embedded with the bundle's encoder and appended
+durably to the bundle's bank, so the next decision can retrieve them.
+
+The slow system is the analytic one of the memory builder (``builders.memory.reflection.reflect_episode``,
+reused as is: the queue at ``hz``, the collision object, the physics-checked avoiding action, R_n citing only
+what D states). The frames handed to it carry the agent's own D / R / S in ``extras`` (``description``,
+``reasoning``, ``decision``) — exactly the contract that builder reads from closed-loop logs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+
+import numpy as np
+
+from workbench.logs.schema import Episode, ego_state_vector
+from workbench.runtime.memory import Experience
+
+DATASET = "drive"  # the first part of every appended experience's id
+
+
+class FrameQueue:
+    """The last ``m / hz`` seconds of frames (+ their images) at the policy rate: what reflection reads."""
+
+    def __init__(self, m: int, hz: float, policy_hz: float):
+        self.frames: deque = deque(maxlen=int(round(m / hz * policy_hz)) + 2)
+
+    def push(self, frame, image: np.ndarray, decision: str, reasoning: str | None, description: str) -> None:
+        frame.extras.update(description=description, decision=decision,
+                            reasoning=reasoning or f"No reasoning: the policy chose {decision}.")
+        self.frames.append((frame, image))
+
+    def clear(self) -> None:
+        self.frames.clear()
+
+
+def reflect(bundle, queue: FrameQueue, episode_id: str, scenario: str, memory_config, m: int, hz: float,
+            written_by: dict) -> dict:
+    """Reflect on the accident at the end of ``queue``; returns counts and the appended ids."""
+    from workbench.builders.memory.reflection import reflect_episode
+    from workbench.builders.memory.teachers import get_teacher
+
+    frames = [f for f, _ in queue.frames]
+    images = {f.index: im for f, im in queue.frames}
+    if not frames or not frames[-1].crashed:
+        return {"accident": False, "corrected": 0, "appended": 0, "ids": []}
+    cfg = dataclasses.replace(memory_config, reflection=dataclasses.replace(memory_config.reflection, enabled=True,
+                                                                             m=m, hz=hz))
+    ep = Episode(episode_id=episode_id, source="highway", map_name=scenario, frame_rate_hz=2.0, frames=frames)
+    rows = reflect_episode(ep, DATASET, "train", cfg, {}, get_teacher("analytic", cfg.analytic))
+    corrected = [Experience.from_dict({k: v for k, v in r.items() if k != "kind"}) for r in rows
+                 if r.get("kind") == "corrected"]
+    appended = []
+    if corrected:
+        views = [[images[e.source_ref.frame_index]] for e in corrected]
+        ego = np.stack([ego_state_vector(next(f for f in frames if f.index == e.source_ref.frame_index))
+                        for e in corrected])
+        tokens = bundle.embedder.embed_many(views, ego)
+        for e, tok in zip(corrected, tokens, strict=True):
+            if bundle.append(e, tok, written_by):
+                appended.append(e.id)
+    prompt = next((r for r in rows if r.get("kind", "prompt") == "prompt"), {})
+    return {"accident": True, "corrected": len(corrected), "appended": len(appended), "ids": appended,
+            "queue": len(prompt.get("queue", [])), "reference": prompt.get("reference", "")[:400]}

@@ -1,0 +1,128 @@
+"""The drive's results: ``results.json`` (schema in ``workbench/builders/FORMATS.md``), ``report.md`` and two
+figures — the continual-learning curve (running success rate and cumulative collisions against the episode
+index, and success against the bank size, every configuration on the same seeds) and the mean latency of
+each stage per configuration."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from workbench.fileio import write_json_atomic, write_text_atomic
+
+STAGES = ("perceive", "embed", "retrieve", "prompt", "llm", "decide", "simulate")
+
+
+def summarize(records: list[dict], names: list[str]) -> dict:
+    out = {}
+    for name in names:
+        eps = sorted((r for r in records if r["config"] == name), key=lambda r: r["index"])
+        if not eps:
+            continue
+        n, steps = len(eps), sum(r["steps"] for r in eps)
+        half = n // 2
+        first, second = eps[:half], eps[half:]
+        lat = {}
+        for st in sorted({k for r in eps for k in r["latency_ms"]}):  # step-weighted mean over the episodes
+            lat[st] = round(sum(r["latency_ms"].get(st, 0.0) * r["steps"] for r in eps) / max(steps, 1), 3)
+        out[name] = {
+            "episodes": n, "success_rate": round(sum(r["success"] for r in eps) / n, 4),
+            "collisions": sum(r["collisions"] for r in eps), "off_road": sum(bool(r["off_road"]) for r in eps),
+            "mean_steps": round(steps / n, 3), "mean_speed_mps": round(sum(r["mean_speed_mps"] for r in eps) / n, 3),
+            "mean_distance_m": round(sum(r["distance_m"] for r in eps) / n, 2),
+            "fallback_rate": round(sum(r["fallbacks"] for r in eps) / max(steps, 1), 4),
+            "success_rate_first_half": round(sum(r["success"] for r in first) / len(first), 4) if first else None,
+            "success_rate_second_half": round(sum(r["success"] for r in second) / len(second), 4),
+            "appended_experiences": sum((r.get("reflection") or {}).get("appended", 0) for r in eps),
+            "ends": _count(r["end"] for r in eps), "latency_ms": lat}
+    return out
+
+
+def _count(xs) -> dict:
+    d: dict = {}
+    for x in xs:
+        d[x] = d.get(x, 0) + 1
+    return d
+
+
+def write_results(out: Path, cfg, records: list[dict], manifest: dict) -> dict:
+    order = {n: i for i, n in enumerate(cfg.configs)}
+    eps = sorted((r for r in records if r["config"] in order), key=lambda r: (order[r["config"]], r["index"]))
+    results = {"configs": summarize(eps, list(cfg.configs)), "episodes": eps,
+               "seeds": sorted({r["seed"] for r in eps}), "scenarios": list(cfg.scenarios), "steps_max": cfg.steps,
+               "perception": manifest.get("perception", "ground_truth_templates"),
+               "control": "highway-env meta-action controller (sim.ego.EgoVehicle)",
+               "bundle": str(cfg.bundle), "prompt_version": manifest["prompt"]["version"],
+               "llm_backend": cfg.llm.backend, "k": cfg.k if cfg.k is not None else manifest["retrieval"]["k"]}
+    figures = plot(out, results) if cfg.plots else {}
+    results["figures"] = figures
+    write_json_atomic(out / "results.json", results)
+    write_text_atomic(out / "report.md", render_report(results))
+    return results
+
+
+def render_report(r: dict) -> str:
+    lines = ["# Closed-loop drive", "",
+             f"{len(r['seeds'])} seed(s) per configuration, the same for every one; scenarios {r['scenarios']}; at "
+             f"most {r['steps_max']} decisions at 2 Hz. Perception: {r['perception']}. Control: {r['control']}. "
+             f"Fast LLM: {r['llm_backend']}, k = {r['k']}, prompt {r['prompt_version']}.", "",
+             "| config | episodes | success | collisions | off-road | mean steps | mean speed (m/s) | fallback rate "
+             "| success 1st / 2nd half | appended |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, c in r["configs"].items():
+        halves = f"{c['success_rate_first_half']} / {c['success_rate_second_half']}"
+        lines.append(f"| {name} | {c['episodes']} | {c['success_rate']:.3f} | {c['collisions']} | {c['off_road']} | "
+                     f"{c['mean_steps']:.1f} | {c['mean_speed_mps']:.2f} | {c['fallback_rate']:.3f} | {halves} | "
+                     f"{c['appended_experiences']} |")
+    lines += ["", "Success: the episode reached its step limit or the end of the road without a collision or leaving "
+              "the road (a deadlock, standing still with nothing to wait for, is not a success).", "",
+              "## Latency per stage (ms per step, mean)", "", "| config | " + " | ".join(STAGES) + " |",
+              "|---|" + "---|" * len(STAGES)]
+    for name, c in r["configs"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{c['latency_ms'].get(s, 0.0):.2f}" for s in STAGES) + " |")
+    if r.get("figures"):
+        lines += ["", "## Figures", ""] + [f"![{k}]({v})" for k, v in r["figures"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def plot(out: Path, r: dict) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs = {}
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    for name in r["configs"]:
+        eps = [e for e in r["episodes"] if e["config"] == name]
+        x = [e["index"] for e in eps]
+        succ = [sum(e["success"] for e in eps[:i + 1]) / (i + 1) for i in range(len(eps))]
+        coll = [sum(e["collisions"] for e in eps[:i + 1]) for i in range(len(eps))]
+        ax[0].plot(x, succ, marker=".", label=name)
+        ax[1].plot(x, coll, marker=".", label=name)
+        if any(e["bank_size"] for e in eps):
+            ax[2].plot([e["bank_size"] for e in eps], succ, marker=".", label=name)
+    ax[0].set(xlabel="episode index (same seeds for every config)", ylabel="running success rate", ylim=(-0.05, 1.05))
+    ax[1].set(xlabel="episode index", ylabel="cumulative collisions")
+    ax[2].set(xlabel="memory size at episode start (records)", ylabel="running success rate", ylim=(-0.05, 1.05))
+    for a in ax:
+        a.grid(alpha=0.3)
+    ax[0].legend(fontsize=8)
+    fig.suptitle("Continual learning: reflection on vs off against the baselines")
+    fig.tight_layout()
+    fig.savefig(out / "continual_learning.png", dpi=110)
+    plt.close(fig)
+    figs["continual_learning"] = "continual_learning.png"
+    fig, ax = plt.subplots(figsize=(8, 4))
+    names = list(r["configs"])
+    bottom = [0.0] * len(names)
+    for st in STAGES:
+        vals = [r["configs"][n]["latency_ms"].get(st, 0.0) for n in names]
+        ax.bar(names, vals, bottom=bottom, label=st)
+        bottom = [b + v for b, v in zip(bottom, vals, strict=True)]
+    ax.set(ylabel="ms per step (mean)", title="Latency per stage")
+    ax.legend(fontsize=8)
+    plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
+    fig.tight_layout()
+    fig.savefig(out / "latency.png", dpi=110)
+    plt.close(fig)
+    figs["latency"] = "latency.png"
+    return figs
