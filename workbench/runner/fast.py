@@ -112,8 +112,8 @@ class FastSystem:
         except Exception as e:  # a broken model or client must not end the episode
             raw, err = None, f"{type(e).__name__}: {e}"
         dt = time.perf_counter() - t0
-        if raw is None:
-            return self._fallback("error", err or "no reply", None, dt)
+        if raw is None:  # a socket timeout at the deadline is a missed deadline, anything else an error
+            return self._fallback("deadline" if dt >= self.deadline_s else "error", err or "no reply", None, dt)
         if dt > self.deadline_s:
             return self._fallback("deadline", f"answered after {dt:.2f} s (deadline {self.deadline_s:g} s)", raw, dt)
         parsed = parse_answer(raw)

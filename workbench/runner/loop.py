@@ -70,6 +70,7 @@ def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, epis
     rows, speeds, fallbacks = [], [], {}
     ev, t_start = None, time.perf_counter()
     for i in range(cfg.steps):
+        t_step = time.perf_counter()
         out = agent.act(obs)
         frame = obs.frame
         queue.push(frame, obs.image, ev_label(out.decision), out.reasoning, out.description)
@@ -80,6 +81,9 @@ def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, epis
         speeds.append(frame.ego.speed)
         if out.fallback:
             fallbacks[out.fallback] = fallbacks.get(out.fallback, 0) + 1
+        # The runner's own cost: the step's wall time less the encoder, the LLM and the simulator.
+        models_s = dt_sim + out.latency_s.get("embed", 0.0) + out.latency_s.get("llm", 0.0)
+        rows[-1]["latency_ms"]["overhead"] = round((time.perf_counter() - t_step - models_s) * 1000, 3)
         if ev.done:
             break
     accident = bool(ev.collision or ev.off_road)
