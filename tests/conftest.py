@@ -110,3 +110,12 @@ def tiny_vit_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny_vit")
     build_tiny_vit(out)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle_parts(tmp_path_factory):
+    """``(bundle folder, {sim, memory, contrastive, encoder, llm})``: a real export bundle of tiny parts
+    (:mod:`workbench.testing.tiny_bundle`). Tests that change a bundle copy it first."""
+    from workbench.testing.tiny_bundle import build_tiny_bundle
+
+    return build_tiny_bundle(tmp_path_factory.mktemp("tiny_bundle"))

@@ -1,0 +1,113 @@
+"""workbench export bundle: contents, recomputed tokens, inspect, and every refusal (hash, size, missing file or
+part, dimension, prompt version)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from workbench.cli import main
+from workbench.export.bundle import MANIFEST, BundleError, _file_table, verify_bundle
+
+
+@pytest.fixture
+def bundle_copy(tiny_bundle_parts, tmp_path):
+    bundle, _ = tiny_bundle_parts
+    dst = tmp_path / "b"
+    shutil.copytree(bundle, dst)
+    return dst
+
+
+def _rewrite_manifest(root, **changes):
+    m = json.loads((root / MANIFEST).read_text())
+    for k, v in changes.items():
+        m[k] = v
+    m["files"] = _file_table(root)  # the files as they are now: only the check under test can fail
+    (root / MANIFEST).write_text(json.dumps(m))
+
+
+def test_bundle_contents_and_tokens(tiny_bundle_parts, tmp_path, capsys):
+    from workbench.evaluate.embed import write_bank_tokens
+    from workbench.runtime.prompts import PROMPT_VERSION, system_prompt
+
+    bundle, parts = tiny_bundle_parts
+    m = verify_bundle(bundle)
+    assert m["schema_version"] == 1 and m["prompt"]["version"] == PROMPT_VERSION
+    assert m["prompt"]["system_prompt"] == system_prompt()
+    assert m["retrieval"] == {"k": 3, "metric": "cosine", "index": "exact", "key": "tokens", "token_dim": 64}
+    assert m["meta_actions"] == ["AC", "DC", "LCL", "LCR", "IDLE", "STOP"] and len(m["ego_state_layout"]) == 9
+    assert m["parts"]["encoder"]["train_config"]["recipe"] == "scene_encoder"
+    assert m["parts"]["llm"]["train_config"]["recipe"] == "fast_llm"
+    assert m["parts"]["memory"]["build_config"]["memory"]["teacher"] == "analytic"
+    for rel in ("encoder/encoder.safetensors", "memory/bank.jsonl", "memory/tokens.npy", "llm/model.safetensors",
+                "llm/tokenizer.json"):
+        assert rel in m["files"] and len(m["files"][rel]["sha256"]) == 64
+    # The bank's tokens are this encoder's embedding of each record's logged frame.
+    info = write_bank_tokens(parts["memory"], parts["encoder"], tmp_path / "t.npy")
+    assert info["rows"] == m["parts"]["memory"]["records"] == len(np.load(bundle / "memory" / "tokens.npy"))
+    np.testing.assert_allclose(np.load(bundle / "memory" / "tokens.npy"), np.load(tmp_path / "t.npy"), atol=1e-5)
+    assert main(["inspect", str(bundle), "--check"]) == 0
+    out = capsys.readouterr().out
+    assert "retrieval   k=3 metric=cosine index=exact" in out and "every file matches its sha256" in out
+
+
+def test_export_refuses_a_non_empty_folder(tiny_bundle_parts, tmp_path, capsys):
+    _, parts = tiny_bundle_parts
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "keep.txt").write_text("mine")
+    rc = main(["export", "bundle", "--encoder", str(parts["encoder"]), "--memory", str(parts["memory"]), "--llm",
+               str(parts["llm"]), "--out", str(tmp_path / "x")])
+    assert rc == 2 and "not empty" in capsys.readouterr().err
+    assert (tmp_path / "x" / "keep.txt").read_text() == "mine"
+
+
+def test_modified_file_is_refused(bundle_copy):
+    p = bundle_copy / "encoder" / "encoder.safetensors"
+    data = bytearray(p.read_bytes())
+    data[-1] ^= 0xFF  # same size, different content
+    p.write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="part encoder: file encoder/encoder.safetensors was modified"):
+        verify_bundle(bundle_copy)
+    verify_bundle(bundle_copy, check_hashes=False)  # sizes alone do not see it; hashes do
+
+
+def test_truncated_and_missing_files_are_refused(bundle_copy, capsys):
+    p = bundle_copy / "llm" / "model.safetensors"
+    original = p.read_bytes()
+    p.write_bytes(original[:100])
+    with pytest.raises(BundleError, match="part llm: file llm/model.safetensors is truncated"):
+        verify_bundle(bundle_copy)
+    p.write_bytes(original)
+    (bundle_copy / "memory" / "stats.json").unlink()
+    with pytest.raises(BundleError, match="part memory: file memory/stats.json is missing"):
+        verify_bundle(bundle_copy, check_hashes=False)
+    assert main(["inspect", str(bundle_copy)]) == 2
+    assert "memory/stats.json is missing" in capsys.readouterr().err
+
+
+def test_dimension_mismatch_is_refused(bundle_copy):
+    tokens = np.load(bundle_copy / "memory" / "tokens.npy")
+    np.save(bundle_copy / "memory" / "tokens.npy", np.zeros((len(tokens), 32), np.float32))
+    _rewrite_manifest(bundle_copy)
+    with pytest.raises(BundleError, match=r"part memory: memory/tokens.npy has shape \(\d+, 32\), the encoder's "
+                                          r"tokens are 64-d"):
+        verify_bundle(bundle_copy)
+
+
+def test_prompt_version_mismatch_and_missing_part_are_refused(bundle_copy):
+    m = json.loads((bundle_copy / MANIFEST).read_text())
+    parts = dict(m["parts"])
+    parts["llm"] = {**parts["llm"], "prompt_version": "fast-v0"}
+    _rewrite_manifest(bundle_copy, parts=parts)
+    with pytest.raises(BundleError, match="part llm: prompt version mismatch: .*'fast-v0'"):
+        verify_bundle(bundle_copy)
+    parts.pop("llm")
+    _rewrite_manifest(bundle_copy, parts=parts)
+    with pytest.raises(BundleError, match="part 'llm' is missing"):
+        verify_bundle(bundle_copy)
+    (bundle_copy / MANIFEST).unlink()
+    with pytest.raises(BundleError, match="no manifest.json"):
+        verify_bundle(bundle_copy)

@@ -1,0 +1,69 @@
+"""A real OpenAI-compatible chat server on 127.0.0.1 (``http.server``) whose replies a test chooses."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import pytest
+
+ANSWERS = {
+    "ac": "## Reasoning\nThe road ahead is clear and I am below the limit.\n## Decision\nAC",
+    "garbage": "I think the weather is nice today.",
+    "oov": "## Reasoning\nclear\n## Decision\nFLY",
+}
+
+
+class ChatServer:
+    """``mode``: a key of ANSWERS, or ``slow`` (sleeps ``delay_s`` then answers AC). Counts requests."""
+
+    def __init__(self, mode: str = "ac", delay_s: float = 2.0):
+        self.mode, self.delay_s, self.requests = mode, delay_s, 0
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self):  # noqa: N802 - http.server's name
+                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+                assert body["messages"][0]["role"] == "system"
+                server.requests += 1
+                if server.mode == "slow":
+                    time.sleep(server.delay_s)
+                text = ANSWERS["ac" if server.mode == "slow" else server.mode]
+                data = json.dumps({"choices": [{"message": {"role": "assistant", "content": text}}]}).encode()
+                try:
+                    self.send_response(200)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # the client gave up (its deadline)
+
+            def log_message(self, *a):
+                pass
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+@pytest.fixture
+def chat_server():
+    servers = []
+
+    def start(mode: str = "ac", delay_s: float = 2.0) -> ChatServer:
+        s = ChatServer(mode, delay_s)
+        servers.append(s)
+        return s
+
+    yield start
+    for s in servers:
+        s.close()
