@@ -1,0 +1,140 @@
+"""workbench drive end to end on the tiny bundle: in-process and endpoint fast systems, reflection appended
+durably and retrieved later, fallbacks for bad answers, resume, kill -9 mid-drive."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from workbench.cli import main
+from workbench.runner.durable import DurableLog
+
+
+def _drive(bundle, out, *extra) -> dict:
+    assert main(["drive", "--bundle", str(bundle), "--out", str(out), "--no-progress", *extra]) == 0
+    return json.loads((out / "results.json").read_text())
+
+
+def _steps(out, name):
+    return [json.loads(line) for f in sorted((out / "steps" / name).glob("*.jsonl")) for line in open(f)]
+
+
+@pytest.fixture
+def bundle(tiny_bundle_parts, tmp_path):
+    dst = tmp_path / "bundle"
+    shutil.copytree(tiny_bundle_parts[0], dst)
+    return dst
+
+
+def test_drive_inprocess_against_baselines(bundle, tmp_path):
+    out = tmp_path / "run"
+    r = _drive(bundle, out, "--episodes", "2", "--steps", "5", "--configs", "expert,teacher,random,fast_k0,fast_tokens",
+               "llm.max_new_tokens=24")
+    assert list(r["configs"]) == ["expert", "teacher", "random", "fast_k0", "fast_tokens"]
+    for c in r["configs"].values():
+        assert c["episodes"] == 2 and 0.0 <= c["success_rate"] <= 1.0 and 1 <= c["mean_steps"] <= 5
+        assert 0.0 <= c["fallback_rate"] <= 1.0 and c["mean_speed_mps"] > 0
+    seeds = {n: [e["seed"] for e in r["episodes"] if e["config"] == n] for n in r["configs"]}
+    assert len({tuple(s) for s in seeds.values()}) == 1  # the same seeds for every configuration
+    assert r["perception"] == "ground_truth_templates" and r["llm_backend"] == "inprocess"
+    fast = _steps(out, "fast_tokens")
+    assert all(len(s["retrieved"]) == 3 and s["retrieved"][0]["similarity"] >= s["retrieved"][-1]["similarity"]
+               for s in fast)
+    assert all(not s["retrieved"] for s in _steps(out, "fast_k0"))
+    assert all({"embed", "retrieve", "llm", "perceive", "simulate", "overhead"} <= set(s["latency_ms"]) for s in fast)
+    assert all(s["decision"] in ("AC", "DC", "LCL", "LCR", "IDLE", "STOP") for s in fast)
+    n_fb = sum(bool(s["fallback"]) for s in fast)  # the 1-epoch tiny model mostly answers garbage: counted
+    assert r["configs"]["fast_tokens"]["fallback_rate"] == pytest.approx(n_fb / len(fast), abs=1e-4)
+    assert all(s["decision"] == "DC" for s in fast if s["fallback"])
+    assert (out / "continual_learning.png").stat().st_size > 0 and (out / "latency.png").stat().st_size > 0
+    assert "| fast_tokens |" in (out / "report.md").read_text()
+    # Resume: a re-run with the same arguments drives nothing new and reports the same.
+    before = (out / "episodes.jsonl").read_text()
+    r2 = _drive(bundle, out, "--episodes", "2", "--steps", "5", "--configs", "expert,teacher,random,fast_k0,fast_tokens",
+                "llm.max_new_tokens=24")
+    assert (out / "episodes.jsonl").read_text() == before and r2["configs"] == r["configs"]
+
+
+def test_reflection_appends_durably_and_later_steps_retrieve_it(bundle, tmp_path, chat_server):
+    from workbench.runner.bundle import load_bundle
+
+    server = chat_server("ac")  # always accelerate: the ego crashes into slower traffic
+    out = tmp_path / "run"
+    r = _drive(bundle, out, "--episodes", "4", "--steps", "30", "--configs", "fast_tokens,fast_tokens_reflect",
+               "--endpoint", server.url, "plots=false")
+    on, off = r["configs"]["fast_tokens_reflect"], r["configs"]["fast_tokens"]
+    assert on["collisions"] >= 1 and on["appended_experiences"] >= 1 and off["appended_experiences"] == 0
+    assert on["fallback_rate"] == 0.0 and server.requests > 0
+    eps = [e for e in r["episodes"] if e["config"] == "fast_tokens_reflect"]
+    sizes = [e["bank_size"] for e in eps]
+    assert sizes == sorted(sizes) and sizes[-1] > sizes[0]  # the bank grows by what reflection wrote
+    written = [i for e in eps for i in (e["reflection"] or {}).get("ids", [])]
+    assert all(i.endswith("#reflection") for i in written)
+    retrieved = {x["id"] for s in _steps(out, "fast_tokens_reflect") for x in s["retrieved"]}
+    assert retrieved & set(written), "no later step retrieved an experience written by reflection"
+    assert not any("#reflection" in x["id"] for s in _steps(out, "fast_tokens") for x in s["retrieved"])
+    # Durable: a fresh load of the bundle sees every appended experience, with its token.
+    b = load_bundle(bundle)
+    exps, tokens = b.memory()
+    assert [e.id for e in exps[-len(written):]] == written and tokens.shape[0] == len(exps)
+    assert all(e.origin == "reflection" and e.decision for e in exps[-len(written):])
+
+
+@pytest.mark.parametrize("mode,extra,kind", [("garbage", [], "unparseable"), ("oov", [], "unparseable"),
+                                             ("slow", ["llm.deadline_s=0.3"], "deadline")])
+def test_bad_answers_fall_back_and_are_counted(bundle, tmp_path, chat_server, mode, extra, kind):
+    server = chat_server(mode, delay_s=1.0)
+    out = tmp_path / "run"
+    r = _drive(bundle, out, "--episodes", "1", "--steps", "3", "--configs", "fast_tokens", "--endpoint", server.url,
+               "plots=false", *extra)
+    steps = _steps(out, "fast_tokens")
+    assert r["configs"]["fast_tokens"]["fallback_rate"] == 1.0
+    assert all(s["fallback"] == kind and s["decision"] == "DC" for s in steps)
+
+
+def test_unreachable_endpoint_falls_back(bundle, tmp_path):
+    out = tmp_path / "run"
+    r = _drive(bundle, out, "--episodes", "1", "--steps", "2", "--configs", "fast_k0", "--endpoint",
+               "http://127.0.0.1:9/v1", "plots=false")
+    assert r["configs"]["fast_k0"]["fallback_rate"] == 1.0
+    assert all(s["fallback"] == "error" for s in _steps(out, "fast_k0"))
+
+
+def test_kill_9_mid_drive_then_restart(bundle, tmp_path, chat_server):
+    """Kill the drive once reflection has appended; the restart completes the run, and the appended log holds
+    exactly what an uninterrupted run appends — nothing lost, nothing twice."""
+    server = chat_server("ac")
+    args = ["--episodes", "3", "--steps", "30", "--configs", "fast_tokens_reflect", "--endpoint", server.url,
+            "plots=false"]
+    clean = tmp_path / "clean"
+    _drive(bundle, clean, *args, f"memory_log={tmp_path / 'clean.jsonl'}")
+    want = [r["id"] for r in DurableLog(tmp_path / "clean.jsonl").records]
+    assert len(want) >= 2
+    log = tmp_path / "killed.jsonl"
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "workbench.cli", "drive", "--bundle", str(bundle), "--out", str(out), "--no-progress",
+           *args, f"memory_log={log}"]
+    child = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": os.getcwd()}, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and child.poll() is None:
+        if log.exists() and log.read_bytes().count(b"\n") >= 1:
+            break
+        time.sleep(0.02)
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    before = [r["id"] for r in DurableLog(log).records]
+    assert before, "the drive was killed before reflection appended anything"
+    _drive(bundle, out, *args, f"memory_log={log}")
+    after = [r["id"] for r in DurableLog(log).records]
+    assert after[:len(before)] == before
+    assert [i.replace("drive/run.", "drive/clean.", 1) for i in after] == want  # ids name their run folder
+    assert len(Path(log).read_text().splitlines()) == len(want)
