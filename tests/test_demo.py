@@ -3,7 +3,7 @@
 import json
 from pathlib import Path
 
-from workbench.demo import run_demo, stages
+from workbench.demo import DEMO_DRIVE_CONFIGS, run_demo, stages
 
 
 def test_demo_pipeline_end_to_end(tmp_path, capsys):
@@ -29,6 +29,10 @@ def test_demo_pipeline_end_to_end(tmp_path, capsys):
     mv = json.loads((out / "instruct_drivelm_multiview" / "train.jsonl").read_text().splitlines()[0])
     assert mv["mode"] == "multi_view" and len(mv["images"]) == 6
     assert "Elaboration:" in mv["messages"][-1]["content"] and " m/s" in mv["messages"][-1]["content"]
+    drive = json.loads((out / "drive" / "results.json").read_text())
+    assert set(drive["configs"]) == set(DEMO_DRIVE_CONFIGS.split(","))
+    assert all(c["episodes"] == 2 for c in drive["configs"].values())
+    assert (out / "export" / "bundle" / "manifest.json").exists() and (out / "drive" / "continual_learning.png").exists()
     # A second run keeps finished stages instead of redoing them.
     capsys.readouterr()
     assert run_demo(out, episodes=4, workers=1) == 0

@@ -1,5 +1,5 @@
-"""``make demo``: the whole pipeline that exists so far (collect -> build -> train -> eval -> export), on bundled
-samples and freshly simulated logs.
+"""``make demo``: the whole pipeline (collect -> build -> train -> eval -> export -> drive), on bundled samples and
+freshly simulated logs.
 
 Each stage is a plain CLI invocation (the same ``workbench.cli.main`` a user runs), so the demo doubles as
 documentation of the commands. Outputs go to ``demo_out/``; a finished stage's output is kept and the
@@ -65,6 +65,7 @@ def stages(out: Path, *, episodes: int, workers: int) -> list[Stage]:
               ["build", "memory", "--source", "native", "--input", str(sim), "--out", str(out / "memory"),
                "--teacher", "analytic", "--fewshot", "--reflection"], str(out / "memory" / "stats.json")),
         *learning_stages(out),
+        *closed_loop_stages(out),
     ]
 
 
@@ -94,6 +95,26 @@ def learning_stages(out: Path) -> list[Stage]:
     ]
 
 
+#: The demo's drive: the baselines and the fast system with memory + reflection, 2 short episodes each. The
+#: demo-size LLM (12 training steps) mostly answers unparseably, so its decisions are counted fallbacks (DC).
+DEMO_DRIVE_CONFIGS = "expert,teacher,random,fast_k0,fast_tokens_reflect"
+
+
+def closed_loop_stages(out: Path) -> list[Stage]:
+    """export bundle -> drive a few short episodes per configuration on the same seeds."""
+    bundle, drive = out / "export" / "bundle", out / "drive"
+    return [
+        Stage("export bundle: encoder + memory bank (tokens recomputed with this encoder) + fast LLM, sha256-verified",
+              ["export", "bundle", "--encoder", str(out / "runs" / "scene_encoder"), "--memory", str(out / "memory"),
+               "--llm", str(out / "export" / "fast_llm"), "--out", str(bundle)], str(bundle / "manifest.json")),
+        Stage("inspect --check: the bundle's manifest, every file's sha256", ["inspect", str(bundle), "--check"]),
+        Stage("drive: closed loop at 2 Hz, fast system with memory + reflection vs expert / teacher / k=0 / random",
+              ["drive", "--bundle", str(bundle), "--scenario", "highway", "--episodes", "2", "--steps", "10", "--seed",
+               "1", "--configs", DEMO_DRIVE_CONFIGS, "--out", str(drive), "--no-progress",
+               f"memory_log={drive / 'appended.jsonl'}", "llm.max_new_tokens=48"], str(drive / "results.json")),
+    ]
+
+
 def run_demo(out: Path, *, episodes: int = 8, workers: int = 2, fresh: bool = False) -> int:
     if fresh and out.exists():
         shutil.rmtree(out)
@@ -120,7 +141,9 @@ def run_demo(out: Path, *, episodes: int = 8, workers: int = 2, fresh: bool = Fa
                       "preview/index.html"), ("contrastive sets", "contrastive"), ("memory bank", "memory"),
                       ("scene-encoder run", "runs/scene_encoder"), ("retrieval report", "eval/retrieval/report.md"),
                       ("fast-LLM run", "runs/fast_llm"), ("decision-accuracy report", "eval/llm/report.md"),
-                      ("exported fast LLM", "export/fast_llm")):
+                      ("exported fast LLM", "export/fast_llm"), ("export bundle", "export/bundle"),
+                      ("closed-loop report", "drive/report.md"), ("continual-learning curve",
+                      "drive/continual_learning.png"), ("drive latency per stage", "drive/latency.png")):
         if (out / rel).exists():
             print(f"  {name:<36} {out / rel}")
     print(f"  {'stage timings':<36} {out / 'demo_summary.json'}")
