@@ -91,15 +91,16 @@ def plot(out: Path, r: dict) -> dict:
 
     figs = {}
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
-    for name in r["configs"]:
+    for c, name in enumerate(r["configs"]):
         eps = [e for e in r["episodes"] if e["config"] == name]
         x = [e["index"] for e in eps]
         succ = [sum(e["success"] for e in eps[:i + 1]) / (i + 1) for i in range(len(eps))]
         coll = [sum(e["collisions"] for e in eps[:i + 1]) for i in range(len(eps))]
-        ax[0].plot(x, succ, marker=".", label=name)
-        ax[1].plot(x, coll, marker=".", label=name)
+        style = {"marker": ".", "label": name, "color": f"C{c}"}  # one colour per configuration in every panel
+        ax[0].plot(x, succ, **style)
+        ax[1].plot(x, coll, **style)
         if any(e["bank_size"] for e in eps):
-            ax[2].plot([e["bank_size"] for e in eps], succ, marker=".", label=name)
+            ax[2].plot([e["bank_size"] for e in eps], succ, **style)
     ax[0].set(xlabel="episode index (same seeds for every config)", ylabel="running success rate", ylim=(-0.05, 1.05))
     ax[1].set(xlabel="episode index", ylabel="cumulative collisions")
     ax[2].set(xlabel="memory size at episode start (records)", ylabel="running success rate", ylim=(-0.05, 1.05))
