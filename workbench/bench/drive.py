@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-MODEL_STAGES = ("embed", "llm", "simulate")
+MODEL_STAGES = ("embed", "embed_text", "llm", "simulate")
 GOAL_OVERHEAD_MS = 5.0
 
 

@@ -62,6 +62,7 @@ class MemoryIndex:
         self.experiences = [exps[i] for i in keep]
         self.key = key
         self.text_key = text_key
+        self.encode_s = 0.0
         if key == "tokens":
             vecs = tokens[keep] if keep else np.zeros((0, tokens.shape[1]), np.float32)
         else:
@@ -74,9 +75,13 @@ class MemoryIndex:
         return len(self.experiences)
 
     def query(self, token: np.ndarray | None, description: str, k: int) -> list[tuple[Experience, float]]:
+        """Top-k (experience, cosine); ``encode_s`` is the time the text key's model took (a model call)."""
+        self.encode_s = 0.0
         if k == 0 or not self.experiences:
             return []
+        t0 = time.perf_counter()
         q = token[None] if self.key == "tokens" else self.text_key.encode([description])
+        self.encode_s = time.perf_counter() - t0 if self.key == "text" else 0.0
         idx, sc = self.retriever.search(q, k)
         return [(self.experiences[j], float(s)) for j, s in zip(idx[0], sc[0], strict=True) if j >= 0]
 
@@ -171,7 +176,10 @@ class FastAgent(Agent):
                            decision=None)
         ans = self.fast.decide(query, [e for e, _ in hits])
         t3 = time.perf_counter()
-        lat.update(embed=t1 - t0, retrieve=t2 - t1, llm=ans.latency_s, prompt=t3 - t2 - ans.latency_s)
+        enc = self.index.encode_s
+        lat.update(embed=t1 - t0, retrieve=t2 - t1 - enc, llm=ans.latency_s, prompt=t3 - t2 - ans.latency_s)
+        if self.key == "text":
+            lat["embed_text"] = enc  # all-MiniLM-L6-v2 on D: a model call, like the encoder
         return StepDecision(ans.decision, d, ego, reasoning=ans.reasoning,
                             retrieved=[(e.id, round(s, 5)) for e, s in hits], fallback=ans.fallback,
                             fallback_detail=ans.detail, raw=ans.raw, token=token, latency_s=lat)

@@ -82,7 +82,7 @@ def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, epis
         if out.fallback:
             fallbacks[out.fallback] = fallbacks.get(out.fallback, 0) + 1
         # The runner's own cost: the step's wall time less the encoder, the LLM and the simulator.
-        models_s = dt_sim + out.latency_s.get("embed", 0.0) + out.latency_s.get("llm", 0.0)
+        models_s = dt_sim + sum(out.latency_s.get(k, 0.0) for k in ("embed", "embed_text", "llm"))
         rows[-1]["latency_ms"]["overhead"] = round((time.perf_counter() - t_step - models_s) * 1000, 3)
         if ev.done:
             break

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from workbench.fileio import write_json_atomic, write_text_atomic
 
-STAGES = ("perceive", "embed", "retrieve", "prompt", "llm", "decide", "simulate", "overhead")
+STAGES = ("perceive", "embed", "embed_text", "retrieve", "prompt", "llm", "decide", "simulate", "overhead")
 
 
 def summarize(records: list[dict], names: list[str]) -> dict:
