@@ -86,3 +86,27 @@ def test_bad_config_is_an_error():
         EncoderConfig(backbone="vit_huge").validate()
     with pytest.raises(ConfigError, match="multiple"):
         EncoderConfig(image_size_px=100, patch_size_px=16).validate()
+
+
+def test_two_frame_encoder_takes_stacked_channels_and_previous_velocities(tmp_path):
+    from safetensors.torch import save_file
+
+    torch.manual_seed(0)
+    enc = SceneEncoder(EncoderConfig(frames=2, **TINY)).eval()
+    assert enc.backbone.net.conv_proj.in_channels == 6 and enc.ego[0].in_features == 12
+    x, e = torch.rand(2, 6, 32, 32), torch.rand(2, 12)
+    x2 = x.clone()
+    x2[:, 3:] = 0.0  # another previous frame
+    e2 = e.clone()
+    e2[:, 11] += 5.0  # another previous speed
+    assert enc(x, e).shape == (2, 48)
+    assert not torch.allclose(enc(x, e), enc(x2, e)) and not torch.allclose(enc(x, e), enc(x, e2))
+    # RGB weights of a 1-frame backbone load into a 2-frame one, tiled over the frames and halved
+    src = SceneEncoder(EncoderConfig(**TINY))
+    w = src.backbone.net.conv_proj.weight
+    save_file({k: v.contiguous() for k, v in src.backbone.net.state_dict().items()}, str(tmp_path / "m.safetensors"))
+    two = SceneEncoder(EncoderConfig(frames=2, pretrained=str(tmp_path / "m.safetensors"), **TINY))
+    got = two.backbone.net.conv_proj.weight
+    assert torch.allclose(got[:, :3], w / 2) and torch.allclose(got[:, 3:], w / 2)
+    with pytest.raises(ConfigError, match="frames"):
+        SceneEncoder(EncoderConfig(frames=3, **TINY))

@@ -117,3 +117,41 @@ def test_frozen_backbone_trains_on_cached_patch_features(tiny_set, tmp_path):
     assert all(torch.equal(v, init.backbone.state_dict()[k]) for k, v in enc.backbone.state_dict().items())
     assert not torch.equal(enc.g_act[0].weight, init.g_act[0].weight)
     assert summary["steps"] == 6
+
+
+def test_previous_rows_and_two_frame_inputs(tiny_set):
+    rows = D.load_contrastive_split(tiny_set, "train")
+    prev = rows.prev_index
+    groups = np.asarray(rows.groups)
+    for i, p in enumerate(prev):
+        first = rows.frame_index[i] == rows.frame_index[groups == groups[i]].min()
+        assert groups[p] == groups[i] and rows.frame_index[p] == rows.frame_index[i] - (0 if first else 1)
+    images = torch.arange(len(rows), dtype=torch.uint8).view(-1, 1, 1, 1, 1).expand(-1, 1, 3, 4, 4).contiguous()
+    idx = np.array([0, 5, 13])
+    ims, ego = D.temporal_inputs(images, rows.ego, idx, prev, 2)
+    assert ims.shape == (3, 1, 6, 4, 4) and ego.shape == (3, 12)
+    assert ims[:, 0, 0, 0, 0].tolist() == idx.tolist() and ims[:, 0, 3, 0, 0].tolist() == prev[idx].tolist()
+    assert np.allclose(ego[:, 9:].numpy(), rows.ego[prev[idx], 6:9])
+    one_ims, one_ego = D.temporal_inputs(images, rows.ego, idx, None, 1)
+    assert one_ims.shape == (3, 1, 3, 4, 4) and one_ego.shape == (3, 9)
+    # augmentation crops, jitters and flips both stacked frames alike; a flip negates both lateral velocities
+    gen = torch.Generator().manual_seed(0)
+    cfg = D.AugmentConfig(crop_margin=0.0, flip_prob=1.0)
+    pair = torch.randint(0, 255, (2, 1, 3, 6, 6), dtype=torch.uint8).repeat(1, 1, 2, 1, 1)
+    x, e, _ = D.augment(pair, ego[:2], torch.zeros(2), 6, cfg, gen)
+    assert x.shape == (2, 1, 6, 6, 6) and torch.allclose(x[:, :, :3], x[:, :, 3:])
+    assert torch.allclose(e[:, [7, 10]], -ego[:2, [7, 10]])
+
+
+def test_two_frame_recipe_trains_and_evaluates(tiny_set, tmp_path):
+    from workbench.evaluate.retrieval import RetrievalEvalConfig, evaluate_retrieval
+    from workbench.train.encoder import load_encoder
+
+    summary = train(_recipe(tmp_path, tiny_set, "two", model__frames=2, optim__epochs=2))
+    assert summary["steps"] == 6
+    enc = load_encoder(tmp_path / "two")
+    assert enc.cfg.frames == 2
+    r = evaluate_retrieval(RetrievalEvalConfig(bank=f"{tiny_set}:train", queries=f"{tiny_set}:val",
+                                               encoders=[str(tmp_path / "two")], out=str(tmp_path / "ev"),
+                                               baselines=["ego", "ego_prev", "untrained"], tsne=False))
+    assert {"ego", "ego_prev", "untrained", "two"} <= set(r["methods"])

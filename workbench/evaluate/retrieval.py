@@ -3,7 +3,9 @@
 Queries (e.g. the held-out episodes) retrieve from a bank (e.g. the training split) by cosine similarity in
 each space: the encoder's g_act half for ACT, its g_acc half for ACC; a baseline uses one vector for both.
 Never from the query's own episode. Methods: ``random``; ``ego`` (the 9-value ego state, velocities / 10 m/s,
-as the memory builder's ego key); ``text`` (all-MiniLM-L6-v2 embedding of the scene description rendered by
+as the memory builder's ego key); ``ego_prev`` (the same plus the previous record's vx, vy, speed: the input
+a ``model.frames=2`` encoder gets besides the images, so its gain over this row is what the images add);
+``text`` (all-MiniLM-L6-v2 embedding of the scene description rendered by
 ``describe_frame`` from the native frame, the LeapAD-style baseline; skipped with a recorded reason when the
 frames cannot be described or the model is not installed); ``untrained`` (a randomly initialised encoder of
 the first run's architecture); then every ``--encoder`` run.
@@ -28,7 +30,7 @@ from workbench.train.data import FrameRows, decode_images, load_contrastive_spli
 
 log = logging.getLogger(__name__)
 
-BASELINES = ("random", "ego", "text", "untrained")
+BASELINES = ("random", "ego", "ego_prev", "text", "untrained")
 RESULTS_SCHEMA = """{"n_queries": int, "n_bank": int, "sigma_act": float,
  "chance": {"act": float, "acc": float, "act_balanced": float},
  "methods": {"<name>": {"act": {"p_at_1": float, "p_at_1_balanced": float, "p_at_k": {"1": float, "3": float,
@@ -62,9 +64,14 @@ class RetrievalEvalConfig:
 
 
 # ---- vectors of each method: (queries, bank) per space ----------------------------------------------------
-def ego_vectors(rows: FrameRows, speed_scale_mps: float = 10.0) -> np.ndarray:
-    v = np.concatenate([rows.ego, np.full((len(rows), 1), 0.1, np.float32)], axis=1)
-    v[:, 6:9] /= speed_scale_mps  # as runtime.retrieval.EgoStateKey: the one-hot still counts
+def ego_vectors(rows: FrameRows, speed_scale_mps: float = 10.0, frames: int = 1) -> np.ndarray:
+    """Ego-state keys; ``frames=2`` appends the previous record's velocities (as ``temporal_inputs``)."""
+    ego = rows.ego
+    if frames > 1:
+        prev = rows.ego[rows.prev_index]
+        ego = np.concatenate([ego, prev[:, 6:9]], axis=1)
+    v = np.concatenate([ego, np.full((len(rows), 1), 0.1, np.float32)], axis=1).astype(np.float32)
+    v[:, 6:-1] /= speed_scale_mps  # as runtime.retrieval.EgoStateKey: the one-hot still counts
     return v
 
 
@@ -142,8 +149,9 @@ def encoder_vectors(encoder, images: _Images, q: FrameRows, b: FrameRows, cfg: R
 
     encoder = encoder.to(cfg.device)
     qi, bi = images.get(stored_size(encoder.cfg.image_size_px, crop_margin))
-    return (embed_images(encoder, qi, q.ego, cfg.batch_size, cfg.device),
-            embed_images(encoder, bi, b.ego, cfg.batch_size, cfg.device))
+    pq, pb = (q.prev_index, b.prev_index) if encoder.cfg.frames > 1 else (None, None)
+    return (embed_images(encoder, qi, q.ego, cfg.batch_size, cfg.device, prev=pq),
+            embed_images(encoder, bi, b.ego, cfg.batch_size, cfg.device, prev=pb))
 
 
 def _split(v: np.ndarray, two_spaces: bool) -> dict[str, np.ndarray]:
@@ -193,6 +201,9 @@ def _methods(cfg: RetrievalEvalConfig, q: FrameRows, b: FrameRows, skipped: dict
         yield "random", _split(rng.standard_normal((len(q), 64)), False), _split(rng.standard_normal((len(b), 64)), False), None
     if "ego" in cfg.baselines:
         yield "ego", _split(ego_vectors(q), False), _split(ego_vectors(b), False), None
+    if "ego_prev" in cfg.baselines:
+        yield ("ego_prev", _split(ego_vectors(q, frames=2), False), _split(ego_vectors(b, frames=2), False),
+               None)
     if "text" in cfg.baselines:
         try:
             tq, tb = text_vectors(q, b)

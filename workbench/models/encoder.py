@@ -2,8 +2,8 @@
 
 ::
 
-    images [B, (V,) 3, H, W] -> backbone patch features [B, V*T, C] -> pooling (max | attention) -> scene 256
-    ego_state [B, 9]          -> MLP -> ego 256
+    images [B, (V,) 3F, H, W] -> backbone patch features [B, V*T, C] -> pooling (max | attention) -> scene 256
+    ego_state [B, 9 + 3(F-1)]  -> MLP -> ego 256
     concat(scene, ego)        -> g_act (128, L2-normalised) ⊕ g_acc (128, L2-normalised) = token [B, 256]
 
 Backbones (torchvision, random init unless ``pretrained`` names a local file or folder; nothing is downloaded):
@@ -11,7 +11,9 @@ Backbones (torchvision, random init unless ``pretrained`` names a local file or 
 (the GPU recipe), ``resnet18`` / ``resnet50`` (layer-4 cells as patch tokens). Several cameras share the
 backbone and their patch tokens are pooled together. ``use_ego=false`` and ``pooling`` give the paper's
 ablation rows. ``freeze_backbone`` keeps the backbone fixed (and in eval mode) so the recipe can cache its
-patch features once (:meth:`SceneEncoder.from_patches` takes them).
+patch features once (:meth:`SceneEncoder.from_patches` takes them). ``frames=2`` also feeds the previous
+frame (its RGB stacked as 3 more channels, its ego velocities appended to the ego vector): braking follows
+the speed change and the closing speed, which one frame does not show.
 """
 
 from __future__ import annotations
@@ -54,6 +56,9 @@ class EncoderConfig:
     pretrained: str | None = None  # local safetensors / torchvision state dict (file or folder) for the backbone
     freeze_backbone: bool = False
     speed_scale_mps: float = 10.0  # ego velocities are divided by this before the MLP
+    # 1: this frame; 2: also the previous record of the episode (0.5 s earlier at 2 Hz), its image stacked as
+    # 3 more input channels and its vx, vy, speed appended to the ego vector (train.data.temporal_inputs).
+    frames: int = 1
 
     def validate(self) -> None:
         if self.backbone not in BACKBONES:
@@ -65,10 +70,20 @@ class EncoderConfig:
                               f"{self.patch_size_px}")
         if min(self.scene_dim, self.ego_dim, self.head_dim, self.image_size_px) < 1:
             raise ConfigError("model dimensions must be positive")
+        if self.frames not in (1, 2):
+            raise ConfigError(f"model.frames must be 1 or 2, got {self.frames}")
 
     @property
     def token_dim(self) -> int:
         return 2 * self.head_dim
+
+    @property
+    def in_channels(self) -> int:
+        return 3 * self.frames
+
+    @property
+    def ego_in_dim(self) -> int:
+        return EGO_DIM + 3 * (self.frames - 1)
 
 
 class PatchBackbone(nn.Module):
@@ -91,9 +106,17 @@ class PatchBackbone(nn.Module):
         if self.kind == "vit":
             net.heads = nn.Identity()  # classification head unused
             self.out_dim = net.hidden_dim
+            if cfg.in_channels != 3:
+                c = net.conv_proj
+                net.conv_proj = nn.Conv2d(cfg.in_channels, c.out_channels, c.kernel_size, c.stride)
+                fan_in = cfg.in_channels * c.kernel_size[0] * c.kernel_size[1]  # as VisionTransformer's init
+                nn.init.trunc_normal_(net.conv_proj.weight, std=(1.0 / fan_in) ** 0.5)
+                nn.init.zeros_(net.conv_proj.bias)
         else:
             net.fc = nn.Identity()
             self.out_dim = net.inplanes
+            if cfg.in_channels != 3:
+                net.conv1 = nn.Conv2d(cfg.in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
         self.net = net
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -137,6 +160,10 @@ def load_backbone_weights(backbone: PatchBackbone, path: str | Path, image_size_
 
             sd = interpolate_embeddings(image_size_px, patch_size_px, sd)
     own = backbone.net.state_dict()
+    for k in ("conv_proj.weight", "conv1.weight"):  # RGB weights for stacked frames: tiled, scaled by 1/frames
+        if k in sd and k in own and sd[k].shape[1] == 3 and own[k].shape[1] % 3 == 0 and own[k].shape[1] > 3:
+            f = own[k].shape[1] // 3
+            sd[k] = sd[k].repeat(1, f, 1, 1) / f
     bad = [k for k, v in sd.items() if k in own and own[k].shape != v.shape]
     missing = [k for k in own if k not in sd]
     if bad or missing:
@@ -178,12 +205,13 @@ class SceneEncoder(nn.Module):
             self.backbone.requires_grad_(False)
         self.proj = nn.Linear(self.backbone.out_dim, cfg.scene_dim)
         self.pool = AttentionPool(cfg.scene_dim) if cfg.pooling == "attention" else None
-        self.ego = _mlp(EGO_DIM, cfg.ego_dim, cfg.ego_dim) if cfg.use_ego else None
+        self.ego = _mlp(cfg.ego_in_dim, cfg.ego_dim, cfg.ego_dim) if cfg.use_ego else None
         fused = cfg.scene_dim + (cfg.ego_dim if cfg.use_ego else 0)
         self.g_act = _mlp(fused, cfg.scene_dim, cfg.head_dim)
         self.g_acc = _mlp(fused, cfg.scene_dim, cfg.head_dim)
-        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        f = cfg.frames
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN * f).view(1, 3 * f, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD * f).view(1, 3 * f, 1, 1), persistent=False)
 
     def train(self, mode: bool = True) -> SceneEncoder:
         super().train(mode)
@@ -192,7 +220,8 @@ class SceneEncoder(nn.Module):
         return self
 
     def patch_features(self, images: torch.Tensor) -> torch.Tensor:
-        """``images`` float [B, 3, H, W] or [B, V, 3, H, W] in [0, 1] -> patch tokens [B, V*T, C]."""
+        """``images`` float [B, 3F, H, W] or [B, V, 3F, H, W] in [0, 1] (F = ``frames``, this frame first)
+        -> patch tokens [B, V*T, C]."""
         if images.dim() == 4:
             images = images[:, None]
         b, v = images.shape[:2]
@@ -201,7 +230,7 @@ class SceneEncoder(nn.Module):
         return t.reshape(b, v * t.shape[1], t.shape[2])
 
     def from_patches(self, patches: torch.Tensor, ego_state: torch.Tensor | None) -> torch.Tensor:
-        """Patch tokens [B, T, C] (+ ego [B, 9]) -> token [B, 2 * head_dim]."""
+        """Patch tokens [B, T, C] (+ ego [B, 9 + 3 (F - 1)]) -> token [B, 2 * head_dim]."""
         t = self.proj(patches.float())
         scene = self.pool(t) if self.pool is not None else t.max(dim=1).values
         feats = [scene]
@@ -209,7 +238,7 @@ class SceneEncoder(nn.Module):
             if ego_state is None:
                 raise ValueError("this encoder uses the ego state (model.use_ego=true) but none was given")
             e = ego_state.float().clone()
-            e[:, 6:] = e[:, 6:] / self.cfg.speed_scale_mps
+            e[:, 6:] = e[:, 6:] / self.cfg.speed_scale_mps  # every entry after the command one-hot is m/s
             feats.append(self.ego(e))
         h = torch.cat(feats, dim=1)
         return torch.cat([F.normalize(self.g_act(h), dim=1), F.normalize(self.g_acc(h), dim=1)], dim=1)

@@ -24,6 +24,7 @@ from workbench.errors import ConfigError
 #: CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, vx, vy, speed) and the lateral velocity it negates.
 EGO_MIRROR_SWAPS = ((0, 1), (4, 5))
 EGO_VY = 7
+EGO_DIM = 9
 
 
 @dataclass
@@ -43,6 +44,18 @@ class FrameRows:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    @property
+    def prev_index(self) -> np.ndarray:
+        """Row of each row's previous record in its episode (by ``frame_index``; itself for an episode's first
+        record): the earlier frame a ``model.frames=2`` encoder sees. The builder keeps whole episodes in one
+        split, so the previous record is in the same table (at stride s it is s frames earlier)."""
+        order = sorted(range(len(self)), key=lambda i: (self.groups[i], int(self.frame_index[i])))
+        prev = np.arange(len(self))
+        for a, b in zip(order[:-1], order[1:]):
+            if self.groups[a] == self.groups[b]:
+                prev[b] = a
+        return prev
 
     def subset(self, idx: np.ndarray) -> FrameRows:
         idx = np.asarray(idx, dtype=int)
@@ -128,17 +141,46 @@ def center_crop(images: torch.Tensor, size: int) -> torch.Tensor:
 
 
 def mirror_ego(ego: torch.Tensor) -> torch.Tensor:
+    """Mirror ego vectors [B, 9] (or [B, 9 + 3k]: earlier frames' vx, vy, speed appended, see
+    :func:`temporal_inputs`): swap the left/right commands, negate every lateral velocity."""
     out = ego.clone()
     for a, b in EGO_MIRROR_SWAPS:
         out[:, a], out[:, b] = ego[:, b], ego[:, a]
-    out[:, EGO_VY] = -ego[:, EGO_VY]
+    out[:, EGO_VY::3] = -ego[:, EGO_VY::3]
     return out
+
+
+def temporal_ego(ego: np.ndarray, idx: np.ndarray, prev: np.ndarray | None, frames: int) -> torch.Tensor:
+    """Ego vectors [b, 9 + 3 * (frames - 1)] of rows ``idx``: with ``frames=2`` the previous record's vx, vy,
+    speed appended (braking shows in the speed change, which one frame does not carry)."""
+    idx = np.asarray(idx)
+    e = torch.as_tensor(np.asarray(ego)[idx])
+    if frames == 1:
+        return e
+    if frames != 2 or prev is None:
+        raise ConfigError(f"model.frames={frames}: only 1 or 2 frames are supported, and 2 needs previous rows")
+    return torch.cat([e, torch.as_tensor(np.asarray(ego)[np.asarray(prev)[idx]][:, EGO_VY - 1:EGO_DIM])], dim=1)
+
+
+def temporal_inputs(images: torch.Tensor, ego: np.ndarray, idx: np.ndarray, prev: np.ndarray | None,
+                    frames: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Encoder inputs of rows ``idx``: uint8 frames [b, V, 3 * frames, S, S] (this frame's channels first,
+    then the previous record's) and :func:`temporal_ego`."""
+    idx = np.asarray(idx)
+    e = temporal_ego(ego, idx, prev, frames)
+    ims = images[torch.as_tensor(idx)]
+    if frames == 1:
+        return ims, e
+    return torch.cat([ims, images[torch.as_tensor(np.asarray(prev)[idx])]], dim=2), e
 
 
 def augment(images: torch.Tensor, ego: torch.Tensor, steer: torch.Tensor, size: int, cfg: AugmentConfig,
             gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One random view of a batch: uint8 [B, V, 3, S0, S0] -> float [B, V, 3, size, size] in [0, 1], with the
-    ego state and steer of that view (a mirrored view negates steer). Brake labels never change."""
+    """One random view of a batch: uint8 [B, V, 3 * F, S0, S0] -> float [B, V, 3 * F, size, size] in [0, 1],
+    with the ego state and steer of that view (a mirrored view negates steer). Brake labels never change. The
+    F stacked frames of a sample share its crop, colour factors and flip."""
+    b, v, c = images.shape[:3]
+    images = images.reshape(b, v * (c // 3), 3, *images.shape[3:])
     b, _, _, h, w = images.shape
     top = torch.randint(0, h - size + 1, (b,), generator=gen)
     left = torch.randint(0, w - size + 1, (b,), generator=gen)
@@ -161,7 +203,7 @@ def augment(images: torch.Tensor, ego: torch.Tensor, steer: torch.Tensor, size: 
         x[flip] = x[flip].flip(-1)
         ego = torch.where(flip[:, None], mirror_ego(ego), ego)
         steer = torch.where(flip, -steer, steer)
-    return x, ego, steer
+    return x.reshape(b, v, c, size, size), ego, steer
 
 
 def epoch_order(n: int, weights: np.ndarray | None, seed: int, epoch: int) -> torch.Tensor:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from workbench.builders.positives import acc_positive_mask, act_positive_mask
+from workbench.builders.positives import acc_positive_mask, act_positive_mask, steer_bin
 from workbench.config import load_config, save_config
 from workbench.errors import ConfigError
 from workbench.models.encoder import EncoderConfig, SceneEncoder
@@ -91,16 +91,20 @@ def _schedule(opt: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int):
 
 @torch.no_grad()
 def embed_images(encoder: SceneEncoder, images_u8: torch.Tensor, ego: np.ndarray, batch_size: int = 64,
-                 device: torch.device | str = "cpu") -> np.ndarray:
-    """Tokens float32 [N, 256] of uint8 frames (center crop to the encoder's input size, no augmentation)."""
+                 device: torch.device | str = "cpu", prev: np.ndarray | None = None,
+                 index: np.ndarray | None = None) -> np.ndarray:
+    """Tokens float32 [N, 256] of uint8 frames (center crop to the encoder's input size, no augmentation).
+    ``prev``: each row's previous row (``FrameRows.prev_index``), needed by a ``frames=2`` encoder;
+    ``index``: embed only these rows (in this order)."""
     was = encoder.training
     encoder.eval()
     out = []
     size = encoder.cfg.image_size_px
-    for s in range(0, len(images_u8), batch_size):
-        x = D.center_crop(images_u8[s:s + batch_size], size).float().div(255).to(device)
-        e = torch.as_tensor(ego[s:s + batch_size]).to(device)
-        out.append(encoder(x, e).float().cpu().numpy())
+    index = np.arange(len(images_u8)) if index is None else np.asarray(index)
+    for s in range(0, len(index), batch_size):
+        ims, e = D.temporal_inputs(images_u8, ego, index[s:s + batch_size], prev, encoder.cfg.frames)
+        x = D.center_crop(ims, size).float().div(255).to(device)
+        out.append(encoder(x, e.to(device)).float().cpu().numpy())
     encoder.train(was)
     return np.concatenate(out) if out else np.zeros((0, encoder.cfg.token_dim), np.float32)
 
@@ -117,33 +121,33 @@ def quick_p_at_1(q_tok: np.ndarray, q_rows: D.FrameRows, b_tok: np.ndarray, b_ro
         top = sims.argmax(1)
         if name == "act":
             hit = act_positive_mask(q_rows.steer, b_rows.steer[top], sigma, pairwise=False)
+            bins = steer_bin(q_rows.steer, 20)  # as the eval's balanced P@1: mean over steer bins
+            out["val_p_at_1_act_balanced"] = float(np.mean([hit[bins == k].mean() for k in np.unique(bins)]))
         else:
             hit = acc_positive_mask(q_rows.brake_on, b_rows.brake_on[top], pairwise=False)
         out[f"val_p_at_1_{name}"] = float(np.mean(hit))
     return out
 
 
-def _subsample(rows: D.FrameRows, images: torch.Tensor, n: int, seed: int) -> tuple[D.FrameRows, torch.Tensor]:
-    if n <= 0 or len(rows) <= n:
-        return rows, images
-    idx = np.sort(np.random.default_rng(seed).choice(len(rows), n, replace=False))
-    return rows.subset(idx), images[torch.as_tensor(idx)]
+def _subsample(n_rows: int, n: int, seed: int) -> np.ndarray:
+    if n <= 0 or n_rows <= n:
+        return np.arange(n_rows)
+    return np.sort(np.random.default_rng(seed).choice(n_rows, n, replace=False))
 
 
-def _batch(images, rows, idx, cfg: Config, gen, device):
+def _batch(images, rows, prev, idx, cfg: Config, gen, device):
     """Query and key views of one batch, with per-view labels."""
-    ego = torch.as_tensor(rows.ego[idx])
+    ims, ego = D.temporal_inputs(images, rows.ego, idx, prev, cfg.model.frames)
     steer = torch.as_tensor(rows.steer[idx])
     brake = torch.as_tensor(rows.brake_on[idx])
-    ims = images[idx]
     size = cfg.model.image_size_px
     xq, eq, sq = D.augment(ims, ego, steer, size, cfg.augment, gen)
     xk, ek, sk = D.augment(ims, ego, steer, size, cfg.augment, gen)
     return ([t.to(device) for t in (xq, eq, sq)], [t.to(device) for t in (xk, ek, sk)], brake.to(device))
 
 
-def patch_cache(encoder: SceneEncoder, images_u8: torch.Tensor, path: Path, device, batch_size: int = 64
-                ) -> torch.Tensor:
+def patch_cache(encoder: SceneEncoder, images_u8: torch.Tensor, path: Path, device, batch_size: int = 64,
+                prev: np.ndarray | None = None) -> torch.Tensor:
     """Frozen-backbone patch features [N, T, C] (float16) of center-cropped frames, computed once into
     ``path`` (.npy) and memory-mapped on later runs, so only pooling, ego MLP and heads train."""
     if path.exists():
@@ -155,7 +159,9 @@ def patch_cache(encoder: SceneEncoder, images_u8: torch.Tensor, path: Path, devi
     with torch.no_grad():
         encoder.eval()
         for s in range(0, len(images_u8), batch_size):
-            x = D.center_crop(images_u8[s:s + batch_size], size).float().div(255).to(device)
+            ims, _ = D.temporal_inputs(images_u8, np.zeros((len(images_u8), 9), np.float32),
+                                       np.arange(s, min(s + batch_size, len(images_u8))), prev, encoder.cfg.frames)
+            x = D.center_crop(ims, size).float().div(255).to(device)
             feats.append(encoder.patch_features(x).half().cpu())
     out = torch.cat(feats)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
@@ -181,10 +187,12 @@ def _setup(cfg: Config, run: Run, n_rows: int):
 
 
 def _validate(moco: MoCo, val, cfg: Config, run: Run, step: int, epoch: int) -> None:
-    vr, vi, br, bi = val
-    qt = embed_images(moco.encoder_q, vi, vr.ego, device=run.device)
-    bt = embed_images(moco.encoder_q, bi, br.ego, device=run.device)
-    m = quick_p_at_1(qt, vr, bt, br, cfg.moco.sigma_act)
+    """Per-epoch P@1 of val queries against a sample of the train bank. Only a progress signal: the eval's
+    queries are the same split, so picking epochs by it would tune on the test queries."""
+    (vr, vi, vp, vidx), (br, bi, bp, bidx) = val
+    qt = embed_images(moco.encoder_q, vi, vr.ego, device=run.device, prev=vp, index=vidx)
+    bt = embed_images(moco.encoder_q, bi, br.ego, device=run.device, prev=bp, index=bidx)
+    m = quick_p_at_1(qt, vr.subset(vidx), bt, br.subset(bidx), cfg.moco.sigma_act)
     run.log(step, m, epoch=epoch)
     log.info("epoch %d: %s", epoch, {k: round(v, 3) for k, v in m.items()})
 
@@ -197,16 +205,18 @@ def train(cfg: Config, run: Run) -> dict:
     rows = D.load_contrastive_split(ds_dir, cfg.data.train_split)
     s0 = D.stored_size(cfg.model.image_size_px, cfg.augment.crop_margin)
     images = D.decode_images(rows, s0, progress=run.is_main and run.run_cfg.progress)
+    prev = rows.prev_index if cfg.model.frames > 1 else None
     val = None
     if cfg.data.val_split and cfg.data.val_max_queries > 0:
         vrows = D.load_contrastive_split(ds_dir, cfg.data.val_split)
-        val = (*_subsample(vrows, D.decode_images(vrows, s0), cfg.data.val_max_queries, cfg.run.seed),
-               *_subsample(rows, images, cfg.data.val_max_bank, cfg.run.seed + 1))
+        val = ((vrows, D.decode_images(vrows, s0), vrows.prev_index if prev is not None else None,
+                _subsample(len(vrows), cfg.data.val_max_queries, cfg.run.seed)),
+               (rows, images, prev, _subsample(len(rows), cfg.data.val_max_bank, cfg.run.seed + 1)))
     moco, model, opt, sched, gen, total = _setup(cfg, run, len(rows))
     cached = None
     if cfg.model.freeze_backbone and cfg.data.cache_patch_features:
         cached = patch_cache(moco.encoder_q, images, run.dir / "cache" / f"patches-{cfg.data.train_split}.npy",
-                             run.device)
+                             run.device, prev=prev)
     step, epoch, start_batch = 0, 0, 0
     state = run.load_checkpoint()
     if state is not None:
@@ -228,7 +238,8 @@ def train(cfg: Config, run: Run) -> dict:
         batches = D.rank_batches(D.epoch_order(len(rows), weights, cfg.run.seed, epoch), cfg.optim.batch_size,
                                  run.rank, run.world_size)
         for b in range(start_batch, len(batches)):
-            last = _step(model, moco, opt, sched, cfg, rows, images, cached, batches[b].numpy(), gen, run.device)
+            last = _step(model, moco, opt, sched, cfg, (rows, images, prev), cached, batches[b].numpy(), gen,
+                         run.device)
             step += 1
             bar.update(1)
             bar.set_postfix(loss=f"{last['loss']:.3f}")
@@ -252,14 +263,16 @@ def train(cfg: Config, run: Run) -> dict:
     return {"steps": step, "epochs": epoch, "last": last, "run_dir": str(run.dir), **out}
 
 
-def _step(model, moco, opt, sched, cfg: Config, rows, images, cached, idx, gen, device) -> dict[str, float]:
-    """One optimizer step on batch ``idx`` (augmented views, or cached patch features as both views)."""
+def _step(model, moco, opt, sched, cfg: Config, data, cached, idx, gen, device) -> dict[str, float]:
+    """One optimizer step on batch ``idx`` of ``data`` = (rows, images, previous-row index or None)
+    (augmented views, or cached patch features as both views)."""
+    rows, images, prev = data
     if cached is None:
-        (xq, eq, sq), (xk, ek, sk), brake = _batch(images, rows, idx, cfg, gen, device)
+        (xq, eq, sq), (xk, ek, sk), brake = _batch(images, rows, prev, idx, cfg, gen, device)
         q, keys = model((xq, eq), (xk, ek), sk, brake)
     else:  # frozen backbone: the same (unaugmented) patch features feed both encoders
         p = cached[torch.as_tensor(idx)].to(device)
-        eq = torch.as_tensor(rows.ego[idx]).to(device)
+        eq = D.temporal_ego(rows.ego, idx, prev, cfg.model.frames).to(device)
         sq = torch.as_tensor(rows.steer[idx]).to(device)
         brake = torch.as_tensor(rows.brake_on[idx]).to(device)
         q, keys = model((p, eq), (p, eq), sq, brake, method="from_patches")
