@@ -12,7 +12,7 @@ Backbones (torchvision, random init unless ``pretrained`` names a local file or 
 backbone and their patch tokens are pooled together. ``use_ego=false`` and ``pooling`` give the paper's
 ablation rows. ``freeze_backbone`` keeps the backbone fixed (and in eval mode) so the recipe can cache its
 patch features once (:meth:`SceneEncoder.from_patches` takes them). ``frames=2`` also feeds the previous
-frame (its RGB stacked as 3 more channels, its ego velocities appended to the ego vector): braking follows
+frame (its RGB stacked as 3 more channels, the velocity changes since it appended to the ego vector): braking follows
 the speed change and the closing speed, which one frame does not show.
 """
 
@@ -57,8 +57,10 @@ class EncoderConfig:
     freeze_backbone: bool = False
     speed_scale_mps: float = 10.0  # ego velocities are divided by this before the MLP
     # 1: this frame; 2: also the previous record of the episode (0.5 s earlier at 2 Hz), its image stacked as
-    # 3 more input channels and its vx, vy, speed appended to the ego vector (train.data.temporal_inputs).
+    # 3 more input channels and the change of vx, vy, speed since it appended to the ego vector
+    # (train.data.temporal_inputs), divided by delta_scale_mps (changes are ~10x smaller than speeds).
     frames: int = 1
+    delta_scale_mps: float = 1.0
 
     def validate(self) -> None:
         if self.backbone not in BACKBONES:
@@ -238,7 +240,8 @@ class SceneEncoder(nn.Module):
             if ego_state is None:
                 raise ValueError("this encoder uses the ego state (model.use_ego=true) but none was given")
             e = ego_state.float().clone()
-            e[:, 6:] = e[:, 6:] / self.cfg.speed_scale_mps  # every entry after the command one-hot is m/s
+            e[:, 6:9] = e[:, 6:9] / self.cfg.speed_scale_mps
+            e[:, 9:] = e[:, 9:] / self.cfg.delta_scale_mps  # frames=2: velocity changes since the previous record
             feats.append(self.ego(e))
         h = torch.cat(feats, dim=1)
         return torch.cat([F.normalize(self.g_act(h), dim=1), F.normalize(self.g_acc(h), dim=1)], dim=1)

@@ -111,10 +111,14 @@ class MoCo(nn.Module):
 
     @torch.no_grad()
     def momentum_update(self) -> None:
-        for pq, pk in zip(self.encoder_q.parameters(), self.encoder_k.parameters()):
-            pk.mul_(self.momentum).add_(pq.detach(), alpha=1.0 - self.momentum)
-        for bq, bk in zip(self.encoder_q.buffers(), self.encoder_k.buffers()):
-            bk.copy_(bq)  # BatchNorm statistics follow the query encoder
+        """θ_k <- m θ_k + (1 - m) θ_q in two multi-tensor ops (one kernel launch per op, not per parameter)."""
+        pk = list(self.encoder_k.parameters())
+        pq = [p.detach() for p in self.encoder_q.parameters()]
+        torch._foreach_mul_(pk, self.momentum)
+        torch._foreach_add_(pk, pq, alpha=1.0 - self.momentum)
+        bq, bk = list(self.encoder_q.buffers()), list(self.encoder_k.buffers())
+        if bk:
+            torch._foreach_copy_(bk, bq)  # BatchNorm statistics follow the query encoder
 
     @torch.no_grad()
     def enqueue(self, keys: torch.Tensor, steer: torch.Tensor, brake: torch.Tensor) -> None:

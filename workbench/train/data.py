@@ -141,8 +141,8 @@ def center_crop(images: torch.Tensor, size: int) -> torch.Tensor:
 
 
 def mirror_ego(ego: torch.Tensor) -> torch.Tensor:
-    """Mirror ego vectors [B, 9] (or [B, 9 + 3k]: earlier frames' vx, vy, speed appended, see
-    :func:`temporal_inputs`): swap the left/right commands, negate every lateral velocity."""
+    """Mirror ego vectors [B, 9] (or [B, 9 + 3k]: velocity changes appended, see :func:`temporal_ego`):
+    swap the left/right commands, negate every lateral velocity (change)."""
     out = ego.clone()
     for a, b in EGO_MIRROR_SWAPS:
         out[:, a], out[:, b] = ego[:, b], ego[:, a]
@@ -151,15 +151,16 @@ def mirror_ego(ego: torch.Tensor) -> torch.Tensor:
 
 
 def temporal_ego(ego: np.ndarray, idx: np.ndarray, prev: np.ndarray | None, frames: int) -> torch.Tensor:
-    """Ego vectors [b, 9 + 3 * (frames - 1)] of rows ``idx``: with ``frames=2`` the previous record's vx, vy,
-    speed appended (braking shows in the speed change, which one frame does not carry)."""
+    """Ego vectors [b, 9 + 3 * (frames - 1)] of rows ``idx``: with ``frames=2`` the change of vx, vy, speed
+    since the previous record appended (m/s; braking shows in the speed change, which one frame lacks)."""
     idx = np.asarray(idx)
     e = torch.as_tensor(np.asarray(ego)[idx])
     if frames == 1:
         return e
     if frames != 2 or prev is None:
         raise ConfigError(f"model.frames={frames}: only 1 or 2 frames are supported, and 2 needs previous rows")
-    return torch.cat([e, torch.as_tensor(np.asarray(ego)[np.asarray(prev)[idx]][:, EGO_VY - 1:EGO_DIM])], dim=1)
+    before = torch.as_tensor(np.asarray(ego)[np.asarray(prev)[idx]])
+    return torch.cat([e, e[:, EGO_VY - 1:EGO_DIM] - before[:, EGO_VY - 1:EGO_DIM]], dim=1)
 
 
 def temporal_inputs(images: torch.Tensor, ego: np.ndarray, idx: np.ndarray, prev: np.ndarray | None,
