@@ -110,3 +110,20 @@ def test_two_frame_encoder_takes_stacked_channels_and_previous_velocities(tmp_pa
     assert torch.allclose(got[:, :3], w / 2) and torch.allclose(got[:, 3:], w / 2)
     with pytest.raises(ConfigError, match="frames"):
         SceneEncoder(EncoderConfig(frames=3, **TINY))
+
+
+@pytest.mark.parametrize("backbone,size", [("vit_small", 32), ("resnet18", 64)])
+def test_flatten_pooling_keeps_the_patch_layout(backbone, size):
+    from workbench.models.encoder import n_patches
+
+    torch.manual_seed(0)
+    cfg = EncoderConfig(backbone=backbone, pooling="flatten", **{**TINY, "image_size_px": size})
+    enc = SceneEncoder(cfg).eval()
+    x = torch.rand(2, 3, size, size)
+    assert enc.patch_features(x).shape[1] == n_patches(cfg)
+    assert enc(x, torch.rand(2, 9)).shape == (2, 48)
+    assert enc(torch.rand(2, 2, 3, size, size), torch.rand(2, 9)).shape == (2, 48)  # two cameras
+    # the same patch features in another order give another token: position matters
+    p = enc.patch_features(x)
+    e = torch.rand(2, 9)
+    assert not torch.allclose(enc.from_patches(p, e), enc.from_patches(p.flip(1), e))

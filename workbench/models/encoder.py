@@ -2,7 +2,8 @@
 
 ::
 
-    images [B, (V,) 3F, H, W] -> backbone patch features [B, V*T, C] -> pooling (max | attention) -> scene 256
+    images [B, (V,) 3F, H, W] -> backbone patch features [B, V*T, C] -> pooling (max | attention | flatten)
+                                                                               -> scene 256
     ego_state [B, 9 + 3(F-1)]  -> MLP -> ego 256
     concat(scene, ego)        -> g_act (128, L2-normalised) ⊕ g_acc (128, L2-normalised) = token [B, 256]
 
@@ -31,7 +32,7 @@ from workbench.errors import ConfigError
 log = logging.getLogger(__name__)
 
 BACKBONES = ("vit_small", "vit_b_16", "resnet18", "resnet50")
-POOLINGS = ("max", "attention")
+POOLINGS = ("max", "attention", "flatten")
 EGO_DIM = 9  # workbench.logs.schema.EGO_STATE_DIM: command one-hot (6), vx, vy, speed (m/s)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -48,7 +49,8 @@ class EncoderConfig:
     vit_width: int = 128
     vit_heads: int = 4
     vit_mlp_dim: int = 512
-    pooling: str = "max"  # max | attention (a learned query)
+    pooling: str = "max"  # max | attention (a learned query) | flatten (the patch grid, see FlattenPool)
+    flatten_dim: int = 16  # pooling=flatten: per-patch width before the grid is flattened
     scene_dim: int = 256
     use_ego: bool = True
     ego_dim: int = 256
@@ -189,6 +191,35 @@ class AttentionPool(nn.Module):
         return self.norm(out[:, 0])
 
 
+class FlattenPool(nn.Module):
+    """Keeps the patch layout (where the road bends, where the lead car is), which max or attention pooling
+    discards: each patch -> ``flatten_dim``, the grid of one camera flattened -> ``dim``; cameras max-pooled."""
+
+    def __init__(self, in_dim: int, n_patches: int, dim: int, flatten_dim: int):
+        super().__init__()
+        self.n_patches = n_patches
+        self.squeeze = nn.Linear(in_dim, flatten_dim)
+        self.grid = nn.Linear(n_patches * flatten_dim, dim)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        b, vt, _ = tokens.shape
+        if vt % self.n_patches:
+            raise ValueError(f"pooling=flatten expects a multiple of {self.n_patches} patch tokens, got {vt}")
+        t = self.squeeze(tokens).reshape(b, vt // self.n_patches, -1)
+        return self.norm(self.grid(t)).max(dim=1).values
+
+
+def n_patches(cfg: EncoderConfig) -> int:
+    """Patch tokens per camera image of the backbone."""
+    if cfg.backbone.startswith("vit"):
+        return (cfg.image_size_px // cfg.patch_size_px) ** 2
+    side = cfg.image_size_px
+    for _ in range(5):  # resnet: stride-2 stem, max-pool, layers 2-4
+        side = (side + 1) // 2
+    return side * side
+
+
 def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
 
@@ -205,7 +236,10 @@ class SceneEncoder(nn.Module):
             load_backbone_weights(self.backbone, cfg.pretrained, cfg.image_size_px, cfg.patch_size_px)
         if cfg.freeze_backbone:
             self.backbone.requires_grad_(False)
-        self.proj = nn.Linear(self.backbone.out_dim, cfg.scene_dim)
+        if cfg.pooling == "flatten":
+            self.proj = FlattenPool(self.backbone.out_dim, n_patches(cfg), cfg.scene_dim, cfg.flatten_dim)
+        else:
+            self.proj = nn.Linear(self.backbone.out_dim, cfg.scene_dim)
         self.pool = AttentionPool(cfg.scene_dim) if cfg.pooling == "attention" else None
         self.ego = _mlp(cfg.ego_in_dim, cfg.ego_dim, cfg.ego_dim) if cfg.use_ego else None
         fused = cfg.scene_dim + (cfg.ego_dim if cfg.use_ego else 0)
@@ -234,7 +268,10 @@ class SceneEncoder(nn.Module):
     def from_patches(self, patches: torch.Tensor, ego_state: torch.Tensor | None) -> torch.Tensor:
         """Patch tokens [B, T, C] (+ ego [B, 9 + 3 (F - 1)]) -> token [B, 2 * head_dim]."""
         t = self.proj(patches.float())
-        scene = self.pool(t) if self.pool is not None else t.max(dim=1).values
+        if self.cfg.pooling == "flatten":
+            scene = t  # FlattenPool already gave [B, scene_dim]
+        else:
+            scene = self.pool(t) if self.pool is not None else t.max(dim=1).values
         feats = [scene]
         if self.ego is not None:
             if ego_state is None:
