@@ -53,3 +53,13 @@ def test_text_baseline_is_skipped_with_a_reason_and_figures_are_written(evaluate
         assert (out / name).stat().st_size > 0, name
     report = (out / "report.md").read_text()
     assert "| chance |" in report and "| enc |" in report and "text` skipped" in report
+
+
+def test_per_bin_act_precision_averages_to_the_balanced_one(evaluated):
+    r, out = evaluated
+    pb = r["act_per_bin"]
+    assert sum(pb["queries"]) == r["n_queries"] and sum(pb["bank"]) == r["n_bank"]
+    for name, m in r["methods"].items():
+        vals = [v for v, n in zip(pb["p_at_1"][name], pb["queries"]) if n]
+        assert sum(vals) / len(vals) == pytest.approx(m["act"]["p_at_1_balanced"]), name
+    assert "ACT P@1 per steer bin" in (out / "report.md").read_text()

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.builders.positives import SIGMA_ACT
+from workbench.builders.positives import SIGMA_ACT, steer_bin
 from workbench.errors import ConfigError, WorkbenchError
 from workbench.evaluate import metrics as M
 from workbench.evaluate.search import VectorIndex
@@ -35,7 +35,8 @@ RESULTS_SCHEMA = """{"n_queries": int, "n_bank": int, "sigma_act": float,
  "chance": {"act": float, "acc": float, "act_balanced": float},
  "methods": {"<name>": {"act": {"p_at_1": float, "p_at_1_balanced": float, "p_at_k": {"1": float, "3": float,
    "5": float}, "ap": float}, "acc": {"p_at_1": float, "p_at_k": {...}, "ap": float}}},
- "skipped": {"<name>": "reason"}, "bank": "DIR:split", "queries": "DIR:split"}"""
+ "skipped": {"<name>": "reason"}, "bank": "DIR:split", "queries": "DIR:split",
+ "act_per_bin": {"queries": [int], "bank": [int], "p_at_1": {"<name>": [float or null per steer bin]}}}"""
 
 
 @dataclass
@@ -175,6 +176,9 @@ def score_method(qv: dict, bv: dict, q: FrameRows, b: FrameRows, rel: dict, pair
         ap, curve = M.pr_and_ap(scores, rel[space][qi, bj])
         res = {"p_at_1": float(p1.mean()), "p_at_k": p_at_k, "ap": ap}
         if space == "act":
+            bins = steer_bin(q.steer, cfg.steer_bins)
+            curves["act_per_bin"] = [float(p1[bins == i].mean()) if (bins == i).any() else None
+                                     for i in range(cfg.steer_bins)]
             res = {"p_at_1": res["p_at_1"], "p_at_1_balanced": M.balanced_mean(p1, q.steer, cfg.steer_bins),
                    "p_at_k": p_at_k, "ap": ap}
         out[space] = res
@@ -245,9 +249,13 @@ def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
                "methods": {}, "skipped": {}, "bank": ":".join(bank_ref), "queries": ":".join(q_ref),
                "n_pairs_scored": len(pairs[0])}
     curves = {"act": {}, "acc": {}}
+    qb, bb = steer_bin(q.steer, cfg.steer_bins), steer_bin(b.steer, cfg.steer_bins)
+    results["act_per_bin"] = {"queries": np.bincount(qb, minlength=cfg.steer_bins).tolist(),
+                              "bank": np.bincount(bb, minlength=cfg.steer_bins).tolist(), "p_at_1": {}}
     for name, qv, bv, tokens in _methods(cfg, q, b, results["skipped"]):
         log.info("scoring %s", name)
         results["methods"][name], c = score_method(qv, bv, q, b, rel, pairs, cfg)
+        results["act_per_bin"]["p_at_1"][name] = c.pop("act_per_bin")
         for s in c:
             curves[s][name] = c[s]
         if tokens is not None:
@@ -264,6 +272,21 @@ def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
     return results
 
 
+def _per_bin_table(r: dict) -> str:
+    """ACT P@1 per steer bin (the balanced P@1 is their mean; bins with a handful of queries weigh as much
+    as the straight-driving bin)."""
+    pb = r.get("act_per_bin")
+    if not pb:
+        return ""
+    keep = [i for i, n in enumerate(pb["queries"]) if n]
+    edges = np.linspace(-1.0, 1.0, len(pb["queries"]) + 1)
+    head = "| steer bin | queries | bank | " + " | ".join(pb["p_at_1"]) + " |"
+    rows = [f"| [{edges[i]:+.1f}, {edges[i + 1]:+.1f}) | {pb['queries'][i]} | {pb['bank'][i]} | "
+            + " | ".join(f"{v[i]:.2f}" for v in pb["p_at_1"].values()) + " |" for i in keep]
+    return ("\n\nACT P@1 per steer bin:\n\n" + head + "\n|" + "---|" * (head.count("|") - 1) + "\n"
+            + "\n".join(rows))
+
+
 def render_report(r: dict) -> str:
     ks = [k for k in ("3",) if any(k in m["act"]["p_at_k"] for m in r["methods"].values())]
     head = ("| method | ACT P@1 | ACT balanced P@1 | " + " | ".join(f"ACT P@{k}" for k in ks) + " | ACT AP | ACC P@1 | "
@@ -278,6 +301,7 @@ def render_report(r: dict) -> str:
                     + " | ".join(f"{a['p_at_k'][k]:.3f}" for k in ks) + f" | {a['ap']:.3f} | {b['p_at_1']:.3f} | "
                     + " | ".join(f"{b['p_at_k'][k]:.3f}" for k in ks) + f" | {b['ap']:.3f} |")
     skipped = "".join(f"\n- `{k}` skipped: {v}" for k, v in r["skipped"].items())
+    skipped += _per_bin_table(r)
     return (f"# Retrieval evaluation\n\nBank `{r['bank']}` ({r['n_bank']} frames), queries `{r['queries']}` "
             f"({r['n_queries']} frames); σ_act = {r['sigma_act']}; a query never retrieves from its own episode. "
             f"Chance = expected P@1 of a random allowed bank entry; balanced = mean over steer bins. AP over "
