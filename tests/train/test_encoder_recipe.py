@@ -132,6 +132,10 @@ def test_previous_rows_and_two_frame_inputs(tiny_set):
     assert ims.shape == (3, 1, 6, 4, 4) and ego.shape == (3, 12)
     assert ims[:, 0, 0, 0, 0].tolist() == idx.tolist() and ims[:, 0, 3, 0, 0].tolist() == prev[idx].tolist()
     assert np.allclose(ego[:, 9:].numpy(), rows.ego[idx, 6:9] - rows.ego[prev[idx], 6:9])
+    again = D.temporal_inputs(ims, ego.numpy(), np.arange(3), None, 2)  # already stacked: passes through
+    assert torch.equal(again[0], ims) and torch.equal(again[1], ego)
+    with pytest.raises(Exception, match="previous rows"):
+        D.temporal_inputs(images, rows.ego, idx, None, 2)
     one_ims, one_ego = D.temporal_inputs(images, rows.ego, idx, None, 1)
     assert one_ims.shape == (3, 1, 3, 4, 4) and one_ego.shape == (3, 9)
     # augmentation crops, jitters and flips both stacked frames alike; a flip negates both lateral velocities

@@ -166,8 +166,13 @@ def temporal_ego(ego: np.ndarray, idx: np.ndarray, prev: np.ndarray | None, fram
 def temporal_inputs(images: torch.Tensor, ego: np.ndarray, idx: np.ndarray, prev: np.ndarray | None,
                     frames: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Encoder inputs of rows ``idx``: uint8 frames [b, V, 3 * frames, S, S] (this frame's channels first,
-    then the previous record's) and :func:`temporal_ego`."""
+    then the previous record's) and :func:`temporal_ego`. Inputs that are already stacked (3 * frames
+    channels, 9 + 3 * (frames - 1) ego values) with ``prev=None`` pass through: a closed loop stacks its
+    previous frame itself."""
     idx = np.asarray(idx)
+    if frames > 1 and prev is None and images.shape[2] == 3 * frames and np.shape(ego)[1] == EGO_DIM + 3 * (frames - 1):
+        # already stacked by the caller (a closed loop keeping its previous frame and ego state)
+        return images[torch.as_tensor(idx)], torch.as_tensor(np.asarray(ego)[idx])
     e = temporal_ego(ego, idx, prev, frames)
     ims = images[torch.as_tensor(idx)]
     if frames == 1:
