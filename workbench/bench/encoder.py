@@ -40,12 +40,19 @@ def _peak_rss_mb() -> float:
 
 def bench_train_encoder(model: EncoderConfig, moco_cfg: MoCoConfig, batch_size: int, min_seconds: float = 5.0,
                         device: str = "cpu", seed: int = 0) -> dict:
+    """The ratio is about the full step: a recipe with ``freeze_backbone`` is measured with its backbone
+    trainable (frozen, the recipe trains on cached features and has no backbone backward to compare with);
+    ``frames`` > 1 is measured with stacked frames and the longer ego vector."""
+    import dataclasses
+
+    frozen = model.freeze_backbone
+    model = dataclasses.replace(model, freeze_backbone=False, pretrained=None)
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     size = model.image_size_px
     s0 = D.stored_size(size, 0.1)
-    images = torch.randint(0, 256, (batch_size, 1, 3, s0, s0), dtype=torch.uint8, generator=gen)
-    ego = torch.rand(batch_size, 9, generator=gen) * 10
+    images = torch.randint(0, 256, (batch_size, 1, model.in_channels, s0, s0), dtype=torch.uint8, generator=gen)
+    ego = torch.rand(batch_size, model.ego_in_dim, generator=gen) * 10
     steer = torch.rand(batch_size, generator=gen) * 2 - 1
     brake = torch.rand(batch_size, generator=gen) < 0.3
     aug = D.AugmentConfig()
@@ -103,7 +110,8 @@ def bench_train_encoder(model: EncoderConfig, moco_cfg: MoCoConfig, batch_size: 
     return {
         "device": device, "threads": torch.get_num_threads(), "batch_size": batch_size,
         "model": {"backbone": model.backbone, "image_size_px": size, "pooling": model.pooling,
-                  "use_ego": model.use_ego, "vit_layers": model.vit_layers, "vit_width": model.vit_width},
+                  "use_ego": model.use_ego, "vit_layers": model.vit_layers, "vit_width": model.vit_width,
+                  "frames": model.frames, "recipe_freezes_backbone": frozen},
         "backbone_forward_backward_s": round(backbone_s, 5), "step_s": round(step_s, 5),
         "step_over_backbone": round(step_s / backbone_s, 3), "goal_step_over_backbone": 1.3,
         "backbone_forward_no_grad_s": round(key_fwd_s, 5),
