@@ -9,6 +9,7 @@
 # training the whole ViT on held-out episodes (ACT balanced P@1 0.296 vs 0.252, ACC P@1 0.640 vs 0.607; the
 # whole ViT over-fits 83 training episodes) and trains in ~3 min instead of ~7-10 on one thread.
 # model.freeze_backbone=false trains everything (with model.pretrained=WEIGHTS it fine-tunes them).
+# moco.sigma_act 0.08 is the training positives' |Δsteer| (the eval keeps 0.04): 0.302 / 0.654 vs 0.296 / 0.640.
 recipe: scene_encoder
 run:
   output_dir: runs/scene_encoder_cpu
@@ -36,7 +37,7 @@ moco:
   queue_size: 2048
   momentum: 0.99
   temperature: 0.07
-  sigma_act: 0.04
+  sigma_act: 0.08
   loss: paper
 augment:
   crop_margin: 0.1
