@@ -3,7 +3,9 @@
 Queries (e.g. the held-out episodes) retrieve from a bank (e.g. the training split) by cosine similarity in
 each space: the encoder's g_act half for ACT, its g_acc half for ACC; a baseline uses one vector for both.
 Never from the query's own episode. Methods: ``random``; ``ego`` (the 9-value ego state, velocities / 10 m/s,
-as the memory builder's ego key); ``text`` (all-MiniLM-L6-v2 embedding of the scene description rendered by
+as the memory builder's ego key); ``ego_prev`` (the same plus the previous record's vx, vy, speed: the input
+a ``model.frames=2`` encoder gets besides the images, so its gain over this row is what the images add);
+``text`` (all-MiniLM-L6-v2 embedding of the scene description rendered by
 ``describe_frame`` from the native frame, the LeapAD-style baseline; skipped with a recorded reason when the
 frames cannot be described or the model is not installed); ``untrained`` (a randomly initialised encoder of
 the first run's architecture); then every ``--encoder`` run.
@@ -20,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.builders.positives import SIGMA_ACT
+from workbench.builders.positives import SIGMA_ACT, steer_bin
 from workbench.errors import ConfigError, WorkbenchError
 from workbench.evaluate import metrics as M
 from workbench.evaluate.search import VectorIndex
@@ -28,12 +30,13 @@ from workbench.train.data import FrameRows, decode_images, load_contrastive_spli
 
 log = logging.getLogger(__name__)
 
-BASELINES = ("random", "ego", "text", "untrained")
+BASELINES = ("random", "ego", "ego_prev", "text", "untrained")
 RESULTS_SCHEMA = """{"n_queries": int, "n_bank": int, "sigma_act": float,
  "chance": {"act": float, "acc": float, "act_balanced": float},
  "methods": {"<name>": {"act": {"p_at_1": float, "p_at_1_balanced": float, "p_at_k": {"1": float, "3": float,
    "5": float}, "ap": float}, "acc": {"p_at_1": float, "p_at_k": {...}, "ap": float}}},
- "skipped": {"<name>": "reason"}, "bank": "DIR:split", "queries": "DIR:split"}"""
+ "skipped": {"<name>": "reason"}, "bank": "DIR:split", "queries": "DIR:split",
+ "act_per_bin": {"queries": [int], "bank": [int], "p_at_1": {"<name>": [float or null per steer bin]}}}"""
 
 
 @dataclass
@@ -62,9 +65,14 @@ class RetrievalEvalConfig:
 
 
 # ---- vectors of each method: (queries, bank) per space ----------------------------------------------------
-def ego_vectors(rows: FrameRows, speed_scale_mps: float = 10.0) -> np.ndarray:
-    v = np.concatenate([rows.ego, np.full((len(rows), 1), 0.1, np.float32)], axis=1)
-    v[:, 6:9] /= speed_scale_mps  # as runtime.retrieval.EgoStateKey: the one-hot still counts
+def ego_vectors(rows: FrameRows, speed_scale_mps: float = 10.0, frames: int = 1) -> np.ndarray:
+    """Ego-state keys; ``frames=2`` appends the previous record's velocities (as ``temporal_inputs``)."""
+    ego = rows.ego
+    if frames > 1:
+        prev = rows.ego[rows.prev_index]
+        ego = np.concatenate([ego, prev[:, 6:9]], axis=1)
+    v = np.concatenate([ego, np.full((len(rows), 1), 0.1, np.float32)], axis=1).astype(np.float32)
+    v[:, 6:-1] /= speed_scale_mps  # as runtime.retrieval.EgoStateKey: the one-hot still counts
     return v
 
 
@@ -142,8 +150,9 @@ def encoder_vectors(encoder, images: _Images, q: FrameRows, b: FrameRows, cfg: R
 
     encoder = encoder.to(cfg.device)
     qi, bi = images.get(stored_size(encoder.cfg.image_size_px, crop_margin))
-    return (embed_images(encoder, qi, q.ego, cfg.batch_size, cfg.device),
-            embed_images(encoder, bi, b.ego, cfg.batch_size, cfg.device))
+    pq, pb = (q.prev_index, b.prev_index) if encoder.cfg.frames > 1 else (None, None)
+    return (embed_images(encoder, qi, q.ego, cfg.batch_size, cfg.device, prev=pq),
+            embed_images(encoder, bi, b.ego, cfg.batch_size, cfg.device, prev=pb))
 
 
 def _split(v: np.ndarray, two_spaces: bool) -> dict[str, np.ndarray]:
@@ -167,6 +176,9 @@ def score_method(qv: dict, bv: dict, q: FrameRows, b: FrameRows, rel: dict, pair
         ap, curve = M.pr_and_ap(scores, rel[space][qi, bj])
         res = {"p_at_1": float(p1.mean()), "p_at_k": p_at_k, "ap": ap}
         if space == "act":
+            bins = steer_bin(q.steer, cfg.steer_bins)
+            curves["act_per_bin"] = [float(p1[bins == i].mean()) if (bins == i).any() else None
+                                     for i in range(cfg.steer_bins)]
             res = {"p_at_1": res["p_at_1"], "p_at_1_balanced": M.balanced_mean(p1, q.steer, cfg.steer_bins),
                    "p_at_k": p_at_k, "ap": ap}
         out[space] = res
@@ -193,6 +205,9 @@ def _methods(cfg: RetrievalEvalConfig, q: FrameRows, b: FrameRows, skipped: dict
         yield "random", _split(rng.standard_normal((len(q), 64)), False), _split(rng.standard_normal((len(b), 64)), False), None
     if "ego" in cfg.baselines:
         yield "ego", _split(ego_vectors(q), False), _split(ego_vectors(b), False), None
+    if "ego_prev" in cfg.baselines:
+        yield ("ego_prev", _split(ego_vectors(q, frames=2), False), _split(ego_vectors(b, frames=2), False),
+               None)
     if "text" in cfg.baselines:
         try:
             tq, tb = text_vectors(q, b)
@@ -234,9 +249,13 @@ def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
                "methods": {}, "skipped": {}, "bank": ":".join(bank_ref), "queries": ":".join(q_ref),
                "n_pairs_scored": len(pairs[0])}
     curves = {"act": {}, "acc": {}}
+    qb, bb = steer_bin(q.steer, cfg.steer_bins), steer_bin(b.steer, cfg.steer_bins)
+    results["act_per_bin"] = {"queries": np.bincount(qb, minlength=cfg.steer_bins).tolist(),
+                              "bank": np.bincount(bb, minlength=cfg.steer_bins).tolist(), "p_at_1": {}}
     for name, qv, bv, tokens in _methods(cfg, q, b, results["skipped"]):
         log.info("scoring %s", name)
         results["methods"][name], c = score_method(qv, bv, q, b, rel, pairs, cfg)
+        results["act_per_bin"]["p_at_1"][name] = c.pop("act_per_bin")
         for s in c:
             curves[s][name] = c[s]
         if tokens is not None:
@@ -253,6 +272,21 @@ def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
     return results
 
 
+def _per_bin_table(r: dict) -> str:
+    """ACT P@1 per steer bin (the balanced P@1 is their mean; bins with a handful of queries weigh as much
+    as the straight-driving bin)."""
+    pb = r.get("act_per_bin")
+    if not pb:
+        return ""
+    keep = [i for i, n in enumerate(pb["queries"]) if n]
+    edges = np.linspace(-1.0, 1.0, len(pb["queries"]) + 1)
+    head = "| steer bin | queries | bank | " + " | ".join(pb["p_at_1"]) + " |"
+    rows = [f"| [{edges[i]:+.1f}, {edges[i + 1]:+.1f}) | {pb['queries'][i]} | {pb['bank'][i]} | "
+            + " | ".join(f"{v[i]:.2f}" for v in pb["p_at_1"].values()) + " |" for i in keep]
+    return ("\n\nACT P@1 per steer bin:\n\n" + head + "\n|" + "---|" * (head.count("|") - 1) + "\n"
+            + "\n".join(rows))
+
+
 def render_report(r: dict) -> str:
     ks = [k for k in ("3",) if any(k in m["act"]["p_at_k"] for m in r["methods"].values())]
     head = ("| method | ACT P@1 | ACT balanced P@1 | " + " | ".join(f"ACT P@{k}" for k in ks) + " | ACT AP | ACC P@1 | "
@@ -267,6 +301,7 @@ def render_report(r: dict) -> str:
                     + " | ".join(f"{a['p_at_k'][k]:.3f}" for k in ks) + f" | {a['ap']:.3f} | {b['p_at_1']:.3f} | "
                     + " | ".join(f"{b['p_at_k'][k]:.3f}" for k in ks) + f" | {b['ap']:.3f} |")
     skipped = "".join(f"\n- `{k}` skipped: {v}" for k, v in r["skipped"].items())
+    skipped += _per_bin_table(r)
     return (f"# Retrieval evaluation\n\nBank `{r['bank']}` ({r['n_bank']} frames), queries `{r['queries']}` "
             f"({r['n_queries']} frames); σ_act = {r['sigma_act']}; a query never retrieves from its own episode. "
             f"Chance = expected P@1 of a random allowed bank entry; balanced = mean over steer bins. AP over "
