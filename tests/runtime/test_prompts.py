@@ -6,22 +6,37 @@ import pytest
 
 from workbench.logs.schema import Ego, Frame
 from workbench.runtime.memory import Experience
+from workbench.errors import ConfigError
 from workbench.runtime.prompts import (
     PROMPT_VERSION,
     SYSTEM_PROMPT,
     answer_text,
+    chat_messages,
     ego_text,
+    layout_of,
     parse_answer,
+    prompt_version,
+    system_prompt,
     user_prompt,
 )
 from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES
 
 
 def test_prompt_version_and_system_prompt():
-    assert isinstance(PROMPT_VERSION, str) and PROMPT_VERSION == "fast-v2"
-    assert all(r in SYSTEM_PROMPT for r in TRAFFIC_RULES.values())
-    assert all(f"- {a}: {ACTION_WORDS[a]}" in SYSTEM_PROMPT for a in META_ACTIONS)
-    assert SYSTEM_PROMPT.endswith("## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")
+    assert isinstance(PROMPT_VERSION, str) and PROMPT_VERSION == "fast-v3" == prompt_version("compact")
+    assert prompt_version("paper") == "fast-v2"  # the paper layout's text is unchanged since v2
+    assert layout_of("fast-v3") == "compact" and layout_of("fast-v2") == "paper" and layout_of(None) == "compact"
+    with pytest.raises(ConfigError, match="unknown prompt version"):
+        layout_of("fast-v1")
+    with pytest.raises(ConfigError, match="unknown prompt layout"):
+        system_prompt("long")
+    paper = system_prompt("paper")
+    for text in (SYSTEM_PROMPT, paper):
+        assert all(f"- {a}: {ACTION_WORDS[a]}" in text for a in META_ACTIONS)
+        assert text.endswith("## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")
+    assert all(r in paper for r in TRAFFIC_RULES.values())
+    assert not any(r in SYSTEM_PROMPT for r in TRAFFIC_RULES.values())  # compact: R quotes the rule it applies
+    assert len(SYSTEM_PROMPT) < len(paper) / 4
 
 
 def test_ego_text_units_and_limit():
@@ -36,11 +51,16 @@ def test_ego_text_units_and_limit():
 def test_user_prompt_layout():
     ex = Experience("a", None, "D1", "E1", "R1", "DC")
     q = Experience("q", None, "Dq", "Eq", "", None)
-    text = user_prompt(q, [ex])
+    text = user_prompt(q, [ex], "paper")
     assert text == ("Similar past experiences:\n\n### Experience 1\nScene: D1\nEgo state: E1\n## Reasoning\nR1\n"
                     "## Decision\nDC\n\n### Current scene\nScene: Dq\nEgo state: Eq\n\n"
                     "Give your reasoning and your decision.")
-    assert user_prompt(q, []).startswith("### Current scene\nScene: Dq")
+    assert user_prompt(q, [], "paper").startswith("### Current scene\nScene: Dq")
+    assert user_prompt(q, [ex]) == ("Similar past experiences:\n\n### Experience 1\nScene: D1\nDecision: DC\n\n"
+                                    "### Current scene\nScene: Dq\nEgo state: Eq")
+    assert user_prompt(q, []) == "### Current scene\nScene: Dq\nEgo state: Eq"
+    assert chat_messages(q, [ex], "paper") == [{"role": "system", "content": system_prompt("paper")},
+                                               {"role": "user", "content": text}]
 
 
 @pytest.mark.parametrize("text, decision", [

@@ -9,7 +9,8 @@ are scored the same way and no model is loaded.
 **Memory ablation.** The same model and queries with the user turn rebuilt from the memory bank (``bank``,
 default the SFT folder's parent): ``k0`` no exemplars; ``k3_text`` / ``k3_ego`` / ``k3_tokens`` the top-3 of the
 train split by the all-MiniLM-L6-v2 text embedding of D, by ego state, by scene tokens (``tokens=FILE.npy``
-aligned with ``bank.jsonl``); ``k3_random`` three random train experiences. Exemplars never come from the query's
+aligned with ``bank.jsonl``); ``k3_random`` three random train experiences. The user turn is rebuilt in the
+prompt layout the rows' ``prompt_version`` names (``runtime.prompts.layout_of``). Exemplars never come from the query's
 episode (the few-shot builder's retrieval; the same exclusion for random ones). Identical prompts are answered
 once (greedy decoding is deterministic).
 
@@ -130,7 +131,7 @@ def ablation_prompts(cfg: LLMEvalConfig, rows: list[dict], setting: str,
     from workbench.builders.memory.config import FewShotConfig
     from workbench.builders.memory.fewshot import retrieve_fewshot, usable
     from workbench.runtime.memory import MemoryBank
-    from workbench.runtime.prompts import user_prompt
+    from workbench.runtime.prompts import layout_of, user_prompt
     from workbench.runtime.retrieval import group_of
 
     bank = MemoryBank.load(bank_dir)
@@ -153,11 +154,12 @@ def ablation_prompts(cfg: LLMEvalConfig, rows: list[dict], setting: str,
         key = setting.removeprefix("k3_")
         fs = FewShotConfig(enabled=True, k=3, key=key, tokens=cfg.tokens if key == "tokens" else None)
         found = [rows_ for rows_, _ in retrieve_fewshot(bank, queries, fs)]
+    layout = layout_of(sft_data.prompt_version(rows))  # the layout the rows (and so the model) were made with
     out, ids = [], []
     for r, q, ex in zip(rows, queries, found, strict=True):
         shots = [bank.experiences[j] for j in ex]
         msgs = sft_data.prompt_messages(r)
-        msgs[-1] = {"role": "user", "content": user_prompt(q, shots)}
+        msgs[-1] = {"role": "user", "content": user_prompt(q, shots, layout)}
         out.append(msgs)
         ids.append([e.id for e in shots])
     return out, ids

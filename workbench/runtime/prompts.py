@@ -2,9 +2,19 @@
 (retrieved experiences, the current scene D, the ego-state text) and the parser of its answer
 ``## Reasoning … ## Decision X``.
 
-``PROMPT_VERSION`` names this layout. Builders write it into their outputs (memory ``stats.json``, every SFT
-example) and the runner sends the same version, so a bundle can prove its LLM was trained on the prompt the
-runner uses. Change it whenever a change here (or in the D templates of ``scene_text``) changes a prompt.
+Two layouts (``LAYOUTS``), each with its own version (``PROMPT_VERSIONS``):
+
+* ``compact`` (``fast-v3``, the default, ``PROMPT_VERSION``): a short system prompt (role, the six actions, the
+  answer format; no rule list — R quotes the rule that applies), exemplars as scene D + decision only, then the
+  current D and ego state. About 390 tokens at k = 0 and 1,000 at k = 3 with the scratch tokenizer, against
+  1,800 for ``paper``: the from-scratch CPU model learns on it in minutes (measured: ``recipes/fast_llm_cpu.yaml``).
+* ``paper`` (``fast-v2``, unchanged text): the LeapAD layout — system prompt with every traffic rule, exemplars
+  with their D, ego state, full reasoning and decision. For the Qwen LoRA recipes (``fewshot.layout=paper``).
+
+Builders write the version into their outputs (memory ``stats.json``, every SFT example); a trained model keeps
+it (``workbench_model.json``), and the runner builds its prompt with :func:`layout_of` that version, so the LLM
+always sees the layout it was trained on. Bump a version whenever a change here (or in the D templates of
+``scene_text``) changes that layout's prompts.
 
 The parser is tolerant of markdown variations (``## Decision``, ``**Decision:**``, ``Decision: <AC>.``, case,
 trailing punctuation, ``<think>`` blocks, code fences) but strict about the label: an unknown, disallowed or
@@ -20,10 +30,38 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
+from workbench.errors import ConfigError
 from workbench.logs.schema import Frame
 from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES
 
-PROMPT_VERSION = "fast-v2"  # v2: the rule table's traffic-rule sentences, D from scene facts
+#: layout -> version. fast-v2: the rule table's traffic-rule sentences, D from scene facts (paper layout);
+#: fast-v3: the compact layout (short system prompt, exemplars as D + decision).
+PROMPT_VERSIONS = {"compact": "fast-v3", "paper": "fast-v2"}
+LAYOUTS = tuple(PROMPT_VERSIONS)
+DEFAULT_LAYOUT = "compact"
+PROMPT_VERSION = PROMPT_VERSIONS[DEFAULT_LAYOUT]
+
+
+def check_layout(layout: str) -> str:
+    if layout not in PROMPT_VERSIONS:
+        raise ConfigError(f"unknown prompt layout {layout!r} (one of {list(LAYOUTS)})")
+    return layout
+
+
+def prompt_version(layout: str = DEFAULT_LAYOUT) -> str:
+    """The version string of ``layout``'s prompts."""
+    return PROMPT_VERSIONS[check_layout(layout)]
+
+
+def layout_of(version: str | None) -> str:
+    """The layout a prompt version names (None: the default layout); an unknown version is an error, since the
+    model would be sent a prompt it was not trained on."""
+    if version is None:
+        return DEFAULT_LAYOUT
+    for layout, v in PROMPT_VERSIONS.items():
+        if v == version:
+            return layout
+    raise ConfigError(f"unknown prompt version {version!r} (known: {sorted(PROMPT_VERSIONS.values())})")
 
 NAV_TEXT: dict[str | None, str] = {
     "LEFT": "turn left at the next intersection", "RIGHT": "turn right at the next intersection",
@@ -51,9 +89,13 @@ def rules_text() -> str:
     return "\n".join(f"- {r}" for r in TRAFFIC_RULES.values())
 
 
-def system_prompt() -> str:
-    """Role + traffic rules + action vocabulary of the fast system."""
+def system_prompt(layout: str = DEFAULT_LAYOUT) -> str:
+    """Role + action vocabulary + answer format of the fast system (``paper``: also the traffic rules)."""
     actions = "\n".join(f"- {a}: {ACTION_WORDS[a]}" for a in META_ACTIONS)
+    if check_layout(layout) == "compact":
+        return ("You are the fast system of an autonomous driving agent. Read the scene and decide the next "
+                f"meta-action, exactly one of:\n{actions}\n"
+                "Answer in this format:\n## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")
     return ("You are the fast system of an autonomous driving agent. Given a description of the current scene, "
             "the ego state, and similar past experiences, decide the next meta-action.\n"
             f"Traffic rules:\n{rules_text()}\n"
@@ -61,7 +103,7 @@ def system_prompt() -> str:
             "Answer in this format:\n## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")
 
 
-SYSTEM_PROMPT = system_prompt()
+SYSTEM_PROMPT = system_prompt()  # the default layout's
 
 
 class Shot(Protocol):
@@ -78,17 +120,27 @@ def answer_text(reasoning: str, decision: str | None) -> str:
     return f"## Reasoning\n{reasoning}\n## Decision\n{decision}"
 
 
-def user_prompt(query: Shot, exemplars: Sequence[Shot]) -> str:
-    """The user turn: the retrieved experiences, then the current scene and ego state."""
+def user_prompt(query: Shot, exemplars: Sequence[Shot], layout: str = DEFAULT_LAYOUT) -> str:
+    """The user turn: the retrieved experiences, then the current scene and ego state (see the module
+    docstring for what each layout shows of an experience)."""
+    compact = check_layout(layout) == "compact"
     parts = []
     if exemplars:
         parts.append("Similar past experiences:")
         for i, e in enumerate(exemplars, 1):
-            parts.append(f"### Experience {i}\nScene: {e.description}\nEgo state: {e.ego_text}\n"
+            parts.append(f"### Experience {i}\nScene: {e.description}\nDecision: {e.decision}" if compact else
+                         f"### Experience {i}\nScene: {e.description}\nEgo state: {e.ego_text}\n"
                          f"{answer_text(e.reasoning, e.decision)}")
     parts.append(f"### Current scene\nScene: {query.description}\nEgo state: {query.ego_text}")
-    parts.append("Give your reasoning and your decision.")
+    if not compact:
+        parts.append("Give your reasoning and your decision.")
     return "\n\n".join(parts)
+
+
+def chat_messages(query: Shot, exemplars: Sequence[Shot], layout: str = DEFAULT_LAYOUT) -> list[dict]:
+    """``[system, user]`` messages of one decision in ``layout`` (the SFT builder, the eval and the runner)."""
+    return [{"role": "system", "content": system_prompt(layout)},
+            {"role": "user", "content": user_prompt(query, exemplars, layout)}]
 
 
 # ----------------------------------------------------------------------------------------------- parsing

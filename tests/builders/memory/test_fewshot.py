@@ -15,7 +15,7 @@ from workbench.errors import ConfigError
 from workbench.logs.schema import META_ACTIONS
 from workbench.logs.spec import adhoc_spec
 from workbench.runtime.memory import Experience, MemoryBank, SourceRef
-from workbench.runtime.prompts import PROMPT_VERSION, SYSTEM_PROMPT
+from workbench.runtime.prompts import PROMPT_VERSION, SYSTEM_PROMPT, system_prompt
 from workbench.runtime.retrieval import group_of
 from workbench.runtime.vocabulary import TRAFFIC_RULES
 from workbench.testing.drive_logs import write_synthetic_logs
@@ -66,7 +66,9 @@ def test_example_format(bank_dir):
     assert ex["messages"][2]["content"] == q.answer_text()
     user = ex["messages"][1]["content"]
     assert user.count("### Experience") == 3 and q.description in user and q.ego_text in user
-    assert all(by_id[i].answer_text() in user for i in ex["exemplar_ids"])
+    # Compact layout: an exemplar is its D and decision, not its reasoning.
+    assert all(f"Scene: {by_id[i].description}\nDecision: {by_id[i].decision}" in user for i in ex["exemplar_ids"])
+    assert "## Reasoning" not in user and "Give your reasoning" not in user
     assert user.index("### Experience 3") < user.index("### Current scene")
     info = json.loads((bank_dir / "sft" / "dataset_info.json").read_text())
     assert info["fastsys_train"]["file_name"] == "train.jsonl"
@@ -75,9 +77,25 @@ def test_example_format(bank_dir):
     assert accident_ids and not accident_ids & {r["id"] for r in rows(bank_dir / "sft" / "train.jsonl")}
 
 
-def test_system_prompt_has_rules_and_actions():
-    assert all(a in SYSTEM_PROMPT for a in META_ACTIONS) and all(r in SYSTEM_PROMPT for r in TRAFFIC_RULES.values())
+def test_system_prompt_has_actions_and_paper_layout_the_rules():
+    assert all(a in SYSTEM_PROMPT for a in META_ACTIONS) and not any(r in SYSTEM_PROMPT for r in TRAFFIC_RULES.values())
     assert "## Decision" in SYSTEM_PROMPT
+    paper = system_prompt("paper")
+    assert all(a in paper for a in META_ACTIONS) and all(r in paper for r in TRAFFIC_RULES.values())
+
+
+def test_paper_layout_build(bank_dir, tmp_path):
+    bank = MemoryBank.load(bank_dir)
+    by_id = {e.id: e for e in bank}
+    stats = build_fewshot(bank, tmp_path / "sft", FewShotConfig(k=3, key="ego", layout="paper"))
+    assert stats["prompt_version"] == "fast-v2" and stats["layout"] == "paper"
+    ex = rows(tmp_path / "sft" / "train.jsonl")[0]
+    assert ex["prompt_version"] == "fast-v2" and ex["messages"][0]["content"] == system_prompt("paper")
+    user = ex["messages"][1]["content"]
+    assert all(by_id[i].answer_text() in user for i in ex["exemplar_ids"])  # exemplars with their full R
+    assert user.endswith("Give your reasoning and your decision.")
+    with pytest.raises(ConfigError, match="layout"):
+        FewShotConfig(layout="long").validate()  # type: ignore[arg-type]
 
 
 def test_token_key_retrieves_nearest_tokens(tmp_path):

@@ -33,8 +33,12 @@ class FewShotConfig:
     batch_size: int = 64  # text-embedding batch
     include_accidents: bool = False  # also make examples whose target decision led to an accident
     pool_splits: list[str] = field(default_factory=lambda: ["train"])  # exemplar sources (never the eval split)
+    # prompt layout (runtime.prompts.LAYOUTS): compact (short; the CPU recipe) | paper (LeapAD's; Qwen recipes)
+    layout: Literal["compact", "paper"] = "compact"
 
     def validate(self) -> None:
+        if self.layout not in ("compact", "paper"):
+            raise ConfigError(f"fewshot.layout must be compact or paper, got {self.layout!r}")
         if self.k < 0:
             raise ConfigError(f"fewshot.k must be >= 0, got {self.k}")
         if not self.pool_splits:

@@ -2,10 +2,14 @@
 
 One example per usable experience (decision present, outcome ``ok`` unless ``include_accidents``)::
 
-    {"id": ..., "split": "train"|"val", "prompt_version": "fast-v2", "exemplar_ids": [...], "exemplar_scores": [...],
-     "messages": [{"role": "system", "content": SYSTEM_PROMPT},
+    {"id": ..., "split": "train"|"val", "prompt_version": "fast-v3", "exemplar_ids": [...], "exemplar_scores": [...],
+     "messages": [{"role": "system", "content": system_prompt(layout)},
                   {"role": "user", "content": <k retrieved experiences> + <current D> + <ego state>},
                   {"role": "assistant", "content": "## Reasoning\\n...\\n## Decision\\n<ACTION>"}]}
+
+``FewShotConfig.layout`` picks the prompt layout (``runtime.prompts``): ``compact`` (default, version ``fast-v3``:
+short system prompt, exemplars as D + decision) or ``paper`` (``fast-v2``: LeapAD's, every rule in the system
+prompt, exemplars with D, ego state, R and S; for the Qwen LoRA recipes).
 
 Exemplars come only from the **training split** of the bank (``pool_splits``), never from the query's own episode (so never
 the sample itself), and never have a failed teacher or an accident outcome. Retrieval uses the key of
@@ -34,16 +38,16 @@ from workbench.builders.memory.quality import fewshot_agreement
 from workbench.config import save_config
 from workbench.fileio import write_jsonl_atomic
 from workbench.runtime.memory import Experience, MemoryBank
-from workbench.runtime.prompts import PROMPT_VERSION, SYSTEM_PROMPT, user_prompt
+from workbench.runtime.prompts import DEFAULT_LAYOUT, chat_messages, prompt_version
 from workbench.runtime.retrieval import Retriever, TextEmbeddingKey, group_of, make_key
 
 
-def sft_example(query: Experience, exemplars: list[Experience], scores: list[float] | None = None) -> dict:
-    return {"id": query.id, "split": query.split, "prompt_version": PROMPT_VERSION,
+def sft_example(query: Experience, exemplars: list[Experience], scores: list[float] | None = None,
+                layout: str = DEFAULT_LAYOUT) -> dict:
+    return {"id": query.id, "split": query.split, "prompt_version": prompt_version(layout),
             "exemplar_ids": [e.id for e in exemplars],
             "exemplar_scores": [round(float(s), 6) for s in (scores or [])],
-            "messages": [{"role": "system", "content": SYSTEM_PROMPT},
-                         {"role": "user", "content": user_prompt(query, exemplars)},
+            "messages": [*chat_messages(query, exemplars, layout),
                          {"role": "assistant", "content": query.answer_text()}]}
 
 
@@ -100,7 +104,7 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     for q, (rows, scores) in zip(queries, found, strict=True):
         exemplars = [bank.experiences[j] for j in rows]
         short += int(len(exemplars) < cfg.k)
-        by_split.setdefault(q.split, []).append(sft_example(q, exemplars, scores))
+        by_split.setdefault(q.split, []).append(sft_example(q, exemplars, scores, cfg.layout))
     info = {}
     for split, rows in by_split.items():
         write_jsonl_atomic(out / f"{split}.jsonl", rows)
@@ -113,6 +117,6 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     # Do the exemplars share the query's decision? (per retrieval key; the only key of this build)
     agree = fewshot_agreement(queries, [[bank.experiences[j] for j in rows] for rows, _ in found])
     return {"examples": {s: len(r) for s, r in sorted(by_split.items())}, "k": cfg.k, "fewer_than_k": short,
-            "prompt_version": PROMPT_VERSION,
+            "prompt_version": prompt_version(cfg.layout), "layout": cfg.layout,
             "skipped_queries": len(bank) - len(queries), "key": used.get("key"),
             "exemplar_decisions": {used.get("key") or cfg.key: agree}}
