@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from workbench.errors import ConfigError
 from workbench.logs.schema import Ego, Frame
 from workbench.runtime.memory import Experience
-from workbench.errors import ConfigError
 from workbench.runtime.prompts import (
     PROMPT_VERSION,
     SYSTEM_PROMPT,
