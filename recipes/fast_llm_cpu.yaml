@@ -1,14 +1,16 @@
 # workbench train recipes/fast_llm_cpu.yaml data.dataset=data/memory/sft run.output_dir=runs/fast_llm_cpu
-# The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (3 layers, width 128,
-# about 0.55 M parameters) trained from scratch with a BPE learnt on the training split's text (Qwen's special
-# tokens, ChatML template), full fine-tuning on the memory builder's few-shot SFT examples, loss on the
-# answer only. Sized for <= 15 min on 2 CPU cores on ~500-800 examples of ~1,000 tokens; no weights needed.
+# The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (4 layers, width 192,
+# about 1.9 M parameters) trained from scratch with a BPE learnt on the training split's text (Qwen's special
+# tokens, ChatML template), full fine-tuning on the memory builder's SFT examples, loss on the answer only.
+# Data: the compact prompt layout (fast-v3, the builder's default), best built with fewshot.k=0 for this model
+# (~390 tokens per example; k=3 compact is ~1,000): workbench build memory ... --fewshot fewshot.k=0.
+# Sized for <= 15 CPU-minutes (one thread) on ~3,300 examples (160 simulator episodes) x 2 epochs, ~3k tokens/s.
 recipe: fast_llm
 run:
   output_dir: runs/fast_llm_cpu
   seed: 0
   log_every_steps: 10
-  checkpoint_every_steps: 50
+  checkpoint_every_steps: 100
   keep_checkpoints: 2
   device: cpu
 model:
@@ -16,9 +18,9 @@ model:
   dtype: float32
   scratch:
     vocab_size: 1024
-    hidden_size: 128
-    intermediate_size: 256
-    num_hidden_layers: 3
+    hidden_size: 192
+    intermediate_size: 512
+    num_hidden_layers: 4
     num_attention_heads: 4
     num_key_value_heads: 2
     max_position_embeddings: 2048
@@ -39,7 +41,7 @@ optim:
   warmup_steps: 20
   global_batch_size: 8
   per_device_batch_size: 8
-  epochs: 3
+  epochs: 2
   max_grad_norm: 1.0
 train:
   bf16: false

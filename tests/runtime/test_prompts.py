@@ -24,10 +24,10 @@ from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RUL
 
 def test_prompt_version_and_system_prompt():
     assert isinstance(PROMPT_VERSION, str) and PROMPT_VERSION == "fast-v3" == prompt_version("compact")
-    assert prompt_version("paper") == "fast-v2"  # the paper layout's text is unchanged since v2
-    assert layout_of("fast-v3") == "compact" and layout_of("fast-v2") == "paper" and layout_of(None) == "compact"
+    assert prompt_version("paper") == "fast-v3-paper"
+    assert layout_of("fast-v3") == "compact" and layout_of("fast-v3-paper") == "paper" and layout_of(None) == "compact"
     with pytest.raises(ConfigError, match="unknown prompt version"):
-        layout_of("fast-v1")
+        layout_of("fast-v2")
     with pytest.raises(ConfigError, match="unknown prompt layout"):
         system_prompt("long")
     paper = system_prompt("paper")
@@ -43,7 +43,11 @@ def test_ego_text_units_and_limit():
     f = Frame("e", 0, 0, ego=Ego(speed=8.26, acceleration=(0.44, 0.0, 0.0)), command="LANE_FOLLOW")
     assert ego_text(f) == "Your current speed is 8.3 m/s, acceleration 0.4 m/s², navigation: follow the lane."
     f.extras["speed_limit_mps"] = 13.9
-    assert ego_text(f).endswith(" The speed limit is 13.9 m/s.")
+    assert ego_text(f).endswith(" The speed limit is 13.9 m/s (you are 5.6 m/s below it).")
+    f.ego.speed = 15.04
+    assert ego_text(f).endswith(" The speed limit is 13.9 m/s (you are 1.1 m/s above it).")
+    f.ego.speed = 13.93
+    assert ego_text(f).endswith(" The speed limit is 13.9 m/s (you are at it).")
     f.command = None
     assert "navigation: none." in ego_text(f)
 

@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--out", required=True, help="output folder")
     m.add_argument("--predictions", help="JSONL {id, prediction[, setting]} of answers produced elsewhere")
     m.epilog = ("key=value overrides: bank=DIR tokens=FILE.npy ablation=[k0,k3_text,k3_ego,k3_tokens,k3_random] "
-                "max_examples=0 batch_size=8 latency_examples=32 max_new_tokens=192 device=cpu")
+                "max_examples=0 batch_size=8 latency_examples=32 max_new_tokens=320 device=cpu")
     m.set_defaults(_eval=_run_llm)
 
 

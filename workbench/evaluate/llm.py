@@ -54,7 +54,7 @@ class LLMEvalConfig:
     ablation: list[str] = field(default_factory=lambda: list(SETTINGS))  # [] for none
     tokens: str | None = None  # scene tokens .npy aligned with bank.jsonl, for k3_tokens
     max_examples: int = 0  # first N queries (0: all)
-    max_new_tokens: int = 192
+    max_new_tokens: int = 320  # the analytic teacher's longest answers are ~310 scratch-tokenizer tokens (obstacle rules)
     batch_size: int = 8
     latency_examples: int = 32
     device: str = "cpu"

@@ -8,7 +8,7 @@ Two layouts (``LAYOUTS``), each with its own version (``PROMPT_VERSIONS``):
   answer format; no rule list — R quotes the rule that applies), exemplars as scene D + decision only, then the
   current D and ego state. About 390 tokens at k = 0 and 1,000 at k = 3 with the scratch tokenizer, against
   1,800 for ``paper``: the from-scratch CPU model learns on it in minutes (measured: ``recipes/fast_llm_cpu.yaml``).
-* ``paper`` (``fast-v2``, unchanged text): the LeapAD layout — system prompt with every traffic rule, exemplars
+* ``paper`` (``fast-v3-paper``): the LeapAD layout — system prompt with every traffic rule, exemplars
   with their D, ego state, full reasoning and decision. For the Qwen LoRA recipes (``fewshot.layout=paper``).
 
 Builders write the version into their outputs (memory ``stats.json``, every SFT example); a trained model keeps
@@ -34,9 +34,10 @@ from workbench.errors import ConfigError
 from workbench.logs.schema import Frame
 from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES
 
-#: layout -> version. fast-v2: the rule table's traffic-rule sentences, D from scene facts (paper layout);
-#: fast-v3: the compact layout (short system prompt, exemplars as D + decision).
-PROMPT_VERSIONS = {"compact": "fast-v3", "paper": "fast-v2"}
+#: layout -> version. fast-v2: the rule table's traffic-rule sentences, D from scene facts (one layout, the
+#: paper's); fast-v3: two layouts (compact: short system prompt, exemplars as D + decision; paper: unchanged) and
+#: the ego state's margin to the speed limit.
+PROMPT_VERSIONS = {"compact": "fast-v3", "paper": "fast-v3-paper"}
 LAYOUTS = tuple(PROMPT_VERSIONS)
 DEFAULT_LAYOUT = "compact"
 PROMPT_VERSION = PROMPT_VERSIONS[DEFAULT_LAYOUT]
@@ -74,14 +75,25 @@ def ego_text(frame: Frame) -> str:
 
     ``"Your current speed is 8.3 m/s, acceleration 0.4 m/s², navigation: follow the lane."`` (speed and the
     forward acceleration in m/s and m/s², ego frame); a speed limit in ``frame.extras["speed_limit_mps"]``
-    is appended when the source gives one.
+    is appended when the source gives one, with the speed's margin to it (:func:`limit_margin_text`):
+    ``" The speed limit is 13.9 m/s (you are 5.6 m/s below it)."``
     """
     text = (f"Your current speed is {frame.ego.speed:.1f} m/s, acceleration {frame.ego.acceleration[0]:.1f} m/s², "
             f"navigation: {NAV_TEXT.get(frame.command, 'none')}.")
     limit = frame.extras.get("speed_limit_mps")
     if isinstance(limit, (int, float)):
-        text += f" The speed limit is {float(limit):.1f} m/s."
+        text += f" The speed limit is {float(limit):.1f} m/s ({limit_margin_text(frame.ego.speed, float(limit))})."
     return text
+
+
+def limit_margin_text(speed_mps: float, limit_mps: float) -> str:
+    """``"you are 2.3 m/s below it"`` / ``"… above it"`` / ``"you are at it"``: the speedometer's reading against
+    the limit. A model trained from scratch reads "AC or DC or IDLE" off this one number far more easily than it
+    learns to subtract two numbers written digit by digit elsewhere in the prompt (measured in the CPU recipe)."""
+    diff = round(speed_mps, 1) - round(limit_mps, 1)
+    if abs(diff) < 0.05:
+        return "you are at it"
+    return f"you are {abs(diff):.1f} m/s {'above' if diff > 0 else 'below'} it"
 
 
 def rules_text() -> str:

@@ -8,7 +8,7 @@ One example per usable experience (decision present, outcome ``ok`` unless ``inc
                   {"role": "assistant", "content": "## Reasoning\\n...\\n## Decision\\n<ACTION>"}]}
 
 ``FewShotConfig.layout`` picks the prompt layout (``runtime.prompts``): ``compact`` (default, version ``fast-v3``:
-short system prompt, exemplars as D + decision) or ``paper`` (``fast-v2``: LeapAD's, every rule in the system
+short system prompt, exemplars as D + decision) or ``paper`` (``fast-v3-paper``: LeapAD's, every rule in the system
 prompt, exemplars with D, ego state, R and S; for the Qwen LoRA recipes).
 
 Exemplars come only from the **training split** of the bank (``pool_splits``), never from the query's own episode (so never
