@@ -2,8 +2,8 @@
 # The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (4 layers, width 192,
 # about 1.8 M parameters) trained from scratch with a BPE learnt on the training split's text (Qwen's special
 # tokens, ChatML template), full fine-tuning on the memory builder's SFT examples, loss on the answer only.
-# Data: the compact prompt layout (fast-v3, the builder's default), best built with fewshot.k=0 for this model
-# (~390 tokens per example; k=3 compact is ~1,000): workbench build memory ... --fewshot fewshot.k=0.
+# Data: the compact prompt layout (fast-v3, the builder's default); measured on fewshot.k=0 data
+# (~390 tokens per example; k=3 compact is ~1,000, 2.5x the time): build memory ... --fewshot fewshot.k=0.
 # Sized for ~15 CPU-minutes (one thread, ~3k tokens/s) on ~3,300 examples (160 simulator episodes) x 2 epochs;
 # on a loaded shared machine use optim.epochs=1 (measured: see the fast-LLM report).
 recipe: fast_llm
