@@ -7,7 +7,7 @@ Two layouts (``LAYOUTS``), each with its own version (``PROMPT_VERSIONS``):
 * ``compact`` (``fast-v3``, the default, ``PROMPT_VERSION``): a short system prompt (role, the six actions, the
   answer format; no rule list — R quotes the rule that applies), exemplars as scene D + decision only, then the
   current D and ego state. About 390 tokens at k = 0 and 1,000 at k = 3 with the scratch tokenizer, against
-  1,800 for ``paper``: the from-scratch CPU model learns on it in minutes (measured: ``recipes/fast_llm_cpu.yaml``).
+  1,800 for ``paper`` (which made the CPU recipe drop long examples and run past its time budget).
 * ``paper`` (``fast-v3-paper``): the LeapAD layout — system prompt with every traffic rule, exemplars
   with their D, ego state, full reasoning and decision. For the Qwen LoRA recipes (``fewshot.layout=paper``).
 
@@ -88,8 +88,9 @@ def ego_text(frame: Frame) -> str:
 
 def limit_margin_text(speed_mps: float, limit_mps: float) -> str:
     """``"you are 2.3 m/s below it"`` / ``"… above it"`` / ``"you are at it"``: the speedometer's reading against
-    the limit. A model trained from scratch reads "AC or DC or IDLE" off this one number far more easily than it
-    learns to subtract two numbers written digit by digit elsewhere in the prompt (measured in the CPU recipe)."""
+    the limit. A model trained from scratch reads "AC or DC or IDLE" off this one number more easily than it learns
+    to subtract two numbers written digit by digit (CPU recipe, 160 episodes, k = 0: held-out accuracy 0.72 with
+    it, 0.68 without — part of that gap came from a longer generation limit in the second evaluation)."""
     diff = round(speed_mps, 1) - round(limit_mps, 1)
     if abs(diff) < 0.05:
         return "you are at it"
