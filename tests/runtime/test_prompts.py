@@ -4,31 +4,50 @@ from __future__ import annotations
 
 import pytest
 
+from workbench.errors import ConfigError
 from workbench.logs.schema import Ego, Frame
 from workbench.runtime.memory import Experience
 from workbench.runtime.prompts import (
     PROMPT_VERSION,
     SYSTEM_PROMPT,
     answer_text,
+    chat_messages,
     ego_text,
+    layout_of,
     parse_answer,
+    prompt_version,
+    system_prompt,
     user_prompt,
 )
 from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES
 
 
 def test_prompt_version_and_system_prompt():
-    assert isinstance(PROMPT_VERSION, str) and PROMPT_VERSION == "fast-v2"
-    assert all(r in SYSTEM_PROMPT for r in TRAFFIC_RULES.values())
-    assert all(f"- {a}: {ACTION_WORDS[a]}" in SYSTEM_PROMPT for a in META_ACTIONS)
-    assert SYSTEM_PROMPT.endswith("## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")
+    assert isinstance(PROMPT_VERSION, str) and PROMPT_VERSION == "fast-v3" == prompt_version("compact")
+    assert prompt_version("paper") == "fast-v3-paper"
+    assert layout_of("fast-v3") == "compact" and layout_of("fast-v3-paper") == "paper" and layout_of(None) == "compact"
+    with pytest.raises(ConfigError, match="unknown prompt version"):
+        layout_of("fast-v2")
+    with pytest.raises(ConfigError, match="unknown prompt layout"):
+        system_prompt("long")
+    paper = system_prompt("paper")
+    for text in (SYSTEM_PROMPT, paper):
+        assert all(f"- {a}: {ACTION_WORDS[a]}" in text for a in META_ACTIONS)
+        assert text.endswith("## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")
+    assert all(r in paper for r in TRAFFIC_RULES.values())
+    assert not any(r in SYSTEM_PROMPT for r in TRAFFIC_RULES.values())  # compact: R quotes the rule it applies
+    assert len(SYSTEM_PROMPT) < len(paper) / 4
 
 
 def test_ego_text_units_and_limit():
     f = Frame("e", 0, 0, ego=Ego(speed=8.26, acceleration=(0.44, 0.0, 0.0)), command="LANE_FOLLOW")
     assert ego_text(f) == "Your current speed is 8.3 m/s, acceleration 0.4 m/s², navigation: follow the lane."
     f.extras["speed_limit_mps"] = 13.9
-    assert ego_text(f).endswith(" The speed limit is 13.9 m/s.")
+    assert ego_text(f).endswith(" The speed limit is 13.9 m/s (you are 5.6 m/s below it).")
+    f.ego.speed = 15.04
+    assert ego_text(f).endswith(" The speed limit is 13.9 m/s (you are 1.1 m/s above it).")
+    f.ego.speed = 13.93
+    assert ego_text(f).endswith(" The speed limit is 13.9 m/s (you are at it).")
     f.command = None
     assert "navigation: none." in ego_text(f)
 
@@ -36,11 +55,16 @@ def test_ego_text_units_and_limit():
 def test_user_prompt_layout():
     ex = Experience("a", None, "D1", "E1", "R1", "DC")
     q = Experience("q", None, "Dq", "Eq", "", None)
-    text = user_prompt(q, [ex])
+    text = user_prompt(q, [ex], "paper")
     assert text == ("Similar past experiences:\n\n### Experience 1\nScene: D1\nEgo state: E1\n## Reasoning\nR1\n"
                     "## Decision\nDC\n\n### Current scene\nScene: Dq\nEgo state: Eq\n\n"
                     "Give your reasoning and your decision.")
-    assert user_prompt(q, []).startswith("### Current scene\nScene: Dq")
+    assert user_prompt(q, [], "paper").startswith("### Current scene\nScene: Dq")
+    assert user_prompt(q, [ex]) == ("Similar past experiences:\n\n### Experience 1\nScene: D1\nDecision: DC\n\n"
+                                    "### Current scene\nScene: Dq\nEgo state: Eq")
+    assert user_prompt(q, []) == "### Current scene\nScene: Dq\nEgo state: Eq"
+    assert chat_messages(q, [ex], "paper") == [{"role": "system", "content": system_prompt("paper")},
+                                               {"role": "user", "content": text}]
 
 
 @pytest.mark.parametrize("text, decision", [
