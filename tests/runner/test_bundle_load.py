@@ -44,3 +44,18 @@ def test_append_log_with_a_wrong_token_width_is_refused(bundle):
     (bundle / "memory" / "appended.jsonl").write_text(json.dumps(line) + "\n")
     with pytest.raises(BundleError, match="appended.jsonl record 1 .*64-value 'token'"):
         load_bundle(bundle)
+
+
+@pytest.mark.parametrize("version", ["fast-v3", "fast-v3-paper"])
+def test_runner_renders_the_layout_the_llm_was_trained_on(bundle, version):
+    from workbench.export.bundle import prompt_templates
+    from workbench.runner.fast import prompt_messages
+    from workbench.runtime.prompts import layout_of, system_prompt
+
+    layout = layout_of(version)
+    t = prompt_templates(version)
+    assert t["version"] == version and t["layout"] == layout and t["system_prompt"] == system_prompt(layout)
+    exps, _ = load_bundle(bundle).memory()
+    msgs = prompt_messages(exps[0], exps[1:4], layout)
+    assert [m["role"] for m in msgs] == ["system", "user"] and msgs[0]["content"] == system_prompt(layout)
+    assert exps[1].description in msgs[1]["content"]

@@ -69,10 +69,12 @@ def _yaml_or_none(path: Path) -> Any:
     return load_yaml(path) if path.exists() else None
 
 
-def prompt_templates() -> dict:
-    """The prompt as the runner renders it (system prompt with the traffic rules; the user turn's layout shown
-    on placeholder text through the shared ``runtime.prompts`` functions, never a copy of them)."""
-    from workbench.runtime.prompts import PROMPT_VERSION, system_prompt, user_prompt
+def prompt_templates(version: str) -> dict:
+    """The prompt as the runner renders it in the layout of ``version`` (system prompt; the user turn's layout
+    shown on placeholder text through the shared ``runtime.prompts`` functions, never a copy of them)."""
+    from workbench.runtime.prompts import layout_of, system_prompt, user_prompt
+
+    layout = layout_of(version)
 
     class _S:
         description, ego_text, reasoning, decision = "<D>", "<ego state>", "<R>", "<S>"
@@ -80,8 +82,8 @@ def prompt_templates() -> dict:
     class _Q:
         description, ego_text, reasoning, decision = "<current D>", "<current ego state>", "", None
 
-    return {"version": PROMPT_VERSION, "system_prompt": system_prompt(),
-            "user_turn_layout": user_prompt(_Q(), [_S()]), "answer_format": "## Reasoning\n<R>\n## Decision\n<ACTION>"}
+    return {"version": version, "layout": layout, "system_prompt": system_prompt(layout),
+            "user_turn_layout": user_prompt(_Q(), [_S()], layout), "answer_format": "## Reasoning\n<R>\n## Decision\n<ACTION>"}
 
 
 def _export_encoder(run: Path, out: Path) -> tuple[Any, dict]:
@@ -147,7 +149,7 @@ def export_bundle(encoder: str | os.PathLike, memory: str | os.PathLike, llm: st
     """Write the bundle (module docstring); returns its manifest."""
     import workbench
     from workbench.logs.schema import EGO_STATE_LAYOUT
-    from workbench.runtime.prompts import PROMPT_VERSION
+    from workbench.runtime.prompts import PROMPT_VERSIONS
     from workbench.runtime.vocabulary import META_ACTIONS
 
     if index not in INDEXES:
@@ -164,9 +166,10 @@ def export_bundle(encoder: str | os.PathLike, memory: str | os.PathLike, llm: st
         embedder, enc_info = _export_encoder(Path(encoder), tmp / "encoder")
         mem_info = _export_memory(Path(memory), embedder, tmp / "memory", index)
         llm_info = _export_llm(Path(llm), tmp / "llm", smoke_data)
-        if llm_info["prompt_version"] != PROMPT_VERSION:
+        if llm_info["prompt_version"] not in PROMPT_VERSIONS.values():
             raise BundleError(f"part llm ({llm}): trained on prompt version {llm_info['prompt_version']!r}, this "
-                              f"workbench renders {PROMPT_VERSION!r}; retrain or export with the matching workbench")
+                              f"workbench renders {sorted(PROMPT_VERSIONS.values())}; retrain or export with the "
+                              "matching workbench")
         parts = {"encoder": enc_info, "memory": mem_info, "llm": llm_info}
         if vlm:
             shutil.copytree(vlm, tmp / "vlm")
@@ -176,7 +179,7 @@ def export_bundle(encoder: str | os.PathLike, memory: str | os.PathLike, llm: st
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "ego_state_layout": list(EGO_STATE_LAYOUT), "meta_actions": list(META_ACTIONS),
             "box_format": "none" if not vlm else "as the vlm part's training data",
-            "prompt": prompt_templates(),
+            "prompt": prompt_templates(llm_info["prompt_version"]),
             "retrieval": {"k": k, "metric": METRIC, "index": index, "key": "tokens", "token_dim": enc_info["token_dim"]},
             "perception": "vlm" if vlm else "ground_truth_templates",
             "parts": parts, "files": _file_table(tmp)}
@@ -198,7 +201,7 @@ def verify_bundle(path: str | os.PathLike, *, check_hashes: bool = True) -> dict
     """The manifest of a usable bundle; :class:`BundleError` naming the part and file otherwise."""
     import numpy as np
 
-    from workbench.runtime.prompts import PROMPT_VERSION
+    from workbench.runtime.prompts import PROMPT_VERSIONS
 
     root = Path(path)
     mf = root / MANIFEST
@@ -226,9 +229,9 @@ def verify_bundle(path: str | os.PathLike, *, check_hashes: bool = True) -> dict
             raise BundleError(f"part {_part(rel)}: file {rel} was modified (sha256 differs from the manifest)")
     version = manifest["prompt"]["version"]
     llm_version = manifest["parts"]["llm"].get("prompt_version")
-    if version != PROMPT_VERSION or llm_version != PROMPT_VERSION:
+    if version != llm_version or version not in PROMPT_VERSIONS.values():
         raise BundleError(f"part llm: prompt version mismatch: the bundle's LLM was trained on {llm_version!r} "
-                          f"(manifest prompt {version!r}), this workbench renders {PROMPT_VERSION!r}")
+                          f"(manifest prompt {version!r}), this workbench renders {sorted(PROMPT_VERSIONS.values())}")
     _check_dims(root, manifest, np)
     return manifest
 

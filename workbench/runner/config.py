@@ -57,7 +57,7 @@ class LLMConfig:
     base_url: str = "http://127.0.0.1:8000/v1"  # endpoint: the server's OpenAI-compatible root
     model: str = "fast-llm"  # endpoint: the served model's name
     api_key_env: str = ""  # endpoint: NAME of the env var holding the key
-    max_new_tokens: int = 160
+    max_new_tokens: int = 320  # teacher answers reach ~310 tokens
     # The decision deadline. Simulated time stands still while the model thinks, so this bounds wall-clock
     # latency, not the 0.5 s sim period: 2 CPU cores need seconds per answer for the CPU recipe's model.
     deadline_s: float = 10.0

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Protocol
 
 from workbench.runtime.memory import Experience
-from workbench.runtime.prompts import parse_answer
+from workbench.runtime.prompts import DEFAULT_LAYOUT, parse_answer
 
 FALLBACK_ACTION = "DC"
 
@@ -31,12 +31,13 @@ class ChatClient(Protocol):
     def complete(self, messages: list[dict]) -> tuple[str | None, str | None]: ...
 
 
-def prompt_messages(query: Experience, exemplars: list[Experience]) -> list[dict]:
-    """The SFT example's messages without the answer: the memory builder's rendering, not a copy of it."""
+def prompt_messages(query: Experience, exemplars: list[Experience], layout: str = DEFAULT_LAYOUT) -> list[dict]:
+    """The SFT example's messages without the answer: the memory builder's rendering, not a copy of it, in the
+    layout the bundle's LLM was trained on."""
     from workbench.builders.memory.fewshot import sft_example
     from workbench.train.sft_data import prompt_messages as without_answer
 
-    return without_answer(sft_example(query, exemplars))
+    return without_answer(sft_example(query, exemplars, layout=layout))
 
 
 class InProcessLLM:
@@ -44,7 +45,7 @@ class InProcessLLM:
 
     name = "inprocess"
 
-    def __init__(self, model_dir: str | Path, max_new_tokens: int = 160, max_time_s: float | None = None,
+    def __init__(self, model_dir: str | Path, max_new_tokens: int = 320, max_time_s: float | None = None,
                  threads: int = 0):
         import torch
         from transformers import AutoModelForCausalLM, AutoTokenizer, GenerationConfig
@@ -77,7 +78,7 @@ class EndpointLLM:
 
     name = "endpoint"
 
-    def __init__(self, base_url: str, model: str, timeout_s: float, max_tokens: int = 160, api_key_env: str = ""):
+    def __init__(self, base_url: str, model: str, timeout_s: float, max_tokens: int = 320, api_key_env: str = ""):
         from workbench.builders.memory.teacher_llm import LLMTeacher, LLMTeacherConfig
 
         self.client = LLMTeacher(LLMTeacherConfig(base_url=base_url, model=model, timeout_s=timeout_s, max_retries=0,
@@ -98,14 +99,16 @@ class FastAnswer:
 
 
 class FastSystem:
-    def __init__(self, client: ChatClient, deadline_s: float, fallback_action: str = FALLBACK_ACTION):
+    def __init__(self, client: ChatClient, deadline_s: float, fallback_action: str = FALLBACK_ACTION,
+                 layout: str = DEFAULT_LAYOUT):
         self.client = client
+        self.layout = layout
         self.deadline_s = deadline_s
         self.fallback_action = fallback_action
 
     def decide(self, query: Experience, exemplars: list[Experience]) -> FastAnswer:
         """Never raises for a bad model or endpoint: every failure is a counted fallback (module docstring)."""
-        messages = prompt_messages(query, exemplars)
+        messages = prompt_messages(query, exemplars, self.layout)
         t0 = time.perf_counter()
         try:
             raw, err = self.client.complete(messages)

@@ -42,13 +42,14 @@ def plan(cfg: DriveConfig) -> list[dict]:
 
 def make_fast_system(cfg: DriveConfig, bundle):
     from workbench.runner.fast import EndpointLLM, FastSystem, InProcessLLM
+    from workbench.runtime.prompts import layout_of
 
     c = cfg.llm
     if c.backend == "endpoint":
         client = EndpointLLM(c.base_url, c.model, c.deadline_s, c.max_new_tokens, c.api_key_env)
     else:
         client = InProcessLLM(bundle.llm_dir, c.max_new_tokens, c.deadline_s, c.threads)
-    return FastSystem(client, c.deadline_s)
+    return FastSystem(client, c.deadline_s, layout=layout_of(bundle.manifest["prompt"]["version"]))
 
 
 def _step_row(i: int, frame, out, ev, dt_sim: float) -> dict:
