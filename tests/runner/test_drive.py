@@ -63,6 +63,20 @@ def test_drive_inprocess_against_baselines(bundle, tmp_path):
     assert (out / "episodes.jsonl").read_text() == before and r2["configs"] == r["configs"]
 
 
+def test_drive_with_pid_control(bundle, tmp_path, capsys):
+    out = tmp_path / "run"
+    r = _drive(bundle, out, "--episodes", "2", "--steps", "6", "--configs", "teacher,random", "control=pid",
+               "pid.lookahead_s=1.2", "plots=false")
+    assert r["control"].startswith("PID") and "PID" in (out / "report.md").read_text()
+    for c in r["configs"].values():
+        assert c["episodes"] == 2 and c["mean_steps"] >= 1 and c["mean_speed_mps"] > 0
+    assert "control: pid" in (out / "config.yaml").read_text()
+    # resuming under the other controller is refused, naming the setting
+    assert main(["drive", "--bundle", str(bundle), "--out", str(out), "--no-progress", "--episodes", "2", "--steps",
+                 "6", "--configs", "teacher,random", "pid.lookahead_s=1.2", "plots=false"]) != 0
+    assert "different settings (control)" in capsys.readouterr().err
+
+
 def test_reflection_appends_durably_and_later_steps_retrieve_it(bundle, tmp_path, chat_server):
     from workbench.runner.bundle import load_bundle
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from workbench.errors import ConfigError
+from workbench.runner.control import PIDConfig
 from workbench.sim import SCENARIOS
 
 
@@ -83,6 +84,11 @@ class DriveConfig:
     queue_m: int = 10  # reflection queue: the last m frames ...
     queue_hz: float = 1.0  # ... at this rate
     plots: bool = True
+    # Who tracks a meta-action's target speed / lane (runner.control): highway-env's own controllers (the
+    # default: the bank's teacher episodes were recorded with them, so a decision means in the loop what it
+    # meant in the training data) or the paper's PID controllers (gains in ``pid``). Expert steps use IDM.
+    control: Literal["highway", "pid"] = "highway"
+    pid: PIDConfig = field(default_factory=PIDConfig)
     llm: LLMConfig = field(default_factory=LLMConfig)
 
     def validate(self) -> None:
@@ -101,3 +107,4 @@ class DriveConfig:
         if self.k is not None and self.k < 0:
             raise ConfigError(f"k must be >= 0, got {self.k}")
         self.llm.validate()
+        self.pid.validate()

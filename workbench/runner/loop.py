@@ -1,11 +1,12 @@
 """``workbench drive``: the closed loop at 2 Hz of simulated time, every configuration on the same seeds.
 
 Per step: D (ground truth through the bank's templates) -> scene token (the bundle's encoder) -> top-k memories
-(shared Retriever) -> fast LLM -> meta-action -> control. Control is highway-env's own meta-action controller
+(shared Retriever) -> fast LLM -> meta-action -> control. The meta-action sets a target speed / lane
 (``sim.ego.EgoVehicle``: AC/DC move the target speed by 5 m/s, LCL/LCR pick the neighbouring lane, STOP targets
-0; steering and speed P-controllers, acceleration bounded to [-6, +3] m/s²), the default because it is the
-controller the bank's teacher episodes were recorded with, so a decision means in the loop what it meant in
-the training data. (The paper's PID gains are not implemented: see the README.)
+0), tracked every 0.1 s sub-step by ``control``: highway-env's own controllers (default, the controller the
+bank's teacher episodes were recorded with, so a decision means in the loop what it meant in the training
+data) or the paper's PID controllers (``control=pid``, :mod:`workbench.runner.control`); acceleration is
+bounded to [-6, +3] m/s² either way.
 
 The last ``queue_m`` frames at ``queue_hz`` with their D / R / S are kept; on a collision the analytic slow
 system reflects on them (:mod:`workbench.runner.reflect`) for configurations with reflection on.
@@ -21,7 +22,7 @@ import logging
 import time
 from pathlib import Path
 
-from workbench.config import check, load_yaml, save_config, to_dict
+from workbench.config import check, from_dict, load_yaml, save_config, to_dict
 from workbench.errors import ConfigError
 from workbench.fileio import write_jsonl_atomic
 from workbench.runner.agents import Agent, Perception, make_agent
@@ -49,6 +50,13 @@ def make_fast_system(cfg: DriveConfig, bundle):
     else:
         client = InProcessLLM(bundle.llm_dir, c.max_new_tokens, c.deadline_s, c.threads)
     return FastSystem(client, c.deadline_s)
+
+
+def make_controller(cfg: DriveConfig):
+    """The ego's target tracker: None (highway-env's controllers) or a :class:`~workbench.runner.control.PIDControl`."""
+    from workbench.runner.control import PIDControl
+
+    return PIDControl(cfg.pid) if cfg.control == "pid" else None
 
 
 def _step_row(i: int, frame, out, ev, dt_sim: float) -> dict:
@@ -119,7 +127,8 @@ def _check_resume(out: Path, cfg: DriveConfig) -> None:
     path = out / "config.yaml"
     if not path.exists():
         return
-    old, new = load_yaml(path), to_dict(cfg)
+    # through the dataclass, so a setting added since that run reads as its default, not as a change
+    old, new = to_dict(from_dict(DriveConfig, load_yaml(path), str(path))), to_dict(cfg)
     skip = {"episodes", "configs", "plots"}  # growing a run is a resume
     diff = sorted(k for k in set(old) | set(new) if k not in skip and old.get(k) != new.get(k))
     if diff:
@@ -163,7 +172,8 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
                         continue
                     sc = task["scenario"]
                     env = envs.get(sc) or envs.setdefault(sc, ClosedLoopEnv(config=SimConfig(scenario=sc,
-                                                                                             steps=cfg.steps)))
+                                                                                             steps=cfg.steps),
+                                                                            controller=make_controller(cfg)))
                     episode_id = f"{out.name}.{name}.{task['index']:04d}"
                     res, rows = run_episode(env, agent, task, cfg, name, episode_id, bundle, preset.reflection,
                                             mem_cfg)

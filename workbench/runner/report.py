@@ -9,6 +9,8 @@ from pathlib import Path
 
 from workbench.fileio import write_json_atomic, write_text_atomic
 
+CONTROL = {"highway": "highway-env meta-action controller (sim.ego.EgoVehicle)",
+           "pid": "PID controllers on the meta-action targets (runner.control.PIDControl)"}
 STAGES = ("perceive", "embed", "embed_text", "retrieve", "prompt", "llm", "decide", "simulate", "overhead")
 
 
@@ -50,7 +52,7 @@ def write_results(out: Path, cfg, records: list[dict], manifest: dict) -> dict:
     results = {"configs": summarize(eps, list(cfg.configs)), "episodes": eps,
                "seeds": sorted({r["seed"] for r in eps}), "scenarios": list(cfg.scenarios), "steps_max": cfg.steps,
                "perception": manifest.get("perception", "ground_truth_templates"),
-               "control": "highway-env meta-action controller (sim.ego.EgoVehicle)",
+               "control": CONTROL[cfg.control],
                "bundle": str(cfg.bundle), "prompt_version": manifest["prompt"]["version"],
                "llm_backend": cfg.llm.backend, "k": cfg.k if cfg.k is not None else manifest["retrieval"]["k"]}
     figures = plot(out, results) if cfg.plots else {}

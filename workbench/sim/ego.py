@@ -59,6 +59,10 @@ class EgoVehicle(IDMVehicle):
 
     dt: float = 0.1
     control: tuple[float, float] = (0.0, 0.0)
+    # Tracks the meta-action targets (target_speed, target_lane_index) every sub-step instead of highway-env's
+    # controllers: an object with ``control(vehicle, dt_s) -> (front-wheel angle rad, m/s²)``, e.g.
+    # ``runner.control.PIDControl``. None: highway-env's own steering_control / speed_control.
+    controller: Any = None
 
     def decide(self, decision: str | ContinuousAction | None) -> None:
         """Apply one decision (at the start of a decision interval)."""
@@ -110,7 +114,10 @@ class EgoVehicle(IDMVehicle):
             steer, acc = self.action["steering"], self.action["acceleration"]
         elif self.mode == "meta":
             self.follow_road()
-            steer, acc = self.steering_control(self.target_lane_index), self.speed_control(self.target_speed)
+            if self.controller is not None:
+                steer, acc = self.controller.control(self, self.dt)
+            else:
+                steer, acc = self.steering_control(self.target_lane_index), self.speed_control(self.target_speed)
         else:
             self.follow_road()
             steer, acc = self.control

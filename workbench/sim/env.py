@@ -56,10 +56,11 @@ class ClosedLoopEnv:
     """A highway-env scenario behind the workbench's frame fields. ``max_steps`` defaults to ``config.steps``.
 
     ``timings`` (seconds; None: not measured) accumulates ``render``, ``observe`` and ``simulate``, for
-    ``workbench bench collect``."""
+    ``workbench bench collect``. ``controller``: tracks the meta-actions' targets instead of highway-env's
+    controllers (``EgoVehicle.controller``, e.g. ``runner.control.PIDControl``; reset each episode)."""
 
     def __init__(self, scenario: str | None = None, config: SimConfig | None = None, *, max_steps: int | None = None,
-                 sim: HighwaySim | None = None):
+                 sim: HighwaySim | None = None, controller: Any = None):
         cfg = config or SimConfig(scenario=scenario or "highway")
         if scenario is not None and cfg.scenario != scenario:
             raise ValueError(f"scenario {scenario!r} disagrees with config.scenario {cfg.scenario!r}")
@@ -69,6 +70,7 @@ class ClosedLoopEnv:
         self.episode_id = ""
         self._period_us = 1_000_000 // cfg.policy_hz
         self.timings: dict[str, float] | None = None
+        self.controller = controller
 
     def observe(self) -> Observation:
         """The current state (what :meth:`reset` and :meth:`step` return)."""
@@ -85,6 +87,9 @@ class ClosedLoopEnv:
 
     def reset(self, seed: int, episode_id: str | None = None) -> Observation:
         self.sim.reset(int(seed))
+        if self.controller is not None:
+            self.controller.reset()
+            self.sim.ego.controller = self.controller
         self.episode_id = episode_id or f"{self.config.scenario}-closed-loop-{int(seed)}"
         return self.observe()
 
