@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -16,11 +17,28 @@ ANSWERS = {
 }
 
 
-class ChatServer:
-    """``mode``: a key of ANSWERS, or ``slow`` (sleeps ``delay_s`` then answers AC). Counts requests."""
+def reflection_answer(mode: str, user: str) -> str:
+    """The slow system's answer to a reflection prompt (its user turn lists ``### t-<s>s`` blocks): ``stop``
+    corrects every queued decision to STOP; ``mixed`` also adds a block for a time not queued and one with an
+    out-of-vocabulary action; ``nothing`` says no decision needs correcting; ``garbage`` is prose."""
+    times = re.findall(r"^### t-(\d+)s$", user, re.MULTILINE)
+    blocks = [f"### t-{t}s\n## Reasoning\nReflection: a vehicle ahead is close, I must stop.\n## Decision\nSTOP"
+              for t in times]
+    if mode == "mixed":
+        blocks += ["### t-99s\n## Reasoning\nToo early.\n## Decision\nSTOP",
+                   f"### t-{times[0]}s\n## Reasoning\nFly over it.\n## Decision\nFLY"]
+    return {"stop": "\n\n".join(blocks), "mixed": "\n\n".join(blocks), "nothing": "No decision needs correcting.",
+            "garbage": "The accident was unfortunate."}[mode]
 
-    def __init__(self, mode: str = "ac", delay_s: float = 2.0):
-        self.mode, self.delay_s, self.requests = mode, delay_s, 0
+
+class ChatServer:
+    """``mode``: a key of ANSWERS, or ``slow`` (sleeps ``delay_s`` then answers AC). Counts requests.
+    ``reflect``: how reflection prompts (system prompt of the slow system) are answered
+    (:func:`reflection_answer`); they are counted in ``reflections`` and their messages kept."""
+
+    def __init__(self, mode: str = "ac", delay_s: float = 2.0, reflect: str = "stop"):
+        self.mode, self.delay_s, self.requests, self.reflect = mode, delay_s, 0, reflect
+        self.reflections: list[list[dict]] = []
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -28,9 +46,13 @@ class ChatServer:
                 body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
                 assert body["messages"][0]["role"] == "system"
                 server.requests += 1
-                if server.mode == "slow":
-                    time.sleep(server.delay_s)
-                text = ANSWERS["ac" if server.mode == "slow" else server.mode]
+                if body["messages"][0]["content"].startswith("You are the slow system"):
+                    server.reflections.append(body["messages"])
+                    text = reflection_answer(server.reflect, body["messages"][-1]["content"])
+                else:
+                    if server.mode == "slow":
+                        time.sleep(server.delay_s)
+                    text = ANSWERS["ac" if server.mode == "slow" else server.mode]
                 data = json.dumps({"choices": [{"message": {"role": "assistant", "content": text}}]}).encode()
                 try:
                     self.send_response(200)
@@ -59,8 +81,8 @@ class ChatServer:
 def chat_server():
     servers = []
 
-    def start(mode: str = "ac", delay_s: float = 2.0) -> ChatServer:
-        s = ChatServer(mode, delay_s)
+    def start(mode: str = "ac", delay_s: float = 2.0, reflect: str = "stop") -> ChatServer:
+        s = ChatServer(mode, delay_s, reflect)
         servers.append(s)
         return s
 

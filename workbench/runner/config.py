@@ -27,6 +27,7 @@ from typing import Literal
 
 from workbench.errors import ConfigError
 from workbench.runner.control import PIDConfig
+from workbench.runner.slow import SlowLLMConfig
 from workbench.sim import SCENARIOS
 
 
@@ -89,6 +90,10 @@ class DriveConfig:
     # meant in the training data) or the paper's PID controllers (gains in ``pid``). Expert steps use IDM.
     control: Literal["highway", "pid"] = "highway"
     pid: PIDConfig = field(default_factory=PIDConfig)
+    # The slow system of reflection-on configurations: the memory builder's analytic reflection, or an
+    # OpenAI-compatible endpoint (``reflection_llm.*``) given that builder's reflection prompt (runner.slow).
+    reflection: Literal["analytic", "llm"] = "analytic"
+    reflection_llm: SlowLLMConfig = field(default_factory=SlowLLMConfig)
     llm: LLMConfig = field(default_factory=LLMConfig)
 
     def validate(self) -> None:
@@ -108,3 +113,4 @@ class DriveConfig:
             raise ConfigError(f"k must be >= 0, got {self.k}")
         self.llm.validate()
         self.pid.validate()
+        self.reflection_llm.validate()

@@ -8,8 +8,9 @@ bank's teacher episodes were recorded with, so a decision means in the loop what
 data) or the paper's PID controllers (``control=pid``, :mod:`workbench.runner.control`); acceleration is
 bounded to [-6, +3] m/s² either way.
 
-The last ``queue_m`` frames at ``queue_hz`` with their D / R / S are kept; on a collision the analytic slow
-system reflects on them (:mod:`workbench.runner.reflect`) for configurations with reflection on.
+The last ``queue_m`` frames at ``queue_hz`` with their D / R / S are kept; on a collision the slow system
+(``reflection``: analytic, or an OpenAI-compatible endpoint) reflects on them (:mod:`workbench.runner.reflect`)
+for configurations with reflection on.
 
 Outputs in ``RUN/``: ``config.yaml``; ``episodes.jsonl`` (one durable line per finished episode, so a killed
 run restarted with the same arguments redoes only unfinished episodes); ``steps/<config>/<episode>.jsonl``
@@ -59,6 +60,13 @@ def make_controller(cfg: DriveConfig):
     return PIDControl(cfg.pid) if cfg.control == "pid" else None
 
 
+def make_slow_system(cfg: DriveConfig):
+    """The reflection endpoint's client (``reflection=llm``), else None: the analytic slow system."""
+    from workbench.runner.slow import SlowLLM
+
+    return SlowLLM(cfg.reflection_llm) if cfg.reflection == "llm" else None
+
+
 def _step_row(i: int, frame, out, ev, dt_sim: float) -> dict:
     lat = {k: round(v * 1000, 3) for k, v in {**out.latency_s, "simulate": dt_sim}.items()}
     return {"step": i, "frame": frame.token, "t_s": frame.timestamp_us / 1e6, "speed_mps": round(frame.ego.speed, 3),
@@ -69,7 +77,7 @@ def _step_row(i: int, frame, out, ev, dt_sim: float) -> dict:
 
 
 def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, episode_id: str, bundle=None,
-                reflect_on: bool = False, memory_config=None) -> tuple[dict, list[dict]]:
+                reflect_on: bool = False, memory_config=None, slow=None) -> tuple[dict, list[dict]]:
     """One episode: (its result row, its step rows)."""
     obs = env.reset(task["seed"], episode_id=episode_id)
     agent.reset(task["seed"])
@@ -100,7 +108,7 @@ def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, epis
         queue.push(obs.frame, obs.image, "IDLE", None, "")
         if reflect_on and bundle is not None:
             refl = reflect(bundle, queue, episode_id, task["scenario"], memory_config, cfg.queue_m, cfg.queue_hz,
-                           {"config": name, "episode_id": episode_id, "seed": task["seed"]})
+                           {"config": name, "episode_id": episode_id, "seed": task["seed"]}, slow)
             if refl["appended"]:
                 agent.refresh()
     period_s = 1.0 / env.config.policy_hz
@@ -156,6 +164,7 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
     tasks = plan(cfg)
     envs: dict[str, ClosedLoopEnv] = {}
     fast = None
+    slow = make_slow_system(cfg)
     try:
         with DurableLog(out / "episodes.jsonl", key_field="key") as done:
             todo = [(n, t) for n in cfg.configs for t in tasks if f"{n}/{t['index']}" not in done.keys]
@@ -176,7 +185,7 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
                                                                             controller=make_controller(cfg)))
                     episode_id = f"{out.name}.{name}.{task['index']:04d}"
                     res, rows = run_episode(env, agent, task, cfg, name, episode_id, bundle, preset.reflection,
-                                            mem_cfg)
+                                            mem_cfg, slow)
                     write_jsonl_atomic(out / "steps" / name / f"{task['index']:04d}.jsonl", rows)
                     done.append(res)  # last: the episode counts as finished once its steps are on disk
                     bar.update(1)

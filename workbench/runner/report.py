@@ -35,6 +35,8 @@ def summarize(records: list[dict], names: list[str]) -> dict:
             "success_rate_first_half": round(sum(r["success"] for r in first) / len(first), 4) if first else None,
             "success_rate_second_half": round(sum(r["success"] for r in second) / len(second), 4),
             "appended_experiences": sum((r.get("reflection") or {}).get("appended", 0) for r in eps),
+            "reflections": sum(bool((r.get("reflection") or {}).get("accident")) for r in eps),
+            "reflection_llm_failures": _count(f for r in eps if (f := (r.get("reflection") or {}).get("llm_failure"))),
             "ends": _count(r["end"] for r in eps), "latency_ms": lat}
     return out
 
@@ -52,7 +54,7 @@ def write_results(out: Path, cfg, records: list[dict], manifest: dict) -> dict:
     results = {"configs": summarize(eps, list(cfg.configs)), "episodes": eps,
                "seeds": sorted({r["seed"] for r in eps}), "scenarios": list(cfg.scenarios), "steps_max": cfg.steps,
                "perception": manifest.get("perception", "ground_truth_templates"),
-               "control": CONTROL[cfg.control],
+               "control": CONTROL[cfg.control], "reflection": cfg.reflection,
                "bundle": str(cfg.bundle), "prompt_version": manifest["prompt"]["version"],
                "llm_backend": cfg.llm.backend, "k": cfg.k if cfg.k is not None else manifest["retrieval"]["k"]}
     figures = plot(out, results) if cfg.plots else {}
@@ -66,7 +68,8 @@ def render_report(r: dict) -> str:
     lines = ["# Closed-loop drive", "",
              f"{len(r['seeds'])} seed(s) per configuration, the same for every one; scenarios {r['scenarios']}; at "
              f"most {r['steps_max']} decisions at 2 Hz. Perception: {r['perception']}. Control: {r['control']}. "
-             f"Fast LLM: {r['llm_backend']}, k = {r['k']}, prompt {r['prompt_version']}.", "",
+             f"Fast LLM: {r['llm_backend']}, k = {r['k']}, prompt {r['prompt_version']}. "
+             f"Reflection (slow system): {r.get('reflection', 'analytic')}.", "",
              "| config | episodes | success | collisions | off-road | mean steps | mean speed (m/s) | fallback rate "
              "| success 1st / 2nd half | appended |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, c in r["configs"].items():
@@ -74,6 +77,9 @@ def render_report(r: dict) -> str:
         lines.append(f"| {name} | {c['episodes']} | {c['success_rate']:.3f} | {c['collisions']} | {c['off_road']} | "
                      f"{c['mean_steps']:.1f} | {c['mean_speed_mps']:.2f} | {c['fallback_rate']:.3f} | {halves} | "
                      f"{c['appended_experiences']} |")
+    failed = {n: c["reflection_llm_failures"] for n, c in r["configs"].items() if c.get("reflection_llm_failures")}
+    if failed:
+        lines += ["", f"Reflection endpoint failures (fell back per reflection_llm.on_failure): {failed}"]
     lines += ["", "Success: the episode reached its step limit or the end of the road without a collision or leaving "
               "the road (a deadlock, standing still with nothing to wait for, is not a success).", "",
               "## Latency per stage (ms per step, mean)", "", "| config | " + " | ".join(STAGES) + " |",
