@@ -24,7 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="run folder; re-run the same command to resume")
     p.add_argument("--no-progress", action="store_true")
     p.epilog = ("key=value overrides set DriveConfig fields: llm.deadline_s=5 llm.max_new_tokens=128 "
-                "llm.model=NAME k=3 queue_m=10 check_hashes=false plots=false")
+                "llm.model=NAME k=3 queue_m=10 check_hashes=false plots=false control=pid pid.lon_kp=1.95 "
+                "reflection=llm reflection_llm.base_url=URL/v1 reflection_llm.model=NAME")
 
 
 def drive_config_from_args(args: argparse.Namespace):
