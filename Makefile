@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# DEMO_ARGS=--full: the full CPU recipes as written and more episodes, into demo_out/full (an hour or more);
+# DEMO_ARGS=--dry-run prints the stages' commands only.
 demo: $(STAMP)
 	$(BIN)/python -m workbench.demo $(DEMO_ARGS)
 

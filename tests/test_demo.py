@@ -37,3 +37,37 @@ def test_demo_pipeline_end_to_end(tmp_path, capsys):
     capsys.readouterr()
     assert run_demo(out, episodes=4, workers=1) == 0
     assert "(already done:" in capsys.readouterr().out
+
+
+def test_full_flag_parses_to_the_recipes_as_written(tmp_path, capsys):
+    """--full (make demo DEMO_ARGS=--full) is parsed and planned only, never run here (it takes an hour or more)."""
+    import shutil
+    import subprocess
+
+    from workbench.demo import DEMO, FULL, main
+    from workbench.runner.config import PRESETS
+
+    out = tmp_path / "full"
+    assert main(["--full", "--dry-run", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert not out.exists()  # a dry run writes nothing
+    full, demo = stages(out, episodes=FULL.episodes, workers=2, size=FULL), stages(out, episodes=8, workers=2)
+    assert printed.count("$ workbench ") == len(full) == len(demo)
+    by = {s.argv[0] + (" " + s.argv[1] if s.argv[0] in ("train", "eval", "export") else ""): s.argv for s in full}
+    enc = next(s.argv for s in full if "scene_encoder_cpu.yaml" in " ".join(s.argv))
+    llm = next(s.argv for s in full if "fast_llm_cpu.yaml" in " ".join(s.argv))
+    assert not any(a.startswith(("optim.", "run.max_steps")) for a in enc + llm)  # the recipes as written
+    assert "optim.epochs=2" in next(s.argv for s in demo if "scene_encoder_cpu.yaml" in " ".join(s.argv))
+    assert not any(a.startswith("max_examples") for a in by["eval llm"])
+    col, drive = full[0].argv, by["drive"]
+    assert col[col.index("--episodes") + 1] == "32" and "--episodes 32 " in printed
+    assert drive[drive.index("--episodes") + 1] == "20" and drive[drive.index("--steps") + 1] == "30"
+    assert drive[drive.index("--configs") + 1].split(",") == list(PRESETS)  # every configuration
+    assert DEMO.episodes == 8 and str(out / "drive") in printed
+    assert main(["--full", "--dry-run", "--episodes", "12"]) == 0
+    printed = capsys.readouterr().out
+    assert "--episodes 12 " in printed and "demo_out/full/sim" in printed  # its own folder, apart from demo_out
+    if shutil.which("make"):  # the Makefile hands DEMO_ARGS to the demo
+        make = subprocess.run(["make", "-n", "demo", "DEMO_ARGS=--full --dry-run"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parents[1])
+        assert "-m workbench.demo --full --dry-run" in make.stdout

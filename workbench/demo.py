@@ -4,6 +4,12 @@ freshly simulated logs.
 Each stage is a plain CLI invocation (the same ``workbench.cli.main`` a user runs), so the demo doubles as
 documentation of the commands. Outputs go to ``demo_out/``; a finished stage's output is kept and the
 stage skipped on the next run (delete ``demo_out/`` or pass ``--fresh`` to start over).
+
+``--full`` (``make demo DEMO_ARGS=--full``) runs the same stages at full size instead of demo size: the CPU
+recipes as written (``scene_encoder_cpu.yaml``: 8 epochs; ``fast_llm_cpu.yaml``: 3 epochs), 32 collected
+episodes, ``eval llm`` on every held-out query with every ablation, and a drive of every configuration over
+20 episodes of 30 steps. It writes to ``demo_out/full/`` (never mixing with demo-size outputs) and takes far
+longer than the demo (an hour or more on 2 cores, not timed here). ``--dry-run`` prints the commands only.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ import json
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from workbench.cli import main as cli
@@ -29,7 +35,33 @@ class Stage:
     expect_rc: int = 0
 
 
-def stages(out: Path, *, episodes: int, workers: int) -> list[Stage]:
+#: The demo's drive: the baselines and the fast system with memory + reflection, 2 short episodes each. The
+#: demo-size LLM (12 training steps) mostly answers unparseably, so its decisions are counted fallbacks (DC).
+DEMO_DRIVE_CONFIGS = "expert,teacher,random,fast_k0,fast_tokens_reflect"
+FULL_DRIVE_CONFIGS = "expert,teacher,random,fast_k0,fast_tokens,fast_text,fast_tokens_reflect"
+
+
+@dataclass(frozen=True)
+class Size:
+    """What differs between the demo and ``--full``: key=value cuts of the recipes and the drive's size."""
+
+    episodes: int  # collected episodes (a default; --episodes overrides it)
+    encoder: list[str] = field(default_factory=list)  # overrides of recipes/scene_encoder_cpu.yaml
+    llm: list[str] = field(default_factory=list)  # overrides of recipes/fast_llm_cpu.yaml
+    eval_llm: list[str] = field(default_factory=list)
+    drive_episodes: int = 2
+    drive_steps: int = 10
+    drive_configs: str = DEMO_DRIVE_CONFIGS
+    drive: list[str] = field(default_factory=list)  # drive key=value settings
+
+
+DEMO = Size(episodes=8, encoder=["optim.epochs=2"], llm=["run.max_steps=12"],
+            eval_llm=["max_examples=6", "ablation=[k0,k3_ego]", "max_new_tokens=64", "latency_examples=2"],
+            drive=["llm.max_new_tokens=48"])
+FULL = Size(episodes=32, drive_episodes=20, drive_steps=30, drive_configs=FULL_DRIVE_CONFIGS)
+
+
+def stages(out: Path, *, episodes: int, workers: int, size: Size = DEMO) -> list[Stage]:
     ds = REPO / "datasets"
     sim = out / "sim"
     return [
@@ -64,43 +96,40 @@ def stages(out: Path, *, episodes: int, workers: int) -> list[Stage]:
         Stage("build memory: memory bank + fast-system SFT examples + reflection",
               ["build", "memory", "--source", "native", "--input", str(sim), "--out", str(out / "memory"),
                "--teacher", "analytic", "--fewshot", "--reflection"], str(out / "memory" / "stats.json")),
-        *learning_stages(out),
-        *closed_loop_stages(out),
+        *learning_stages(out, size),
+        *closed_loop_stages(out, size),
     ]
 
 
-def learning_stages(out: Path) -> list[Stage]:
+def learning_stages(out: Path, size: Size = DEMO) -> list[Stage]:
     """train -> eval -> export at demo size (seconds, not the recipes' minutes): the same commands and recipes as
-    the full CPU runs in the README, cut short with key=value settings."""
+    the full CPU runs in the README, cut short with key=value settings (``FULL``: not cut)."""
+    full = "the CPU recipe as written"
+    enc_tag, llm_tag = ("demo size: 2 epochs", "demo size: 12 steps") if size == DEMO else (full, full)
     recipes = REPO / "recipes"
     enc, llm = out / "runs" / "scene_encoder", out / "runs" / "fast_llm"
     return [
-        Stage("train: scene encoder, MoCo in the ACT/ACC spaces (demo size: 2 epochs)",
+        Stage(f"train: scene encoder, MoCo in the ACT/ACC spaces ({enc_tag})",
               ["train", str(recipes / "scene_encoder_cpu.yaml"), f"data.dataset={out / 'contrastive'}",
-               f"run.output_dir={enc}", "optim.epochs=2", "run.progress=false"], str(enc / "encoder.safetensors")),
+               f"run.output_dir={enc}", *size.encoder, "run.progress=false"], str(enc / "encoder.safetensors")),
         Stage("eval retrieval: precision@k, PR curves, t-SNE vs random / ego / text / untrained baselines",
               ["eval", "retrieval", "--bank", f"{out / 'contrastive'}:train", "--queries", f"{out / 'contrastive'}:val",
                "--encoder", str(enc), "--out", str(out / "eval" / "retrieval")],
               str(out / "eval" / "retrieval" / "results.json")),
-        Stage("train: fast-system LLM from scratch on the memory SFT examples (demo size: 12 steps)",
+        Stage(f"train: fast-system LLM from scratch on the memory SFT examples ({llm_tag})",
               ["train", str(recipes / "fast_llm_cpu.yaml"), f"data.dataset={out / 'memory' / 'sft'}",
-               f"run.output_dir={llm}", "run.max_steps=12", "run.progress=false"], str(llm / "summary.json")),
-        Stage("eval llm: decision accuracy with and without memories (first 6 held-out queries)",
+               f"run.output_dir={llm}", *size.llm, "run.progress=false"], str(llm / "summary.json")),
+        Stage("eval llm: decision accuracy with and without memories"
+              + (" (first 6 held-out queries)" if size.eval_llm else " (every held-out query)"),
               ["eval", "llm", "--model", str(llm), "--data", f"{out / 'memory' / 'sft'}:val", "--out",
-               str(out / "eval" / "llm"), "max_examples=6", "ablation=[k0,k3_ego]", "max_new_tokens=64",
-               "latency_examples=2"], str(out / "eval" / "llm" / "results.json")),
+               str(out / "eval" / "llm"), *size.eval_llm], str(out / "eval" / "llm" / "results.json")),
         Stage("export model: the fast LLM as a from_pretrained folder (reload + generate smoke check)",
               ["export", "model", str(llm), "--out", str(out / "export" / "fast_llm")],
               str(out / "export" / "fast_llm" / "config.json")),
     ]
 
 
-#: The demo's drive: the baselines and the fast system with memory + reflection, 2 short episodes each. The
-#: demo-size LLM (12 training steps) mostly answers unparseably, so its decisions are counted fallbacks (DC).
-DEMO_DRIVE_CONFIGS = "expert,teacher,random,fast_k0,fast_tokens_reflect"
-
-
-def closed_loop_stages(out: Path) -> list[Stage]:
+def closed_loop_stages(out: Path, size: Size = DEMO) -> list[Stage]:
     """export bundle -> drive a few short episodes per configuration on the same seeds."""
     bundle, drive = out / "export" / "bundle", out / "drive"
     return [
@@ -109,19 +138,27 @@ def closed_loop_stages(out: Path) -> list[Stage]:
                "--llm", str(out / "export" / "fast_llm"), "--out", str(bundle)], str(bundle / "manifest.json")),
         Stage("inspect --check: the bundle's manifest, every file's sha256", ["inspect", str(bundle), "--check"]),
         Stage("drive: closed loop at 2 Hz, fast system with memory + reflection vs expert / teacher / k=0 / random",
-              ["drive", "--bundle", str(bundle), "--scenario", "highway", "--episodes", "2", "--steps", "10", "--seed",
-               "1", "--configs", DEMO_DRIVE_CONFIGS, "--out", str(drive), "--no-progress",
-               f"memory_log={drive / 'appended.jsonl'}", "llm.max_new_tokens=48"], str(drive / "results.json")),
+              ["drive", "--bundle", str(bundle), "--scenario", "highway", "--episodes", str(size.drive_episodes),
+               "--steps", str(size.drive_steps), "--seed", "1", "--configs", size.drive_configs, "--out", str(drive),
+               "--no-progress",
+               f"memory_log={drive / 'appended.jsonl'}", *size.drive], str(drive / "results.json")),
     ]
 
 
-def run_demo(out: Path, *, episodes: int = 8, workers: int = 2, fresh: bool = False) -> int:
+def run_demo(out: Path, *, episodes: int | None = None, workers: int = 2, fresh: bool = False, size: Size = DEMO,
+             dry_run: bool = False) -> int:
+    """Run every stage (module docstring); ``dry_run``: print the commands and run none."""
+    plan = stages(out, episodes=episodes or size.episodes, workers=workers, size=size)
+    if dry_run:
+        for i, st in enumerate(plan, 1):
+            print(f"=== [{i}] {st.name}\n$ workbench {' '.join(st.argv)}")
+        return 0
     if fresh and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
     timings = []
-    for i, st in enumerate(stages(out, episodes=episodes, workers=workers), 1):
+    for i, st in enumerate(plan, 1):
         print(f"\n=== [{i}] {st.name}\n$ workbench {' '.join(st.argv)}", flush=True)
         if st.done_marker and Path(st.done_marker).exists():
             print(f"(already done: {st.done_marker})")
@@ -152,12 +189,17 @@ def run_demo(out: Path, *, episodes: int = 8, workers: int = 2, fresh: bool = Fa
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="demo_out")
-    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--out", help="output folder (default demo_out, with --full demo_out/full)")
+    p.add_argument("--episodes", type=int, help=f"episodes to collect (default {DEMO.episodes}, with --full "
+                                                 f"{FULL.episodes})")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--fresh", action="store_true")
+    p.add_argument("--fresh", action="store_true", help="delete the output folder first")
+    p.add_argument("--full", action="store_true", help="the full CPU recipes as written, more episodes (slow)")
+    p.add_argument("--dry-run", action="store_true", help="print the stages' commands, run nothing")
     a = p.parse_args(argv)
-    return run_demo(Path(a.out), episodes=a.episodes, workers=a.workers, fresh=a.fresh)
+    out = Path(a.out or ("demo_out/full" if a.full else "demo_out"))
+    return run_demo(out, episodes=a.episodes, workers=a.workers, fresh=a.fresh, size=FULL if a.full else DEMO,
+                    dry_run=a.dry_run)
 
 
 if __name__ == "__main__":
