@@ -6,8 +6,9 @@ The slow system is the analytic one of the memory builder, or (``reflection=llm`
 asked with that builder's reflection prompt (:mod:`workbench.runner.slow`), falling back to the analytic one
 when its answer is unusable (or, ``on_failure=skip``, writing nothing). The analytic one is
 ``builders.memory.reflection.reflect_episode``, reused as is: the queue at ``hz``, the collision object, the
-physics-checked avoiding action, R_n citing only what D states; it also renders the endpoint's prompt. The frames handed to it carry the agent's own D / R / S in ``extras`` (``description``,
-``reasoning``, ``decision``) — exactly the contract that builder reads from closed-loop logs.
+physics-checked avoiding action, R_n citing only what D states; it also renders the endpoint's prompt.
+The frames handed to it carry the agent's own D / R / S in ``extras`` (``description``, ``reasoning``,
+``decision``) — exactly the contract that builder reads from closed-loop logs.
 """
 
 from __future__ import annotations
