@@ -62,14 +62,15 @@ def test_pid_stops_within_the_braking_bound_and_never_reverses():
     assert v.min() >= 0.0 and v[-1] < 0.05
 
 
-def test_pid_changes_lane_and_the_lateral_offset_settles():
-    rows = _drive(PIDControl(), {0: "LCR"})  # one lane (4 m) to the right
+@pytest.mark.parametrize("v0_mps", [8.0, 20.0, 35.0])
+def test_pid_changes_lane_and_the_lateral_offset_settles(v0_mps):
+    rows = _drive(PIDControl(), {0: "LCR"}, v0_mps=v0_mps)  # one lane (4 m) to the right
     t, y = rows[:, 0], rows[:, 2]
     assert y[0] < -3.5  # the offset is measured to the new lane's centre: it starts a lane away
-    assert _first(rows, np.abs(y) < 0.2) <= 3.5  # within 0.2 m of the new centre line in 3.5 s
-    assert np.abs(y[t >= 5.0]).max() < 0.05  # settled, no oscillation
-    assert y.max() < 0.2  # no overshoot past the centre line
-    assert np.abs(rows[:, 3]).max() < np.pi / 6  # a highway lane change, not a swerve (< 30° wheel angle)
+    assert _first(rows, np.abs(y) < 0.2) <= 2.0  # within 0.2 m of the new centre line in 2 s
+    assert np.abs(y[t >= 6.0]).max() < 0.05  # settled, no sustained oscillation
+    assert y.max() < 0.2  # overshoot past the centre line under 0.2 m
+    assert np.abs(rows[:, 3]).max() < np.pi / 4  # under the 60° lock: a lane change, not a swerve
 
 
 def test_pid_and_highway_controllers_reach_the_same_targets():

@@ -54,8 +54,11 @@ class PIDConfig:
     lat_ki: float = 0.05
     lat_kd: float = 0.0
     lat_integral_limit: float = 0.2  # the integral term's share of the normalised steering, at most
-    lookahead_s: float = 1.0  # the look-ahead point: this many seconds of travel ahead ...
-    min_lookahead_m: float = 10.0  # ... and at least this far
+    # The look-ahead point: this many seconds of travel ahead, at least min_lookahead_m. Short enough that a lane
+    # change takes about as long as under highway-env's controller (the rule table's timing assumes it): with
+    # 1.0 s / 10 m the teacher drove into 6 of 40 seeds against 2 (highway) and 3 (these values).
+    lookahead_s: float = 0.5
+    min_lookahead_m: float = 6.0
 
     @property
     def longitudinal(self) -> Gains:
