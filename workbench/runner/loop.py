@@ -1,14 +1,16 @@
 """``workbench drive``: the closed loop at 2 Hz of simulated time, every configuration on the same seeds.
 
 Per step: D (ground truth through the bank's templates) -> scene token (the bundle's encoder) -> top-k memories
-(shared Retriever) -> fast LLM -> meta-action -> control. Control is highway-env's own meta-action controller
+(shared Retriever) -> fast LLM -> meta-action -> control. The meta-action sets a target speed / lane
 (``sim.ego.EgoVehicle``: AC/DC move the target speed by 5 m/s, LCL/LCR pick the neighbouring lane, STOP targets
-0; steering and speed P-controllers, acceleration bounded to [-6, +3] m/s²), the default because it is the
-controller the bank's teacher episodes were recorded with, so a decision means in the loop what it meant in
-the training data. (The paper's PID gains are not implemented: see the README.)
+0), tracked every 0.1 s sub-step by ``control``: highway-env's own controllers (default, the controller the
+bank's teacher episodes were recorded with, so a decision means in the loop what it meant in the training
+data) or the paper's PID controllers (``control=pid``, :mod:`workbench.runner.control`); acceleration is
+bounded to [-6, +3] m/s² either way.
 
-The last ``queue_m`` frames at ``queue_hz`` with their D / R / S are kept; on a collision the analytic slow
-system reflects on them (:mod:`workbench.runner.reflect`) for configurations with reflection on.
+The last ``queue_m`` frames at ``queue_hz`` with their D / R / S are kept; on a collision the slow system
+(``reflection``: analytic, or an OpenAI-compatible endpoint) reflects on them (:mod:`workbench.runner.reflect`)
+for configurations with reflection on.
 
 Outputs in ``RUN/``: ``config.yaml``; ``episodes.jsonl`` (one durable line per finished episode, so a killed
 run restarted with the same arguments redoes only unfinished episodes); ``steps/<config>/<episode>.jsonl``
@@ -21,7 +23,7 @@ import logging
 import time
 from pathlib import Path
 
-from workbench.config import check, load_yaml, save_config, to_dict
+from workbench.config import check, from_dict, load_yaml, save_config, to_dict
 from workbench.errors import ConfigError
 from workbench.fileio import write_jsonl_atomic
 from workbench.runner.agents import Agent, Perception, make_agent
@@ -52,6 +54,20 @@ def make_fast_system(cfg: DriveConfig, bundle):
     return FastSystem(client, c.deadline_s, layout=layout_of(bundle.manifest["prompt"]["version"]))
 
 
+def make_controller(cfg: DriveConfig):
+    """The ego's target tracker: None (highway-env's controllers) or a :class:`~workbench.runner.control.PIDControl`."""
+    from workbench.runner.control import PIDControl
+
+    return PIDControl(cfg.pid) if cfg.control == "pid" else None
+
+
+def make_slow_system(cfg: DriveConfig):
+    """The reflection endpoint's client (``reflection=llm``), else None: the analytic slow system."""
+    from workbench.runner.slow import SlowLLM
+
+    return SlowLLM(cfg.reflection_llm) if cfg.reflection == "llm" else None
+
+
 def _step_row(i: int, frame, out, ev, dt_sim: float) -> dict:
     lat = {k: round(v * 1000, 3) for k, v in {**out.latency_s, "simulate": dt_sim}.items()}
     return {"step": i, "frame": frame.token, "t_s": frame.timestamp_us / 1e6, "speed_mps": round(frame.ego.speed, 3),
@@ -62,7 +78,7 @@ def _step_row(i: int, frame, out, ev, dt_sim: float) -> dict:
 
 
 def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, episode_id: str, bundle=None,
-                reflect_on: bool = False, memory_config=None) -> tuple[dict, list[dict]]:
+                reflect_on: bool = False, memory_config=None, slow=None) -> tuple[dict, list[dict]]:
     """One episode: (its result row, its step rows)."""
     obs = env.reset(task["seed"], episode_id=episode_id)
     agent.reset(task["seed"])
@@ -93,7 +109,7 @@ def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, epis
         queue.push(obs.frame, obs.image, "IDLE", None, "")
         if reflect_on and bundle is not None:
             refl = reflect(bundle, queue, episode_id, task["scenario"], memory_config, cfg.queue_m, cfg.queue_hz,
-                           {"config": name, "episode_id": episode_id, "seed": task["seed"]})
+                           {"config": name, "episode_id": episode_id, "seed": task["seed"]}, slow)
             if refl["appended"]:
                 agent.refresh()
     period_s = 1.0 / env.config.policy_hz
@@ -120,7 +136,8 @@ def _check_resume(out: Path, cfg: DriveConfig) -> None:
     path = out / "config.yaml"
     if not path.exists():
         return
-    old, new = load_yaml(path), to_dict(cfg)
+    # through the dataclass, so a setting added since that run reads as its default, not as a change
+    old, new = to_dict(from_dict(DriveConfig, load_yaml(path), str(path))), to_dict(cfg)
     skip = {"episodes", "configs", "plots"}  # growing a run is a resume
     diff = sorted(k for k in set(old) | set(new) if k not in skip and old.get(k) != new.get(k))
     if diff:
@@ -148,6 +165,7 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
     tasks = plan(cfg)
     envs: dict[str, ClosedLoopEnv] = {}
     fast = None
+    slow = make_slow_system(cfg)
     try:
         with DurableLog(out / "episodes.jsonl", key_field="key") as done:
             todo = [(n, t) for n in cfg.configs for t in tasks if f"{n}/{t['index']}" not in done.keys]
@@ -164,10 +182,11 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
                         continue
                     sc = task["scenario"]
                     env = envs.get(sc) or envs.setdefault(sc, ClosedLoopEnv(config=SimConfig(scenario=sc,
-                                                                                             steps=cfg.steps)))
+                                                                                             steps=cfg.steps),
+                                                                            controller=make_controller(cfg)))
                     episode_id = f"{out.name}.{name}.{task['index']:04d}"
                     res, rows = run_episode(env, agent, task, cfg, name, episode_id, bundle, preset.reflection,
-                                            mem_cfg)
+                                            mem_cfg, slow)
                     write_jsonl_atomic(out / "steps" / name / f"{task['index']:04d}.jsonl", rows)
                     done.append(res)  # last: the episode counts as finished once its steps are on disk
                     bar.update(1)
