@@ -152,3 +152,15 @@ def test_kill_9_mid_drive_then_restart(bundle, tmp_path, chat_server):
     assert after[:len(before)] == before
     assert [i.replace("drive/run.", "drive/clean.", 1) for i in after] == want  # ids name their run folder
     assert len(Path(log).read_text().splitlines()) == len(want)
+
+
+def test_d_wording_does_not_depend_on_the_run_folder_or_config(bundle, tmp_path):
+    """D's sentence variants are seeded by frame ids: the same seed must read the same in every run and config."""
+    args = ("--episodes", "2", "--steps", "4", "--configs", "expert,teacher")
+    a, b = tmp_path / "a", tmp_path / "other_name"
+    _drive(bundle, a, *args)
+    _drive(bundle, b, *args)
+    da = [s["description"] for s in _steps(a, "teacher")]
+    assert da == [s["description"] for s in _steps(b, "teacher")] and len(da) >= 4
+    first = {s["frame"]: s["description"] for s in _steps(a, "expert") if s["step"] == 0}
+    assert first == {s["frame"]: s["description"] for s in _steps(a, "teacher") if s["step"] == 0} and len(first) == 2

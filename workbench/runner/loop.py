@@ -77,10 +77,16 @@ def _step_row(i: int, frame, out, ev, dt_sim: float) -> dict:
             "collision": ev.collision, "off_road": ev.off_road}
 
 
+def scene_id(task: dict) -> str:
+    return f"drive-{task['scenario']}-{task['seed']}"
+
+
 def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, episode_id: str, bundle=None,
                 reflect_on: bool = False, memory_config=None, slow=None) -> tuple[dict, list[dict]]:
     """One episode: (its result row, its step rows)."""
-    obs = env.reset(task["seed"], episode_id=episode_id)
+    # Frame ids seed D's sentence variants: they name the seed and scenario only, so every configuration (and
+    # every run folder) sees the same wording of the same state; ``episode_id`` stays unique for reflection ids.
+    obs = env.reset(task["seed"], episode_id=scene_id(task))
     agent.reset(task["seed"])
     queue = FrameQueue(cfg.queue_m, cfg.queue_hz, env.config.policy_hz)
     bank_size = agent.bank_size
