@@ -9,6 +9,7 @@ from workbench.builders.memory.fewshot import (
     build_fewshot,
     retrieve_fewshot,
     sft_example,
+    zero_shot,
 )
 from workbench.config import load_config
 from workbench.errors import ConfigError
@@ -137,3 +138,26 @@ def test_text_key_and_queries_outside_the_bank():
     outside = Experience("new", SourceRef("s", "other", 0, 0), "Someone is walking across the street.", "e", "r", "STOP")
     found = retrieve_fewshot(bank, [es[3], outside], FewShotConfig(k=1, key="text"))
     assert found[0][0] == [0] and found[1][0] == [1]
+
+
+def test_k_zero_share_mixes_prompts_deterministically(bank_dir, tmp_path):
+    # The hash choice: about the share over many ids, stable across calls, monotone in the share.
+    ids = [f"ds/ep{i // 50}/{i % 50}" for i in range(4000)]
+    half = [zero_shot(i, 0.5) for i in ids]
+    assert 0.47 < sum(half) / len(ids) < 0.53
+    assert half == [zero_shot(i, 0.5) for i in ids]
+    assert not any(zero_shot(i, 0.0) for i in ids) and all(zero_shot(i, 1.0) for i in ids)
+    assert all(zero_shot(i, 0.5) for i in ids if zero_shot(i, 0.2))
+    # The build: k=0 rows are exactly the hashed ones, the others keep k exemplars; two builds are identical.
+    bank = MemoryBank.load(bank_dir)
+    cfg = FewShotConfig(k=2, key="ego", k_zero_share=0.5)
+    stats = build_fewshot(bank, tmp_path / "a", cfg)
+    build_fewshot(bank, tmp_path / "b", cfg)
+    out = rows(tmp_path / "a" / "train.jsonl") + rows(tmp_path / "a" / "val.jsonl")
+    assert out == rows(tmp_path / "b" / "train.jsonl") + rows(tmp_path / "b" / "val.jsonl")
+    zero = [r for r in out if zero_shot(r["id"], 0.5)]
+    assert 0 < len(zero) < len(out) and stats["zero_shot"] == len(zero) and stats["k_zero_share"] == 0.5
+    assert all(r["exemplar_ids"] == [] and "### Experience" not in r["messages"][1]["content"] for r in zero)
+    assert all(len(r["exemplar_ids"]) == 2 for r in out if not zero_shot(r["id"], 0.5))
+    with pytest.raises(ConfigError):
+        load_config(FewShotConfig, {}, ["k_zero_share=1.5"])

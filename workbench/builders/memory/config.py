@@ -35,8 +35,14 @@ class FewShotConfig:
     pool_splits: list[str] = field(default_factory=lambda: ["train"])  # exemplar sources (never the eval split)
     # prompt layout (runtime.prompts.LAYOUTS): compact (short; the CPU recipe) | paper (LeapAD's; Qwen recipes)
     layout: Literal["compact", "paper"] = "compact"
+    # Share of queries (all splits) whose prompt has no exemplars (k=0); the rest get k. The choice is a hash of
+    # the query id (fewshot.zero_shot), so it is the same in every rebuild. A mix teaches a model both to use
+    # exemplars and to decide without them (a model trained at k=0 only cannot read k>0 prompts).
+    k_zero_share: float = 0.0
 
     def validate(self) -> None:
+        if not 0.0 <= self.k_zero_share <= 1.0:
+            raise ConfigError(f"fewshot.k_zero_share must be in [0, 1], got {self.k_zero_share}")
         if self.layout not in ("compact", "paper"):
             raise ConfigError(f"fewshot.layout must be compact or paper, got {self.layout!r}")
         if self.k < 0:

@@ -11,6 +11,10 @@ One example per usable experience (decision present, outcome ``ok`` unless ``inc
 short system prompt, exemplars as D + decision) or ``paper`` (``fast-v3-paper``: LeapAD's, every rule in the system
 prompt, exemplars with D, ego state, R and S; for the Qwen LoRA recipes).
 
+``FewShotConfig.k_zero_share`` (default 0): that share of the queries gets a prompt without exemplars, the rest
+k of them; which ones is decided by a hash of the query id (``zero_shot``), so rebuilds choose the same rows. A
+k=0 row has ``exemplar_ids == []``.
+
 Exemplars come only from the **training split** of the bank (``pool_splits``), never from the query's own episode (so never
 the sample itself), and never have a failed teacher or an accident outcome. Retrieval uses the key of
 ``FewShotConfig.key`` (see ``workbench.runtime.retrieval.make_key``: scene tokens, else all-MiniLM-L6-v2 on D, else ego state).
@@ -27,6 +31,7 @@ vectors. For quick iterations use ``fewshot.key=ego`` (no model, seconds) or sce
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -49,6 +54,13 @@ def sft_example(query: Experience, exemplars: list[Experience], scores: list[flo
             "exemplar_scores": [round(float(s), 6) for s in (scores or [])],
             "messages": [*chat_messages(query, exemplars, layout),
                          {"role": "assistant", "content": query.answer_text()}]}
+
+
+def zero_shot(query_id: str, k_zero_share: float) -> bool:
+    """Whether the query ``query_id`` gets a prompt without exemplars: a uniform value in [0, 1) hashed from the id
+    (sha256, not Python's salted ``hash``) below ``k_zero_share``."""
+    u = int.from_bytes(hashlib.sha256(query_id.encode("utf-8")).digest()[:8], "big") / 2.0**64
+    return u < k_zero_share
 
 
 def usable(e: Experience, include_accidents: bool = False) -> bool:
@@ -100,10 +112,14 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     used: dict = {}
     found = retrieve_fewshot(bank, queries, cfg, text_key=text_key, info=used)
     by_split: dict[str, list[dict]] = {}
-    short = 0
+    short = zero = 0
     for q, (rows, scores) in zip(queries, found, strict=True):
+        if cfg.k > 0 and zero_shot(q.id, cfg.k_zero_share):
+            rows, scores = [], []  # chosen k=0 (not counted as fewer_than_k)
+            zero += 1
+        else:
+            short += int(len(rows) < cfg.k)
         exemplars = [bank.experiences[j] for j in rows]
-        short += int(len(exemplars) < cfg.k)
         by_split.setdefault(q.split, []).append(sft_example(q, exemplars, scores, cfg.layout))
     info = {}
     for split, rows in by_split.items():
@@ -117,6 +133,7 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     # Do the exemplars share the query's decision? (per retrieval key; the only key of this build)
     agree = fewshot_agreement(queries, [[bank.experiences[j] for j in rows] for rows, _ in found])
     return {"examples": {s: len(r) for s, r in sorted(by_split.items())}, "k": cfg.k, "fewer_than_k": short,
+            "k_zero_share": cfg.k_zero_share, "zero_shot": zero,
             "prompt_version": prompt_version(cfg.layout), "layout": cfg.layout,
             "skipped_queries": len(bank) - len(queries), "key": used.get("key"),
             "exemplar_decisions": {used.get("key") or cfg.key: agree}}
