@@ -1,5 +1,6 @@
 """Run by tests/train/test_ddp.py under torchrun (2 gloo processes): key gathering + a DDP training run."""
 
+import os
 import sys
 
 import torch
@@ -34,4 +35,9 @@ def run() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(run())
+    code = run()
+    # Every check above has run; leave without interpreter teardown, where a gloo worker thread still being
+    # destroyed sometimes aborts the process ("terminate called without an active exception", exit -6).
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
