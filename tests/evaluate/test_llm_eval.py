@@ -70,6 +70,21 @@ def test_predictions_file_is_scored_with_the_shared_parser(sft, tmp_path):
     assert "decision accuracy" in (out / "report.md").read_text()
 
 
+
+def test_max_examples_are_spread_over_the_split(sft, tmp_path):
+    """``max_examples=N`` scores N queries evenly spaced over the split (rows are in episode order, so the
+    first N would be a few episodes): every 4th of 24 rows here."""
+    rows = load_sft_rows(sft, "val")
+    pf = tmp_path / "preds.jsonl"
+    pf.write_text("".join(json.dumps({"id": r["id"], "prediction": answer(r)}) + "\n" for r in rows))
+    out = tmp_path / "eval"
+    assert main(["eval", "llm", "--data", f"{sft}:val", "--predictions", str(pf), "--out", str(out),
+                 "max_examples=6"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["n"] == 6 and res["accuracy"] == 1.0
+    scored = [json.loads(ln)["id"] for ln in (out / "predictions.jsonl").read_text().splitlines()]
+    assert scored == [rows[i]["id"] for i in range(0, 24, 4)]
+
 def test_trained_model_with_memory_ablation(sft, tmp_path):
     run = train_tiny_fast_llm(tmp_path / "run", sft)
     bank_rows = sum(1 for _ in (sft.parent / "bank.jsonl").open())

@@ -53,7 +53,7 @@ class LLMEvalConfig:
     bank: str | None = None  # memory bank folder for the ablation (default: the SFT folder's parent)
     ablation: list[str] = field(default_factory=lambda: list(SETTINGS))  # [] for none
     tokens: str | None = None  # scene tokens .npy aligned with bank.jsonl, for k3_tokens
-    max_examples: int = 0  # first N queries (0: all)
+    max_examples: int = 0  # N queries evenly spaced over the split, so every episode has its share (0: all)
     max_new_tokens: int = 320  # the analytic teacher's longest answers are ~310 scratch-tokenizer tokens (obstacle rules)
     batch_size: int = 8
     latency_examples: int = 32
@@ -183,7 +183,10 @@ def evaluate_llm(cfg: LLMEvalConfig) -> dict:
     if not cfg.out:
         raise ConfigError("out: name the output folder")
     data_dir, split = sft_data.parse_data_ref(cfg.data, "val")
-    rows = sft_data.load_sft_rows(data_dir, split, cfg.max_examples)
+    rows = sft_data.load_sft_rows(data_dir, split)
+    if 0 < cfg.max_examples < len(rows):  # rows are in episode order: the first N would be a few episodes
+        step = len(rows) / cfg.max_examples
+        rows = [rows[int(i * step)] for i in range(cfg.max_examples)]
     targets = [decision_of(sft_data.answer(r)) for r in rows]
     bad = [r["id"] for r, t in zip(rows, targets, strict=True) if t is None]
     if bad:
