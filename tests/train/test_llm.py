@@ -95,8 +95,10 @@ def test_cpu_recipe_through_cli_loss_falls_and_run_folder(sft, tmp_path):
     assert json.loads((out / "model" / "workbench_model.json").read_text())["prompt_version"] == PROMPT_VERSION
 
 
-def test_resume_continues_the_same_loss_curve(family_models, sft, tmp_path):
+@pytest.mark.parametrize("sampling", ["random", "group_by_length"])
+def test_resume_continues_the_same_loss_curve(sampling, family_models, sft, tmp_path):
     common = [f"model.path={family_models['qwen2.5']}", f"data.dataset={sft}", *ON_CPU, "optim.lr=0.01",
+              f"train.sampling={sampling}",
               "optim.global_batch_size=4", "optim.per_device_batch_size=2", "optim.epochs=1", "data.max_examples=24",
               "run.log_every_steps=1", "run.checkpoint_every_steps=2"]
     recipe = str(RECIPES / "fast_llm_qwen25_0p5b_lora.yaml")
