@@ -43,17 +43,21 @@ def _peak_rss_mb() -> float:
     return kb / 1024 if sys.platform != "darwin" else kb / 2**20
 
 
-def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
-    """Train ``steps`` optimizer steps of ``recipe`` in a temporary run folder and time them."""
+def timed_steps(build_trainer: Any, recipe: Path, overrides: list[str], steps: int, forced: tuple[str, ...] = (),
+                warmup_batch: bool = False) -> tuple[Any, dict, TimedCollator, dict]:
+    """Train ``steps`` optimizer steps of ``recipe`` with the recipe's own ``build_trainer`` in a temporary run
+    folder, its collator timed (``warmup_batch``: one untimed batch first). Returns the config, the trainer's
+    counts, the timed collator and the figures every training bench reports."""
     from workbench.train.harness import Run, load_recipe_config
-    from workbench.train.llm import build_trainer
 
     with tempfile.TemporaryDirectory() as tmp:
         _, cfg = load_recipe_config(recipe, [*overrides, f"run.output_dir={tmp}/run", f"run.max_steps={steps}",
                                              "run.progress=false", "run.tensorboard=false",
-                                             "run.checkpoint_every_steps=100000"])
+                                             "run.checkpoint_every_steps=100000", *forced])
         run = Run.open(cfg)
-        trainer, cb, counts = build_trainer(cfg, run)
+        trainer, _, counts = build_trainer(cfg, run)
+        if warmup_batch:
+            trainer.data_collator([trainer.train_dataset[i] for i in range(cfg.optim.per_device_batch_size)])
         timed = TimedCollator(trainer.data_collator)
         trainer.data_collator = timed
         if torch.cuda.is_available():
@@ -65,14 +69,25 @@ def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
         params = sum(p.numel() for p in trainer.model.parameters())
         trainable = sum(p.numel() for p in trainer.model.parameters() if p.requires_grad)
         run.close()
-    step_s = wall / max(done, 1)
-    collate_s = timed.seconds / max(done, 1)
-    return {"steps": done, "global_batch": cfg.optim.global_batch_size, "params": params, "trainable": trainable,
-            "tokens_mean": counts["tokens_mean"], "step_s": round(step_s, 4), "collate_s_per_step": round(collate_s, 5),
-            "collate_share": round(collate_s / step_s, 4) if step_s else None,
-            "tokens_per_s": round(timed.tokens / wall, 1) if wall else None,
-            "process_peak_rss_mb": round(_peak_rss_mb(), 1),
-            "peak_cuda_mb": round(torch.cuda.max_memory_allocated() / 2**20, 1) if torch.cuda.is_available() else None}
+    step_s, collate_s = wall / max(done, 1), timed.seconds / max(done, 1)
+    figures = {"steps": done, "global_batch": cfg.optim.global_batch_size, "params": params, "trainable": trainable,
+               "tokens_mean": counts["tokens_mean"], "step_s": round(step_s, 4),
+               "collate_s_per_step": round(collate_s, 5),
+               "collate_share": round(collate_s / step_s, 4) if step_s else None,
+               "tokens_per_s": round(timed.tokens / wall, 1) if wall else None,
+               "process_peak_rss_mb": round(_peak_rss_mb(), 1),
+               "peak_cuda_mb": round(torch.cuda.max_memory_allocated() / 2**20, 1) if torch.cuda.is_available()
+               else None, "wall_s": wall}
+    return cfg, counts, timed, figures
+
+
+def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
+    """Train ``steps`` optimizer steps of ``recipe`` in a temporary run folder and time them."""
+    from workbench.train.llm import build_trainer
+
+    _, _, _, figures = timed_steps(build_trainer, recipe, overrides, steps)
+    figures.pop("wall_s")
+    return figures
 
 
 def bench_train_llm(data: str | None = None, steps: int = 4, cpu_overrides: list[str] | None = None,

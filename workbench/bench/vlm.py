@@ -13,12 +13,11 @@ cost a worker pool would hide; one untimed warm-up batch first), ``steps`` optim
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 import torch
 
-from workbench.bench.llm import TimedCollator, _peak_rss_mb
+from workbench.bench.llm import timed_steps
 
 REPO = Path(__file__).resolve().parents[2]
 FAMILIES = ("qwen2.5-vl", "qwen2-vl", "internvl")
@@ -27,39 +26,17 @@ GOAL_COLLATE_SHARE = 0.10
 
 def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
     """Train ``steps`` optimizer steps of ``recipe`` in a temporary run folder and time them."""
-    from workbench.train.harness import Run, load_recipe_config
     from workbench.train.vlm import build_trainer
 
-    with tempfile.TemporaryDirectory() as tmp:
-        _, cfg = load_recipe_config(recipe, [*overrides, f"run.output_dir={tmp}/run", f"run.max_steps={steps}",
-                                             "run.progress=false", "run.tensorboard=false",
-                                             "run.checkpoint_every_steps=100000", "train.dataloader_workers=0"])
-        run = Run.open(cfg)
-        trainer, cb, counts = build_trainer(cfg, run)
-        # one untimed batch first: the first processor call and template compile are one-off costs
-        trainer.data_collator([trainer.train_dataset[i] for i in range(cfg.optim.per_device_batch_size)])
-        timed = TimedCollator(trainer.data_collator)
-        trainer.data_collator = timed
-        if torch.cuda.is_available():
-            torch.cuda.reset_peak_memory_stats()
-        t0 = time.perf_counter()
-        trainer.train()
-        wall = time.perf_counter() - t0
-        done = trainer.state.global_step
-        params = sum(p.numel() for p in trainer.model.parameters())
-        run.close()
-    step_s, collate_s = wall / max(done, 1), timed.seconds / max(done, 1)
+    # one untimed batch first: the first processor call and template compile are one-off costs
+    cfg, counts, timed, figures = timed_steps(build_trainer, recipe, overrides, steps,
+                                              forced=("train.dataloader_workers=0",), warmup_batch=True)
+    wall = figures.pop("wall_s")
     samples = timed.calls * cfg.optim.per_device_batch_size
-    return {"family": cfg.model.family, "steps": done, "global_batch": cfg.optim.global_batch_size,
-            "params": params, "trainable": counts["trainable_params"], "tokens_mean": counts["tokens_mean"],
+    return {"family": cfg.model.family, **figures,
             "images_per_sample": round(counts["images"] / counts["train_examples"], 2),
-            "step_s": round(step_s, 4), "collate_s_per_step": round(collate_s, 5),
-            "collate_share": round(collate_s / step_s, 4) if step_s else None,
             "collate_ms_per_sample": round(1000 * timed.seconds / max(samples, 1), 2),
-            "samples_per_s": round(samples / wall, 2) if wall else None,
-            "tokens_per_s": round(timed.tokens / wall, 1) if wall else None,
-            "process_peak_rss_mb": round(_peak_rss_mb(), 1),
-            "peak_cuda_mb": round(torch.cuda.max_memory_allocated() / 2**20, 1) if torch.cuda.is_available() else None}
+            "samples_per_s": round(samples / wall, 2) if wall else None}
 
 
 def bench_train_vlm(families: tuple[str, ...] = FAMILIES, steps: int = 4, batch: int = 2, threads: int = 0,
