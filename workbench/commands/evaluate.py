@@ -4,6 +4,7 @@ fast-system LLM's decisions and its memory ablation; ``vlm``: the VLM's grounded
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 HELP = ("evaluate: retrieval (scene encoder P@k, balanced P@1, PR/AP, t-SNE vs baselines), llm (decision accuracy, "
@@ -64,32 +65,30 @@ def _run_retrieval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_llm(args: argparse.Namespace) -> int:
+def _run_generative(kind: str, config_cls: type, evaluate: Any, args: argparse.Namespace) -> int:
+    """``eval llm`` / ``eval vlm``: a model to generate with, or answers made elsewhere (``--predictions``)."""
     from workbench.config import load_config
     from workbench.errors import ConfigError
-    from workbench.evaluate.llm import LLMEvalConfig, evaluate_llm
 
     if not args.model and not args.predictions:
-        raise ConfigError("eval llm: pass --model RUN_OR_DIR or --predictions FILE")
+        raise ConfigError(f"eval {kind}: pass --model RUN_OR_DIR or --predictions FILE")
     base = {"model": args.model, "data": args.data, "out": args.out, "predictions": args.predictions}
-    evaluate_llm(load_config(LLMEvalConfig, base, args.overrides))
+    evaluate(load_config(config_cls, base, args.overrides))
     print((__import__("pathlib").Path(args.out) / "report.md").read_text())
     print(f"wrote {args.out}")
     return 0
+
+
+def _run_llm(args: argparse.Namespace) -> int:
+    from workbench.evaluate.llm import LLMEvalConfig, evaluate_llm
+
+    return _run_generative("llm", LLMEvalConfig, evaluate_llm, args)
 
 
 def _run_vlm(args: argparse.Namespace) -> int:
-    from workbench.config import load_config
-    from workbench.errors import ConfigError
     from workbench.evaluate.vlm import VLMEvalConfig, evaluate_vlm
 
-    if not args.model and not args.predictions:
-        raise ConfigError("eval vlm: pass --model RUN_OR_DIR or --predictions FILE")
-    base = {"model": args.model, "data": args.data, "out": args.out, "predictions": args.predictions}
-    evaluate_vlm(load_config(VLMEvalConfig, base, args.overrides))
-    print((__import__("pathlib").Path(args.out) / "report.md").read_text())
-    print(f"wrote {args.out}")
-    return 0
+    return _run_generative("vlm", VLMEvalConfig, evaluate_vlm, args)
 
 
 def run(args: argparse.Namespace) -> int:
