@@ -21,6 +21,27 @@ def test_precision_at_k_chance_and_balanced_p_at_1():
     assert per.mean() == pytest.approx(0.75)
 
 
+def test_best_constant_level_is_the_majority_share_not_chance():
+    # 7 of 10 queries do not brake: always returning one non-braking bank frame scores 0.7, chance 0.58.
+    q_brake = np.array([False] * 7 + [True] * 3)
+    b_brake = np.array([False, True, False, True])
+    rel = M.relevance("acc", np.zeros(10), q_brake, np.zeros(4), b_brake, 0.04)
+    allowed = np.ones_like(rel)
+    assert M.best_constant_level(rel, allowed) == pytest.approx(0.7)
+    assert M.chance_level(rel, allowed).mean() == pytest.approx(0.5)
+    allowed[:, 0] = False  # entry 0 excluded for every query (own episode): entry 2 still scores 0.7
+    assert M.best_constant_level(rel, allowed) == pytest.approx(0.7)
+    allowed[:7, 2] = False
+    assert M.best_constant_level(rel, allowed) == pytest.approx(0.3)
+    # balanced over steer bins: 3 straight queries, 1 hard right; an entry matching only the straight ones
+    # scores 1 in one bin and 0 in the other
+    q_steer, b_steer = np.array([0.0, 0.01, 0.02, 0.8]), np.array([0.0, 0.79])
+    rel = M.relevance("act", q_steer, np.zeros(4, bool), b_steer, np.zeros(2, bool), 0.04)
+    ones = np.ones_like(rel)
+    assert M.best_constant_level(rel, ones) == pytest.approx(0.75)
+    assert M.best_constant_level(rel, ones, q_steer, 20) == pytest.approx(0.5)
+
+
 def test_act_relevance_uses_the_shared_positive_rule():
     rel = M.relevance("act", [0.0, 0.5], [True, False], [0.039, 0.04, 0.5], [True, True, False], 0.04)
     assert rel.tolist() == [[True, False, False], [False, False, True]]

@@ -30,6 +30,7 @@ def test_results_json_follows_the_schema(evaluated):
     r, _ = evaluated
     assert r["n_queries"] == 24 and r["n_bank"] == 96 and r["sigma_act"] == pytest.approx(0.04)
     assert set(r["chance"]) >= {"act", "acc"} and 0 < r["chance"]["act"] < 1
+    assert r["constant"]["acc"] >= max(r["chance"]["acc"], 0.5) and r["constant"]["act"] >= r["chance"]["act"]
     assert {"random", "ego", "untrained", "enc"} <= set(r["methods"])
     for m in r["methods"].values():
         assert set(m["act"]) == {"p_at_1", "p_at_1_balanced", "p_at_k", "ap"}
@@ -52,7 +53,8 @@ def test_text_baseline_is_skipped_with_a_reason_and_figures_are_written(evaluate
     for name in ("report.md", "pr_act.png", "pr_acc.png", "tsne_enc.png", "tokens_enc_bank.npy"):
         assert (out / name).stat().st_size > 0, name
     report = (out / "report.md").read_text()
-    assert "| chance |" in report and "| enc |" in report and "text` skipped" in report
+    assert "| chance |" in report and "| best constant |" in report
+    assert "| enc |" in report and "text` skipped" in report
 
 
 def test_per_bin_act_precision_averages_to_the_balanced_one(evaluated):

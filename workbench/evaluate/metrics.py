@@ -33,6 +33,21 @@ def chance_level(rel: np.ndarray, allowed: np.ndarray) -> np.ndarray:
     return np.where(n_allowed > 0, (rel & allowed).sum(1) / np.maximum(n_allowed, 1), 0.0)
 
 
+def best_constant_level(rel: np.ndarray, allowed: np.ndarray, q_steer: np.ndarray | None = None,
+                        bins: int = 20) -> float:
+    """P@1 of the best *constant* answer: one bank entry returned for every query (chosen with the query labels,
+    so an upper bound on any constant answer). On imbalanced labels it is far above chance: always retrieving a
+    frame that does not brake scores the share of non-braking queries. With ``q_steer``: the steer-bin-balanced
+    version (per-bin hit rate averaged over bins, then the best entry)."""
+    if not rel.size:
+        return 0.0
+    hit = (rel & allowed).astype(np.float64)
+    if q_steer is None:
+        return float(hit.mean(0).max())
+    b = steer_bin(q_steer, bins)
+    return float(np.mean([hit[b == i].mean(0) for i in np.unique(b)], axis=0).max())
+
+
 def balanced_mean(per_query: np.ndarray, q_steer: np.ndarray, bins: int) -> float:
     """Mean over (non-empty) steer bins of the per-bin mean: every steering regime counts the same."""
     b = steer_bin(q_steer, bins)

@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 BASELINES = ("random", "ego", "ego_prev", "text", "untrained")
 RESULTS_SCHEMA = """{"n_queries": int, "n_bank": int, "sigma_act": float,
  "chance": {"act": float, "acc": float, "act_balanced": float},
+ "constant": {"act": float, "act_balanced": float, "acc": float},
  "methods": {"<name>": {"act": {"p_at_1": float, "p_at_1_balanced": float, "p_at_k": {"1": float, "3": float,
    "5": float}, "ap": float}, "acc": {"p_at_1": float, "p_at_k": {...}, "ap": float}}},
  "skipped": {"<name>": "reason"}, "bank": "DIR:split", "queries": "DIR:split",
@@ -246,6 +247,9 @@ def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
     results = {"n_queries": len(q), "n_bank": len(b), "sigma_act": cfg.sigma_act,
                "chance": {"act": float(chance_q["act"].mean()), "acc": float(chance_q["acc"].mean()),
                           "act_balanced": M.balanced_mean(chance_q["act"], q.steer, cfg.steer_bins)},
+               "constant": {"act": M.best_constant_level(rel["act"], allowed),
+                            "act_balanced": M.best_constant_level(rel["act"], allowed, q.steer, cfg.steer_bins),
+                            "acc": M.best_constant_level(rel["acc"], allowed)},
                "methods": {}, "skipped": {}, "bank": ":".join(bank_ref), "queries": ":".join(q_ref),
                "n_pairs_scored": len(pairs[0])}
     curves = {"act": {}, "acc": {}}
@@ -295,6 +299,10 @@ def render_report(r: dict) -> str:
     c = r["chance"]
     rows = [f"| chance | {c['act']:.3f} | {c['act_balanced']:.3f} | " + " | ".join(f"{c['act']:.3f}" for _ in ks)
             + f" | – | {c['acc']:.3f} | " + " | ".join(f"{c['acc']:.3f}" for _ in ks) + " | – |"]
+    if "constant" in r:
+        k = r["constant"]
+        rows.append(f"| best constant | {k['act']:.3f} | {k['act_balanced']:.3f} | " + " | ".join("–" for _ in ks)
+                    + f" | – | {k['acc']:.3f} | " + " | ".join("–" for _ in ks) + " | – |")
     for name, m in r["methods"].items():
         a, b = m["act"], m["acc"]
         rows.append(f"| {name} | {a['p_at_1']:.3f} | {a['p_at_1_balanced']:.3f} | "
@@ -304,6 +312,8 @@ def render_report(r: dict) -> str:
     skipped += _per_bin_table(r)
     return (f"# Retrieval evaluation\n\nBank `{r['bank']}` ({r['n_bank']} frames), queries `{r['queries']}` "
             f"({r['n_queries']} frames); σ_act = {r['sigma_act']}; a query never retrieves from its own episode. "
-            f"Chance = expected P@1 of a random allowed bank entry; balanced = mean over steer bins. AP over "
+            f"Chance = expected P@1 of a random allowed bank entry; best constant = P@1 of returning one bank entry "
+            f"(the best, chosen with the query labels) for every query: on imbalanced labels the bar to beat; "
+            f"balanced = mean over steer bins. AP over "
             f"{r['n_pairs_scored']} (query, bank) pairs.\n\n{head}\n{sep}\n" + "\n".join(rows) + "\n" + skipped
             + "\n\nFigures: `pr_act.png`, `pr_acc.png`, `tsne_<method>.png`.\n")
