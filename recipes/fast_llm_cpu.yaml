@@ -2,9 +2,12 @@
 # The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (4 layers, width 192,
 # about 1.8 M parameters) trained from scratch with a BPE learnt on the training split's text (Qwen's special
 # tokens, ChatML template), full fine-tuning on the memory builder's SFT examples, loss on the answer only.
-# Data: the compact prompt layout (fast-v3, the builder's default); measured on fewshot.k=0 data
-# (~390 tokens per example; k=3 compact is ~1,000, 2.5x the time): build memory ... --fewshot fewshot.k=0.
-# Sized for ~12 minutes on this 2-core machine (run.threads=2, nothing else running: 11.6-12.9 min for 3,754
+# Data: the compact prompt layout (fast-v3, the builder's default) with the checklist reasoning, measured on
+# fewshot.k=0 data (~390 tokens per example; k=3 compact is ~1,000, 2.5x the time):
+#   build memory ... --fewshot fewshot.k=0 analytic.reasoning=checklist
+# Held-out decision accuracy, seeds 0 / 1 / 2: 0.845 / 0.876 / 0.703 (cited reasoning: README), so try a second
+# seed when a run's training loss stalls above ~0.1.
+# Sized for ~10 minutes on this 2-core machine (run.threads=2, nothing else running: 9.7-10.2 min for 3,754
 # examples of 160 simulator episodes x 2 epochs); on a machine shared with other jobs use run.threads=1.
 recipe: fast_llm
 run:
@@ -22,7 +25,7 @@ model:
     hidden_size: 192
     intermediate_size: 512
     num_hidden_layers: 4
-    num_attention_heads: 8  # head width 24; held-out accuracy 0.803 / 0.765 (2 seeds) vs 0.730 (4 heads), 0.749 (12)
+    num_attention_heads: 8  # head width 24; cited data: 0.803 / 0.765 (2 seeds) vs 0.730 (4 heads), 0.749 (12)
     num_key_value_heads: 4
     max_position_embeddings: 2048
     tie_word_embeddings: true

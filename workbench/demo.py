@@ -6,7 +6,7 @@ documentation of the commands. Outputs go to ``demo_out/``; a finished stage's o
 stage skipped on the next run (delete ``demo_out/`` or pass ``--fresh`` to start over).
 
 ``--full`` (``make demo DEMO_ARGS=--full``) runs the same stages at full size instead of demo size: the CPU
-recipes as written (``scene_encoder_cpu.yaml``: 8 epochs; ``fast_llm_cpu.yaml``: 3 epochs), 32 collected
+recipes as written (``scene_encoder_cpu.yaml``: 8 epochs; ``fast_llm_cpu.yaml``: 2 epochs), 32 collected
 episodes, ``eval llm`` on every held-out query with every ablation, and a drive of every configuration over
 20 episodes of 30 steps. It writes to ``demo_out/full/`` (never mixing with demo-size outputs) and takes far
 longer than the demo (an hour or more on 2 cores, not timed here). ``--dry-run`` prints the commands only.
@@ -95,7 +95,8 @@ def stages(out: Path, *, episodes: int, workers: int, size: Size = DEMO) -> list
               str(out / "contrastive" / "stats.json")),
         Stage("build memory: memory bank + fast-system SFT examples + reflection",
               ["build", "memory", "--source", "native", "--input", str(sim), "--out", str(out / "memory"),
-               "--teacher", "analytic", "--fewshot", "--reflection"], str(out / "memory" / "stats.json")),
+               "--teacher", "analytic", "--fewshot", "--reflection", "analytic.reasoning=checklist"],
+              str(out / "memory" / "stats.json")),
         *learning_stages(out, size),
         *closed_loop_stages(out, size),
     ]

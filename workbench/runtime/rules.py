@@ -359,12 +359,25 @@ def predicate_vector(facts: SceneFacts, cfg: RuleConfig | None = None) -> list[f
     return [float(bool(r.when(facts, cfg))) for r in TABLE[:-1]]
 
 
-def decide(facts: SceneFacts, cfg: RuleConfig | None = None) -> Decision:
-    """The first rule of :data:`TABLE` that fires, with its reasoning."""
+REASONING_STYLES = ("cited", "checklist")
+
+
+def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "cited") -> Decision:
+    """The first rule of :data:`TABLE` that fires, with its reasoning: ``cited`` (the deciding rule's facts) or
+    ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.runtime.checklist`)."""
+    from workbench.runtime.checklist import checklist_text
+
+    if reasoning not in REASONING_STYLES:
+        raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
     cfg = cfg or RuleConfig()
     for rule in TABLE:
         if rule.when(facts, cfg):
-            why = " ".join(rule.why(facts, cfg).split())
+            if reasoning == "checklist":
+                below = (facts.speed_limit_mps is not None
+                         and facts.ego_speed_mps < facts.speed_limit_mps - cfg.limit_tolerance_mps)
+                why = checklist_text(facts, rule.rule_id, {"clear": _clear(facts, cfg), "below": below})
+            else:
+                why = " ".join(rule.why(facts, cfg).split())
             text = f"{why} Rule: {TRAFFIC_RULES[rule.traffic_rule]} Therefore I should {ACTION_WORDS[rule.action]} ({rule.action})."
             return Decision(rule.action, rule.rule_id, text, rule.traffic_rule)
     raise AssertionError("the last rule always fires")
@@ -374,5 +387,5 @@ def decide_frame(frame: Frame, cfg: RuleConfig | None = None, facts_cfg: FactsCo
     return decide(facts_from_frame(frame, facts_cfg), cfg)
 
 
-__all__ = ["PREDICATE_FEATURES", "RULE_IDS", "TABLE", "Decision", "Rule", "RuleConfig", "decide", "decide_frame",
+__all__ = ["PREDICATE_FEATURES", "REASONING_STYLES", "RULE_IDS", "TABLE", "Decision", "Rule", "RuleConfig", "decide", "decide_frame",
            "predicate_vector"]

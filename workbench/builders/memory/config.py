@@ -11,6 +11,7 @@ from workbench.builders.labels import LabelConfig
 from workbench.builders.memory.teacher_llm import LLMTeacherConfig
 from workbench.builders.memory.teachers import AnalyticTeacherConfig
 from workbench.errors import ConfigError
+from workbench.runtime.rules import REASONING_STYLES
 from workbench.runtime.scene import CriticalObjectPolicy
 
 TeacherName = Literal["analytic", "llm", "import"]
@@ -115,5 +116,7 @@ class MemoryConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.accident_horizon_s < 0:
             raise ConfigError(f"accident_horizon_s must be >= 0, got {self.accident_horizon_s}")
+        if self.analytic.reasoning not in REASONING_STYLES:
+            raise ConfigError(f"analytic.reasoning={self.analytic.reasoning!r}: choose one of {REASONING_STYLES}")
         for sub in (self.policy, self.labels, self.fewshot, self.reflection):
             sub.validate()  # again here, for configs built in Python rather than from YAML

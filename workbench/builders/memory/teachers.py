@@ -101,6 +101,9 @@ class AnalyticTeacherConfig:
     default_speed_limit_mps: float = 13.9  # 50 km/h, used when the request has none
     cruise_fraction: float = 0.9  # below this fraction of the limit on a clear road -> AC
     slow_object_mps: float = 1.0  # a lead vehicle slower than this counts as stopped
+    # R of the rule table (teacher_mode decide): cited (the deciding rule's facts) | checklist (each check up to
+    # the deciding one with its verdict; runtime/checklist.py: what the from-scratch CPU LLM learns from)
+    reasoning: str = "cited"
 
 
 def _x(o: Object) -> float:
@@ -301,7 +304,7 @@ class AnalyticTeacher:
                           command=req.command, objects=list(req.objects),
                           extras={} if req.speed_limit_mps is None else {"speed_limit_mps": req.speed_limit_mps})
             facts = facts_from_frame(frame)
-        d = decide_by_table(facts)
+        d = decide_by_table(facts, reasoning=self.cfg.reasoning)
         return TeachResult(d.reasoning, d.action, rule=d.traffic_rule, rule_id=d.rule_id)
 
     def _rule_for(self, req: TeachRequest, decision: str, rule: str, obj: Object | None) -> tuple[str, Object | None]:

@@ -1,0 +1,55 @@
+"""The checklist reasoning: the same decisions as the cited one, each check's verdict, D's numbers only."""
+
+import random
+
+import pytest
+
+from tests.runtime.test_rules import SCENES, _numbers, car, frame
+from workbench.builders.memory.config import MemoryConfig
+from workbench.builders.memory.teachers import AnalyticTeacher, AnalyticTeacherConfig, TeachRequest
+from workbench.errors import ConfigError
+from workbench.runtime.checklist import VERDICTS
+from workbench.runtime.facts import describe_facts, facts_from_frame
+from workbench.runtime.rules import RULE_IDS, decide
+from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES
+
+
+@pytest.mark.parametrize("rule_id", RULE_IDS)
+def test_checklist_decides_as_the_table_and_cites_only_d(rule_id):
+    facts = facts_from_frame(SCENES[rule_id])
+    cited, checked = decide(facts), decide(facts, reasoning="checklist")
+    assert (checked.action, checked.rule_id, checked.traffic_rule) == (cited.action, cited.rule_id, cited.traffic_rule)
+    assert checked.reasoning.startswith("Lanes: left ")
+    assert checked.reasoning.endswith(f"Rule: {TRAFFIC_RULES[checked.traffic_rule]} Therefore I should "
+                                      f"{ACTION_WORDS[checked.action]} ({checked.action}).")
+    last = checked.reasoning.split(" Rule: ")[0].rsplit(". ", 1)[-1]  # the last check: "Label: verdict (facts)."
+    if rule_id != "keep":  # keep: no check acts; every other rule's verdict opens the last check
+        assert last.split(": ", 1)[1].startswith(VERDICTS[rule_id]), (rule_id, checked.reasoning)
+    for seed in range(3):
+        assert _numbers(checked.reasoning) <= _numbers(describe_facts(facts, random.Random(seed)))
+
+
+def test_checks_before_the_deciding_one_state_their_quiet_verdicts():
+    # a lead pulling away (no headway rule) too near to call the road clear, then the speed check decides
+    over = decide(facts_from_frame(frame(28.0, [car("a", 58.0, vx=30.0, lane="ego_lane")])), reasoning="checklist")
+    assert over.rule_id == "over_limit"
+    head = over.reasoning.split(" Rule: ")[0]
+    assert head.index("Lead: safe (a car 53 m ahead in the ego lane at 30.0 m/s, time gap 1.9 s, pulling away at "
+                      "2.0 m/s).") < head.index("Speed: over the limit (I drive at 28.0 m/s, the limit is 25.0 m/s).")
+    keep = decide(facts_from_frame(SCENES["keep"]), reasoning="checklist")
+    assert "Speed: near the limit" in keep.reasoning and "I speed up" not in keep.reasoning
+    wait = decide(facts_from_frame(SCENES["route_wait"]), reasoning="checklist").reasoning
+    assert wait.index("Navigation: not yet (it asks for the left lane, which is not free).") < wait.index(
+        "Navigation: I wait for a gap.")
+
+
+def test_the_memory_builder_chooses_the_style():
+    facts = facts_from_frame(SCENES["headway"])
+    req = TeachRequest(id="r", description=describe_facts(facts, random.Random(0)), ego_text="", facts=facts)
+    res = AnalyticTeacher(AnalyticTeacherConfig(reasoning="checklist")).teach([req])[0]
+    assert res.reasoning == decide(facts, reasoning="checklist").reasoning and "Lead: too close (" in res.reasoning
+    assert AnalyticTeacher().teach([req])[0].reasoning == decide(facts).reasoning
+    with pytest.raises(ConfigError, match="analytic.reasoning"):
+        MemoryConfig(analytic=AnalyticTeacherConfig(reasoning="bullets")).validate()
+    with pytest.raises(ValueError, match="reasoning"):
+        decide(facts, reasoning="bullets")

@@ -1,0 +1,143 @@
+"""The rule table's reasoning as a checklist: one short line per check, in the table's order, each opening with
+its verdict, up to the check that decides.
+
+``decide(facts, cfg, reasoning="checklist")`` (:mod:`workbench.runtime.rules`) writes R this way instead of
+citing the deciding rule's facts alone. Why: a cited R opens with the facts of the rule that fires, so its first
+word already carries the whole first-match decision, and a small model trained from scratch has to take it
+without a step in between. A checklist takes the same decision one local step at a time, like the table:
+
+    Lanes: left free, right none. Lead: safe (a car 51 m ahead in the ego lane at 23.8 m/s, time gap 2.0 s,
+    time to collision 42.5 s). Speed: over the limit (I drive at 25.0 m/s, the limit is 23.1 m/s).
+    Rule: Do not exceed the speed limit ... Therefore I should decelerate (DC).
+
+Each verdict reads a fact D states (a lane's "free for a lane change", the ego line's "above it", a time gap)
+and comes before the numbers it rests on, so a model that mis-copies a number does not decide from its copy; the
+decision is the first check whose verdict acts. The numbers are D's, through the same formatters
+(``builders.memory.quality`` checks that every number R cites is in D).
+"""
+
+from __future__ import annotations
+
+from workbench.runtime.facts import (
+    LaneFacts,
+    SceneFacts,
+    control_name,
+    fmt_m,
+    fmt_mps,
+    fmt_mps2,
+    fmt_s,
+    time_gap_s,
+)
+
+#: The checks in the table's order: (topic, the rule ids whose verdicts it states).
+TOPICS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("light", ("red_light_stop", "red_light_approach", "stop_sign_stop", "stop_sign_approach")),
+    ("obstacle", ("evade_left", "evade_right", "obstacle_stop", "obstacle_approach")),
+    ("conflict", ("yield_stop", "yield")),
+    ("route", ("route_left", "route_right")),
+    ("lead", ("overtake_left", "overtake_right", "headway")),
+    ("speed", ("over_limit",)),
+    ("keep_right", ("keep_right",)),
+    ("route_wait", ("route_wait",)),
+    ("below", ("below_limit",)),
+)
+
+LABELS = {"light": "Light", "obstacle": "Obstacle", "conflict": "Crossing", "route": "Navigation", "lead": "Lead",
+          "speed": "Speed", "keep_right": "Right lane", "route_wait": "Navigation", "below": "Road"}
+VERDICTS = {
+    "red_light_stop": "I stop", "red_light_approach": "I slow down", "stop_sign_stop": "I stop",
+    "stop_sign_approach": "I slow down", "evade_left": "I pass it on the left", "evade_right": "I pass it on the right",
+    "obstacle_stop": "I stop", "obstacle_approach": "I slow down before it", "yield_stop": "I stop and yield",
+    "yield": "I slow down and yield", "route_left": "I change now", "route_right": "I change now",
+    "overtake_left": "slower than my target, I overtake on the left",
+    "overtake_right": "slower than my target, I overtake on the right", "headway": "too close",
+    "over_limit": "over the limit", "keep_right": "I keep right", "route_wait": "I wait for a gap",
+    "below_limit": "the way is clear, I speed up",
+}
+
+
+def _lane_word(lf: LaneFacts) -> str:
+    if lf.exists is False:
+        return "none"
+    if lf.exists is None:
+        return "unknown"
+    return "free" if lf.free else "not free"
+
+
+def _present(topic: str, f: SceneFacts) -> bool:
+    if topic == "light":
+        return f.light is not None
+    if topic == "obstacle":
+        return f.obstacle is not None
+    if topic == "conflict":
+        return any(o.conflict_ttc_s is not None for o in f.crossing + f.oncoming)
+    if topic in ("route", "route_wait"):
+        return f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT")
+    if topic == "keep_right":
+        return f.right.free
+    return True  # lead, speed, below: always checked
+
+
+def _facts_text(topic: str, f: SceneFacts) -> str:
+    """What the check reads, in D's numbers (no verdict; "" when there is nothing to cite)."""
+    if topic == "light":
+        lf = f.light
+        return f"{control_name(lf)} {fmt_m(lf.distance_m)} ahead, stopping needs {fmt_mps2(lf.stop_need_mps2)}"
+    if topic == "obstacle":
+        o = f.obstacle
+        need = "" if f.stop_need_mps2 is None or f.ego_speed_mps <= 0.05 else f", stopping needs {fmt_mps2(f.stop_need_mps2)}"
+        return f"{o.phrase()}{need}"
+    if topic == "conflict":
+        o = min((o for o in f.crossing + f.oncoming if o.conflict_ttc_s is not None), key=lambda o: o.conflict_ttc_s)
+        return f"{o.phrase()} passes close to me in {fmt_s(o.conflict_ttc_s)}"
+    if topic == "route":
+        side = "left" if f.command == "CHANGE_LANE_LEFT" else "right"
+        return f"it asks for the {side} lane, which is {_lane_word(f.lane(side))}"
+    if topic == "lead":
+        o = f.lead
+        if o is None:
+            return ""
+        times = [f"time gap {fmt_s(tg)}"] if (tg := time_gap_s(o, f.ego_speed_mps)) is not None else []
+        if o.ttc_s is not None:
+            times.append(f"time to collision {fmt_s(o.ttc_s)}")
+        elif o.closing_mps < -0.1:
+            times.append(f"pulling away at {fmt_mps(-o.closing_mps)}")
+        return ", ".join([f"{o.phrase()} at {fmt_mps(o.speed_mps)}", *times])
+    if topic == "speed":
+        lim = f"the limit is {fmt_mps(f.speed_limit_mps)}" if f.speed_limit_mps is not None else "no limit is known"
+        return f"I drive at {fmt_mps(f.ego_speed_mps)}, {lim}"
+    if topic == "keep_right":
+        return "it is free"
+    return ""  # route_wait, below: the verdict alone
+
+
+def _quiet_verdict(topic: str, f: SceneFacts, holds: dict[str, bool]) -> str:
+    """The verdict of a check that does not decide."""
+    if topic == "lead":
+        return "none ahead in the ego lane" if f.lead is None else ("far enough" if holds["clear"] else "safe")
+    if topic == "speed":
+        if f.speed_limit_mps is None:
+            return "no limit known"
+        return "below the limit" if holds["below"] else "near the limit"
+    return {"light": "it does not hold me", "obstacle": "it does not hold me", "conflict": "no conflict yet",
+            "route": "not yet", "keep_right": "I stay"}.get(topic, "")
+
+
+def checklist_text(f: SceneFacts, rule_id: str, holds: dict[str, bool]) -> str:
+    """R without the quoted rule and the decision: the checks up to (and with) the one of ``rule_id``.
+
+    ``holds``: ``{"clear": the way ahead is clear for speeding up, "below": below the limit less the
+    tolerance}`` (the table's predicates, passed in so the checklist never re-implements them)."""
+    lines = [f"Lanes: left {_lane_word(f.left)}, right {_lane_word(f.right)}."]
+    for topic, rule_ids in TOPICS:
+        if not _present(topic, f):
+            continue
+        deciding = rule_id in rule_ids
+        verdict = VERDICTS[rule_id] if deciding else _quiet_verdict(topic, f, holds)
+        if not verdict:
+            continue  # a check with nothing to say (below the limit is stated by the speed check)
+        text = _facts_text(topic, f)
+        lines.append(f"{LABELS[topic]}: {verdict}" + (f" ({text})." if text else "."))
+        if deciding:
+            break
+    return " ".join(lines)
