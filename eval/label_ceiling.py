@@ -90,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = "\n".join(f"| {k} | {v['accuracy']:.3f} | {v['retrieval_p_at_1']:.3f} |" for k, v in res["groups"].items())
     write_json_atomic(a.out / "results.json", res)
     write_text_atomic(
-        a.out / "report.md", f"# brake_on from single-frame inputs (held-out episodes)\n\n{res['n_train']} training / {res['n_val']} "
+        a.out / "report.md",
+        f"# brake_on from single-frame inputs (held-out episodes)\n\n{res['n_train']} training / {res['n_val']} "
         f"held-out frames; always answering the majority state: {res['majority']:.3f}. Retrieval P@1: "
         "that of a perfect encoder of the inputs (p² + (1 - p)², p = the classifier's P(brake | inputs)).\n\n"
         f"| inputs | classifier accuracy | retrieval P@1 |\n|---|---|---|\n{rows}\n")
