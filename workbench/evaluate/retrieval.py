@@ -299,10 +299,9 @@ def render_report(r: dict) -> str:
     c = r["chance"]
     rows = [f"| chance | {c['act']:.3f} | {c['act_balanced']:.3f} | " + " | ".join(f"{c['act']:.3f}" for _ in ks)
             + f" | – | {c['acc']:.3f} | " + " | ".join(f"{c['acc']:.3f}" for _ in ks) + " | – |"]
-    if "constant" in r:
-        k = r["constant"]
-        rows.append(f"| best constant | {k['act']:.3f} | {k['act_balanced']:.3f} | " + " | ".join("–" for _ in ks)
-                    + f" | – | {k['acc']:.3f} | " + " | ".join("–" for _ in ks) + " | – |")
+    k = r["constant"]
+    rows.append(f"| best constant | {k['act']:.3f} | {k['act_balanced']:.3f} | " + " | ".join("–" for _ in ks)
+                + f" | – | {k['acc']:.3f} | " + " | ".join("–" for _ in ks) + " | – |")
     for name, m in r["methods"].items():
         a, b = m["act"], m["acc"]
         rows.append(f"| {name} | {a['p_at_1']:.3f} | {a['p_at_1_balanced']:.3f} | "

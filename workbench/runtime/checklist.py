@@ -26,7 +26,7 @@ from workbench.runtime.facts import (
     fmt_mps,
     fmt_mps2,
     fmt_s,
-    time_gap_s,
+    lead_times,
 )
 
 #: The checks in the table's order: (topic, the rule ids whose verdicts it states).
@@ -97,10 +97,8 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
         o = f.lead
         if o is None:
             return ""
-        times = [f"time gap {fmt_s(tg)}"] if (tg := time_gap_s(o, f.ego_speed_mps)) is not None else []
-        if o.ttc_s is not None:
-            times.append(f"time to collision {fmt_s(o.ttc_s)}")
-        elif o.closing_mps < -0.1:
+        times = lead_times(o, f.ego_speed_mps)
+        if o.ttc_s is None and o.closing_mps < -0.1:
             times.append(f"pulling away at {fmt_mps(-o.closing_mps)}")
         return ", ".join([f"{o.phrase()} at {fmt_mps(o.speed_mps)}", *times])
     if topic == "speed":

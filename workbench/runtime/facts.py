@@ -314,12 +314,17 @@ def lead_sentence(f: SceneFacts) -> str:
     o = f.lead
     if o is None:
         return ""
-    ttc = o.ttc_s
-    tg = time_gap_s(o, f.ego_speed_mps)
-    times = [f"time gap {fmt_s(tg)}"] if tg is not None else []
-    if ttc is not None:
-        times.append(f"time to collision {fmt_s(ttc)}")
+    times = lead_times(o, f.ego_speed_mps)
     return (f"{o.phrase()}, at {fmt_mps(o.speed_mps)}, {closing_text(o)}" + (f" ({', '.join(times)})" if times else ""))
+
+
+def lead_times(o: ObjectFact, ego_speed_mps: float) -> list[str]:
+    """``["time gap 2.0 s", "time to collision 42.5 s"]``: those of the two that are defined, as D states them."""
+    tg = time_gap_s(o, ego_speed_mps)
+    times = [f"time gap {fmt_s(tg)}"] if tg is not None else []
+    if o.ttc_s is not None:
+        times.append(f"time to collision {fmt_s(o.ttc_s)}")
+    return times
 
 
 def obstacle_sentence(f: SceneFacts) -> str:

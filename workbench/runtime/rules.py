@@ -60,6 +60,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from workbench.logs.schema import Frame
+from workbench.runtime.checklist import checklist_text
 from workbench.runtime.facts import (
     FactsConfig,
     LaneFacts,
@@ -225,9 +226,12 @@ def _clear(f: SceneFacts, c: RuleConfig) -> bool:
     return time_gap_s(o, f.ego_speed_mps) >= c.clear_time_gap_s and (o.ttc_s is None or o.ttc_s >= c.clear_ttc_s)
 
 
+def _under_limit(f: SceneFacts, c: RuleConfig) -> bool:
+    return f.speed_limit_mps is not None and f.ego_speed_mps < f.speed_limit_mps - c.limit_tolerance_mps
+
+
 def _below(f: SceneFacts, c: RuleConfig) -> bool:
-    return (f.speed_limit_mps is not None and f.ego_speed_mps < f.speed_limit_mps - c.limit_tolerance_mps
-            and _clear(f, c))
+    return _under_limit(f, c) and _clear(f, c)
 
 
 # ----------------------------------------------------------------------------------------------- reasonings
@@ -365,17 +369,14 @@ REASONING_STYLES = ("cited", "checklist")
 def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "cited") -> Decision:
     """The first rule of :data:`TABLE` that fires, with its reasoning: ``cited`` (the deciding rule's facts) or
     ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.runtime.checklist`)."""
-    from workbench.runtime.checklist import checklist_text
-
     if reasoning not in REASONING_STYLES:
         raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
     cfg = cfg or RuleConfig()
     for rule in TABLE:
         if rule.when(facts, cfg):
             if reasoning == "checklist":
-                below = (facts.speed_limit_mps is not None
-                         and facts.ego_speed_mps < facts.speed_limit_mps - cfg.limit_tolerance_mps)
-                why = checklist_text(facts, rule.rule_id, {"clear": _clear(facts, cfg), "below": below})
+                holds = {"clear": _clear(facts, cfg), "below": _under_limit(facts, cfg)}
+                why = checklist_text(facts, rule.rule_id, holds)
             else:
                 why = " ".join(rule.why(facts, cfg).split())
             text = f"{why} Rule: {TRAFFIC_RULES[rule.traffic_rule]} Therefore I should {ACTION_WORDS[rule.action]} ({rule.action})."
@@ -387,5 +388,5 @@ def decide_frame(frame: Frame, cfg: RuleConfig | None = None, facts_cfg: FactsCo
     return decide(facts_from_frame(frame, facts_cfg), cfg)
 
 
-__all__ = ["PREDICATE_FEATURES", "REASONING_STYLES", "RULE_IDS", "TABLE", "Decision", "Rule", "RuleConfig", "decide", "decide_frame",
-           "predicate_vector"]
+__all__ = ["PREDICATE_FEATURES", "REASONING_STYLES", "RULE_IDS", "TABLE", "Decision", "Rule", "RuleConfig", "decide",
+           "decide_frame", "predicate_vector"]
