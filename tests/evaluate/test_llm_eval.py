@@ -68,6 +68,14 @@ def test_predictions_file_is_scored_with_the_shared_parser(sft, tmp_path):
     assert "skipped" in res["memory_ablation"]["k3_ego"]
     assert (out / "confusion.png").read_bytes()[:4] == b"\x89PNG"
     assert "decision accuracy" in (out / "report.md").read_text()
+    # This tiny bank's R cite no numbers (tests/evaluate/test_llm_diagnostics.py counts them). Per rule: every
+    # example once, 12 right.
+    diag = res["diagnostics"]
+    assert diag["number_copy"] == {"rate": None, "numbers": 0, "answers": n}
+    rules = diag["per_rule"]
+    assert sum(v["n"] for v in rules.values()) == n and set(rules) == {"red", "lead", "clear", "cruise"}
+    assert sum(v["n"] * v["accuracy"] for v in rules.values()) == pytest.approx(12)
+    assert "| teacher rule |" in (out / "report.md").read_text()
 
 
 

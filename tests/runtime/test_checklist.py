@@ -10,14 +10,16 @@ from workbench.builders.memory.teachers import AnalyticTeacher, AnalyticTeacherC
 from workbench.errors import ConfigError
 from workbench.runtime.checklist import VERDICTS
 from workbench.runtime.facts import describe_facts, facts_from_frame
+from workbench.runtime.prompts import limit_margin_text
 from workbench.runtime.rules import RULE_IDS, decide
 from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES
 
 
+@pytest.mark.parametrize("style", ["checklist", "quoted"])
 @pytest.mark.parametrize("rule_id", RULE_IDS)
-def test_checklist_decides_as_the_table_and_cites_only_d(rule_id):
+def test_checklist_decides_as_the_table_and_cites_only_d(rule_id, style):
     facts = facts_from_frame(SCENES[rule_id])
-    cited, checked = decide(facts), decide(facts, reasoning="checklist")
+    cited, checked = decide(facts), decide(facts, reasoning=style)
     assert (checked.action, checked.rule_id, checked.traffic_rule) == (cited.action, cited.rule_id, cited.traffic_rule)
     assert checked.reasoning.startswith("Lanes: left ")
     assert checked.reasoning.endswith(f"Rule: {TRAFFIC_RULES[checked.traffic_rule]} Therefore I should "
@@ -25,8 +27,17 @@ def test_checklist_decides_as_the_table_and_cites_only_d(rule_id):
     last = checked.reasoning.split(" Rule: ")[0].rsplit(". ", 1)[-1]  # the last check: "Label: verdict (facts)."
     if rule_id != "keep":  # keep: no check acts; every other rule's verdict opens the last check
         assert last.split(": ", 1)[1].startswith(VERDICTS[rule_id]), (rule_id, checked.reasoning)
+    ego_line = "" if facts.speed_limit_mps is None else limit_margin_text(facts.ego_speed_mps, facts.speed_limit_mps)
     for seed in range(3):
-        assert _numbers(checked.reasoning) <= _numbers(describe_facts(facts, random.Random(seed)))
+        d = describe_facts(facts, random.Random(seed))
+        assert _numbers(checked.reasoning) <= _numbers(f"{d} {ego_line}")
+        if style == "quoted":  # each check's text is a phrase of D (or of the ego line), word for word
+            for line in checked.reasoning.split(" Rule: ")[0].split(". ")[1:]:
+                label, verdict_text = line.split(": ", 1)
+                text = verdict_text.split(": ", 1)[1].rstrip(".") if ": " in verdict_text else ""
+                for part in text.split("; "):
+                    if _numbers(part):
+                        assert part.lower() in f"{d} {ego_line}".lower() or part.startswith("the speed limit is"), part
 
 
 def test_checks_before_the_deciding_one_state_their_quiet_verdicts():
@@ -53,3 +64,13 @@ def test_the_memory_builder_chooses_the_style():
         MemoryConfig(analytic=AnalyticTeacherConfig(reasoning="bullets")).validate()
     with pytest.raises(ValueError, match="reasoning"):
         decide(facts, reasoning="bullets")
+
+
+def test_the_obstacle_check_states_the_time_gap_that_decides_passing_it():
+    # The left lane is free both times; only the obstacle's time gap (>= 1.5 s to pass) tells LCL from STOP.
+    for x_m, action in ((50.0, "LCL"), (35.0, "STOP")):
+        facts = facts_from_frame(frame(25.0, [car("c", x_m, lane="ego_lane", attrs=["vehicle.crashed"])], left=True))
+        d = decide(facts, reasoning="checklist")
+        gap_s = round(facts.obstacle.gap_m / 25.0, 1)
+        assert d.action == action and (gap_s >= 1.5) == (action == "LCL")
+        assert f"time gap {gap_s:.1f} s" in d.reasoning.split("Obstacle: ")[1].split(" Rule: ")[0]

@@ -156,3 +156,23 @@ def test_lane_existence_from_the_lane_index():
     # From the leftmost of two free lanes on a clear road the teacher keeps right.
     ex = {"lane_id": 0, "lane_count": 2, "speed_limit_mps": 25.0}
     assert decide_frame(Frame("e", 0, 0, ego=Ego(speed=25.0, velocity=(25.0, 0.0)), extras=ex)).action == "LCR"
+
+
+@pytest.mark.parametrize("reasoning", ["cited", "checklist"])
+def test_yield_stops_only_when_the_ego_can_stop_before_the_conflict(reasoning):
+    # The same crossing car passes close within 2 s; slow enough to stop first: STOP, too fast: DC. R and D state
+    # the stopping time the choice rests on, so the two decisions never read alike.
+    seen = set()
+    for v in (6.0, 8.0, 10.0, 12.0):
+        f = facts_from_frame(frame(v, [car("x", 14.0, y=6.0, vy=-4.3, lane="crossing")], limit=15.0))
+        t = f.crossing[0].conflict_ttc_s
+        assert t <= 2.0
+        d = decide(f, reasoning=reasoning)
+        assert d.action == ("STOP" if f.stop_time_s <= t else "DC"), (v, f.stop_time_s, t)
+        assert f"stopping takes me {f.stop_time_s:.1f} s" in d.reasoning
+        assert f"in {f.stop_time_s:.1f} s." in describe_facts(f, random.Random(0))
+        seen.add(d.action)
+    assert seen == {"STOP", "DC"}
+    standing = decide(facts_from_frame(frame(0.3, [car("x", 8.0, y=12.0, vx=-2.0, vy=-3.0, lane="crossing")])),
+                      reasoning=reasoning)
+    assert standing.action == "STOP" and "I am standing" in standing.reasoning

@@ -77,7 +77,7 @@ def timed_steps(build_trainer: Any, recipe: Path, overrides: list[str], steps: i
                "tokens_per_s": round(timed.tokens / wall, 1) if wall else None,
                "process_peak_rss_mb": round(_peak_rss_mb(), 1),
                "peak_cuda_mb": round(torch.cuda.max_memory_allocated() / 2**20, 1) if torch.cuda.is_available()
-               else None, "wall_s": wall}
+               else None, "wall_s": round(wall, 3)}
     return cfg, counts, timed, figures
 
 
@@ -85,9 +85,7 @@ def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
     """Train ``steps`` optimizer steps of ``recipe`` in a temporary run folder and time them."""
     from workbench.train.llm import build_trainer
 
-    _, _, _, figures = timed_steps(build_trainer, recipe, overrides, steps)
-    figures.pop("wall_s")
-    return figures
+    return timed_steps(build_trainer, recipe, overrides, steps)[3]
 
 
 def bench_train_llm(data: str | None = None, steps: int = 4, cpu_overrides: list[str] | None = None,

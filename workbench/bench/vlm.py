@@ -31,7 +31,7 @@ def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
     # one untimed batch first: the first processor call and template compile are one-off costs
     cfg, counts, timed, figures = timed_steps(build_trainer, recipe, overrides, steps,
                                               forced=("train.dataloader_workers=0",), warmup_batch=True)
-    wall = figures.pop("wall_s")
+    wall = figures["wall_s"]
     samples = timed.calls * cfg.optim.per_device_batch_size
     return {"family": cfg.model.family, **figures,
             "images_per_sample": round(counts["images"] / counts["train_examples"], 2),

@@ -20,7 +20,13 @@ Outputs in ``out``: ``results.json`` (schema below), ``report.md``, ``confusion.
      "per_class": {"<ACTION>": {"precision", "recall", "support", "predicted"}},
      "confusion": {"rows", "cols", "matrix"}, "latency_ms": {"mean", "p95", "n", "batch_size"},
      "tokens_per_decision": float, "memory_ablation": {"<setting>": {"accuracy", "parse_failure_rate", "n",
-     "exemplar_vote_accuracy"} or {"skipped": reason}}, "model", "data", "split", "prompt_version"}
+     "exemplar_vote_accuracy"} or {"skipped": reason}}, "model", "data", "split", "prompt_version",
+     "diagnostics": {"number_copy": {"rate", "numbers", "answers"},
+                     "per_rule": {"<teacher rule_id>": {"n", "accuracy", "wrong": {"<predicted>": count}}}}}
+
+``diagnostics`` (``evaluate/llm_diagnostics.py``): how many of the numbers each answer's R cites are in its
+prompt (a model that stalled in training writes numbers of its own), and the accuracy per rule of the teacher's
+table (from the bank; absent without one).
 
 Latency is measured per decision at batch size 1 on the first ``latency_examples`` queries (the runner's
 case); the rest are generated in batches of ``batch_size``.
@@ -37,6 +43,7 @@ import numpy as np
 
 from workbench.errors import ConfigError, LogError
 from workbench.evaluate.decision_metrics import decision_of, plot_confusion, score
+from workbench.evaluate.llm_diagnostics import diagnostics, report_lines
 from workbench.fileio import iter_jsonl, write_json_atomic, write_jsonl_atomic, write_text_atomic
 from workbench.train import sft_data
 
@@ -222,9 +229,12 @@ def evaluate_llm(cfg: LLMEvalConfig) -> dict:
             answers, ablation, results, pred_rows = _generate_all(cfg, rows, targets, bank_dir)
         finally:
             torch.set_num_threads(before)
-    main = score(targets, [decision_of(a) for a in answers])
+    predicted = [decision_of(a) for a in answers]
+    main = score(targets, predicted)
+    prompts = ["\n".join(m["content"] for m in sft_data.prompt_messages(r)) for r in rows]
     results = {**main, **results, "memory_ablation": ablation, "data": str(data_dir), "split": split,
-               "prompt_version": sft_data.prompt_version(rows)}
+               "prompt_version": sft_data.prompt_version(rows),
+               "diagnostics": diagnostics(rows, prompts, answers, targets, predicted, bank_dir)}
     plot_confusion(main["confusion"], out / "confusion.png", f"{Path(cfg.model or cfg.predictions).name} on {split}")
     write_jsonl_atomic(out / "predictions.jsonl", pred_rows)
     write_json_atomic(out / "results.json", results)
@@ -306,6 +316,7 @@ def report_md(r: dict, cfg: LLMEvalConfig) -> str:
                      f"| {s} | {v['accuracy']:.3f} | {v['parse_failure_rate']:.3f} | {v['n']} | "
                      f"{'' if vote is None else f'{vote:.3f}'} |")
     lines += ["", "Exemplar vote: answering with the majority decision of the retrieved exemplars alone (no LLM)."]
+    lines += report_lines(r.get("diagnostics") or {})
     lines += ["", "Confusion matrix: `confusion.png` (rows: target, columns: predicted, INVALID = no parseable "
               "decision). Answers: `predictions.jsonl`."]
     return "\n".join(lines) + "\n"

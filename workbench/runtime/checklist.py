@@ -14,6 +14,17 @@ Each verdict reads a fact D states (a lane's "free for a lane change", the ego l
 and comes before the numbers it rests on, so a model that mis-copies a number does not decide from its copy; the
 decision is the first check whose verdict acts. The numbers are D's, through the same formatters
 (``builders.memory.quality`` checks that every number R cites is in D).
+
+``reasoning="quoted"`` is the same checklist citing D's own phrases word for word (the ego line's for the speed
+limit), after a colon because those phrases hold parentheses of their own:
+
+    Lead: too close: a car 35 m ahead in the ego lane, at 12.0 m/s, closing at 10.0 m/s (time gap 1.6 s, time
+    to collision 3.5 s). Speed: over the limit: the speed limit is 25.0 m/s (you are 3.0 m/s above it).
+
+Why: the checklist's own wording (``I drive at 25.0 m/s``, ``a car 51 m ahead in the ego lane at 23.8 m/s``)
+puts a number after words that precede several numbers in D (``at``), so copying it means knowing which one;
+quoted, a number follows the words it follows in D, and a model copies it by finding those words. The
+from-scratch CPU runs that failed copied a third of the checklist's numbers (``eval llm``'s diagnostics).
 """
 
 from __future__ import annotations
@@ -26,8 +37,13 @@ from workbench.runtime.facts import (
     fmt_mps,
     fmt_mps2,
     fmt_s,
+    lead_sentence,
     lead_times,
+    obstacle_sentence,
+    stop_time_phrase,
+    time_gap_s,
 )
+from workbench.runtime.prompts import limit_margin_text
 
 #: The checks in the table's order: (topic, the rule ids whose verdicts it states).
 TOPICS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -85,11 +101,13 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
         return f"{control_name(lf)} {fmt_m(lf.distance_m)} ahead, stopping needs {fmt_mps2(lf.stop_need_mps2)}"
     if topic == "obstacle":
         o = f.obstacle
+        tg = time_gap_s(o, f.ego_speed_mps)  # passing it needs >= 1.5 s of it: stated, as D does
+        gap = "" if tg is None else f", time gap {fmt_s(tg)}"
         need = "" if f.stop_need_mps2 is None or f.ego_speed_mps <= 0.05 else f", stopping needs {fmt_mps2(f.stop_need_mps2)}"
-        return f"{o.phrase()}{need}"
+        return f"{o.phrase()}{gap}{need}"
     if topic == "conflict":
         o = min((o for o in f.crossing + f.oncoming if o.conflict_ttc_s is not None), key=lambda o: o.conflict_ttc_s)
-        return f"{o.phrase()} passes close to me in {fmt_s(o.conflict_ttc_s)}"
+        return f"{o.phrase()} passes close to me in {fmt_s(o.conflict_ttc_s)}; {stop_time_phrase(f)}"
     if topic == "route":
         side = "left" if f.command == "CHANGE_LANE_LEFT" else "right"
         return f"it asks for the {side} lane, which is {_lane_word(f.lane(side))}"
@@ -109,6 +127,30 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
     return ""  # route_wait, below: the verdict alone
 
 
+def _quoted_text(topic: str, f: SceneFacts) -> str:
+    """What the check reads, as D's own words around each number (the ``quoted`` style: a number is copied after
+    the same words that precede it in D, so copying it is finding those words; "" when there is nothing to cite)."""
+    if topic == "light":  # D: "Traffic control: <this>."
+        lf = f.light
+        need = (f", stopping {fmt_m(f.stop_margin_m)} short of it needs {fmt_mps2(lf.stop_need_mps2)}"
+                if lf.state != "green" and f.ego_speed_mps > 0.05 else "")
+        return f"{control_name(lf)}, {fmt_m(lf.distance_m)} ahead{need}"
+    if topic == "obstacle":
+        return obstacle_sentence(f)
+    if topic == "conflict":  # D's crossing / oncoming item, then its braking sentence
+        o = min((o for o in f.crossing + f.oncoming if o.conflict_ttc_s is not None), key=lambda o: o.conflict_ttc_s)
+        stop = ("I am standing" if f.ego_speed_mps <= 0.5 else
+                f"ego stops within {fmt_m(f.stopping_distance_m)} in {fmt_s(f.stop_time_s)}")
+        return f"{o.phrase()} at {fmt_mps(o.speed_mps)}, passing close to ego in {fmt_s(o.conflict_ttc_s)}; {stop}"
+    if topic == "lead":
+        return lead_sentence(f)
+    if topic == "speed":  # the ego line's words: "The speed limit is 23.1 m/s (you are 1.9 m/s above it)."
+        if f.speed_limit_mps is None:
+            return ""
+        return f"the speed limit is {fmt_mps(f.speed_limit_mps)} ({limit_margin_text(f.ego_speed_mps, f.speed_limit_mps)})"
+    return _facts_text(topic, f)  # route, keep_right, route_wait, below: no numbers
+
+
 def _quiet_verdict(topic: str, f: SceneFacts, holds: dict[str, bool]) -> str:
     """The verdict of a check that does not decide."""
     if topic == "lead":
@@ -121,11 +163,12 @@ def _quiet_verdict(topic: str, f: SceneFacts, holds: dict[str, bool]) -> str:
             "route": "not yet", "keep_right": "I stay"}.get(topic, "")
 
 
-def checklist_text(f: SceneFacts, rule_id: str, holds: dict[str, bool]) -> str:
+def checklist_text(f: SceneFacts, rule_id: str, holds: dict[str, bool], quoted: bool = False) -> str:
     """R without the quoted rule and the decision: the checks up to (and with) the one of ``rule_id``.
 
     ``holds``: ``{"clear": the way ahead is clear for speeding up, "below": below the limit less the
-    tolerance}`` (the table's predicates, passed in so the checklist never re-implements them)."""
+    tolerance}`` (the table's predicates, passed in so the checklist never re-implements them). ``quoted``:
+    each check cites D's own phrases (``Lead: safe: a car 51 m ahead in the ego lane, at 23.8 m/s, ...``)."""
     lines = [f"Lanes: left {_lane_word(f.left)}, right {_lane_word(f.right)}."]
     for topic, rule_ids in TOPICS:
         if not _present(topic, f):
@@ -134,8 +177,12 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict[str, bool]) -> str:
         verdict = VERDICTS[rule_id] if deciding else _quiet_verdict(topic, f, holds)
         if not verdict:
             continue  # a check with nothing to say (below the limit is stated by the speed check)
-        text = _facts_text(topic, f)
-        lines.append(f"{LABELS[topic]}: {verdict}" + (f" ({text})." if text else "."))
+        if quoted:  # D's phrases hold parentheses of their own
+            text = _quoted_text(topic, f)
+            lines.append(f"{LABELS[topic]}: {verdict}" + (f": {text}." if text else "."))
+        else:
+            text = _facts_text(topic, f)
+            lines.append(f"{LABELS[topic]}: {verdict}" + (f" ({text})." if text else "."))
         if deciding:
             break
     return " ".join(lines)

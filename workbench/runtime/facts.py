@@ -163,6 +163,11 @@ class SceneFacts:
     def lane(self, side: str) -> LaneFacts:
         return self.left if side == "left" else self.right
 
+    @property
+    def stop_time_s(self) -> float:
+        """Seconds to a standstill at the ``max_brake_mps2`` bound (rounded as D states it)."""
+        return round(self.ego_speed_mps / self.max_brake_mps2, 1)
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -327,6 +332,12 @@ def lead_times(o: ObjectFact, ego_speed_mps: float) -> list[str]:
     return times
 
 
+def stop_time_phrase(f: SceneFacts) -> str:
+    """What decides between stopping and slowing for crossing traffic: ``I am standing`` (at most 0.5 m/s, the
+    rule table's standstill) or ``stopping takes me 1.6 s`` (D's stopping time)."""
+    return "I am standing" if f.ego_speed_mps <= 0.5 else f"stopping takes me {fmt_s(f.stop_time_s)}"
+
+
 def obstacle_sentence(f: SceneFacts) -> str:
     o = f.obstacle
     if o is None or f.stop_need_mps2 is None:
@@ -367,7 +378,8 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
     out.append(rng.choice([f"Ego drives at {fmt_mps(f.ego_speed_mps)}; {limit}.",
                            f"The ego vehicle's speed is {fmt_mps(f.ego_speed_mps)} and {limit}."]))
     if f.ego_speed_mps > 0.05:
-        out.append(f"Braking at the {fmt_mps2(f.max_brake_mps2)} limit, ego stops within {fmt_m(f.stopping_distance_m)}.")
+        out.append(f"Braking at the {fmt_mps2(f.max_brake_mps2)} limit, ego stops within {fmt_m(f.stopping_distance_m)} "
+                   f"in {fmt_s(f.stop_time_s)}.")
     if f.lead is None:
         out.append(rng.choice(["The ego lane is clear ahead within range.", "Nothing is ahead in the ego lane within range."]))
     else:

@@ -27,7 +27,7 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
                                      a_stop >= ``stop_brake_mps2``, or it is within ``hold_gap_m``
  6    obstacle_approach      DC      an obstacle ahead in the ego lane (farther), ego moving
  7    yield_stop             STOP    crossing / oncoming traffic passes close within ``yield_stop_ttc_s`` and the
-                                     ego can stop before (v / 6 m/s² <= that time), or, with the ego standing
+                                     ego can stop before (D's stopping time v / 6 m/s² <= that time), or, standing
                                      (v <= 0.5), within ``yield_ttc_s`` (it holds the standstill)
  8    yield                  DC      crossing / oncoming traffic passes close within ``yield_ttc_s``
  9    route_left/right       LCL/R   the route command is CHANGE_LANE_LEFT/RIGHT and that lane is free
@@ -74,6 +74,7 @@ from workbench.runtime.facts import (
     lane_sentence,
     lead_sentence,
     obstacle_sentence,
+    stop_time_phrase,
     time_gap_s,
 )
 from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES, VRUS
@@ -163,7 +164,7 @@ def _yield_stop(f: SceneFacts, c: RuleConfig) -> bool:
     t = _conflict(f)
     if f.ego_speed_mps <= 0.5:  # standing: yielding is holding the standstill (STOP), not slowing down
         return t <= c.yield_ttc_s
-    return t <= c.yield_stop_ttc_s and f.ego_speed_mps / f.max_brake_mps2 <= t
+    return t <= c.yield_stop_ttc_s and f.stop_time_s <= t
 
 
 def _route(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
@@ -276,7 +277,7 @@ def _stop_text(f: SceneFacts, c: RuleConfig) -> str:
 def _conflict_text(f: SceneFacts, c: RuleConfig) -> str:
     o = min((o for o in f.crossing + f.oncoming if o.conflict_ttc_s is not None), key=lambda o: o.conflict_ttc_s)
     return (f"{o.phrase()[0].upper()}{o.phrase()[1:]}, at {fmt_mps(o.speed_mps)}, passes close to me in "
-            f"{fmt_s(o.conflict_ttc_s)}. {_speed(f)}")
+            f"{fmt_s(o.conflict_ttc_s)}; {stop_time_phrase(f)}. {_speed(f)}")
 
 
 def _route_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
@@ -363,20 +364,21 @@ def predicate_vector(facts: SceneFacts, cfg: RuleConfig | None = None) -> list[f
     return [float(bool(r.when(facts, cfg))) for r in TABLE[:-1]]
 
 
-REASONING_STYLES = ("cited", "checklist")
+REASONING_STYLES = ("cited", "checklist", "quoted")
 
 
 def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "cited") -> Decision:
     """The first rule of :data:`TABLE` that fires, with its reasoning: ``cited`` (the deciding rule's facts) or
-    ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.runtime.checklist`)."""
+    ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.runtime.checklist`)
+    or ``quoted`` (the checklist citing D's own phrases)."""
     if reasoning not in REASONING_STYLES:
         raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
     cfg = cfg or RuleConfig()
     for rule in TABLE:
         if rule.when(facts, cfg):
-            if reasoning == "checklist":
+            if reasoning in ("checklist", "quoted"):
                 holds = {"clear": _clear(facts, cfg), "below": _under_limit(facts, cfg)}
-                why = checklist_text(facts, rule.rule_id, holds)
+                why = checklist_text(facts, rule.rule_id, holds, quoted=reasoning == "quoted")
             else:
                 why = " ".join(rule.why(facts, cfg).split())
             text = f"{why} Rule: {TRAFFIC_RULES[rule.traffic_rule]} Therefore I should {ACTION_WORDS[rule.action]} ({rule.action})."

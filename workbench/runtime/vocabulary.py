@@ -27,7 +27,8 @@ TRAFFIC_RULES: dict[str, str] = {
                 "to collision with it is under 6 s.",
     "yield_pedestrian": "Yield to pedestrians and cyclists on or about to enter your path.",
     "yield_crossing": "Yield to vehicles crossing or entering your path at intersections and roundabouts: slow down "
-                      "when one passes close to you within 5 s, stop when within 2 s.",
+                      "when one passes close to you within 5 s; stop when it is within 2 s and you can stop before "
+                      "it passes, or when you are standing (0.5 m/s or less) and it is within 5 s.",
     "red_light": "Stop at a red or yellow traffic light before the stop line: slow down on the approach and brake "
                  "to a standstill once stopping short of it needs 2 m/s² or more.",
     "stop_sign": "Stop at a stop sign (brake to a standstill once stopping short of it needs 2 m/s² or more), then "

@@ -44,7 +44,8 @@ def tiny_experiences(episodes: dict[str, int] | None = None, frames: int = 8, se
                     id=f"{ep}/{i}", source_ref=SourceRef("tiny", ep, i, i * 500_000),
                     description=f"Ego follows the lane at {speed:.1f} m/s. {scene}",
                     ego_text=f"Your current speed is {speed:.1f} m/s, navigation: follow the lane.",
-                    reasoning=why, decision=action, split=split, ego_state=ego, extras={"kind": kind}))
+                    reasoning=why, decision=action, split=split, ego_state=ego, extras={"kind": kind},
+                    teacher={"name": "tiny", "rule_id": kind}))
     return out
 
 

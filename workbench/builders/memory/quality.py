@@ -1,7 +1,7 @@
 """Checks every memory build writes into ``stats.json["quality"]``: are the records learnable and consistent?
 
 * ``r_ends_in_s``: share of records whose R ends in ``(<S>).`` (must be 1.0).
-* ``r_cites_absent``: share of records whose R cites a number or an object that D does not contain (must be 0.0),
+* ``r_cites_absent``: share of records whose R cites a number or an object that D and the ego line do not contain (must be 0.0),
   with up to 5 ``examples``. :func:`unsupported_mentions` is the check: the traffic-rule sentences (``TRAFFIC_RULES``,
   stated in the system prompt) are removed from R first; then every number in R must be a number of D; every
   object noun (``car``, ``traffic light`` ...) and every ``crashed`` / ``stopped`` qualifier with it must occur in D;
@@ -206,7 +206,9 @@ def memory_quality(exps: Sequence[Experience], classifiers: bool = True) -> dict
     with_s = [e for e in exps if e.decision is not None]
     n = max(len(with_s), 1)
     bad_end = [e.id for e in with_s if not ends_in_decision(e.reasoning, e.decision)]
-    absent = [(e.id, m) for e in with_s if (m := unsupported_mentions(e.reasoning, e.description))]
+    # R may cite the scene description and the ego line (the prompt states both; the quoted checklist cites the
+    # ego line's margin to the speed limit)
+    absent = [(e.id, m) for e in with_s if (m := unsupported_mentions(e.reasoning, f"{e.description} {e.ego_text}"))]
     counts = Counter(e.decision for e in with_s)
     out = {
         "records": len(with_s),

@@ -1,0 +1,86 @@
+"""Why a fast-system model is wrong: accuracy per rule of the teacher's table and how faithfully R copies D.
+
+* :func:`per_rule` — decision accuracy per ``teacher.rule_id`` of the bank record behind each SFT example, with
+  what the wrong answers said. A class-level recall hides which check fails: DC is the verdict of five rules
+  (light, obstacle, yield, headway, over the limit), and a model that never reads the lead's time gap loses
+  ``headway`` only.
+* :func:`number_copy_rate` — the share of the numbers an answer's R cites (before ``Rule:``) that occur in its
+  prompt. The teacher's R cites D's numbers only (``builders.memory.quality``: ``r_cites_absent`` 0), so a
+  model that reads D copies them; one that stalled in training writes plausible numbers of its own (a
+  from-scratch CPU run that failed copied 23 % of them, where a good one copies most).
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from pathlib import Path
+
+NUMBER_RE = re.compile(r"\d+(?:\.\d+)?")
+
+
+def reasoning_head(answer: str) -> str:
+    """R up to the quoted rule: the part that restates the scene (the rule's thresholds are not D's numbers)."""
+    body = answer.split("## Decision")[0]
+    return body.split(" Rule: ")[0]
+
+
+def number_copy_rate(prompts: list[str], answers: list[str | None]) -> dict:
+    """``{"rate": share of R's numbers found in the prompt, "numbers": how many R cited, "answers": n}``."""
+    found = cited = 0
+    for prompt, answer in zip(prompts, answers, strict=True):
+        have = set(NUMBER_RE.findall(prompt))
+        nums = NUMBER_RE.findall(reasoning_head(answer or ""))
+        cited += len(nums)
+        found += sum(x in have for x in nums)
+    return {"rate": found / cited if cited else None, "numbers": cited, "answers": len(answers)}
+
+
+def per_rule(ids: list[str], targets: list[str], predictions: list[str | None],
+             rule_of: dict[str, str]) -> dict[str, dict]:
+    """``{rule_id: {"n", "accuracy", "wrong": {predicted or "INVALID": count}}}``, most frequent rule first;
+    examples whose id the bank does not hold count under ``"unknown"``."""
+    n, hits, wrong = Counter(), Counter(), {}
+    for i, t, p in zip(ids, targets, predictions, strict=True):
+        rule = rule_of.get(i, "unknown")
+        n[rule] += 1
+        if p == t:
+            hits[rule] += 1
+        else:
+            wrong.setdefault(rule, Counter())[p or "INVALID"] += 1
+    return {r: {"n": c, "accuracy": hits[r] / c, "wrong": dict(wrong.get(r, Counter()).most_common())}
+            for r, c in n.most_common()}
+
+
+def rules_from_bank(bank_dir: Path) -> dict[str, str]:
+    """SFT id -> the teacher's rule id, from ``bank.jsonl`` (empty when the bank has no rule ids)."""
+    from workbench.runtime.memory import load_experiences
+
+    return {e.id: e.teacher["rule_id"] for e in load_experiences(bank_dir) if e.teacher.get("rule_id")}
+
+
+def diagnostics(rows: list[dict], prompts: list[str], answers: list[str | None], targets: list[str],
+                predictions: list[str | None], bank_dir: Path | None) -> dict:
+    """``{"number_copy": ..., "per_rule": ...}`` (``per_rule`` only with a bank that names its rules)."""
+    out: dict = {"number_copy": number_copy_rate(prompts, answers)}
+    if bank_dir is not None and (bank_dir / "bank.jsonl").exists():
+        rule_of = rules_from_bank(bank_dir)
+        if rule_of:
+            out["per_rule"] = per_rule([r["id"] for r in rows], targets, predictions, rule_of)
+    return out
+
+
+def report_lines(diag: dict) -> list[str]:
+    """The report.md section of :func:`diagnostics`' output."""
+    lines = ["", "## Diagnostics", ""]
+    copy = diag.get("number_copy")
+    if copy and copy["rate"] is not None:
+        lines.append(f"Numbers R cites that are in the prompt: {copy['rate']:.3f} of {copy['numbers']} (the teacher's "
+                     "R: 1.0; far below it the model writes numbers of its own instead of reading D).")
+    rules = diag.get("per_rule") or {}
+    if rules:
+        lines += ["", "| teacher rule | n | accuracy | wrong answers |", "|---|---|---|---|"]
+        for r, v in rules.items():
+            wrong = ", ".join(f"{k} {c}" for k, c in v["wrong"].items())
+            lines.append(f"| {r} | {v['n']} | {v['accuracy']:.3f} | {wrong} |")
+    return lines
