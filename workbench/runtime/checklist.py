@@ -39,9 +39,12 @@ from workbench.runtime.facts import (
     fmt_s,
     lead_sentence,
     lead_times,
+    light_phrase,
     obstacle_sentence,
     stop_time_phrase,
+    stopping_phrase,
     time_gap_s,
+    traffic_item,
 )
 from workbench.runtime.prompts import limit_margin_text
 
@@ -130,18 +133,13 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
 def _quoted_text(topic: str, f: SceneFacts) -> str:
     """What the check reads, as D's own words around each number (the ``quoted`` style: a number is copied after
     the same words that precede it in D, so copying it is finding those words; "" when there is nothing to cite)."""
-    if topic == "light":  # D: "Traffic control: <this>."
-        lf = f.light
-        need = (f", stopping {fmt_m(f.stop_margin_m)} short of it needs {fmt_mps2(lf.stop_need_mps2)}"
-                if lf.state != "green" and f.ego_speed_mps > 0.05 else "")
-        return f"{control_name(lf)}, {fmt_m(lf.distance_m)} ahead{need}"
+    if topic == "light":
+        return light_phrase(f)
     if topic == "obstacle":
         return obstacle_sentence(f)
     if topic == "conflict":  # D's crossing / oncoming item, then its braking sentence
         o = min((o for o in f.crossing + f.oncoming if o.conflict_ttc_s is not None), key=lambda o: o.conflict_ttc_s)
-        stop = ("I am standing" if f.ego_speed_mps <= 0.5 else
-                f"ego stops within {fmt_m(f.stopping_distance_m)} in {fmt_s(f.stop_time_s)}")
-        return f"{o.phrase()} at {fmt_mps(o.speed_mps)}, passing close to ego in {fmt_s(o.conflict_ttc_s)}; {stop}"
+        return f"{traffic_item(o)}; {'I am standing' if f.ego_speed_mps <= 0.5 else stopping_phrase(f)}"
     if topic == "lead":
         return lead_sentence(f)
     if topic == "speed":  # the ego line's words: "The speed limit is 23.1 m/s (you are 1.9 m/s above it)."

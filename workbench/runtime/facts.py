@@ -332,6 +332,27 @@ def lead_times(o: ObjectFact, ego_speed_mps: float) -> list[str]:
     return times
 
 
+def stopping_phrase(f: SceneFacts) -> str:
+    """``ego stops within 8 m in 1.6 s`` (at the ``max_brake_mps2`` bound)."""
+    return f"ego stops within {fmt_m(f.stopping_distance_m)} in {fmt_s(f.stop_time_s)}"
+
+
+def traffic_item(o: ObjectFact, crossing: bool = False) -> str:
+    """One crossing / oncoming vehicle as D lists it (``..., passing close to ego in 4.3 s`` when it does)."""
+    head = f"{o.phrase()} at {fmt_mps(o.speed_mps)}"
+    if o.conflict_ttc_s is not None:
+        return f"{head}, passing close to ego in {fmt_s(o.conflict_ttc_s)}"
+    return f"{head}, not on a collision course" if crossing else head
+
+
+def light_phrase(f: SceneFacts) -> str:
+    """``a red traffic light, 18 m ahead, stopping 2 m short of it needs 3.1 m/s²`` (``f.light`` set)."""
+    lf = f.light
+    need = (f", stopping {fmt_m(f.stop_margin_m)} short of it needs {fmt_mps2(lf.stop_need_mps2)}"
+            if lf.state != "green" and f.ego_speed_mps > 0.05 else "")
+    return f"{control_name(lf)}, {fmt_m(lf.distance_m)} ahead{need}"
+
+
 def stop_time_phrase(f: SceneFacts) -> str:
     """What decides between stopping and slowing for crossing traffic: ``I am standing`` (at most 0.5 m/s, the
     rule table's standstill) or ``stopping takes me 1.6 s`` (D's stopping time)."""
@@ -378,8 +399,7 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
     out.append(rng.choice([f"Ego drives at {fmt_mps(f.ego_speed_mps)}; {limit}.",
                            f"The ego vehicle's speed is {fmt_mps(f.ego_speed_mps)} and {limit}."]))
     if f.ego_speed_mps > 0.05:
-        out.append(f"Braking at the {fmt_mps2(f.max_brake_mps2)} limit, ego stops within {fmt_m(f.stopping_distance_m)} "
-                   f"in {fmt_s(f.stop_time_s)}.")
+        out.append(f"Braking at the {fmt_mps2(f.max_brake_mps2)} limit, {stopping_phrase(f)}.")
     if f.lead is None:
         out.append(rng.choice(["The ego lane is clear ahead within range.", "Nothing is ahead in the ego lane within range."]))
     else:
@@ -391,13 +411,9 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
     out.append(lane_sentence(f.left))
     out.append(lane_sentence(f.right))
     if f.crossing:
-        items = [f"{o.phrase()} at {fmt_mps(o.speed_mps)}, " + (f"passing close to ego in {fmt_s(o.conflict_ttc_s)}"
-                 if o.conflict_ttc_s is not None else "not on a collision course") for o in f.crossing]
-        out.append("Crossing traffic: " + "; ".join(items) + ".")
+        out.append("Crossing traffic: " + "; ".join(traffic_item(o, crossing=True) for o in f.crossing) + ".")
     if f.oncoming:
-        items = [f"{o.phrase()} at {fmt_mps(o.speed_mps)}" + (f", passing close to ego in {fmt_s(o.conflict_ttc_s)}"
-                 if o.conflict_ttc_s is not None else "") for o in f.oncoming]
-        out.append("Oncoming traffic: " + "; ".join(items) + ".")
+        out.append("Oncoming traffic: " + "; ".join(traffic_item(o) for o in f.oncoming) + ".")
     if not f.crossing and not f.oncoming:
         out.append(rng.choice(["No crossing or oncoming traffic.", "There is no crossing or oncoming traffic."]))
     others = [o for o in f.stationary if o is not f.lead and o is not f.obstacle
@@ -405,9 +421,7 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
     if others:
         out.append("Also stationary: " + "; ".join(o.phrase() for o in others) + ".")
     if f.light is not None:
-        need = f", stopping {fmt_m(f.stop_margin_m)} short of it needs {fmt_mps2(f.light.stop_need_mps2)}" \
-            if f.light.state != "green" and f.ego_speed_mps > 0.05 else ""
-        out.append(f"Traffic control: {control_name(f.light)}, {fmt_m(f.light.distance_m)} ahead{need}.")
+        out.append(f"Traffic control: {light_phrase(f)}.")
     return " ".join(out)
 
 
