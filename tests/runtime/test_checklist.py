@@ -35,7 +35,7 @@ def test_checklist_decides_as_the_table_and_cites_only_d(rule_id, style):
             for line in checked.reasoning.split(" Rule: ")[0].split(". ")[1:]:
                 label, verdict_text = line.split(": ", 1)
                 text = verdict_text.split(": ", 1)[1].rstrip(".") if ": " in verdict_text else ""
-                for part in text.split("; "):
+                for part in text.removeprefix("it is free, ").split("; "):
                     if _numbers(part):
                         assert part.lower() in f"{d} {ego_line}".lower() or part.startswith("the speed limit is"), part
 
@@ -74,3 +74,17 @@ def test_the_obstacle_check_states_the_time_gap_that_decides_passing_it():
         gap_s = round(facts.obstacle.gap_m / 25.0, 1)
         assert d.action == action and (gap_s >= 1.5) == (action == "LCL")
         assert f"time gap {gap_s:.1f} s" in d.reasoning.split("Obstacle: ")[1].split(" Rule: ")[0]
+
+
+@pytest.mark.parametrize("style", ["checklist", "quoted"])
+def test_the_keep_right_check_states_the_time_gap_it_weighs(style):
+    # The right lane is free both times; its vehicle ahead over 3 s away: keep right; under 2 s: stay.
+    for x_m, verdict in ((55.0, "I keep right"), (30.0, "I stay")):
+        facts = facts_from_frame(frame(15.0, [car("r", x_m, y=-3.5, vx=20.0, lane="right_lane")], limit=15.0,
+                                       right=True))
+        gap_s = facts.right.ahead_time_gap_s
+        assert (gap_s >= 3.0 if verdict == "I keep right" else gap_s < 2.0), gap_s
+        r = decide(facts, reasoning=style).reasoning
+        check = r.split("Right lane: ")[1]
+        assert check.startswith(verdict) and f"(time gap {gap_s:.1f} s)" in check.split(" Rule: ")[0]
+        assert f"at 20.0 m/s (time gap {gap_s:.1f} s)" in describe_facts(facts, random.Random(0))

@@ -37,6 +37,7 @@ from workbench.runtime.facts import (
     fmt_mps,
     fmt_mps2,
     fmt_s,
+    lane_ahead_phrase,
     lead_sentence,
     lead_times,
     light_phrase,
@@ -125,8 +126,12 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
     if topic == "speed":
         lim = f"the limit is {fmt_mps(f.speed_limit_mps)}" if f.speed_limit_mps is not None else "no limit is known"
         return f"I drive at {fmt_mps(f.ego_speed_mps)}, {lim}"
-    if topic == "keep_right":
-        return "it is free"
+    if topic == "keep_right":  # what keeping right weighs: the lane's vehicle ahead, the route, a standstill
+        lf = f.right
+        ahead = "nothing ahead there" if lf.ahead is None else lane_ahead_phrase(lf)
+        why = ("; the navigation asks for a lane change" if f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT")
+               else "; I am standing" if f.ego_speed_mps <= 0.5 else "")
+        return f"it is free, {ahead}{why}"
     return ""  # route_wait, below: the verdict alone
 
 

@@ -133,6 +133,7 @@ class LaneFacts:
     beside: ObjectFact | None = None
     free: bool = False
     blocked_by: str = ""  # why it is not free (text stated in D)
+    ahead_time_gap_s: float | None = None  # gap to ``ahead`` / ego speed (None when the ego nearly stands)
 
 
 @dataclass
@@ -250,6 +251,7 @@ def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfi
     lf.behind = min(behind, key=lambda o: o.gap_m) if behind else None
     lf.beside = beside[0] if beside else None
     v = round(max(frame.ego.speed, 0.0), 1)
+    lf.ahead_time_gap_s = time_gap_s(lf.ahead, v) if lf.ahead is not None else None
     need_front = float(round(max(cfg.lc_min_gap_m, cfg.lc_front_time_gap_s * v)))
     if exists is not True:
         lf.blocked_by = "it is not known to exist" if exists is None else "there is no such lane"
@@ -371,6 +373,14 @@ def obstacle_sentence(f: SceneFacts) -> str:
             f"(braking limit {fmt_mps2(f.max_brake_mps2)})")
 
 
+def lane_ahead_phrase(lf: LaneFacts) -> str:
+    """``a car 16 m ahead in the right lane at 23.3 m/s (time gap 0.7 s), closing at 1.7 m/s`` (``lf.ahead`` set):
+    the time gap is what keeping right weighs (rules: ``keep_right``)."""
+    a = lf.ahead
+    tg = f" (time gap {fmt_s(lf.ahead_time_gap_s)})" if lf.ahead_time_gap_s is not None else ""
+    return f"{a.phrase()} at {fmt_mps(a.speed_mps)}{tg}, {closing_text(a)}"
+
+
 def lane_sentence(lf: LaneFacts) -> str:
     head = f"{lf.side.capitalize()} lane: "
     if lf.exists is False:
@@ -381,7 +391,7 @@ def lane_sentence(lf: LaneFacts) -> str:
     if lf.beside is not None:
         parts.append(f"{lf.beside.phrase()} at {fmt_mps(lf.beside.speed_mps)}")
     if lf.ahead is not None:
-        parts.append(f"{lf.ahead.phrase()} at {fmt_mps(lf.ahead.speed_mps)}, {closing_text(lf.ahead)}")
+        parts.append(lane_ahead_phrase(lf))
     if lf.behind is not None:
         parts.append(f"{lf.behind.phrase()} at {fmt_mps(lf.behind.speed_mps)}, {closing_text(lf.behind)}")
     body = "; ".join(parts) if parts else "no vehicle within range"
