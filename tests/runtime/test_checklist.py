@@ -86,5 +86,5 @@ def test_the_keep_right_check_states_the_time_gap_it_weighs(style):
         assert (gap_s >= 3.0 if verdict == "I keep right" else gap_s < 2.0), gap_s
         r = decide(facts, reasoning=style).reasoning
         check = r.split("Right lane: ")[1]
-        assert check.startswith(verdict) and f"(time gap {gap_s:.1f} s)" in check.split(" Rule: ")[0]
-        assert f"at 20.0 m/s (time gap {gap_s:.1f} s)" in describe_facts(facts, random.Random(0))
+        assert check.startswith(verdict) and f"({gap_s:.1f} s away)" in check.split(" Rule: ")[0]
+        assert f"at 20.0 m/s ({gap_s:.1f} s away)" in describe_facts(facts, random.Random(0))

@@ -374,10 +374,11 @@ def obstacle_sentence(f: SceneFacts) -> str:
 
 
 def lane_ahead_phrase(lf: LaneFacts) -> str:
-    """``a car 16 m ahead in the right lane at 23.3 m/s (time gap 0.7 s), closing at 1.7 m/s`` (``lf.ahead`` set):
-    the time gap is what keeping right weighs (rules: ``keep_right``)."""
+    """``a car 16 m ahead in the right lane at 23.3 m/s (0.7 s away), closing at 1.7 m/s`` (``lf.ahead`` set): the
+    time gap keeping right weighs (rules: ``keep_right``), in the rule's words, so that "time gap" in D stays the
+    lead's."""
     a = lf.ahead
-    tg = f" (time gap {fmt_s(lf.ahead_time_gap_s)})" if lf.ahead_time_gap_s is not None else ""
+    tg = f" ({fmt_s(lf.ahead_time_gap_s)} away)" if lf.ahead_time_gap_s is not None else ""
     return f"{a.phrase()} at {fmt_mps(a.speed_mps)}{tg}, {closing_text(a)}"
 
 
