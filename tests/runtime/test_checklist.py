@@ -9,7 +9,8 @@ from workbench.builders.memory.config import MemoryConfig
 from workbench.builders.memory.teachers import AnalyticTeacher, AnalyticTeacherConfig, TeachRequest
 from workbench.errors import ConfigError
 from workbench.runtime.checklist import VERDICTS
-from workbench.runtime.facts import describe_facts, facts_from_frame
+from workbench.runtime.facts import facts_from_frame
+from workbench.runtime.facts_text import describe_facts
 from workbench.runtime.prompts import limit_margin_text
 from workbench.runtime.rules import RULE_IDS, decide
 from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES

@@ -4,13 +4,8 @@ import random
 import pytest
 
 from workbench.logs.schema import Box3D, Ego, Frame, Object
-from workbench.runtime.facts import (
-    FACT_FEATURES,
-    describe_facts,
-    facts_from_frame,
-    facts_vector,
-    stop_need,
-)
+from workbench.runtime.facts import FACT_FEATURES, facts_from_frame, facts_vector, stop_need
+from workbench.runtime.facts_text import describe_facts
 
 
 def car(tid, x, y=0.0, vx=0.0, vy=0.0, lane=None, attrs=(), cat="car", length=5.0):

@@ -5,7 +5,8 @@ import pytest
 
 from workbench.builders.memory.teachers import AnalyticTeacher, TeachRequest
 from workbench.logs.schema import META_ACTIONS, Box3D, Ego, Frame, Object
-from workbench.runtime.facts import describe_facts, facts_from_frame
+from workbench.runtime.facts import facts_from_frame
+from workbench.runtime.facts_text import describe_facts
 from workbench.runtime.rules import RULE_IDS, TABLE, decide, decide_frame
 from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES
 

@@ -1,7 +1,7 @@
 """The agents one drive compares: each turns an observation into a :class:`StepDecision` with its stage latencies.
 
 Every agent renders D first (so every step log and every reflection queue has it): the memory builder's own
-``frame_request`` — the frame's ground truth through ``runtime.facts.describe_facts``, with the bank's
+``frame_request`` — the frame's ground truth through ``runtime.facts_text.describe_facts``, with the bank's
 description seed and object policy — i.e. exactly the D and ego text the bank's experiences carry. A VLM is
 not used (the results say ``perception: ground_truth_templates``).
 

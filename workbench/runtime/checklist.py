@@ -29,14 +29,9 @@ from-scratch CPU runs that failed copied a third of the checklist's numbers (``e
 
 from __future__ import annotations
 
-from workbench.runtime.facts import (
-    LaneFacts,
-    SceneFacts,
+from workbench.runtime.facts import LaneFacts, SceneFacts, fmt_m, fmt_mps, fmt_mps2, fmt_s, time_gap_s
+from workbench.runtime.facts_text import (
     control_name,
-    fmt_m,
-    fmt_mps,
-    fmt_mps2,
-    fmt_s,
     lane_ahead_phrase,
     lead_sentence,
     lead_times,
@@ -44,7 +39,6 @@ from workbench.runtime.facts import (
     obstacle_sentence,
     stop_time_phrase,
     stopping_phrase,
-    time_gap_s,
     traffic_item,
 )
 from workbench.runtime.prompts import limit_margin_text

@@ -2,7 +2,7 @@
 
 ``decide(facts) -> Decision(action, rule_id, reasoning, traffic_rule)``; ``decide_frame(frame)`` =
 ``decide(facts_from_frame(frame))``. The reasoning names only facts that the description D
-(:func:`workbench.runtime.facts.describe_facts`) states, in the same rounding, quotes the traffic rule
+(:func:`workbench.runtime.facts_text.describe_facts`) states, in the same rounding, quotes the traffic rule
 (``vocabulary.TRAFFIC_RULES``, the sentences of the fast system's system prompt) and ends in
 ``Therefore I should <word> (<ACTION>).`` (``ACTION_WORDS``). The answer format stays
 ``## Reasoning\\n<R>\\n## Decision\\n<ACTION>``.
@@ -65,17 +65,19 @@ from workbench.runtime.facts import (
     FactsConfig,
     LaneFacts,
     SceneFacts,
-    control_name,
     facts_from_frame,
     fmt_m,
     fmt_mps,
     fmt_mps2,
     fmt_s,
+    time_gap_s,
+)
+from workbench.runtime.facts_text import (
+    control_name,
     lane_sentence,
     lead_sentence,
     obstacle_sentence,
     stop_time_phrase,
-    time_gap_s,
 )
 from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES, VRUS
 
@@ -201,11 +203,11 @@ def _keep_right(f: SceneFacts, c: RuleConfig) -> bool:
     ``overtake_gain_mps``), so the ego would not have to overtake it again."""
     if not f.right.free or f.ego_speed_mps <= 0.5 or f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT"):
         return False
-    a = f.right.ahead
-    if a is None or time_gap_s(a, f.ego_speed_mps) >= c.clear_time_gap_s:
+    a, gap_s = f.right.ahead, f.right.ahead_time_gap_s  # D: "(2.5 s away)"
+    if a is None or gap_s >= c.clear_time_gap_s:
         return True
     ref = f.lead.speed_mps if f.lead is not None else _target(f) - c.overtake_gain_mps
-    return a.speed_mps >= ref and time_gap_s(a, f.ego_speed_mps) >= c.min_time_gap_s
+    return a.speed_mps >= ref and gap_s >= c.min_time_gap_s
 
 
 def _headway(f: SceneFacts, c: RuleConfig) -> bool:

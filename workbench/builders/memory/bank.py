@@ -19,7 +19,7 @@ runtime's, ``workbench.runtime.memory``).
 One experience per kept frame (every ``stride``-th frame):
 
 * **D** (scene description): the frame's VLM summary ``frame.extras[description_key]`` when present, else
-  ``workbench.runtime.facts.describe_facts`` of the frame's scene facts: every fact the rule table cites, never
+  ``workbench.runtime.facts_text.describe_facts`` of the frame's scene facts: every fact the rule table cites, never
   the manoeuvre the ego is about to make (the critical objects of ``policy`` below go to the teacher).
 * **ego text**: ``workbench.runtime.prompts.ego_text`` ("Your current speed is 8.3 m/s, acceleration 0.4 m/s²,
   navigation: follow the lane.").

@@ -10,7 +10,8 @@ from typing import Any
 from workbench.builders.memory.config import MemoryConfig
 from workbench.builders.memory.teachers import TeachRequest, TeachResult
 from workbench.logs.schema import Episode, Frame, ego_state_vector
-from workbench.runtime.facts import describe_facts, facts_from_frame, facts_vector
+from workbench.runtime.facts import facts_from_frame, facts_vector
+from workbench.runtime.facts_text import describe_facts
 from workbench.runtime.memory import Experience, SourceRef
 from workbench.runtime.prompts import ego_text
 from workbench.runtime.rules import predicate_vector

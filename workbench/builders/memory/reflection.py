@@ -57,16 +57,8 @@ from workbench.builders.memory.experiences import experience_id, frame_request, 
 from workbench.builders.memory.teachers import Teacher
 from workbench.fileio import write_jsonl_atomic
 from workbench.logs.schema import Episode, Frame, Object, ego_state_vector
-from workbench.runtime.facts import (
-    SceneFacts,
-    facts_from_frame,
-    fmt_mps,
-    lane_sentence,
-    lead_sentence,
-    object_fact,
-    obstacle_sentence,
-    time_gap_s,
-)
+from workbench.runtime.facts import SceneFacts, facts_from_frame, fmt_mps, object_fact, time_gap_s
+from workbench.runtime.facts_text import lane_sentence, lead_sentence, obstacle_sentence
 from workbench.runtime.memory import Experience, SourceRef
 from workbench.runtime.prompts import rules_text
 from workbench.runtime.rules import RuleConfig
