@@ -25,3 +25,4 @@ def test_per_rule_accuracy_and_wrong_answers():
     assert got["keep"] == {"n": 1, "accuracy": 1.0, "wrong": {}} and got["unknown"]["n"] == 1
     lines = report_lines({"number_copy": {"rate": 0.25, "numbers": 8, "answers": 2}, "per_rule": got})
     assert any("0.250 of 8" in x for x in lines) and "| headway | 3 | 0.333 | IDLE 1, INVALID 1 |" in lines
+    assert "The answers' R cite no numbers." in report_lines({"number_copy": {"rate": None, "numbers": 0, "answers": 1}})

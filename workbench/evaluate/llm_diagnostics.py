@@ -77,6 +77,8 @@ def report_lines(diag: dict) -> list[str]:
     if copy and copy["rate"] is not None:
         lines.append(f"Numbers R cites that are in the prompt: {copy['rate']:.3f} of {copy['numbers']} (the teacher's "
                      "R: 1.0; far below it the model writes numbers of its own instead of reading D).")
+    elif copy:
+        lines.append("The answers' R cite no numbers.")
     rules = diag.get("per_rule") or {}
     if rules:
         lines += ["", "| teacher rule | n | accuracy | wrong answers |", "|---|---|---|---|"]
