@@ -28,7 +28,8 @@ def test_checklist_decides_as_the_table_and_cites_only_d(rule_id, style):
     last = checked.reasoning.split(" Rule: ")[0].rsplit(". ", 1)[-1]  # the last check: "Label: verdict (facts)."
     if rule_id != "keep":  # keep: no check acts; every other rule's verdict opens the last check
         assert last.split(": ", 1)[1].startswith(VERDICTS[rule_id]), (rule_id, checked.reasoning)
-    ego_line = "" if facts.speed_limit_mps is None else limit_margin_text(facts.ego_speed_mps, facts.speed_limit_mps)
+    ego_line = ("" if facts.speed_limit_mps is None else f"The speed limit is {facts.speed_limit_mps:.1f} m/s "
+                f"({limit_margin_text(facts.ego_speed_mps, facts.speed_limit_mps)}).")  # prompts.ego_text's words
     for seed in range(3):
         d = describe_facts(facts, random.Random(seed))
         assert _numbers(checked.reasoning) <= _numbers(f"{d} {ego_line}")
@@ -38,7 +39,7 @@ def test_checklist_decides_as_the_table_and_cites_only_d(rule_id, style):
                 text = verdict_text.split(": ", 1)[1].rstrip(".") if ": " in verdict_text else ""
                 for part in text.removeprefix("it is free, ").split("; "):
                     if _numbers(part):
-                        assert part.lower() in f"{d} {ego_line}".lower() or part.startswith("the speed limit is"), part
+                        assert part.lower() in f"{d} {ego_line}".lower(), part
 
 
 def test_checks_before_the_deciding_one_state_their_quiet_verdicts():

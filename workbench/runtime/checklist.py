@@ -84,7 +84,7 @@ def _present(topic: str, f: SceneFacts) -> bool:
     if topic == "obstacle":
         return f.obstacle is not None
     if topic == "conflict":
-        return any(o.conflict_ttc_s is not None for o in f.crossing + f.oncoming)
+        return f.nearest_conflict() is not None
     if topic in ("route", "route_wait"):
         return f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT")
     if topic == "keep_right":
@@ -104,7 +104,7 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
         need = "" if f.stop_need_mps2 is None or f.ego_speed_mps <= 0.05 else f", stopping needs {fmt_mps2(f.stop_need_mps2)}"
         return f"{o.phrase()}{gap}{need}"
     if topic == "conflict":
-        o = min((o for o in f.crossing + f.oncoming if o.conflict_ttc_s is not None), key=lambda o: o.conflict_ttc_s)
+        o = f.nearest_conflict()
         return f"{o.phrase()} passes close to me in {fmt_s(o.conflict_ttc_s)}; {stop_time_phrase(f)}"
     if topic == "route":
         side = "left" if f.command == "CHANGE_LANE_LEFT" else "right"
@@ -137,7 +137,7 @@ def _quoted_text(topic: str, f: SceneFacts) -> str:
     if topic == "obstacle":
         return obstacle_sentence(f)
     if topic == "conflict":  # D's crossing / oncoming item, then its braking sentence
-        o = min((o for o in f.crossing + f.oncoming if o.conflict_ttc_s is not None), key=lambda o: o.conflict_ttc_s)
+        o = f.nearest_conflict()
         return f"{traffic_item(o)}; {'I am standing' if f.ego_speed_mps <= 0.5 else stopping_phrase(f)}"
     if topic == "lead":
         return lead_sentence(f)

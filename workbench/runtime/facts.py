@@ -163,6 +163,11 @@ class SceneFacts:
     def lane(self, side: str) -> LaneFacts:
         return self.left if side == "left" else self.right
 
+    def nearest_conflict(self) -> ObjectFact | None:
+        """The crossing / oncoming vehicle that passes close to the ego soonest (None: none does)."""
+        close = [o for o in self.crossing + self.oncoming if o.conflict_ttc_s is not None]
+        return min(close, key=lambda o: o.conflict_ttc_s) if close else None
+
     @property
     def stop_time_s(self) -> float:
         """Seconds to a standstill at the ``max_brake_mps2`` bound (rounded as D states it)."""

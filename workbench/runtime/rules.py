@@ -158,8 +158,8 @@ def _obstacle_stop(f: SceneFacts, c: RuleConfig) -> bool:
 
 
 def _conflict(f: SceneFacts) -> float:
-    times = [o.conflict_ttc_s for o in f.crossing + f.oncoming if o.conflict_ttc_s is not None]
-    return min(times) if times else math.inf
+    o = f.nearest_conflict()
+    return o.conflict_ttc_s if o is not None else math.inf
 
 
 def _yield_stop(f: SceneFacts, c: RuleConfig) -> bool:
@@ -277,7 +277,7 @@ def _stop_text(f: SceneFacts, c: RuleConfig) -> str:
 
 
 def _conflict_text(f: SceneFacts, c: RuleConfig) -> str:
-    o = min((o for o in f.crossing + f.oncoming if o.conflict_ttc_s is not None), key=lambda o: o.conflict_ttc_s)
+    o = f.nearest_conflict()
     return (f"{o.phrase()[0].upper()}{o.phrase()[1:]}, at {fmt_mps(o.speed_mps)}, passes close to me in "
             f"{fmt_s(o.conflict_ttc_s)}; {stop_time_phrase(f)}. {_speed(f)}")
 
