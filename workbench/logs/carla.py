@@ -51,28 +51,16 @@ JSON) into these files; that is accepted too.
 
 Cameras
 -------
-Intrinsics from the horizontal field of view and the image size: f = W / (2 tan(FOV/2)), cx = W/2,
-cy = H/2 (CARLA's pinhole camera has square pixels and no distortion). The mount of each camera
-(``Options.mounts``, CARLA vehicle frame: x forward, **y right**, z up, metres; yaw/pitch/roll degrees,
-yaw positive = to the right, pitch positive = up) defaults to TransFuser's 2021 autopilot sensors: rgb /
-rgb_front at (1.3, 0, 2.3) yaw 0, rgb_left yaw -60, rgb_right yaw 60, rgb_rear at (-1.3, 0, 2.3)
-yaw 180, all 400×300 px, FOV 100°. ``cam_to_ego`` maps OpenCV camera axes (x right, y down, z forward)
-to our ego frame (x forward, y left, z up): the mount's y and yaw change sign.
+Intrinsics from the horizontal field of view, camera mounts (``Options.mounts``; default TransFuser's 2021
+autopilot sensors) and ``cam_to_ego``: see :mod:`workbench.logs.carla_geometry`.
 Image width/height come from the image header (PIL opens lazily and never decodes pixels), by default
 from the first image of each camera in each route (CARLA's resolution is fixed per sensor;
 ``size_check="every"`` reads every header), or from the mount when ``trust_options_size``.
 
 3D boxes (``boxes/NNNN.json``, ``3d_bbs/`` or ``label_raw/``)
 --------------------------------------------------------------
-A JSON list of ``{"class", "extent" | "size", "position", "yaw", "speed", "id"}`` per frame, in the
-CARLA ego frame (x forward, y right, z up; TransFuser's ``label_raw`` layout): ``extent`` is CARLA's
-half-size (length/2, width/2, height/2), ``size`` the full (length, width, height) in m; ``position`` the
-box centre (m); ``yaw`` rad relative to the ego heading, clockwise positive; ``speed`` m/s along the
-object's heading. Converted: y -> −y, yaw -> −yaw, velocity = speed·(cos yaw, sin yaw) in the ego frame
-(absolute speed expressed in ego axes, not relative to the ego), distance = hypot(x, y). Entries whose
-class is ``ego_car``/``ego`` are dropped. ``class`` maps through ``categories.CARLA``. ``boxes_2d``: each box
-projected into every camera through its ``cam_to_ego`` and FOV intrinsics, clipped to the image with the
-visibility of :func:`workbench.logs.geometry.project_boxes` (``project_boxes: false`` turns it off).
+Read, converted to our ego frame and projected into the cameras (``boxes_2d``; ``project_boxes: false``
+turns that off) as described in :mod:`workbench.logs.carla_boxes`.
 
 Bad input
 ---------
@@ -84,7 +72,6 @@ missing image, only that camera) is dropped with a warning and counted in ``warn
 
 from __future__ import annotations
 
-import ast
 import collections
 import json
 import logging
@@ -96,60 +83,41 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
-
 from workbench.errors import ConfigError, LogError
 from workbench.logs.base import LogReader, Problem, register_reader
-from workbench.logs.categories import map_category
-from workbench.logs.geometry import box_corners, project_boxes
-from workbench.logs.schema import NAV_COMMANDS, Box2D, Box3D, Camera, Controls, Ego, Episode, Frame, Object
+
+# Moved to carla_boxes / carla_files / carla_geometry and imported back, so every name stays importable
+# from here ("X as X": re-exported only, unused in this module).
+from workbench.logs.carla_boxes import EGO_CLASSES as EGO_CLASSES
+from workbench.logs.carla_boxes import _project_into_cameras, _read_boxes
+from workbench.logs.carla_files import (
+    BOX_DIRS,
+    IMAGE_EXTS,
+    MEASUREMENTS_DIR,
+    _finite,
+    _frame_files,
+    _image_size,
+    _is_route_dir,
+    _load_json_or_literal,
+    _Route,
+    find_route_dirs,
+)
+from workbench.logs.carla_files import MAX_DEPTH as MAX_DEPTH
+from workbench.logs.carla_geometry import _BODY_FROM_CV as _BODY_FROM_CV
+from workbench.logs.carla_geometry import (
+    DEFAULT_CAMERA_NAMES,
+    DEFAULT_MOUNTS,
+    CameraMount,
+    _wrap,
+    cam_to_ego_from_mount,
+    intrinsics_from_fov,
+)
+from workbench.logs.schema import NAV_COMMANDS, Camera, Controls, Ego, Episode, Frame, Object
 
 logger = logging.getLogger(__name__)
 
-MEASUREMENTS_DIR = "measurements"
-BOX_DIRS = ("boxes", "3d_bbs", "label_raw")
-IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 REQUIRED_FIELDS = ("x", "y", "theta", "speed", "steer", "throttle", "brake", "command")
-MAX_DEPTH = 4
-EGO_CLASSES = ("ego_car", "ego", "ego_vehicle")
 _TOWN_RE = re.compile(r"town(\d+)(hd)?", re.IGNORECASE)
-
-# OpenCV camera axes (x right, y down, z forward) expressed in a camera body frame (x fwd, y left, z up).
-_BODY_FROM_CV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
-
-@dataclass
-class CameraMount:
-    """A camera's mount in the CARLA vehicle frame (x forward, y right, z up; m) and its optics.
-
-    ``yaw``/``pitch``/``roll`` in degrees, CARLA convention (yaw positive = right, pitch positive = up);
-    ``fov`` the horizontal field of view in degrees; ``width``/``height`` pixels (used only when
-    ``trust_options_size``)."""
-
-    x: float = 1.3
-    y: float = 0.0
-    z: float = 2.3
-    yaw: float = 0.0
-    pitch: float = 0.0
-    roll: float = 0.0
-    fov: float = 100.0
-    width: int = 400
-    height: int = 300
-
-
-#: TransFuser 2021 autopilot sensors (team_code/auto_pilot.py in autonomousvision/transfuser).
-DEFAULT_MOUNTS: dict[str, CameraMount] = {
-    "rgb": CameraMount(),
-    "rgb_front": CameraMount(),
-    "rgb_left": CameraMount(yaw=-60.0),
-    "rgb_right": CameraMount(yaw=60.0),
-    "rgb_rear": CameraMount(x=-1.3, yaw=180.0),
-    "rgb_back": CameraMount(x=-1.3, yaw=180.0),
-}
-DEFAULT_CAMERA_NAMES: dict[str, str] = {
-    "rgb": "CAM_FRONT", "rgb_front": "CAM_FRONT", "rgb_left": "CAM_FRONT_LEFT", "rgb_right": "CAM_FRONT_RIGHT",
-    "rgb_rear": "CAM_BACK", "rgb_back": "CAM_BACK",
-}
 
 
 @dataclass
@@ -174,27 +142,6 @@ class CarlaOptions:
             raise ConfigError(f"carla.options.frame_rate_hz must be > 0, got {self.frame_rate_hz}")
 
 
-def intrinsics_from_fov(width: int, height: int, fov_deg: float) -> list[list[float]]:
-    """3×3 pinhole matrix (pixels) of a CARLA camera: f = W / (2 tan(FOV/2)), principal point at the centre."""
-    f = width / (2.0 * math.tan(math.radians(fov_deg) / 2.0))
-    return [[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]]
-
-
-def cam_to_ego_from_mount(mount: CameraMount) -> list[list[float]]:
-    """4×4 transform from OpenCV camera axes to our ego frame (x fwd, y left, z up) for a CARLA mount."""
-    yaw, pitch, roll = (math.radians(a) for a in (-mount.yaw, -mount.pitch, mount.roll))
-    cz, sz = math.cos(yaw), math.sin(yaw)
-    cy, sy = math.cos(pitch), math.sin(pitch)
-    cx, sx = math.cos(roll), math.sin(roll)
-    rz = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])  # negative angle about y(left) = nose up
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
-    out = np.eye(4)
-    out[:3, :3] = rz @ ry @ rx @ _BODY_FROM_CV
-    out[:3, 3] = (mount.x, -mount.y, mount.z)
-    return [[float(v) for v in row] for row in out]
-
-
 def command_from_road_option(value: Any) -> str | None:
     """CARLA RoadOption 1..6 -> NAV_COMMANDS name; -1 (VOID) -> None. Raises ValueError otherwise."""
     if isinstance(value, bool):
@@ -208,132 +155,6 @@ def command_from_road_option(value: Any) -> str | None:
     if 1 <= value <= len(NAV_COMMANDS):
         return NAV_COMMANDS[value - 1]
     raise ValueError(f"command {value} is not a RoadOption 1..6 (or -1 VOID)")
-
-
-def _project_into_cameras(objects: list[Object], cameras: dict[str, Camera]) -> None:
-    """Fill ``Object.boxes_2d`` of ego-frame 3D boxes for every camera (all cameras in one vectorised call),
-    with the clipping and visibility convention of :func:`workbench.logs.geometry.project_boxes`."""
-    n = len(objects)
-    centers = np.array([o.box.center for o in objects], dtype=float)
-    lwh = np.array([o.box.size for o in objects], dtype=float)
-    yaw = np.array([o.box.yaw for o in objects], dtype=float)
-    c, s = np.cos(yaw), np.sin(yaw)
-    rots = np.zeros((n, 3, 3))
-    rots[:, 0, 0], rots[:, 0, 1], rots[:, 1, 0], rots[:, 1, 1], rots[:, 2, 2] = c, -s, s, c, 1.0
-    names = list(cameras)
-    corners, centers_cam, ks, ws, hs = [], [], [], [], []
-    for name in names:
-        cam = cameras[name]
-        pose = np.asarray(cam.cam_to_ego, dtype=float)
-        r_c, t_c = pose[:3, :3], pose[:3, 3]
-        c_cam = (centers - t_c) @ r_c  # ego -> camera
-        corners.append(box_corners(c_cam, lwh, np.einsum("ji,njk->nik", r_c, rots)))
-        centers_cam.append(c_cam)
-        ks.append(np.broadcast_to(np.asarray(cam.intrinsics, dtype=float), (n, 3, 3)))
-        ws.append(np.full(n, cam.width, dtype=float))
-        hs.append(np.full(n, cam.height, dtype=float))
-    p = project_boxes(np.concatenate(corners), np.concatenate(ks), np.concatenate(ws), np.concatenate(hs),
-                      np.concatenate(centers_cam))
-    valid, xyxy, vis, depth = p.valid.tolist(), p.xyxy.tolist(), p.visibility.tolist(), p.depth.tolist()
-    for j, name in enumerate(names):
-        for i, obj in enumerate(objects):
-            r = j * n + i
-            if valid[r]:
-                obj.boxes_2d[name] = Box2D(xyxy=tuple(xyxy[r]), visibility=vis[r], depth=depth[r])
-
-
-def _wrap(a: float) -> float:
-    """Angle in [-π, π) (never -0.0)."""
-    return (a + math.pi) % (2 * math.pi) - math.pi + 0.0
-
-
-def _frame_files(folder: Path, exts: tuple[str, ...]) -> dict[int, str]:
-    """Frame number -> file name for the files in ``folder`` whose stem is an integer (one listing)."""
-    out: dict[int, str] = {}
-    try:
-        it = os.scandir(folder)
-    except FileNotFoundError:
-        return out
-    with it:
-        for entry in it:
-            stem, ext = os.path.splitext(entry.name)
-            if ext.lower() in exts and stem.isdigit():
-                out[int(stem)] = entry.name
-    return out
-
-
-def _is_route_dir(path: Path) -> bool:
-    return (path / MEASUREMENTS_DIR).is_dir()
-
-
-def find_route_dirs(root: Path) -> list[Path]:
-    """Route folders (holding ``measurements/``) under ``root``, sorted; ``[root]`` if root is one."""
-    if _is_route_dir(root):
-        return [root]
-    found: list[Path] = []
-
-    def walk(d: Path, depth: int) -> None:
-        if depth > MAX_DEPTH:
-            return
-        try:
-            entries = sorted(e.name for e in os.scandir(d) if e.is_dir() and not e.name.startswith("."))
-        except (FileNotFoundError, NotADirectoryError, PermissionError):
-            return
-        for name in entries:
-            sub = d / name
-            if _is_route_dir(sub):
-                found.append(sub)
-            else:
-                walk(sub, depth + 1)
-
-    walk(root, 1)
-    return sorted(found)
-
-
-def _load_json_or_literal(path: Path, record: int | None = None) -> Any:
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise LogError(f"cannot read: {e}", file=str(path), record=record) from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
-        try:  # TransFuser 2021 writes str(dict) into measurements/*.json
-            return ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            raise LogError(f"malformed JSON: {e.msg} (line {e.lineno})", file=str(path), record=record) from None
-
-
-def _finite(d: dict, key: str, path: Path, frame_no: int) -> float:
-    if key not in d:
-        raise LogError("missing field", file=str(path), record=frame_no, field=key)
-    v = d[key]
-    if isinstance(v, bool):
-        v = float(v)
-    try:
-        v = float(v)
-    except (TypeError, ValueError):
-        raise LogError(f"expected a number, got {d[key]!r}", file=str(path), record=frame_no, field=key) from None
-    if not math.isfinite(v):
-        raise LogError(f"non-finite value {v}", file=str(path), record=frame_no, field=key)
-    return v
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image
-
-    with Image.open(path) as im:  # lazy: reads the header only
-        return int(im.size[0]), int(im.size[1])
-
-
-@dataclass
-class _Route:
-    path: Path
-    episode_id: str
-    measurements: dict[int, str]
-    cameras: dict[str, dict[int, str]]  # folder name -> frame -> file
-    boxes_dir: str | None
-    boxes: dict[int, str]
 
 
 @register_reader
@@ -520,41 +341,7 @@ class CarlaReader(LogReader):
         fname = r.boxes.get(frame_no)
         if fname is None or r.boxes_dir is None:
             return []
-        path = r.path / r.boxes_dir / fname
-        data = _load_json_or_literal(path, frame_no)
-        if isinstance(data, dict) and isinstance(data.get("boxes"), list):
-            data = data["boxes"]
-        if not isinstance(data, list):
-            raise LogError("expected a JSON list of boxes", file=str(path), record=frame_no)
-        out: list[Object] = []
-        for i, b in enumerate(data):
-            where = f"[{i}]"
-            if not isinstance(b, dict):
-                raise LogError("expected an object", file=str(path), record=frame_no, field=where)
-            cls = str(b.get("class", ""))
-            if cls in EGO_CLASSES:
-                continue
-            category = map_category("carla", cls, file=str(path), record=frame_no, field=f"{where}.class")
-            try:
-                pos = [float(v) for v in b["position"]]
-                if "size" in b:
-                    size = [float(v) for v in b["size"]]
-                else:
-                    size = [2.0 * float(v) for v in b["extent"]]
-                yaw = -float(b.get("yaw", 0.0))
-                speed = float(b.get("speed", 0.0))
-            except KeyError as e:
-                raise LogError("missing field", file=str(path), record=frame_no, field=f"{where}.{e.args[0]}") from None
-            except (TypeError, ValueError) as e:
-                raise LogError(str(e), file=str(path), record=frame_no, field=where) from None
-            if len(pos) != 3 or len(size) != 3 or not all(math.isfinite(v) for v in (*pos, *size, yaw, speed)):
-                raise LogError("position/size need 3 finite values", file=str(path), record=frame_no, field=where)
-            center = (pos[0] + 0.0, -pos[1] + 0.0, pos[2] + 0.0)
-            out.append(Object(track_id=str(b.get("id", i)), category=category,
-                              box=Box3D(center=center, size=(size[0], size[1], size[2]), yaw=_wrap(yaw)),
-                              velocity=(speed * math.cos(yaw), speed * math.sin(yaw)),
-                              distance=math.hypot(center[0], center[1]), source_category=cls))
-        return out
+        return _read_boxes(r.path / r.boxes_dir / fname, frame_no)
 
     def _derivatives(self, frames: list[Frame]) -> None:
         """Central differences (one-sided at the ends) for yaw rate, acceleration and optionally velocity."""

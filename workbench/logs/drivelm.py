@@ -72,22 +72,31 @@ that exists but cannot be read (``bad_image``) is an error.
 from __future__ import annotations
 
 import collections
-import copy
 import json
 import logging
-import math
-import os
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from workbench.errors import LogError
-from workbench.logs.base import LogReader, Problem, open_reader, register_reader
-from workbench.logs.categories import lookup
+from workbench.logs.base import LogReader, Problem, register_reader
+
+# The parsing helpers and the nuScenes join live in drivelm_parse / drivelm_nuscenes; their names are
+# re-exported here so ``workbench.logs.drivelm`` keeps offering them.
+from workbench.logs.drivelm_nuscenes import DriveLMNuScenesMixin as DriveLMNuScenesMixin
+from workbench.logs.drivelm_nuscenes import _iou as _iou
+from workbench.logs.drivelm_parse import _FILE_RE as _FILE_RE
+from workbench.logs.drivelm_parse import _GROUPS as _GROUPS
+from workbench.logs.drivelm_parse import _PEEK_BYTES as _PEEK_BYTES
+from workbench.logs.drivelm_parse import _STATES as _STATES
+from workbench.logs.drivelm_parse import _image_size as _image_size
+from workbench.logs.drivelm_parse import _looks_like_drivelm as _looks_like_drivelm
+from workbench.logs.drivelm_parse import clip_box as clip_box
+from workbench.logs.drivelm_parse import map_name_from_log as map_name_from_log
+from workbench.logs.drivelm_parse import parse_image_name as parse_image_name
+from workbench.logs.drivelm_parse import refine_category as refine_category
+from workbench.logs.drivelm_parse import status_attributes as status_attributes
 from workbench.logs.schema import QA, QA_KINDS, Box2D, Camera, Episode, Frame, Object
 
 # The c-tag grammar is the runtime's (one definition, shared with the builders and the runner).
@@ -107,97 +116,7 @@ QUIRK_FIELDS = {  # the JSON field of a key frame each quirk concerns
 }
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-_FILE_RE = re.compile(r"^(?P<log>.+?)__(?P<cam>[A-Z_]+)__(?P<utime>\d+)\.[A-Za-z]+$")
-_PEEK_BYTES = 4096
 _FALLBACK_STEP_US = 500_000  # DriveLM key frames are ~0.5-3 s apart; only used when no timestamp parses
-
-
-def parse_image_name(path: str) -> tuple[str, str, int] | None:
-    """``(log, camera, utime_us)`` from a nuScenes file name ``<log>__<CAM>__<utime>.jpg``, else None."""
-    m = _FILE_RE.match(os.path.basename(path))
-    return (m.group("log"), m.group("cam"), int(m.group("utime"))) if m else None
-
-
-def map_name_from_log(log: str) -> str:
-    """nuScenes map of a log when its name prefix decides it (n008 = Boston); ``""`` otherwise."""
-    return "boston-seaport" if log.startswith("n008-") else ""
-
-
-def refine_category(category: str, description: str) -> str | None:
-    """Workbench category for a DriveLM ``Category`` (+ visual description for "Traffic element")."""
-    cat = lookup("drivelm", category)
-    if cat is None:  # DriveLM spelling varies ("Traffic Element", "vehicle")
-        table = {k.lower(): k for k in ("Vehicle", "Pedestrian", "Traffic element", "Traffic light", "Cyclist",
-                                         "Bicycle", "Motorcycle", "Truck", "Bus", "Traffic cone", "Barrier",
-                                         "Animal", "Other")}
-        key = table.get(category.strip().lower())
-        cat = lookup("drivelm", key) if key else None
-    if category.strip().lower() == "traffic element":
-        d = description.lower()
-        if "light" in d or "signal" in d:
-            return "traffic_light"
-        if "stop sign" in d:
-            return "stop_sign"
-        if "cone" in d:
-            return "traffic_cone"
-        if "barrier" in d or "barricade" in d or "bollard" in d:
-            return "barrier"
-        return "traffic_sign"
-    if cat == "car":  # DriveLM calls every vehicle "Vehicle"; its description often names the kind
-        d = description.lower()
-        for words, refined in ((("truck", "lorry"), "truck"), (("bus",), "bus"), (("motorcycle", "motorbike",
-                               "scooter"), "motorcycle"), (("bicycle", "bike"), "bicycle")):
-            if any(re.search(rf"\b{w}", d) for w in words):
-                return refined
-    return cat
-
-
-_GROUPS = {"car": "vehicle", "truck": "vehicle", "bus": "vehicle", "trailer": "vehicle",
-           "construction_vehicle": "vehicle", "emergency_vehicle": "vehicle", "motorcycle": "cycle",
-           "bicycle": "cycle", "pedestrian": "pedestrian"}
-_STATES = {"moving": "moving", "stationary": "stopped", "stopped": "stopped", "parked": "parked",
-           "standing": "standing", "still": "stopped"}
-
-
-def status_attributes(category: str, status: Any, description: str) -> list[str]:
-    """nuScenes-style attributes from a DriveLM Status (and a traffic light's colour)."""
-    out: list[str] = []
-    if isinstance(status, str) and status.strip():
-        group = _GROUPS.get(category, category)
-        state = _STATES.get(status.strip().lower(), status.strip().lower().replace(" ", "_"))
-        if group == "pedestrian" and state == "stopped":
-            state = "standing"
-        out.append(f"{group}.{state}")
-    if category == "traffic_light":
-        for colour in ("red", "yellow", "green"):
-            if colour in description.lower():
-                out.append(f"traffic_light.{colour}")
-                break
-    return out
-
-
-def _iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image
-
-    with Image.open(path) as im:  # lazy: header only
-        return int(im.size[0]), int(im.size[1])
-
-
-def _looks_like_drivelm(path: Path) -> bool:
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(_PEEK_BYTES).decode("utf-8", "ignore")
-    except OSError:
-        return False
-    return head.lstrip().startswith("{") and ('"key_frames"' in head or '"scene_description"' in head)
 
 
 @dataclass
@@ -221,7 +140,7 @@ class DriveLMOptions:
 
 
 @register_reader
-class DriveLMReader(LogReader):
+class DriveLMReader(DriveLMNuScenesMixin, LogReader):
     """Streams one Episode per DriveLM scene (see the module docstring)."""
 
     source = "drivelm"
@@ -292,39 +211,6 @@ class DriveLMReader(LogReader):
             if scene_token in o.can_bus_scenes:
                 self._apply_can(ep, o.can_bus_scenes[scene_token])
             yield ep
-
-    def _apply_can(self, ep: Episode, scene_name: str) -> None:
-        """Ego speed, longitudinal acceleration and controls of DriveLM-alone frames from the scene's CAN bus
-        ``vehicle_monitor`` (speed interpolated at the key frame's CAM_FRONT time; acceleration the speed
-        difference over ±0.5 s). Frames with no message within ``can_max_gap_s`` keep no ego state."""
-        from workbench.logs import canbus
-        from workbench.logs.schema import Ego
-
-        o = self.options
-        path = canbus.find_file(o.can_bus_root, scene_name)
-        if path is None:
-            raise LogError(f"no {scene_name}_vehicle_monitor.json under options.can_bus_root", file=o.can_bus_root,
-                           field=f"options.can_bus_scenes.{ep.episode_id}")
-        vm = canbus.load_vehicle_monitor(path)
-        ts = np.array([f.timestamp_us for f in ep.frames], dtype=np.int64)
-        now = canbus.align(vm, ts, o.can_max_gap_s)
-        before, after = (canbus.align(vm, ts + d, o.can_max_gap_s) for d in (-500_000, 500_000))
-        for i, f in enumerate(ep.frames):
-            f.extras["can_gap_s"] = float(now.gap_s[i])
-            if not now.ok[i]:
-                self._warn("can_gap", f"{ep.episode_id}/{f.token}", f"no CAN message within {o.can_max_gap_s} s")
-                continue
-            v = {k: float(a[i]) for k, a in now.values.items()}
-            speed = abs(v["vehicle_speed"]) / 3.6
-            ok_acc = before.ok[i] and after.ok[i]
-            acc = (after.values["vehicle_speed"][i] - before.values["vehicle_speed"][i]) / 3.6 if ok_acc else 0.0
-            f.ego = Ego(speed=speed, velocity=(speed, 0.0), acceleration=(float(acc), 0.0))
-            f.controls = canbus.controls_from_can(
-                v, steer_sign=o.steer_sign, steer_deg_full_scale=o.steer_deg_full_scale,
-                brake_pressure_full_scale=o.brake_pressure_full_scale,
-                brake_pressure_threshold=o.brake_pressure_threshold)
-            f.extras.update(ego_known=True, ego_source=f"can_bus:{scene_name}", steering_deg=v["steering"])
-        ep.extras["can_bus_scene"] = scene_name
 
     def _episode(self, scene_token: str, scene: Any, nus: dict[str, Frame] | None) -> Episode:
         if not isinstance(scene, dict) or not isinstance(scene.get("key_frames"), dict):
@@ -447,24 +333,7 @@ class DriveLMReader(LogReader):
                             "status": status, "visual_description": desc}
         return objects, kept
 
-    @staticmethod
-    def _clip_box(bbox: Any, cam: Camera | None) -> tuple[float, float, float, float] | None:
-        if not isinstance(bbox, (list, tuple)) or len(bbox) != 4:
-            return None
-        try:
-            x1, y1, x2, y2 = (float(v) for v in bbox)
-        except (TypeError, ValueError):
-            return None
-        if not all(math.isfinite(v) for v in (x1, y1, x2, y2)):
-            return None
-        x1, x2 = min(x1, x2), max(x1, x2)
-        y1, y2 = min(y1, y2), max(y1, y2)
-        if cam is not None:
-            x1, x2 = max(0.0, x1), min(float(cam.width), x2)
-            y1, y2 = max(0.0, y1), min(float(cam.height), y2)
-        if x2 <= x1 or y2 <= y1:
-            return None
-        return (x1, y1, x2, y2)
+    _clip_box = staticmethod(clip_box)  # the 2d_bbox clip (drivelm_parse), still a method of the reader
 
     def _qa(self, qa: Any, record: str) -> list[QA]:
         out: list[QA] = []
@@ -481,84 +350,6 @@ class DriveLMReader(LogReader):
                     continue
                 out.append(QA(kind=kind, question=item["Q"], answer=item["A"]))
         return out
-
-    # -- join with nuScenes -------------------------------------------------------------------------
-    def _nuscenes_frames(self, data: dict) -> dict[str, Frame]:
-        """The nuScenes frames of every DriveLM key-frame token (one pass over the nuScenes reader)."""
-        wanted = {t for s in data.values() if isinstance(s, dict) and isinstance(s.get("key_frames"), dict)
-                  for t in s["key_frames"]}
-        opts: dict[str, Any] = dict(self.options.nuscenes_options)
-        if self.options.nuscenes_version:
-            opts["version"] = self.options.nuscenes_version
-        if self.options.can_bus_root:
-            opts["can_bus_root"] = self.options.can_bus_root
-        reader = open_reader("nuscenes", self.options.nuscenes_root, cameras=self.cameras, options=opts)
-        found: dict[str, Frame] = {}
-        for ep in reader.iter_episodes():
-            for f in ep.frames:
-                if f.token in wanted:
-                    f.extras = {**f.extras, "nuscenes_episode_id": ep.episode_id, "nuscenes_map_name": ep.map_name}
-                    found[f.token] = f
-            if len(found) == len(wanted):
-                break
-        return found
-
-    def _join(self, dl: Frame, base: Frame, record: str) -> Frame:
-        f = copy.deepcopy(base)
-        f.episode_id = dl.episode_id
-        f.token = dl.token
-        f.qa = dl.qa
-        for name, cam in f.cameras.items():
-            # Tables without their images (or images moved): DriveLM's copy of the same file is as good.
-            if name in dl.cameras and not os.path.exists(cam.image_path):
-                cam.image_path = dl.cameras[name].image_path
-        infos = dl.extras["drivelm_objects"]
-        remaining = list(f.objects)
-        keys: list[Object] = []
-        for obj in dl.objects:
-            cam_name = infos[obj.track_id]["camera"]
-            dl_box = obj.boxes_2d.get(cam_name)
-            cam = f.cameras.get(cam_name)
-            best, best_iou = None, 0.0
-            if dl_box is not None and cam is not None:
-                for cand in remaining:
-                    b2 = cand.boxes_2d.get(cam_name) or self._project(cand, cam)
-                    if b2 is None:
-                        continue
-                    iou = _iou(dl_box.xyxy, b2.xyxy)
-                    if iou > best_iou:
-                        best, best_iou = cand, iou
-            if best is not None and best_iou >= self.options.join_iou:
-                remaining.remove(best)
-                obj.box, obj.velocity, obj.distance = best.box, best.velocity, best.distance
-                obj.lane_relation = best.lane_relation
-                obj.attributes = list(dict.fromkeys(obj.attributes + best.attributes))
-                obj.boxes_2d = {**best.boxes_2d, cam_name: dl_box}
-                infos[obj.track_id].update(nuscenes_track_id=best.track_id, iou=round(best_iou, 4),
-                                           nuscenes_category=best.category)
-            else:
-                self._warn("join_unmatched", record, f"key object {obj.track_id} has no nuScenes box with IoU >= "
-                           f"{self.options.join_iou} (best {best_iou:.2f})")
-                infos[obj.track_id].update(nuscenes_track_id=None, iou=round(best_iou, 4))
-            keys.append(obj)
-        f.objects = keys + remaining
-        f.extras = {**f.extras, **dl.extras, "drivelm_objects": infos, "ego_known": True}
-        return f
-
-    @staticmethod
-    def _project(obj: Object, cam: Camera) -> Box2D | None:
-        """2D box of an object's 3D box in ``cam`` (devkit convention), when the camera is calibrated."""
-        if obj.box is None or cam.intrinsics is None or cam.cam_to_ego is None:
-            return None
-        from workbench.logs.geometry import project_boxes
-
-        ego_to_cam = np.linalg.inv(np.asarray(cam.cam_to_ego, dtype=float))
-        corners = obj.box.corners()
-        corners_cam = ego_to_cam[:3, :3] @ corners + ego_to_cam[:3, 3:4]
-        p = project_boxes(corners_cam[None], np.asarray(cam.intrinsics), cam.width, cam.height)
-        if not p.valid[0]:
-            return None
-        return Box2D(xyxy=tuple(float(v) for v in p.xyxy[0]), visibility=float(p.visibility[0]))
 
     # -- inspection ---------------------------------------------------------------------------------
     def check(self) -> list[Problem]:

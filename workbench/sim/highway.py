@@ -25,16 +25,18 @@ projection and the 2D boxes are documented in :mod:`workbench.sim.view`.
 Episode ends: collision, off-road, the end of the road, or a **deadlock** (the ego has stood still for
 ``SimConfig.deadlock_s`` with no moving traffic ahead, crossing or oncoming within
 :data:`DEADLOCK_CLEAR_M` that it could be waiting for, e.g. blocked by crashed cars).
+
+Layout: the settings (:class:`SimConfig`, :class:`EpisodeParams`) are in :mod:`workbench.sim.highway_config`,
+the snapshot / record types and the scene-to-frame conversion in :mod:`workbench.sim.highway_scene`; every
+name stays importable from here.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import Any
 
-from workbench.errors import ConfigError
-from workbench.sim import SCENARIOS, ensure_headless
+from workbench.sim import ensure_headless
 
 ensure_headless()
 
@@ -43,173 +45,37 @@ from highway_env.envs import HighwayEnv, IntersectionEnv, MergeEnv, RoundaboutEn
 from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 
-from workbench.logs.schema import Box2D, Box3D, Ego, Object  # noqa: E402
 from workbench.sim import labels  # noqa: E402
 from workbench.sim.ego import EXPERT, ContinuousAction, EgoVehicle  # noqa: E402, F401 (re-exported)
+from workbench.sim.highway_config import _SCENARIO_RANGES as _SCENARIO_RANGES  # noqa: E402
+from workbench.sim.highway_config import RAMP_START_M as RAMP_START_M  # noqa: E402
+from workbench.sim.highway_config import EpisodeParams as EpisodeParams  # noqa: E402
+from workbench.sim.highway_config import SimConfig as SimConfig  # noqa: E402
+from workbench.sim.highway_scene import BOX_HEIGHT_M as BOX_HEIGHT_M  # noqa: E402
+from workbench.sim.highway_scene import CAMERA as CAMERA  # noqa: E402
+from workbench.sim.highway_scene import Snapshot as Snapshot  # noqa: E402
+from workbench.sim.highway_scene import StepRecord as StepRecord  # noqa: E402
+from workbench.sim.highway_scene import _wrap as _wrap  # noqa: E402
+from workbench.sim.highway_scene import (  # noqa: E402
+    adjacent_lanes,
+    ego_state,
+    lane_relation,
+    road_objects,
+    route_command,
+)
 
-CAMERA = "BEV"
-BOX_HEIGHT_M = 1.5  # nominal object height: highway-env is 2D
 HARD_BRAKE_RANGE_M = 50.0  # a hard-braking leader is chosen only this close ahead
 HARD_BRAKE_HOLD_S = 3.0  # a hard-braking leader waits this long once stopped, then drives off
 LEADER_STOPPED_MPS = 0.5  # the hard-braking leader counts as stopped below this speed
 MERGE_SPACING_M = 15.0  # extra merge traffic is placed at least this far from every vehicle
 KEEP_RIGHT_MPS2 = 1.0  # the expert's keep-right bias on multi-lane roads (highway, merge, roundabout ring)
 DEADLOCK_CLEAR_M = 30.0  # a stop is required while moving traffic ahead / crossing / oncoming is this close
-RAMP_START_M = (30.0, 90.0)  # merge scenario: where on the on-ramp an ego that starts there is placed
 
 # The intersection scenario overwrites these IDMVehicle *class* attributes; restore them before every reset
 # so an episode's traffic never depends on which scenario ran before it in the same worker.
 _IDM_DEFAULTS = {k: getattr(IDMVehicle, k) for k in ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")}
 
 _ENV_CLASSES = {"highway": HighwayEnv, "merge": MergeEnv, "roundabout": RoundaboutEnv, "intersection": IntersectionEnv}
-
-# Per-scenario ranges the episode parameters are drawn from (speeds m/s). Diversity knobs, chosen so the
-# highway / merge labels are not mostly IDLE: traffic density; ego target speeds mostly above the traffic's
-# (23-25 m/s at reset), so the expert overtakes or brakes behind slower cars; 1-3 mid-episode target-speed
-# changes in every scenario (AC / DC segments); the ego's MOBIL minimum acceleration gain (``lane_change_gain``, m/s²; stock
-# 0.2, lower changes lane more eagerly); and hard-braking leaders (``SimConfig.hard_brake_prob``).
-_SCENARIO_RANGES: dict[str, dict[str, Any]] = {
-    "highway": {"vehicles": (8, 24), "density": (0.8, 1.6), "target_speed": (20.0, 32.0), "speed_delta": 5.0,
-                "lanes": (3, 4), "lane_change_gain": (0.0, 0.1)},
-    # merge: vehicles = other vehicles at reset, the stock 4 plus extras placed along the main road
-    "merge": {"vehicles": (4, 10), "density": None, "target_speed": (20.0, 32.0), "speed_delta": 5.0,
-              "lane_change_gain": (0.0, 0.1)},
-    "roundabout": {"vehicles": None, "density": None, "target_speed": (5.0, 12.0), "speed_delta": 2.5,
-                   "destinations": ("exs", "nxs", "wxs")},
-    "intersection": {"vehicles": (4, 12), "density": None, "target_speed": (5.0, 12.0), "speed_delta": 2.5,
-                     "destinations": ("o1", "o2", "o3")},
-}
-
-
-@dataclass
-class SimConfig:
-    """One simulated episode's settings (the per-episode traffic is drawn from the episode seed)."""
-
-    scenario: str = "highway"  # highway | merge | roundabout | intersection
-    steps: int = 40  # decision steps (frames) per episode, at most; an episode ends early on crash / off-road / road end
-    policy_hz: int = 2  # decisions (= logged frames) per second
-    sim_hz: int = 10  # simulation sub-steps per second
-    view: str = "ego"  # ego: ego-centred, heading-up; world: highway-env's north-up world-fixed render
-    image_width: int | None = None  # px; None: 160 (ego view) / 640 (world view)
-    image_height: int | None = None  # px; None: 352 (ego view) / 360 (world view)
-    pixels_per_metre: float | None = None  # None: 5.0 (ego view) / 5.5 (world view)
-    centering: tuple[float, float] | None = None  # ego position in the image (fractions); None: per view / scenario
-    vehicles: int | None = None  # other vehicles at reset; None: drawn per episode (highway, merge, intersection)
-    hard_brake_prob: float = 0.5  # chance an episode has its lead vehicle brake to a stop (highway, merge)
-    object_radius_m: float = 60.0  # objects logged within this distance of the ego
-    image_ext: str = ".png"
-    deadlock_s: float = 5.0  # a stop this long with nothing to wait for ends the episode (end "deadlock")
-    merge_ramp_prob: float = 0.5  # chance a merge episode starts the ego on the on-ramp (a forced merge)
-
-    def __post_init__(self) -> None:
-        ego = self.view == "ego"
-        if self.image_width is None:
-            self.image_width = 160 if ego else 640
-        if self.image_height is None:
-            self.image_height = 352 if ego else 360
-        if self.pixels_per_metre is None:
-            self.pixels_per_metre = 5.0 if ego else 5.5
-
-    def validate(self) -> None:
-        from workbench.sim.view import VIEWS
-
-        if self.view not in VIEWS:
-            raise ConfigError(f"sim.view {self.view!r} is not one of {VIEWS}")
-        if self.deadlock_s <= 0 or not 0.0 <= self.merge_ramp_prob <= 1.0:
-            raise ConfigError(f"sim.deadlock_s ({self.deadlock_s}) must be > 0 and sim.merge_ramp_prob "
-                              f"({self.merge_ramp_prob}) in [0, 1]")
-        if self.scenario not in SCENARIOS:
-            raise ConfigError(f"sim.scenario {self.scenario!r} is not one of {SCENARIOS}")
-        if self.steps < 1:
-            raise ConfigError(f"sim.steps must be >= 1, got {self.steps}")
-        if self.policy_hz < 1 or self.sim_hz < 1 or self.sim_hz % self.policy_hz:
-            raise ConfigError(f"sim.sim_hz ({self.sim_hz}) must be a positive multiple of sim.policy_hz ({self.policy_hz})")
-        if self.image_width < 16 or self.image_height < 16:
-            raise ConfigError(f"sim image {self.image_width}x{self.image_height} is too small (>= 16 px each)")
-        if self.pixels_per_metre <= 0:
-            raise ConfigError(f"sim.pixels_per_metre must be > 0, got {self.pixels_per_metre}")
-        if not 0.0 <= self.hard_brake_prob <= 1.0:
-            raise ConfigError(f"sim.hard_brake_prob {self.hard_brake_prob} is outside [0, 1]")
-        if self.image_ext not in (".png", ".jpg"):
-            raise ConfigError(f"sim.image_ext must be .png or .jpg, got {self.image_ext!r}")
-
-    @property
-    def substeps(self) -> int:
-        return self.sim_hz // self.policy_hz
-
-
-@dataclass
-class EpisodeParams:
-    """The traffic of one episode, drawn from its seed (logged in the episode's extras)."""
-
-    seed: int
-    vehicles: int | None
-    density: float | None
-    lanes: int | None
-    ego_target_speed: float  # m/s
-    speed_delta: float  # m/s per AC / DC decision
-    destination: str | None
-    hard_brake_step: int | None  # from this decision step, the first vehicle ahead of the ego brakes to a stop
-    speed_changes: list[tuple[int, float]] = field(default_factory=list)  # (step, new expert target speed m/s)
-    lane_change_gain: float | None = None  # the ego's MOBIL LANE_CHANGE_MIN_ACC_GAIN (m/s²); None: stock 0.2
-    ramp_start_m: float | None = None  # merge: the ego starts this far along the on-ramp; None: on the main road
-
-    @classmethod
-    def draw(cls, cfg: SimConfig, seed: int) -> EpisodeParams:
-        rng = np.random.default_rng(seed)
-        r = _SCENARIO_RANGES[cfg.scenario]
-        vehicles = cfg.vehicles
-        if vehicles is None and r["vehicles"] is not None:
-            vehicles = int(rng.integers(r["vehicles"][0], r["vehicles"][1] + 1))
-        density = float(rng.uniform(*r["density"])) if r.get("density") else None
-        lanes = int(rng.integers(r["lanes"][0], r["lanes"][1] + 1)) if r.get("lanes") else None
-        target = float(rng.uniform(*r["target_speed"]))
-        dest = str(rng.choice(r["destinations"])) if r.get("destinations") else None
-        hard = None
-        if cfg.scenario in ("highway", "merge") and rng.uniform() < cfg.hard_brake_prob and cfg.steps > 4:
-            hard = int(rng.integers(2, max(3, cfg.steps // 2)))
-        # Speed-limit changes mid-episode give the expert real AC / DC segments besides car following.
-        changes = []
-        if cfg.steps >= 8:
-            for _ in range(int(rng.integers(1, 4))):
-                changes.append((int(rng.integers(2, cfg.steps)), round(float(rng.uniform(*r["target_speed"])), 3)))
-        gain = round(float(rng.uniform(*r["lane_change_gain"])), 4) if r.get("lane_change_gain") else None
-        ramp = None  # drawn last, so the other draws do not depend on it
-        if cfg.scenario == "merge" and rng.uniform() < cfg.merge_ramp_prob:
-            ramp = round(float(rng.uniform(*RAMP_START_M)), 3)
-        return cls(seed=seed, vehicles=vehicles, density=density, lanes=lanes, ego_target_speed=round(target, 3),
-                   speed_delta=float(r["speed_delta"]), destination=dest, hard_brake_step=hard,
-                   speed_changes=sorted(changes), lane_change_gain=gain, ramp_start_m=ramp)
-
-
-def _wrap(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
-
-
-@dataclass
-class Snapshot:
-    """What the logger sees at one decision time (before the decision is applied)."""
-
-    image: np.ndarray  # H×W×3 uint8 RGB
-    ego: Ego
-    objects: list[Object]
-    crashed: bool
-    off_road: bool
-    command: str
-    extras: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass
-class StepRecord:
-    """What the ego did over one decision interval."""
-
-    mean_steer_rad: float
-    mean_accel_mps2: float
-    v_start_mps: float
-    v_end_mps: float
-    lane_change_sides: list[int]
-    road_end: bool  # the ego reached the end of a road with no successor
-    deadlock: bool = False  # stopped for SimConfig.deadlock_s with nothing to wait for
 
 
 class HighwaySim:
@@ -343,17 +209,6 @@ class HighwaySim:
         w, h = surf.get_size()
         return self.view.image(env, np.frombuffer(pygame.image.tobytes(surf, "RGB"), np.uint8).reshape(h, w, 3))
 
-    def _ego_state(self) -> Ego:
-        v = self.ego
-        h = float(v.heading)
-        beta = math.atan(0.5 * math.tan(float(v.action["steering"])))
-        yaw_rate_cw = v.speed * math.sin(beta) / (v.LENGTH / 2)
-        return Ego(position=(float(v.position[0]), -float(v.position[1]), 0.0), heading=_wrap(-h),
-                   speed=abs(float(v.speed)),
-                   velocity=(float(v.speed * math.cos(beta)), float(-v.speed * math.sin(beta))),
-                   acceleration=(float(v.action["acceleration"]), float(v.speed * -yaw_rate_cw)),
-                   yaw_rate=float(-yaw_rate_cw))
-
     def track_id(self, obj: Any) -> str:
         """A stable id per road object, in order of first sight (deterministic; the dict keeps the object alive)."""
         key = id(obj)
@@ -365,100 +220,6 @@ class HighwaySim:
     def pixel_box(self, obj: Any) -> tuple[float, float, float, float]:
         """The unclipped xyxy pixel box of ``obj``'s drawn rectangle in the camera image."""
         return self.view.pixel_box(self.env, obj)
-
-    def _lane_relation(self, obj: Any) -> str:
-        ego = self.ego
-        dh = abs(_wrap(float(obj.heading) - float(ego.heading)))
-        if dh > math.radians(135):
-            return "oncoming"
-        if dh > math.radians(45):
-            return "crossing"
-        lane = ego.lane
-        _, lat = lane.local_coordinates(obj.position)
-        w = lane.width_at(lane.local_coordinates(ego.position)[0])
-        if abs(lat) <= w / 2:
-            return "ego_lane"
-        if -1.5 * w <= lat < -w / 2:
-            return "left_lane"
-        if w / 2 < lat <= 1.5 * w:
-            return "right_lane"
-        return "other"
-
-    def _objects(self, ego_velocity: tuple[float, float]) -> tuple[list[Object], dict[str, list[float]]]:
-        """Schema objects (``Object``) of the road objects within ``object_radius_m``, and their velocities
-        relative to the ego (``track_id -> [forward, left]`` m/s, minus ``ego_velocity``: the logged
-        ``Ego.velocity``, ego frame; see the module docstring)."""
-        from workbench.logs.categories import HIGHWAY, map_category
-
-        ego = self.ego
-        h = float(ego.heading)
-        ego_vel = np.asarray(ego_velocity, dtype=float)
-        rel: dict[str, list[float]] = {}
-        fwd = np.array([math.cos(h), math.sin(h)])
-        left = np.array([math.sin(h), -math.cos(h)])
-        width, height = self.cfg.image_width, self.cfg.image_height
-        out = []
-        road = self.env.road
-        for obj in [*road.vehicles, *road.objects]:
-            if obj is ego:
-                continue
-            tid = self.track_id(obj)  # assigned even when far, so ids do not depend on the radius
-            d = np.asarray(obj.position, dtype=float) - np.asarray(ego.position, dtype=float)
-            dist = float(np.hypot(*d))
-            if dist > self.cfg.object_radius_m:
-                continue
-            # The nearest highway-env base class with an entry (a subclass of IDMVehicle is a car); none: LogError.
-            name = next((c.__name__ for c in type(obj).__mro__ if c.__name__ in HIGHWAY), type(obj).__name__)
-            category = map_category("highway", name, record=f"step {self.step_index}", field="objects.category")
-            speed = float(getattr(obj, "speed", 0.0))
-            vel = speed * np.array([math.cos(obj.heading), math.sin(obj.heading)])
-            vel_ego = np.array([float(vel @ fwd), float(vel @ left)])
-            rel[tid] = [round(float(v), 4) for v in vel_ego - ego_vel]
-            x1, y1, x2, y2 = self.pixel_box(obj)
-            full = (x2 - x1) * (y2 - y1)
-            # Round before testing, so a sliver that rounds to zero width is not logged as an empty box.
-            cx1, cy1 = round(max(0.0, x1), 2), round(max(0.0, y1), 2)
-            cx2, cy2 = round(min(float(width), x2), 2), round(min(float(height), y2), 2)
-            boxes = {}
-            if cx2 > cx1 and cy2 > cy1 and full > 0:
-                boxes[CAMERA] = Box2D(xyxy=(float(cx1), float(cy1), float(cx2), float(cy2)),
-                                      visibility=min(1.0, round((cx2 - cx1) * (cy2 - cy1) / full, 4)), depth=None)
-            attrs = ["vehicle.moving" if speed > 0.5 else "vehicle.stopped"] if isinstance(obj, Vehicle) else []
-            if getattr(obj, "crashed", False):
-                attrs.append("vehicle.crashed")
-            box = Box3D(center=(round(float(d @ fwd), 4), round(float(d @ left), 4), BOX_HEIGHT_M / 2),
-                        size=(float(obj.LENGTH), float(obj.WIDTH), BOX_HEIGHT_M),
-                        yaw=round(_wrap(-(float(obj.heading) - h)), 6))
-            out.append(Object(track_id=tid, category=category, box=box,
-                              velocity=(round(float(vel_ego[0]), 4), round(float(vel_ego[1]), 4)),
-                              attributes=attrs, boxes_2d=boxes, distance=round(dist, 4),
-                              lane_relation=self._lane_relation(obj), source_category=type(obj).__name__))
-        return out, rel
-
-    def _command(self) -> str:
-        """The route's command (``labels.nav_command``): the junction turn, or the lane drop ahead."""
-        ego = self.ego
-        li = ego.lane_index
-        long_m = ego.lane.local_coordinates(ego.position)[0]
-        drop, drop_m = 0, math.inf
-        successors = self.env.road.network.graph.get(li[1], {})
-        if li[2] > 0 and successors and all(li[2] >= len(lanes) for lanes in successors.values()):
-            drop, drop_m = -1, ego.lane.length - long_m  # the lanes that continue have lower ids: left
-        if self._turn is None:
-            return labels.nav_command(lane_drop_side=drop, lane_drop_remaining_m=drop_m)
-        on_entry = tuple(li[:2]) == self._entry_road
-        remaining = ego.lane.length - long_m if on_entry else math.inf
-        return labels.nav_command(turn=self._turn, on_entry_road=on_entry, entry_remaining_m=remaining,
-                                  on_exit_road=tuple(li[:2]) == self._exit_road, lane_drop_side=drop,
-                                  lane_drop_remaining_m=drop_m)
-
-    def _adjacent_lanes(self) -> dict[str, bool]:
-        """Which neighbour lanes of the ego's road a lane change may enter (``runtime.facts.lane_exists``): they
-        exist and are not the merge's ending acceleration lane (``forbidden``, which ``EgoVehicle`` never enters)."""
-        _from, _to, lane_id = self.ego.lane_index
-        lanes = self.env.road.network.graph[_from][_to]
-        ok = {i: not getattr(lanes[i], "forbidden", False) for i in range(len(lanes))}
-        return {"left": ok.get(lane_id - 1, False), "right": ok.get(lane_id + 1, False)}
 
     def observe(self, *, image: bool = True) -> Snapshot:
         """Render and read the current state (call before :meth:`advance`)."""
@@ -472,17 +233,21 @@ class HighwaySim:
             "lane_id": int(ego.lane_index[2]), "target_lane_id": int(ego.target_lane_index[2]),
             # lanes of the ego's road (ids 0 = leftmost .. lane_count - 1), so a rule knows which neighbours exist
             "lane_count": len(self.env.road.network.graph[ego.lane_index[0]][ego.lane_index[1]]),
-            "adjacent_lanes": self._adjacent_lanes(),
+            "adjacent_lanes": adjacent_lanes(ego, self.env.road.network),
             "target_speed_mps": round(float(ego.target_speed), 4), "sim_time_s": round(self.step_index / self.cfg.policy_hz, 6),
         }
         origin = self.view.origin(self.env)
         if origin is not None:
             extras["bev_origin"] = [round(origin[0], 4), round(origin[1], 4)]
         extras["speed_limit_mps"] = round(self.speed_limit_mps, 4)
-        ego_state = self._ego_state()
-        objects, extras["object_relative_velocity"] = self._objects(ego_state.velocity)
-        return Snapshot(image=img, ego=ego_state, objects=objects, crashed=bool(ego.crashed),
-                        off_road=not ego.on_road, command=self._command(), extras=extras)
+        state = ego_state(ego)
+        objects, extras["object_relative_velocity"] = road_objects(
+            self.env.road, ego, state.velocity, radius_m=self.cfg.object_radius_m,
+            image_size=(self.cfg.image_width, self.cfg.image_height), step_index=self.step_index,
+            track_id=self.track_id, pixel_box=self.pixel_box)
+        command = route_command(ego, self.env.road.network, self._turn, self._entry_road, self._exit_road)
+        return Snapshot(image=img, ego=state, objects=objects, crashed=bool(ego.crashed),
+                        off_road=not ego.on_road, command=command, extras=extras)
 
     # -- dynamics -------------------------------------------------------------------------------------------
     def _maybe_hard_brake(self) -> None:
@@ -580,7 +345,7 @@ class HighwaySim:
                 continue
             if np.linalg.norm(v.position - ego.position) > DEADLOCK_CLEAR_M:
                 continue
-            rel = self._lane_relation(v)
+            rel = lane_relation(ego, v)
             ahead = float((v.position - ego.position) @ np.array([math.cos(ego.heading), math.sin(ego.heading)])) > 0
             if rel in ("crossing", "oncoming") or (rel == "ego_lane" and ahead):
                 return True
