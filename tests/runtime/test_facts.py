@@ -90,6 +90,21 @@ def test_description_never_states_the_manoeuvre_and_is_seeded():
     assert "Navigation: change to the right lane." in describe_facts(f, random.Random(0))  # the route's instruction
 
 
+def test_description_ends_with_the_ego_lane_ahead():
+    # The lead sentence (then an obstacle beyond it) closes D, after the lanes and the traffic, for every wording.
+    f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane"), car("l", 40.0, y=3.5, vx=20.0,
+                                                                                   lane="left_lane")]))
+    for seed in range(6):
+        d = describe_facts(f, random.Random(seed))
+        tail = d[d.index("ead vehicle"):]
+        assert tail.endswith("(time gap 1.2 s, time to collision 5.0 s).") and "Left lane" not in tail
+        assert d.index("Left lane: ") < d.index("Right lane: ") < d.index("ead vehicle") and "oncoming traffic." in d
+    f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane"), car("s", 50.0, lane="ego_lane")]))
+    d = describe_facts(f, random.Random(0))
+    assert d.index("ead vehicle") < d.index("Farther ahead, ") and d.endswith("(braking limit 6.0 m/s²).")
+    assert describe_facts(facts_from_frame(frame(20.0, [])), random.Random(0)).endswith(" within range.")
+
+
 def test_facts_vector_layout():
     f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane")]))
     vec = facts_vector(f.to_dict())

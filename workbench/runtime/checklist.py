@@ -124,7 +124,7 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
         lf = f.right
         ahead = "nothing ahead there" if lf.ahead is None else lane_ahead_phrase(lf)
         why = ("; the navigation asks for a lane change" if f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT")
-               else "; I am standing" if f.ego_speed_mps <= 0.5 else "")
+               else "; I am standing" if f.ego_standing else "")
         return f"it is free, {ahead}{why}"
     return ""  # route_wait, below: the verdict alone
 
@@ -138,7 +138,7 @@ def _quoted_text(topic: str, f: SceneFacts) -> str:
         return obstacle_sentence(f)
     if topic == "conflict":  # D's crossing / oncoming item, then its braking sentence
         o = f.nearest_conflict()
-        return f"{traffic_item(o)}; {'I am standing' if f.ego_speed_mps <= 0.5 else stopping_phrase(f)}"
+        return f"{traffic_item(o)}; {'I am standing' if f.ego_standing else stopping_phrase(f)}"
     if topic == "lead":
         return lead_sentence(f)
     if topic == "speed":  # the ego line's words: "The speed limit is 23.1 m/s (you are 1.9 m/s above it)."

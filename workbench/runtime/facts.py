@@ -142,6 +142,9 @@ class LightFact:
     stop_need_mps2: float
 
 
+STANDSTILL_MPS = 0.5  # at or below it the ego stands: no time gap is defined, yielding holds the standstill
+
+
 @dataclass
 class SceneFacts:
     ego_speed_mps: float
@@ -169,6 +172,11 @@ class SceneFacts:
         return min(close, key=lambda o: o.conflict_ttc_s) if close else None
 
     @property
+    def ego_standing(self) -> bool:
+        """The ego stands (at most ``STANDSTILL_MPS``): rules hold a standstill instead of slowing down."""
+        return self.ego_speed_mps <= STANDSTILL_MPS
+
+    @property
     def stop_time_s(self) -> float:
         """Seconds to a standstill at the ``max_brake_mps2`` bound (rounded as D states it)."""
         return round(self.ego_speed_mps / self.max_brake_mps2, 1)
@@ -188,7 +196,7 @@ def stop_need(speed_mps: float, gap_m: float, margin_m: float) -> float:
 
 def time_gap_s(o: ObjectFact, speed_mps: float) -> float | None:
     """Gap / ego speed (s, rounded as D states it); None when the ego (nearly) stands."""
-    return round(o.gap_m / speed_mps, 1) if speed_mps > 0.5 else None
+    return round(o.gap_m / speed_mps, 1) if speed_mps > STANDSTILL_MPS else None
 
 
 def _object_fact(o, frame: Frame, cfg: FactsConfig, policy: CriticalObjectPolicy) -> ObjectFact | None:
@@ -362,15 +370,15 @@ def facts_vector(d: dict) -> list[float]:
     state = light["state"] if light else None
     derived = [stop_s, fin(conflict), fin(conflict - stop_s if conflict is not None else None),
                float(bool(obs and obs["category"] in VRUS)), float(bool(obs and obs["category"] not in VRUS)),
-               better("left"), better("right"), fin(round(ra["gap_m"] / v, 1) if ra and v > 0.5 else None),
+               better("left"), better("right"), fin(round(ra["gap_m"] / v, 1) if ra and v > STANDSTILL_MPS else None),
                (target - ra["speed_mps"]) if ra else -_BIG, float(state == "yellow"), float(state == "stop"),
                float(bool(lead and lead["closing_mps"] <= -1.0))]
     return [v, float(lim is not None), (v - lim) if lim is not None else 0.0, float(lead is not None),
             fin(lead["gap_m"] if lead else None), lead["closing_mps"] if lead else 0.0,
-            fin(round(lead["gap_m"] / v, 1) if lead and v > 0.5 else None), fin(ttc(lead)), float(bool(lead and lead["stopped"])),
+            fin(round(lead["gap_m"] / v, 1) if lead and v > STANDSTILL_MPS else None), fin(ttc(lead)), float(bool(lead and lead["stopped"])),
             fin(lead["speed_mps"] if lead else None), ((lim if lim is not None else v) - lead["speed_mps"]) if lead else -_BIG,
             float(obs is not None), fin(obs["gap_m"] if obs else None),
-            fin(round(obs["gap_m"] / v, 1) if obs and v > 0.5 else None), fin(d["stop_need_mps2"]),
+            fin(round(obs["gap_m"] / v, 1) if obs and v > STANDSTILL_MPS else None), fin(d["stop_need_mps2"]),
             left[0], left[1], right[0], right[1], left[2], left[3], right[2], right[3], *gain("left"), *gain("right"),
             fin(min(conflicts) if conflicts else None), fin(min(onc) if onc else None),
             float(bool(light and light["state"] in ("red", "yellow", "stop"))), fin(light["stop_need_mps2"] if light else None),

@@ -76,7 +76,7 @@ def light_phrase(f: SceneFacts) -> str:
 def stop_time_phrase(f: SceneFacts) -> str:
     """What decides between stopping and slowing for crossing traffic: ``I am standing`` (at most 0.5 m/s, the
     rule table's standstill) or ``stopping takes me 1.6 s`` (D's stopping time)."""
-    return "I am standing" if f.ego_speed_mps <= 0.5 else f"stopping takes me {fmt_s(f.stop_time_s)}"
+    return "I am standing" if f.ego_standing else f"stopping takes me {fmt_s(f.stop_time_s)}"
 
 
 def obstacle_sentence(f: SceneFacts) -> str:
@@ -121,7 +121,11 @@ def lane_sentence(lf: LaneFacts) -> str:
 def describe_facts(f: SceneFacts, rng: random.Random) -> str:
     """The scene description D: every fact the rules cite, in the formatters' rounding (module docstring).
 
-    ``rng`` varies the framing words only (seed it per frame for deterministic text)."""
+    The ego lane ahead (lead vehicle, then an obstacle beyond it) comes last, next to the prompt's short ego line:
+    the fast system's CPU model, trained from scratch for minutes, reads the numbers closest to its answer first,
+    and the lead's time gap decides more rules than any other number (lead last: held-out decision accuracy 0.870
+    against 0.828 with it second, seed 0, README). ``rng`` varies the framing words only (seed it per frame for
+    deterministic text)."""
     out = [f"Navigation: {NAV_TEXT.get(f.command or '', 'none given')}."]
     limit = (f"the speed limit is {fmt_mps(f.speed_limit_mps)}" if f.speed_limit_mps is not None
              else "no speed limit is known")
@@ -129,14 +133,6 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
                            f"The ego vehicle's speed is {fmt_mps(f.ego_speed_mps)} and {limit}."]))
     if f.ego_speed_mps > 0.05:
         out.append(f"Braking at the {fmt_mps2(f.max_brake_mps2)} limit, {stopping_phrase(f)}.")
-    if f.lead is None:
-        out.append(rng.choice(["The ego lane is clear ahead within range.", "Nothing is ahead in the ego lane within range."]))
-    else:
-        out.append(rng.choice(["Lead vehicle: ", "The lead vehicle is "]) + lead_sentence(f) + ".")
-    if f.obstacle is not None and f.obstacle is not f.lead:
-        out.append(f"Farther ahead, {obstacle_sentence(f)}.")
-    elif f.obstacle is not None:
-        out.append(f"The lead is an obstacle: {obstacle_sentence(f)}.")
     out.append(lane_sentence(f.left))
     out.append(lane_sentence(f.right))
     if f.crossing:
@@ -151,6 +147,14 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
         out.append("Also stationary: " + "; ".join(o.phrase() for o in others) + ".")
     if f.light is not None:
         out.append(f"Traffic control: {light_phrase(f)}.")
+    if f.lead is None:
+        out.append(rng.choice(["The ego lane is clear ahead within range.", "Nothing is ahead in the ego lane within range."]))
+    else:
+        out.append(rng.choice(["Lead vehicle: ", "The lead vehicle is "]) + lead_sentence(f) + ".")
+    if f.obstacle is not None and f.obstacle is not f.lead:
+        out.append(f"Farther ahead, {obstacle_sentence(f)}.")
+    elif f.obstacle is not None:
+        out.append(f"The lead is an obstacle: {obstacle_sentence(f)}.")
     return " ".join(out)
 
 

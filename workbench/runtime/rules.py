@@ -129,12 +129,12 @@ def _red_stop(f: SceneFacts, c: RuleConfig) -> bool:
     need = _light_need(f)
     if f.light.state == "yellow":
         return c.stop_brake_mps2 <= need <= f.max_brake_mps2
-    return need >= c.stop_brake_mps2 or f.ego_speed_mps <= 0.5
+    return need >= c.stop_brake_mps2 or f.ego_standing
 
 
 def _sign_stop(f: SceneFacts, c: RuleConfig) -> bool:
     # Standing at the sign the ego has stopped: it goes on when no other rule holds it (yield, obstacle).
-    return (f.light is not None and f.light.state == "stop" and f.ego_speed_mps > 0.5
+    return (f.light is not None and f.light.state == "stop" and not f.ego_standing
             and _light_need(f) >= c.stop_brake_mps2)
 
 
@@ -154,7 +154,7 @@ def _evade(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
 def _obstacle_stop(f: SceneFacts, c: RuleConfig) -> bool:
     if f.obstacle is None:
         return False
-    return f.obstacle.gap_m <= c.hold_gap_m or (f.ego_speed_mps > 0.5 and (f.stop_need_mps2 or 0.0) >= c.stop_brake_mps2)
+    return f.obstacle.gap_m <= c.hold_gap_m or (not f.ego_standing and (f.stop_need_mps2 or 0.0) >= c.stop_brake_mps2)
 
 
 def _conflict(f: SceneFacts) -> float:
@@ -164,7 +164,7 @@ def _conflict(f: SceneFacts) -> float:
 
 def _yield_stop(f: SceneFacts, c: RuleConfig) -> bool:
     t = _conflict(f)
-    if f.ego_speed_mps <= 0.5:  # standing: yielding is holding the standstill (STOP), not slowing down
+    if f.ego_standing:  # standing: yielding is holding the standstill (STOP), not slowing down
         return t <= c.yield_ttc_s
     return t <= c.yield_stop_ttc_s and f.stop_time_s <= t
 
@@ -179,7 +179,7 @@ def _target(f: SceneFacts) -> float:
 
 def _slow_lead(f: SceneFacts, c: RuleConfig) -> bool:
     o = f.lead
-    if o is None or o.stopped or f.ego_speed_mps <= 0.5:
+    if o is None or o.stopped or f.ego_standing:
         return False
     return o.speed_mps <= _target(f) - c.overtake_gain_mps and time_gap_s(o, f.ego_speed_mps) <= c.overtake_time_gap_s
 
@@ -201,7 +201,7 @@ def _keep_right(f: SceneFacts, c: RuleConfig) -> bool:
     """The right lane is free and no worse: nothing ahead there within ``clear_time_gap_s``, or its vehicle ahead
     is at least ``min_time_gap_s`` away and no slower than the lead (without a lead: than ego's target less
     ``overtake_gain_mps``), so the ego would not have to overtake it again."""
-    if not f.right.free or f.ego_speed_mps <= 0.5 or f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT"):
+    if not f.right.free or f.ego_standing or f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT"):
         return False
     a, gap_s = f.right.ahead, f.right.ahead_time_gap_s  # D: "(2.5 s away)"
     if a is None or gap_s >= c.clear_time_gap_s:
@@ -212,7 +212,7 @@ def _keep_right(f: SceneFacts, c: RuleConfig) -> bool:
 
 def _headway(f: SceneFacts, c: RuleConfig) -> bool:
     o = f.lead
-    if o is None or f.ego_speed_mps <= 0.5:
+    if o is None or f.ego_standing:
         return False
     short = time_gap_s(o, f.ego_speed_mps) < c.min_time_gap_s and o.closing_mps > -1.0
     return short or (o.ttc_s is not None and o.ttc_s < c.ttc_dc_s)
@@ -224,7 +224,7 @@ def _over(f: SceneFacts, c: RuleConfig) -> bool:
 
 def _clear(f: SceneFacts, c: RuleConfig) -> bool:
     o = f.lead
-    if o is None or f.ego_speed_mps <= 0.5:
+    if o is None or f.ego_standing:
         return True
     return time_gap_s(o, f.ego_speed_mps) >= c.clear_time_gap_s and (o.ttc_s is None or o.ttc_s >= c.clear_ttc_s)
 
@@ -268,7 +268,7 @@ def _evade_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
 
 
 def _stop_text(f: SceneFacts, c: RuleConfig) -> str:
-    if f.ego_speed_mps <= 0.5:
+    if f.ego_standing:
         return f"In my way is {obstacle_sentence(f)}. I stand close behind it and hold."
     if f.obstacle.gap_m <= c.hold_gap_m:
         return f"{_obstacle_text(f, c)} I am close behind it and stop."
@@ -327,16 +327,16 @@ def _keep_text(f: SceneFacts, c: RuleConfig) -> str:
 TABLE: tuple[Rule, ...] = (
     Rule("red_light_stop", "STOP", "red_light", _red_stop, lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
     Rule("red_light_approach", "DC", "red_light",
-         lambda f, c: f.light is not None and f.light.state in ("red", "yellow") and f.ego_speed_mps > 0.5,
+         lambda f, c: f.light is not None and f.light.state in ("red", "yellow") and not f.ego_standing,
          lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
     Rule("stop_sign_stop", "STOP", "stop_sign", _sign_stop, lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
     Rule("stop_sign_approach", "DC", "stop_sign",
-         lambda f, c: f.light is not None and f.light.state == "stop" and f.ego_speed_mps > 0.5,
+         lambda f, c: f.light is not None and f.light.state == "stop" and not f.ego_standing,
          lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
     Rule("evade_left", "LCL", "obstacle", _evade("left"), _evade_text("left")),
     Rule("evade_right", "LCR", "obstacle", _evade("right"), _evade_text("right")),
     Rule("obstacle_stop", "STOP", "obstacle", _obstacle_stop, _stop_text),
-    Rule("obstacle_approach", "DC", "obstacle", lambda f, c: f.obstacle is not None and f.ego_speed_mps > 0.5,
+    Rule("obstacle_approach", "DC", "obstacle", lambda f, c: f.obstacle is not None and not f.ego_standing,
          lambda f, c: f"{_obstacle_text(f, c)} I slow down before it."),
     Rule("yield_stop", "STOP", "yield_crossing", _yield_stop, _conflict_text),
     Rule("yield", "DC", "yield_crossing", lambda f, c: _conflict(f) <= c.yield_ttc_s, _conflict_text),
