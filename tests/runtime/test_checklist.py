@@ -16,7 +16,7 @@ from workbench.runtime.rules import RULE_IDS, decide
 from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES
 
 
-@pytest.mark.parametrize("style", ["checklist", "quoted"])
+@pytest.mark.parametrize("style", ["checklist", "quoted", "verdicts"])
 @pytest.mark.parametrize("rule_id", RULE_IDS)
 def test_checklist_decides_as_the_table_and_cites_only_d(rule_id, style):
     facts = facts_from_frame(SCENES[rule_id])
@@ -40,6 +40,12 @@ def test_checklist_decides_as_the_table_and_cites_only_d(rule_id, style):
                 for part in text.removeprefix("it is free, ").split("; "):
                     if _numbers(part):
                         assert part.lower() in f"{d} {ego_line}".lower(), part
+    if style == "verdicts":  # the checklist's lines without their parentheses: the same verdicts, no number
+        head = checked.reasoning.split(" Rule: ")[0]
+        assert not _numbers(head) and "(" not in head
+        full = decide(facts, reasoning="checklist").reasoning.split(" Rule: ")[0]
+        assert [line.rstrip(".") for line in head.split(". ")] == [line.split(" (")[0].rstrip(".")
+                                                                  for line in full.split(". ")]
 
 
 def test_checks_before_the_deciding_one_state_their_quiet_verdicts():

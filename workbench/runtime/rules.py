@@ -366,21 +366,22 @@ def predicate_vector(facts: SceneFacts, cfg: RuleConfig | None = None) -> list[f
     return [float(bool(r.when(facts, cfg))) for r in TABLE[:-1]]
 
 
-REASONING_STYLES = ("cited", "checklist", "quoted")
+REASONING_STYLES = ("cited", "checklist", "quoted", "verdicts")
 
 
 def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "cited") -> Decision:
     """The first rule of :data:`TABLE` that fires, with its reasoning: ``cited`` (the deciding rule's facts) or
     ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.runtime.checklist`)
-    or ``quoted`` (the checklist citing D's own phrases)."""
+    or ``quoted`` (the checklist citing D's own phrases) or ``verdicts`` (the checklist's verdicts alone)."""
     if reasoning not in REASONING_STYLES:
         raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
     cfg = cfg or RuleConfig()
     for rule in TABLE:
         if rule.when(facts, cfg):
-            if reasoning in ("checklist", "quoted"):
+            if reasoning in ("checklist", "quoted", "verdicts"):
                 holds = {"clear": _clear(facts, cfg), "below": _under_limit(facts, cfg)}
-                why = checklist_text(facts, rule.rule_id, holds, quoted=reasoning == "quoted")
+                why = checklist_text(facts, rule.rule_id, holds, quoted=reasoning == "quoted",
+                                     numbers=reasoning != "verdicts")
             else:
                 why = " ".join(rule.why(facts, cfg).split())
             text = f"{why} Rule: {TRAFFIC_RULES[rule.traffic_rule]} Therefore I should {ACTION_WORDS[rule.action]} ({rule.action})."
