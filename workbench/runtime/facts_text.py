@@ -123,9 +123,9 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
 
     The ego lane ahead (lead vehicle, then an obstacle beyond it) comes last, next to the prompt's short ego line:
     the fast system's CPU model, trained from scratch for minutes, reads the numbers closest to its answer first,
-    and the lead's time gap decides more rules than any other number (lead last: held-out decision accuracy 0.870
-    against 0.828 with it second, seed 0, README). ``rng`` varies the framing words only (seed it per frame for
-    deterministic text)."""
+    and the lead's time gap decides more rules than any other number (lead last: held-out decision accuracy 0.844
+    against 0.831 with it second, mean of three seeds, README). ``rng`` varies the framing words only (seed it per
+    frame for deterministic text)."""
     out = [f"Navigation: {NAV_TEXT.get(f.command or '', 'none given')}."]
     limit = (f"the speed limit is {fmt_mps(f.speed_limit_mps)}" if f.speed_limit_mps is not None
              else "no speed limit is known")
