@@ -160,14 +160,14 @@ def _quiet_verdict(topic: str, f: SceneFacts, holds: dict[str, bool]) -> str:
             "route": "not yet", "keep_right": "I stay"}.get(topic, "")
 
 
-def checklist_text(f: SceneFacts, rule_id: str, holds: dict[str, bool], quoted: bool = False,
-                   numbers: bool = True) -> str:
+def checklist_text(f: SceneFacts, rule_id: str, holds: dict[str, bool], style: str = "checklist") -> str:
     """R without the quoted rule and the decision: the checks up to (and with) the one of ``rule_id``.
 
     ``holds``: ``{"clear": the way ahead is clear for speeding up, "below": below the limit less the
-    tolerance}`` (the table's predicates, passed in so the checklist never re-implements them). ``quoted``:
-    each check cites D's own phrases (``Lead: safe: a car 51 m ahead in the ego lane, at 23.8 m/s, ...``).
-    ``numbers=False``: the verdicts alone (``Lead: safe. Speed: over the limit.``)."""
+    tolerance}`` (the table's predicates, passed in so the checklist never re-implements them). ``style``:
+    ``checklist`` (each verdict with D's numbers), ``quoted`` (each check cites D's own phrases: ``Lead: safe: a
+    car 51 m ahead in the ego lane, at 23.8 m/s, ...``) or ``verdicts`` (the verdicts alone: ``Lead: safe.
+    Speed: over the limit.``)."""
     lines = [f"Lanes: left {_lane_word(f.left)}, right {_lane_word(f.right)}."]
     for topic, rule_ids in TOPICS:
         if not _present(topic, f):
@@ -176,9 +176,9 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict[str, bool], quoted: 
         verdict = VERDICTS[rule_id] if deciding else _quiet_verdict(topic, f, holds)
         if not verdict:
             continue  # a check with nothing to say (below the limit is stated by the speed check)
-        if not numbers:
+        if style == "verdicts":
             lines.append(f"{LABELS[topic]}: {verdict}.")
-        elif quoted:  # D's phrases hold parentheses of their own
+        elif style == "quoted":  # D's phrases hold parentheses of their own
             text = _quoted_text(topic, f)
             lines.append(f"{LABELS[topic]}: {verdict}" + (f": {text}." if text else "."))
         else:

@@ -343,6 +343,9 @@ def facts_vector(d: dict) -> list[float]:
         ok = o and o["closing_mps"] > 0.1 and o["position"] != "beside"
         return round(o["gap_m"] / o["closing_mps"], 1) if ok else None
 
+    def gap_s(o):  # time_gap_s on an object's dict
+        return round(o["gap_m"] / v, 1) if o and v > STANDSTILL_MPS else None
+
     def lane(side):
         lf = d[side]
         a = lf["ahead"]
@@ -370,15 +373,15 @@ def facts_vector(d: dict) -> list[float]:
     state = light["state"] if light else None
     derived = [stop_s, fin(conflict), fin(conflict - stop_s if conflict is not None else None),
                float(bool(obs and obs["category"] in VRUS)), float(bool(obs and obs["category"] not in VRUS)),
-               better("left"), better("right"), fin(round(ra["gap_m"] / v, 1) if ra and v > STANDSTILL_MPS else None),
+               better("left"), better("right"), fin(gap_s(ra)),
                (target - ra["speed_mps"]) if ra else -_BIG, float(state == "yellow"), float(state == "stop"),
                float(bool(lead and lead["closing_mps"] <= -1.0))]
     return [v, float(lim is not None), (v - lim) if lim is not None else 0.0, float(lead is not None),
             fin(lead["gap_m"] if lead else None), lead["closing_mps"] if lead else 0.0,
-            fin(round(lead["gap_m"] / v, 1) if lead and v > STANDSTILL_MPS else None), fin(ttc(lead)), float(bool(lead and lead["stopped"])),
+            fin(gap_s(lead)), fin(ttc(lead)), float(bool(lead and lead["stopped"])),
             fin(lead["speed_mps"] if lead else None), ((lim if lim is not None else v) - lead["speed_mps"]) if lead else -_BIG,
             float(obs is not None), fin(obs["gap_m"] if obs else None),
-            fin(round(obs["gap_m"] / v, 1) if obs and v > STANDSTILL_MPS else None), fin(d["stop_need_mps2"]),
+            fin(gap_s(obs)), fin(d["stop_need_mps2"]),
             left[0], left[1], right[0], right[1], left[2], left[3], right[2], right[3], *gain("left"), *gain("right"),
             fin(min(conflicts) if conflicts else None), fin(min(onc) if onc else None),
             float(bool(light and light["state"] in ("red", "yellow", "stop"))), fin(light["stop_need_mps2"] if light else None),

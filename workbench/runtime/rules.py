@@ -378,10 +378,9 @@ def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "c
     cfg = cfg or RuleConfig()
     for rule in TABLE:
         if rule.when(facts, cfg):
-            if reasoning in ("checklist", "quoted", "verdicts"):
+            if reasoning != "cited":  # a checklist style
                 holds = {"clear": _clear(facts, cfg), "below": _under_limit(facts, cfg)}
-                why = checklist_text(facts, rule.rule_id, holds, quoted=reasoning == "quoted",
-                                     numbers=reasoning != "verdicts")
+                why = checklist_text(facts, rule.rule_id, holds, style=reasoning)
             else:
                 why = " ".join(rule.why(facts, cfg).split())
             text = f"{why} Rule: {TRAFFIC_RULES[rule.traffic_rule]} Therefore I should {ACTION_WORDS[rule.action]} ({rule.action})."
