@@ -2,14 +2,15 @@
 # The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (4 layers, width 192,
 # about 1.8 M parameters) trained from scratch with a BPE learnt on the training split's text (Qwen's special
 # tokens, ChatML template), full fine-tuning on the memory builder's SFT examples, loss on the answer only.
-# Data: the compact prompt layout (fast-v3, the builder's default) with the checklist reasoning, measured on
+# Data: the compact prompt layout (fast-v4, the builder's default) with the checklist reasoning, measured on
 # fewshot.k=0 data (~390 tokens per example; k=3 compact is ~1,000, 2.5x the time):
 #   build memory ... --fewshot fewshot.k=0 analytic.reasoning=checklist
-# Held-out decision accuracy on 160 mix episodes, seeds 0 / 1 / 2: 0.870 / 0.818 / 0.846 (mean 0.844; majority 0.546,
-# the D-facts classifier 0.971) with D ending in the lead vehicle (0.831 with the lead second: README); it misses
-# rules whose verdict compares one of D's numbers with a threshold (eval llm's per-rule diagnostics). Batch 4,
-# 3 length-grouped epochs, the quoted or the number-free (verdicts) reasoning did not do better.
-# Sized for ~10 minutes on this 2-core machine (run.threads=2, nothing else running: 9.3 min for 3,754
+# Held-out decision accuracy on 160 mix episodes, seeds 0 / 1 / 2: 0.844 / 0.847 / 0.842 (mean 0.844; majority 0.546,
+# the D-facts classifier 0.971) with D stating the differences the rules compare (the same mean, spread 0.05, with
+# D only ending in the lead; 0.831 with the lead second: README); it misses rules whose verdict compares one of D's
+# numbers with a threshold (eval llm's per-rule diagnostics). Batch 4, 3 length-grouped epochs, 5 layers, the
+# quoted or the number-free (verdicts) reasoning did not do better.
+# Sized for ~10 minutes on this 2-core machine (run.threads=2, nothing else running: 9.8 min for 3,754
 # examples of 160 simulator episodes x 2 epochs); on a machine shared with other jobs use run.threads=1.
 recipe: fast_llm
 run:

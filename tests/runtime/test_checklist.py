@@ -53,8 +53,8 @@ def test_checks_before_the_deciding_one_state_their_quiet_verdicts():
     over = decide(facts_from_frame(frame(28.0, [car("a", 58.0, vx=30.0, lane="ego_lane")])), reasoning="checklist")
     assert over.rule_id == "over_limit"
     head = over.reasoning.split(" Rule: ")[0]
-    assert head.index("Lead: safe (a car 53 m ahead in the ego lane at 30.0 m/s, time gap 1.9 s, pulling away at "
-                      "2.0 m/s).") < head.index("Speed: over the limit (I drive at 28.0 m/s, the limit is 25.0 m/s).")
+    assert head.index("Lead: safe (a car 53 m ahead in the ego lane at 30.0 m/s, 5.0 m/s above the speed limit, time gap "
+                      "1.9 s, pulling away at 2.0 m/s).") < head.index("Speed: over the limit (I drive at 28.0 m/s, the limit is 25.0 m/s).")
     keep = decide(facts_from_frame(SCENES["keep"]), reasoning="checklist")
     assert "Speed: near the limit" in keep.reasoning and "I speed up" not in keep.reasoning
     wait = decide(facts_from_frame(SCENES["route_wait"]), reasoning="checklist").reasoning
@@ -95,4 +95,4 @@ def test_the_keep_right_check_states_the_time_gap_it_weighs(style):
         r = decide(facts, reasoning=style).reasoning
         check = r.split("Right lane: ")[1]
         assert check.startswith(verdict) and f"({gap_s:.1f} s away)" in check.split(" Rule: ")[0]
-        assert f"at 20.0 m/s ({gap_s:.1f} s away)" in describe_facts(facts, random.Random(0))
+        assert f"at 20.0 m/s, 5.0 m/s above the speed limit ({gap_s:.1f} s away)" in describe_facts(facts, random.Random(0))

@@ -28,7 +28,8 @@ def test_lead_gap_closing_time_gap_and_ttc():
     assert f.obstacle is None and f.stop_need_mps2 is None
     assert f.stopping_distance_m == 33.0  # 20² / 12 = 33.3 m
     d = describe_facts(f, random.Random(0))
-    assert "a car 25 m ahead in the ego lane, at 15.0 m/s, closing at 5.0 m/s (time gap 1.2 s, time to collision 5.0 s)" in d
+    assert ("a car 25 m ahead in the ego lane, at 15.0 m/s, 10.0 m/s below the speed limit, closing at 5.0 m/s (time gap "
+            "1.2 s, time to collision 5.0 s)") in d
     assert "ego stops within 33 m" in d and "the speed limit is 25.0 m/s" in d
 
 
@@ -103,6 +104,38 @@ def test_description_ends_with_the_ego_lane_ahead():
     d = describe_facts(f, random.Random(0))
     assert d.index("ead vehicle") < d.index("Farther ahead, ") and d.endswith("(braking limit 6.0 m/s²).")
     assert describe_facts(facts_from_frame(frame(20.0, [])), random.Random(0)).endswith(" within range.")
+
+
+def test_description_states_speeds_against_the_limit_and_the_lead_as_one_number():
+    # Overtaking weighs the lead against the limit and the other lane's vehicle ahead against the lead: D states
+    # each difference, from the same rounded speeds it prints, so no rule needs a subtraction across sentences.
+    f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane"),
+                                      car("l", 60.0, y=3.5, vx=17.5, lane="left_lane")], limit=25.0))
+    d = describe_facts(f, random.Random(0))
+    assert "in the ego lane, at 15.0 m/s, 10.0 m/s below the speed limit, closing at 5.0 m/s" in d
+    assert "in the left lane at 17.5 m/s, 2.5 m/s faster than the lead (" in d
+    no_lead = facts_from_frame(frame(20.0, [car("l", 60.0, y=3.5, vx=26.0, lane="left_lane")], limit=25.0))
+    assert "at 26.0 m/s, 1.0 m/s above the speed limit (" in describe_facts(no_lead, random.Random(0))
+    at = facts_from_frame(frame(20.0, [car("a", 30.0, vx=25.0, lane="ego_lane")], limit=25.0))
+    assert "at 25.0 m/s, at the speed limit, " in describe_facts(at, random.Random(0))
+    unknown = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane")], limit=None))
+    assert "speed limit," not in describe_facts(unknown, random.Random(0))
+
+
+def test_crossing_traffic_is_stated_against_the_stopping_time():
+    # yield_stop stops only when ego can stop before the conflict: D says by how much it can (after) or cannot
+    # (before), the difference of the two times it states.
+    seen = set()
+    for v in (6.0, 12.0):
+        f = facts_from_frame(frame(v, [car("x", 14.0, y=6.0, vy=-4.3, lane="crossing")], limit=15.0))
+        t, stop = f.crossing[0].conflict_ttc_s, f.stop_time_s
+        word = "after" if t > stop else "before"
+        d = describe_facts(f, random.Random(0))
+        assert f"passing close to ego in {t:.1f} s, {abs(round(t, 1) - round(stop, 1)):.1f} s {word} ego could stop" in d
+        seen.add(word)
+    assert seen == {"after", "before"}
+    standing = facts_from_frame(frame(0.0, [car("x", 8.0, y=12.0, vx=-2.0, vy=-3.0, lane="crossing")]))
+    assert "could stop" not in describe_facts(standing, random.Random(0))
 
 
 def test_facts_vector_layout():

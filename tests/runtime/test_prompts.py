@@ -23,9 +23,9 @@ from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RUL
 
 
 def test_prompt_version_and_system_prompt():
-    assert isinstance(PROMPT_VERSION, str) and PROMPT_VERSION == "fast-v3" == prompt_version("compact")
-    assert prompt_version("paper") == "fast-v3-paper"
-    assert layout_of("fast-v3") == "compact" and layout_of("fast-v3-paper") == "paper" and layout_of(None) == "compact"
+    assert isinstance(PROMPT_VERSION, str) and PROMPT_VERSION == "fast-v4" == prompt_version("compact")
+    assert prompt_version("paper") == "fast-v4-paper"
+    assert layout_of("fast-v4") == "compact" and layout_of("fast-v4-paper") == "paper" and layout_of(None) == "compact"
     with pytest.raises(ConfigError, match="unknown prompt version"):
         layout_of("fast-v2")
     with pytest.raises(ConfigError, match="unknown prompt layout"):

@@ -6,8 +6,9 @@ citing the deciding rule's facts alone. Why: a cited R opens with the facts of t
 word already carries the whole first-match decision, and a small model trained from scratch has to take it
 without a step in between. A checklist takes the same decision one local step at a time, like the table:
 
-    Lanes: left free, right none. Lead: safe (a car 51 m ahead in the ego lane at 23.8 m/s, time gap 2.0 s,
-    time to collision 42.5 s). Speed: over the limit (I drive at 25.0 m/s, the limit is 23.1 m/s).
+    Lanes: left free, right none. Lead: safe (a car 51 m ahead in the ego lane at 23.8 m/s, 0.7 m/s above the
+    speed limit, time gap 2.0 s, time to collision 42.5 s). Speed: over the limit (I drive at 25.0 m/s, the limit
+    is 23.1 m/s).
     Rule: Do not exceed the speed limit ... Therefore I should decelerate (DC).
 
 Each verdict reads a fact D states (a lane's "free for a lane change", the ego line's "above it", a time gap)
@@ -18,8 +19,8 @@ decision is the first check whose verdict acts. The numbers are D's, through the
 ``reasoning="quoted"`` is the same checklist citing D's own phrases word for word (the ego line's for the speed
 limit), after a colon because those phrases hold parentheses of their own:
 
-    Lead: too close: a car 35 m ahead in the ego lane, at 12.0 m/s, closing at 10.0 m/s (time gap 1.6 s, time
-    to collision 3.5 s). Speed: over the limit: the speed limit is 25.0 m/s (you are 3.0 m/s above it).
+    Lead: too close: a car 35 m ahead in the ego lane, at 12.0 m/s, 13.0 m/s below the speed limit, closing at
+    10.0 m/s (time gap 1.6 s, time to collision 3.5 s). Speed: over the limit: the speed limit is 25.0 m/s (you are 3.0 m/s above it).
 
 Why: the checklist's own wording (``I drive at 25.0 m/s``, ``a car 51 m ahead in the ego lane at 23.8 m/s``)
 puts a number after words that precede several numbers in D (``at``), so copying it means knowing which one;
@@ -35,6 +36,7 @@ from workbench.runtime.facts_text import (
     lane_ahead_phrase,
     lead_sentence,
     lead_times,
+    lead_vs_limit,
     light_phrase,
     obstacle_sentence,
     stop_time_phrase,
@@ -116,13 +118,14 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
         times = lead_times(o, f.ego_speed_mps)
         if o.ttc_s is None and o.closing_mps < -0.1:
             times.append(f"pulling away at {fmt_mps(-o.closing_mps)}")
-        return ", ".join([f"{o.phrase()} at {fmt_mps(o.speed_mps)}", *times])
+        vs_limit = lead_vs_limit(f)  # what "slower than my target" rests on
+        return ", ".join([f"{o.phrase()} at {fmt_mps(o.speed_mps)}", *([vs_limit] if vs_limit else []), *times])
     if topic == "speed":
         lim = f"the limit is {fmt_mps(f.speed_limit_mps)}" if f.speed_limit_mps is not None else "no limit is known"
         return f"I drive at {fmt_mps(f.ego_speed_mps)}, {lim}"
     if topic == "keep_right":  # what keeping right weighs: the lane's vehicle ahead, the route, a standstill
         lf = f.right
-        ahead = "nothing ahead there" if lf.ahead is None else lane_ahead_phrase(lf)
+        ahead = "nothing ahead there" if lf.ahead is None else lane_ahead_phrase(lf, f)
         why = ("; the navigation asks for a lane change" if f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT")
                else "; I am standing" if f.ego_standing else "")
         return f"it is free, {ahead}{why}"
@@ -138,7 +141,7 @@ def _quoted_text(topic: str, f: SceneFacts) -> str:
         return obstacle_sentence(f)
     if topic == "conflict":  # D's crossing / oncoming item, then its braking sentence
         o = f.nearest_conflict()
-        return f"{traffic_item(o)}; {'I am standing' if f.ego_standing else stopping_phrase(f)}"
+        return f"{traffic_item(o, f)}; {'I am standing' if f.ego_standing else stopping_phrase(f)}"
     if topic == "lead":
         return lead_sentence(f)
     if topic == "speed":  # the ego line's words: "The speed limit is 23.1 m/s (you are 1.9 m/s above it)."

@@ -35,12 +35,33 @@ def closing_text(o: ObjectFact) -> str:
     return "at a steady gap"
 
 
+def speed_against(speed_mps: float, ref_mps: float, ref: str, words: tuple[str, str, str]) -> str:
+    """``2.3 m/s below the speed limit`` / ``1.0 m/s faster than the lead``: one object's speed against a reference,
+    as one number (the rounded speeds' difference, so it agrees with the two numbers D states). ``words``: (above,
+    below, equal), e.g. ``("above", "below", "at")`` or ``("faster than", "slower than", "as fast as")``."""
+    diff = round(speed_mps, 1) - round(ref_mps, 1)
+    if abs(diff) < 0.05:
+        return f"{words[2]} {ref}"
+    return f"{fmt_mps(abs(diff))} {words[0] if diff > 0 else words[1]} {ref}"
+
+
+def lead_vs_limit(f: SceneFacts) -> str:
+    """``2.3 m/s below the speed limit`` for the lead ("" without a lead or a known limit): overtaking weighs it
+    (rules: ``overtake_left``), and a model trained from scratch reads one number far more easily than it subtracts
+    two written in different sentences (the same reason as the ego line's ``you are 1.9 m/s above it``)."""
+    if f.lead is None or f.speed_limit_mps is None:
+        return ""
+    return speed_against(f.lead.speed_mps, f.speed_limit_mps, "the speed limit", ("above", "below", "at"))
+
+
 def lead_sentence(f: SceneFacts) -> str:
     o = f.lead
     if o is None:
         return ""
     times = lead_times(o, f.ego_speed_mps)
-    return (f"{o.phrase()}, at {fmt_mps(o.speed_mps)}, {closing_text(o)}" + (f" ({', '.join(times)})" if times else ""))
+    vs_limit = lead_vs_limit(f)
+    return (f"{o.phrase()}, at {fmt_mps(o.speed_mps)}" + (f", {vs_limit}" if vs_limit else "")
+            + f", {closing_text(o)}" + (f" ({', '.join(times)})" if times else ""))
 
 
 def lead_times(o: ObjectFact, ego_speed_mps: float) -> list[str]:
@@ -57,11 +78,25 @@ def stopping_phrase(f: SceneFacts) -> str:
     return f"ego stops within {fmt_m(f.stopping_distance_m)} in {fmt_s(f.stop_time_s)}"
 
 
-def traffic_item(o: ObjectFact, crossing: bool = False) -> str:
-    """One crossing / oncoming vehicle as D lists it (``..., passing close to ego in 4.3 s`` when it does)."""
+def stop_before_text(o: ObjectFact, f: SceneFacts) -> str:
+    """``0.9 s before ego could stop`` / ``0.4 s after ego could stop``: when a conflicting vehicle passes against
+    ego's stopping time, as one number (yielding stops only when ego can stop first: rules ``yield_stop``); "" when
+    ego stands."""
+    if f.ego_standing or o.conflict_ttc_s is None:
+        return ""
+    diff = round(o.conflict_ttc_s, 1) - round(f.stop_time_s, 1)
+    if abs(diff) < 0.05:
+        return "as ego could stop"
+    return f"{fmt_s(abs(diff))} {'after' if diff > 0 else 'before'} ego could stop"
+
+
+def traffic_item(o: ObjectFact, f: SceneFacts, crossing: bool = False) -> str:
+    """One crossing / oncoming vehicle as D lists it (``..., passing close to ego in 4.3 s, 1.2 s after ego could
+    stop`` when it does)."""
     head = f"{o.phrase()} at {fmt_mps(o.speed_mps)}"
     if o.conflict_ttc_s is not None:
-        return f"{head}, passing close to ego in {fmt_s(o.conflict_ttc_s)}"
+        before = stop_before_text(o, f)
+        return f"{head}, passing close to ego in {fmt_s(o.conflict_ttc_s)}" + (f", {before}" if before else "")
     return f"{head}, not on a collision course" if crossing else head
 
 
@@ -91,16 +126,23 @@ def obstacle_sentence(f: SceneFacts) -> str:
             f"(braking limit {fmt_mps2(f.max_brake_mps2)})")
 
 
-def lane_ahead_phrase(lf: LaneFacts) -> str:
-    """``a car 16 m ahead in the right lane at 23.3 m/s (0.7 s away), closing at 1.7 m/s`` (``lf.ahead`` set): the
-    time gap keeping right weighs (rules: ``keep_right``), in the rule's words, so that "time gap" in D stays the
-    lead's."""
+def lane_ahead_phrase(lf: LaneFacts, f: SceneFacts) -> str:
+    """``a car 16 m ahead in the right lane at 23.3 m/s, 1.2 m/s faster than the lead (0.7 s away), closing at 1.7
+    m/s`` (``lf.ahead`` set): the speed against the lead (without one: against the speed limit) and the time gap
+    that overtaking and keeping right weigh (rules: ``overtake_left``, ``keep_right``), the gap in the rule's
+    words so that "time gap" in D stays the lead's."""
     a = lf.ahead
+    if f.lead is not None:
+        vs = ", " + speed_against(a.speed_mps, f.lead.speed_mps, "the lead", ("faster than", "slower than", "as fast as"))
+    elif f.speed_limit_mps is not None:
+        vs = ", " + speed_against(a.speed_mps, f.speed_limit_mps, "the speed limit", ("above", "below", "at"))
+    else:
+        vs = ""
     tg = f" ({fmt_s(lf.ahead_time_gap_s)} away)" if lf.ahead_time_gap_s is not None else ""
-    return f"{a.phrase()} at {fmt_mps(a.speed_mps)}{tg}, {closing_text(a)}"
+    return f"{a.phrase()} at {fmt_mps(a.speed_mps)}{vs}{tg}, {closing_text(a)}"
 
 
-def lane_sentence(lf: LaneFacts) -> str:
+def lane_sentence(lf: LaneFacts, f: SceneFacts) -> str:
     head = f"{lf.side.capitalize()} lane: "
     if lf.exists is False:
         return head + f"none (ego is in the {lf.side}most lane)."
@@ -110,7 +152,7 @@ def lane_sentence(lf: LaneFacts) -> str:
     if lf.beside is not None:
         parts.append(f"{lf.beside.phrase()} at {fmt_mps(lf.beside.speed_mps)}")
     if lf.ahead is not None:
-        parts.append(lane_ahead_phrase(lf))
+        parts.append(lane_ahead_phrase(lf, f))
     if lf.behind is not None:
         parts.append(f"{lf.behind.phrase()} at {fmt_mps(lf.behind.speed_mps)}, {closing_text(lf.behind)}")
     body = "; ".join(parts) if parts else "no vehicle within range"
@@ -124,8 +166,10 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
     The ego lane ahead (lead vehicle, then an obstacle beyond it) comes last, next to the prompt's short ego line:
     the fast system's CPU model, trained from scratch for minutes, reads the numbers closest to its answer first,
     and the lead's time gap decides more rules than any other number (lead last: held-out decision accuracy 0.844
-    against 0.831 with it second, mean of three seeds, README). ``rng`` varies the framing words only (seed it per
-    frame for deterministic text)."""
+    against 0.831 with it second, mean of three seeds, README). The differences the rules compare across sentences
+    (the lead against the limit, a lane's vehicle ahead against the lead, crossing traffic against the stopping
+    time) are stated as one number each: the same mean, 0.844, and the seeds' spread from 0.05 to 0.005. ``rng``
+    varies the framing words only (seed it per frame for deterministic text)."""
     out = [f"Navigation: {NAV_TEXT.get(f.command or '', 'none given')}."]
     limit = (f"the speed limit is {fmt_mps(f.speed_limit_mps)}" if f.speed_limit_mps is not None
              else "no speed limit is known")
@@ -133,12 +177,12 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
                            f"The ego vehicle's speed is {fmt_mps(f.ego_speed_mps)} and {limit}."]))
     if f.ego_speed_mps > 0.05:
         out.append(f"Braking at the {fmt_mps2(f.max_brake_mps2)} limit, {stopping_phrase(f)}.")
-    out.append(lane_sentence(f.left))
-    out.append(lane_sentence(f.right))
+    out.append(lane_sentence(f.left, f))
+    out.append(lane_sentence(f.right, f))
     if f.crossing:
-        out.append("Crossing traffic: " + "; ".join(traffic_item(o, crossing=True) for o in f.crossing) + ".")
+        out.append("Crossing traffic: " + "; ".join(traffic_item(o, f, crossing=True) for o in f.crossing) + ".")
     if f.oncoming:
-        out.append("Oncoming traffic: " + "; ".join(traffic_item(o) for o in f.oncoming) + ".")
+        out.append("Oncoming traffic: " + "; ".join(traffic_item(o, f) for o in f.oncoming) + ".")
     if not f.crossing and not f.oncoming:
         out.append(rng.choice(["No crossing or oncoming traffic.", "There is no crossing or oncoming traffic."]))
     others = [o for o in f.stationary if o is not f.lead and o is not f.obstacle

@@ -4,17 +4,17 @@
 
 Two layouts (``LAYOUTS``), each with its own version (``PROMPT_VERSIONS``):
 
-* ``compact`` (``fast-v3``, the default, ``PROMPT_VERSION``): a short system prompt (role, the six actions, the
+* ``compact`` (``fast-v4``, the default, ``PROMPT_VERSION``): a short system prompt (role, the six actions, the
   answer format; no rule list — R quotes the rule that applies), exemplars as scene D + decision only, then the
   current D and ego state. About 390 tokens at k = 0 and 1,000 at k = 3 with the scratch tokenizer, against
   1,800 for ``paper`` (which made the CPU recipe drop long examples and run past its time budget).
-* ``paper`` (``fast-v3-paper``): the LeapAD layout — system prompt with every traffic rule, exemplars
+* ``paper`` (``fast-v4-paper``): the LeapAD layout — system prompt with every traffic rule, exemplars
   with their D, ego state, full reasoning and decision. For the Qwen LoRA recipes (``fewshot.layout=paper``).
 
 Builders write the version into their outputs (memory ``stats.json``, every SFT example); a trained model keeps
 it (``workbench_model.json``), and the runner builds its prompt with :func:`layout_of` that version, so the LLM
 always sees the layout it was trained on. Bump a version whenever a change here (or in the D templates of
-``scene_text``) changes that layout's prompts.
+``facts_text`` / ``scene_text``) changes that layout's prompts.
 
 The parser is tolerant of markdown variations (``## Decision``, ``**Decision:**``, ``Decision: <AC>.``, case,
 trailing punctuation, ``<think>`` blocks, code fences) but strict about the label: an unknown, disallowed or
@@ -37,7 +37,8 @@ from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RUL
 #: layout -> version. fast-v2: the rule table's traffic-rule sentences, D from scene facts (one layout, the
 #: paper's); fast-v3: two layouts (compact: short system prompt, exemplars as D + decision; paper: unchanged) and
 #: the ego state's margin to the speed limit.
-PROMPT_VERSIONS = {"compact": "fast-v3", "paper": "fast-v3-paper"}
+#: fast-v4: D ends with the ego lane ahead and states the speed differences and the stop margin the rules compare.
+PROMPT_VERSIONS = {"compact": "fast-v4", "paper": "fast-v4-paper"}
 LAYOUTS = tuple(PROMPT_VERSIONS)
 DEFAULT_LAYOUT = "compact"
 PROMPT_VERSION = PROMPT_VERSIONS[DEFAULT_LAYOUT]

@@ -89,9 +89,9 @@ def test_paper_layout_build(bank_dir, tmp_path):
     bank = MemoryBank.load(bank_dir)
     by_id = {e.id: e for e in bank}
     stats = build_fewshot(bank, tmp_path / "sft", FewShotConfig(k=3, key="ego", layout="paper"))
-    assert stats["prompt_version"] == "fast-v3-paper" and stats["layout"] == "paper"
+    assert stats["prompt_version"] == "fast-v4-paper" and stats["layout"] == "paper"
     ex = rows(tmp_path / "sft" / "train.jsonl")[0]
-    assert ex["prompt_version"] == "fast-v3-paper" and ex["messages"][0]["content"] == system_prompt("paper")
+    assert ex["prompt_version"] == "fast-v4-paper" and ex["messages"][0]["content"] == system_prompt("paper")
     user = ex["messages"][1]["content"]
     assert all(by_id[i].answer_text() in user for i in ex["exemplar_ids"])  # exemplars with their full R
     assert user.endswith("Give your reasoning and your decision.")

@@ -2,13 +2,13 @@
 
 One example per usable experience (decision present, outcome ``ok`` unless ``include_accidents``)::
 
-    {"id": ..., "split": "train"|"val", "prompt_version": "fast-v3", "exemplar_ids": [...], "exemplar_scores": [...],
+    {"id": ..., "split": "train"|"val", "prompt_version": "fast-v4", "exemplar_ids": [...], "exemplar_scores": [...],
      "messages": [{"role": "system", "content": system_prompt(layout)},
                   {"role": "user", "content": <k retrieved experiences> + <current D> + <ego state>},
                   {"role": "assistant", "content": "## Reasoning\\n...\\n## Decision\\n<ACTION>"}]}
 
-``FewShotConfig.layout`` picks the prompt layout (``runtime.prompts``): ``compact`` (default, version ``fast-v3``:
-short system prompt, exemplars as D + decision) or ``paper`` (``fast-v3-paper``: LeapAD's, every rule in the system
+``FewShotConfig.layout`` picks the prompt layout (``runtime.prompts``): ``compact`` (default, version ``fast-v4``:
+short system prompt, exemplars as D + decision) or ``paper`` (``fast-v4-paper``: LeapAD's, every rule in the system
 prompt, exemplars with D, ego state, R and S; for the Qwen LoRA recipes).
 
 ``FewShotConfig.k_zero_share`` (default 0): that share of the queries gets a prompt without exemplars, the rest
