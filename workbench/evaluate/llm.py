@@ -38,6 +38,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -46,6 +47,9 @@ from workbench.evaluate.decision_metrics import decision_of, plot_confusion, sco
 from workbench.evaluate.llm_diagnostics import diagnostics, report_lines
 from workbench.fileio import iter_jsonl, write_json_atomic, write_jsonl_atomic, write_text_atomic
 from workbench.train import sft_data
+
+if TYPE_CHECKING:
+    from workbench.runtime.memory import MemoryBank
 
 log = logging.getLogger(__name__)
 SETTINGS = ("k0", "k3_text", "k3_ego", "k3_tokens", "k3_random")
@@ -133,15 +137,13 @@ def load_predictions(path: str) -> dict[tuple[str, str], str]:
 
 
 def ablation_prompts(cfg: LLMEvalConfig, rows: list[dict], setting: str,
-                     bank_dir: Path) -> tuple[list[list[dict]], list[list[str]]]:
+                     bank: MemoryBank, bank_dir: Path) -> tuple[list[list[dict]], list[list[str]]]:
     """(prompt messages, exemplar ids) of every row with its user turn rebuilt for ``setting``."""
     from workbench.builders.memory.config import FewShotConfig
     from workbench.builders.memory.fewshot import retrieve_fewshot, usable
-    from workbench.runtime.memory import MemoryBank
     from workbench.runtime.prompts import layout_of, user_prompt
     from workbench.runtime.retrieval import group_of
 
-    bank = MemoryBank.load(bank_dir)
     by_id = {e.id: e for e in bank.experiences}
     missing = [r["id"] for r in rows if r["id"] not in by_id]
     if missing:
@@ -254,16 +256,18 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
     pred_rows = [{"id": r["id"], "setting": "", "prediction": a, "target": t, "exemplar_ids": r.get("exemplar_ids")}
                  for r, a, t in zip(rows, answers, targets, strict=True)]
     ablation = {}
+    bank = None  # loaded once, by the first setting that needs it
     for s in cfg.ablation:
         reason = _skip_reason(cfg, s, bank_dir)
         if reason:
             ablation[s] = {"skipped": reason}
             continue
-        msgs, ex_ids = ablation_prompts(cfg, rows, s, bank_dir)
+        bank = bank or _load_bank(bank_dir)
+        msgs, ex_ids = ablation_prompts(cfg, rows, s, bank, bank_dir)
         got, _, _ = gen.answer_all([sft_data.render_prompt(tok, m) for m in msgs], cfg.batch_size)
         m = score(targets, [decision_of(g) for g in got])
         ablation[s] = {"accuracy": m["accuracy"], "parse_failure_rate": m["parse_failure_rate"], "n": m["n"],
-                       "exemplar_vote_accuracy": _vote_accuracy(ex_ids, targets, bank_dir) if s != "k0" else None}
+                       "exemplar_vote_accuracy": _vote_accuracy(ex_ids, targets, bank) if s != "k0" else None}
         pred_rows += [{"id": r["id"], "setting": s, "prediction": g, "target": t, "exemplar_ids": e}
                       for r, g, t, e in zip(rows, got, targets, ex_ids, strict=True)]
         log.info("ablation %s: accuracy %.3f", s, m["accuracy"])
@@ -275,14 +279,18 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
     return answers, ablation, results, pred_rows
 
 
-def _vote_accuracy(ex_ids: list[list[str]], targets: list[str], bank_dir: Path) -> float:
+def _load_bank(bank_dir: Path) -> MemoryBank:
+    from workbench.runtime.memory import MemoryBank
+
+    return MemoryBank.load(bank_dir)
+
+
+def _vote_accuracy(ex_ids: list[list[str]], targets: list[str], bank: MemoryBank) -> float:
     """Accuracy of answering with the majority decision of the retrieved exemplars (ties: the best-ranked of the
     tied), the retrieval-only baseline the LLM should beat."""
     from collections import Counter
 
-    from workbench.runtime.memory import load_experiences
-
-    decision = {e.id: e.decision for e in load_experiences(bank_dir)}
+    decision = {e.id: e.decision for e in bank.experiences}
     hits = 0
     for ids, t in zip(ex_ids, targets, strict=True):
         votes = Counter(decision[i] for i in ids)
