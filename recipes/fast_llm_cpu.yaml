@@ -3,7 +3,7 @@
 # about 1.8 M parameters) trained from scratch with a BPE learnt on the training split's text (Qwen's special
 # tokens, ChatML template), full fine-tuning on the memory builder's SFT examples, loss on the answer only.
 # Data: the compact prompt layout (fast-v4, the builder's default) with the checklist reasoning, measured on
-# fewshot.k=0 data (~390 tokens per example; k=3 compact is ~1,000, 2.5x the time):
+# fewshot.k=0 data (~445 tokens per example with the answer; k=3 compact is ~1,000, 2.2x the tokens):
 #   build memory ... --fewshot fewshot.k=0 analytic.reasoning=checklist
 # Held-out decision accuracy on 160 mix episodes, seeds 0 / 1 / 2: 0.844 / 0.847 / 0.842 (mean 0.844; majority 0.546,
 # the D-facts classifier 0.971) with D stating the differences the rules compare (the same mean, spread 0.05, with

@@ -6,8 +6,9 @@ Two layouts (``LAYOUTS``), each with its own version (``PROMPT_VERSIONS``):
 
 * ``compact`` (``fast-v4``, the default, ``PROMPT_VERSION``): a short system prompt (role, the six actions, the
   answer format; no rule list — R quotes the rule that applies), exemplars as scene D + decision only, then the
-  current D and ego state. About 390 tokens at k = 0 and 1,000 at k = 3 with the scratch tokenizer, against
-  1,800 for ``paper`` (which made the CPU recipe drop long examples and run past its time budget).
+  current D and ego state. About 450 tokens at k = 0 and 1,000 at k = 3 (answer included) with the scratch
+  tokenizer, against 1,800 for ``paper`` (which made the CPU recipe drop long examples and run past its time
+  budget).
 * ``paper`` (``fast-v4-paper``): the LeapAD layout — system prompt with every traffic rule, exemplars
   with their D, ego state, full reasoning and decision. For the Qwen LoRA recipes (``fewshot.layout=paper``).
 
