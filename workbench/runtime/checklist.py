@@ -20,7 +20,8 @@ decision is the first check whose verdict acts. The numbers are D's, through the
 limit), after a colon because those phrases hold parentheses of their own:
 
     Lead: too close: a car 35 m ahead in the ego lane, at 12.0 m/s, 13.0 m/s below the speed limit, closing at
-    10.0 m/s (time gap 1.6 s, time to collision 3.5 s). Speed: over the limit: the speed limit is 25.0 m/s (you are 3.0 m/s above it).
+    10.0 m/s (time gap 1.6 s, time to collision 3.5 s). Speed: over the limit: the speed limit is 25.0 m/s (you
+    are 3.0 m/s above it).
 
 Why: the checklist's own wording (``I drive at 25.0 m/s``, ``a car 51 m ahead in the ego lane at 23.8 m/s``)
 puts a number after words that precede several numbers in D (``at``), so copying it means knowing which one;
@@ -125,7 +126,7 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
         return f"I drive at {fmt_mps(f.ego_speed_mps)}, {lim}"
     if topic == "keep_right":  # what keeping right weighs: the lane's vehicle ahead, the route, a standstill
         lf = f.right
-        ahead = "nothing ahead there" if lf.ahead is None else lane_ahead_phrase(lf, f)
+        ahead = "nothing ahead there" if lf.ahead is None else lane_ahead_phrase(f, "right")
         why = ("; the navigation asks for a lane change" if f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT")
                else "; I am standing" if f.ego_standing else "")
         return f"it is free, {ahead}{why}"

@@ -6,10 +6,10 @@ checklist say a fact in the same words and rounding).
 from __future__ import annotations
 
 import random
+from collections.abc import Callable
 
 from workbench.runtime.facts import (
     NAV_TEXT,
-    LaneFacts,
     LightFact,
     ObjectFact,
     SceneFacts,
@@ -35,14 +35,20 @@ def closing_text(o: ObjectFact) -> str:
     return "at a steady gap"
 
 
-def speed_against(speed_mps: float, ref_mps: float, ref: str, words: tuple[str, str, str]) -> str:
-    """``2.3 m/s below the speed limit`` / ``1.0 m/s faster than the lead``: one object's speed against a reference,
-    as one number (the rounded speeds' difference, so it agrees with the two numbers D states). ``words``: (above,
-    below, equal), e.g. ``("above", "below", "at")`` or ``("faster than", "slower than", "as fast as")``."""
-    diff = round(speed_mps, 1) - round(ref_mps, 1)
+#: ``difference_text`` words (more, less, equal) of a speed against the speed limit.
+LIMIT_WORDS = ("above", "below", "at")
+
+
+def difference_text(value: float, ref_value: float, ref: str, words: tuple[str, str, str],
+                    fmt: Callable[[float], str] = fmt_mps) -> str:
+    """``2.3 m/s below the speed limit`` / ``1.0 m/s faster than the lead`` / ``0.4 s after ego could stop``: a value
+    against a reference as one number, the difference of the two rounded to 0.1 as D prints them (so it agrees with
+    both). ``words``: (more, less, equal), e.g. ``LIMIT_WORDS`` or ``("faster than", "slower than", "as fast as")``;
+    ``fmt``: the unit's formatter."""
+    diff = round(value, 1) - round(ref_value, 1)
     if abs(diff) < 0.05:
         return f"{words[2]} {ref}"
-    return f"{fmt_mps(abs(diff))} {words[0] if diff > 0 else words[1]} {ref}"
+    return f"{fmt(abs(diff))} {words[0] if diff > 0 else words[1]} {ref}"
 
 
 def lead_vs_limit(f: SceneFacts) -> str:
@@ -51,7 +57,7 @@ def lead_vs_limit(f: SceneFacts) -> str:
     two written in different sentences (the same reason as the ego line's ``you are 1.9 m/s above it``)."""
     if f.lead is None or f.speed_limit_mps is None:
         return ""
-    return speed_against(f.lead.speed_mps, f.speed_limit_mps, "the speed limit", ("above", "below", "at"))
+    return difference_text(f.lead.speed_mps, f.speed_limit_mps, "the speed limit", LIMIT_WORDS)
 
 
 def lead_sentence(f: SceneFacts) -> str:
@@ -84,10 +90,7 @@ def stop_before_text(o: ObjectFact, f: SceneFacts) -> str:
     ego stands."""
     if f.ego_standing or o.conflict_ttc_s is None:
         return ""
-    diff = round(o.conflict_ttc_s, 1) - round(f.stop_time_s, 1)
-    if abs(diff) < 0.05:
-        return "as ego could stop"
-    return f"{fmt_s(abs(diff))} {'after' if diff > 0 else 'before'} ego could stop"
+    return difference_text(o.conflict_ttc_s, f.stop_time_s, "ego could stop", ("after", "before", "as"), fmt_s)
 
 
 def traffic_item(o: ObjectFact, f: SceneFacts, crossing: bool = False) -> str:
@@ -126,23 +129,25 @@ def obstacle_sentence(f: SceneFacts) -> str:
             f"(braking limit {fmt_mps2(f.max_brake_mps2)})")
 
 
-def lane_ahead_phrase(lf: LaneFacts, f: SceneFacts) -> str:
+def lane_ahead_phrase(f: SceneFacts, side: str) -> str:
     """``a car 16 m ahead in the right lane at 23.3 m/s, 1.2 m/s faster than the lead (0.7 s away), closing at 1.7
     m/s`` (``lf.ahead`` set): the speed against the lead (without one: against the speed limit) and the time gap
     that overtaking and keeping right weigh (rules: ``overtake_left``, ``keep_right``), the gap in the rule's
     words so that "time gap" in D stays the lead's."""
+    lf = f.lane(side)
     a = lf.ahead
     if f.lead is not None:
-        vs = ", " + speed_against(a.speed_mps, f.lead.speed_mps, "the lead", ("faster than", "slower than", "as fast as"))
+        vs = ", " + difference_text(a.speed_mps, f.lead.speed_mps, "the lead", ("faster than", "slower than", "as fast as"))
     elif f.speed_limit_mps is not None:
-        vs = ", " + speed_against(a.speed_mps, f.speed_limit_mps, "the speed limit", ("above", "below", "at"))
+        vs = ", " + difference_text(a.speed_mps, f.speed_limit_mps, "the speed limit", LIMIT_WORDS)
     else:
         vs = ""
     tg = f" ({fmt_s(lf.ahead_time_gap_s)} away)" if lf.ahead_time_gap_s is not None else ""
     return f"{a.phrase()} at {fmt_mps(a.speed_mps)}{vs}{tg}, {closing_text(a)}"
 
 
-def lane_sentence(lf: LaneFacts, f: SceneFacts) -> str:
+def lane_sentence(f: SceneFacts, side: str) -> str:
+    lf = f.lane(side)
     head = f"{lf.side.capitalize()} lane: "
     if lf.exists is False:
         return head + f"none (ego is in the {lf.side}most lane)."
@@ -152,7 +157,7 @@ def lane_sentence(lf: LaneFacts, f: SceneFacts) -> str:
     if lf.beside is not None:
         parts.append(f"{lf.beside.phrase()} at {fmt_mps(lf.beside.speed_mps)}")
     if lf.ahead is not None:
-        parts.append(lane_ahead_phrase(lf, f))
+        parts.append(lane_ahead_phrase(f, side))
     if lf.behind is not None:
         parts.append(f"{lf.behind.phrase()} at {fmt_mps(lf.behind.speed_mps)}, {closing_text(lf.behind)}")
     body = "; ".join(parts) if parts else "no vehicle within range"
@@ -177,8 +182,8 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
                            f"The ego vehicle's speed is {fmt_mps(f.ego_speed_mps)} and {limit}."]))
     if f.ego_speed_mps > 0.05:
         out.append(f"Braking at the {fmt_mps2(f.max_brake_mps2)} limit, {stopping_phrase(f)}.")
-    out.append(lane_sentence(f.left, f))
-    out.append(lane_sentence(f.right, f))
+    out.append(lane_sentence(f, "left"))
+    out.append(lane_sentence(f, "right"))
     if f.crossing:
         out.append("Crossing traffic: " + "; ".join(traffic_item(o, f, crossing=True) for o in f.crossing) + ".")
     if f.oncoming:

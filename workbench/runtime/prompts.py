@@ -33,7 +33,7 @@ from typing import Protocol
 
 from workbench.errors import ConfigError
 from workbench.logs.schema import Frame
-from workbench.runtime.facts_text import speed_against
+from workbench.runtime.facts_text import LIMIT_WORDS, difference_text
 from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES
 
 #: layout -> version. fast-v2: the rule table's traffic-rule sentences, D from scene facts (one layout, the
@@ -94,7 +94,7 @@ def limit_margin_text(speed_mps: float, limit_mps: float) -> str:
     the limit. A model trained from scratch reads "AC or DC or IDLE" off this one number more easily than it learns
     to subtract two numbers written digit by digit (CPU recipe, 160 episodes, k = 0: held-out accuracy 0.72 with
     it, 0.68 without — part of that gap came from a longer generation limit in the second evaluation)."""
-    return "you are " + speed_against(speed_mps, limit_mps, "it", ("above", "below", "at"))
+    return "you are " + difference_text(speed_mps, limit_mps, "it", LIMIT_WORDS)
 
 
 def rules_text() -> str:

@@ -263,7 +263,7 @@ def _obstacle_text(f: SceneFacts, c: RuleConfig) -> str:
 
 def _evade_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
     def why(f: SceneFacts, c: RuleConfig) -> str:
-        return f"{_obstacle_text(f, c)} {lane_sentence(f.lane(side), f)}"
+        return f"{_obstacle_text(f, c)} {lane_sentence(f, side)}"
     return why
 
 
@@ -272,7 +272,7 @@ def _stop_text(f: SceneFacts, c: RuleConfig) -> str:
         return f"In my way is {obstacle_sentence(f)}. I stand close behind it and hold."
     if f.obstacle.gap_m <= c.hold_gap_m:
         return f"{_obstacle_text(f, c)} I am close behind it and stop."
-    lanes = " ".join(lane_sentence(lf, f) for lf in (f.left, f.right)) if _blocking(f) else ""
+    lanes = " ".join(lane_sentence(f, side) for side in ("left", "right")) if _blocking(f) else ""
     return f"{_obstacle_text(f, c)} {lanes} I must brake to a standstill now."
 
 
@@ -283,24 +283,24 @@ def _conflict_text(f: SceneFacts, c: RuleConfig) -> str:
 
 
 def _route_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
-    return lambda f, c: f"The navigation asks me to change to the {side} lane. {lane_sentence(f.lane(side), f)}"
+    return lambda f, c: f"The navigation asks me to change to the {side} lane. {lane_sentence(f, side)}"
 
 
 def _overtake_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
     def why(f: SceneFacts, c: RuleConfig) -> str:
-        other = "" if side == "left" else f" {lane_sentence(f.left, f)}"
+        other = "" if side == "left" else f" {lane_sentence(f, 'left')}"
         return (f"{_lead_text(f)} It is slower than my {fmt_mps(_target(f))} target. {_speed(f)} "
-                f"{lane_sentence(f.lane(side), f)}{other}")
+                f"{lane_sentence(f, side)}{other}")
     return why
 
 
 def _keep_right_text(f: SceneFacts, c: RuleConfig) -> str:
-    return f"{_lead_text(f)} {_speed(f)} {lane_sentence(f.right, f)}"
+    return f"{_lead_text(f)} {_speed(f)} {lane_sentence(f, 'right')}"
 
 
 def _headway_text(f: SceneFacts, c: RuleConfig) -> str:
     free = [lf for lf in (f.left, f.right) if not lf.free]
-    lanes = " ".join(lane_sentence(lf, f) for lf in free) if _slow_lead(f, c) else ""
+    lanes = " ".join(lane_sentence(f, lf.side) for lf in free) if _slow_lead(f, c) else ""
     return f"{_lead_text(f)} {_speed(f)}" + (f" {lanes}" if lanes else "")
 
 
@@ -310,7 +310,7 @@ def _over_text(f: SceneFacts, c: RuleConfig) -> str:
 
 def _wait_text(f: SceneFacts, c: RuleConfig) -> str:
     side = "left" if f.command == "CHANGE_LANE_LEFT" else "right"
-    return f"The navigation asks me to change to the {side} lane. {lane_sentence(f.lane(side), f)} I wait for a gap."
+    return f"The navigation asks me to change to the {side} lane. {lane_sentence(f, side)} I wait for a gap."
 
 
 def _below_text(f: SceneFacts, c: RuleConfig) -> str:

@@ -108,7 +108,7 @@ def _corrected_reasoning(f: Frame, tid: str, action: str, rule_id: str) -> tuple
     if action in ("LCL", "LCR"):
         side = "left" if action == "LCL" else "right"
         if rule_id.startswith("evade"):
-            why, rule = f"In my way is {of.phrase()}. {speed} {lane_sentence(facts.lane(side), facts)}", "obstacle"
+            why, rule = f"In my way is {of.phrase()}. {speed} {lane_sentence(facts, side)}", "obstacle"
         else:
             why, rule = f"{of.phrase()[0].upper()}{of.phrase()[1:]}. {speed}", "safe_lane_change"
     elif action == "IDLE":
