@@ -245,6 +245,7 @@ def evaluate_llm(cfg: LLMEvalConfig) -> dict:
 
 
 def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir: Path):
+    from workbench.runtime.memory import MemoryBank
     from workbench.train.llm import load_trained
 
     if not cfg.model:
@@ -256,13 +257,14 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
     pred_rows = [{"id": r["id"], "setting": "", "prediction": a, "target": t, "exemplar_ids": r.get("exemplar_ids")}
                  for r, a, t in zip(rows, answers, targets, strict=True)]
     ablation = {}
-    bank = None  # loaded once, by the first setting that needs it
+    bank: MemoryBank | None = None  # loaded once, by the first setting that needs it
     for s in cfg.ablation:
         reason = _skip_reason(cfg, s, bank_dir)
         if reason:
             ablation[s] = {"skipped": reason}
             continue
-        bank = bank or _load_bank(bank_dir)
+        if bank is None:
+            bank = MemoryBank.load(bank_dir)
         msgs, ex_ids = ablation_prompts(cfg, rows, s, bank, bank_dir)
         got, _, _ = gen.answer_all([sft_data.render_prompt(tok, m) for m in msgs], cfg.batch_size)
         m = score(targets, [decision_of(g) for g in got])
@@ -277,12 +279,6 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
                               "p95": float(np.percentile(ms, 95)) if len(ms) else None, "n": len(ms), "batch_size": 1},
                "tokens_per_decision": float(np.mean(lengths)) if lengths else 0.0}
     return answers, ablation, results, pred_rows
-
-
-def _load_bank(bank_dir: Path) -> MemoryBank:
-    from workbench.runtime.memory import MemoryBank
-
-    return MemoryBank.load(bank_dir)
 
 
 def _vote_accuracy(ex_ids: list[list[str]], targets: list[str], bank: MemoryBank) -> float:
