@@ -39,6 +39,8 @@ data:
   train_split: train
   eval_split: ""
   max_length: 2048
+  balance: sqrt  # DC x2, LCL x3, LCR x4, STOP x4 on the mix collection (3,756 rows -> 5,415)
+  balance_max_repeat: 4
 optim:
   lr: 0.003
   adam_beta1: 0.9
@@ -48,7 +50,7 @@ optim:
   warmup_steps: 20
   global_batch_size: 8
   per_device_batch_size: 8
-  epochs: 2
+  epochs: 1.39  # passes over the repeated rows: the ~940 steps of 2 epochs over the rows as built
   max_grad_norm: 1.0
 train:
   bf16: false

@@ -43,6 +43,21 @@ def family_models(tmp_path_factory, sft) -> dict[str, Path]:
     return {f: save_family_tiny_lm(root / f, sft_texts(sft), f) for f in ("qwen1.5", "qwen2.5", "chatml")}
 
 
+@pytest.fixture(scope="module")
+def rare_stop_sft(tmp_path_factory, sft) -> Path:
+    """The tiny set with one STOP row, first, then the 36 others (12 each of AC, DC, IDLE, in turn)."""
+    from workbench.train.sft_data import decision_of, load_sft_rows
+
+    out = tmp_path_factory.mktemp("rare") / "sft"
+    out.mkdir()
+    rows = load_sft_rows(sft, "train")
+    stops = [r for r in rows if decision_of(r) == "STOP"]
+    keep = stops[:1] + [r for r in rows if decision_of(r) != "STOP"]
+    (out / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in keep))
+    (out / "val.jsonl").write_text((sft / "val.jsonl").read_text())
+    return out
+
+
 def _lora_cfg(recipe: str, model_dir: Path, sft: Path, out: Path, extra: list[str] = ()):
     return load_recipe_config(RECIPES / recipe, [f"model.path={model_dir}", f"data.dataset={sft}",
                                                  f"run.output_dir={out}", *ON_CPU, *extra])
@@ -95,11 +110,31 @@ def test_cpu_recipe_through_cli_loss_falls_and_run_folder(sft, tmp_path):
     assert json.loads((out / "model" / "workbench_model.json").read_text())["prompt_version"] == PROMPT_VERSION
 
 
-@pytest.mark.parametrize("sampling", ["random", "group_by_length"])
-def test_resume_continues_the_same_loss_curve(sampling, family_models, sft, tmp_path):
-    common = [f"model.path={family_models['qwen2.5']}", f"data.dataset={sft}", *ON_CPU, "optim.lr=0.01",
-              f"train.sampling={sampling}",
-              "optim.global_batch_size=4", "optim.per_device_batch_size=2", "optim.epochs=1", "data.max_examples=24",
+def test_balance_repeats_the_rare_decision_rows_in_the_trainer_dataset(family_models, rare_stop_sft, tmp_path):
+    from workbench.train.llm import build_trainer
+
+    _, cfg = _lora_cfg("fast_llm_qwen25_0p5b_lora.yaml", family_models["qwen2.5"], rare_stop_sft, tmp_path / "run",
+                       ["data.balance=sqrt"])
+    trainer, _, counts = build_trainer(cfg, Run.open(cfg))
+    assert counts["balance_repeats"] == {"AC": 1, "DC": 1, "IDLE": 1, "STOP": 3}  # round(sqrt(12 / 1))
+    assert counts["unique_train_examples"] == 37 and counts["train_examples"] == 39 == len(trainer.train_dataset)
+    tok = trainer.processing_class
+    stop_ids = tok("STOP", add_special_tokens=False)["input_ids"]
+    assert sum(ex["input_ids"][-len(stop_ids) - 1:-1] == stop_ids for ex in trainer.train_dataset) == 3
+    _, plain = _lora_cfg("fast_llm_qwen25_0p5b_lora.yaml", family_models["qwen2.5"], rare_stop_sft,
+                         tmp_path / "plain")
+    assert len(build_trainer(plain, Run.open(plain))[0].train_dataset) == 37
+
+
+@pytest.mark.parametrize("sampling", ["random", "group_by_length", "balanced"])
+def test_resume_continues_the_same_loss_curve(sampling, family_models, sft, rare_stop_sft, tmp_path):
+    data = rare_stop_sft if sampling == "balanced" else sft
+    common = [f"model.path={family_models['qwen2.5']}", f"data.dataset={data}", *ON_CPU, "optim.lr=0.01",
+              "train.sampling=random" if sampling == "balanced" else f"train.sampling={sampling}",
+              f"data.balance={'sqrt' if sampling == 'balanced' else 'none'}",
+              "optim.global_batch_size=4", "optim.per_device_batch_size=2", "optim.epochs=1",
+              # balanced: the STOP row x round(sqrt(7)) = 3 + 21 others, so also 24 examples, 6 steps
+              f"data.max_examples={22 if sampling == 'balanced' else 24}",
               "run.log_every_steps=1", "run.checkpoint_every_steps=2"]
     recipe = str(RECIPES / "fast_llm_qwen25_0p5b_lora.yaml")
     assert main(["train", recipe, *common, f"run.output_dir={tmp_path / 'full'}"]) == 0
@@ -111,6 +146,9 @@ def test_resume_continues_the_same_loss_curve(sampling, family_models, sft, tmp_
     resumed = [m["loss"] for m in read_metrics(part) if "loss" in m]
     assert len(full) == 6 and [m["step"] for m in read_metrics(part) if "loss" in m] == [1, 2, 3, 4, 5, 6]
     assert resumed == pytest.approx(full, abs=1e-5)
+    if sampling == "balanced":
+        summary = json.loads((part / "summary.json").read_text())
+        assert summary["balance_repeats"]["STOP"] == 3 and summary["train_examples"] == 24
     assert json.loads((part / "summary.json").read_text())["resumed_from"].endswith("checkpoint-3")
     assert full[0] != pytest.approx(full[-1], abs=1e-3)  # it trained (LoRA on a random base)
 

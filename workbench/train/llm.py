@@ -79,6 +79,10 @@ class DataConfig:
     eval_max_examples: int = 64
     max_length: int = 2048  # tokens of prompt + answer; longer examples are dropped (counted in summary.json)
     max_examples: int = 0  # first N training rows (0: all)
+    # sqrt: repeat each decision's rows round(sqrt(n_most / n)) times (at most balance_max_repeat), so the rare
+    # actions weigh more; an epoch is then one pass over the repeated rows (summary.json: balance_repeats)
+    balance: Literal["none", "sqrt"] = "none"
+    balance_max_repeat: int = 4
 
 
 @dataclass
@@ -161,8 +165,13 @@ def make_datasets(cfg: Config, tok: Any, rows: list[dict]) -> tuple[Any, Any, di
     train, lengths = sft_data.drop_overlong(sft_data.prompt_completion(rows, tok), tok, d.max_length)
     if not train:
         raise ConfigError(f"{d.dataset}: every training example is longer than data.max_length={d.max_length}")
-    counts = {"train_examples": len(train), "dropped_overlong": len(rows) - len(train),
-              "tokens_mean": round(sum(lengths) / len(lengths), 1), "tokens_max": max(lengths)}
+    counts: dict[str, Any] = {"train_examples": len(train), "dropped_overlong": len(rows) - len(train),
+                              "tokens_mean": round(sum(lengths) / len(lengths), 1), "tokens_max": max(lengths)}
+    if d.balance == "sqrt":
+        by_id = {str(r["id"]): r for r in rows}
+        decisions = [sft_data.decision_of(by_id[e["id"]]) for e in train]
+        train, counts["balance_repeats"] = sft_data.balance_repeats(train, decisions, d.balance_max_repeat)
+        counts["unique_train_examples"], counts["train_examples"] = counts["train_examples"], len(train)
     ev = None
     if d.eval_split:
         erows = sft_data.load_sft_rows(d.dataset, d.eval_split, d.eval_max_examples)

@@ -3,7 +3,7 @@ prompt/completion view the LLM recipe trains on.
 
 A row is ``{"id", "split", "prompt_version", "exemplar_ids", "messages": [system?, user, assistant]}``
 (see ``workbench/builders/memory/fewshot.py``). :func:`load_sft_rows` reads one split strictly (errors name
-file, line and field).
+file, line and field). :func:`balance_repeats` repeats the rarer decisions' rows (square-root class balancing).
 
 **Loss on the answer only, with any chat template.** :func:`prompt_completion` renders the prompt messages
 with the tokenizer's own chat template and ``add_generation_prompt=True`` — exactly the text the model sees
@@ -15,12 +15,15 @@ last assistant turn (Qwen1.5-Chat's does not: trained on its rendering, a model 
 
 from __future__ import annotations
 
+import math
 import os
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import iter_jsonl
+from workbench.runtime.prompts import parse_answer
 
 
 def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
@@ -122,3 +125,25 @@ def prompt_version(rows: list[dict]) -> str | None:
     if len(versions) > 1:
         raise ConfigError(f"SFT rows mix prompt versions {sorted(map(str, versions))}")
     return versions.pop()
+
+
+def decision_of(row: dict) -> str:
+    """The meta-action the row's answer decides (its ``## Decision``, parsed strictly)."""
+    parsed = parse_answer(answer(row), exact=True)
+    if parsed.decision is None:
+        raise ConfigError(f"SFT row {row.get('id')!r}: the answer has no parseable decision ({parsed.error}); "
+                          "data.balance needs one per row")
+    return parsed.decision
+
+
+def balance_repeats(items: list[Any], decisions: list[str], max_repeat: int) -> tuple[list[Any], dict[str, int]]:
+    """(items with each decision's items repeated, repeats per decision): a decision with n items is repeated
+    round(sqrt(n_most / n)) times, at most ``max_repeat`` — square-root class balancing, which lifts the rare
+    actions (LCR, STOP are ~3 % of driving) without repeating each of their rows ~16 times, as full balancing
+    would. Deterministic: copies follow their original, and the Trainer's sampler shuffles."""
+    if max_repeat < 1:
+        raise ConfigError(f"data.balance_max_repeat must be >= 1, got {max_repeat}")
+    counts = Counter(decisions)
+    most = max(counts.values())
+    repeats = {d: max(1, min(max_repeat, round(math.sqrt(most / n)))) for d, n in sorted(counts.items())}
+    return [x for x, d in zip(items, decisions, strict=True) for _ in range(repeats[d])], repeats
