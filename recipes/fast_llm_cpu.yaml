@@ -5,13 +5,16 @@
 # Data: the compact prompt layout (fast-v4, the builder's default) with the checklist reasoning, measured on
 # fewshot.k=0 data (~445 tokens per example with the answer; k=3 compact is ~1,000, 2.2x the tokens):
 #   build memory ... --fewshot fewshot.k=0 analytic.reasoning=checklist
-# Held-out decision accuracy on 160 mix episodes, seeds 0 / 1 / 2: 0.844 / 0.847 / 0.842 (mean 0.844; majority 0.546,
-# the D-facts classifier 0.971) with D stating the differences the rules compare (the same mean, spread 0.05, with
-# D only ending in the lead; 0.831 with the lead second: README); it misses rules whose verdict compares one of D's
+# Rare decisions repeated (data.balance=sqrt: DC x2, LCL x3, LCR x4, STOP x4), 1.39 epochs over them (~940 steps).
+# Held-out decision accuracy on 160 mix episodes, seeds 0 / 1 / 2: 0.845 / 0.874 / 0.869 (mean 0.863; majority 0.541,
+# the D-facts classifier 0.968); without balancing (data.balance=none optim.epochs=2) 0.844 / 0.847 / 0.842 on the
+# previous collection, with LCR recall 0.03-0.25 instead of 0.47-0.56. Closed loop the balanced model changes lanes
+# more (median seed: 0.70 success against 0.80 unbalanced; README). Misses rules whose verdict compares one of D's
 # numbers with a threshold (eval llm's per-rule diagnostics). Batch 4, 3 length-grouped epochs, 5 layers, the
 # quoted or the number-free (verdicts) reasoning did not do better.
-# Sized for ~10 minutes on this 2-core machine (run.threads=2, nothing else running: 9.8 min for 3,754
-# examples of 160 simulator episodes x 2 epochs); on a machine shared with other jobs use run.threads=1.
+# Sized for ~11 minutes on a 2-core machine (run.threads=2, nothing else running: 10.9 min for ~5,400 repeated rows
+# of 160 simulator episodes x 1.39 epochs; 17.8 min on a slower AMD EPYC Zen 2 VM, over the 15-minute budget);
+# on a machine shared with other jobs use run.threads=1.
 recipe: fast_llm
 run:
   output_dir: runs/fast_llm_cpu
