@@ -46,13 +46,14 @@ def family_models(tmp_path_factory, sft) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def rare_stop_sft(tmp_path_factory, sft) -> Path:
     """The tiny set with one STOP row, first, then the 36 others (12 each of AC, DC, IDLE, in turn)."""
-    from workbench.train.sft_data import decision_of, load_sft_rows
+    from workbench.train.sft_data import load_sft_rows, target_decisions
 
     out = tmp_path_factory.mktemp("rare") / "sft"
     out.mkdir()
     rows = load_sft_rows(sft, "train")
-    stops = [r for r in rows if decision_of(r) == "STOP"]
-    keep = stops[:1] + [r for r in rows if decision_of(r) != "STOP"]
+    decisions = target_decisions(rows, sft / "train.jsonl")
+    stops = [r for r, d in zip(rows, decisions, strict=True) if d == "STOP"]
+    keep = stops[:1] + [r for r, d in zip(rows, decisions, strict=True) if d != "STOP"]
     (out / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in keep))
     (out / "val.jsonl").write_text((sft / "val.jsonl").read_text())
     return out

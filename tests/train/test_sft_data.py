@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from workbench.errors import ConfigError
-from workbench.train.sft_data import balance_repeats, decision_of
+from workbench.errors import ConfigError, LogError
+from workbench.train.sft_data import balance_repeats, target_decisions
 
 
 def _row(i: int, decision: str) -> dict:
@@ -30,8 +30,8 @@ def test_rare_decisions_are_repeated_by_the_square_root_of_their_rarity_up_to_th
 
 
 def test_decision_is_read_from_the_answer_and_a_row_without_one_is_named():
-    assert decision_of(_row(0, "LCL")) == "LCL"
-    with pytest.raises(ConfigError, match="'r7'.*no parseable decision"):
-        decision_of(_row(7, "TURN"))
+    assert target_decisions([_row(0, "LCL"), _row(1, "STOP")], "train.jsonl") == ["LCL", "STOP"]
+    with pytest.raises(LogError, match="train.jsonl.*r7.*messages"):
+        target_decisions([_row(0, "LCL"), _row(7, "TURN")], "train.jsonl")
     with pytest.raises(ConfigError, match="balance_max_repeat"):
         balance_repeats([1], ["AC"], 0)

@@ -196,11 +196,7 @@ def evaluate_llm(cfg: LLMEvalConfig) -> dict:
     if 0 < cfg.max_examples < len(rows):  # rows are in episode order: the first N would be a few episodes
         step = len(rows) / cfg.max_examples
         rows = [rows[int(i * step)] for i in range(cfg.max_examples)]
-    targets = [decision_of(sft_data.answer(r)) for r in rows]
-    bad = [r["id"] for r, t in zip(rows, targets, strict=True) if t is None]
-    if bad:
-        raise LogError("target answer does not parse", file=str(sft_data.sft_file(data_dir, split)), record=bad[0],
-                       field="messages")
+    targets = sft_data.target_decisions(rows, sft_data.sft_file(data_dir, split))
     sft_root = sft_data.sft_file(data_dir, split).parent
     bank_dir = Path(cfg.bank) if cfg.bank else sft_root.parent
     out = Path(cfg.out)

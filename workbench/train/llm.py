@@ -169,7 +169,8 @@ def make_datasets(cfg: Config, tok: Any, rows: list[dict]) -> tuple[Any, Any, di
                               "tokens_mean": round(sum(lengths) / len(lengths), 1), "tokens_max": max(lengths)}
     if d.balance == "sqrt":
         by_id = {str(r["id"]): r for r in rows}
-        decisions = [sft_data.decision_of(by_id[e["id"]]) for e in train]
+        decisions = sft_data.target_decisions([by_id[e["id"]] for e in train],
+                                              sft_data.sft_file(d.dataset, d.train_split))
         train, counts["balance_repeats"] = sft_data.balance_repeats(train, decisions, d.balance_max_repeat)
         counts["unique_train_examples"], counts["train_examples"] = counts["train_examples"], len(train)
     ev = None

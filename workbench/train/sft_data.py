@@ -127,13 +127,15 @@ def prompt_version(rows: list[dict]) -> str | None:
     return versions.pop()
 
 
-def decision_of(row: dict) -> str:
-    """The meta-action the row's answer decides (its ``## Decision``, parsed strictly)."""
-    parsed = parse_answer(answer(row), exact=True)
-    if parsed.decision is None:
-        raise ConfigError(f"SFT row {row.get('id')!r}: the answer has no parseable decision ({parsed.error}); "
-                          "data.balance needs one per row")
-    return parsed.decision
+def target_decisions(rows: list[dict], path: str | os.PathLike) -> list[str]:
+    """Each row's decision (its answer's ``## Decision``, read with the shared parser) — the target that
+    ``eval llm`` scores and ``data.balance`` counts; a row whose answer does not parse is an error naming
+    ``path`` and the row."""
+    decisions = [parse_answer(answer(r)).decision for r in rows]
+    bad = [r["id"] for r, d in zip(rows, decisions, strict=True) if d is None]
+    if bad:
+        raise LogError("target answer does not parse", file=str(path), record=str(bad[0]), field="messages")
+    return decisions  # type: ignore[return-value]
 
 
 def balance_repeats(items: list[Any], decisions: list[str], max_repeat: int) -> tuple[list[Any], dict[str, int]]:
