@@ -6,6 +6,10 @@
 # state alone 0.616, ego + previous velocities 0.777). Inference needs the previous frame and ego state
 # (train.data.temporal_inputs; an episode's first frame uses itself as its previous one).
 # Training positives at |Δsteer| < 0.08 (the eval keeps 0.04): ACT balanced P@1 0.285 vs 0.278 at 0.04.
+# The encoder kept is the epoch best on 15 % of the training episodes held out of training (data.holdout_episodes,
+# data.select_by=mean of ACT balanced and ACC P@1), never on the eval's queries: on 160 mix episodes (seed 41),
+# seeds 0 / 1 / 2, held-out ACC P@1 0.821 / 0.808 / 0.825 and ACT balanced 0.328 / 0.340 / 0.318, against
+# 0.800 / 0.814 / 0.807 and 0.319 / 0.319 / 0.289 for the last of 8 epochs on all training episodes.
 recipe: scene_encoder
 run:
   output_dir: runs/scene_encoder_cpu_temporal
@@ -15,8 +19,10 @@ run:
 data:
   dataset: ""
   weighted_sampling: true
-  val_max_queries: 300
+  val_max_queries: 600
   val_max_bank: 1500
+  holdout_episodes: 0.15
+  select_by: mean
 model:
   backbone: vit_small
   image_size_px: 112

@@ -159,3 +159,59 @@ def test_two_frame_recipe_trains_and_evaluates(tiny_set, tmp_path):
                                                encoders=[str(tmp_path / "two")], out=str(tmp_path / "ev"),
                                                baselines=["ego", "ego_prev", "untrained"], tsne=False))
     assert {"ego", "ego_prev", "untrained", "two"} <= set(r["methods"])
+
+
+def test_holdout_mask_holds_whole_episodes_out_in_a_fixed_order():
+    from workbench.errors import ConfigError
+
+    groups = [f"sim/ep{i // 5}" for i in range(50)]  # 10 episodes x 5 rows
+    mask = D.holdout_mask(groups, 0.2)
+    held = {g for g, h in zip(groups, mask) if h}
+    assert len(held) == 2 and mask.sum() == 10
+    assert all(mask[i] == (groups[i] in held) for i in range(50))
+    assert (D.holdout_mask(groups[::-1], 0.2)[::-1] == mask).all()  # not a function of the row order
+    assert D.holdout_mask(groups, 0.01).sum() == 5  # at least one episode ...
+    assert D.holdout_mask(groups, 0.99).sum() == 45  # ... and one kept
+    with pytest.raises(ConfigError, match="episode"):
+        D.holdout_mask(["sim/ep0"] * 3, 0.5)
+
+
+def _selecting(tmp, data, name, **over):
+    return _recipe(tmp, data, name, optim__epochs=4, data__holdout_episodes=0.5, data__select_by="acc",
+                   data__val_max_queries=100, **over)
+
+
+def test_select_by_makes_the_best_holdout_epoch_the_runs_encoder(tiny_set, tmp_path):
+    from safetensors.torch import load_file
+
+    from workbench.errors import ConfigError
+
+    summary = train(_selecting(tmp_path, tiny_set, "sel"))
+    run = tmp_path / "sel"
+    # 2 of the 4 training episodes are held out: 24 rows, 2 batches of 16 per epoch (3 with all 48 rows)
+    assert summary["holdout_episodes"] == 2 and summary["steps"] == 4 * 2
+    checks = [m for m in read_metrics(run) if "val_p_at_1_acc" in m]
+    assert [m["epoch"] for m in checks] == [1, 2, 3, 4]
+    scores = [m["val_p_at_1_acc"] for m in checks]
+    assert summary["selected_epoch"] == int(np.argmax(scores)) + 1
+    assert summary["selected_score"] == pytest.approx(max(scores))
+    final, best, last = (load_file(str(p / "encoder.safetensors")) for p in (run, run / "best", run / "last"))
+    assert all(torch.equal(final[k], best[k]) for k in final)
+    if summary["selected_epoch"] != 4:
+        assert any(not torch.equal(final[k], last[k]) for k in final)
+    with pytest.raises(ConfigError, match="holdout_episodes"):  # selecting on val_split would tune on the test
+        train(_recipe(tmp_path, tiny_set, "bad", data__select_by="acc", data__val_max_queries=100))
+
+
+def test_select_by_survives_a_resume(tiny_set, tmp_path):
+    from safetensors.torch import load_file
+
+    full = train(_selecting(tmp_path, tiny_set, "full"))
+    part = _selecting(tmp_path, tiny_set, "part")
+    part["run"]["max_steps"] = 5  # stops in epoch 3, after two checks
+    train(part)
+    part["run"]["max_steps"] = 0
+    resumed = train(part)
+    assert (resumed["selected_epoch"], resumed["selected_score"]) == (full["selected_epoch"], full["selected_score"])
+    wa, wb = (load_file(str(tmp_path / n / "encoder.safetensors")) for n in ("full", "part"))
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -210,6 +211,17 @@ def augment(images: torch.Tensor, ego: torch.Tensor, steer: torch.Tensor, size: 
         ego = torch.where(flip[:, None], mirror_ego(ego), ego)
         steer = torch.where(flip, -steer, steer)
     return x.reshape(b, v, c, size, size), ego, steer
+
+
+def holdout_mask(groups: list[str], fraction: float) -> np.ndarray:
+    """Bool [N]: rows whose episode is held out of training, the round(fraction x episodes) episodes that come
+    first in CRC32 order of their names (the same on every seed, machine and row order); at least one episode
+    is held out and one kept."""
+    names = sorted(set(groups), key=lambda g: (zlib.crc32(g.encode()), g))
+    if len(names) < 2:
+        raise ConfigError(f"data.holdout_episodes: the training split has {len(names)} episode(s); need >= 2")
+    held = set(names[:min(max(1, round(fraction * len(names))), len(names) - 1)])
+    return np.array([g in held for g in groups], dtype=bool)
 
 
 def epoch_order(n: int, weights: np.ndarray | None, seed: int, epoch: int) -> torch.Tensor:

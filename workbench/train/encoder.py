@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +41,26 @@ class DataConfig:
     val_max_queries: int = 300  # per-epoch P@1 check (0: off): queries from val, bank from train
     val_max_bank: int = 1500
     cache_patch_features: bool = True  # with model.freeze_backbone: backbone features computed once (RUN/cache/)
+    # A fraction of the training split's episodes kept out of training (0: none). They replace val_split as
+    # the per-epoch check's queries, so that select_by can pick an epoch without seeing the test queries.
+    holdout_episodes: float = 0.0
+    # "": keep the last epoch. acc | act | act_balanced | mean (of act_balanced and acc): RUN/encoder.safetensors
+    # is the epoch best on the hold-out by that P@1 (the last epoch goes to RUN/last/)
+    select_by: str = ""
+
+    def validate(self) -> None:
+        if not 0.0 <= self.holdout_episodes < 1.0:
+            raise ConfigError(f"data.holdout_episodes {self.holdout_episodes} must be in [0, 1)")
+        if self.select_by not in SELECT_BY:
+            raise ConfigError(f"data.select_by {self.select_by!r} is not one of {sorted(SELECT_BY)}")
+        if self.select_by and (self.holdout_episodes <= 0 or self.val_max_queries <= 0):
+            raise ConfigError("data.select_by needs data.holdout_episodes > 0 and data.val_max_queries > 0: "
+                              "picking an epoch on val_split would tune on the test queries")
+
+
+#: data.select_by -> the per-epoch metric it maximises ("" keeps the last epoch)
+SELECT_BY = {"": None, "acc": ("val_p_at_1_acc",), "act": ("val_p_at_1_act",),
+             "act_balanced": ("val_p_at_1_act_balanced",), "mean": ("val_p_at_1_act_balanced", "val_p_at_1_acc")}
 
 
 @dataclass
@@ -186,15 +207,16 @@ def _setup(cfg: Config, run: Run, n_rows: int):
     return moco, model, opt, sched, gen, total
 
 
-def _validate(moco: MoCo, val, cfg: Config, run: Run, step: int, epoch: int) -> None:
-    """Per-epoch P@1 of val queries against a sample of the train bank. Only a progress signal: the eval's
-    queries are the same split, so picking epochs by it would tune on the test queries."""
+def _validate(moco: MoCo, val, cfg: Config, run: Run, step: int, epoch: int) -> dict[str, float]:
+    """Per-epoch P@1 of val (or hold-out) queries against a sample of the train bank. On val_split it is only
+    a progress signal: the eval's queries are the same split, so picking epochs by it would tune on them."""
     (vr, vi, vp, vidx), (br, bi, bp, bidx) = val
     qt = embed_images(moco.encoder_q, vi, vr.ego, device=run.device, prev=vp, index=vidx)
     bt = embed_images(moco.encoder_q, bi, br.ego, device=run.device, prev=bp, index=bidx)
     m = quick_p_at_1(qt, vr.subset(vidx), bt, br.subset(bidx), cfg.moco.sigma_act)
     run.log(step, m, epoch=epoch)
     log.info("epoch %d: %s", epoch, {k: round(v, 3) for k, v in m.items()})
+    return m
 
 
 def train(cfg: Config, run: Run) -> dict:
@@ -206,18 +228,27 @@ def train(cfg: Config, run: Run) -> dict:
     s0 = D.stored_size(cfg.model.image_size_px, cfg.augment.crop_margin)
     images = D.decode_images(rows, s0, progress=run.is_main and run.run_cfg.progress)
     prev = rows.prev_index if cfg.model.frames > 1 else None
+    held = (D.holdout_mask(rows.groups, cfg.data.holdout_episodes) if cfg.data.holdout_episodes > 0
+            else np.zeros(len(rows), dtype=bool))
+    train_idx = np.flatnonzero(~held)  # the rows training draws from (all of them without a hold-out)
     val = None
-    if cfg.data.val_split and cfg.data.val_max_queries > 0:
-        vrows = D.load_contrastive_split(ds_dir, cfg.data.val_split)
-        val = ((vrows, D.decode_images(vrows, s0), vrows.prev_index if prev is not None else None,
-                _subsample(len(vrows), cfg.data.val_max_queries, cfg.run.seed)),
-               (rows, images, prev, _subsample(len(rows), cfg.data.val_max_bank, cfg.run.seed + 1)))
-    moco, model, opt, sched, gen, total = _setup(cfg, run, len(rows))
+    if cfg.data.val_max_queries > 0 and (held.any() or cfg.data.val_split):
+        bank = (rows, images, prev, train_idx[_subsample(len(train_idx), cfg.data.val_max_bank, cfg.run.seed + 1)])
+        if held.any():
+            hold_idx = np.flatnonzero(held)
+            val = ((rows, images, prev, hold_idx[_subsample(len(hold_idx), cfg.data.val_max_queries, cfg.run.seed)]),
+                   bank)
+        else:
+            vrows = D.load_contrastive_split(ds_dir, cfg.data.val_split)
+            val = ((vrows, D.decode_images(vrows, s0), vrows.prev_index if prev is not None else None,
+                    _subsample(len(vrows), cfg.data.val_max_queries, cfg.run.seed)), bank)
+    moco, model, opt, sched, gen, total = _setup(cfg, run, len(train_idx))
     cached = None
     if cfg.model.freeze_backbone and cfg.data.cache_patch_features:
         cached = patch_cache(moco.encoder_q, images, run.dir / "cache" / f"patches-{cfg.data.train_split}.npy",
                              run.device, prev=prev)
     step, epoch, start_batch = 0, 0, 0
+    best: dict = {"epoch": None, "score": -math.inf}  # data.select_by's best epoch so far
     state = run.load_checkpoint()
     if state is not None:
         moco.load_state_dict(state["moco"])
@@ -225,18 +256,20 @@ def train(cfg: Config, run: Run) -> dict:
         sched.load_state_dict(state["scheduler"])
         gen.set_state(state["augment_rng"])
         step, epoch, start_batch = state["step"], state["epoch"], state["batch_in_epoch"]
+        best = state.get("best", best)
 
     def checkpoint(ep: int, b: int) -> None:
         run.save_checkpoint({"moco": moco.state_dict(), "optimizer": opt.state_dict(),
                              "scheduler": sched.state_dict(), "augment_rng": gen.get_state(),
-                             "epoch": ep, "batch_in_epoch": b, "model_config": cfg.model}, step)
+                             "epoch": ep, "batch_in_epoch": b, "model_config": cfg.model, "best": best}, step)
 
     bar, last, stop = run.progress(total, initial=step), {}, False
     moco.train()
     weights = rows.weight if cfg.data.weighted_sampling else None
     while epoch < cfg.optim.epochs and not stop:
-        batches = D.rank_batches(D.epoch_order(len(rows), weights, cfg.run.seed, epoch), cfg.optim.batch_size,
-                                 run.rank, run.world_size)
+        order = torch.as_tensor(train_idx)[D.epoch_order(len(train_idx), None if weights is None else
+                                                         weights[train_idx], cfg.run.seed, epoch)]
+        batches = D.rank_batches(order, cfg.optim.batch_size, run.rank, run.world_size)
         for b in range(start_batch, len(batches)):
             last = _step(model, moco, opt, sched, cfg, (rows, images, prev), cached, batches[b].numpy(), gen,
                          run.device)
@@ -253,14 +286,34 @@ def train(cfg: Config, run: Run) -> dict:
         if stop:
             break
         epoch, start_batch = epoch + 1, 0
-        checkpoint(epoch, 0)
         if val is not None and run.is_main:
-            _validate(moco, val, cfg, run, step, epoch)
+            metrics = _validate(moco, val, cfg, run, step, epoch)
+            if cfg.data.select_by and (score := _selection_score(metrics, cfg.data.select_by)) > best["score"]:
+                best = {"epoch": epoch, "score": score}
+                save_encoder(moco.encoder_q, run.dir / "best")
+        checkpoint(epoch, 0)  # after the check, so a resumed run knows the best epoch so far
     bar.close()
-    out = save_encoder(moco.encoder_q, run.dir) if run.is_main and not stop else {}
+    out = {}
+    if run.is_main and not stop:
+        if cfg.data.select_by:
+            out = {**save_encoder(moco.encoder_q, run.dir / "last"), "selected_epoch": best["epoch"],
+                   "selected_score": best["score"], "select_by": cfg.data.select_by}
+            from workbench.fileio import atomic_path
+
+            for name in ("encoder.safetensors", "encoder.yaml"):  # the selected epoch is the run's encoder
+                with atomic_path(run.dir / name) as tmp:
+                    shutil.copyfile(run.dir / "best" / name, tmp)
+            out["encoder"] = str(run.dir / "encoder.safetensors")
+        else:
+            out = save_encoder(moco.encoder_q, run.dir)
     if run.world_size > 1:
         torch.distributed.barrier()
-    return {"steps": step, "epochs": epoch, "last": last, "run_dir": str(run.dir), **out}
+    return {"steps": step, "epochs": epoch, "last": last, "run_dir": str(run.dir),
+            "holdout_episodes": len(set(np.asarray(rows.groups)[held])), **out}
+
+
+def _selection_score(metrics: dict[str, float], select_by: str) -> float:
+    return float(np.mean([metrics[k] for k in SELECT_BY[select_by]]))
 
 
 def _step(model, moco, opt, sched, cfg: Config, data, cached, idx, gen, device) -> dict[str, float]:
