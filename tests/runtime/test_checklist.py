@@ -96,3 +96,35 @@ def test_the_keep_right_check_states_the_time_gap_it_weighs(style):
         check = r.split("Right lane: ")[1]
         assert check.startswith(verdict) and f"({gap_s:.1f} s away)" in check.split(" Rule: ")[0]
         assert f"at 20.0 m/s, 5.0 m/s above the speed limit ({gap_s:.1f} s away)" in describe_facts(facts, random.Random(0))
+
+
+@pytest.mark.parametrize("style", ["checklist", "quoted", "verdicts"])
+def test_the_lead_check_says_why_a_slow_lead_is_not_overtaken(style):
+    from workbench.runtime.checklist import OVERTAKE_RIGHT_PAST_LEFT
+
+    # A lead slow enough to overtake (14 m/s against the 25 m/s limit, 2.8 s away, no headway rule), the left lane
+    # free but its car ahead slower than the lead and nearer (35 m against 40 m bumper to bumper): the rule keeps
+    # the lane, and R says why.
+    lead = car("a", 45.0, vx=14.0, lane="ego_lane")
+    left_car = car("l", 40.0, y=3.5, vx=13.5, lane="left_lane")
+    facts = facts_from_frame(frame(16.0, [lead, left_car], left=True, right=False))
+    d = decide(facts, reasoning=style)
+    assert (d.action, d.rule_id) == ("IDLE", "keep")
+    check = d.reasoning.split("Lead: ")[1].split(" Rule: ")[0]
+    assert check.startswith("safe, slower than my target, but no free lane is better")
+    description = describe_facts(facts, random.Random(0))
+    if style == "checklist":
+        assert "; a car 35 m ahead in the left lane, 0.5 m/s slower than the lead)." in check
+    if style == "quoted":  # D's own phrase for that car
+        phrase = check.split("; ")[-1].split(". ")[0]
+        assert phrase.startswith("a car 35 m ahead in the left lane at 13.5 m/s") and phrase in description
+    ego_line = f"The speed limit is 25.0 m/s ({limit_margin_text(16.0, 25.0)})."  # prompts.ego_text's words
+    assert _numbers(d.reasoning) <= _numbers(f"{description} {ego_line}")
+    # With a free right lane and nothing ahead there, the rule overtakes on the right and says why not left.
+    d = decide(facts_from_frame(frame(16.0, [lead, left_car], left=True, right=True)), reasoning=style)
+    assert (d.action, d.rule_id) == ("LCR", "overtake_right")
+    assert d.reasoning.split("Lead: ")[1].startswith(OVERTAKE_RIGHT_PAST_LEFT)
+    # A better left lane (its car 1 m/s or more faster than the lead): overtake there, no lane passed over.
+    faster = car("l", 40.0, y=3.5, vx=15.5, lane="left_lane")
+    d = decide(facts_from_frame(frame(16.0, [lead, faster], left=True, right=True)), reasoning=style)
+    assert d.rule_id == "overtake_left" and "no better" not in d.reasoning.split(" Rule: ")[0]

@@ -34,6 +34,7 @@ from __future__ import annotations
 from workbench.runtime.facts import LaneFacts, SceneFacts, fmt_m, fmt_mps, fmt_mps2, fmt_s, time_gap_s
 from workbench.runtime.facts_text import (
     control_name,
+    difference_text,
     lane_ahead_phrase,
     lead_sentence,
     lead_times,
@@ -71,6 +72,9 @@ VERDICTS = {
     "over_limit": "over the limit", "keep_right": "I keep right", "route_wait": "I wait for a gap",
     "below_limit": "the way is clear, I speed up",
 }
+
+#: overtake_right's verdict when the left lane is free but no better (the rule prefers the left)
+OVERTAKE_RIGHT_PAST_LEFT = "slower than my target, the left lane is no better, I overtake on the right"
 
 
 def _lane_word(lf: LaneFacts) -> str:
@@ -152,10 +156,15 @@ def _quoted_text(topic: str, f: SceneFacts) -> str:
     return _facts_text(topic, f)  # route, keep_right, route_wait, below: no numbers
 
 
-def _quiet_verdict(topic: str, f: SceneFacts, holds: dict[str, bool]) -> str:
+def _quiet_verdict(topic: str, f: SceneFacts, holds: dict) -> str:
     """The verdict of a check that does not decide."""
     if topic == "lead":
-        return "none ahead in the ego lane" if f.lead is None else ("far enough" if holds["clear"] else "safe")
+        if f.lead is None:
+            return "none ahead in the ego lane"
+        verdict = "far enough" if holds["clear"] else "safe"
+        if holds.get("slow_lead") and holds.get("no_better"):  # why a slow lead is not overtaken
+            verdict += ", slower than my target, but no free lane is better"
+        return verdict
     if topic == "speed":
         if f.speed_limit_mps is None:
             return "no limit known"
@@ -164,11 +173,21 @@ def _quiet_verdict(topic: str, f: SceneFacts, holds: dict[str, bool]) -> str:
             "route": "not yet", "keep_right": "I stay"}.get(topic, "")
 
 
-def checklist_text(f: SceneFacts, rule_id: str, holds: dict[str, bool], style: str = "checklist") -> str:
+def _no_better_text(f: SceneFacts, sides: list[str], style: str) -> str:
+    """The free lanes that are no better than the ego lane for overtaking, by their vehicle ahead against the
+    lead: ``a car 27 m ahead in the left lane, 0.7 m/s slower than the lead`` (``quoted``: D's whole phrase)."""
+    words = ("faster than", "slower than", "as fast as")
+    return "; ".join(lane_ahead_phrase(f, side) if style == "quoted" else
+                     f"{a.phrase()}, {difference_text(a.speed_mps, f.lead.speed_mps, 'the lead', words)}"
+                     for side in sides if (a := f.lane(side).ahead) is not None)
+
+
+def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "checklist") -> str:
     """R without the quoted rule and the decision: the checks up to (and with) the one of ``rule_id``.
 
     ``holds``: ``{"clear": the way ahead is clear for speeding up, "below": below the limit less the
-    tolerance}`` (the table's predicates, passed in so the checklist never re-implements them). ``style``:
+    tolerance, "slow_lead": the lead is slow enough to overtake, "no_better": the free lanes that are no better
+    for it}`` (the table's predicates, passed in so the checklist never re-implements them). ``style``:
     ``checklist`` (each verdict with D's numbers), ``quoted`` (each check cites D's own phrases: ``Lead: safe: a
     car 51 m ahead in the ego lane, at 23.8 m/s, ...``) or ``verdicts`` (the verdicts alone: ``Lead: safe.
     Speed: over the limit.``)."""
@@ -180,13 +199,20 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict[str, bool], style: s
         verdict = VERDICTS[rule_id] if deciding else _quiet_verdict(topic, f, holds)
         if not verdict:
             continue  # a check with nothing to say (below the limit is stated by the speed check)
+        # the lanes a slow lead is not overtaken through, and why (the rule's "better"), so that R explains S
+        passed_over = [] if topic != "lead" or f.lead is None else (
+            [s for s in holds.get("no_better", []) if s == "left"] if rule_id == "overtake_right"
+            else [] if deciding else holds.get("no_better", []) if holds.get("slow_lead") else [])
+        if rule_id == "overtake_right" and passed_over:
+            verdict = OVERTAKE_RIGHT_PAST_LEFT
+        lanes = _no_better_text(f, passed_over, style)
         if style == "verdicts":
             lines.append(f"{LABELS[topic]}: {verdict}.")
         elif style == "quoted":  # D's phrases hold parentheses of their own
-            text = _quoted_text(topic, f)
+            text = "; ".join(t for t in (_quoted_text(topic, f), lanes) if t)
             lines.append(f"{LABELS[topic]}: {verdict}" + (f": {text}." if text else "."))
         else:
-            text = _facts_text(topic, f)
+            text = "; ".join(t for t in (_facts_text(topic, f), lanes) if t)
             lines.append(f"{LABELS[topic]}: {verdict}" + (f" ({text})." if text else "."))
         if deciding:
             break

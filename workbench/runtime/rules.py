@@ -189,6 +189,13 @@ def _better(lf: LaneFacts, f: SceneFacts) -> bool:
     return a is None or a.speed_mps >= f.lead.speed_mps + 1.0 or a.gap_m >= f.lead.gap_m + 10.0
 
 
+def _no_better(f: SceneFacts) -> list[str]:
+    """The free lanes that are not better than the ego lane (no lead: none)."""
+    if f.lead is None:
+        return []
+    return [side for side in ("left", "right") if f.lane(side).free and not _better(f.lane(side), f)]
+
+
 def _overtake(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
     def when(f: SceneFacts, c: RuleConfig) -> bool:
         if not _slow_lead(f, c) or not f.lane(side).free or not _better(f.lane(side), f):
@@ -379,7 +386,8 @@ def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "c
     for rule in TABLE:
         if rule.when(facts, cfg):
             if reasoning != "cited":  # a checklist style
-                holds = {"clear": _clear(facts, cfg), "below": _under_limit(facts, cfg)}
+                holds = {"clear": _clear(facts, cfg), "below": _under_limit(facts, cfg),
+                         "slow_lead": _slow_lead(facts, cfg), "no_better": _no_better(facts)}
                 why = checklist_text(facts, rule.rule_id, holds, style=reasoning)
             else:
                 why = " ".join(rule.why(facts, cfg).split())
