@@ -75,6 +75,8 @@ VERDICTS = {
 
 #: overtake_right's verdict when the left lane is free but no better (the rule prefers the left)
 OVERTAKE_RIGHT_PAST_LEFT = "slower than my target, the left lane is no better, I overtake on the right"
+#: added to a quiet lead verdict when the lead is slow enough to overtake but no free lane is better
+NOT_OVERTAKEN = "slower than my target, but no free lane is better"
 
 
 def _lane_word(lf: LaneFacts) -> str:
@@ -159,18 +161,23 @@ def _quoted_text(topic: str, f: SceneFacts) -> str:
 def _quiet_verdict(topic: str, f: SceneFacts, holds: dict) -> str:
     """The verdict of a check that does not decide."""
     if topic == "lead":
-        if f.lead is None:
-            return "none ahead in the ego lane"
-        verdict = "far enough" if holds["clear"] else "safe"
-        if holds.get("slow_lead") and holds.get("no_better"):  # why a slow lead is not overtaken
-            verdict += ", slower than my target, but no free lane is better"
-        return verdict
+        return "none ahead in the ego lane" if f.lead is None else ("far enough" if holds["clear"] else "safe")
     if topic == "speed":
         if f.speed_limit_mps is None:
             return "no limit known"
         return "below the limit" if holds["below"] else "near the limit"
     return {"light": "it does not hold me", "obstacle": "it does not hold me", "conflict": "no conflict yet",
             "route": "not yet", "keep_right": "I stay"}.get(topic, "")
+
+
+def _passed_over(topic: str, f: SceneFacts, rule_id: str, deciding: bool, holds: dict) -> list[str]:
+    """The free lanes a slow lead is not overtaken through because they are no better: on the lead check when
+    it does not decide, or the left lane when overtake_right decides."""
+    if topic != "lead" or f.lead is None or not holds.get("slow_lead"):
+        return []
+    if rule_id == "overtake_right":
+        return [side for side in holds["no_better"] if side == "left"]
+    return [] if deciding else list(holds["no_better"])
 
 
 def _no_better_text(f: SceneFacts, sides: list[str], style: str) -> str:
@@ -199,12 +206,9 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
         verdict = VERDICTS[rule_id] if deciding else _quiet_verdict(topic, f, holds)
         if not verdict:
             continue  # a check with nothing to say (below the limit is stated by the speed check)
-        # the lanes a slow lead is not overtaken through, and why (the rule's "better"), so that R explains S
-        passed_over = [] if topic != "lead" or f.lead is None else (
-            [s for s in holds.get("no_better", []) if s == "left"] if rule_id == "overtake_right"
-            else [] if deciding else holds.get("no_better", []) if holds.get("slow_lead") else [])
-        if rule_id == "overtake_right" and passed_over:
-            verdict = OVERTAKE_RIGHT_PAST_LEFT
+        passed_over = _passed_over(topic, f, rule_id, deciding, holds)
+        if passed_over:  # say why a slow lead is not overtaken there (the rule's "better"), so that R explains S
+            verdict = OVERTAKE_RIGHT_PAST_LEFT if deciding else f"{verdict}, {NOT_OVERTAKEN}"
         lanes = _no_better_text(f, passed_over, style)
         if style == "verdicts":
             lines.append(f"{LABELS[topic]}: {verdict}.")

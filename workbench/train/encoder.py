@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -298,11 +297,10 @@ def train(cfg: Config, run: Run) -> dict:
         if cfg.data.select_by:
             out = {**save_encoder(moco.encoder_q, run.dir / "last"), "selected_epoch": best["epoch"],
                    "selected_score": best["score"], "select_by": cfg.data.select_by}
-            from workbench.fileio import atomic_path
+            from workbench.fileio import write_bytes_atomic
 
             for name in ("encoder.safetensors", "encoder.yaml"):  # the selected epoch is the run's encoder
-                with atomic_path(run.dir / name) as tmp:
-                    shutil.copyfile(run.dir / "best" / name, tmp)
+                write_bytes_atomic(run.dir / name, (run.dir / "best" / name).read_bytes())
             out["encoder"] = str(run.dir / "encoder.safetensors")
         else:
             out = save_encoder(moco.encoder_q, run.dir)
