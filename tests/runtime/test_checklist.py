@@ -128,3 +128,12 @@ def test_the_lead_check_says_why_a_slow_lead_is_not_overtaken(style):
     faster = car("l", 40.0, y=3.5, vx=15.5, lane="left_lane")
     d = decide(facts_from_frame(frame(16.0, [lead, faster], left=True, right=True)), reasoning=style)
     assert d.rule_id == "overtake_left" and "no better" not in d.reasoning.split(" Rule: ")[0]
+    # Too close to that slow lead (25 m at 16 m/s) with the no-better left lane free: headway slows down, and R
+    # says why it does not overtake.
+    close = car("a", 30.0, vx=14.0, lane="ego_lane")
+    slow_left = car("l", 37.0, y=3.5, vx=13.5, lane="left_lane")  # 7 m beyond the lead: no better
+    d = decide(facts_from_frame(frame(16.0, [close, slow_left], left=True, right=False)), reasoning=style)
+    assert (d.action, d.rule_id) == ("DC", "headway")
+    assert d.reasoning.split("Lead: ")[1].startswith("too close, slower than my target, but no free lane is better")
+    if style != "verdicts":
+        assert "left lane" in d.reasoning.split("Lead: ")[1].split(" Rule: ")[0]

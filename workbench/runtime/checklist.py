@@ -172,12 +172,13 @@ def _quiet_verdict(topic: str, f: SceneFacts, holds: dict) -> str:
 
 def _passed_over(topic: str, f: SceneFacts, rule_id: str, deciding: bool, holds: dict) -> list[str]:
     """The free lanes a slow lead is not overtaken through because they are no better: on the lead check when
-    it does not decide, or the left lane when overtake_right decides."""
+    it does not decide or when headway does (too close and not overtaken: the ego slows down instead), or the
+    left lane when overtake_right decides."""
     if topic != "lead" or f.lead is None or not holds.get("slow_lead"):
         return []
     if rule_id == "overtake_right":
         return [side for side in holds["no_better"] if side == "left"]
-    return [] if deciding else list(holds["no_better"])
+    return list(holds["no_better"]) if not deciding or rule_id == "headway" else []
 
 
 def _no_better_text(f: SceneFacts, sides: list[str], style: str) -> str:
@@ -208,7 +209,7 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
             continue  # a check with nothing to say (below the limit is stated by the speed check)
         passed_over = _passed_over(topic, f, rule_id, deciding, holds)
         if passed_over:  # say why a slow lead is not overtaken there (the rule's "better"), so that R explains S
-            verdict = OVERTAKE_RIGHT_PAST_LEFT if deciding else f"{verdict}, {NOT_OVERTAKEN}"
+            verdict = OVERTAKE_RIGHT_PAST_LEFT if rule_id == "overtake_right" else f"{verdict}, {NOT_OVERTAKEN}"
         lanes = _no_better_text(f, passed_over, style)
         if style == "verdicts":
             lines.append(f"{LABELS[topic]}: {verdict}.")

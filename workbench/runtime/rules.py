@@ -306,8 +306,8 @@ def _keep_right_text(f: SceneFacts, c: RuleConfig) -> str:
 
 
 def _headway_text(f: SceneFacts, c: RuleConfig) -> str:
-    free = [lf for lf in (f.left, f.right) if not lf.free]
-    lanes = " ".join(lane_sentence(f, lf.side) for lf in free) if _slow_lead(f, c) else ""
+    # a slow lead this close is not overtaken because no lane is free and better: D's lane sentences say why
+    lanes = " ".join(lane_sentence(f, side) for side in ("left", "right")) if _slow_lead(f, c) else ""
     return f"{_lead_text(f)} {_speed(f)}" + (f" {lanes}" if lanes else "")
 
 
