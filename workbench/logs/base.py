@@ -9,6 +9,7 @@ overrides on the command line) are loaded into it strictly.
 from __future__ import annotations
 
 import dataclasses
+import json
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -128,6 +129,18 @@ def open_reader(source: str, input_path: str | Path, cameras: list[str] | None =
     return get_reader_class(source)(input_path, cameras=cameras, options=options)
 
 
+def read_json_list(path: Path, what: str) -> list:
+    """The JSON list in ``path``; LogError naming the file when it cannot be read or is not a list. ``what``
+    names the content in the messages (``cannot read table: ...``, ``a table must be a JSON list, got dict``)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise LogError(f"cannot read {what}: {e}", file=str(path)) from None
+    if not isinstance(data, list):
+        raise LogError(f"a {what} must be a JSON list, got {type(data).__name__}", file=str(path))
+    return data
+
+
 def detect_source(path: str | Path) -> str:
     """Guess the source type of a path; raises LogError naming the path when nothing matches."""
     _load_builtin_readers()
@@ -140,8 +153,6 @@ def detect_source(path: str | Path) -> str:
         if cls is not None and cls.detect(path):
             return name
     if path.is_file() and path.suffix.lower() == ".json":
-        import json
-
         try:
             json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:

@@ -12,7 +12,6 @@ whose nearest message is more than ``max_gap_s`` (default 0.5 s) away gets no va
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from workbench.errors import LogError
+from workbench.logs.base import read_json_list
 from workbench.logs.schema import Controls
 
 #: Scenes without CAN bus data, from nuscenes-devkit ``python-sdk/nuscenes/can_bus/can_bus_api.py``
@@ -77,12 +77,7 @@ def load_vehicle_monitor(path: str | Path) -> VehicleMonitor:
     Raises LogError naming the file, the message index and the field for missing / non-numeric / out-of-range
     values. Messages out of time order are sorted (a warning is recorded); duplicate ``utime`` keep the first."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise LogError(f"cannot read CAN JSON: {e}", file=str(path)) from None
-    if not isinstance(data, list):
-        raise LogError(f"expected a list of messages, got {type(data).__name__}", file=str(path))
+    data = read_json_list(path, "CAN message file")
     if not data:
         raise LogError("no vehicle_monitor messages", file=str(path))
     cols: dict[str, list[float]] = {k: [] for k in REQUIRED_FIELDS}

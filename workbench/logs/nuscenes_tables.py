@@ -6,13 +6,12 @@ Used by :mod:`workbench.logs.nuscenes` (the reader); the names are re-exported t
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from workbench.errors import LogError
 from workbench.logs import canbus
-from workbench.logs.base import Problem
+from workbench.logs.base import Problem, read_json_list
 
 REQUIRED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
                    "sample_annotation", "instance", "category", "log")
@@ -65,12 +64,7 @@ class Tables:
                     raise LogError(f"missing table {name}.json", file=str(path))
                 self.rows[name], self.index[name] = [], {}
                 continue
-            try:
-                rows = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError) as e:
-                raise LogError(f"cannot read table: {e}", file=str(path)) from None
-            if not isinstance(rows, list):
-                raise LogError(f"a table must be a JSON list, got {type(rows).__name__}", file=str(path))
+            rows = read_json_list(path, "table")
             idx: dict[str, dict] = {}
             for i, r in enumerate(rows):
                 if not isinstance(r, dict) or not isinstance(r.get("token"), str):
