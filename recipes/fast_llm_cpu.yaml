@@ -6,14 +6,14 @@
 # fewshot.k=0 data (~445 tokens per example with the answer; k=3 compact is ~1,000, 2.2x the tokens):
 #   build memory ... --fewshot fewshot.k=0 analytic.reasoning=checklist
 # Rare decisions repeated (data.balance=sqrt: DC x2, LCL x3, LCR x4, STOP x4), 1.39 epochs over them (~940 steps).
-# Held-out decision accuracy on 160 mix episodes (majority 0.541, the D-facts classifier 0.968): this version (R
-# says why a too-close slow lead is not overtaken), run at batch 2 x 4 accumulated: 0.840 / 0.811 / 0.783; before it
-# 0.849 / 0.860 / 0.863 and 0.845 / 0.874 / 0.869 at batch 8 (mean 0.857 / 0.863; README); without balancing
-# (data.balance=none optim.epochs=2) 0.844 / 0.847 / 0.842 on the previous collection, with LCR recall 0.03-0.25 instead of 0.47-0.56. Closed loop the balanced model changes lanes
-# more: success 0.70 / 0.90 on seeds 2 / 1 (teacher 0.90; unbalanced 0.80 on every seed; README). Misses rules
-# whose verdict compares one of D's numbers with a threshold (eval llm's per-rule diagnostics). Batch 4, 3
-# length-grouped epochs, 5 layers, the quoted or the number-free (verdicts) reasoning did not do better (verdicts
-# balanced: 0.745, seed 0).
+# Held-out decision accuracy on 160 mix episodes (majority 0.541, the D-facts classifier 0.968): this version (R says
+# why a too-close slow lead is not overtaken), run at batch 2 x 4 accumulated: 0.840 / 0.811 / 0.783; before it 0.849
+# / 0.860 / 0.863 and 0.845 / 0.874 / 0.869 at batch 8 (mean 0.857 / 0.863; README); without balancing
+# (data.balance=none optim.epochs=2) 0.844 / 0.847 / 0.842 on the previous collection, with LCR recall 0.03-0.25
+# instead of 0.47-0.56. Closed loop the balanced model changes lanes more: success 0.70 / 0.90 on seeds 2 / 1 (teacher
+# 0.90; unbalanced 0.80 on every seed; README). Misses rules whose verdict compares one of D's numbers with a
+# threshold (eval llm's per-rule diagnostics). Batch 4, 3 length-grouped epochs, 5 layers, the quoted or the
+# number-free (verdicts) reasoning did not do better (verdicts balanced: 0.745, seed 0).
 # Sized for ~11 minutes on a 2-core machine (run.threads=2, nothing else running: 10.9 min for ~5,400 repeated rows
 # of 160 simulator episodes x 1.39 epochs; 17.8-26.2 min on a slower AMD EPYC Zen 2 VM, over the 15-minute budget);
 # on a machine shared with other jobs use run.threads=1.
@@ -54,7 +54,7 @@ optim:
   schedule: cosine
   warmup_steps: 20
   global_batch_size: 8
-  per_device_batch_size: 8  # 2 (x 4 accumulated) is ~10 % faster, equal over 20 steps, but its 3 seeds fell to 0.78-0.84
+  per_device_batch_size: 8  # 2 (x 4 accumulated): ~10 % faster, equal over 20 steps, its 3 seeds 0.78-0.84
   epochs: 1.39  # passes over the repeated rows: the ~940 steps of 2 epochs over the rows as built
   max_grad_norm: 1.0
 train:
