@@ -13,7 +13,9 @@
 # instead of 0.47-0.56. Closed loop the balanced model changes lanes more: success 0.70 / 0.90 on seeds 2 / 1 (teacher
 # 0.90; unbalanced 0.80 on every seed; README). Misses rules whose verdict compares one of D's numbers with a
 # threshold (eval llm's per-rule diagnostics). Batch 4, 3 length-grouped epochs, 5 layers, the quoted or the
-# number-free (verdicts) reasoning did not do better (verdicts balanced: 0.745, seed 0).
+# number-free (verdicts) reasoning did not do better (verdicts balanced: 0.745, seed 0), nor the prompt under the loss
+# (data.train_on_prompt=true: 0.751, seed 0) or the answer's digits weighing 0.1 (train.digit_loss_weight=0.1: 0.813 /
+# 0.759 / 0.829).
 # Sized for ~11 minutes on a 2-core machine (run.threads=2, nothing else running: 10.9 min for ~5,400 repeated rows
 # of 160 simulator episodes x 1.39 epochs; 17.8-26.2 min on a slower AMD EPYC Zen 2 VM, over the 15-minute budget);
 # on a machine shared with other jobs use run.threads=1.

@@ -87,6 +87,21 @@ def test_loss_mask_covers_the_answer_and_stop_token_only(family, family_models, 
     assert counts["dropped_overlong"] == 0 and counts["train_examples"] == 3
 
 
+def test_train_on_prompt_puts_every_token_under_the_loss(family_models, sft, tmp_path):
+    from workbench.train.llm import build_trainer
+
+    _, cfg = _lora_cfg("fast_llm_qwen25_0p5b_lora.yaml", family_models["qwen2.5"], sft, tmp_path / "run",
+                       ["data.max_examples=2", "data.train_on_prompt=true"])
+    trainer, _, _ = build_trainer(cfg, Run.open(cfg))
+    tok = trainer.processing_class
+    rows = [json.loads(ln) for ln in (sft / "train.jsonl").read_text().splitlines()[:2]]
+    for row, ex in zip(rows, trainer.train_dataset, strict=True):
+        prompt = tok.apply_chat_template(row["messages"][:-1], tokenize=False, add_generation_prompt=True)
+        n_prompt = len(tok(prompt, add_special_tokens=False)["input_ids"])
+        assert n_prompt > 20 and ex["labels"] == ex["input_ids"]
+        assert ex["input_ids"][-1] == tok.eos_token_id
+
+
 def test_cpu_recipe_through_cli_loss_falls_and_run_folder(sft, tmp_path):
     out = tmp_path / "cpu"
     rc = main(["train", str(RECIPES / "fast_llm_cpu.yaml"), f"data.dataset={sft}", f"run.output_dir={out}",

@@ -83,6 +83,9 @@ class DataConfig:
     # actions weigh more; an epoch is then one pass over the repeated rows (summary.json: balance_repeats)
     balance: Literal["none", "sqrt"] = "none"
     balance_max_repeat: int = 4
+    # true: the loss also covers the prompt (LLaMA-Factory's train_on_prompt), so a model trained from scratch
+    # learns to read D, which repeats its own numbers; false: the answer and its stop token only
+    train_on_prompt: bool = False
 
 
 @dataclass
@@ -111,6 +114,12 @@ class TrainConfig:
     # group_by_length: batches of similar length (transformers' LengthGroupedSampler): ~22 % of a random batch of
     # memory SFT examples is padding; the CPU recipe's step took 0.45 s instead of 0.62 s. random: plain shuffling
     sampling: Literal["random", "group_by_length"] = "random"
+    # < 1: the answer's digit tokens weigh this much in the loss (workbench/train/token_loss.py says why)
+    digit_loss_weight: float = 1.0
+
+    def validate(self) -> None:
+        if self.digit_loss_weight < 0:
+            raise ConfigError(f"train.digit_loss_weight must be >= 0, got {self.digit_loss_weight}")
 
 
 @dataclass
@@ -209,7 +218,7 @@ def sft_config(cfg: Config, run: Run) -> Any:
         disable_tqdm=not (rc.progress and run.is_main), use_cpu=run.device.type == "cpu",
         dataloader_num_workers=t.dataloader_workers, train_sampling_strategy=t.sampling,
         eval_strategy="epoch" if cfg.data.eval_split else "no",
-        max_length=None, completion_only_loss=True, packing=False, dataset_num_proc=None,
+        max_length=None, completion_only_loss=not cfg.data.train_on_prompt, packing=False, dataset_num_proc=None,
         ddp_find_unused_parameters=False if run.world_size > 1 else None)
 
 
@@ -258,9 +267,16 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
     train_ds, eval_ds, counts = make_datasets(cfg, tok, rows)
     counts["prompt_version"] = version
     cb = HarnessCallback(run, cfg.run.max_steps)
-    trainer = SFTTrainer(model=model, args=sft_config(cfg, run), train_dataset=train_ds, eval_dataset=eval_ds,
-                         processing_class=tok, peft_config=peft_config(cfg.lora) if cfg.lora.enabled else None,
-                         callbacks=[cb])
+    kwargs: dict[str, Any] = {}
+    trainer_cls = SFTTrainer
+    if cfg.train.digit_loss_weight != 1.0:
+        from workbench.train.token_loss import WeightedTokenSFTTrainer, digit_token_weights
+
+        trainer_cls, kwargs["token_weights"] = WeightedTokenSFTTrainer, digit_token_weights(
+            tok, cfg.train.digit_loss_weight)
+    trainer = trainer_cls(model=model, args=sft_config(cfg, run), train_dataset=train_ds, eval_dataset=eval_ds,
+                          processing_class=tok, peft_config=peft_config(cfg.lora) if cfg.lora.enabled else None,
+                          callbacks=[cb], **kwargs)
     return trainer, cb, counts
 
 
