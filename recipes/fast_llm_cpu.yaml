@@ -7,12 +7,12 @@
 #   build memory ... --fewshot fewshot.k=0 analytic.reasoning=checklist
 # Rare decisions repeated (data.balance=sqrt: DC x2, LCL x3, LCR x4, STOP x4), 1.39 epochs over them (~940 steps).
 # Held-out decision accuracy on 160 mix episodes (majority 0.541, the D-facts classifier 0.968): this version (R says
-# why a too-close slow lead is not overtaken), run at batch 2 x 4 accumulated: 0.840 / 0.811 / 0.783; before it 0.849
-# / 0.860 / 0.863 and 0.845 / 0.874 / 0.869 at batch 8 (mean 0.857 / 0.863; README); without balancing
-# (data.balance=none optim.epochs=2) 0.844 / 0.847 / 0.842 on the previous collection, with LCR recall 0.03-0.25
-# instead of 0.47-0.56. Closed loop the balanced model changes lanes more: success 0.70 / 0.90 on seeds 2 / 1 (teacher
-# 0.90; unbalanced 0.80 on every seed; README). Misses rules whose verdict compares one of D's numbers with a
-# threshold (eval llm's per-rule diagnostics). Batch 4, 3 length-grouped epochs, 5 layers, the quoted or the
+# why a too-close slow lead is not overtaken) as written, seed 0: 0.831; run at batch 2 x 4 accumulated: 0.840 / 0.811
+# / 0.783; before it 0.849 / 0.860 / 0.863 and 0.845 / 0.874 / 0.869 at batch 8 (mean 0.857 / 0.863; README); without
+# balancing (data.balance=none optim.epochs=2) 0.844 / 0.847 / 0.842 on the previous collection, with LCR recall
+# 0.03-0.25 instead of 0.47-0.56. Closed loop the balanced model changes lanes more: success 0.70 / 0.90 on seeds 2 /
+# 1 (teacher 0.90; unbalanced 0.80 on every seed; README). Misses rules whose verdict compares one of D's numbers with
+# a threshold (eval llm's per-rule diagnostics). Batch 4, 3 length-grouped epochs, 5 layers, the quoted or the
 # number-free (verdicts) reasoning did not do better (verdicts balanced: 0.745, seed 0), nor the prompt under the loss
 # (data.train_on_prompt=true: 0.751, seed 0) or the answer's digits weighing 0.1 (train.digit_loss_weight=0.1: 0.813 /
 # 0.759 / 0.829).

@@ -83,8 +83,8 @@ class DataConfig:
     # actions weigh more; an epoch is then one pass over the repeated rows (summary.json: balance_repeats)
     balance: Literal["none", "sqrt"] = "none"
     balance_max_repeat: int = 4
-    # true: the loss also covers the prompt (LLaMA-Factory's train_on_prompt), so a model trained from scratch
-    # learns to read D, which repeats its own numbers; false: the answer and its stop token only
+    # true: the prompt is under the loss too (LLaMA-Factory's train_on_prompt); false (every recipe): the answer
+    # and its stop token only. The CPU recipe scored lower with it (README)
     train_on_prompt: bool = False
 
 
@@ -199,7 +199,8 @@ def grad_accumulation(o: OptimConfig, world_size: int) -> int:
     return o.global_batch_size // per_step
 
 
-def sft_config(cfg: Config, run: Run) -> Any:
+def sft_config(cfg: Config, run: Run, train_on_prompt: bool = False) -> Any:
+    """TRL's SFTConfig of ``cfg`` (the VLM recipe's too); ``train_on_prompt``: the prompt under the loss as well."""
     from trl import SFTConfig
 
     o, t, rc = cfg.optim, cfg.train, cfg.run
@@ -218,7 +219,7 @@ def sft_config(cfg: Config, run: Run) -> Any:
         disable_tqdm=not (rc.progress and run.is_main), use_cpu=run.device.type == "cpu",
         dataloader_num_workers=t.dataloader_workers, train_sampling_strategy=t.sampling,
         eval_strategy="epoch" if cfg.data.eval_split else "no",
-        max_length=None, completion_only_loss=not cfg.data.train_on_prompt, packing=False, dataset_num_proc=None,
+        max_length=None, completion_only_loss=not train_on_prompt, packing=False, dataset_num_proc=None,
         ddp_find_unused_parameters=False if run.world_size > 1 else None)
 
 
@@ -274,7 +275,8 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
 
         trainer_cls, kwargs["token_weights"] = WeightedTokenSFTTrainer, digit_token_weights(
             tok, cfg.train.digit_loss_weight)
-    trainer = trainer_cls(model=model, args=sft_config(cfg, run), train_dataset=train_ds, eval_dataset=eval_ds,
+    args = sft_config(cfg, run, cfg.data.train_on_prompt)
+    trainer = trainer_cls(model=model, args=args, train_dataset=train_ds, eval_dataset=eval_ds,
                           processing_class=tok, peft_config=peft_config(cfg.lora) if cfg.lora.enabled else None,
                           callbacks=[cb], **kwargs)
     return trainer, cb, counts
