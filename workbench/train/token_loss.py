@@ -36,7 +36,7 @@ class WeightedTokenSFTTrainer(SFTTrainer):
 
     def __init__(self, *args: Any, token_weights: torch.Tensor, **kwargs: Any):
         super().__init__(*args, **kwargs)
-        self.token_weights = token_weights
+        self.token_weights = token_weights.to(self.args.device)  # once, not at every step
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
         labels = inputs["labels"]
@@ -46,7 +46,7 @@ class WeightedTokenSFTTrainer(SFTTrainer):
         mask = target != -100
         safe = target.clamp(min=0)
         nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), safe.reshape(-1), reduction="none")
-        weights = self.token_weights.to(nll.device)[safe] * mask
+        weights = self.token_weights[safe] * mask
         n = num_items_in_batch if num_items_in_batch is not None else mask.sum()
         loss = (nll.view_as(target) * weights).sum() / torch.as_tensor(n, device=nll.device).clamp(min=1)
         if self.args.average_tokens_across_devices and num_items_in_batch is not None:
