@@ -26,3 +26,26 @@ def test_per_rule_accuracy_and_wrong_answers():
     lines = report_lines({"number_copy": {"rate": 0.25, "numbers": 8, "answers": 2}, "per_rule": got})
     assert any("0.250 of 8" in x for x in lines) and "| headway | 3 | 0.333 | IDLE 1, INVALID 1 |" in lines
     assert "The answers' R cite no numbers." in report_lines({"number_copy": {"rate": None, "numbers": 0, "answers": 1}})
+
+
+def test_first_wrong_check_names_the_check_a_wrong_answer_departs_at():
+    from workbench.evaluate.llm_diagnostics import first_wrong_check
+
+    teacher = ("## Reasoning\nLanes: left free, right none. Lead: a car 40 m ahead (time gap 2.5 s), so safe. "
+               "Speed: the speed limit is 25.0 m/s (you are 3.0 m/s below it), so below the limit. Road: the way is "
+               "clear, I speed up. Rule: r. Therefore I should accelerate (AC).\n## Decision\nAC")
+    too_close = "## Reasoning\nLanes: left free, right none. Lead: a car 40 m ahead (time gap 1.5 s), so too close. Rule: r.\n## Decision\nDC"
+    skipped = "## Reasoning\nLanes: left free, right none. Speed: ..., so over the limit. Rule: r.\n## Decision\nDC"
+    same = teacher.replace("## Decision\nAC", "## Decision\nIDLE")
+    cited = "## Reasoning\nThe lead is 40 m ahead. Rule: r.\n## Decision\nAC"
+    got = first_wrong_check([teacher, teacher, teacher, teacher, teacher, cited],
+                            [too_close, too_close, skipped, same, None, "## Decision\nDC"],
+                            ["AC"] * 6, ["DC", "DC", "DC", "IDLE", None, "DC"])
+    assert got["wrong"] == 5  # the cited teacher R has no checks: not counted
+    assert got["by_check"] == {"Lead": 3, "Lanes": 1, "(same verdicts)": 1}  # no answer: missing from the first check
+    assert got["top"][0] == {"check": "Lead", "teacher": "safe", "model": "too close", "count": 2}
+    assert {"check": "Lead", "teacher": "safe", "model": "(other check: Speed)", "count": 1} in got["top"]
+    assert {"check": "Lanes", "teacher": "left free, right none", "model": "(missing)", "count": 1} in got["top"]
+    assert first_wrong_check([teacher], [teacher], ["AC"], ["AC"]) is None
+    lines = report_lines({"first_wrong_check": got})
+    assert "| Lead | safe | too close | 2 |" in lines

@@ -137,3 +137,44 @@ def test_the_lead_check_says_why_a_slow_lead_is_not_overtaken(style):
     assert d.reasoning.split("Lead: ")[1].startswith("too close, slower than my target, but no free lane is better")
     if style != "verdicts":
         assert "left lane" in d.reasoning.split("Lead: ")[1].split(" Rule: ")[0]
+
+
+def _quoted_first_scenes():
+    lead, left_car = car("a", 45.0, vx=14.0, lane="ego_lane"), car("l", 40.0, y=3.5, vx=13.5, lane="left_lane")
+    passed_over = {"keep_past_left": frame(16.0, [lead, left_car], left=True, right=False),
+                   "overtake_right_past_left": frame(16.0, [lead, left_car], left=True, right=True)}
+    return {**SCENES, **passed_over}
+
+
+@pytest.mark.parametrize("name", sorted(_quoted_first_scenes()))
+def test_quoted_first_writes_the_quoted_phrases_before_their_verdicts(name):
+    # quoted "Label: verdict: phrases." and quoted_first "Label: phrases, so verdict.": the same checks, verdicts
+    # and phrases of D, the order within each check reversed; the same decision and rule sentence.
+    facts = facts_from_frame(_quoted_first_scenes()[name])
+    quoted, first = decide(facts, reasoning="quoted"), decide(facts, reasoning="quoted_first")
+    assert (first.action, first.rule_id) == (quoted.action, quoted.rule_id)
+    q_head, q_rule = quoted.reasoning.split(" Rule: ")
+    f_head, f_rule = first.reasoning.split(" Rule: ")
+    assert f_rule == q_rule
+    expected = []
+    for line in q_head.split(". "):
+        label, rest = line.rstrip(".").split(": ", 1)
+        verdict, _, text = rest.partition(": ")
+        expected.append(f"{label}: {text}, so {verdict}" if text and label != "Lanes" else f"{label}: {rest}")
+    assert [line.rstrip(".") for line in f_head.split(". ")] == expected
+    if name == "headway":  # the deciding number comes before the verdict it decides
+        lead_check = f_head.split("Lead: ")[1]
+        assert lead_check.index("time gap ") < lead_check.index(", so too close")
+
+
+@pytest.mark.parametrize("name", sorted(_quoted_first_scenes()))
+def test_check_verdicts_reads_the_same_verdicts_in_every_checklist_style(name):
+    from workbench.runtime.checklist import check_verdicts
+
+    facts = facts_from_frame(_quoted_first_scenes()[name])
+    head = decide(facts, reasoning="verdicts").reasoning.split(" Rule: ")[0]  # "Label: verdict." lines, no numbers
+    expected = [tuple(line.rstrip(".").split(": ", 1)) for line in head.split(". ")]
+    for style in ("checklist", "quoted", "quoted_first"):
+        answer = f"## Reasoning\n{decide(facts, reasoning=style).reasoning}\n## Decision\nIDLE"
+        assert check_verdicts(answer) == expected, style
+    assert check_verdicts(f"## Reasoning\n{decide(facts).reasoning}\n## Decision\nIDLE") == []  # a cited R

@@ -22,11 +22,14 @@ Outputs in ``out``: ``results.json`` (schema below), ``report.md``, ``confusion.
      "tokens_per_decision": float, "memory_ablation": {"<setting>": {"accuracy", "parse_failure_rate", "n",
      "exemplar_vote_accuracy"} or {"skipped": reason}}, "model", "data", "split", "prompt_version",
      "diagnostics": {"number_copy": {"rate", "numbers", "answers"},
+                     "first_wrong_check": {"wrong", "by_check": {"<check label>": count},
+                                           "top": [{"check", "teacher", "model", "count"}]},
                      "per_rule": {"<teacher rule_id>": {"n", "accuracy", "wrong": {"<predicted>": count}}}}}
 
 ``diagnostics`` (``evaluate/llm_diagnostics.py``): how many of the numbers each answer's R cites are in its
-prompt (a model that stalled in training writes numbers of its own), and the accuracy per rule of the teacher's
-table (from the bank; absent without one).
+prompt (a model that stalled in training writes numbers of its own), for a checklist R the first check whose
+verdict departs from the teacher's in each wrong decision, and the accuracy per rule of the teacher's table (from
+the bank; absent without one).
 
 Latency is measured per decision at batch size 1 on the first ``latency_examples`` queries (the runner's
 case); the rest are generated in batches of ``batch_size``.

@@ -8,6 +8,8 @@
   prompt. The teacher's R cites D's numbers only (``builders.memory.quality``: ``r_cites_absent`` 0), so a
   model that reads D copies them; one that stalled in training writes plausible numbers of its own (a
   from-scratch CPU run that failed copied 23 % of them, where a good one copies most).
+* :func:`first_wrong_check` — for the wrong decisions of a checklist R, the first check whose verdict departs
+  from the teacher's (``Lead: safe`` answered ``too close``): the step of the table the model misreads.
 """
 
 from __future__ import annotations
@@ -52,6 +54,36 @@ def per_rule(ids: list[str], targets: list[str], predictions: list[str | None],
             for r, c in n.most_common()}
 
 
+def first_wrong_check(target_answers: list[str], answers: list[str | None], targets: list[str],
+                      predictions: list[str | None], top: int = 10) -> dict | None:
+    """``{"wrong": n, "by_check": {label: count}, "top": [{"check", "teacher", "model", "count"}]}`` over the wrong
+    decisions whose teacher R is a checklist; ``None`` when none is. ``model`` is the model's verdict at that check,
+    ``"(other check: Label)"`` when it ran another check there, ``"(missing)"`` when its R ended before it; a wrong
+    decision after the same verdicts counts under ``"(same verdicts)"``."""
+    from workbench.runtime.checklist import check_verdicts
+
+    by_check, pairs, wrong = Counter(), Counter(), 0
+    for want_text, got_text, t, p in zip(target_answers, answers, targets, predictions, strict=True):
+        want = check_verdicts(want_text)
+        if p == t or not want:
+            continue
+        wrong += 1
+        got = check_verdicts(got_text or "")
+        for k, (label, verdict) in enumerate(want):
+            g = got[k] if k < len(got) else None
+            if g != (label, verdict):
+                model = "(missing)" if g is None else g[1] if g[0] == label else f"(other check: {g[0]})"
+                by_check[label] += 1
+                pairs[(label, verdict, model)] += 1
+                break
+        else:
+            by_check["(same verdicts)"] += 1
+    if not wrong:
+        return None
+    return {"wrong": wrong, "by_check": dict(by_check.most_common()),
+            "top": [{"check": c, "teacher": v, "model": m, "count": n} for (c, v, m), n in pairs.most_common(top)]}
+
+
 def rules_from_bank(bank_dir: Path) -> dict[str, str]:
     """SFT id -> the teacher's rule id, from ``bank.jsonl`` (empty when the bank has no rule ids)."""
     from workbench.runtime.memory import load_experiences
@@ -61,8 +93,14 @@ def rules_from_bank(bank_dir: Path) -> dict[str, str]:
 
 def diagnostics(rows: list[dict], prompts: list[str], answers: list[str | None], targets: list[str],
                 predictions: list[str | None], bank_dir: Path | None) -> dict:
-    """``{"number_copy": ..., "per_rule": ...}`` (``per_rule`` only with a bank that names its rules)."""
+    """``{"number_copy": ..., "first_wrong_check": ..., "per_rule": ...}`` (``first_wrong_check`` only for a
+    checklist R, ``per_rule`` only with a bank that names its rules)."""
+    from workbench.train.sft_data import answer
+
     out: dict = {"number_copy": number_copy_rate(prompts, answers)}
+    checks = first_wrong_check([answer(r) for r in rows], answers, targets, predictions)
+    if checks:
+        out["first_wrong_check"] = checks
     if bank_dir is not None and (bank_dir / "bank.jsonl").exists():
         rule_of = rules_from_bank(bank_dir)
         if rule_of:
@@ -85,4 +123,10 @@ def report_lines(diag: dict) -> list[str]:
         for r, v in rules.items():
             wrong = ", ".join(f"{k} {c}" for k, c in v["wrong"].items())
             lines.append(f"| {r} | {v['n']} | {v['accuracy']:.3f} | {wrong} |")
+    checks = diag.get("first_wrong_check")
+    if checks:
+        lines += ["", f"First check whose verdict departs from the teacher's, over {checks['wrong']} wrong decisions: "
+                  + ", ".join(f"{k} {c}" for k, c in checks["by_check"].items()) + ".", "",
+                  "| check | teacher's verdict | model's verdict | wrong decisions |", "|---|---|---|---|"]
+        lines += [f"| {x['check']} | {x['teacher']} | {x['model']} | {x['count']} |" for x in checks["top"]]
     return lines

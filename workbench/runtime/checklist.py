@@ -27,9 +27,20 @@ Why: the checklist's own wording (``I drive at 25.0 m/s``, ``a car 51 m ahead in
 puts a number after words that precede several numbers in D (``at``), so copying it means knowing which one;
 quoted, a number follows the words it follows in D, and a model copies it by finding those words. The
 from-scratch CPU runs that failed copied a third of the checklist's numbers (``eval llm``'s diagnostics).
+
+``reasoning="quoted_first"`` writes the same phrases before their verdict, a scratchpad:
+
+    Lead: a car 45 m ahead in the ego lane, at 19.9 m/s, 5.6 m/s below the speed limit, closing at 2.8 m/s
+    (time gap 2.0 s, time to collision 16.1 s), so safe.
+
+Why: a verdict first is a comparison of a number of D taken in one step, at the token after ``Lead:``; the CPU
+model guesses it and then writes numbers that fit its guess (11 % of them are D's). Copied first, the phrase is
+a verbatim copy (what small transformers learn early), and the verdict compares a number a few tokens back.
 """
 
 from __future__ import annotations
+
+import re
 
 from workbench.runtime.facts import LaneFacts, SceneFacts, fmt_m, fmt_mps, fmt_mps2, fmt_s, time_gap_s
 from workbench.runtime.facts_text import (
@@ -185,7 +196,7 @@ def _no_better_text(f: SceneFacts, sides: list[str], style: str) -> str:
     """The free lanes that are no better than the ego lane for overtaking, by their vehicle ahead against the
     lead: ``a car 27 m ahead in the left lane, 0.7 m/s slower than the lead`` (``quoted``: D's whole phrase)."""
     words = ("faster than", "slower than", "as fast as")
-    return "; ".join(lane_ahead_phrase(f, side) if style == "quoted" else
+    return "; ".join(lane_ahead_phrase(f, side) if style in ("quoted", "quoted_first") else
                      f"{a.phrase()}, {difference_text(a.speed_mps, f.lead.speed_mps, 'the lead', words)}"
                      for side in sides if (a := f.lane(side).ahead) is not None)
 
@@ -197,7 +208,8 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
     tolerance, "slow_lead": the lead is slow enough to overtake, "no_better": the free lanes that are no better
     for it}`` (the table's predicates, passed in so the checklist never re-implements them). ``style``:
     ``checklist`` (each verdict with D's numbers), ``quoted`` (each check cites D's own phrases: ``Lead: safe: a
-    car 51 m ahead in the ego lane, at 23.8 m/s, ...``) or ``verdicts`` (the verdicts alone: ``Lead: safe.
+    car 51 m ahead in the ego lane, at 23.8 m/s, ...``), ``quoted_first`` (the same phrases, then the verdict:
+    ``Lead: a car 51 m ahead ... (time gap 2.0 s), so safe.``) or ``verdicts`` (the verdicts alone: ``Lead: safe.
     Speed: over the limit.``)."""
     lines = [f"Lanes: left {_lane_word(f.left)}, right {_lane_word(f.right)}."]
     for topic, rule_ids in TOPICS:
@@ -216,9 +228,31 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
         elif style == "quoted":  # D's phrases hold parentheses of their own
             text = "; ".join(t for t in (_quoted_text(topic, f), lanes) if t)
             lines.append(f"{LABELS[topic]}: {verdict}" + (f": {text}." if text else "."))
+        elif style == "quoted_first":  # the copied phrases, then the verdict read off them
+            text = "; ".join(t for t in (_quoted_text(topic, f), lanes) if t)
+            lines.append(f"{LABELS[topic]}: " + (f"{text}, so {verdict}." if text else f"{verdict}."))
         else:
             text = "; ".join(t for t in (_facts_text(topic, f), lanes) if t)
             lines.append(f"{LABELS[topic]}: {verdict}" + (f" ({text})." if text else "."))
         if deciding:
             break
     return " ".join(lines)
+
+
+def check_verdicts(answer: str) -> list[tuple[str, str]]:
+    """The checks of a checklist R in any style, as ``(label, verdict)`` in order (``[]`` for a cited R): what
+    ``eval llm`` compares with the teacher's to find the first check a model gets wrong. The verdict follows the
+    last ``, so `` (``quoted_first``) or ends at the first `` (`` / ``: `` (``checklist``, ``quoted``)."""
+    head = answer.split("## Decision")[0].removeprefix("## Reasoning").strip().split(" Rule: ")[0]
+    if not head.startswith("Lanes: "):  # every checklist style opens with the lanes; a cited R does not
+        return []
+    labels = {"Lanes", *LABELS.values()}
+    checks = []
+    for line in head.split(". "):
+        label, sep, rest = line.partition(": ")
+        if not sep or label not in labels:
+            continue
+        rest = rest.rstrip(".")
+        verdict = rest.rsplit(", so ", 1)[1] if ", so " in rest else re.split(r" \(|: ", rest, maxsplit=1)[0]
+        checks.append((label, verdict))
+    return checks

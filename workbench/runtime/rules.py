@@ -373,13 +373,14 @@ def predicate_vector(facts: SceneFacts, cfg: RuleConfig | None = None) -> list[f
     return [float(bool(r.when(facts, cfg))) for r in TABLE[:-1]]
 
 
-REASONING_STYLES = ("cited", "checklist", "quoted", "verdicts")
+REASONING_STYLES = ("cited", "checklist", "quoted", "quoted_first", "verdicts")
 
 
 def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "cited") -> Decision:
     """The first rule of :data:`TABLE` that fires, with its reasoning: ``cited`` (the deciding rule's facts) or
     ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.runtime.checklist`)
-    or ``quoted`` (the checklist citing D's own phrases) or ``verdicts`` (the checklist's verdicts alone)."""
+    or ``quoted`` (the checklist citing D's own phrases), ``quoted_first`` (those phrases, then each verdict) or
+    ``verdicts`` (the checklist's verdicts alone)."""
     if reasoning not in REASONING_STYLES:
         raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
     cfg = cfg or RuleConfig()
