@@ -72,6 +72,7 @@ def test_predictions_file_is_scored_with_the_shared_parser(sft, tmp_path):
     # example once, 12 right.
     diag = res["diagnostics"]
     assert diag["number_copy"] == {"rate": None, "numbers": 0, "answers": n}
+    assert "first_wrong_check" not in diag  # a cited R has no checks to compare
     rules = diag["per_rule"]
     assert sum(v["n"] for v in rules.values()) == n and set(rules) == {"red", "lead", "clear", "cruise"}
     assert sum(v["n"] * v["accuracy"] for v in rules.values()) == pytest.approx(12)
