@@ -64,8 +64,10 @@ def first_wrong_check(target_answers: list[str], answers: list[str | None], targ
 
     by_check, pairs, wrong = Counter(), Counter(), 0
     for want_text, got_text, t, p in zip(target_answers, answers, targets, predictions, strict=True):
+        if p == t:
+            continue
         want = check_verdicts(want_text)
-        if p == t or not want:
+        if not want:
             continue
         wrong += 1
         got = check_verdicts(got_text or "")

@@ -86,6 +86,10 @@ VERDICTS = {
 
 #: overtake_right's verdict when the left lane is free but no better (the rule prefers the left)
 OVERTAKE_RIGHT_PAST_LEFT = "slower than my target, the left lane is no better, I overtake on the right"
+#: the styles that cite D's own phrases (checklist_text's ``style``)
+QUOTED_STYLES = ("quoted", "quoted_first")
+#: the labels a checklist R's checks open with
+CHECK_LABELS = frozenset({"Lanes", *LABELS.values()})
 #: added to a quiet lead verdict when the lead is slow enough to overtake but no free lane is better
 NOT_OVERTAKEN = "slower than my target, but no free lane is better"
 
@@ -196,7 +200,7 @@ def _no_better_text(f: SceneFacts, sides: list[str], style: str) -> str:
     """The free lanes that are no better than the ego lane for overtaking, by their vehicle ahead against the
     lead: ``a car 27 m ahead in the left lane, 0.7 m/s slower than the lead`` (``quoted``: D's whole phrase)."""
     words = ("faster than", "slower than", "as fast as")
-    return "; ".join(lane_ahead_phrase(f, side) if style in ("quoted", "quoted_first") else
+    return "; ".join(lane_ahead_phrase(f, side) if style in QUOTED_STYLES else
                      f"{a.phrase()}, {difference_text(a.speed_mps, f.lead.speed_mps, 'the lead', words)}"
                      for side in sides if (a := f.lane(side).ahead) is not None)
 
@@ -222,18 +226,18 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
         passed_over = _passed_over(topic, f, rule_id, deciding, holds)
         if passed_over:  # say why a slow lead is not overtaken there (the rule's "better"), so that R explains S
             verdict = OVERTAKE_RIGHT_PAST_LEFT if rule_id == "overtake_right" else f"{verdict}, {NOT_OVERTAKEN}"
-        lanes = _no_better_text(f, passed_over, style)
-        if style == "verdicts":
-            lines.append(f"{LABELS[topic]}: {verdict}.")
+        label = LABELS[topic]
+        cited = "" if style == "verdicts" else "; ".join(
+            t for t in ((_facts_text if style == "checklist" else _quoted_text)(topic, f),
+                        _no_better_text(f, passed_over, style)) if t)
+        if not cited:
+            lines.append(f"{label}: {verdict}.")
+        elif style == "checklist":
+            lines.append(f"{label}: {verdict} ({cited}).")
         elif style == "quoted":  # D's phrases hold parentheses of their own
-            text = "; ".join(t for t in (_quoted_text(topic, f), lanes) if t)
-            lines.append(f"{LABELS[topic]}: {verdict}" + (f": {text}." if text else "."))
-        elif style == "quoted_first":  # the copied phrases, then the verdict read off them
-            text = "; ".join(t for t in (_quoted_text(topic, f), lanes) if t)
-            lines.append(f"{LABELS[topic]}: " + (f"{text}, so {verdict}." if text else f"{verdict}."))
-        else:
-            text = "; ".join(t for t in (_facts_text(topic, f), lanes) if t)
-            lines.append(f"{LABELS[topic]}: {verdict}" + (f" ({text})." if text else "."))
+            lines.append(f"{label}: {verdict}: {cited}.")
+        else:  # quoted_first: the copied phrases, then the verdict read off them
+            lines.append(f"{label}: {cited}, so {verdict}.")
         if deciding:
             break
     return " ".join(lines)
@@ -246,11 +250,10 @@ def check_verdicts(answer: str) -> list[tuple[str, str]]:
     head = answer.split("## Decision")[0].removeprefix("## Reasoning").strip().split(" Rule: ")[0]
     if not head.startswith("Lanes: "):  # every checklist style opens with the lanes; a cited R does not
         return []
-    labels = {"Lanes", *LABELS.values()}
     checks = []
     for line in head.split(". "):
         label, sep, rest = line.partition(": ")
-        if not sep or label not in labels:
+        if not sep or label not in CHECK_LABELS:
             continue
         rest = rest.rstrip(".")
         verdict = rest.rsplit(", so ", 1)[1] if ", so " in rest else re.split(r" \(|: ", rest, maxsplit=1)[0]
