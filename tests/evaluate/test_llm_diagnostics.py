@@ -16,6 +16,22 @@ def test_number_copy_counts_r_numbers_before_the_quoted_rule():
     assert number_copy_rate([prompt], ["## Decision\nIDLE"])["rate"] is None
 
 
+def test_number_copy_sets_the_stepwise_thresholds_aside():
+    # "under 2 s" is the table's threshold, not a number R copies: the teacher's stepwise R copies all of its own
+    import random
+
+    from tests.runtime.test_rules import car, frame
+    from workbench.runtime.facts import facts_from_frame
+    from workbench.runtime.facts_text import describe_facts
+    from workbench.runtime.rules import decide
+
+    facts = facts_from_frame(frame(16.0, [car("a", 30.0, vx=14.0, lane="ego_lane")], left=False, right=False))
+    answer = f"## Reasoning\n{decide(facts, reasoning='stepwise').reasoning}\n## Decision\nDC"
+    assert "time gap 1.6 s, under 2 s; time to collision 12.5 s, 10 s or more" in answer
+    got = number_copy_rate([describe_facts(facts, random.Random(0))], [answer])
+    assert got["rate"] == 1.0 and got["numbers"] == 4  # the lead's 25 m, 1.6 s, 12.5 s and 11.0 m/s
+
+
 def test_per_rule_accuracy_and_wrong_answers():
     ids = ["a", "b", "c", "d", "e"]
     rule_of = {"a": "headway", "b": "headway", "c": "headway", "d": "keep"}

@@ -10,7 +10,7 @@ from workbench.builders.memory.teachers import AnalyticTeacher, AnalyticTeacherC
 from workbench.errors import ConfigError
 from workbench.runtime.checklist import VERDICTS
 from workbench.runtime.facts import facts_from_frame
-from workbench.runtime.facts_text import describe_facts
+from workbench.runtime.facts_text import describe_facts, lead_sentence
 from workbench.runtime.prompts import limit_margin_text
 from workbench.runtime.rules import RULE_IDS, decide
 from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES
@@ -174,7 +174,80 @@ def test_check_verdicts_reads_the_same_verdicts_in_every_checklist_style(name):
     facts = facts_from_frame(_quoted_first_scenes()[name])
     head = decide(facts, reasoning="verdicts").reasoning.split(" Rule: ")[0]  # "Label: verdict." lines, no numbers
     expected = [tuple(line.rstrip(".").split(": ", 1)) for line in head.split(". ")]
-    for style in ("checklist", "quoted", "quoted_first"):
+    for style in ("checklist", "quoted", "quoted_first", "stepwise"):
         answer = f"## Reasoning\n{decide(facts, reasoning=style).reasoning}\n## Decision\nIDLE"
         assert check_verdicts(answer) == expected, style
     assert check_verdicts(f"## Reasoning\n{decide(facts).reasoning}\n## Decision\nIDLE") == []  # a cited R
+
+
+@pytest.mark.parametrize("style", ["stepwise", "stepwise_quoted"])
+@pytest.mark.parametrize("name", sorted(_quoted_first_scenes()))
+def test_stepwise_is_quoted_first_with_the_lead_check_taken_apart(name, style):
+    # every check but the lead's word for word quoted_first's; the lead's the same verdict after its steps; the
+    # same decision; every number D's once the table's thresholds ("under 2 s") are set aside
+    from workbench.builders.memory.quality import unsupported_mentions
+
+    facts = facts_from_frame(_quoted_first_scenes()[name])
+    first, steps = decide(facts, reasoning="quoted_first"), decide(facts, reasoning=style)
+    assert (steps.action, steps.rule_id) == (first.action, first.rule_id)
+    f_lines, s_lines = (d.reasoning.split(" Rule: ")[0].split(". ") for d in (first, steps))
+    assert len(f_lines) == len(s_lines)
+    for f_line, s_line in zip(f_lines, s_lines):
+        if f_line.startswith("Lead: a") or f_line.startswith("Lead: an"):
+            assert s_line.rsplit(", so ", 1)[1] == f_line.rsplit(", so ", 1)[1]
+            opening = lead_sentence(facts) if style == "stepwise_quoted" else facts.lead.phrase()  # D's phrase
+            assert s_line.startswith(f"Lead: {opening}; time gap ") or facts.ego_standing
+        else:
+            assert s_line == f_line
+    ego_line = f"The speed limit is {facts.speed_limit_mps:.1f} m/s" if facts.speed_limit_mps is not None else ""
+    d = describe_facts(facts, random.Random(0))
+    assert unsupported_mentions(steps.reasoning, f"{d} {ego_line} "
+                                f"({limit_margin_text(facts.ego_speed_mps, facts.speed_limit_mps or 0.0)})") == []
+
+
+def _band_of(value, cuts, last=None):
+    lo, mid = cuts
+    if value < lo:
+        return "low"
+    if value < mid:
+        return "mid"
+    return "high" if last is None or value <= last else "beyond"
+
+
+@pytest.mark.parametrize("style", ["stepwise", "stepwise_quoted"])
+def test_stepwise_lead_bands_follow_the_numbers_they_follow(style):
+    # random lead scenes: each band names the side of its threshold the printed number is on, the speed step
+    # says "slower than my target" exactly when the lead is at least 1 m/s below the limit, a free lane is
+    # judged only for a slow lead within 4 s, and the verdict is the table's
+    import re
+
+    from workbench.runtime.checklist import check_verdicts
+
+    rng, seen = random.Random(7), set()
+    bands = {"under 2 s": "low", "2 to 3 s": "mid", "3 to 4 s": "high", "over 4 s": "beyond", "under 6 s": "low",
+             "6 to 10 s": "mid", "10 s or more": "high"}
+    for _ in range(400):
+        v = rng.uniform(3.0, 30.0)
+        objs = [car("a", rng.uniform(10.0, 120.0), vx=rng.uniform(2.0, 32.0), lane="ego_lane")]
+        if rng.random() < 0.6:
+            objs.append(car("l", rng.uniform(10.0, 120.0), y=3.5, vx=rng.uniform(2.0, 32.0), lane="left_lane"))
+        facts = facts_from_frame(frame(v, objs, left=rng.random() < 0.6, right=rng.random() < 0.5))
+        d = decide(facts, reasoning=style)
+        assert check_verdicts(f"## Reasoning\n{d.reasoning}") == check_verdicts(
+            f"## Reasoning\n{decide(facts, reasoning='quoted_first').reasoning}")
+        lead = d.reasoning.split("Lead: ")[1].split(", so ")[0]
+        own = re.split(r"; (?:left|right) lane: ", lead)[0].partition("; ")[2]  # the lead's steps, before any lane's
+        if m := re.search(r"time gap ([\d.]+) s, ([^;]+)", own):
+            assert bands[m.group(2)] == _band_of(float(m.group(1)), (2.0, 3.0), 4.0), lead
+            seen.add(m.group(2))
+        if m := re.search(r"time to collision ([\d.]+) s, ([^;]+)", own):
+            assert bands[m.group(2)] == _band_of(float(m.group(1)), (6.0, 10.0)), lead
+            seen.add(m.group(2))
+        if m := re.search(r"pulling away at ([\d.]+) m/s, ([^;]+)", own):
+            assert (m.group(2) == "1 m/s or more") == (float(m.group(1)) >= 1.0), lead
+        if m := re.search(r"([\d.]+) m/s below the speed limit, ([^;]+)", own):
+            assert (m.group(2) == "slower than my target") == (float(m.group(1)) >= 1.0), lead
+        slow = "the speed limit, slower than my target" in lead
+        gap_ok = bool(re.search(r"time gap [\d.]+ s, (under 2|2 to 3|3 to 4)", lead))
+        assert (" lane: " in lead) == (slow and gap_ok and (facts.left.free or facts.right.free)), lead
+    assert seen == set(bands)  # every band occurs

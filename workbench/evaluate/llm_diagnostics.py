@@ -18,13 +18,16 @@ import re
 from collections import Counter
 from pathlib import Path
 
+from workbench.runtime.checklist import THRESHOLD_PHRASE_RE
+
 NUMBER_RE = re.compile(r"\d+(?:\.\d+)?")
 
 
 def reasoning_head(answer: str) -> str:
-    """R up to the quoted rule: the part that restates the scene (the rule's thresholds are not D's numbers)."""
+    """R up to the quoted rule, without the stepwise checklist's thresholds (``under 2 s``): the part that
+    restates the scene (the rule's thresholds are not D's numbers)."""
     body = answer.split("## Decision")[0]
-    return body.split(" Rule: ")[0]
+    return THRESHOLD_PHRASE_RE.sub(" ", body.split(" Rule: ")[0])
 
 
 def number_copy_rate(prompts: list[str], answers: list[str | None]) -> dict:

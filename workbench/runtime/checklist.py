@@ -36,6 +36,18 @@ from-scratch CPU runs that failed copied a third of the checklist's numbers (``e
 Why: a verdict first is a comparison of a number of D taken in one step, at the token after ``Lead:``; the CPU
 model guesses it and then writes numbers that fit its guess (11 % of them are D's). Copied first, the phrase is
 a verbatim copy (what small transformers learn early), and the verdict compares a number a few tokens back.
+
+``reasoning="stepwise"`` is ``quoted_first`` with the lead check taken apart: each number the lead verdict
+weighs, copied, then compared with its one threshold; the free lanes judged for overtaking when the lead is slow:
+
+    Lead: a car 39 m ahead in the ego lane; time gap 1.9 s, under 2 s; time to collision 32.5 s, 10 s or more;
+    10.4 m/s below the speed limit, slower than my target; left lane: nothing ahead there, better, so slower than
+    my target, I overtake on the left.
+
+Why: copied first, the lead verdict was still wrong on a third of the exactly copied time gaps (stop 25): it
+weighs up to five numbers at one token. Here each comparison is one number against one threshold, right after
+its copy, and the verdict reads the bands (the table's order: a better free lane, then too close, then far
+enough), as a scratchpad takes an arithmetic problem one digit at a time.
 """
 
 from __future__ import annotations
@@ -87,7 +99,12 @@ VERDICTS = {
 #: overtake_right's verdict when the left lane is free but no better (the rule prefers the left)
 OVERTAKE_RIGHT_PAST_LEFT = "slower than my target, the left lane is no better, I overtake on the right"
 #: the styles that cite D's own phrases (checklist_text's ``style``)
-QUOTED_STYLES = ("quoted", "quoted_first")
+QUOTED_STYLES = ("quoted", "quoted_first", "stepwise", "stepwise_quoted")
+#: the styles whose lead check is taken apart into steps (``stepwise_quoted``: after D's whole lead phrase)
+STEPWISE_STYLES = ("stepwise", "stepwise_quoted")
+#: the stepwise lead check's threshold phrases (``under 2 s``, ``6 to 10 s``, ``1 m/s or more``): the rule table's
+#: constants, not D's numbers (``builders.memory.quality`` strips them, as it strips the quoted rules)
+THRESHOLD_PHRASE_RE = re.compile(r"\b(?:(?:under|over) \d+ (?:s|m/s)|\d+ to \d+ s|\d+ (?:s|m/s) or more)\b")
 #: the labels a checklist R's checks open with
 CHECK_LABELS = frozenset({"Lanes", *LABELS.values()})
 #: added to a quiet lead verdict when the lead is slow enough to overtake but no free lane is better
@@ -173,6 +190,48 @@ def _quoted_text(topic: str, f: SceneFacts) -> str:
     return _facts_text(topic, f)  # route, keep_right, route_wait, below: no numbers
 
 
+def _band(value: float, cuts: tuple[float, float], last: float | None = None) -> str:
+    """``under 2 s`` / ``2 to 3 s`` / ``3 to 4 s`` / ``over 4 s`` (``last`` None: ``3 s or more``): the band of a
+    time against the table's thresholds, as they compare (``<`` the first two, ``<=`` the last)."""
+    lo, mid = cuts
+    if value < lo:
+        return f"under {lo:g} s"
+    if value < mid:
+        return f"{lo:g} to {mid:g} s"
+    if last is None:
+        return f"{mid:g} s or more"
+    return f"{mid:g} to {last:g} s" if value <= last else f"over {last:g} s"
+
+
+def _lead_steps(f: SceneFacts, holds: dict, quote: bool = False) -> str:
+    """The stepwise lead check: the lead, then each number its verdict weighs with that number's band, then (a
+    slow lead) each free lane with whether it is better (module docstring). ``holds["cfg"]``: the rule table's
+    :class:`~workbench.runtime.rules.RuleConfig` (its thresholds)."""
+    o, c = f.lead, holds["cfg"]
+    steps = [lead_sentence(f) if quote else o.phrase()]
+    if f.ego_standing:  # no time gap: the table neither follows nor overtakes from a standstill
+        return "; ".join([*steps, "I am standing"])
+    steps.append(f"time gap {fmt_s(time_gap_s(o, f.ego_speed_mps))}, "
+                 + _band(time_gap_s(o, f.ego_speed_mps), (c.min_time_gap_s, c.clear_time_gap_s), c.overtake_time_gap_s))
+    if o.ttc_s is not None:
+        steps.append(f"time to collision {fmt_s(o.ttc_s)}, {_band(o.ttc_s, (c.ttc_dc_s, c.clear_ttc_s))}")
+    elif o.closing_mps < -0.1:  # pulling away at 1 m/s or more lifts the headway rule's short gap
+        steps.append(f"pulling away at {fmt_mps(-o.closing_mps)}, "
+                     + ("1 m/s or more" if o.closing_mps <= -1.0 else "under 1 m/s"))
+    vs_limit = lead_vs_limit(f)
+    if o.stopped:
+        steps.append("it is stopped, not overtaken")
+    elif vs_limit:
+        target = f.speed_limit_mps - c.overtake_gain_mps
+        steps.append(f"{vs_limit}, " + ("slower than my target" if o.speed_mps <= target else "not slower than my target"))
+    if holds["slow_lead"]:
+        for side in ("left", "right"):
+            if f.lane(side).free:
+                ahead = lane_ahead_phrase(f, side) if f.lane(side).ahead is not None else "nothing ahead there"
+                steps.append(f"{side} lane: {ahead}, {'no better' if side in holds['no_better'] else 'better'}")
+    return "; ".join(steps)
+
+
 def _quiet_verdict(topic: str, f: SceneFacts, holds: dict) -> str:
     """The verdict of a check that does not decide."""
     if topic == "lead":
@@ -213,8 +272,10 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
     for it}`` (the table's predicates, passed in so the checklist never re-implements them). ``style``:
     ``checklist`` (each verdict with D's numbers), ``quoted`` (each check cites D's own phrases: ``Lead: safe: a
     car 51 m ahead in the ego lane, at 23.8 m/s, ...``), ``quoted_first`` (the same phrases, then the verdict:
-    ``Lead: a car 51 m ahead ... (time gap 2.0 s), so safe.``) or ``verdicts`` (the verdicts alone: ``Lead: safe.
-    Speed: over the limit.``)."""
+    ``Lead: a car 51 m ahead ... (time gap 2.0 s), so safe.``), ``stepwise`` (quoted_first, the lead check's
+    numbers each with its band: ``Lead: a car 51 m ahead in the ego lane; time gap 2.0 s, 2 to 3 s; ..., so safe.``;
+    ``holds["cfg"]``, the rule table's config, gives the thresholds) or ``verdicts`` (the verdicts alone: ``Lead:
+    safe. Speed: over the limit.``)."""
     lines = [f"Lanes: left {_lane_word(f.left)}, right {_lane_word(f.right)}."]
     for topic, rule_ids in TOPICS:
         if not _present(topic, f):
@@ -227,16 +288,19 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
         if passed_over:  # say why a slow lead is not overtaken there (the rule's "better"), so that R explains S
             verdict = OVERTAKE_RIGHT_PAST_LEFT if rule_id == "overtake_right" else f"{verdict}, {NOT_OVERTAKEN}"
         label = LABELS[topic]
-        cited = "" if style == "verdicts" else "; ".join(
-            t for t in ((_facts_text if style == "checklist" else _quoted_text)(topic, f),
-                        _no_better_text(f, passed_over, style)) if t)
+        if style in STEPWISE_STYLES and topic == "lead" and f.lead is not None:
+            cited = _lead_steps(f, holds, quote=style == "stepwise_quoted")  # its steps judge the free lanes
+        else:
+            cited = "" if style == "verdicts" else "; ".join(
+                t for t in ((_facts_text if style == "checklist" else _quoted_text)(topic, f),
+                            _no_better_text(f, passed_over, style)) if t)
         if not cited:
             lines.append(f"{label}: {verdict}.")
         elif style == "checklist":
             lines.append(f"{label}: {verdict} ({cited}).")
         elif style == "quoted":  # D's phrases hold parentheses of their own
             lines.append(f"{label}: {verdict}: {cited}.")
-        else:  # quoted_first: the copied phrases, then the verdict read off them
+        else:  # quoted_first, stepwise: the copied phrases, then the verdict read off them
             lines.append(f"{label}: {cited}, so {verdict}.")
         if deciding:
             break
@@ -246,7 +310,7 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
 def check_verdicts(answer: str) -> list[tuple[str, str]]:
     """The checks of a checklist R in any style, as ``(label, verdict)`` in order (``[]`` for a cited R): what
     ``eval llm`` compares with the teacher's to find the first check a model gets wrong. The verdict follows the
-    last ``, so `` (``quoted_first``) or ends at the first `` (`` / ``: `` (``checklist``, ``quoted``)."""
+    last ``, so `` (``quoted_first``, ``stepwise``) or ends at the first `` (`` / ``: `` (``checklist``, ``quoted``)."""
     head = answer.split("## Decision")[0].removeprefix("## Reasoning").strip().split(" Rule: ")[0]
     if not head.startswith("Lanes: "):  # every checklist style opens with the lanes; a cited R does not
         return []

@@ -373,14 +373,14 @@ def predicate_vector(facts: SceneFacts, cfg: RuleConfig | None = None) -> list[f
     return [float(bool(r.when(facts, cfg))) for r in TABLE[:-1]]
 
 
-REASONING_STYLES = ("cited", "checklist", "quoted", "quoted_first", "verdicts")
+REASONING_STYLES = ("cited", "checklist", "quoted", "quoted_first", "stepwise", "stepwise_quoted", "verdicts")
 
 
 def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "cited") -> Decision:
     """The first rule of :data:`TABLE` that fires, with its reasoning: ``cited`` (the deciding rule's facts) or
     ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.runtime.checklist`)
-    or ``quoted`` (the checklist citing D's own phrases), ``quoted_first`` (those phrases, then each verdict) or
-    ``verdicts`` (the checklist's verdicts alone)."""
+    or ``quoted`` (the checklist citing D's own phrases), ``quoted_first`` (those phrases, then each verdict),
+    ``stepwise`` (quoted_first, the lead's numbers each against its threshold) or ``verdicts`` (the verdicts alone)."""
     if reasoning not in REASONING_STYLES:
         raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
     cfg = cfg or RuleConfig()
@@ -388,7 +388,7 @@ def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "c
         if rule.when(facts, cfg):
             if reasoning != "cited":  # a checklist style
                 holds = {"clear": _clear(facts, cfg), "below": _under_limit(facts, cfg),
-                         "slow_lead": _slow_lead(facts, cfg), "no_better": _no_better(facts)}
+                         "slow_lead": _slow_lead(facts, cfg), "no_better": _no_better(facts), "cfg": cfg}
                 why = checklist_text(facts, rule.rule_id, holds, style=reasoning)
             else:
                 why = " ".join(rule.why(facts, cfg).split())

@@ -3,7 +3,7 @@
 * ``r_ends_in_s``: share of records whose R ends in ``(<S>).`` (must be 1.0).
 * ``r_cites_absent``: share of records whose R cites a number or an object that D and the ego line do not contain (must be 0.0),
   with up to 5 ``examples``. :func:`unsupported_mentions` is the check: the traffic-rule sentences (``TRAFFIC_RULES``,
-  stated in the system prompt) are removed from R first; then every number in R must be a number of D; every
+  stated in the system prompt) and the stepwise checklist's thresholds (``under 2 s``) are removed from R first; then every number in R must be a number of D; every
   object noun (``car``, ``traffic light`` ...) and every ``crashed`` / ``stopped`` qualifier with it must occur in D;
   every lane named (``left lane`` ...) must occur in D; and a noun with a distance in one clause of R
   (``a car 23 m ahead``) must have that distance in a clause of D naming that noun.
@@ -30,6 +30,7 @@ from collections import Counter
 from collections.abc import Sequence
 
 from workbench.logs.schema import META_ACTIONS, NAV_COMMANDS
+from workbench.runtime.checklist import THRESHOLD_PHRASE_RE
 from workbench.runtime.memory import Experience
 from workbench.runtime.vocabulary import TRAFFIC_RULES
 
@@ -51,7 +52,7 @@ def ends_in_decision(reasoning: str, decision: str | None) -> bool:
 def _strip_rules(text: str) -> str:
     for r in TRAFFIC_RULES.values():
         text = text.replace(r, " ")
-    return text
+    return THRESHOLD_PHRASE_RE.sub(" ", text)  # the stepwise checklist's thresholds are the table's, as the rules
 
 
 def unsupported_mentions(reasoning: str, description: str) -> list[str]:

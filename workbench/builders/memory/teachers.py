@@ -104,7 +104,8 @@ class AnalyticTeacherConfig:
     # R of the rule table (teacher_mode decide): cited (the deciding rule's facts) | checklist (each check up to
     # the deciding one with its verdict; runtime/checklist.py: what the from-scratch CPU LLM learns from) | quoted
     # (the checklist citing D's own phrases, so every copied number follows the words it follows in D) |
-    # quoted_first (those phrases, then each check's verdict read off them) | verdicts
+    # quoted_first (those phrases, then each check's verdict read off them) | stepwise (quoted_first, the lead's
+    # numbers each compared with its threshold before the lead verdict) | verdicts
     # (the checklist's verdicts without their numbers)
     reasoning: str = "cited"
 
