@@ -17,7 +17,9 @@
 # (data.train_on_prompt=true: 0.751, seed 0) or the answer's digits weighing 0.1 (train.digit_loss_weight=0.1: 0.813 /
 # 0.759 / 0.829). Copy, then judge (analytic.reasoning=quoted_first): 0.832 / 0.845 / 0.774 (R's numbers in the
 # prompt 0.61-0.85 against 0.11, the lead verdict still the first wrong check), closed loop 0.60; twice the
-# episodes at the same steps (optim.epochs=0.70): 0.800 / 0.733.
+# episodes at the same steps (optim.epochs=0.70): 0.800 / 0.733. The lead check taken apart, each number against
+# its threshold (analytic.reasoning=stepwise): 0.866 / 0.827 / 0.813, each seed losing a different threshold
+# (crossing / time gap / speed limit); stepwise_quoted 0.855 (seed 0).
 # Sized for ~11 minutes on a 2-core machine (run.threads=2, nothing else running: 10.9 min for ~5,400 repeated rows
 # of 160 simulator episodes x 1.39 epochs; 17.8-26.2 min on a slower AMD EPYC Zen 2 VM, over the 15-minute budget);
 # on a machine shared with other jobs use run.threads=1.
