@@ -47,7 +47,10 @@ weighs, copied, then compared with its one threshold; the free lanes judged for 
 Why: copied first, the lead verdict was still wrong on a third of the exactly copied time gaps (stop 25): it
 weighs up to five numbers at one token. Here each comparison is one number against one threshold, right after
 its copy, and the verdict reads the bands (the table's order: a better free lane, then too close, then far
-enough), as a scratchpad takes an arithmetic problem one digit at a time.
+enough), as a scratchpad takes an arithmetic problem one digit at a time. Measured on the CPU model (README):
+the verdict read off the bands is learnt (right on 336 of 338 checks whose bands are the teacher's), the bands
+are not reliably (the model writes its own numbers beside them), and three seeds score no better than the
+checklist's.
 """
 
 from __future__ import annotations
@@ -191,8 +194,8 @@ def _quoted_text(topic: str, f: SceneFacts) -> str:
 
 
 def _band(value: float, cuts: tuple[float, float], last: float | None = None) -> str:
-    """``under 2 s`` / ``2 to 3 s`` / ``3 to 4 s`` / ``over 4 s`` (``last`` None: ``3 s or more``): the band of a
-    time against the table's thresholds, as they compare (``<`` the first two, ``<=`` the last)."""
+    """``under 2 s`` / ``2 to 3 s`` / ``3 to 4 s`` / ``over 4 s`` (``last`` None: the third is ``3 s or more``): the
+    band of a time against the table's thresholds, as the table compares (``<`` the two cuts, ``<=`` ``last``)."""
     lo, mid = cuts
     if value < lo:
         return f"under {lo:g} s"
@@ -211,8 +214,8 @@ def _lead_steps(f: SceneFacts, holds: dict, quote: bool = False) -> str:
     steps = [lead_sentence(f) if quote else o.phrase()]
     if f.ego_standing:  # no time gap: the table neither follows nor overtakes from a standstill
         return "; ".join([*steps, "I am standing"])
-    steps.append(f"time gap {fmt_s(time_gap_s(o, f.ego_speed_mps))}, "
-                 + _band(time_gap_s(o, f.ego_speed_mps), (c.min_time_gap_s, c.clear_time_gap_s), c.overtake_time_gap_s))
+    gap_s = time_gap_s(o, f.ego_speed_mps)
+    steps.append(f"time gap {fmt_s(gap_s)}, {_band(gap_s, (c.min_time_gap_s, c.clear_time_gap_s), c.overtake_time_gap_s)}")
     if o.ttc_s is not None:
         steps.append(f"time to collision {fmt_s(o.ttc_s)}, {_band(o.ttc_s, (c.ttc_dc_s, c.clear_ttc_s))}")
     elif o.closing_mps < -0.1:  # pulling away at 1 m/s or more lifts the headway rule's short gap
