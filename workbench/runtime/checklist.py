@@ -208,8 +208,9 @@ def _band(value: float, cuts: tuple[float, float], last: float | None = None) ->
 
 def _lead_steps(f: SceneFacts, holds: dict, quote: bool = False) -> str:
     """The stepwise lead check: the lead, then each number its verdict weighs with that number's band, then (a
-    slow lead) each free lane with whether it is better (module docstring). ``holds["cfg"]``: the rule table's
-    :class:`~workbench.runtime.rules.RuleConfig` (its thresholds)."""
+    slow lead) each free lane with whether it is better (module docstring). ``holds``: the table's predicates
+    (``lead_slower``: the lead's speed alone against the target; ``pulls_away``: at 1 m/s or more) and ``cfg``,
+    the rule table's :class:`~workbench.runtime.rules.RuleConfig`, whose time thresholds the bands name."""
     o, c = f.lead, holds["cfg"]
     steps = [lead_sentence(f) if quote else o.phrase()]
     if f.ego_standing:  # no time gap: the table neither follows nor overtakes from a standstill
@@ -220,13 +221,12 @@ def _lead_steps(f: SceneFacts, holds: dict, quote: bool = False) -> str:
         steps.append(f"time to collision {fmt_s(o.ttc_s)}, {_band(o.ttc_s, (c.ttc_dc_s, c.clear_ttc_s))}")
     elif o.closing_mps < -0.1:  # pulling away at 1 m/s or more lifts the headway rule's short gap
         steps.append(f"pulling away at {fmt_mps(-o.closing_mps)}, "
-                     + ("1 m/s or more" if o.closing_mps <= -1.0 else "under 1 m/s"))
+                     + ("1 m/s or more" if holds["pulls_away"] else "under 1 m/s"))
     vs_limit = lead_vs_limit(f)
     if o.stopped:
         steps.append("it is stopped, not overtaken")
     elif vs_limit:
-        target = f.speed_limit_mps - c.overtake_gain_mps
-        steps.append(f"{vs_limit}, " + ("slower than my target" if o.speed_mps <= target else "not slower than my target"))
+        steps.append(f"{vs_limit}, " + ("slower than my target" if holds["lead_slower"] else "not slower than my target"))
     if holds["slow_lead"]:
         for side in ("left", "right"):
             if f.lane(side).free:
@@ -272,7 +272,9 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
 
     ``holds``: ``{"clear": the way ahead is clear for speeding up, "below": below the limit less the
     tolerance, "slow_lead": the lead is slow enough to overtake, "no_better": the free lanes that are no better
-    for it}`` (the table's predicates, passed in so the checklist never re-implements them). ``style``:
+    for it, "lead_slower": the lead's speed at least the overtaking gain below the target, "pulls_away": the lead
+    pulls away at 1 m/s or more, "cfg": the table's config}`` (the table's predicates, passed in so the checklist
+    never re-implements them). ``style``:
     ``checklist`` (each verdict with D's numbers), ``quoted`` (each check cites D's own phrases: ``Lead: safe: a
     car 51 m ahead in the ego lane, at 23.8 m/s, ...``), ``quoted_first`` (the same phrases, then the verdict:
     ``Lead: a car 51 m ahead ... (time gap 2.0 s), so safe.``), ``stepwise`` (quoted_first, the lead check's

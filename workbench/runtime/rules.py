@@ -64,6 +64,7 @@ from workbench.runtime.checklist import checklist_text
 from workbench.runtime.facts import (
     FactsConfig,
     LaneFacts,
+    ObjectFact,
     SceneFacts,
     facts_from_frame,
     fmt_m,
@@ -177,11 +178,17 @@ def _target(f: SceneFacts) -> float:
     return f.speed_limit_mps if f.speed_limit_mps is not None else f.ego_speed_mps
 
 
+def _lead_slower(f: SceneFacts, c: RuleConfig) -> bool:
+    """The lead is at least ``overtake_gain_mps`` slower than ego's target (its speed only; ``_slow_lead`` also
+    asks for the time gap)."""
+    return f.lead is not None and f.lead.speed_mps <= _target(f) - c.overtake_gain_mps
+
+
 def _slow_lead(f: SceneFacts, c: RuleConfig) -> bool:
     o = f.lead
     if o is None or o.stopped or f.ego_standing:
         return False
-    return o.speed_mps <= _target(f) - c.overtake_gain_mps and time_gap_s(o, f.ego_speed_mps) <= c.overtake_time_gap_s
+    return _lead_slower(f, c) and time_gap_s(o, f.ego_speed_mps) <= c.overtake_time_gap_s
 
 
 def _better(lf: LaneFacts, f: SceneFacts) -> bool:
@@ -217,11 +224,16 @@ def _keep_right(f: SceneFacts, c: RuleConfig) -> bool:
     return a.speed_mps >= ref and gap_s >= c.min_time_gap_s
 
 
+def _pulls_away(o: ObjectFact) -> bool:
+    """Pulling away at 1 m/s or more: a short time gap to such a lead does not call for slowing down."""
+    return o.closing_mps <= -1.0
+
+
 def _headway(f: SceneFacts, c: RuleConfig) -> bool:
     o = f.lead
     if o is None or f.ego_standing:
         return False
-    short = time_gap_s(o, f.ego_speed_mps) < c.min_time_gap_s and o.closing_mps > -1.0
+    short = time_gap_s(o, f.ego_speed_mps) < c.min_time_gap_s and not _pulls_away(o)
     return short or (o.ttc_s is not None and o.ttc_s < c.ttc_dc_s)
 
 
@@ -388,7 +400,9 @@ def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "c
         if rule.when(facts, cfg):
             if reasoning != "cited":  # a checklist style
                 holds = {"clear": _clear(facts, cfg), "below": _under_limit(facts, cfg),
-                         "slow_lead": _slow_lead(facts, cfg), "no_better": _no_better(facts), "cfg": cfg}
+                         "slow_lead": _slow_lead(facts, cfg), "no_better": _no_better(facts), "cfg": cfg,
+                         "lead_slower": _lead_slower(facts, cfg),
+                         "pulls_away": facts.lead is not None and _pulls_away(facts.lead)}
                 why = checklist_text(facts, rule.rule_id, holds, style=reasoning)
             else:
                 why = " ".join(rule.why(facts, cfg).split())
