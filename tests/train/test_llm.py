@@ -142,11 +142,13 @@ def test_balance_repeats_the_rare_decision_rows_in_the_trainer_dataset(family_mo
     assert len(build_trainer(plain, Run.open(plain))[0].train_dataset) == 37
 
 
-@pytest.mark.parametrize("sampling", ["random", "group_by_length", "balanced"])
+@pytest.mark.parametrize("sampling", ["random", "group_by_length", "mega_batches", "balanced"])
 def test_resume_continues_the_same_loss_curve(sampling, family_models, sft, rare_stop_sft, tmp_path):
     data = rare_stop_sft if sampling == "balanced" else sft
     common = [f"model.path={family_models['qwen2.5']}", f"data.dataset={data}", *ON_CPU, "optim.lr=0.01",
-              "train.sampling=random" if sampling == "balanced" else f"train.sampling={sampling}",
+              {"balanced": "train.sampling=random", "mega_batches": "train.sampling=group_by_length"}.get(
+                  sampling, f"train.sampling={sampling}"),
+              f"train.group_batches={2 if sampling == 'mega_batches' else 0}",
               f"data.balance={'sqrt' if sampling == 'balanced' else 'none'}",
               "optim.global_batch_size=4", "optim.per_device_batch_size=2", "optim.epochs=1",
               # balanced: the STOP row x round(sqrt(7)) = 3 + 21 others, so also 24 examples, 6 steps

@@ -365,7 +365,7 @@ def facts_vector(d: dict) -> list[float]:
     conflict = min(conflicts + onc) if conflicts or onc else None
     stop_s = v / d["max_brake_mps2"]
 
-    def better(side):  # rules._better: the target lane's vehicle ahead is faster or farther than the lead
+    def better(side):  # rule_predicates._better: the target lane's vehicle ahead is faster or farther than the lead
         a = d[side]["ahead"]
         return float(lead is not None and (a is None or a["speed_mps"] >= lead["speed_mps"] + 1.0
                                            or a["gap_m"] >= lead["gap_m"] + 10.0))

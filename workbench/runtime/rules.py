@@ -55,7 +55,6 @@ Every action is reachable (tests/runtime/test_rules.py holds one scene per rule)
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -63,15 +62,12 @@ from workbench.logs.schema import Frame
 from workbench.runtime.checklist import checklist_text
 from workbench.runtime.facts import (
     FactsConfig,
-    LaneFacts,
-    ObjectFact,
     SceneFacts,
     facts_from_frame,
     fmt_m,
     fmt_mps,
     fmt_mps2,
     fmt_s,
-    time_gap_s,
 )
 from workbench.runtime.facts_text import (
     control_name,
@@ -80,25 +76,30 @@ from workbench.runtime.facts_text import (
     obstacle_sentence,
     stop_time_phrase,
 )
-from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES, VRUS
-
-
-@dataclass
-class RuleConfig:
-    """Thresholds of the rule table (m/s², s, m, m/s)."""
-
-    stop_brake_mps2: float = 2.0  # an obstacle that needs this much to stop short of it: brake to a stop now
-    hold_gap_m: float = 10.0  # this close behind an obstacle the ego stops (or holds)
-    evade_min_time_s: float = 1.5  # a lane change around an obstacle needs it at least this far in time
-    yield_stop_ttc_s: float = 2.0
-    yield_ttc_s: float = 5.0
-    overtake_gain_mps: float = 1.0  # 1 m/s and 4 s: teacher-driven highway episodes overtake (and return right)
-    overtake_time_gap_s: float = 4.0
-    min_time_gap_s: float = 2.0
-    ttc_dc_s: float = 6.0
-    limit_tolerance_mps: float = 1.0
-    clear_time_gap_s: float = 3.0
-    clear_ttc_s: float = 10.0
+from workbench.runtime.rule_predicates import (
+    RuleConfig,
+    below_limit,
+    blocking,
+    clear_ahead,
+    evade,
+    headway,
+    keep_right,
+    lead_slower,
+    nearest_conflict_s,
+    no_better_lanes,
+    obstacle_stop,
+    over_limit,
+    overtake,
+    pulls_away,
+    red_stop,
+    route,
+    sign_stop,
+    slow_lead,
+    target_speed_mps,
+    under_limit,
+    yield_stop,
+)
+from workbench.runtime.vocabulary import ACTION_WORDS, TRAFFIC_RULES
 
 
 @dataclass
@@ -116,144 +117,6 @@ class Rule:
     traffic_rule: str
     when: Callable[[SceneFacts, RuleConfig], bool]
     why: Callable[[SceneFacts, RuleConfig], str]  # the fact sentences R cites (without the rule and the decision)
-
-
-# ----------------------------------------------------------------------------------------------- predicates
-
-def _light_need(f: SceneFacts) -> float:
-    return f.light.stop_need_mps2 if f.light is not None else 0.0
-
-
-def _red_stop(f: SceneFacts, c: RuleConfig) -> bool:
-    if f.light is None or f.light.state in ("green", "stop"):
-        return False
-    need = _light_need(f)
-    if f.light.state == "yellow":
-        return c.stop_brake_mps2 <= need <= f.max_brake_mps2
-    return need >= c.stop_brake_mps2 or f.ego_standing
-
-
-def _sign_stop(f: SceneFacts, c: RuleConfig) -> bool:
-    # Standing at the sign the ego has stopped: it goes on when no other rule holds it (yield, obstacle).
-    return (f.light is not None and f.light.state == "stop" and not f.ego_standing
-            and _light_need(f) >= c.stop_brake_mps2)
-
-
-def _blocking(f: SceneFacts) -> bool:
-    """A vehicle or static obstacle (not a road user) stands ahead in the ego lane."""
-    return f.obstacle is not None and f.obstacle.category not in VRUS
-
-
-def _evade(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
-    def when(f: SceneFacts, c: RuleConfig) -> bool:
-        if not _blocking(f) or not f.lane(side).free or (side == "right" and f.left.free):
-            return False
-        return f.ego_speed_mps < 1.0 or time_gap_s(f.obstacle, f.ego_speed_mps) >= c.evade_min_time_s
-    return when
-
-
-def _obstacle_stop(f: SceneFacts, c: RuleConfig) -> bool:
-    if f.obstacle is None:
-        return False
-    return f.obstacle.gap_m <= c.hold_gap_m or (not f.ego_standing and (f.stop_need_mps2 or 0.0) >= c.stop_brake_mps2)
-
-
-def _conflict(f: SceneFacts) -> float:
-    o = f.nearest_conflict()
-    return o.conflict_ttc_s if o is not None else math.inf
-
-
-def _yield_stop(f: SceneFacts, c: RuleConfig) -> bool:
-    t = _conflict(f)
-    if f.ego_standing:  # standing: yielding is holding the standstill (STOP), not slowing down
-        return t <= c.yield_ttc_s
-    return t <= c.yield_stop_ttc_s and f.stop_time_s <= t
-
-
-def _route(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
-    return lambda f, c: f.command == f"CHANGE_LANE_{side.upper()}" and f.lane(side).free
-
-
-def _target(f: SceneFacts) -> float:
-    return f.speed_limit_mps if f.speed_limit_mps is not None else f.ego_speed_mps
-
-
-def _lead_slower(f: SceneFacts, c: RuleConfig) -> bool:
-    """The lead is at least ``overtake_gain_mps`` slower than ego's target (its speed only; ``_slow_lead`` also
-    asks for the time gap)."""
-    return f.lead is not None and f.lead.speed_mps <= _target(f) - c.overtake_gain_mps
-
-
-def _slow_lead(f: SceneFacts, c: RuleConfig) -> bool:
-    o = f.lead
-    if o is None or o.stopped or f.ego_standing:
-        return False
-    return _lead_slower(f, c) and time_gap_s(o, f.ego_speed_mps) <= c.overtake_time_gap_s
-
-
-def _better(lf: LaneFacts, f: SceneFacts) -> bool:
-    a = lf.ahead
-    return a is None or a.speed_mps >= f.lead.speed_mps + 1.0 or a.gap_m >= f.lead.gap_m + 10.0
-
-
-def _no_better(f: SceneFacts) -> list[str]:
-    """The free lanes that are not better than the ego lane (no lead: none)."""
-    if f.lead is None:
-        return []
-    return [side for side in ("left", "right") if f.lane(side).free and not _better(f.lane(side), f)]
-
-
-def _overtake(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
-    def when(f: SceneFacts, c: RuleConfig) -> bool:
-        if not _slow_lead(f, c) or not f.lane(side).free or not _better(f.lane(side), f):
-            return False
-        return side == "left" or not (f.left.free and _better(f.left, f))
-    return when
-
-
-def _keep_right(f: SceneFacts, c: RuleConfig) -> bool:
-    """The right lane is free and no worse: nothing ahead there within ``clear_time_gap_s``, or its vehicle ahead
-    is at least ``min_time_gap_s`` away and no slower than the lead (without a lead: than ego's target less
-    ``overtake_gain_mps``), so the ego would not have to overtake it again."""
-    if not f.right.free or f.ego_standing or f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT"):
-        return False
-    a, gap_s = f.right.ahead, f.right.ahead_time_gap_s  # D: "(2.5 s away)"
-    if a is None or gap_s >= c.clear_time_gap_s:
-        return True
-    ref = f.lead.speed_mps if f.lead is not None else _target(f) - c.overtake_gain_mps
-    return a.speed_mps >= ref and gap_s >= c.min_time_gap_s
-
-
-def _pulls_away(o: ObjectFact) -> bool:
-    """Pulling away at 1 m/s or more: a short time gap to such a lead does not call for slowing down."""
-    return o.closing_mps <= -1.0
-
-
-def _headway(f: SceneFacts, c: RuleConfig) -> bool:
-    o = f.lead
-    if o is None or f.ego_standing:
-        return False
-    short = time_gap_s(o, f.ego_speed_mps) < c.min_time_gap_s and not _pulls_away(o)
-    return short or (o.ttc_s is not None and o.ttc_s < c.ttc_dc_s)
-
-
-def _over(f: SceneFacts, c: RuleConfig) -> bool:
-    return f.speed_limit_mps is not None and f.ego_speed_mps > f.speed_limit_mps + c.limit_tolerance_mps
-
-
-def _clear(f: SceneFacts, c: RuleConfig) -> bool:
-    o = f.lead
-    if o is None or f.ego_standing:
-        return True
-    return time_gap_s(o, f.ego_speed_mps) >= c.clear_time_gap_s and (o.ttc_s is None or o.ttc_s >= c.clear_ttc_s)
-
-
-def _under_limit(f: SceneFacts, c: RuleConfig) -> bool:
-    return f.speed_limit_mps is not None and f.ego_speed_mps < f.speed_limit_mps - c.limit_tolerance_mps
-
-
-def _below(f: SceneFacts, c: RuleConfig) -> bool:
-    return _under_limit(f, c) and _clear(f, c)
 
 
 # ----------------------------------------------------------------------------------------------- reasonings
@@ -291,7 +154,7 @@ def _stop_text(f: SceneFacts, c: RuleConfig) -> str:
         return f"In my way is {obstacle_sentence(f)}. I stand close behind it and hold."
     if f.obstacle.gap_m <= c.hold_gap_m:
         return f"{_obstacle_text(f, c)} I am close behind it and stop."
-    lanes = " ".join(lane_sentence(f, side) for side in ("left", "right")) if _blocking(f) else ""
+    lanes = " ".join(lane_sentence(f, side) for side in ("left", "right")) if blocking(f) else ""
     return f"{_obstacle_text(f, c)} {lanes} I must brake to a standstill now."
 
 
@@ -308,7 +171,7 @@ def _route_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
 def _overtake_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
     def why(f: SceneFacts, c: RuleConfig) -> str:
         other = "" if side == "left" else f" {lane_sentence(f, 'left')}"
-        return (f"{_lead_text(f)} It is slower than my {fmt_mps(_target(f))} target. {_speed(f)} "
+        return (f"{_lead_text(f)} It is slower than my {fmt_mps(target_speed_mps(f))} target. {_speed(f)} "
                 f"{lane_sentence(f, side)}{other}")
     return why
 
@@ -319,7 +182,7 @@ def _keep_right_text(f: SceneFacts, c: RuleConfig) -> str:
 
 def _headway_text(f: SceneFacts, c: RuleConfig) -> str:
     # a slow lead this close is not overtaken because no lane is free and better: D's lane sentences say why
-    lanes = " ".join(lane_sentence(f, side) for side in ("left", "right")) if _slow_lead(f, c) else ""
+    lanes = " ".join(lane_sentence(f, side) for side in ("left", "right")) if slow_lead(f, c) else ""
     return f"{_lead_text(f)} {_speed(f)}" + (f" {lanes}" if lanes else "")
 
 
@@ -344,31 +207,31 @@ def _keep_text(f: SceneFacts, c: RuleConfig) -> str:
 
 #: The ordered rule table (see the module docstring).
 TABLE: tuple[Rule, ...] = (
-    Rule("red_light_stop", "STOP", "red_light", _red_stop, lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
+    Rule("red_light_stop", "STOP", "red_light", red_stop, lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
     Rule("red_light_approach", "DC", "red_light",
          lambda f, c: f.light is not None and f.light.state in ("red", "yellow") and not f.ego_standing,
          lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
-    Rule("stop_sign_stop", "STOP", "stop_sign", _sign_stop, lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
+    Rule("stop_sign_stop", "STOP", "stop_sign", sign_stop, lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
     Rule("stop_sign_approach", "DC", "stop_sign",
          lambda f, c: f.light is not None and f.light.state == "stop" and not f.ego_standing,
          lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
-    Rule("evade_left", "LCL", "obstacle", _evade("left"), _evade_text("left")),
-    Rule("evade_right", "LCR", "obstacle", _evade("right"), _evade_text("right")),
-    Rule("obstacle_stop", "STOP", "obstacle", _obstacle_stop, _stop_text),
+    Rule("evade_left", "LCL", "obstacle", evade("left"), _evade_text("left")),
+    Rule("evade_right", "LCR", "obstacle", evade("right"), _evade_text("right")),
+    Rule("obstacle_stop", "STOP", "obstacle", obstacle_stop, _stop_text),
     Rule("obstacle_approach", "DC", "obstacle", lambda f, c: f.obstacle is not None and not f.ego_standing,
          lambda f, c: f"{_obstacle_text(f, c)} I slow down before it."),
-    Rule("yield_stop", "STOP", "yield_crossing", _yield_stop, _conflict_text),
-    Rule("yield", "DC", "yield_crossing", lambda f, c: _conflict(f) <= c.yield_ttc_s, _conflict_text),
-    Rule("route_left", "LCL", "route_lane_change", _route("left"), _route_text("left")),
-    Rule("route_right", "LCR", "route_lane_change", _route("right"), _route_text("right")),
-    Rule("overtake_left", "LCL", "overtake", _overtake("left"), _overtake_text("left")),
-    Rule("overtake_right", "LCR", "overtake", _overtake("right"), _overtake_text("right")),
-    Rule("headway", "DC", "safe_gap", _headway, _headway_text),
-    Rule("over_limit", "DC", "speed_limit", _over, _over_text),
-    Rule("keep_right", "LCR", "keep_right", _keep_right, _keep_right_text),
+    Rule("yield_stop", "STOP", "yield_crossing", yield_stop, _conflict_text),
+    Rule("yield", "DC", "yield_crossing", lambda f, c: nearest_conflict_s(f) <= c.yield_ttc_s, _conflict_text),
+    Rule("route_left", "LCL", "route_lane_change", route("left"), _route_text("left")),
+    Rule("route_right", "LCR", "route_lane_change", route("right"), _route_text("right")),
+    Rule("overtake_left", "LCL", "overtake", overtake("left"), _overtake_text("left")),
+    Rule("overtake_right", "LCR", "overtake", overtake("right"), _overtake_text("right")),
+    Rule("headway", "DC", "safe_gap", headway, _headway_text),
+    Rule("over_limit", "DC", "speed_limit", over_limit, _over_text),
+    Rule("keep_right", "LCR", "keep_right", keep_right, _keep_right_text),
     Rule("route_wait", "IDLE", "safe_lane_change",
          lambda f, c: f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT"), _wait_text),
-    Rule("below_limit", "AC", "speed_limit", _below, _below_text),
+    Rule("below_limit", "AC", "speed_limit", below_limit, _below_text),
     Rule("keep", "IDLE", "keep_lane", lambda f, c: True, _keep_text),
 )
 RULE_IDS: tuple[str, ...] = tuple(r.rule_id for r in TABLE)
@@ -399,10 +262,10 @@ def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "c
     for rule in TABLE:
         if rule.when(facts, cfg):
             if reasoning != "cited":  # a checklist style
-                holds = {"clear": _clear(facts, cfg), "below": _under_limit(facts, cfg),
-                         "slow_lead": _slow_lead(facts, cfg), "no_better": _no_better(facts), "cfg": cfg,
-                         "lead_slower": _lead_slower(facts, cfg),
-                         "pulls_away": facts.lead is not None and _pulls_away(facts.lead)}
+                holds = {"clear": clear_ahead(facts, cfg), "below": under_limit(facts, cfg),
+                         "slow_lead": slow_lead(facts, cfg), "no_better": no_better_lanes(facts), "cfg": cfg,
+                         "lead_slower": lead_slower(facts, cfg),
+                         "pulls_away": facts.lead is not None and pulls_away(facts.lead)}
                 why = checklist_text(facts, rule.rule_id, holds, style=reasoning)
             else:
                 why = " ".join(rule.why(facts, cfg).split())

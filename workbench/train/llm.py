@@ -38,6 +38,7 @@ from workbench.runtime.prompts import PROMPT_VERSION
 from workbench.train import sft_data
 from workbench.train.harness import Run, RunConfig
 from workbench.train.llm_scratch import ScratchModelConfig, build_model, train_tokenizer
+from workbench.train.sampling import with_mega_batches
 
 log = logging.getLogger(__name__)
 MODEL_DIR = "model"
@@ -114,12 +115,17 @@ class TrainConfig:
     # group_by_length: batches of similar length (transformers' LengthGroupedSampler): ~22 % of a random batch of
     # memory SFT examples is padding; the CPU recipe's step took 0.45 s instead of 0.62 s. random: plain shuffling
     sampling: Literal["random", "group_by_length"] = "random"
+    # > 0 with group_by_length: sort mega-batches of this many batches, not 50 (workbench/train/sampling.py)
+    group_batches: int = 0
     # < 1: the answer's digit tokens weigh this much in the loss (workbench/train/token_loss.py says why)
     digit_loss_weight: float = 1.0
 
     def validate(self) -> None:
         if self.digit_loss_weight < 0:
             raise ConfigError(f"train.digit_loss_weight must be >= 0, got {self.digit_loss_weight}")
+        if self.group_batches < 0 or (self.group_batches and self.sampling != "group_by_length"):
+            raise ConfigError(f"train.group_batches={self.group_batches} needs train.sampling=group_by_length "
+                              "and a value >= 1 (0: transformers' mega-batches of 50 batches)")
 
 
 @dataclass
@@ -275,6 +281,8 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
 
         trainer_cls, kwargs["token_weights"] = WeightedTokenSFTTrainer, digit_token_weights(
             tok, cfg.train.digit_loss_weight)
+    if cfg.train.group_batches:
+        trainer_cls = with_mega_batches(trainer_cls, cfg.train.group_batches)
     args = sft_config(cfg, run, cfg.data.train_on_prompt)
     trainer = trainer_cls(model=model, args=args, train_dataset=train_ds, eval_dataset=eval_ds,
                           processing_class=tok, peft_config=peft_config(cfg.lora) if cfg.lora.enabled else None,
