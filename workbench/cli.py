@@ -30,7 +30,7 @@ COMMANDS: dict[str, str | dict[str, str]] = {
     "drive": "drive",
     "bench": {"read": "bench_read", "collect": "bench_collect", "build-instruct": "bench_build_instruct",
               "build-memory": "bench_build_memory", "train-encoder": "bench_train_encoder", "retrieval": "bench_retrieval",
-              "train-llm": "bench_train_llm", "train-vlm": "bench_train_vlm",
+              "train-llm": "bench_train_llm", "llm-sampling": "bench_llm_sampling", "train-vlm": "bench_train_vlm",
               "drive": "bench_drive"},
 }
 
