@@ -11,10 +11,10 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
+from workbench.builders.memory.chat_endpoint import cache_key
 from workbench.builders.memory.teacher_llm import (
     LLMTeacher,
     LLMTeacherConfig,
-    cache_key,
     user_text,
 )
 from workbench.builders.memory.teachers import TeachRequest, get_teacher

@@ -33,28 +33,20 @@ Behaviour:
 
 from __future__ import annotations
 
-import hashlib
-import http.client
-import json
 import logging
 import os
 import re
-import socket
 import threading
 import time
-import urllib.error
-import urllib.parse
-import urllib.request
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Literal, get_args
 
 from tqdm import tqdm
 
+from workbench.builders.memory.chat_endpoint import ChatEndpoint, Reply, safe_url
 from workbench.builders.memory.teachers import TeachRequest, TeachResult
 from workbench.errors import ConfigError, WorkbenchError
-from workbench.fileio import write_text_atomic
 from workbench.runtime.memory import Experience
 from workbench.runtime.prompts import parse_answer, rules_text, user_prompt
 from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS
@@ -135,46 +127,6 @@ def user_text(req: TeachRequest) -> str:
     return user_prompt(query, [])
 
 
-# ---------------------------------------------------------------------------------------------------------
-# HTTP + cache
-# ---------------------------------------------------------------------------------------------------------
-
-
-def cache_key(model: str, messages: list[dict], temperature: float, max_tokens: int) -> str:
-    """sha256 hex of the request fields that determine the reply."""
-    blob = json.dumps({"model": model, "messages": messages, "temperature": float(temperature),
-                       "max_tokens": int(max_tokens)}, sort_keys=True, ensure_ascii=False)
-    return hashlib.sha256(blob.encode("utf-8")).hexdigest()
-
-
-@dataclass
-class _Reply:
-    content: str | None  # None when no usable reply
-    attempts: int = 0
-    latency_s: float = 0.0
-    cached: bool = False
-    error: str | None = None
-    reached: bool = True  # False when the endpoint could not be connected to at all
-
-
-class _Retryable(Exception):
-    def __init__(self, message: str, retry_after: float | None = None, reached: bool = True):
-        super().__init__(message)
-        self.retry_after = retry_after
-        self.reached = reached
-
-
-class _Fatal(Exception):
-    pass
-
-
-def _safe_url(url: str) -> str:
-    """The URL without user:password@ and query string (either could carry a secret)."""
-    p = urllib.parse.urlsplit(url)
-    return urllib.parse.urlunsplit((p.scheme, p.hostname + (f":{p.port}" if p.port else "") if p.hostname else "",
-                                    p.path, "", ""))
-
-
 class LLMTeacher:
     """Teacher backed by an OpenAI-compatible chat-completions endpoint (see the module docstring).
 
@@ -192,17 +144,17 @@ class LLMTeacher:
             cfg = from_dict(LLMTeacherConfig, cfg, "teacher")
         cfg.validate()
         self.cfg = cfg
-        self._key: str | None = None
+        key: str | None = None
         if cfg.api_key_env:
-            self._key = os.environ.get(cfg.api_key_env)
-            if not self._key:
+            key = os.environ.get(cfg.api_key_env)
+            if not key:
                 raise ConfigError(f"teacher.api_key_env: environment variable {cfg.api_key_env} is not set")
-        self.url = cfg.base_url.rstrip("/") + "/chat/completions"
         self.system_prompt = cfg.system_prompt if cfg.system_prompt is not None else default_system_prompt(cfg.actions)
-        self.cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else None
         self._lock = threading.Lock()
         self.stats: dict[str, Any] = {"requests": 0, "retries": 0, "cache_hits": 0, "failed": 0, "disagreements": 0,
                                       "http_errors": {}, "latency_s_total": 0.0, "latency_s_max": 0.0}
+        self.endpoint = ChatEndpoint(cfg, key, self.stats, self._lock)  # HTTP, retries, cache, redaction
+        self.url, self.cache_dir = self.endpoint.url, self.endpoint.cache_dir
 
     # -- public ----------------------------------------------------------------------------------------
     def teach(self, batch: list[TeachRequest]) -> list[TeachResult]:
@@ -220,11 +172,11 @@ class LLMTeacher:
         out = [r for r in results if r is not None]
         asked = [r for r in out if r.meta.get("asked")]
         if asked and all(r.meta.get("unreachable") for r in asked):
-            raise WorkbenchError(f"LLM endpoint {_safe_url(self.url)} is unreachable: {asked[-1].error}")
+            raise WorkbenchError(f"LLM endpoint {safe_url(self.url)} is unreachable: {asked[-1].error}")
         n_req = self.stats["requests"] - before["requests"]
         logger.info("llm teacher %s model=%s: %d results, %d HTTP requests (%d retries), %d cache hits, %d failed, "
                     "%d disagreements with the expert, %.1f s wall, max latency %.2f s",
-                    _safe_url(self.url), self.cfg.model, len(out), n_req, self.stats["retries"] - before["retries"],
+                    safe_url(self.url), self.cfg.model, len(out), n_req, self.stats["retries"] - before["retries"],
                     self.stats["cache_hits"] - before["cache_hits"], sum(r.failed for r in out),
                     sum(bool(r.meta.get("disagrees")) for r in out), time.monotonic() - t0, self.stats["latency_s_max"])
         return list(out)
@@ -232,7 +184,7 @@ class LLMTeacher:
     def complete(self, messages: list[dict]) -> tuple[str | None, str | None]:
         """``(reply text, None)`` or ``(None, error)`` for one chat completion (cache, retries and redaction as
         above); the closed-loop runner's endpoint client."""
-        reply = self._ask(messages)
+        reply = self.endpoint.ask(messages)
         return reply.content, reply.error
 
     # -- one request -----------------------------------------------------------------------------------
@@ -243,7 +195,7 @@ class LLMTeacher:
         if expert is not None and expert not in META_ACTIONS:
             return self._fail(req, "", f"expert decision {expert!r} is not one of {META_ACTIONS}", meta)
         messages = [{"role": "system", "content": self.system_prompt}, {"role": "user", "content": user_text(req)}]
-        reply = self._ask(messages)
+        reply = self.endpoint.ask(messages)
         self._note(meta, reply)
         if reply.content is None:
             return self._fail(req, "", reply.error or "no reply", meta)
@@ -269,7 +221,7 @@ class LLMTeacher:
                                         f"({ACTION_WORDS[expert]}). Write the reasoning that leads to {expert}, "
                                         f"in the same format, ending with:\n## Decision\n{expert}"},
         ]
-        reply2 = self._ask(follow)
+        reply2 = self.endpoint.ask(follow)
         self._note(meta, reply2)
         raw = reply.content + "\n\n---\n\n" + (reply2.content or "")
         if reply2.content is None:
@@ -281,7 +233,7 @@ class LLMTeacher:
                                         f"explain {expert} ({why})", meta, p2.reasoning)
         return LLMTeachResult(p2.reasoning, expert, raw=raw, meta=meta)
 
-    def _note(self, meta: dict, reply: _Reply) -> None:
+    def _note(self, meta: dict, reply: Reply) -> None:
         meta["asked"] = meta["asked"] or not reply.cached
         meta["cached"] = meta.get("cached", True) and reply.cached
         meta["attempts"] = meta.get("attempts", 0) + reply.attempts
@@ -293,120 +245,3 @@ class LLMTeacher:
             self.stats["failed"] += 1
         logger.debug("llm teacher: request %s failed: %s", req.id, error)
         return LLMTeachResult(reasoning, None, failed=True, raw=raw, error=error, meta=meta)
-
-    def _redact(self, text: str) -> str:
-        return text.replace(self._key, "***") if self._key and len(self._key) >= 4 else text
-
-    def _ask(self, messages: list[dict]) -> _Reply:
-        """The reply text of one chat completion: from the cache, or by HTTP with retries."""
-        cfg = self.cfg
-        key = cache_key(cfg.model, messages, cfg.temperature, cfg.max_tokens)
-        cached = self._cache_get(key)
-        if cached is not None:
-            with self._lock:
-                self.stats["cache_hits"] += 1
-            return _Reply(cached, cached=True)
-        payload = json.dumps({"model": cfg.model, "messages": messages, "temperature": cfg.temperature,
-                              "max_tokens": cfg.max_tokens, "stream": False}).encode("utf-8")
-        attempts, latency, error, reached = 0, 0.0, None, True
-        for attempt in range(cfg.max_retries + 1):
-            attempts += 1
-            t0 = time.monotonic()
-            try:
-                content = self._redact(self._post(payload))  # a server that echoes the key never leaks it
-            except _Retryable as e:
-                error, reached = self._redact(str(e)), e.reached
-                dt = time.monotonic() - t0
-                self._count(dt)
-                latency += dt
-                if attempt == cfg.max_retries:
-                    break
-                delay = min(cfg.backoff_s * 2 ** attempt, cfg.backoff_max_s)
-                if e.retry_after is not None:
-                    delay = max(delay, min(e.retry_after, cfg.backoff_max_s))
-                with self._lock:
-                    self.stats["retries"] += 1
-                logger.debug("llm teacher: attempt %d failed (%s); retrying in %.2f s", attempts, error, delay)
-                time.sleep(delay)
-                continue
-            except _Fatal as e:
-                dt = time.monotonic() - t0
-                self._count(dt)
-                return _Reply(None, attempts, latency + dt, error=self._redact(str(e)))
-            dt = time.monotonic() - t0
-            self._count(dt)
-            self._cache_put(key, content)
-            return _Reply(content, attempts, latency + dt)
-        return _Reply(None, attempts, latency, error=f"gave up after {attempts} attempts: {error}", reached=reached)
-
-    def _count(self, dt: float) -> None:
-        with self._lock:
-            self.stats["requests"] += 1
-            self.stats["latency_s_total"] += dt
-            self.stats["latency_s_max"] = max(self.stats["latency_s_max"], dt)
-
-    def _post(self, payload: bytes) -> str:
-        headers = {"Content-Type": "application/json", "Accept": "application/json"}
-        if self._key:
-            headers["Authorization"] = f"Bearer {self._key}"
-        request = urllib.request.Request(self.url, data=payload, headers=headers, method="POST")
-        try:
-            with urllib.request.urlopen(request, timeout=self.cfg.timeout_s) as resp:
-                body = resp.read()
-        except urllib.error.HTTPError as e:
-            text = e.read().decode("utf-8", "replace")[:500]
-            with self._lock:
-                self.stats["http_errors"][e.code] = self.stats["http_errors"].get(e.code, 0) + 1
-            if e.code == 429 or e.code >= 500:
-                retry_after = None
-                try:
-                    retry_after = float(e.headers.get("Retry-After", ""))
-                except (TypeError, ValueError):
-                    pass
-                raise _Retryable(f"HTTP {e.code}: {text}", retry_after) from None
-            raise _Fatal(f"HTTP {e.code} (not retried): {text}") from None
-        except urllib.error.URLError as e:
-            refused = isinstance(e.reason, (ConnectionRefusedError, socket.gaierror))
-            raise _Retryable(f"connection error: {e.reason}", reached=not refused) from None
-        except TimeoutError:  # socket.timeout is an alias
-            raise _Retryable(f"timed out after {self.cfg.timeout_s} s") from None
-        except (ConnectionError, http.client.HTTPException, OSError) as e:
-            raise _Retryable(f"connection error: {type(e).__name__}: {e}") from None
-        try:
-            data = json.loads(body)
-        except ValueError:
-            raise _Retryable(f"response is not JSON: {body[:200]!r}") from None
-        try:
-            content = data["choices"][0]["message"]["content"]
-        except (KeyError, IndexError, TypeError):
-            raise _Fatal(f"unexpected response shape: {json.dumps(data)[:300]}") from None
-        if isinstance(content, list):  # content parts
-            content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
-        if not isinstance(content, str):
-            raise _Fatal(f"response has no text content: {json.dumps(data)[:300]}")
-        return content
-
-    # -- cache -----------------------------------------------------------------------------------------
-    def _cache_path(self, key: str) -> Path:
-        assert self.cache_dir is not None
-        return self.cache_dir / key[:2] / f"{key}.json"
-
-    def _cache_get(self, key: str) -> str | None:
-        if self.cache_dir is None:
-            return None
-        path = self._cache_path(key)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-            return data["content"] if data.get("key") == key else None
-        except FileNotFoundError:
-            return None
-        except (ValueError, KeyError, TypeError, OSError) as e:
-            logger.warning("llm teacher: ignoring unreadable cache entry %s (%s)", path, e)
-            return None
-
-    def _cache_put(self, key: str, content: str) -> None:
-        if self.cache_dir is None:
-            return
-        path = self._cache_path(key)
-        write_text_atomic(path, json.dumps({"key": key, "model": self.cfg.model, "content": self._redact(content),
-                                            "created_unix": time.time()}, ensure_ascii=False))
