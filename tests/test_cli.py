@@ -29,6 +29,7 @@ ARGV: dict[str, list[str]] = {
     "bench train-encoder": ["bench", "train-encoder", "--out", "{tmp}/t.json"],
     "bench retrieval": ["bench", "retrieval", "--out", "{tmp}/r.json", "--sizes", "100"],
     "bench train-llm": ["bench", "train-llm", "--out", "{tmp}/l.json", "--steps", "1"],
+    "bench llm-sampling": ["bench", "llm-sampling", "--data", "{tmp}/none", "--out", "{tmp}/s.json", "--steps", "1"],
     "bench train-vlm": ["bench", "train-vlm", "--out", "{tmp}/v.json", "--steps", "1"],
     "drive": ["drive", "--bundle", "{tmp}/none", "--out", "{tmp}/d"],
     "bench drive": ["bench", "drive", "--bundle", "{tmp}/none", "--out", "{tmp}/d.json"],

@@ -232,7 +232,8 @@ def test_cache_second_run_makes_no_requests(server, key_env, tmp_path):
 
 
 def test_concurrency_bound(server, key_env):
-    res = LLMTeacher(_cfg(server, concurrency=2)).teach([_req("busy", i) for i in range(8)])
+    # a generous timeout: on a loaded machine a timed-out attempt's retry would overlap the server's first handler
+    res = LLMTeacher(_cfg(server, concurrency=2, timeout_s=10.0)).teach([_req("busy", i) for i in range(8)])
     assert [r.decision for r in res] == ["AC"] * 8
     assert server.max_in_flight == 2
 
