@@ -19,7 +19,9 @@
 # prompt 0.61-0.85 against 0.11, the lead verdict still the first wrong check), closed loop 0.60; twice the
 # episodes at the same steps (optim.epochs=0.70): 0.800 / 0.733. The lead check taken apart, each number against
 # its threshold (analytic.reasoning=stepwise): 0.866 / 0.827 / 0.813, each seed losing a different threshold
-# (crossing / time gap / speed limit); stepwise_quoted 0.855 (seed 0).
+# (crossing / time gap / speed limit); stepwise_quoted 0.855 (seed 0). Length-sorted mega-batches of 8 batches on the
+# stepwise data (train.sampling=group_by_length train.group_batches=8: 4 % padding instead of 22 %): 0.829 / 0.712
+# (seeds 0 / 1) and no faster over the full run on the shared VM.
 # Sized for ~11 minutes on a 2-core machine (run.threads=2, nothing else running: 10.9 min for ~5,400 repeated rows
 # of 160 simulator episodes x 1.39 epochs; 17.8-26.2 min on a slower AMD EPYC Zen 2 VM, over the 15-minute budget);
 # on a machine shared with other jobs use run.threads=1.
