@@ -21,7 +21,8 @@
 # its threshold (analytic.reasoning=stepwise): 0.866 / 0.827 / 0.813, each seed losing a different threshold
 # (crossing / time gap / speed limit); stepwise_quoted 0.855 (seed 0). Length-sorted mega-batches of 8 batches on the
 # stepwise data (train.sampling=group_by_length train.group_batches=8: 4 % padding instead of 22 %): 0.829 / 0.712
-# (seeds 0 / 1) and no faster over the full run on the shared VM.
+# (seeds 0 / 1), 0.80x the step time side by side. Full multi-head attention (model.scratch.num_key_value_heads=8)
+# copies D's digits (time-gap tenths right 0.99 against 0.14) but scored 0.853 (seed 0; README).
 # Sized for ~11 minutes on a 2-core machine (run.threads=2, nothing else running: 10.9 min for ~5,400 repeated rows
 # of 160 simulator episodes x 1.39 epochs; 17.8-26.2 min on a slower AMD EPYC Zen 2 VM, over the 15-minute budget);
 # on a machine shared with other jobs use run.threads=1.
