@@ -154,7 +154,6 @@ class LLMTeacher:
         self.stats: dict[str, Any] = {"requests": 0, "retries": 0, "cache_hits": 0, "failed": 0, "disagreements": 0,
                                       "http_errors": {}, "latency_s_total": 0.0, "latency_s_max": 0.0}
         self.endpoint = ChatEndpoint(cfg, key, self.stats, self._lock)  # HTTP, retries, cache, redaction
-        self.url, self.cache_dir = self.endpoint.url, self.endpoint.cache_dir
 
     # -- public ----------------------------------------------------------------------------------------
     def teach(self, batch: list[TeachRequest]) -> list[TeachResult]:
@@ -172,11 +171,11 @@ class LLMTeacher:
         out = [r for r in results if r is not None]
         asked = [r for r in out if r.meta.get("asked")]
         if asked and all(r.meta.get("unreachable") for r in asked):
-            raise WorkbenchError(f"LLM endpoint {safe_url(self.url)} is unreachable: {asked[-1].error}")
+            raise WorkbenchError(f"LLM endpoint {safe_url(self.endpoint.url)} is unreachable: {asked[-1].error}")
         n_req = self.stats["requests"] - before["requests"]
         logger.info("llm teacher %s model=%s: %d results, %d HTTP requests (%d retries), %d cache hits, %d failed, "
                     "%d disagreements with the expert, %.1f s wall, max latency %.2f s",
-                    safe_url(self.url), self.cfg.model, len(out), n_req, self.stats["retries"] - before["retries"],
+                    safe_url(self.endpoint.url), self.cfg.model, len(out), n_req, self.stats["retries"] - before["retries"],
                     self.stats["cache_hits"] - before["cache_hits"], sum(r.failed for r in out),
                     sum(bool(r.meta.get("disagrees")) for r in out), time.monotonic() - t0, self.stats["latency_s_max"])
         return list(out)
