@@ -42,3 +42,22 @@ def test_the_command_writes_json(sft, tmp_path):
     res = json.loads(out.read_text())
     assert set(res["variants"]) == {"random", "mega_batches_8", "group_by_length_50"}
     assert res["variants"]["group_by_length_50"]["overrides"] == ["train.sampling=group_by_length"]
+
+
+def test_variants_from_the_command_line(sft, tmp_path):
+    from workbench.commands.bench_llm_sampling import parse_variants
+    from workbench.errors import ConfigError
+
+    assert parse_variants([]) is None
+    assert parse_variants(["a=", "b=x.y=1,x.z=2"]) == {"a": [], "b": ["x.y=1", "x.z=2"]}
+    for bad in (["a"], ["=x.y=1"], ["a=", "a="], ["a=x.y"]):
+        with pytest.raises(ConfigError, match="--variant"):
+            parse_variants(bad)
+    out = tmp_path / "v.json"
+    assert main(["bench", "llm-sampling", "--data", str(sft), "--steps", "1", "--rounds", "1", "--threads", "1",
+                 "--variant", "gqa=", "--variant", "mha=model.scratch.num_key_value_heads=4", "--out", str(out),
+                 *TINY]) == 0
+    res = json.loads(out.read_text())
+    assert list(res["variants"]) == ["gqa", "mha"] and res["variants"]["mha"]["overrides"] == [
+        "model.scratch.num_key_value_heads=4"]
+    assert res["ratios_vs_gqa"]["mha"]["padded_tokens"] == 1.0  # same data, same sampler

@@ -46,7 +46,7 @@ def test_append_log_with_a_wrong_token_width_is_refused(bundle):
         load_bundle(bundle)
 
 
-@pytest.mark.parametrize("version", ["fast-v4", "fast-v4-paper"])
+@pytest.mark.parametrize("version", ["fast-v4", "fast-v4-terse", "fast-v4-paper"])
 def test_runner_renders_the_layout_the_llm_was_trained_on(bundle, version):
     from workbench.export.bundle import prompt_templates
     from workbench.runner.fast import prompt_messages

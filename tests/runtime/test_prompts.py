@@ -39,6 +39,17 @@ def test_prompt_version_and_system_prompt():
     assert len(SYSTEM_PROMPT) < len(paper) / 4
 
 
+def test_terse_layout_is_compact_with_a_one_line_system_prompt():
+    assert prompt_version("terse") == "fast-v4-terse" and layout_of("fast-v4-terse") == "terse"
+    terse = system_prompt("terse")
+    assert "\n" not in terse and all(a in terse for a in META_ACTIONS) and len(terse) < len(SYSTEM_PROMPT) / 4
+
+    class S:
+        description, ego_text, reasoning, decision = "a car 20 m ahead", "Your current speed is 3.0 m/s.", "R", "DC"
+
+    assert user_prompt(S(), [S()], "terse") == user_prompt(S(), [S()], "compact")
+
+
 def test_ego_text_units_and_limit():
     f = Frame("e", 0, 0, ego=Ego(speed=8.26, acceleration=(0.44, 0.0, 0.0)), command="LANE_FOLLOW")
     assert ego_text(f) == "Your current speed is 8.3 m/s, acceleration 0.4 m/s², navigation: follow the lane."

@@ -2,13 +2,16 @@
 (retrieved experiences, the current scene D, the ego-state text) and the parser of its answer
 ``## Reasoning … ## Decision X``.
 
-Two layouts (``LAYOUTS``), each with its own version (``PROMPT_VERSIONS``):
+Three layouts (``LAYOUTS``), each with its own version (``PROMPT_VERSIONS``):
 
 * ``compact`` (``fast-v4``, the default, ``PROMPT_VERSION``): a short system prompt (role, the six actions, the
   answer format; no rule list — R quotes the rule that applies), exemplars as scene D + decision only, then the
   current D and ego state. About 450 tokens at k = 0 and 1,000 at k = 3 (answer included) with the scratch
   tokenizer, against 1,800 for ``paper`` (which made the CPU recipe drop long examples and run past its time
   budget).
+* ``terse`` (``fast-v4-terse``): ``compact`` with a one-line system prompt (the six action codes). For a model
+  trained from scratch, to which the role and the format are no information: the system prompt is 89 of the ~480
+  tokens of a k = 0 example, the same in every row, and costs a fifth of each step (``fewshot.layout=terse``).
 * ``paper`` (``fast-v4-paper``): the LeapAD layout — system prompt with every traffic rule, exemplars
   with their D, ego state, full reasoning and decision. For the Qwen LoRA recipes (``fewshot.layout=paper``).
 
@@ -40,7 +43,8 @@ from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RUL
 #: paper's); fast-v3: two layouts (compact: short system prompt, exemplars as D + decision; paper: unchanged) and
 #: the ego state's margin to the speed limit.
 #: fast-v4: D ends with the ego lane ahead and states the speed differences and the stop margin the rules compare.
-PROMPT_VERSIONS = {"compact": "fast-v4", "paper": "fast-v4-paper"}
+#: fast-v4-terse: the compact layout with a one-line system prompt.
+PROMPT_VERSIONS = {"compact": "fast-v4", "terse": "fast-v4-terse", "paper": "fast-v4-paper"}
 LAYOUTS = tuple(PROMPT_VERSIONS)
 DEFAULT_LAYOUT = "compact"
 PROMPT_VERSION = PROMPT_VERSIONS[DEFAULT_LAYOUT]
@@ -104,8 +108,10 @@ def rules_text() -> str:
 
 def system_prompt(layout: str = DEFAULT_LAYOUT) -> str:
     """Role + action vocabulary + answer format of the fast system (``paper``: also the traffic rules)."""
+    if check_layout(layout) == "terse":
+        return f"Decide the next meta-action: {', '.join(META_ACTIONS)}."
     actions = "\n".join(f"- {a}: {ACTION_WORDS[a]}" for a in META_ACTIONS)
-    if check_layout(layout) == "compact":
+    if layout == "compact":
         return ("You are the fast system of an autonomous driving agent. Read the scene and decide the next "
                 f"meta-action, exactly one of:\n{actions}\n"
                 "Answer in this format:\n## Reasoning\n<why, citing the rule that applies>\n## Decision\n<ACTION>")
@@ -136,7 +142,7 @@ def answer_text(reasoning: str, decision: str | None) -> str:
 def user_prompt(query: Shot, exemplars: Sequence[Shot], layout: str = DEFAULT_LAYOUT) -> str:
     """The user turn: the retrieved experiences, then the current scene and ego state (see the module
     docstring for what each layout shows of an experience)."""
-    compact = check_layout(layout) == "compact"
+    compact = check_layout(layout) in ("compact", "terse")  # terse differs in the system prompt only
     parts = []
     if exemplars:
         parts.append("Similar past experiences:")

@@ -99,6 +99,17 @@ def test_paper_layout_build(bank_dir, tmp_path):
         FewShotConfig(layout="long").validate()  # type: ignore[arg-type]
 
 
+def test_terse_layout_build(bank_dir, tmp_path):
+    bank = MemoryBank.load(bank_dir)
+    terse = build_fewshot(bank, tmp_path / "terse", FewShotConfig(k=3, key="ego", layout="terse"))
+    build_fewshot(bank, tmp_path / "compact", FewShotConfig(k=3, key="ego"))
+    assert terse["prompt_version"] == "fast-v4-terse" and terse["layout"] == "terse"
+    a, b = rows(tmp_path / "terse" / "train.jsonl"), rows(tmp_path / "compact" / "train.jsonl")
+    assert [r["id"] for r in a] == [r["id"] for r in b] and len(a) > 0
+    assert all(x["messages"][0]["content"] == system_prompt("terse") for x in a)
+    assert all(x["messages"][1:] == y["messages"][1:] for x, y in zip(a, b, strict=True))  # only the system turn differs
+
+
 def test_token_key_retrieves_nearest_tokens(tmp_path):
     es = [Experience(f"e{i}", SourceRef("s", f"ep{i}", 0, 0), f"d{i}", "e", "r", "IDLE", ego_state=[0.0] * 9)
           for i in range(4)]

@@ -11,6 +11,7 @@ from workbench.builders.labels import LabelConfig
 from workbench.builders.memory.teacher_llm import LLMTeacherConfig
 from workbench.builders.memory.teachers import AnalyticTeacherConfig
 from workbench.errors import ConfigError
+from workbench.runtime.prompts import LAYOUTS
 from workbench.runtime.rules import REASONING_STYLES
 from workbench.runtime.scene import CriticalObjectPolicy
 
@@ -34,8 +35,9 @@ class FewShotConfig:
     batch_size: int = 64  # text-embedding batch
     include_accidents: bool = False  # also make examples whose target decision led to an accident
     pool_splits: list[str] = field(default_factory=lambda: ["train"])  # exemplar sources (never the eval split)
-    # prompt layout (runtime.prompts.LAYOUTS): compact (short; the CPU recipe) | paper (LeapAD's; Qwen recipes)
-    layout: Literal["compact", "paper"] = "compact"
+    # prompt layout (runtime.prompts.LAYOUTS): compact (short) | terse (compact with a one-line system prompt;
+    # models trained from scratch) | paper (LeapAD's; Qwen recipes)
+    layout: Literal["compact", "terse", "paper"] = "compact"
     # Share of queries (all splits) whose prompt has no exemplars (k=0); the rest get k. The choice is a hash of
     # the query id (fewshot.zero_shot), so it is the same in every rebuild. A mix teaches a model both to use
     # exemplars and to decide without them (a model trained at k=0 only cannot read k>0 prompts).
@@ -44,8 +46,8 @@ class FewShotConfig:
     def validate(self) -> None:
         if not 0.0 <= self.k_zero_share <= 1.0:
             raise ConfigError(f"fewshot.k_zero_share must be in [0, 1], got {self.k_zero_share}")
-        if self.layout not in ("compact", "paper"):
-            raise ConfigError(f"fewshot.layout must be compact or paper, got {self.layout!r}")
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"fewshot.layout must be one of {list(LAYOUTS)}, got {self.layout!r}")
         if self.k < 0:
             raise ConfigError(f"fewshot.k must be >= 0, got {self.k}")
         if not self.pool_splits:
