@@ -236,3 +236,16 @@ def test_every_llm_recipe_and_accelerate_config_loads():
     for path in sorted((RECIPES / "accelerate").glob("*.yaml")):
         acc = load_config_from_file(str(path))
         assert acc.num_processes >= 1 and acc.distributed_type is not None, path.name
+
+
+def test_data_of_a_prompt_version_the_runtime_cannot_render_is_refused(sft, tmp_path):
+    from workbench.train.llm import build_trainer
+
+    old = tmp_path / "old"
+    old.mkdir()
+    rows = [json.loads(line) for line in (sft / "train.jsonl").read_text().splitlines()]
+    (old / "train.jsonl").write_text("".join(json.dumps({**r, "prompt_version": "fast-v2"}) + "\n" for r in rows))
+    _, cfg = load_recipe_config(RECIPES / "fast_llm_cpu.yaml", [f"data.dataset={old}", *TINY_SCRATCH,
+                                                               f"run.output_dir={tmp_path / 'run'}"])
+    with pytest.raises(ConfigError, match=r"old: unknown prompt version 'fast-v2'.*rebuild"):
+        build_trainer(cfg, Run.open(cfg))
