@@ -1,15 +1,15 @@
 # workbench train recipes/fast_llm_cpu.yaml data.dataset=data/memory/sft run.output_dir=runs/fast_llm_cpu
-# The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (4 layers, width 192,
-# about 1.8 M parameters) trained from scratch with a BPE learnt on the training split's text (Qwen's special
-# tokens, ChatML template), full fine-tuning on the memory builder's SFT examples, loss on the answer only.
+# The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (4 layers, width 192, full
+# multi-head attention, about 1.9 M parameters) trained from scratch with a BPE learnt on the training split's
+# text (Qwen's special tokens, ChatML template), full fine-tuning on the memory builder's SFT examples, loss on the answer only.
 # Data: the compact prompt layout (fast-v4, the builder's default) with the checklist reasoning at k = 0
 # (~445 tokens per example with the answer; k = 3 compact is ~1,000, 2.2x the tokens):
 #   build memory ... --fewshot fewshot.k=0 analytic.reasoning=checklist
 # Rare decisions repeated (data.balance=sqrt: DC x2, LCL x3, LCR x4, STOP x4), 1.39 epochs over them (~940 steps).
-# Held-out decision accuracy on 160 mix episodes (seed 41; majority 0.541, the D-facts classifier 0.968):
-# 0.831-0.874 per seed for this recipe and its near variants; stepwise R 0.813-0.866; with 8 KV heads
-# (model.scratch.num_key_value_heads=8, 0.87x the step time side by side) 0.853 / 0.866, and on the terse layout
-# (build memory ... fewshot.layout=terse, 0.79x with 8 KV heads) 0.806 / 0.875. Each seed leaves a different
+# Held-out decision accuracy on 160 mix episodes (seed 41; majority 0.541, the D-facts classifier 0.968): this
+# recipe (8 KV heads), seed 0: 0.863, against 0.831 with the 4 KV heads of before (0.831-0.874 per seed for it and
+# its near variants); stepwise R 0.853 / 0.866 (4 KV heads 0.813-0.866); on the terse layout (build memory ...
+# fewshot.layout=terse, 0.79x the step time of 4 KV heads on compact, side by side) 0.806 / 0.875. Each seed leaves a different
 # threshold of the rule table unlearnt; every figure, lever and command: recipes/fast_llm_cpu.md.
 # Sized for ~11 minutes on a 2-core machine (run.threads=2, nothing else running: 10.9 min for ~5,400 repeated rows
 # of 160 simulator episodes x 1.39 epochs; 17-26 min on a slower shared AMD EPYC VM, over the 15-minute budget);
@@ -31,7 +31,7 @@ model:
     intermediate_size: 512
     num_hidden_layers: 4
     num_attention_heads: 8  # head width 24; cited data: 0.803 / 0.765 (2 seeds) vs 0.730 (4 heads), 0.749 (12)
-    num_key_value_heads: 4
+    num_key_value_heads: 8  # full multi-head: copies D's numbers, 0.87x the step of 4 (GQA repeats k/v); README
     max_position_embeddings: 2048
     tie_word_embeddings: true
 lora:
