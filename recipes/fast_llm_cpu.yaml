@@ -10,7 +10,8 @@
 # recipe (8 KV heads), seed 0: 0.863, against 0.831 with the 4 KV heads of before (0.831-0.874 per seed for it and
 # its near variants); stepwise R 0.853 / 0.866 (4 KV heads 0.813-0.866); on the terse layout (build memory ...
 # fewshot.layout=terse, 0.79x the step time of 4 KV heads on compact, side by side) 0.806 / 0.875. Each seed leaves a different
-# threshold of the rule table unlearnt; every figure, lever and command: recipes/fast_llm_cpu.md.
+# threshold of the rule table unlearnt. Terse + stepwise at optim.epochs=1.76 (the same wall time): 0.902 (seed 0,
+# against 0.806 at 1.39; one seed so far). Every figure, lever and command: recipes/fast_llm_cpu.md.
 # Sized for ~11 minutes on a 2-core machine (run.threads=2, nothing else running: 10.9 min for ~5,400 repeated rows
 # of 160 simulator episodes x 1.39 epochs; 17-26 min on a slower shared AMD EPYC VM, over the 15-minute budget);
 # on a machine shared with other jobs use run.threads=1.
