@@ -144,7 +144,7 @@ def ablation_prompts(cfg: LLMEvalConfig, rows: list[dict], setting: str,
     """(prompt messages, exemplar ids) of every row with its user turn rebuilt for ``setting``."""
     from workbench.builders.memory.config import FewShotConfig
     from workbench.builders.memory.fewshot import retrieve_fewshot, usable
-    from workbench.runtime.prompts import layout_of, user_prompt
+    from workbench.runtime.prompts import user_prompt
     from workbench.runtime.retrieval import group_of
 
     by_id = {e.id: e for e in bank.experiences}
@@ -166,7 +166,7 @@ def ablation_prompts(cfg: LLMEvalConfig, rows: list[dict], setting: str,
         key = setting.removeprefix("k3_")
         fs = FewShotConfig(enabled=True, k=3, key=key, tokens=cfg.tokens if key == "tokens" else None)
         found = [rows_ for rows_, _ in retrieve_fewshot(bank, queries, fs)]
-    layout = layout_of(sft_data.prompt_version(rows))  # the layout the rows (and so the model) were made with
+    layout = sft_data.prompt_layout(rows, cfg.data)  # the layout the rows (and so the model) were made with
     out, ids = [], []
     for r, q, ex in zip(rows, queries, found, strict=True):
         shots = [bank.experiences[j] for j in ex]

@@ -34,7 +34,7 @@ from transformers import TrainerCallback
 
 from workbench.errors import ConfigError
 from workbench.fileio import write_json_atomic
-from workbench.runtime.prompts import PROMPT_VERSION, layout_of
+from workbench.runtime.prompts import PROMPT_VERSION
 from workbench.train import sft_data
 from workbench.train.harness import Run, RunConfig
 from workbench.train.llm_scratch import ScratchModelConfig, build_model, train_tokenizer
@@ -265,11 +265,8 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
     if not cfg.data.dataset:
         raise ConfigError("data.dataset: name the SFT folder to train on (data.dataset=OUT/sft)")
     rows = sft_data.load_sft_rows(cfg.data.dataset, cfg.data.train_split, cfg.data.max_examples)
+    sft_data.prompt_layout(rows, cfg.data.dataset)  # data the runtime cannot render: an error now, not in the runner
     version = sft_data.prompt_version(rows)
-    try:  # a version the runtime cannot render (older data) is an error now, not in the runner
-        layout_of(version)
-    except ConfigError as e:
-        raise ConfigError(f"{cfg.data.dataset}: {e}; rebuild it with workbench build memory") from None
     tok, model = load_tokenizer_and_model(cfg, run, rows)
     if tok.pad_token is None:
         tok.pad_token = tok.eos_token

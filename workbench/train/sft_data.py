@@ -23,7 +23,7 @@ from typing import Any
 
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import iter_jsonl
-from workbench.runtime.prompts import parse_answer
+from workbench.runtime.prompts import layout_of, parse_answer
 
 
 def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
@@ -125,6 +125,15 @@ def prompt_version(rows: list[dict]) -> str | None:
     if len(versions) > 1:
         raise ConfigError(f"SFT rows mix prompt versions {sorted(map(str, versions))}")
     return versions.pop()
+
+
+def prompt_layout(rows: list[dict], source: str | os.PathLike) -> str:
+    """The prompt layout of the rows' version (the one the runtime renders for a model trained on them); a version
+    the runtime does not know (older data) is an error naming ``source``."""
+    try:
+        return layout_of(prompt_version(rows))
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}; rebuild it with workbench build memory") from None
 
 
 def target_decisions(rows: list[dict], path: str | os.PathLike) -> list[str]:
