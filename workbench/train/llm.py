@@ -119,6 +119,8 @@ class TrainConfig:
     group_batches: int = 0
     # < 1: the answer's digit tokens weigh this much in the loss (workbench/train/token_loss.py says why)
     digit_loss_weight: float = 1.0
+    # true: right-padded batches run without the padding mask, the same loss (workbench/train/padding.py says why)
+    drop_padding_mask: bool = False
 
     def validate(self) -> None:
         if self.digit_loss_weight < 0:
@@ -286,6 +288,10 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
     trainer = trainer_cls(model=model, args=args, train_dataset=train_ds, eval_dataset=eval_ds,
                           processing_class=tok, peft_config=peft_config(cfg.lora) if cfg.lora.enabled else None,
                           callbacks=[cb], **kwargs)
+    if cfg.train.drop_padding_mask:
+        from workbench.train.padding import drop_right_padding_mask
+
+        drop_right_padding_mask(trainer.model)  # the PEFT wrapper when LoRA: its forward is what the trainer calls
     return trainer, cb, counts
 
 
