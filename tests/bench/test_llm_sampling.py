@@ -61,3 +61,14 @@ def test_variants_from_the_command_line(sft, tmp_path):
     assert list(res["variants"]) == ["gqa", "mha"] and res["variants"]["mha"]["overrides"] == [
         "model.scratch.num_key_value_heads=4"]
     assert res["ratios_vs_gqa"]["mha"]["padded_tokens"] == 1.0  # same data, same sampler
+
+
+def test_padding_is_counted_per_micro_batch(sft):
+    # one global batch of 4 sorted into micro-batches of 2: less padding, the same steps and examples per step
+    variants = {"b4": ["train.sampling=random"],
+                "m2_sorted": ["optim.per_device_batch_size=2", "train.sampling=group_by_length",
+                              "train.group_batches=2"]}
+    v = bench_sampling(str(sft), steps=1, rounds=1, threads=1, overrides=TINY, variants=variants)["variants"]
+    assert v["b4"]["batches"] == v["m2_sorted"]["batches"] and v["m2_sorted"]["micro_batches"] == 2 * v["b4"]["batches"]
+    assert v["m2_sorted"]["padding_share"] < v["b4"]["padding_share"]
+    assert v["m2_sorted"]["padded_tokens_per_step"] < v["b4"]["padded_tokens_per_step"]

@@ -107,3 +107,22 @@ def test_recipe_hooks_the_model_the_trainer_calls(drop, tmp_path):
     trainer = build_trainer(cfg, Run.open(cfg))[0]
     hooks = list(trainer.model._forward_pre_hooks.values())
     assert (padding._drop_mask in hooks) is drop
+
+
+def test_micro_batches_of_one_follow_the_same_loss_curve(tmp_path):
+    # optim.per_device_batch_size=1: no padding at all, the same examples per optimizer step (the same sampler
+    # order), and the loss normalised over the whole step's answer tokens, so the same curve and gradient norms
+    from workbench.testing.tiny_sft import make_tiny_sft
+
+    sft = make_tiny_sft(tmp_path / "mem", k=1)
+    logs = {}
+    for micro in (4, 1):
+        out = tmp_path / f"m{micro}"
+        assert main(["train", str(RECIPES / "fast_llm_cpu.yaml"), f"data.dataset={sft}", f"run.output_dir={out}",
+                     *TINY_SCRATCH, "data.max_examples=16", "optim.global_batch_size=4",
+                     f"optim.per_device_batch_size={micro}", "optim.epochs=2", "run.log_every_steps=1",
+                     "run.checkpoint_every_steps=0", "run.progress=false", "run.tensorboard=false"]) == 0
+        logs[micro] = [(m["loss"], m["grad_norm"]) for m in read_metrics(out) if "loss" in m]
+    assert len(logs[1]) == 8
+    assert [x for x, _ in logs[1]] == pytest.approx([x for x, _ in logs[4]], abs=1e-4)
+    assert [g for _, g in logs[1]] == pytest.approx([g for _, g in logs[4]], rel=1e-3)

@@ -1,7 +1,7 @@
 """``workbench bench llm-sampling``: what batching by length buys the CPU recipe, side by side in one run.
 
 For each sampling variant (``train.*`` overrides of the recipe): from one epoch of the Trainer's own sampler order
-over ``data``, the padding share of the padded batches and their attention cost (sum over batches of batch x longest
+over ``data``, the padding share of the padded micro-batches and their attention cost (sum over batches of batch x longest
 length², against the same examples unpadded); then the step time of ``steps`` optimizer steps, measured in
 ``rounds`` interleaved rounds (variant A, B, C, A, B, C, ...) so that a machine whose speed drifts (a shared VM)
 weighs on every variant alike. Ratios are against the first variant.
@@ -23,16 +23,18 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
-def epoch_padding(trainer, global_batch: int) -> dict:
-    """Padding share and attention cost of one epoch of ``trainer``'s sampler order, batched ``global_batch``."""
+def epoch_padding(trainer, micro_batch: int, global_batch: int) -> dict:
+    """Padding share and attention cost of one epoch of ``trainer``'s sampler order, padded per micro-batch of
+    ``micro_batch`` (what the collator pads) and counted per optimizer step of ``global_batch`` examples."""
     lengths = [len(ids) for ids in trainer.train_dataset["input_ids"]]
     order = list(trainer._get_train_sampler())
-    batches = [order[i:i + global_batch] for i in range(0, len(order), global_batch)]
+    batches = [order[i:i + micro_batch] for i in range(0, len(order), micro_batch)]
     real = sum(lengths)
     padded = sum(max(lengths[i] for i in b) * len(b) for b in batches)
     quad = sum(max(lengths[i] for i in b) ** 2 * len(b) for b in batches)
-    return {"batches": len(batches), "padding_share": round(1 - real / padded, 4),
-            "padded_tokens_per_batch": round(padded / len(batches), 1),
+    steps = -(-len(order) // global_batch)
+    return {"batches": steps, "micro_batches": len(batches), "padding_share": round(1 - real / padded, 4),
+            "padded_tokens_per_step": round(padded / steps, 1),
             "attention_cost_vs_unpadded": round(quad / sum(n * n for n in lengths), 4)}
 
 
@@ -51,7 +53,8 @@ def bench_sampling(data: str, steps: int = 30, rounds: int = 2, threads: int = 0
             _, cfg = load_recipe_config(recipe, [*common, *extra, f"run.output_dir={Path(tmp) / 'run'}",
                                                  "run.progress=false", "run.tensorboard=false"])
             trainer = build_trainer(cfg, Run.open(cfg))[0]
-            out["variants"][name] = {"overrides": extra, **epoch_padding(trainer, cfg.optim.global_batch_size),
+            out["variants"][name] = {"overrides": extra, **epoch_padding(trainer, cfg.optim.per_device_batch_size,
+                                                                                cfg.optim.global_batch_size),
                                      "step_s_rounds": []}
     for _ in range(rounds):
         for name, extra in variants.items():
@@ -63,7 +66,7 @@ def bench_sampling(data: str, steps: int = 30, rounds: int = 2, threads: int = 0
     base = out["variants"][first]
     out["ratios_vs_" + first] = {
         name: {"step_s": round(v["step_s"] / base["step_s"], 3),
-               "padded_tokens": round(v["padded_tokens_per_batch"] / base["padded_tokens_per_batch"], 3),
+               "padded_tokens": round(v["padded_tokens_per_step"] / base["padded_tokens_per_step"], 3),
                "attention_cost": round(v["attention_cost_vs_unpadded"] / base["attention_cost_vs_unpadded"], 3)}
         for name, v in out["variants"].items()}
     out["device"] = "cuda" if torch.cuda.is_available() else "cpu"
