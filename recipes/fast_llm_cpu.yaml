@@ -2,19 +2,18 @@
 # The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (4 layers, width 192, full
 # multi-head attention, about 1.9 M parameters) trained from scratch with a BPE learnt on the training split's
 # text (Qwen's special tokens, ChatML template), full fine-tuning on the memory builder's SFT examples, loss on the answer only.
-# Data: the compact prompt layout (fast-v4, the builder's default) with the checklist reasoning at k = 0
-# (~445 tokens per example with the answer; k = 3 compact is ~1,000, 2.2x the tokens):
-#   build memory ... --fewshot fewshot.k=0 analytic.reasoning=checklist
-# Rare decisions repeated (data.balance=sqrt: DC x2, LCL x3, LCR x4, STOP x4), 1.39 epochs over them (~940 steps).
-# Held-out decision accuracy on 160 mix episodes (seed 41; majority 0.541, the D-facts classifier 0.968): this
-# recipe (8 KV heads), seed 0: 0.863, against 0.831 with the 4 KV heads of before (0.831-0.874 per seed for it and
-# its near variants); stepwise R 0.853 / 0.866 (4 KV heads 0.813-0.866); on the terse layout (build memory ...
-# fewshot.layout=terse, 0.79x the step time of 4 KV heads on compact, side by side) 0.806 / 0.875. Each seed leaves a different
-# threshold of the rule table unlearnt. Terse + stepwise at optim.epochs=1.76 (the same wall time): 0.902 (seed 0,
-# against 0.806 at 1.39; one seed so far). Every figure, lever and command: recipes/fast_llm_cpu.md.
-# Sized for ~11 minutes on a 2-core machine (run.threads=2, nothing else running: 10.9 min for ~5,400 repeated rows
-# of 160 simulator episodes x 1.39 epochs; 17-26 min on a slower shared AMD EPYC VM, over the 15-minute budget);
-# on a machine shared with other jobs use run.threads=1.
+# Data: the terse prompt layout (fast-v4-terse: the compact prompt with a one-line system turn) with the stepwise
+# reasoning at k = 0 (~395 tokens per example with the answer):
+#   build memory ... --fewshot fewshot.k=0 analytic.reasoning=stepwise fewshot.layout=terse
+# Rare decisions repeated (data.balance=sqrt: DC x2, LCL x3, LCR x4, STOP x4), 1.76 epochs over them (~1,190 steps),
+# in micro-batches of one example (no padding; the same examples and loss per step as a batch of 8).
+# Held-out decision accuracy on 160 mix episodes (seed 41; majority 0.541, the D-facts classifier 0.968; goals
+# 0.841 and 0.871): seeds 0 / 1 / 2: 0.902 / 0.889 / 0.846 (mean 0.879; seeds 0 and 1 in padded batches of 8,
+# the same training); the checklist R, compact layout, 1.39 epochs (the recipe before) 0.863 on seed 0.
+# Every figure, lever and command: recipes/fast_llm_cpu.md.
+# Training time, 2 threads on a shared 2-core AMD EPYC VM whose speed drifts by a fifth: 16.7 min (seed 2, nothing
+# else running; over the 15-minute budget here), against ~25 min in padded batches of 8. On a machine shared with
+# other jobs use run.threads=1.
 recipe: fast_llm
 run:
   output_dir: runs/fast_llm_cpu
@@ -52,8 +51,10 @@ optim:
   schedule: cosine
   warmup_steps: 20
   global_batch_size: 8
-  per_device_batch_size: 8  # 2 (x 4 accumulated): ~10 % faster, equal over 20 steps, its 3 seeds 0.78-0.84
-  epochs: 1.39  # passes over the repeated rows: the ~940 steps of 2 epochs over the rows as built
+  # 1 (x 8 accumulated): nothing padded (a random batch of 8 is 25 % padding), the loss normalised over the
+  # step's answer tokens, so the same curve as a batch of 8 (tested); 0.62x its step side by side
+  per_device_batch_size: 1
+  epochs: 1.76  # passes over the repeated rows: ~1,190 steps
   max_grad_norm: 1.0
 train:
   bf16: false

@@ -17,8 +17,9 @@ def test_demo_pipeline_end_to_end(tmp_path, capsys):
     assert sim["all"]["episodes"] == sum(v["episodes"] for k, v in sim.items() if k != "all") == 4
     mem = json.loads((out / "memory" / "stats.json").read_text())
     assert mem["records"] > 0 and mem["fewshot"]["k"] == 3
+    assert mem["fewshot"]["layout"] == "terse"  # the layout the CPU recipe is trained on
     bank = [json.loads(line) for line in (out / "memory" / "bank.jsonl").read_text().splitlines()]
-    assert sum(e["reasoning"].startswith("Lanes: ") for e in bank) > len(bank) / 2  # the CPU recipe's checklist R
+    assert sum(e["reasoning"].startswith("Lanes: ") for e in bank) > len(bank) / 2  # the CPU recipe's stepwise R
     # --policy mix collects accidents, so the demo builds reflection examples from them.
     # (policies cycle per round of the four scenarios: these 4 episodes are expert ones, the default 8 mix both)
     assert sum(sim["all"]["policy"].values()) == 4 and sim["all"]["crashed_frames"] > 0
