@@ -35,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--out", required=True, help="output folder")
     m.add_argument("--predictions", help="JSONL {id, prediction[, setting]} of answers produced elsewhere")
     m.epilog = ("key=value overrides: bank=DIR tokens=FILE.npy ablation=[k0,k3_text,k3_ego,k3_tokens,k3_random] "
-                "max_examples=0 batch_size=8 latency_examples=32 max_new_tokens=320 device=cpu")
+                "max_examples=0 batch_size=8 latency_examples=32 max_new_tokens=320 device=cpu threads=0 seed=0")
     m.set_defaults(_eval=_run_llm)
     v = sub.add_parser("vlm", help="VLM grounding: precision / recall / F1 of <ref>/<box> objects (IoU >= 0.5, "
                                    "Hungarian, per camera), ROUGE-L, unparseable rate, latency",
