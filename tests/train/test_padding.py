@@ -126,3 +126,24 @@ def test_micro_batches_of_one_follow_the_same_loss_curve(tmp_path):
     assert len(logs[1]) == 8
     assert [x for x, _ in logs[1]] == pytest.approx([x for x, _ in logs[4]], abs=1e-4)
     assert [g for _, g in logs[1]] == pytest.approx([g for _, g in logs[4]], rel=1e-3)
+
+
+def test_lora_recipe_loss_curve_is_the_same_without_the_mask(tmp_path):
+    # with LoRA the trainer calls the PEFT wrapper; the hook sits on it and the curve is unchanged
+    from tests.train.test_llm import LORA_RECIPES, ON_CPU
+    from workbench.testing.tiny_sft import make_tiny_sft, sft_texts
+    from workbench.train.llm_scratch import save_family_tiny_lm
+
+    sft = make_tiny_sft(tmp_path / "mem", k=1)
+    model = save_family_tiny_lm(tmp_path / "model", sft_texts(sft), "qwen2.5")
+    curves = {}
+    for drop in ("false", "true"):
+        out = tmp_path / drop
+        assert main(["train", str(RECIPES / LORA_RECIPES["qwen2.5"]), f"model.path={model}", f"data.dataset={sft}",
+                     f"run.output_dir={out}", *ON_CPU, "optim.lr=0.01", "data.max_examples=16",
+                     "optim.global_batch_size=4", "optim.per_device_batch_size=4", "optim.epochs=1",
+                     "run.log_every_steps=1", "run.checkpoint_every_steps=0", f"train.drop_padding_mask={drop}"]) == 0
+        curves[drop] = [m["loss"] for m in read_metrics(out) if "loss" in m]
+    assert len(curves["true"]) == 4
+    assert curves["true"] == pytest.approx(curves["false"], abs=1e-4)
+    assert curves["true"][0] != pytest.approx(curves["true"][-1], abs=1e-3)
