@@ -8,8 +8,8 @@
 # Rare decisions repeated (data.balance=sqrt: DC x2, LCL x3, LCR x4, STOP x4), 1.76 epochs over them (~1,190 steps),
 # in micro-batches of one example (no padding; the same examples and loss per step as a batch of 8).
 # Held-out decision accuracy on 160 mix episodes (seed 41; majority 0.541, the D-facts classifier 0.968; goals
-# 0.841 and 0.871): seeds 0 / 1 / 2: 0.902 / 0.889 / 0.846 (mean 0.879; seeds 0 and 1 in padded batches of 8,
-# the same training); the checklist R, compact layout, 1.39 epochs (the recipe before) 0.863 on seed 0.
+# 0.841 and 0.871): seeds 0 / 2 / 3: 0.891 / 0.846 / 0.892 (mean 0.876); in padded batches of 8 (the same
+# training) seeds 0 / 1 0.902 / 0.889; the checklist R, compact layout, 1.39 epochs (the recipe before) 0.863.
 # Every figure, lever and command: recipes/fast_llm_cpu.md.
 # Training time, 2 threads on a shared 2-core AMD EPYC VM whose speed drifts by a fifth: 16.7 min (seed 2, nothing
 # else running; over the 15-minute budget here), against ~25 min in padded batches of 8. On a machine shared with
