@@ -91,6 +91,13 @@ class Config:
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
+    def validate(self) -> None:
+        t = self.train
+        if t.group_batches or t.digit_loss_weight != 1.0 or t.drop_padding_mask:
+            raise ConfigError("train.group_batches, train.digit_loss_weight and train.drop_padding_mask are the "
+                              "text LLM recipe's; the VLM recipe takes none of them (untried there: its rope "
+                              "positions are computed from the mask)")
+
 
 # ------------------------------------------------------------------------------------------- processor
 def processor_kwargs(cfg: VLMModelConfig) -> dict:
@@ -206,11 +213,6 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
 
     import datasets
 
-    t = cfg.train
-    if t.group_batches or t.digit_loss_weight != 1.0 or t.drop_padding_mask:
-        raise ConfigError("train.group_batches, train.digit_loss_weight and train.drop_padding_mask are the text "
-                          "LLM recipe's; the VLM recipe takes none of them (untried there: its rope positions are "
-                          "computed from the mask)")
     proc, fam, counts, rows, erows = prepare_data(cfg)
     model = load_model(cfg.model, fam)
     peft_cfg = prepare_model(model, cfg, fam)
