@@ -9,8 +9,23 @@ from transformers import Qwen2Config, Qwen2ForCausalLM
 
 from tests.train.test_llm import RECIPES, TINY_SCRATCH
 from workbench.cli import main
+from workbench.testing.tiny_sft import make_tiny_sft
 from workbench.train.harness import read_metrics
 from workbench.train.padding import drop_right_padding_mask, is_right_padded
+
+
+@pytest.fixture(scope="module")
+def sft(tmp_path_factory):
+    return make_tiny_sft(tmp_path_factory.mktemp("mem"), k=1)
+
+
+def _cpu_recipe_log(sft, out, *extra: str) -> list[dict]:
+    """The metrics rows with a loss of the CPU recipe (tiny sizes) on 16 examples, batch 4, 2 epochs: 8 steps."""
+    assert main(["train", str(RECIPES / "fast_llm_cpu.yaml"), f"data.dataset={sft}", f"run.output_dir={out}",
+                 *TINY_SCRATCH, "data.max_examples=16", "optim.global_batch_size=4", "optim.epochs=2",
+                 "run.log_every_steps=1", "run.checkpoint_every_steps=0", "run.progress=false",
+                 "run.tensorboard=false", *extra]) == 0
+    return [m for m in read_metrics(out) if "loss" in m]
 
 
 def test_is_right_padded():
@@ -76,32 +91,21 @@ def test_dropping_the_mask_on_left_padding_would_change_the_loss():
     assert abs(with_mask - without) > 1e-3
 
 
-def test_cpu_recipe_loss_curve_is_the_same_without_the_mask(tmp_path):
-    from workbench.testing.tiny_sft import make_tiny_sft
-
-    sft = make_tiny_sft(tmp_path / "mem", k=1)
-    curves = {}
-    for drop in ("false", "true"):
-        out = tmp_path / drop
-        assert main(["train", str(RECIPES / "fast_llm_cpu.yaml"), f"data.dataset={sft}", f"run.output_dir={out}",
-                     *TINY_SCRATCH, "data.max_examples=16", "optim.global_batch_size=4",
-                     "optim.per_device_batch_size=4", "optim.epochs=2", "run.log_every_steps=1",
-                     "run.checkpoint_every_steps=0", "run.progress=false", "run.tensorboard=false",
-                     f"train.drop_padding_mask={drop}"]) == 0
-        curves[drop] = [m["loss"] for m in read_metrics(out) if "loss" in m]
+def test_cpu_recipe_loss_curve_is_the_same_without_the_mask(sft, tmp_path):
+    curves = {drop: [m["loss"] for m in _cpu_recipe_log(sft, tmp_path / drop, "optim.per_device_batch_size=4",
+                                                         f"train.drop_padding_mask={drop}")]
+              for drop in ("false", "true")}
     assert len(curves["true"]) == 8
     assert curves["true"] == pytest.approx(curves["false"], abs=1e-4)
     assert curves["true"][0] != pytest.approx(curves["true"][-1], abs=1e-2)  # it trained
 
 
 @pytest.mark.parametrize("drop", [False, True])
-def test_recipe_hooks_the_model_the_trainer_calls(drop, tmp_path):
-    from workbench.testing.tiny_sft import make_tiny_sft
+def test_recipe_hooks_the_model_the_trainer_calls(drop, sft, tmp_path):
     from workbench.train import padding
     from workbench.train.harness import Run, load_recipe_config
     from workbench.train.llm import build_trainer
 
-    sft = make_tiny_sft(tmp_path / "mem", k=1)
     _, cfg = load_recipe_config(RECIPES / "fast_llm_cpu.yaml", [f"data.dataset={sft}", f"run.output_dir={tmp_path}/r",
                                                                 *TINY_SCRATCH, f"train.drop_padding_mask={drop}"])
     trainer = build_trainer(cfg, Run.open(cfg))[0]
@@ -109,32 +113,22 @@ def test_recipe_hooks_the_model_the_trainer_calls(drop, tmp_path):
     assert (padding._drop_mask in hooks) is drop
 
 
-def test_micro_batches_of_one_follow_the_same_loss_curve(tmp_path):
+def test_micro_batches_of_one_follow_the_same_loss_curve(sft, tmp_path):
     # optim.per_device_batch_size=1: no padding at all, the same examples per optimizer step (the same sampler
     # order), and the loss normalised over the whole step's answer tokens, so the same curve and gradient norms
-    from workbench.testing.tiny_sft import make_tiny_sft
-
-    sft = make_tiny_sft(tmp_path / "mem", k=1)
-    logs = {}
-    for micro in (4, 1):
-        out = tmp_path / f"m{micro}"
-        assert main(["train", str(RECIPES / "fast_llm_cpu.yaml"), f"data.dataset={sft}", f"run.output_dir={out}",
-                     *TINY_SCRATCH, "data.max_examples=16", "optim.global_batch_size=4",
-                     f"optim.per_device_batch_size={micro}", "optim.epochs=2", "run.log_every_steps=1",
-                     "run.checkpoint_every_steps=0", "run.progress=false", "run.tensorboard=false"]) == 0
-        logs[micro] = [(m["loss"], m["grad_norm"]) for m in read_metrics(out) if "loss" in m]
+    logs = {micro: [(m["loss"], m["grad_norm"]) for m in _cpu_recipe_log(
+        sft, tmp_path / f"m{micro}", f"optim.per_device_batch_size={micro}")] for micro in (4, 1)}
     assert len(logs[1]) == 8
     assert [x for x, _ in logs[1]] == pytest.approx([x for x, _ in logs[4]], abs=1e-4)
     assert [g for _, g in logs[1]] == pytest.approx([g for _, g in logs[4]], rel=1e-3)
 
 
-def test_lora_recipe_loss_curve_is_the_same_without_the_mask(tmp_path):
+def test_lora_recipe_loss_curve_is_the_same_without_the_mask(sft, tmp_path):
     # with LoRA the trainer calls the PEFT wrapper; the hook sits on it and the curve is unchanged
     from tests.train.test_llm import LORA_RECIPES, ON_CPU
-    from workbench.testing.tiny_sft import make_tiny_sft, sft_texts
+    from workbench.testing.tiny_sft import sft_texts
     from workbench.train.llm_scratch import save_family_tiny_lm
 
-    sft = make_tiny_sft(tmp_path / "mem", k=1)
     model = save_family_tiny_lm(tmp_path / "model", sft_texts(sft), "qwen2.5")
     curves = {}
     for drop in ("false", "true"):
