@@ -32,7 +32,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol, get_args
 
 from workbench.errors import ConfigError
 from workbench.logs.schema import Frame
@@ -44,8 +44,10 @@ from workbench.runtime.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RUL
 #: the ego state's margin to the speed limit.
 #: fast-v4: D ends with the ego lane ahead and states the speed differences and the stop margin the rules compare.
 #: fast-v4-terse: the compact layout with a one-line system prompt.
-PROMPT_VERSIONS = {"compact": "fast-v4", "terse": "fast-v4-terse", "paper": "fast-v4-paper"}
-LAYOUTS = tuple(PROMPT_VERSIONS)
+Layout = Literal["compact", "terse", "paper"]  # the type of a layout option (config fields use it)
+LAYOUTS: tuple[str, ...] = get_args(Layout)
+PROMPT_VERSIONS: dict[str, str] = {"compact": "fast-v4", "terse": "fast-v4-terse", "paper": "fast-v4-paper"}
+assert tuple(PROMPT_VERSIONS) == LAYOUTS, "every layout has one version"
 DEFAULT_LAYOUT = "compact"
 PROMPT_VERSION = PROMPT_VERSIONS[DEFAULT_LAYOUT]
 

@@ -11,7 +11,7 @@ from workbench.builders.labels import LabelConfig
 from workbench.builders.memory.teacher_llm import LLMTeacherConfig
 from workbench.builders.memory.teachers import AnalyticTeacherConfig
 from workbench.errors import ConfigError
-from workbench.runtime.prompts import LAYOUTS
+from workbench.runtime.prompts import LAYOUTS, Layout
 from workbench.runtime.rules import REASONING_STYLES
 from workbench.runtime.scene import CriticalObjectPolicy
 
@@ -37,7 +37,7 @@ class FewShotConfig:
     pool_splits: list[str] = field(default_factory=lambda: ["train"])  # exemplar sources (never the eval split)
     # prompt layout (runtime.prompts.LAYOUTS): compact (short) | terse (compact with a one-line system prompt;
     # models trained from scratch) | paper (LeapAD's; Qwen recipes)
-    layout: Literal["compact", "terse", "paper"] = "compact"
+    layout: Layout = "compact"
     # Share of queries (all splits) whose prompt has no exemplars (k=0); the rest get k. The choice is a hash of
     # the query id (fewshot.zero_shot), so it is the same in every rebuild. A mix teaches a model both to use
     # exemplars and to decide without them (a model trained at k=0 only cannot read k>0 prompts).
