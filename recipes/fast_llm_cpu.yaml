@@ -6,14 +6,15 @@
 # reasoning at k = 0 (~395 tokens per example with the answer):
 #   build memory ... --fewshot fewshot.k=0 analytic.reasoning=stepwise fewshot.layout=terse
 # Rare decisions repeated (data.balance=sqrt: DC x2, LCL x3, LCR x4, STOP x4), 1.76 epochs over them (~1,190 steps),
-# in micro-batches of one example (no padding; the same examples and loss per step as a batch of 8).
+# in micro-batches of one example (no padding; the same examples and loss per step as a batch of 8), the LM head
+# on the answer positions only (train.answer_logits_only; the same loss).
 # Held-out decision accuracy on 160 mix episodes (seed 41; majority 0.541, the D-facts classifier 0.968; goals
-# 0.841 and 0.871): seeds 0 / 2 / 3: 0.891 / 0.846 / 0.892 (mean 0.876); in padded batches of 8 (the same
-# training) seeds 0 / 1 0.902 / 0.889; the checklist R, compact layout, 1.39 epochs (the recipe before) 0.863.
+# 0.841 and 0.871): seeds 0 / 2 / 3: 0.891 / 0.846 / 0.891 (mean 0.876); in padded batches of 8 (the same
+# training) seeds 0 / 1 0.902 / 0.889; 1.5 epochs, seeds 0 / 2 / 3: 0.899 / 0.830 / 0.863 (mean 0.864).
 # Every figure, lever and command: recipes/fast_llm_cpu.md.
-# Training time, 2 threads on a shared 2-core AMD EPYC VM whose speed drifts by a fifth: 16.7 min (seed 2, nothing
-# else running; over the 15-minute budget here), against ~25 min in padded batches of 8. On a machine shared with
-# other jobs use run.threads=1.
+# Training time, 2 threads on a shared 2-core AMD EPYC VM whose speed drifts by a fifth: 13.2 / 13.6 / 13.4 min
+# (seeds 0 / 2 / 3, train_runtime, nothing else running), against ~25 min in padded batches of 8. On a machine
+# shared with other jobs use run.threads=1.
 recipe: fast_llm
 run:
   output_dir: runs/fast_llm_cpu
@@ -59,3 +60,5 @@ optim:
 train:
   bf16: false
   gradient_checkpointing: false
+  # the LM head on the answer positions only (TRL scores every position off Triton): the same loss, 0.93x the step
+  answer_logits_only: true

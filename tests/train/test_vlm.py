@@ -262,7 +262,8 @@ def test_checks_before_any_weights_load(assets, tmp_path):
     with pytest.raises(ConfigError, match=r"4 of 4 samples exceed data.max_length=100") as e:
         build([f"data.dataset={qwen25_data}", "data.max_length=100"])
     assert f"{qwen25_data / 'train.jsonl'}:1 id=ep000/000000" in str(e.value)
-    for text_only in ("train.group_batches=2", "train.digit_loss_weight=0.5", "train.drop_padding_mask=true"):
+    for text_only in ("train.group_batches=2", "train.digit_loss_weight=0.5", "train.drop_padding_mask=true",
+                      "train.answer_logits_only=true"):
         with pytest.raises(ConfigError, match="the text LLM recipe's; the VLM recipe takes none"):
             build([f"data.dataset={qwen25_data}", "train.sampling=group_by_length", text_only])
     with pytest.raises(Exception, match="safetensors|header|deserializ|load"):  # past the checks: weights load

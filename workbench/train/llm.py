@@ -121,6 +121,8 @@ class TrainConfig:
     digit_loss_weight: float = 1.0
     # true: right-padded batches run without the padding mask, the same loss (workbench/train/padding.py says why)
     drop_padding_mask: bool = False
+    # true: the LM head projects the answer positions only, the same loss (workbench/train/token_loss.py says why)
+    answer_logits_only: bool = False
 
     def validate(self) -> None:
         if self.digit_loss_weight < 0:
@@ -277,11 +279,12 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
     cb = HarnessCallback(run, cfg.run.max_steps)
     kwargs: dict[str, Any] = {}
     trainer_cls = SFTTrainer
-    if cfg.train.digit_loss_weight != 1.0:
-        from workbench.train.token_loss import WeightedTokenSFTTrainer, digit_token_weights
+    if cfg.train.answer_logits_only or cfg.train.digit_loss_weight != 1.0:
+        from workbench.train.token_loss import AnswerLossSFTTrainer, digit_token_weights
 
-        trainer_cls, kwargs["token_weights"] = WeightedTokenSFTTrainer, digit_token_weights(
-            tok, cfg.train.digit_loss_weight)
+        trainer_cls = AnswerLossSFTTrainer
+        if cfg.train.digit_loss_weight != 1.0:
+            kwargs["token_weights"] = digit_token_weights(tok, cfg.train.digit_loss_weight)
     if cfg.train.group_batches:
         trainer_cls = with_mega_batches(trainer_cls, cfg.train.group_batches)
     args = sft_config(cfg, run, cfg.data.train_on_prompt)

@@ -1,13 +1,20 @@
-"""A weighted per-token loss for the LLM recipe: the answer's digit tokens can weigh less than its words.
+"""The LLM recipe's own token loss: the LM head applied at the answer positions only, and optionally a weight per
+token so that the answer's digits can weigh less than its words.
 
-Why: a model trained from scratch on a few million tokens does not learn to copy D's numbers into R (induction
-needs far more data), so it guesses them. In the CPU recipe's answers the digits are 12 % of the tokens and 90 %
-of the loss (1.5 nats each against 0.02 for the rest, measured on 120 held-out answers), so their guessing
-drowns the gradient of the verdict words ("too close", "over the limit") that the decision follows.
-``train.digit_loss_weight`` < 1 scales the digits' token losses; 1 is the plain mean of TRL's trainer.
+Why the head on the answer only (``train.answer_logits_only``): TRL's SFT loss scores only the label positions on
+Triton devices, but every position elsewhere (CPU), and its chunked kernel also computes entropy and top-1 for each
+of them. A k = 0 memory example is ~270 prompt tokens and ~125 answer tokens, so on CPU two thirds of that work is
+thrown away; the model's own ``logits_to_keep`` (a boolean mask per row) projects only the positions whose next
+token is a label.
+
+Why digit weights (``train.digit_loss_weight`` < 1): a model trained from scratch on a few million tokens is slow
+to learn to copy D's numbers into R, so it guesses them. In the CPU recipe's answers the digits were 12 % of the
+tokens and 90 % of the loss (1.5 nats each against 0.02 for the rest, measured on 120 held-out answers), so their
+guessing drowns the gradient of the verdict words ("too close", "over the limit") that the decision follows.
 
 The loss is ``sum(weight * nll) / n`` with ``n`` the label tokens of the whole (accumulated, all-rank) batch, as
-Trainer normalises its own, so gradient accumulation and DDP give the same step as one large batch.
+TRL normalises its own, so gradient accumulation and DDP give the same step as one large batch, and with every
+weight 1 it is TRL's loss (tested).
 """
 
 from __future__ import annotations
@@ -31,28 +38,33 @@ def digit_token_weights(tokenizer: Any, digit_weight: float) -> torch.Tensor:
     return weights
 
 
-class WeightedTokenSFTTrainer(SFTTrainer):
-    """TRL's ``SFTTrainer`` with a per-vocabulary-id weight on each label token's loss."""
+class AnswerLossSFTTrainer(SFTTrainer):
+    """TRL's ``SFTTrainer`` whose loss projects the answer positions only, each label token's loss optionally
+    weighted by its vocabulary id (``token_weights``; None: all 1)."""
 
-    def __init__(self, *args: Any, token_weights: torch.Tensor, **kwargs: Any):
+    def __init__(self, *args: Any, token_weights: torch.Tensor | None = None, **kwargs: Any):
         super().__init__(*args, **kwargs)
-        self.token_weights = token_weights.to(self.args.device)  # once, not at every step
+        self.token_weights = None if token_weights is None else token_weights.to(self.args.device)  # once
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
         labels = inputs["labels"]
-        outputs = model(**{k: v for k, v in inputs.items() if k != "labels"}, use_cache=False)
-        logits = outputs.logits[:, :-1].float()
-        target = labels[:, 1:]
-        mask = target != -100
-        safe = target.clamp(min=0)
-        nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), safe.reshape(-1), reduction="none")
-        weights = self.token_weights[safe] * mask
-        n = num_items_in_batch if num_items_in_batch is not None else mask.sum()
-        loss = (nll.view_as(target) * weights).sum() / torch.as_tensor(n, device=nll.device).clamp(min=1)
+        target_mask = labels[:, 1:] != -100
+        # position t predicts token t + 1: keep the positions whose next token is a label (False at the last)
+        keep = torch.cat([target_mask, target_mask.new_zeros(labels.shape[0], 1)], dim=1)
+        outputs = model(**{k: v for k, v in inputs.items() if k != "labels"}, use_cache=False, logits_to_keep=keep)
+        logits = outputs.logits.float()  # (label tokens, vocab): rows in (sample, position) order, as the mask
+        target = labels[:, 1:][target_mask]
+        nll = F.cross_entropy(logits, target, reduction="none")
+        if self.token_weights is not None:
+            nll = nll * self.token_weights[target]
+        n = num_items_in_batch if num_items_in_batch is not None else target.numel()
+        loss = nll.sum() / torch.as_tensor(n, device=nll.device).clamp(min=1)
         if self.args.average_tokens_across_devices and num_items_in_batch is not None:
             loss = loss * self.accelerator.num_processes  # DDP averages the gradients; the count was global
         mode = "train" if model.training else "eval"
-        with torch.no_grad():
-            correct = ((logits.argmax(-1) == target) & mask).sum()
-            self._metrics[mode]["mean_token_accuracy"].append((correct / mask.sum().clamp(min=1)).item())
+        with torch.no_grad():  # TRL's two metrics, over the label tokens
+            count = max(target.numel(), 1)
+            logp = logits.log_softmax(-1)
+            self._metrics[mode]["entropy"].append(float(-(logp.exp() * logp).sum()) / count)
+            self._metrics[mode]["mean_token_accuracy"].append(float((logits.argmax(-1) == target).sum()) / count)
         return (loss, outputs) if return_outputs else loss

@@ -93,10 +93,10 @@ class Config:
 
     def validate(self) -> None:
         t = self.train
-        if t.group_batches or t.digit_loss_weight != 1.0 or t.drop_padding_mask:
-            raise ConfigError("train.group_batches, train.digit_loss_weight and train.drop_padding_mask are the "
-                              "text LLM recipe's; the VLM recipe takes none of them (untried there: its rope "
-                              "positions are computed from the mask)")
+        if t.group_batches or t.digit_loss_weight != 1.0 or t.drop_padding_mask or t.answer_logits_only:
+            raise ConfigError("train.group_batches, train.digit_loss_weight, train.drop_padding_mask and "
+                              "train.answer_logits_only are the text LLM recipe's; the VLM recipe takes none of them "
+                              "(untried there: its rope positions are computed from the mask)")
 
 
 # ------------------------------------------------------------------------------------------- processor
