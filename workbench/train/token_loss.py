@@ -4,8 +4,7 @@ token so that the answer's digits can weigh less than its words.
 Why the head on the answer only (``train.answer_logits_only``): TRL's SFT loss scores only the label positions on
 Triton devices, but every position elsewhere (CPU), and its chunked kernel also computes entropy and top-1 for each
 of them. A k = 0 memory example is ~270 prompt tokens and ~125 answer tokens, so on CPU two thirds of that work is
-thrown away; the model's own ``logits_to_keep`` (a boolean mask per row) projects only the positions whose next
-token is a label.
+thrown away; the model's own ``logits_to_keep`` projects only the positions whose next token is a label.
 
 Why digit weights (``train.digit_loss_weight`` < 1): a model trained from scratch on a few million tokens is slow
 to learn to copy D's numbers into R, so it guesses them. In the CPU recipe's answers the digits were 12 % of the
@@ -48,12 +47,15 @@ class AnswerLossSFTTrainer(SFTTrainer):
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
         labels = inputs["labels"]
-        target_mask = labels[:, 1:] != -100
-        # position t predicts token t + 1: keep the positions whose next token is a label (False at the last)
-        keep = torch.cat([target_mask, target_mask.new_zeros(labels.shape[0], 1)], dim=1)
-        outputs = model(**{k: v for k, v in inputs.items() if k != "labels"}, use_cache=False, logits_to_keep=keep)
-        logits = outputs.logits.float()  # (label tokens, vocab): rows in (sample, position) order, as the mask
-        target = labels[:, 1:][target_mask]
+        # position t predicts token t + 1: project the positions whose next token is a label in any row (a 1-D
+        # index, as transformers' causal LMs take it; with micro-batches of one, exactly the answer)
+        positions = (labels[:, 1:] != -100).any(0).nonzero().squeeze(1)
+        outputs = model(**{k: v for k, v in inputs.items() if k != "labels"}, use_cache=False,
+                        logits_to_keep=positions)
+        target = labels[:, 1:][:, positions]
+        mask = target != -100
+        logits = outputs.logits.float()[mask]  # (label tokens, vocab)
+        target = target[mask]
         nll = F.cross_entropy(logits, target, reduction="none")
         if self.token_weights is not None:
             nll = nll * self.token_weights[target]
