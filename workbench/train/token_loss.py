@@ -54,9 +54,9 @@ class AnswerLossSFTTrainer(SFTTrainer):
                         logits_to_keep=positions)
         target = labels[:, 1:][:, positions]
         mask = target != -100
-        logits = outputs.logits.float()[mask]  # (label tokens, vocab)
+        logp = outputs.logits.float()[mask].log_softmax(-1)  # (label tokens, vocab); the metrics reuse it
         target = target[mask]
-        nll = F.cross_entropy(logits, target, reduction="none")
+        nll = F.nll_loss(logp, target, reduction="none")  # = cross_entropy of the logits
         if self.token_weights is not None:
             nll = nll * self.token_weights[target]
         n = num_items_in_batch if num_items_in_batch is not None else target.numel()
@@ -66,7 +66,6 @@ class AnswerLossSFTTrainer(SFTTrainer):
         mode = "train" if model.training else "eval"
         with torch.no_grad():  # TRL's two metrics, over the label tokens
             count = max(target.numel(), 1)
-            logp = logits.log_softmax(-1)
             self._metrics[mode]["entropy"].append(float(-(logp.exp() * logp).sum()) / count)
-            self._metrics[mode]["mean_token_accuracy"].append(float((logits.argmax(-1) == target).sum()) / count)
+            self._metrics[mode]["mean_token_accuracy"].append(float((logp.argmax(-1) == target).sum()) / count)
         return (loss, outputs) if return_outputs else loss
