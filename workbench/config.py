@@ -19,6 +19,7 @@ from typing import Any, TypeVar
 import yaml
 
 from workbench.errors import ConfigError
+from workbench.fileio import write_text_atomic
 
 T = TypeVar("T")
 
@@ -176,6 +177,4 @@ def to_dict(obj: Any) -> Any:
 
 def save_config(obj: Any, path: str | os.PathLike) -> Path:
     """Write the resolved config as YAML (atomically)."""
-    from workbench.fileio import write_text_atomic
-
     return write_text_atomic(path, yaml.safe_dump(to_dict(obj), sort_keys=False))

@@ -9,7 +9,7 @@ present (with ``verify_hashes=True`` also each sha256) and returns
 * :class:`ContrastiveDataset`: ``rows(split)`` (:class:`ContrastiveRow`: absolute image paths, the 9-value
   ego state, steer, brake_on, episode, split, steer bin, ...), ``arrays(split)`` (numpy columns for a
   training loop), ``hf(split)``;
-* :class:`MemoryDataset`: ``bank()`` (the :class:`~workbench.runtime.memory.MemoryBank`), ``sft_dir``.
+* :class:`MemoryDataset`: ``bank()`` (the :class:`~workbench.agent.memory.MemoryBank`), ``sft_dir``.
 
 A folder that is not a finished build is rejected with a :class:`~workbench.errors.LogError` naming what is
 missing (no such folder, no manifest.json (an unfinished build says so), a key of the manifest, a listed
@@ -27,6 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from workbench.agent.memory import MemoryBank
+from workbench.builders.contrastive import resolved_table
+from workbench.builders.instruct import load_instruct_dataset
 from workbench.builders.manifest import read_manifest, verify_files
 from workbench.errors import LogError
 
@@ -84,8 +87,6 @@ class InstructDataset(BuiltDataset):
 
     def hf(self, split: str = "train", decode_images: bool = True) -> Any:
         """A ``datasets.Dataset`` (images cast to ``List(Image())`` when ``decode_images``)."""
-        from workbench.builders.instruct import load_instruct_dataset
-
         self._check_split(split)
         return load_instruct_dataset(self.root, split, decode_images=decode_images)
 
@@ -144,8 +145,6 @@ class ContrastiveDataset(BuiltDataset):
 
     def table(self, split: str = "train") -> Any:
         """The split as a ``pyarrow.Table`` with absolute image paths."""
-        from workbench.builders.contrastive import resolved_table
-
         self._check_split(split)
         return resolved_table(self.root, split, self.image_roots)
 
@@ -186,8 +185,6 @@ class MemoryDataset(BuiltDataset):
     builder = "memory"
 
     def bank(self) -> Any:
-        from workbench.runtime.memory import MemoryBank
-
         return MemoryBank.load(self.root)
 
     @property

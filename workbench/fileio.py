@@ -15,6 +15,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+from workbench.errors import LogError
+
 
 def temp_path(path: str | os.PathLike) -> Path:
     path = Path(path)
@@ -63,8 +65,6 @@ def iter_jsonl(path: str | os.PathLike) -> Iterator[tuple[int, Any]]:
     """``(line number, parsed value)`` of each non-blank line of a JSONL file; a missing file or a malformed
     line raises :class:`~workbench.errors.LogError` naming the file and line (the one reader every JSONL input
     goes through, so every one reports bad input the same way)."""
-    from workbench.errors import LogError
-
     p = Path(path)
     try:
         fh = open(p, encoding="utf-8")

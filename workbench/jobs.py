@@ -26,9 +26,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from workbench.agent.memory_config import MemoryConfig
 from workbench.builders.contrastive import ContrastiveConfig
 from workbench.builders.instruct import InstructConfig
-from workbench.builders.memory.config import MemoryConfig
 from workbench.logs.spec import DatasetSpec
 
 

@@ -70,7 +70,7 @@ def test_records_splits_and_files(logs, tmp_path):
 
 
 def test_positive_fraction_matches_the_rule(logs, tmp_path):
-    from workbench.builders.positives import act_positive_mask, positive_fraction
+    from workbench.agent.positives import act_positive_mask, positive_fraction
 
     spec = adhoc_spec("native", str(logs), overrides=["split.val_fraction=0.0"])
     stats = build_contrastive([spec], tmp_path / "c", ContrastiveConfig(format="jsonl"))

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from workbench import __version__
+from workbench.agent.memory_config import MemoryConfig
 from workbench.builders.contrastive import ContrastiveConfig, build_contrastive
 from workbench.builders.instruct import InstructConfig, build_instruct
 from workbench.builders.manifest import PROMPT_VERSION, file_table
 from workbench.builders.memory.bank import build_memory
-from workbench.builders.memory.config import MemoryConfig
 from workbench.config import load_config
 from workbench.data import (
     ContrastiveDataset,

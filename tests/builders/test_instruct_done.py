@@ -12,10 +12,10 @@ from pathlib import Path
 import cv2
 import pytest
 
+from workbench.agent.scene import CriticalObjectPolicy, critical_contexts
 from workbench.builders.instruct import InstructConfig, build_instruct, iter_rows
 from workbench.builders.scene_answer import BoxStyle, render_answer
 from workbench.logs.spec import adhoc_spec, load_spec
-from workbench.runtime.scene import CriticalObjectPolicy, critical_contexts
 
 REPO = Path(__file__).resolve().parents[2]
 FIXTURES = REPO / "tests" / "fixtures"

@@ -7,6 +7,14 @@ import random
 
 import pytest
 
+from workbench.agent.scene import (
+    CriticalObjectPolicy,
+    critical_contexts,
+    lane_of,
+    motion_of,
+    select_critical_objects,
+)
+from workbench.agent.scene_text import describe_frame, render_summary
 from workbench.builders.object_reasoning import drivelm_facts, reasoning
 from workbench.builders.scene_answer import (
     BoxStyle,
@@ -17,14 +25,6 @@ from workbench.builders.scene_answer import (
 )
 from workbench.errors import ConfigError
 from workbench.logs.schema import QA, Box2D, Box3D, Camera, Ego, Frame, Object
-from workbench.runtime.scene import (
-    CriticalObjectPolicy,
-    critical_contexts,
-    lane_of,
-    motion_of,
-    select_critical_objects,
-)
-from workbench.runtime.scene_text import describe_frame, render_summary
 
 W, H = 1600, 900
 

@@ -20,10 +20,10 @@ def test_number_copy_sets_the_stepwise_thresholds_aside():
     # "under 2 s" is the table's threshold, not a number R copies: the teacher's stepwise R copies all of its own
     import random
 
-    from tests.runtime.test_rules import car, frame
-    from workbench.runtime.facts import facts_from_frame
-    from workbench.runtime.facts_text import describe_facts
-    from workbench.runtime.rules import decide
+    from tests.agent.test_rules import car, frame
+    from workbench.agent.facts import facts_from_frame
+    from workbench.agent.facts_text import describe_facts
+    from workbench.agent.rules import decide
 
     facts = facts_from_frame(frame(16.0, [car("a", 30.0, vx=14.0, lane="ego_lane")], left=False, right=False))
     answer = f"## Reasoning\n{decide(facts, reasoning='stepwise').reasoning}\n## Decision\nDC"

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from workbench.agent.prompts import answer_text
 from workbench.cli import main
 from workbench.evaluate.decision_metrics import score
 from workbench.evaluate.llm import LLMEvalConfig, evaluate_llm
-from workbench.runtime.prompts import answer_text
 from workbench.testing.tiny_sft import make_tiny_sft, train_tiny_fast_llm
 from workbench.train.sft_data import answer, load_sft_rows
 
@@ -99,7 +99,7 @@ def test_trained_model_with_memory_ablation(sft, tmp_path):
     bank_rows = sum(1 for _ in (sft.parent / "bank.jsonl").open())
     tokens = tmp_path / "tokens.npy"
     np.save(tokens, np.random.default_rng(0).normal(size=(bank_rows, 8)).astype(np.float32))
-    from workbench.runtime.memory import MemoryBank
+    from workbench.agent.memory import MemoryBank
 
     bank = MemoryBank.load(sft.parent)
     bank.attach_tokens(np.load(tokens))

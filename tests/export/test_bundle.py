@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
+from workbench.bundle import MANIFEST, BundleError, _file_table, verify_bundle
 from workbench.cli import main
-from workbench.export.bundle import MANIFEST, BundleError, _file_table, verify_bundle
 
 
 @pytest.fixture
@@ -30,14 +30,17 @@ def _rewrite_manifest(root, **changes):
 
 
 def test_bundle_contents_and_tokens(tiny_bundle_parts, tmp_path, capsys):
-    from workbench.evaluate.embed import write_bank_tokens
-    from workbench.runtime.prompts import PROMPT_VERSION, system_prompt
+    from workbench.agent.prompts import PROMPT_VERSION, system_prompt
+    from workbench.models.embed import write_bank_tokens
 
     bundle, parts = tiny_bundle_parts
     m = verify_bundle(bundle)
     assert m["schema_version"] == 1 and m["prompt"]["version"] == PROMPT_VERSION
     assert m["prompt"]["system_prompt"] == system_prompt()
-    assert m["retrieval"] == {"k": 3, "metric": "cosine", "index": "exact", "key": "tokens", "token_dim": 64}
+    # k is the LLM's: the tiny bank's SFT examples show one memory each (fewshot.k=1)
+    assert m["retrieval"] == {"k": 1, "k_source": "llm", "trained_k": 1, "metric": "cosine", "index": "exact",
+                              "key": "tokens", "token_dim": 64}
+    assert m["parts"]["llm"]["export"]["prompt_layout"] == "compact" and m["parts"]["llm"]["export"]["k_values"] == [1]
     assert m["meta_actions"] == ["AC", "DC", "LCL", "LCR", "IDLE", "STOP"] and len(m["ego_state_layout"]) == 9
     assert m["parts"]["encoder"]["train_config"]["recipe"] == "scene_encoder"
     assert m["parts"]["llm"]["train_config"]["recipe"] == "fast_llm"
@@ -51,7 +54,8 @@ def test_bundle_contents_and_tokens(tiny_bundle_parts, tmp_path, capsys):
     np.testing.assert_allclose(np.load(bundle / "memory" / "tokens.npy"), np.load(tmp_path / "t.npy"), atol=1e-5)
     assert main(["inspect", str(bundle), "--check"]) == 0
     out = capsys.readouterr().out
-    assert "retrieval   k=3 metric=cosine index=exact" in out and "every file matches its sha256" in out
+    assert "retrieval   k=1 (llm; LLM trained at k=1) metric=cosine index=exact" in out
+    assert "every file matches its sha256" in out
 
 
 def test_export_refuses_a_non_empty_folder(tiny_bundle_parts, tmp_path, capsys):

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from workbench.agent.prompts import PROMPT_VERSION, parse_answer, prompt_messages, render_prompt
 from workbench.cli import main
-from workbench.runtime.prompts import PROMPT_VERSION, parse_answer
 from workbench.testing.tiny_sft import make_tiny_sft, train_tiny_fast_llm
 from workbench.train import sft_data
 
@@ -46,7 +46,7 @@ def _generate(model_dir: Path, sft: Path) -> str:
     tok = AutoTokenizer.from_pretrained(model_dir)
     model = AutoModelForCausalLM.from_pretrained(model_dir).eval()
     row = sft_data.load_sft_rows(sft, "val", 1)[0]
-    enc = tok(sft_data.render_prompt(tok, sft_data.prompt_messages(row)), return_tensors="pt",
+    enc = tok(render_prompt(tok, prompt_messages(row)), return_tensors="pt",
               add_special_tokens=False)
     # generation_config.json: greedy, stops at <|im_end|> (read explicitly: an adapter folder loads its base's)
     out = model.generate(**enc, generation_config=GenerationConfig.from_pretrained(model_dir))
@@ -97,7 +97,8 @@ def test_full_finetune_export(scratch_run, sft, tmp_path):
 def test_broken_export_fails_loudly(scratch_run, sft, tmp_path):
     from transformers import AutoModelForCausalLM
 
-    from workbench.export.model import ExportError, export_model, sample_messages, smoke_check
+    from workbench.export.check import ExportError
+    from workbench.export.model import export_model, sample_messages, smoke_check
 
     out = tmp_path / "ok"
     export_model(str(scratch_run), str(out), smoke_data=str(sft))

@@ -13,6 +13,7 @@ import pytest
 
 from workbench.errors import LogError
 from workbench.logs.base import detect_source, open_reader
+from workbench.logs.ctags import find_ctags, parse_ctag
 from workbench.logs.drivelm import (
     DriveLMReader,
     map_name_from_log,
@@ -22,7 +23,6 @@ from workbench.logs.drivelm import (
 from workbench.logs.native import NativeReader, write_episode
 from workbench.logs.schema import Box2D, Box3D, Camera, Ego, Frame, Object
 from workbench.logs.spec import load_spec
-from workbench.runtime.vocabulary import find_ctags, parse_ctag
 
 REPO = Path(__file__).resolve().parents[2]
 FIX = REPO / "tests" / "fixtures" / "drivelm"

@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from workbench.export.bundle import BundleError
+from workbench.bundle import BundleError
 from workbench.runner.bundle import load_bundle
 
 
@@ -23,7 +23,7 @@ def test_append_then_reload(bundle):
     b = load_bundle(bundle)
     exps, tokens = b.memory()
     n = len(exps)
-    assert tokens.shape == (n, b.embedder.dim) and b.k == 3
+    assert tokens.shape == (n, b.embedder.dim) and b.k == 1  # the k its LLM was trained on
     e = exps[0]
     e.id = "drive/test/0#reflection"
     e.origin = "reflection"
@@ -48,9 +48,9 @@ def test_append_log_with_a_wrong_token_width_is_refused(bundle):
 
 @pytest.mark.parametrize("version", ["fast-v4", "fast-v4-terse", "fast-v4-paper"])
 def test_runner_renders_the_layout_the_llm_was_trained_on(bundle, version):
+    from workbench.agent.prompts import layout_of, system_prompt
     from workbench.export.bundle import prompt_templates
     from workbench.runner.fast import prompt_messages
-    from workbench.runtime.prompts import layout_of, system_prompt
 
     layout = layout_of(version)
     t = prompt_templates(version)

@@ -112,7 +112,7 @@ def test_pid_config_defaults_are_the_papers_gains_and_bad_values_are_refused():
 
 def test_closed_loop_env_with_pid_drives_traffic():
     """The controller rides along ClosedLoopEnv (reset per episode); teacher decisions in real traffic."""
-    from workbench.runtime.rules import decide_frame
+    from workbench.agent.rules import decide_frame
     from workbench.sim.env import ClosedLoopEnv
     from workbench.sim.highway import SimConfig
 

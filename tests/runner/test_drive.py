@@ -37,7 +37,10 @@ def bundle(tiny_bundle_parts, tmp_path):
 def test_drive_inprocess_against_baselines(bundle, tmp_path):
     out = tmp_path / "run"
     r = _drive(bundle, out, "--episodes", "2", "--steps", "5", "--configs", "expert,teacher,random,fast_k0,fast_tokens",
-               "llm.max_new_tokens=24")
+               "llm.max_new_tokens=24", "k=3")
+    # k=3 is asked for a model trained at k=1 (the tiny bank's few-shot k): allowed, and said in the results
+    assert (r["k"], r["trained_k"], r["k_differs_from_training"], r["k_source"]) == (3, 1, True, "drive config")
+    assert "trained at k = 1, DIFFERENT" in (out / "report.md").read_text()
     assert list(r["configs"]) == ["expert", "teacher", "random", "fast_k0", "fast_tokens"]
     for c in r["configs"].values():
         assert c["episodes"] == 2 and 0.0 <= c["success_rate"] <= 1.0 and 1 <= c["mean_steps"] <= 5
@@ -59,7 +62,7 @@ def test_drive_inprocess_against_baselines(bundle, tmp_path):
     # Resume: a re-run with the same arguments drives nothing new and reports the same.
     before = (out / "episodes.jsonl").read_text()
     r2 = _drive(bundle, out, "--episodes", "2", "--steps", "5", "--configs", "expert,teacher,random,fast_k0,fast_tokens",
-                "llm.max_new_tokens=24")
+                "llm.max_new_tokens=24", "k=3")
     assert (out / "episodes.jsonl").read_text() == before and r2["configs"] == r["configs"]
 
 

@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from workbench.builders.memory.reflection import REFLECTION_SYSTEM_PROMPT
+from workbench.agent.reflection import REFLECTION_SYSTEM_PROMPT
 from workbench.cli import main
 from workbench.runner.slow import parse_reflection
 

@@ -59,9 +59,9 @@ def test_speed_limit_is_logged_and_follows_speed_changes():
 
 
 def test_adjacent_lanes_follow_the_lane_index_and_skip_the_merge_lane():
-    """Frames log which neighbour lanes a lane change may enter (runtime.facts reads it): by the ego's lane id
+    """Frames log which neighbour lanes a lane change may enter (agent.facts reads it): by the ego's lane id
     among lane_count lanes, never the merge's ending acceleration lane."""
-    from workbench.runtime.facts import lane_exists
+    from workbench.agent.facts import lane_exists
 
     sim = HighwaySim(SimConfig(scenario="merge", vehicles=2, image_width=64, image_height=48))
     try:

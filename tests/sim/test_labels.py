@@ -9,9 +9,9 @@ import pytest
 
 from workbench.sim import labels
 from workbench.sim.env import ClosedLoopEnv, ContinuousAction
+from workbench.sim.episode import EpisodeTask, record_episode
 from workbench.sim.highway import SimConfig
 from workbench.sim.policies import ExpertPolicy, RandomPolicy, ScriptedPolicy
-from workbench.sim.recorder import EpisodeTask, record_episode
 
 
 def test_controls_scaling_and_sign():

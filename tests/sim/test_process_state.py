@@ -8,7 +8,7 @@ import pytest
 
 cv2 = pytest.importorskip("cv2")
 
-from workbench.sim.recorder import episode_process_state  # noqa: E402
+from workbench.sim.episode import episode_process_state  # noqa: E402
 
 
 @pytest.fixture

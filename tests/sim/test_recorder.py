@@ -18,7 +18,8 @@ from workbench.errors import ConfigError
 from workbench.logs.native import NativeReader, finished_episode_dirs
 from workbench.logs.schema import CATEGORIES, LANE_RELATIONS, META_ACTIONS, NAV_COMMANDS, Frame
 from workbench.sim.highway import SimConfig
-from workbench.sim.recorder import CollectConfig, collect, collection_stats, episode_seed, plan
+from workbench.sim.recorder import CollectConfig, collect, episode_seed, plan
+from workbench.sim.stats import collection_stats
 
 REPO = Path(__file__).resolve().parents[2]
 SIM = {"steps": 10, "image_width": 320, "image_height": 180, "pixels_per_metre": 4.0, "vehicles": 8}
@@ -343,8 +344,8 @@ def test_headless_rendering_is_forced(monkeypatch, collected):
 
 
 def test_writer_thread_and_inline_write_the_same_bytes(tmp_path):
+    from workbench.sim.episode import EpisodeTask, record_episode
     from workbench.sim.highway import SimConfig
-    from workbench.sim.recorder import EpisodeTask, record_episode
 
     cfg = SimConfig(scenario="highway", steps=4, image_width=96, image_height=64, vehicles=4)
     for mode in (True, False):

@@ -22,7 +22,7 @@ def run() -> int:
     assert gl.dtype == torch.bool and gl.tolist() == [True, False, False], gl
     rc = main(["train", recipe, f"run.output_dir={out}", "run.max_steps=3", "run.checkpoint_every_steps=3"])
     # After training both ranks hold the same query encoder (DDP) -> compare a checksum.
-    from workbench.train.encoder import load_encoder
+    from workbench.models.encoder_io import load_encoder
 
     dist.barrier()
     enc = load_encoder(out)  # rank 0's checkpoint; each rank compares its own view below

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from workbench.models.encoder_io import temporal_inputs
 from workbench.testing.tiny_contrastive import TINY_RECIPE, make_tiny_contrastive
 from workbench.train import data as D
 from workbench.train.harness import read_metrics, train
@@ -34,7 +35,8 @@ def trained(tiny_set, tmp_path_factory):
 
 
 def test_loss_falls_and_retrieval_beats_chance(trained, tiny_set):
-    from workbench.train.encoder import embed_images, load_encoder, quick_p_at_1
+    from workbench.models.encoder_io import embed_images, load_encoder
+    from workbench.train.encoder import quick_p_at_1
 
     summary, run_dir = trained
     losses = [m["loss"] for m in read_metrics(run_dir) if "loss" in m]
@@ -104,7 +106,7 @@ def test_rank_batches_cover_the_epoch_with_equal_counts():
 
 def test_frozen_backbone_trains_on_cached_patch_features(tiny_set, tmp_path):
     from workbench.models.encoder import SceneEncoder
-    from workbench.train.encoder import load_encoder
+    from workbench.models.encoder_io import load_encoder
 
     r = _recipe(tmp_path, tiny_set, "frozen", model__freeze_backbone=True, optim__epochs=2)
     summary = train(r)
@@ -128,15 +130,15 @@ def test_previous_rows_and_two_frame_inputs(tiny_set):
         assert groups[p] == groups[i] and rows.frame_index[p] == rows.frame_index[i] - (0 if first else 1)
     images = torch.arange(len(rows), dtype=torch.uint8).view(-1, 1, 1, 1, 1).expand(-1, 1, 3, 4, 4).contiguous()
     idx = np.array([0, 5, 13])
-    ims, ego = D.temporal_inputs(images, rows.ego, idx, prev, 2)
+    ims, ego = temporal_inputs(images, rows.ego, idx, prev, 2)
     assert ims.shape == (3, 1, 6, 4, 4) and ego.shape == (3, 12)
     assert ims[:, 0, 0, 0, 0].tolist() == idx.tolist() and ims[:, 0, 3, 0, 0].tolist() == prev[idx].tolist()
     assert np.allclose(ego[:, 9:].numpy(), rows.ego[idx, 6:9] - rows.ego[prev[idx], 6:9])
-    again = D.temporal_inputs(ims, ego.numpy(), np.arange(3), None, 2)  # already stacked: passes through
+    again = temporal_inputs(ims, ego.numpy(), np.arange(3), None, 2)  # already stacked: passes through
     assert torch.equal(again[0], ims) and torch.equal(again[1], ego)
     with pytest.raises(Exception, match="previous rows"):
-        D.temporal_inputs(images, rows.ego, idx, None, 2)
-    one_ims, one_ego = D.temporal_inputs(images, rows.ego, idx, None, 1)
+        temporal_inputs(images, rows.ego, idx, None, 2)
+    one_ims, one_ego = temporal_inputs(images, rows.ego, idx, None, 1)
     assert one_ims.shape == (3, 1, 3, 4, 4) and one_ego.shape == (3, 9)
     # augmentation crops, jitters and flips both stacked frames alike; a flip negates both lateral velocities
     gen = torch.Generator().manual_seed(0)
@@ -149,7 +151,7 @@ def test_previous_rows_and_two_frame_inputs(tiny_set):
 
 def test_two_frame_recipe_trains_and_evaluates(tiny_set, tmp_path):
     from workbench.evaluate.retrieval import RetrievalEvalConfig, evaluate_retrieval
-    from workbench.train.encoder import load_encoder
+    from workbench.models.encoder_io import load_encoder
 
     summary = train(_recipe(tmp_path, tiny_set, "two", model__frames=2, optim__epochs=2))
     assert summary["steps"] == 6

@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 import yaml
 
+from workbench.agent.prompts import PROMPT_VERSION
 from workbench.cli import main
 from workbench.config import load_yaml
 from workbench.errors import ConfigError
-from workbench.runtime.prompts import PROMPT_VERSION
 from workbench.testing.tiny_sft import make_tiny_sft, sft_texts
 from workbench.train.harness import Run, load_recipe_config, read_metrics
 from workbench.train.llm_scratch import family_chat_template, save_family_tiny_lm

@@ -21,13 +21,17 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from workbench.config import check
+from workbench.sim.episode import record_episode
+from workbench.sim.highway import EXPERT, HighwaySim, SimConfig
+from workbench.sim.recorder import CollectConfig, collect, plan
+from workbench.sim.workers import WorkerPool, available_cpus
+
 MODES = ("bare", "recorder_thread", "recorder_inline")
 
 
 def _bare_episode(sim, seed: int, steps: int) -> int:
     """Frames of the bare loop for one episode: render + expert advance, nothing recorded."""
-    from workbench.sim.highway import EXPERT
-
     sim.reset(seed)
     frames = 0
     for _ in range(steps):
@@ -68,17 +72,6 @@ def bench_collect(scenario: str = "highway", *, episodes: int = 3, steps: int = 
     """Frames/s of the bare loop and of the recorder (1 worker, inline and threaded), of ``collect`` with 1 and
     ``workers`` warm workers (and the speed-up) and cold, overheads against the bare loop and the recorder's
     time shares (see the module docstring). ``image_size`` (width, height): None is the simulator's default."""
-    from workbench.config import check
-    from workbench.sim.highway import HighwaySim, SimConfig
-    from workbench.sim.recorder import (
-        CollectConfig,
-        WorkerPool,
-        available_cpus,
-        collect,
-        plan,
-        record_episode,
-    )
-
     size = {} if image_size is None else {"image_width": image_size[0], "image_height": image_size[1]}
     sim_fields = check(SimConfig(steps=steps, **size))
     sim_cfg = replace(sim_fields, scenario=scenario)

@@ -14,20 +14,20 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.config import check, from_dict
+from workbench.runner.agents import Perception, make_agent
+from workbench.runner.bundle import load_bundle
+from workbench.runner.config import PRESETS, DriveConfig
+from workbench.runner.loop import make_fast_system, plan, run_episode
+from workbench.sim.env import ClosedLoopEnv
+from workbench.sim.highway import SimConfig
+
 MODEL_STAGES = ("embed", "embed_text", "llm", "simulate")
 GOAL_OVERHEAD_MS = 5.0
 
 
 def bench_drive(bundle: str, *, configs: tuple[str, ...] = ("teacher", "fast_tokens"), episodes: int = 2,
                 steps: int = 10, seed: int = 0, llm_overrides: dict | None = None) -> dict:
-    from workbench.config import check, from_dict
-    from workbench.runner.agents import Perception, make_agent
-    from workbench.runner.bundle import load_bundle
-    from workbench.runner.config import PRESETS, DriveConfig
-    from workbench.runner.loop import make_fast_system, plan, run_episode
-    from workbench.sim.env import ClosedLoopEnv
-    from workbench.sim.highway import SimConfig
-
     cfg = check(from_dict(DriveConfig, {"bundle": bundle, "out": "bench", "episodes": episodes, "steps": steps,
                                         "seed": seed, "configs": list(configs), "llm": llm_overrides or {}}))
     t0 = time.perf_counter()

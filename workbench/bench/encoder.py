@@ -11,6 +11,7 @@ backbone forward+backward + a no-grad backbone forward (``step_over_backbone_plu
 
 from __future__ import annotations
 
+import dataclasses
 import resource
 import sys
 import time
@@ -18,6 +19,7 @@ import time
 import torch
 
 from workbench.models.encoder import EncoderConfig, SceneEncoder
+from workbench.models.encoder_io import stored_size
 from workbench.models.moco import MoCo, MoCoConfig, labelled_contrastive_loss
 from workbench.train import data as D
 
@@ -43,14 +45,12 @@ def bench_train_encoder(model: EncoderConfig, moco_cfg: MoCoConfig, batch_size: 
     """The ratio is about the full step: a recipe with ``freeze_backbone`` is measured with its backbone
     trainable (frozen, the recipe trains on cached features and has no backbone backward to compare with);
     ``frames`` > 1 is measured with stacked frames and the longer ego vector."""
-    import dataclasses
-
     frozen = model.freeze_backbone
     model = dataclasses.replace(model, freeze_backbone=False, pretrained=None)
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     size = model.image_size_px
-    s0 = D.stored_size(size, 0.1)
+    s0 = stored_size(size, 0.1)
     images = torch.randint(0, 256, (batch_size, 1, model.in_channels, s0, s0), dtype=torch.uint8, generator=gen)
     ego = torch.rand(batch_size, model.ego_in_dim, generator=gen) * 10
     steer = torch.rand(batch_size, generator=gen) * 2 - 1

@@ -14,6 +14,7 @@ The synthetic input is :func:`workbench.testing.camera_logs.make_synthetic_log`.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import shutil
 import statistics
@@ -23,6 +24,9 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from workbench.builders.instruct import InstructConfig, build_instruct, parquet_schema
+from workbench.config import load_config
+from workbench.logs.spec import adhoc_spec
 from workbench.testing.camera_logs import make_synthetic_log
 
 __all__ = ["bench_build_instruct"]
@@ -58,8 +62,6 @@ def floor_images_per_s(jobs: list[tuple[str, str, int, int, int, bool]], workers
         for j in jobs:
             _floor_one(j)
     else:
-        import multiprocessing as mp
-
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
             list(pool.map(_floor_one, jobs, chunksize=max(1, len(jobs) // (4 * workers))))
     return len(jobs) / (time.perf_counter() - t0)
@@ -76,10 +78,6 @@ def bench_build_instruct(input_dir: str | Path | None = None, *, workers: tuple[
     the medians reported (use 3 or more on a shared machine). Returns ``{"images", "samples", "runs": [{workers, samples_per_s,
     images_per_s, floor_images_per_s, ratio}]}``.
     """
-    from workbench.builders.instruct import InstructConfig, build_instruct
-    from workbench.config import load_config
-    from workbench.logs.spec import adhoc_spec
-
     tmp = Path(work_dir or tempfile.mkdtemp(prefix="bench-instruct-"))
     tmp.mkdir(parents=True, exist_ok=True)
     if input_dir is None:
@@ -88,8 +86,6 @@ def bench_build_instruct(input_dir: str | Path | None = None, *, workers: tuple[
     # Warm the imports both sides use (pyarrow pulls in pandas) so neither timing pays them.
     import cv2  # noqa: F401
     import pyarrow.parquet  # noqa: F401
-
-    from workbench.builders.instruct import parquet_schema
 
     pyarrow.Table.from_pylist([], schema=parquet_schema())
     runs = []

@@ -19,6 +19,12 @@ from typing import Any
 
 import torch
 
+from workbench.testing.tiny_sft import make_tiny_sft, sft_texts
+from workbench.train.harness import Run, load_recipe_config
+from workbench.train.llm import build_trainer
+from workbench.train.llm_scratch import save_family_tiny_lm
+from workbench.train.sft_data import load_sft_rows
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -48,8 +54,6 @@ def timed_steps(build_trainer: Any, recipe: Path, overrides: list[str], steps: i
     """Train ``steps`` optimizer steps of ``recipe`` with the recipe's own ``build_trainer`` in a temporary run
     folder, its collator timed (``warmup_batch``: one untimed batch first). Returns the config, the trainer's
     counts, the timed collator and the figures every training bench reports."""
-    from workbench.train.harness import Run, load_recipe_config
-
     with tempfile.TemporaryDirectory() as tmp:
         _, cfg = load_recipe_config(recipe, [*overrides, f"run.output_dir={tmp}/run", f"run.max_steps={steps}",
                                              "run.progress=false", "run.tensorboard=false",
@@ -83,8 +87,6 @@ def timed_steps(build_trainer: Any, recipe: Path, overrides: list[str], steps: i
 
 def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
     """Train ``steps`` optimizer steps of ``recipe`` in a temporary run folder and time them."""
-    from workbench.train.llm import build_trainer
-
     return timed_steps(build_trainer, recipe, overrides, steps)[3]
 
 
@@ -92,9 +94,6 @@ def bench_train_llm(data: str | None = None, steps: int = 4, cpu_overrides: list
                     threads: int = 0) -> dict:
     """Both runs on ``data`` (default: ``make_tiny_sft`` with k=3); ``cpu_overrides`` shrink the CPU recipe;
     ``threads`` > 0 sets torch's CPU threads in both (``run.threads``)."""
-    from workbench.testing.tiny_sft import make_tiny_sft, sft_texts
-    from workbench.train.llm_scratch import save_family_tiny_lm
-
     with tempfile.TemporaryDirectory() as tmp:
         sft = Path(data) if data else make_tiny_sft(Path(tmp) / "mem", k=3)
         base = save_family_tiny_lm(Path(tmp) / "tiny_qwen25", sft_texts(sft) if not data else
@@ -114,6 +113,4 @@ def bench_train_llm(data: str | None = None, steps: int = 4, cpu_overrides: list
 
 
 def _sample_texts(sft: Path) -> list[str]:
-    from workbench.train.sft_data import load_sft_rows
-
     return list(dict.fromkeys(m["content"] for r in load_sft_rows(sft, "train", 400) for m in r["messages"]))

@@ -15,6 +15,8 @@ from pathlib import Path
 import torch
 
 from workbench.bench.llm import REPO, timed_steps
+from workbench.train.harness import Run, load_recipe_config
+from workbench.train.llm import build_trainer
 
 VARIANTS: dict[str, list[str]] = {
     "random": ["train.sampling=random"],
@@ -41,9 +43,6 @@ def epoch_padding(trainer, micro_batch: int, global_batch: int) -> dict:
 def bench_sampling(data: str, steps: int = 30, rounds: int = 2, threads: int = 0, overrides: list[str] | None = None,
                    variants: dict[str, list[str]] | None = None) -> dict:
     """The variants' padding and interleaved step times on the SFT folder ``data`` (see the module docstring)."""
-    from workbench.train.harness import Run, load_recipe_config
-    from workbench.train.llm import build_trainer
-
     variants = variants or VARIANTS
     recipe = REPO / "recipes" / "fast_llm_cpu.yaml"
     common = [f"data.dataset={data}", f"run.threads={threads}", *(overrides or [])]

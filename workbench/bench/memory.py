@@ -9,6 +9,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from workbench.agent.memory import MemoryBank
+from workbench.agent.memory_config import MemoryConfig
+from workbench.builders.memory.bank import build_memory
+from workbench.logs.native import write_episode
+from workbench.logs.spec import adhoc_spec
 from workbench.testing.drive_logs import synthetic_episode
 
 __all__ = ["bench_memory"]
@@ -22,12 +27,6 @@ def bench_memory(records: int = 20000, workers: tuple[int, ...] = (1, 2), frames
     retrieval key; ``fewshot_s`` is that step alone (the text key embeds every distinct description once,
     in the main process, so it does not scale with ``workers``; each build embeds with its own text key, so nothing is cached across runs).
     """
-    from workbench.builders.memory.bank import build_memory
-    from workbench.builders.memory.config import MemoryConfig
-    from workbench.logs.native import write_episode
-    from workbench.logs.spec import adhoc_spec
-    from workbench.runtime.memory import MemoryBank
-
     res: dict = {"records_requested": records, "frames_per_episode": frames_per_episode,
                  "cpu_count": os.cpu_count(), "runs": []}
     with tempfile.TemporaryDirectory(dir=out_root) as tmp:

@@ -24,6 +24,14 @@ from typing import Any
 import numpy as np
 
 from workbench.bench.timing import best_of
+from workbench.logs.geometry import (
+    box_corners,
+    global_boxes_to_sensor,
+    matrix_to_quaternion,
+    project_boxes,
+    quaternion_to_matrix,
+    transform_matrix,
+)
 
 # A real camera: scene-0061 CAM_FRONT (intrinsics px, calibration and ego pose from the reconstructed tables).
 _K = [[1266.417203046554, 0.0, 816.2670197447984], [0.0, 1266.417203046554, 491.50706579294757], [0.0, 0.0, 1.0]]
@@ -78,8 +86,6 @@ json.dump({"best_s": best, "passes": passes, "boxes": res, "numpy": np.__version
 def make_boxes(n_boxes: int, seed: int = 0) -> list[dict]:
     """``n_boxes`` global-frame nuScenes-style boxes (translation m, size [w, l, h] m, rotation [w, x, y, z])
     scattered around the camera: in front, beside and behind it, so clipping and behind-camera cases occur."""
-    from workbench.logs.geometry import matrix_to_quaternion, quaternion_to_matrix
-
     rng = np.random.default_rng(seed)
     r_pose = quaternion_to_matrix(_POSE["rotation"])
     ego_xy = rng.uniform([-20.0, -40.0], [70.0, 40.0], size=(n_boxes, 2))
@@ -98,14 +104,6 @@ def make_boxes(n_boxes: int, seed: int = 0) -> list[dict]:
 
 
 def _ours(boxes: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    from workbench.logs.geometry import (
-        box_corners,
-        global_boxes_to_sensor,
-        project_boxes,
-        quaternion_to_matrix,
-        transform_matrix,
-    )
-
     centers = np.array([b["translation"] for b in boxes], dtype=float)
     wlh = np.array([b["size"] for b in boxes], dtype=float)
     rots = quaternion_to_matrix(np.array([b["rotation"] for b in boxes], dtype=float))

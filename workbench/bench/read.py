@@ -24,20 +24,22 @@ import glob
 import json
 import os
 import platform
+import subprocess
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
+from workbench.bench.projection import bench_projection
 from workbench.bench.timing import best_of
 from workbench.errors import WorkbenchError
+from workbench.logs.check import check_image
 from workbench.logs.spec import DatasetSpec, adhoc_spec, load_spec
+from workbench.testing.synthetic import make_carla_routes, make_nuscenes_tables
 
 
 def bench_reader(spec: DatasetSpec, min_seconds: float = 1.0, check_images: bool = True) -> dict[str, Any]:
     """Load time and streaming frames/s of one spec's reader (see the module docstring)."""
-    from workbench.logs.check import check_image
-
     load_times: list[float] = []
     counts: dict[str, int] = {}
 
@@ -129,8 +131,6 @@ def bench_devkit_tables(devkit_python: str, root: str | Path, version: str = "v1
     """nuscenes-devkit on the same tables: ``NuScenes()`` load time, then its ``get_2d_boxes`` (the 2D
     re-projection of ``export_2d_annotations_as_json``) for every camera key frame of the first ``max_scenes``
     scenes by name (the devkit needs about 0.2 s per sample, so not all of them)."""
-    import subprocess
-
     with tempfile.TemporaryDirectory() as tmp:
         res = Path(tmp) / "res.json"
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
@@ -150,8 +150,6 @@ def bench_synthetic(workdir: str | Path, *, nus_scenes: int = 10, carla_routes: 
                     seed: int = 0, devkit_python: str | None = None) -> list[dict[str, Any]]:
     """Generate the synthetic nuScenes and CARLA sets under ``workdir`` and time their readers (and, with
     ``devkit_python``, nuscenes-devkit's table loading and 2D boxes on the same nuScenes tables)."""
-    from workbench.testing.synthetic import make_carla_routes, make_nuscenes_tables
-
     workdir = Path(workdir)
     out = []
     t0 = time.perf_counter()
@@ -180,8 +178,6 @@ def bench_synthetic(workdir: str | Path, *, nus_scenes: int = 10, carla_routes: 
 def check_devkit_python(devkit_python: str, timeout_s: float = 120.0) -> str:
     """The nuscenes-devkit version ``devkit_python`` imports; raises WorkbenchError (with the import error) when
     it cannot import it, so a devkit comparison that was asked for never turns into a silent skip."""
-    import subprocess
-
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     code = ("import importlib.metadata as m, nuscenes; from nuscenes.nuscenes import NuScenes; "
             "print(m.version('nuscenes-devkit'))")
@@ -216,8 +212,6 @@ def bench_read(specs: list[DatasetSpec], *, min_seconds: float = 1.0, projection
                 out["readers"] += bench_synthetic(tmp, nus_scenes=nus_scenes, carla_routes=carla_routes,
                                                   min_seconds=min_seconds, devkit_python=devkit_python)
     if projection:
-        from workbench.bench.projection import bench_projection
-
         out["projection"] = p = bench_projection(n_boxes=n_boxes, devkit_python=devkit_python, min_seconds=min_seconds)
         if devkit_python and p.get("devkit_skipped"):
             raise WorkbenchError(f"--devkit-python {devkit_python}: the projection comparison failed: "

@@ -18,6 +18,8 @@ from pathlib import Path
 import torch
 
 from workbench.bench.llm import timed_steps
+from workbench.testing.tiny_vlm import BOX_FORMAT, ON_CPU, RECIPE, build_tiny_vlm, make_tiny_instruct
+from workbench.train.vlm import build_trainer
 
 REPO = Path(__file__).resolve().parents[2]
 FAMILIES = ("qwen2.5-vl", "qwen2-vl", "internvl")
@@ -26,8 +28,6 @@ GOAL_COLLATE_SHARE = 0.10
 
 def bench_one(recipe: Path, overrides: list[str], steps: int) -> dict:
     """Train ``steps`` optimizer steps of ``recipe`` in a temporary run folder and time them."""
-    from workbench.train.vlm import build_trainer
-
     # one untimed batch first: the first processor call and template compile are one-off costs
     cfg, counts, timed, figures = timed_steps(build_trainer, recipe, overrides, steps,
                                               forced=("train.dataloader_workers=0",), warmup_batch=True)
@@ -46,8 +46,6 @@ def bench_train_vlm(families: tuple[str, ...] = FAMILIES, steps: int = 4, batch:
     on ``data``); ``overrides`` go to every run's recipe. The tiny set's images are written at ``image_size``
     px with ``cameras`` views per sample (448 and 3: the decode cost of real data; the tiny processors still
     feed the model at most 112 px)."""
-    from workbench.testing.tiny_vlm import BOX_FORMAT, ON_CPU, RECIPE, build_tiny_vlm, make_tiny_instruct
-
     if model and (len(families) != 1 or not data):
         raise ValueError("--model needs exactly one --family and --data")
     on_device = [] if model else ON_CPU  # a real checkpoint runs its recipe as written (plus ``overrides``)

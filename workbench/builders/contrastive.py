@@ -24,7 +24,7 @@ to the dataset's image root recorded in the manifest (``images=reference``), one
 
 Splits come from each spec's ``split`` (by episode: 70/30 by a stable hash with the default
 ``split.mode: fraction, val_fraction: 0.3``; nuScenes specs should use ``split.mode: source`` for the
-official train/val scene split). Positive rules live in :mod:`workbench.builders.positives`.
+official train/val scene split). Positive rules live in :mod:`workbench.agent.positives`.
 
 Episodes are built in shards (``shard_size`` episodes each; ``workers`` processes; ``Tasks`` for a cluster
 job array), then merged: weights and statistics need every record, so they are computed at the merge.
@@ -44,19 +44,19 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 
+from workbench.agent.labels import LabelConfig
+from workbench.agent.positives import SIGMA_ACT, steer_bin
 from workbench.builders.contrastive_records import FRONT_CAMERAS as FRONT_CAMERAS
 from workbench.builders.contrastive_records import IMAGES_DIR as IMAGES_DIR
 from workbench.builders.contrastive_records import ContrastiveProcessor as ContrastiveProcessor
 from workbench.builders.contrastive_records import _safe as _safe
 from workbench.builders.contrastive_records import pick_cameras as pick_cameras
 from workbench.builders.contrastive_stats import render_card, split_stats
-from workbench.builders.labels import LabelConfig
 from workbench.builders.manifest import MANIFEST_FILE, read_manifest, write_manifest
-from workbench.builders.positives import SIGMA_ACT, steer_bin
 from workbench.builders.shards import Tasks, WorkItem, run_shards
 from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError
-from workbench.fileio import write_bytes_atomic, write_jsonl_atomic
+from workbench.fileio import atomic_path, write_bytes_atomic, write_jsonl_atomic
 from workbench.logs.spec import DatasetSpec
 
 log = logging.getLogger(__name__)
@@ -189,8 +189,6 @@ def _write_rows(rows: list[dict], path: Path, fmt: str) -> None:
         return
     import pyarrow as pa
     import pyarrow.parquet as pq
-
-    from workbench.fileio import atomic_path
 
     with atomic_path(path) as tmp:
         pq.write_table(pa.Table.from_pylist(rows, schema=_SCHEMA()), tmp)

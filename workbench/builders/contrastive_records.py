@@ -13,8 +13,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from workbench.builders.labels import label_episode
-from workbench.builders.positives import steer_bin
+from workbench.agent.labels import label_episode
+from workbench.agent.positives import steer_bin
+from workbench.builders.instruct import encode_resized, output_size
 from workbench.builders.shards import ItemOutput
 from workbench.errors import LogError
 from workbench.fileio import write_bytes_atomic
@@ -60,8 +61,6 @@ class ContrastiveProcessor:
         self.out_dir = out_dir
 
     def _image(self, dataset: str, frame: Frame, camera: str) -> str:
-        from workbench.builders.instruct import encode_resized, output_size
-
         cam = frame.cameras[camera]
         if self.cfg.images == "reference":
             return str(Path(cam.image_path).resolve())  # made relative to the dataset's root at the merge

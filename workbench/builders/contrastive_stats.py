@@ -1,7 +1,7 @@
 """``stats.json`` and the dataset card of a contrastive set: label histograms, positive fractions, the
 chance-level P@1 of each space, near-duplicates and warnings.
 
-The chance-level P@1 (:func:`workbench.builders.positives.chance_p_at_1`) is what retrieval by a random
+The chance-level P@1 (:func:`workbench.agent.positives.chance_p_at_1`) is what retrieval by a random
 encoder scores: per query, the share of the bank (the same split, the query's own episode left out) that is
 positive, averaged over every query. An encoder's P@1 means something only above it; when it exceeds
 ``chance_warn_above`` (0.7 by default) the space is nearly degenerate (most pairs are positives) and a warning
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from workbench.builders.positives import acc_positive_mask, act_positive_mask, chance_p_at_1, steer_bin
+from workbench.agent.positives import acc_positive_mask, act_positive_mask, chance_p_at_1, steer_bin
 
 
 def _groups(rows: list[dict]) -> np.ndarray:
@@ -117,7 +117,7 @@ cameras: {cameras}. Splits by episode/scene. Images: {images}.
 {rows}
 
 Chance P@1: the P@1 of random retrieval (per query, the share of positives among the split's records of other
-episodes); an encoder must beat it. Positive rules (`workbench.builders.positives`): ACT positive when
+episodes); an encoder must beat it. Positive rules (`workbench.agent.positives`): ACT positive when
 |Δsteer| < σ (steer normalised [-1, 1], positive right; strict); ACC positive when both frames brake or both
 do not.
 

@@ -23,9 +23,10 @@ import re
 from collections.abc import Sequence
 from typing import Any
 
+from workbench.agent.vocabulary import TRAFFIC_ELEMENTS, category_noun
 from workbench.builders.instruct_rows import IMAGE_TOKEN, object_row
+from workbench.logs.ctags import CTAG_RE, parse_ctag
 from workbench.logs.schema import Frame
-from workbench.runtime.vocabulary import CTAG_RE, TRAFFIC_ELEMENTS, category_noun, parse_ctag
 
 #: Questions about the tagged object's own look or kind: the ref must not carry its appearance.
 NEUTRAL_QUESTION = re.compile(r"visual description of|what kind of|what does .* mean|a traffic sign or a road "

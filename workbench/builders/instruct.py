@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+from workbench.agent.scene import CriticalObjectPolicy, critical_contexts
 from workbench.builders.boxes import BoxFormat
 from workbench.builders.instruct_card import compute_stats, write_card, write_dataset_info
 from workbench.builders.instruct_length import load_tokenizer, measure
@@ -69,7 +70,6 @@ from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import write_bytes_atomic
 from workbench.logs.schema import QA_KINDS, Frame
-from workbench.runtime.scene import CriticalObjectPolicy, critical_contexts
 
 __all__ = ["CAMERA_ORDER", "IMAGE_TOKEN", "MODES", "OBJECTS_COLUMN", "RESIZE_MODES", "InstructConfig",
            "InstructProcessor", "build_instruct", "compute_stats", "encode_resized", "image_tokens", "iter_rows",

@@ -1,7 +1,7 @@
 """One work item of ``build instruct`` (a frame, or a clip for multi_frame) -> its rows.
 
 The processor writes the item's images (resized per :mod:`workbench.builders.vlm_images`), picks the critical
-objects (``workbench.runtime.scene``), renders the user turn and the answer (multi-view / multi-frame:
+objects (``workbench.agent.scene``), renders the user turn and the answer (multi-view / multi-frame:
 :mod:`workbench.builders.scene_answer`; DriveLM QA: :mod:`workbench.builders.drivelm_qa`), validates the row,
 measures its length (:mod:`workbench.builders.instruct_length`) and, when counted with a tokenizer, drops
 samples over ``cutoff_len``. It is picklable, so worker processes each get a copy (and load their own
@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from workbench.agent.scene import critical_contexts
 from workbench.builders.drivelm_qa import drivelm_dialogues
 from workbench.builders.instruct_length import load_tokenizer, measure
 from workbench.builders.instruct_rows import IMAGE_TOKEN, OBJECTS_COLUMN, object_row, validate_row
@@ -28,7 +29,6 @@ from workbench.builders.vlm_images import encode_resized, output_size
 from workbench.errors import LogError
 from workbench.fileio import write_bytes_atomic
 from workbench.logs.schema import Frame
-from workbench.runtime.scene import critical_contexts
 
 #: Order of views in a sample when ``cameras`` is not given (others follow in the frame's order).
 CAMERA_ORDER = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_BACK")

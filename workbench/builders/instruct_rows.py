@@ -19,9 +19,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from workbench.agent.scene import ObjectContext
 from workbench.builders.boxes import box_inside
 from workbench.errors import LogError
-from workbench.runtime.scene import ObjectContext
 
 IMAGE_TOKEN = "<image>"
 OBJECTS_COLUMN = "referred_objects"

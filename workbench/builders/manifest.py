@@ -28,10 +28,11 @@ import os
 from pathlib import Path
 from typing import Any
 
+from workbench import __version__
+from workbench.agent.prompts import PROMPT_VERSION  # the agent layer owns the prompt template's version
 from workbench.config import to_dict
 from workbench.errors import LogError
 from workbench.fileio import write_bytes_atomic
-from workbench.runtime.prompts import PROMPT_VERSION  # the runtime layer owns the prompt template's version
 
 MANIFEST_FILE = "manifest.json"
 FORMAT = "leapvad-workbench-dataset"
@@ -81,7 +82,6 @@ def write_manifest(out_dir: str | os.PathLike, *, builder: str, config: Any, spe
     """Hash every file of ``out_dir`` and write ``manifest.json`` (atomically, last); returns it."""
     if builder not in BUILDERS:
         raise ValueError(f"builder {builder!r} is not one of {BUILDERS}")
-    from workbench import __version__
 
     out = Path(out_dir)
     manifest = {

@@ -15,9 +15,8 @@ import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from workbench.logs.schema import Frame
-from workbench.runtime.scene import ObjectContext
-from workbench.runtime.scene_text import (
+from workbench.agent.scene import ObjectContext
+from workbench.agent.scene_text import (
     MOTION_TEXT,
     SPEEDLESS_MOTIONS,
     article,
@@ -25,7 +24,9 @@ from workbench.runtime.scene_text import (
     ego_speed,
     where_text,
 )
-from workbench.runtime.vocabulary import CTAG_RE, OBSTACLES, VRUS, ctag_ids
+from workbench.agent.vocabulary import OBSTACLES, VRUS
+from workbench.logs.ctags import CTAG_RE, ctag_ids
+from workbench.logs.schema import Frame
 
 
 @dataclass

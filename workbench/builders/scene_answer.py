@@ -11,8 +11,8 @@
   ``receding``, ``keeping its distance``; :func:`track_kinematics`), the distance now and its change over the
   clip, and the box in the last frame.
 
-The ref templates and the critical-object policy are the runtime's (``workbench.runtime.scene_text``,
-``workbench.runtime.scene``), so the instruction data describe a scene as the memory bank and the runner do;
+The ref templates and the critical-object policy are the agent layer's (``workbench.agent.scene_text``,
+``workbench.agent.scene``), so the instruction data describe a scene as the memory bank and the runner do;
 the wording is varied with the seeded ``random.Random`` of each sample.
 """
 
@@ -24,11 +24,8 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from workbench.builders.boxes import QWEN_DEFAULT_MAX_PIXELS, QWEN_DEFAULT_MIN_PIXELS, format_box
-from workbench.builders.object_reasoning import drivelm_facts, reasoning
-from workbench.logs.schema import Frame
-from workbench.runtime.scene import ObjectContext, object_distance
-from workbench.runtime.scene_text import (
+from workbench.agent.scene import ObjectContext, object_distance
+from workbench.agent.scene_text import (
     LANE_TEXT,
     MOTION_TEXT,
     SPEEDLESS_MOTIONS,
@@ -41,7 +38,10 @@ from workbench.runtime.scene_text import (
     object_properties,
     render_ref,
 )
-from workbench.runtime.vocabulary import OBSTACLES, TRAFFIC_ELEMENTS, category_group
+from workbench.agent.vocabulary import OBSTACLES, TRAFFIC_ELEMENTS, category_group
+from workbench.builders.boxes import QWEN_DEFAULT_MAX_PIXELS, QWEN_DEFAULT_MIN_PIXELS, format_box
+from workbench.builders.object_reasoning import drivelm_facts, reasoning
+from workbench.logs.schema import Frame
 
 
 @dataclass

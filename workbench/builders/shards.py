@@ -32,11 +32,13 @@ depends on the number of workers or tasks), so a 3-task build gives the bytes of
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import socket
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -142,9 +144,6 @@ def _run_one(shard: Shard, process: Callable[[Any], ItemOutput], out_dir: str, f
 def _worker_init() -> None:
     """Worker processes die with the parent (Linux), so a killed build leaves no orphans writing shards."""
     try:
-        import ctypes
-        import signal
-
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass

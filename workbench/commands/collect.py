@@ -85,7 +85,8 @@ def _task(args: argparse.Namespace) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from workbench.sim.recorder import STATS_FILE, collect, format_stats
+    from workbench.sim.recorder import collect
+    from workbench.sim.stats import STATS_FILE, format_stats
 
     cfg = collect_config_from_args(args)
     num_tasks, task_index = _task(args)

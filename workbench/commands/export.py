@@ -33,7 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     b.add_argument("--llm", required=True, help="fast_llm run folder, or a `workbench export model` folder")
     b.add_argument("--vlm", help="optional VLM folder (copied and recorded; the runner does not use it yet)")
     b.add_argument("--out", required=True, help="bundle folder (must be empty unless --overwrite)")
-    b.add_argument("--k", type=int, default=3, help="memories retrieved per decision (default 3)")
+    b.add_argument("--k", type=int, default=None,
+                   help="memories retrieved per decision (default: the k the LLM was trained on; another value is "
+                        "recorded in the manifest as differing from training)")
     b.add_argument("--index", choices=("exact", "faiss"), default="exact", help="retrieval index stored in the bundle")
     b.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     b.add_argument("--smoke-data", help="SFT DIR[:split] for the LLM export's smoke check")
@@ -57,7 +59,8 @@ def _run_model(args: argparse.Namespace) -> int:
 
 
 def _run_bundle(args: argparse.Namespace) -> int:
-    from workbench.export.bundle import export_bundle, summary_text
+    from workbench.bundle import summary_text
+    from workbench.export.bundle import export_bundle
 
     manifest = export_bundle(args.encoder, args.memory, args.llm, args.out, vlm=args.vlm, k=args.k, index=args.index,
                              overwrite=args.overwrite, smoke_data=args.smoke_data)
@@ -67,7 +70,7 @@ def _run_bundle(args: argparse.Namespace) -> int:
 
 
 def _run_tokens(args: argparse.Namespace) -> int:
-    from workbench.evaluate.embed import write_bank_tokens
+    from workbench.models.embed import write_bank_tokens
 
     print(json.dumps(write_bank_tokens(args.memory, args.encoder, args.out)))
     return 0

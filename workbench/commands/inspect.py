@@ -56,8 +56,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _inspect_bundle(args: argparse.Namespace) -> int:
     """An export bundle (``workbench export bundle``): the manifest summary; ``--check`` verifies every hash."""
+    from workbench.bundle import summary_text, verify_bundle
     from workbench.errors import ConfigError
-    from workbench.export.bundle import summary_text, verify_bundle
 
     if args.overrides:
         raise ConfigError(f"inspect BUNDLE takes no key=value settings, got {args.overrides}")

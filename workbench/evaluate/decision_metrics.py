@@ -1,7 +1,7 @@
 """Decision metrics of the fast system: accuracy over the 6 meta-actions, per-class precision/recall/support,
 the confusion matrix (with an ``INVALID`` column for unparseable answers), parse-failure rate, majority rate.
 
-An answer that does not parse with the shared parser (``workbench.runtime.prompts.parse_answer``: missing
+An answer that does not parse with the shared parser (``workbench.agent.prompts.parse_answer``: missing
 or out-of-vocabulary decision, ambiguous or conflicting decisions) counts as a parse failure *and* as wrong.
 """
 
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.runtime.prompts import parse_answer
-from workbench.runtime.vocabulary import META_ACTIONS
+from workbench.agent.prompts import parse_answer
+from workbench.agent.vocabulary import META_ACTIONS
 
 INVALID = "INVALID"
 

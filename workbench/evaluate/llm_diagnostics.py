@@ -18,7 +18,9 @@ import re
 from collections import Counter
 from pathlib import Path
 
-from workbench.runtime.checklist import THRESHOLD_PHRASE_RE
+from workbench.agent.checklist import THRESHOLD_PHRASE_RE, check_verdicts
+from workbench.agent.memory import load_experiences
+from workbench.train.sft_data import answer
 
 NUMBER_RE = re.compile(r"\d+(?:\.\d+)?")
 
@@ -33,9 +35,9 @@ def reasoning_head(answer: str) -> str:
 def number_copy_rate(prompts: list[str], answers: list[str | None]) -> dict:
     """``{"rate": share of R's numbers found in the prompt, "numbers": how many R cited, "answers": n}``."""
     found = cited = 0
-    for prompt, answer in zip(prompts, answers, strict=True):
+    for prompt, text in zip(prompts, answers, strict=True):
         have = set(NUMBER_RE.findall(prompt))
-        nums = NUMBER_RE.findall(reasoning_head(answer or ""))
+        nums = NUMBER_RE.findall(reasoning_head(text or ""))
         cited += len(nums)
         found += sum(x in have for x in nums)
     return {"rate": found / cited if cited else None, "numbers": cited, "answers": len(answers)}
@@ -63,8 +65,6 @@ def first_wrong_check(target_answers: list[str], answers: list[str | None], targ
     decisions whose teacher R is a checklist; ``None`` when none is. ``model`` is the model's verdict at that check,
     ``"(other check: Label)"`` when it ran another check there, ``"(missing)"`` when its R ended before it; a wrong
     decision after the same verdicts counts under ``"(same verdicts)"``."""
-    from workbench.runtime.checklist import check_verdicts
-
     by_check, pairs, wrong = Counter(), Counter(), 0
     for want_text, got_text, t, p in zip(target_answers, answers, targets, predictions, strict=True):
         if p == t:
@@ -91,8 +91,6 @@ def first_wrong_check(target_answers: list[str], answers: list[str | None], targ
 
 def rules_from_bank(bank_dir: Path) -> dict[str, str]:
     """SFT id -> the teacher's rule id, from ``bank.jsonl`` (empty when the bank has no rule ids)."""
-    from workbench.runtime.memory import load_experiences
-
     return {e.id: e.teacher["rule_id"] for e in load_experiences(bank_dir) if e.teacher.get("rule_id")}
 
 
@@ -100,8 +98,6 @@ def diagnostics(rows: list[dict], prompts: list[str], answers: list[str | None],
                 predictions: list[str | None], bank_dir: Path | None) -> dict:
     """``{"number_copy": ..., "first_wrong_check": ..., "per_rule": ...}`` (``first_wrong_check`` only for a
     checklist R, ``per_rule`` only with a bank that names its rules)."""
-    from workbench.train.sft_data import answer
-
     out: dict = {"number_copy": number_copy_rate(prompts, answers)}
     checks = first_wrong_check([answer(r) for r in rows], answers, targets, predictions)
     if checks:

@@ -1,7 +1,7 @@
 """Retrieval metrics of the two contrastive spaces: P@k, chance level, steer-bin-balanced P@1, PR + AP.
 
 A retrieved bank entry is *relevant* to a query by the positive rules of
-:mod:`workbench.builders.positives` (ACT: |Δsteer| < σ; ACC: same brake state). Bank entries of the query's
+:mod:`workbench.agent.positives` (ACT: |Δsteer| < σ; ACC: same brake state). Bank entries of the query's
 own episode are never retrieved and never counted (``allowed``), in the chance level too.
 """
 
@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from workbench.agent.positives import acc_positive_mask, act_positive_mask
 from workbench.builders.contrastive import steer_bin
-from workbench.builders.positives import acc_positive_mask, act_positive_mask
+from workbench.evaluate.search import normalise
 
 
 def relevance(space: str, q_steer, q_brake, b_steer, b_brake, sigma: float) -> np.ndarray:
@@ -77,6 +78,4 @@ def pr_and_ap(scores: np.ndarray, labels: np.ndarray, max_points: int = 400) -> 
 
 
 def normalise_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from workbench.evaluate.search import normalise
-
     return normalise(a), normalise(b)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.fileio import atomic_path
+
 
 def _plt():
     import matplotlib
@@ -19,8 +21,6 @@ def _plt():
 
 def plot_pr(curves: dict[str, dict], space: str, chance: float, path: str | os.PathLike) -> Path:
     """One PR curve per method (``{"precision", "recall", "ap"}``) with the chance line."""
-    from workbench.fileio import atomic_path
-
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
     for name, c in curves.items():
@@ -52,8 +52,6 @@ def tsne_2d(x: np.ndarray, seed: int = 0) -> np.ndarray:
 def plot_tsne(g_act: np.ndarray, steer: np.ndarray, g_acc: np.ndarray, brake: np.ndarray, title: str,
               path: str | os.PathLike, seed: int = 0) -> Path:
     """Two panels: t-SNE of g_act coloured by steer, of g_acc coloured by brake state."""
-    from workbench.fileio import atomic_path
-
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
     a = tsne_2d(g_act, seed)

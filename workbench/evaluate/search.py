@@ -9,7 +9,7 @@ own group (its episode), padded with -1 / -inf. Backends:
   visited; trained on up to ``train_size`` bank rows) or ``"hnsw"`` (``hnsw_m`` links, ``ef_search``).
   Group exclusion over-fetches ``k + largest group`` candidates (capped by ``max_fetch``) and filters.
 
-Pure numpy (+ optional faiss-cpu), so the runtime layer can take it as is.
+Pure numpy (+ optional faiss-cpu), so the agent layer can take it as is.
 """
 
 from __future__ import annotations

@@ -39,8 +39,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from workbench.config import check
+from workbench.data import InstructDataset, load_dataset_dir
 from workbench.errors import ConfigError, LogError
 from workbench.evaluate import grounding
+from workbench.evaluate.vlm_generate import generate_answers
 from workbench.fileio import iter_jsonl, write_json_atomic, write_jsonl_atomic, write_text_atomic
 from workbench.train.sft_data import parse_data_ref
 
@@ -195,9 +198,6 @@ def _not_referred(objs: list[grounding.GroundedObject], row: dict) -> int:
 
 def evaluate_vlm(cfg: VLMEvalConfig) -> dict:
     """Score the model (or the predictions file) on ``cfg.data``; writes ``cfg.out``; returns results.json."""
-    from workbench.config import check
-    from workbench.data import InstructDataset, load_dataset_dir
-
     check(cfg)
     if not cfg.out:
         raise ConfigError("out: name the output folder")
@@ -223,8 +223,6 @@ def evaluate_vlm(cfg: VLMEvalConfig) -> dict:
         answers = [preds.get(it.id, "") for it in items]
         extra.update(missing_predictions=len(missing), missing_ids=missing[:50])
     else:
-        from workbench.evaluate.vlm_generate import generate_answers
-
         answers, gen_info = generate_answers(cfg, items, box_format, min_px, max_px, str(ds.root / "manifest.json"))
         extra.update(gen_info)
     metrics, records = score_items(items, answers, box_format, min_px, max_px, cfg.iou_threshold,

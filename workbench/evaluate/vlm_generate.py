@@ -24,6 +24,8 @@ import time
 from typing import Any
 
 from workbench.errors import ConfigError
+from workbench.train.vlm import load_trained, model_info, set_pixel_bounds
+from workbench.train.vlm_data import encode
 
 log = logging.getLogger(__name__)
 
@@ -72,8 +74,6 @@ class VLMGenerator:
         """(answers, seconds of ``generate``) for one batch of rows whose messages end before the answer."""
         import torch
 
-        from workbench.train.vlm_data import encode
-
         enc = encode(self.proc, prompts, self.kw, generation=True, padding_side="left").to(self.device)
         if self.image_token is not None:
             self.image_tokens += int((enc["input_ids"] == self.image_token).sum())
@@ -91,8 +91,6 @@ def generate_answers(cfg: Any, items: list, box_format: str, min_pixels: int, ma
     """(answers, info for results.json: ``model``, ``family``, ``latency_s_per_sample``, ``batch_size``,
     ``generate_s``, ``processor_pixels``, ``processor_kwargs``, ``image_tokens_per_item``) of every item."""
     import torch
-
-    from workbench.train.vlm import load_trained, model_info, set_pixel_bounds
 
     if not cfg.model:
         raise ConfigError("model: name a run folder or model folder (or pass --predictions FILE)")

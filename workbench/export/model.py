@@ -24,18 +24,22 @@ from typing import Any
 
 import torch
 
-from workbench.errors import ConfigError, WorkbenchError
+from workbench.agent.prompts import (
+    PROMPT_VERSION,
+    SYSTEM_PROMPT,
+    parse_answer,
+    prompt_messages,
+    render_prompt,
+    user_prompt,
+)
+from workbench.errors import ConfigError
+from workbench.export.check import EXPORT_INFO, ExportError, compare_and_generate, generation_config
+from workbench.export.vlm import export_vlm
 from workbench.fileio import write_json_atomic
-from workbench.runtime.prompts import PROMPT_VERSION, SYSTEM_PROMPT, parse_answer, user_prompt
 from workbench.train import sft_data
 from workbench.train.llm import MODEL_INFO, resolve_model_dir
 
-EXPORT_INFO = "workbench_export.json"
 ADAPTER_FILES = ("adapter_config.json", "adapter_model.safetensors")
-
-
-class ExportError(WorkbenchError):
-    """The exported folder does not load or does not behave like the model it was made from."""
 
 
 class _Shot:
@@ -49,7 +53,7 @@ def sample_messages(smoke_data: str | None) -> list[dict]:
     """The smoke check's prompt: the first example of ``smoke_data`` (SFT DIR[:split]), else a built-in scene."""
     if smoke_data:
         d, split = sft_data.parse_data_ref(smoke_data, "val")
-        return sft_data.prompt_messages(sft_data.load_sft_rows(d, split, 1)[0])
+        return prompt_messages(sft_data.load_sft_rows(d, split, 1)[0])
     return [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": user_prompt(_Shot(), [])}]
 
 
@@ -78,37 +82,6 @@ def _write_weights(src_dir: Path, model: Any, out: Path, merge: bool) -> tuple[A
     return model, True
 
 
-def _generation_config(model: Any, tok: Any, max_new_tokens: int) -> Any:
-    from transformers import GenerationConfig
-
-    base = getattr(model, "generation_config", None)
-    gen = GenerationConfig.from_dict(base.to_dict()) if base is not None else GenerationConfig()
-    gen.eos_token_id, gen.pad_token_id = tok.eos_token_id, tok.pad_token_id
-    gen.do_sample, gen.max_new_tokens = False, max_new_tokens
-    for k in ("temperature", "top_p", "top_k"):  # sampling knobs contradict greedy decoding
-        setattr(gen, k, None)
-    return gen
-
-
-def compare_and_generate(out: Path, model: Any, reference: Any, enc: Any, atol: float,
-                         **generate_kwargs: Any) -> tuple[float, Any]:
-    """(max abs next-token logit difference, generated ids) of the reloaded ``model`` against the in-memory
-    ``reference`` on input ``enc``; non-finite or differing logits and a failing generation raise ExportError."""
-    with torch.inference_mode():
-        got = model(**enc).logits[0, -1].float()
-        want = reference.eval()(**enc).logits[0, -1].float()
-        if not torch.isfinite(got).all():
-            raise ExportError(f"{out}: the reloaded model gives non-finite logits")
-        diff = float((got - want).abs().max())
-        if diff > atol:
-            raise ExportError(f"{out}: reloaded logits differ from the source model by {diff:.3g} (> {atol:g})")
-        try:
-            ids = model.generate(**enc, **generate_kwargs)[0, enc["input_ids"].shape[1]:]
-        except Exception as e:
-            raise ExportError(f"{out}: generation fails: {type(e).__name__}: {e}") from e
-    return diff, ids
-
-
 def smoke_check(out: Path, reference: Any, messages: list[dict], max_new_tokens: int, atol: float) -> dict:
     """Reload ``out`` and check it against ``reference`` (see the module docstring)."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
@@ -120,7 +93,7 @@ def smoke_check(out: Path, reference: Any, messages: list[dict], max_new_tokens:
         raise ExportError(f"{out}: the export does not load with from_pretrained: {type(e).__name__}: {e}") from e
     if not tok.chat_template:
         raise ExportError(f"{out}: the exported tokenizer has no chat template")
-    enc = tok(sft_data.render_prompt(tok, messages), return_tensors="pt", add_special_tokens=False)
+    enc = tok(render_prompt(tok, messages), return_tensors="pt", add_special_tokens=False)
     diff, ids = compare_and_generate(out, model, reference, enc, atol, max_new_tokens=max_new_tokens, do_sample=False)
     text = tok.decode(ids, skip_special_tokens=True)
     parsed = parse_answer(text)
@@ -144,7 +117,6 @@ def export_model(run: str, out_dir: str, merge: bool = False, *, overwrite: bool
     out.mkdir(parents=True, exist_ok=True)
     info = json.loads((src / MODEL_INFO).read_text()) if (src / MODEL_INFO).exists() else {}
     if info.get("recipe") == "vlm":  # a VLM run: weights + processor + box format (workbench/export/vlm.py)
-        from workbench.export.vlm import export_vlm
 
         export = export_vlm(src, out, info, merge, smoke_data, max_new_tokens, atol)
         write_json_atomic(out / EXPORT_INFO, export)
@@ -152,13 +124,14 @@ def export_model(run: str, out_dir: str, merge: bool = False, *, overwrite: bool
     tok = AutoTokenizer.from_pretrained(src, local_files_only=True)
     model, merged = _write_weights(src, _load_source(src), out, merge)
     tok.save_pretrained(out)
-    _generation_config(model, tok, max_new_tokens).save_pretrained(out)
+    generation_config(model, tok, max_new_tokens).save_pretrained(out)
     dtype = next(model.parameters()).dtype
     tol = atol if atol is not None else (1e-4 if dtype == torch.float32 else 5e-2)
     smoke = smoke_check(out, model, sample_messages(smoke_data), max_new_tokens, tol)
     export = {"prompt_version": info.get("prompt_version", PROMPT_VERSION), "source": str(src), "merged": merged,
               "adapter_only": not merged, "base_model": info.get("base_model"), "dtype": str(dtype).removeprefix("torch."),
-              "recipe": info.get("recipe"), "smoke": smoke}
+              "recipe": info.get("recipe"), "prompt_layout": info.get("prompt_layout"), "k": info.get("k"),
+              "k_values": info.get("k_values"), "k_zero_share": info.get("k_zero_share"), "smoke": smoke}
     write_json_atomic(out / EXPORT_INFO, export)
     if require_parse and not smoke["parsed"]:
         raise ExportError(f"{out}: the exported model's answer does not parse ({smoke['parse_error']}): "

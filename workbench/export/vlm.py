@@ -23,24 +23,23 @@ from typing import Any
 import numpy as np
 import torch
 
+from workbench.data import load_dataset_dir
+from workbench.export.check import ExportError, compare_and_generate, generation_config
 from workbench.train import vlm_data
+from workbench.train.sft_data import parse_data_ref
+from workbench.train.vlm import load_trained
 
 ADAPTER_FILES = ("adapter_config.json", "adapter_model.safetensors")
 SMOKE_PROMPT = "CAM_FRONT: <image>\nIdentify the critical objects of the scene and why they matter."
 
 
 def _error(msg: str) -> Exception:
-    from workbench.export.model import ExportError
-
     return ExportError(msg)
 
 
 def smoke_sample(smoke_data: str | None, tmp: Path) -> dict:
     """A row in the instruct format: the first of ``smoke_data`` (DIR[:split]), else one synthetic frame."""
     if smoke_data:
-        from workbench.data import load_dataset_dir
-        from workbench.train.sft_data import parse_data_ref
-
         d, split = parse_data_ref(smoke_data, "val")
         return next(iter(load_dataset_dir(d).rows(split)))
     from PIL import Image
@@ -65,8 +64,6 @@ def smoke_check(out: Path, reference: Any, fam: vlm_data.Family, row: dict, proc
     """Reload ``out``, compare with ``reference`` on ``row``'s prompt and generate (module docstring)."""
     from transformers import AutoProcessor, GenerationConfig
 
-    from workbench.export.model import compare_and_generate
-
     try:
         proc = AutoProcessor.from_pretrained(out, local_files_only=True)
         model = vlm_data.model_class(fam).from_pretrained(out, local_files_only=True, dtype="auto").eval()
@@ -88,9 +85,6 @@ def smoke_check(out: Path, reference: Any, fam: vlm_data.Family, row: dict, proc
 def export_vlm(src: Path, out: Path, info: dict, merge: bool, smoke_data: str | None, max_new_tokens: int,
                atol: float | None) -> dict:
     """Write the VLM export of model folder ``src`` (with its ``workbench_model.json`` ``info``) to ``out``."""
-    from workbench.export.model import _generation_config
-    from workbench.train.vlm import load_trained
-
     fam = vlm_data.family(info["family"])
     # the trained model as it is in memory (base + adapter unmerged, or the full weights), in its saved dtype
     model, proc, _ = load_trained(src, device="cpu", merge=False, dtype="auto")
@@ -104,7 +98,7 @@ def export_vlm(src: Path, out: Path, info: dict, merge: bool, smoke_data: str | 
         model.save_pretrained(out, safe_serialization=True)
     proc.save_pretrained(out)
     tok = proc.tokenizer
-    gen = _generation_config(model, tok, max_new_tokens)
+    gen = generation_config(model, tok, max_new_tokens)
     gen.eos_token_id = tok.convert_tokens_to_ids(info.get("turn_end", "<|im_end|>"))
     gen.save_pretrained(out)
     dtype = next(model.parameters()).dtype

@@ -82,6 +82,9 @@ from typing import Any
 from workbench.errors import LogError
 from workbench.logs.base import LogReader, Problem, register_reader
 
+# The c-tag grammar is logs.ctags (one definition, shared with the builders).
+from workbench.logs.ctags import parse_ctag
+
 # The parsing helpers and the nuScenes join live in drivelm_parse / drivelm_nuscenes; their names are
 # re-exported here so ``workbench.logs.drivelm`` keeps offering them.
 from workbench.logs.drivelm_nuscenes import DriveLMNuScenesMixin as DriveLMNuScenesMixin
@@ -98,9 +101,6 @@ from workbench.logs.drivelm_parse import parse_image_name as parse_image_name
 from workbench.logs.drivelm_parse import refine_category as refine_category
 from workbench.logs.drivelm_parse import status_attributes as status_attributes
 from workbench.logs.schema import QA, QA_KINDS, Box2D, Camera, Episode, Frame, Object
-
-# The c-tag grammar is the runtime's (one definition, shared with the builders and the runner).
-from workbench.runtime.vocabulary import parse_ctag
 
 logger = logging.getLogger(__name__)
 

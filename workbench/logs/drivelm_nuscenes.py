@@ -11,8 +11,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from workbench.errors import LogError
+from workbench.logs import canbus
 from workbench.logs.base import open_reader
-from workbench.logs.schema import Box2D, Camera, Episode, Frame, Object
+from workbench.logs.geometry import project_boxes
+from workbench.logs.schema import Box2D, Camera, Ego, Episode, Frame, Object
 
 
 def _iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
@@ -38,9 +40,6 @@ class DriveLMNuScenesMixin:
         """Ego speed, longitudinal acceleration and controls of DriveLM-alone frames from the scene's CAN bus
         ``vehicle_monitor`` (speed interpolated at the key frame's CAM_FRONT time; acceleration the speed
         difference over ±0.5 s). Frames with no message within ``can_max_gap_s`` keep no ego state."""
-        from workbench.logs import canbus
-        from workbench.logs.schema import Ego
-
         o = self.options
         path = canbus.find_file(o.can_bus_root, scene_name)
         if path is None:
@@ -135,7 +134,6 @@ class DriveLMNuScenesMixin:
         """2D box of an object's 3D box in ``cam`` (devkit convention), when the camera is calibrated."""
         if obj.box is None or cam.intrinsics is None or cam.cam_to_ego is None:
             return None
-        from workbench.logs.geometry import project_boxes
 
         ego_to_cam = np.linalg.inv(np.asarray(cam.cam_to_ego, dtype=float))
         corners = obj.box.corners()

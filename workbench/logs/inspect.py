@@ -3,15 +3,18 @@
 
 from __future__ import annotations
 
+from collections import Counter
+from pathlib import Path
+
+from workbench.errors import LogError
+from workbench.logs.base import Problem, detect_source
+from workbench.logs.check import check_episode, check_reader, summarize
+from workbench.logs.spec import adhoc_spec, load_spec
+
 
 def inspect(target: str, *, source: str | None = None, cameras: list[str] | None = None, check: bool = False,
             decode_images: bool = True, overrides: list[str] | None = None, progress: bool = True) -> dict:
     """The ``inspect`` command as a function: returns {"summary": ..., "problems": [...], "errors": n}."""
-    from workbench.errors import LogError
-    from workbench.logs.base import Problem, detect_source
-    from workbench.logs.check import check_episode, check_reader, summarize
-    from workbench.logs.spec import adhoc_spec, load_spec
-
     if target.endswith((".yaml", ".yml")):
         spec = load_spec(target, overrides)
         if cameras:
@@ -53,9 +56,6 @@ MAX_SHOWN_PER_KIND = 10
 def format_problems(problems: list[dict], max_per_kind: int = MAX_SHOWN_PER_KIND) -> str:
     """One line per problem, ``[severity] file:record:field: message``; past ``max_per_kind`` problems of one kind
     (same severity, file name and field) a count line stands for the rest (``--json`` lists them all)."""
-    from collections import Counter
-    from pathlib import Path
-
     shown: Counter = Counter()
     lines = []
     for p in problems:

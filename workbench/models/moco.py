@@ -27,7 +27,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from workbench.builders.positives import SIGMA_ACT, acc_positive_mask, act_positive_mask
+from workbench.agent.positives import SIGMA_ACT, acc_positive_mask, act_positive_mask
 from workbench.errors import ConfigError
 
 LOSSES = ("paper", "supcon")

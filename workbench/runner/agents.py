@@ -1,12 +1,12 @@
 """The agents one drive compares: each turns an observation into a :class:`StepDecision` with its stage latencies.
 
 Every agent renders D first (so every step log and every reflection queue has it): the memory builder's own
-``frame_request`` — the frame's ground truth through ``runtime.facts_text.describe_facts``, with the bank's
+``frame_request`` — the frame's ground truth through ``agent.facts_text.describe_facts``, with the bank's
 description seed and object policy — i.e. exactly the D and ego text the bank's experiences carry. A VLM is
 not used (the results say ``perception: ground_truth_templates``).
 
 The fast agent then embeds the frame (the bundle's encoder), retrieves the top-k memories by cosine similarity
-through the shared :class:`~workbench.runtime.retrieval.Retriever` (scene token, or the text embedding of D),
+through the shared :class:`~workbench.agent.retrieval.Retriever` (scene token, or the text embedding of D),
 and asks the fast system (:mod:`workbench.runner.fast`).
 """
 
@@ -17,10 +17,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from workbench.agent.experiences import frame_request
+from workbench.agent.memory import Experience, usable
+from workbench.agent.retrieval import Retriever, TextEmbeddingKey, group_of
+from workbench.agent.rules import decide_frame
 from workbench.logs.schema import ego_state_vector
 from workbench.runner.config import AgentConfig
-from workbench.runtime.memory import Experience
-from workbench.runtime.retrieval import Retriever, TextEmbeddingKey, group_of
 from workbench.sim.policies import EXPERT, RandomPolicy
 
 
@@ -45,8 +47,6 @@ class Perception:
         self.cfg = memory_config
 
     def __call__(self, frame) -> tuple[str, str]:
-        from workbench.builders.memory.experiences import frame_request
-
         req, _ = frame_request(frame, frame.token, self.cfg, None)
         return req.description, req.ego_text
 
@@ -55,8 +55,6 @@ class MemoryIndex:
     """The pool of usable experiences (a decision, outcome ok, no failed teacher) with one retrieval key."""
 
     def __init__(self, bundle, key: str, include_appended: bool, text_key: TextEmbeddingKey | None = None):
-        from workbench.builders.memory.fewshot import usable
-
         exps, tokens = bundle.memory(include_appended)
         keep = [i for i, e in enumerate(exps) if usable(e)]
         self.experiences = [exps[i] for i in keep]
@@ -125,8 +123,6 @@ class TeacherAgent(Agent):
     name = "teacher"
 
     def _decide(self, obs, d, ego):
-        from workbench.runtime.rules import decide_frame
-
         t0 = time.perf_counter()
         dec = decide_frame(obs.frame)
         return StepDecision(dec.action, d, ego, reasoning=dec.reasoning, latency_s={"decide": time.perf_counter() - t0})

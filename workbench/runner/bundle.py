@@ -1,7 +1,7 @@
 """A verified export bundle, loaded for the closed loop: the encoder (as a :class:`FrameEmbedder`), the memory bank
 (base records + tokens, plus the experiences the runner appended durably), the fast LLM's folder.
 
-:func:`load_bundle` runs :func:`workbench.export.bundle.verify_bundle` first, so a tampered, truncated or
+:func:`load_bundle` runs :func:`workbench.bundle.verify_bundle` first, so a tampered, truncated or
 mismatched bundle is refused before any model loads. Appended experiences live in
 ``BUNDLE/memory/appended.jsonl`` (or ``memory_log``), one JSON line each: ``{"id", "experience", "token",
 "written_by"}``; their tokens are checked against the encoder's width when read.
@@ -15,16 +15,19 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.export.bundle import APPENDED, BundleError, verify_bundle
+from workbench.agent.memory import Experience, MemoryBank
+from workbench.agent.memory_config import MemoryConfig
+from workbench.bundle import APPENDED, BundleError, verify_bundle
+from workbench.config import from_dict, load_yaml
+from workbench.models.embed import FrameEmbedder
 from workbench.runner.durable import DurableLog
-from workbench.runtime.memory import Experience, MemoryBank
 
 
 @dataclass
 class Bundle:
     root: Path
     manifest: dict
-    embedder: object  # workbench.evaluate.embed.FrameEmbedder
+    embedder: object  # workbench.models.embed.FrameEmbedder
     bank: MemoryBank
     log: DurableLog
 
@@ -64,9 +67,6 @@ class Bundle:
 
     def memory_config(self):
         """The bank's build config (its description seed and object policy), so live D is rendered as the bank's."""
-        from workbench.builders.memory.config import MemoryConfig
-        from workbench.config import from_dict, load_yaml
-
         p = self.root / "memory" / "config.yaml"
         data = (load_yaml(p).get("memory") if p.exists() else None) or {}
         return from_dict(MemoryConfig, data, str(p))
@@ -86,16 +86,12 @@ def _check_log(log: DurableLog, dim: int) -> None:
 def load_bundle(path: str | os.PathLike, *, memory_log: str | os.PathLike | None = None,
                 check_hashes: bool = True, device: str = "cpu") -> Bundle:
     """Verify and load ``path`` (see the module docstring)."""
-    from workbench.evaluate.embed import FrameEmbedder
-    from workbench.train.encoder import load_encoder
-
     root = Path(path)
     manifest = verify_bundle(root, check_hashes=check_hashes)
     try:
-        encoder = load_encoder(root / "encoder")
+        embedder = FrameEmbedder.from_folder(root / "encoder", device)
     except Exception as e:  # a verified file that still fails to load is a broken export
         raise BundleError(f"part encoder: {root / 'encoder'} does not load: {type(e).__name__}: {e}") from e
-    embedder = FrameEmbedder(encoder, manifest["parts"]["encoder"].get("crop_margin", 0.0), device)
     bank = MemoryBank.load(root / "memory")
     if bank.tokens is None or any(e.token_index is None for e in bank.experiences):
         raise BundleError(f"part memory: {root / 'memory'} has records without scene tokens")

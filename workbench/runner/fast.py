@@ -1,9 +1,9 @@
 """The fast system in the loop: the bundle's LLM, in-process or behind an OpenAI-compatible endpoint, asked with
 exactly the few-shot prompt of its SFT data, answering ``## Reasoning … ## Decision X``.
 
-The prompt is built by the memory builder's own ``fewshot.sft_example`` (system prompt, retrieved experiences,
-current D + ego state) minus its answer turn (``train.sft_data.prompt_messages``), and rendered in-process with
-the tokenizer's chat template by ``sft_data.render_prompt`` — the text the model was trained on and the one
+The prompt is the SFT row of ``agent.prompts.sft_example`` (system prompt, retrieved experiences, current D + ego
+state) minus its answer turn (``agent.prompts.prompt_messages``), rendered in-process with the tokenizer's chat
+template by ``agent.prompts.render_prompt`` — the text the model was trained on and the one
 ``workbench eval llm`` scores. An endpoint gets the same messages and applies its own template.
 
 Any failure becomes the **fallback** action (``DC``: slow down, the safe choice in every scene of the rule
@@ -19,8 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
-from workbench.runtime.memory import Experience
-from workbench.runtime.prompts import DEFAULT_LAYOUT, parse_answer
+from workbench.agent.memory import Experience
+from workbench.agent.prompts import DEFAULT_LAYOUT, parse_answer, render_prompt, sft_example
+from workbench.agent.prompts import prompt_messages as without_answer
+from workbench.agent.teacher_llm import LLMTeacher, LLMTeacherConfig
 
 FALLBACK_ACTION = "DC"
 
@@ -32,11 +34,7 @@ class ChatClient(Protocol):
 
 
 def prompt_messages(query: Experience, exemplars: list[Experience], layout: str = DEFAULT_LAYOUT) -> list[dict]:
-    """The SFT example's messages without the answer: the memory builder's rendering, not a copy of it, in the
-    layout the bundle's LLM was trained on."""
-    from workbench.builders.memory.fewshot import sft_example
-    from workbench.train.sft_data import prompt_messages as without_answer
-
+    """The SFT example's messages without the answer, in the layout the bundle's LLM was trained on."""
     return without_answer(sft_example(query, exemplars, layout=layout))
 
 
@@ -62,8 +60,6 @@ class InProcessLLM:
     def complete(self, messages: list[dict]) -> tuple[str | None, str | None]:
         import torch
 
-        from workbench.train.sft_data import render_prompt
-
         enc = self.tok(render_prompt(self.tok, messages), return_tensors="pt", add_special_tokens=False)
         with torch.inference_mode():
             ids = self.model.generate(**enc, generation_config=self.gen)
@@ -73,14 +69,12 @@ class InProcessLLM:
 
 
 class EndpointLLM:
-    """Any OpenAI-compatible chat-completions server (vLLM, ...), through the memory builder's HTTP client
+    """Any OpenAI-compatible chat-completions server (vLLM, ...), through the agent layer's HTTP client
     (``LLMTeacher``: no retries here — a late answer is a missed deadline, not something to wait for)."""
 
     name = "endpoint"
 
     def __init__(self, base_url: str, model: str, timeout_s: float, max_tokens: int = 320, api_key_env: str = ""):
-        from workbench.builders.memory.teacher_llm import LLMTeacher, LLMTeacherConfig
-
         self.client = LLMTeacher(LLMTeacherConfig(base_url=base_url, model=model, timeout_s=timeout_s, max_retries=0,
                                                   max_tokens=max_tokens, api_key_env=api_key_env))
 

@@ -23,29 +23,33 @@ import logging
 import time
 from pathlib import Path
 
+from workbench.agent.prompts import layout_of
 from workbench.config import check, from_dict, load_yaml, save_config, to_dict
 from workbench.errors import ConfigError
 from workbench.fileio import write_jsonl_atomic
 from workbench.runner.agents import Agent, Perception, make_agent
+from workbench.runner.bundle import load_bundle
 from workbench.runner.config import PRESETS, DriveConfig
+from workbench.runner.control import PIDControl
 from workbench.runner.durable import DurableLog
+from workbench.runner.fast import EndpointLLM, FastSystem, InProcessLLM
 from workbench.runner.reflect import FrameQueue, reflect
+from workbench.runner.report import write_results
+from workbench.runner.slow import SlowLLM
+from workbench.sim.env import ClosedLoopEnv
+from workbench.sim.highway import SimConfig
 from workbench.sim.policies import EXPERT
+from workbench.sim.recorder import episode_seed
 
 log = logging.getLogger(__name__)
 
 
 def plan(cfg: DriveConfig) -> list[dict]:
-    from workbench.sim.recorder import episode_seed
-
     return [{"index": i, "seed": episode_seed(cfg.seed, i), "scenario": cfg.scenarios[i % len(cfg.scenarios)]}
             for i in range(cfg.episodes)]
 
 
 def make_fast_system(cfg: DriveConfig, bundle):
-    from workbench.runner.fast import EndpointLLM, FastSystem, InProcessLLM
-    from workbench.runtime.prompts import layout_of
-
     c = cfg.llm
     if c.backend == "endpoint":
         client = EndpointLLM(c.base_url, c.model, c.deadline_s, c.max_new_tokens, c.api_key_env)
@@ -56,15 +60,11 @@ def make_fast_system(cfg: DriveConfig, bundle):
 
 def make_controller(cfg: DriveConfig):
     """The ego's target tracker: None (highway-env's controllers) or a :class:`~workbench.runner.control.PIDControl`."""
-    from workbench.runner.control import PIDControl
-
     return PIDControl(cfg.pid) if cfg.control == "pid" else None
 
 
 def make_slow_system(cfg: DriveConfig):
     """The reflection endpoint's client (``reflection=llm``), else None: the analytic slow system."""
-    from workbench.runner.slow import SlowLLM
-
     return SlowLLM(cfg.reflection_llm) if cfg.reflection == "llm" else None
 
 
@@ -154,11 +154,6 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
     """Run every configuration of ``cfg`` (module docstring); returns the results (also in RUN/results.json)."""
     from tqdm import tqdm
 
-    from workbench.runner.bundle import load_bundle
-    from workbench.runner.report import write_results
-    from workbench.sim.env import ClosedLoopEnv
-    from workbench.sim.highway import SimConfig
-
     check(cfg)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -168,6 +163,9 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
     mem_cfg = bundle.memory_config()
     perception = Perception(mem_cfg)
     k = cfg.k if cfg.k is not None else bundle.k
+    trained_k = bundle.manifest["retrieval"].get("trained_k")
+    if trained_k is not None and k != trained_k:
+        log.warning("drive retrieves k=%d memories for an LLM trained at k=%d (recorded in results.json)", k, trained_k)
     tasks = plan(cfg)
     envs: dict[str, ClosedLoopEnv] = {}
     fast = None

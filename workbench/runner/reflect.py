@@ -18,8 +18,11 @@ from collections import deque
 
 import numpy as np
 
+from workbench.agent.memory import Experience
+from workbench.agent.reflection import reflect_episode
+from workbench.agent.teachers import get_teacher
 from workbench.logs.schema import Episode, ego_state_vector
-from workbench.runtime.memory import Experience
+from workbench.runner.slow import corrected_experience
 
 DATASET = "drive"  # the first part of every appended experience's id
 
@@ -46,9 +49,6 @@ def reflect(bundle, queue: FrameQueue, episode_id: str, scenario: str, memory_co
     ``slow``: a :class:`~workbench.runner.slow.SlowLLM` (``reflection=llm``) answers the builder's reflection
     prompt; its failure (counted in ``llm_failure``) falls back to the analytic corrections or to none
     (``on_failure``). None: the analytic slow system."""
-    from workbench.builders.memory.reflection import reflect_episode
-    from workbench.builders.memory.teachers import get_teacher
-
     frames = [f for f, _ in queue.frames]
     images = {f.index: im for f, im in queue.frames}
     if not frames or not frames[-1].crashed:
@@ -79,8 +79,6 @@ def reflect(bundle, queue: FrameQueue, episode_id: str, scenario: str, memory_co
 def _ask_slow(slow, prompt: dict, frames: list, analytic: list[Experience], episode_id: str,
               period_s: float) -> tuple[list[Experience], dict]:
     """(the experiences to append, what the endpoint did): its corrections, else the fallback's."""
-    from workbench.runner.slow import corrected_experience
-
     ans = slow.reflect(prompt["messages"], prompt["queue"], period_s)
     info = {"slow": "llm", "llm_failure": ans.failure, "llm_detail": ans.detail, "llm_corrections": len(ans.corrections),
             "llm_rejected": len(ans.rejected), "llm_unchanged": ans.unchanged,

@@ -48,6 +48,17 @@ def _count(xs) -> dict:
     return d
 
 
+def drive_k(requested: int | None, manifest: dict) -> dict:
+    """The k the fast configurations retrieve (``fast_k0`` aside), where it came from and whether it is the k the
+    bundle's LLM was trained on: a drive never changes k silently."""
+    r = manifest["retrieval"]
+    k = requested if requested is not None else int(r["k"])
+    trained = r.get("trained_k")
+    source = "drive config" if requested is not None else f"bundle ({r.get('k_source', 'requested')})"
+    return {"k": k, "k_source": source, "trained_k": trained,
+            "k_differs_from_training": None if trained is None else k != trained}
+
+
 def write_results(out: Path, cfg, records: list[dict], manifest: dict) -> dict:
     order = {n: i for i, n in enumerate(cfg.configs)}
     eps = sorted((r for r in records if r["config"] in order), key=lambda r: (order[r["config"]], r["index"]))
@@ -56,7 +67,7 @@ def write_results(out: Path, cfg, records: list[dict], manifest: dict) -> dict:
                "perception": manifest.get("perception", "ground_truth_templates"),
                "control": CONTROL[cfg.control], "reflection": cfg.reflection,
                "bundle": str(cfg.bundle), "prompt_version": manifest["prompt"]["version"],
-               "llm_backend": cfg.llm.backend, "k": cfg.k if cfg.k is not None else manifest["retrieval"]["k"]}
+               "llm_backend": cfg.llm.backend, **drive_k(cfg.k, manifest)}
     figures = plot(out, results) if cfg.plots else {}
     results["figures"] = figures
     write_json_atomic(out / "results.json", results)
@@ -68,7 +79,9 @@ def render_report(r: dict) -> str:
     lines = ["# Closed-loop drive", "",
              f"{len(r['seeds'])} seed(s) per configuration, the same for every one; scenarios {r['scenarios']}; at "
              f"most {r['steps_max']} decisions at 2 Hz. Perception: {r['perception']}. Control: {r['control']}. "
-             f"Fast LLM: {r['llm_backend']}, k = {r['k']}, prompt {r['prompt_version']}. "
+             f"Fast LLM: {r['llm_backend']}, k = {r['k']} ({r.get('k_source')}; trained at k = "
+             f"{r.get('trained_k')}{', DIFFERENT' if r.get('k_differs_from_training') else ''}), "
+             f"prompt {r['prompt_version']}. "
              f"Reflection (slow system): {r.get('reflection', 'analytic')}.", "",
              "| config | episodes | success | collisions | off-road | mean steps | mean speed (m/s) | fallback rate "
              "| success 1st / 2nd half | appended |", "|---|---|---|---|---|---|---|---|---|---|"]

@@ -5,7 +5,7 @@ and its answer is parsed into corrected experiences.
 
 The answer format is the prompt's: for every wrong decision ``### t-<seconds>s`` then ``## Reasoning …
 ## Decision X``. Each block is matched to the queued decision that many seconds before the accident (the
-nearest within half a queue period) and parsed with the shared parser (``runtime.prompts.parse_answer``).
+nearest within half a queue period) and parsed with the shared parser (``agent.prompts.parse_answer``).
 A block is **rejected** (and counted) when its time matches no queued decision, its answer does not parse or
 its action is out of vocabulary; an answer without blocks that says no decision needs correcting (the
 prompt's reference wording) writes nothing; a block whose decision equals the original one is no correction and is
@@ -19,9 +19,11 @@ import re
 from dataclasses import dataclass, field
 from typing import Literal
 
+from workbench.agent.memory import Experience, SourceRef
+from workbench.agent.prompts import parse_answer
+from workbench.agent.teacher_llm import LLMTeacher, LLMTeacherConfig
 from workbench.errors import ConfigError
-from workbench.runtime.memory import Experience, SourceRef
-from workbench.runtime.prompts import parse_answer
+from workbench.logs.schema import ego_state_vector
 
 _NOTHING = re.compile(r"\bno (queued )?decision", re.IGNORECASE)  # the prompt's reference wording for "no correction"
 _BLOCK = re.compile(r"^\s*#{1,4}\s*t\s*-\s*(?P<s>\d+(?:\.\d+)?)\s*s\b[^\n]*$", re.IGNORECASE | re.MULTILINE)
@@ -92,8 +94,6 @@ class SlowLLM:
     """Asks the endpoint for one reflection; never raises (a failure is a :class:`SlowAnswer` with ``failure``)."""
 
     def __init__(self, cfg: SlowLLMConfig):
-        from workbench.builders.memory.teacher_llm import LLMTeacher, LLMTeacherConfig
-
         self.cfg = cfg
         self.client = LLMTeacher(LLMTeacherConfig(base_url=cfg.base_url, model=cfg.model, timeout_s=cfg.timeout_s,
                                                   max_retries=cfg.max_retries, max_tokens=cfg.max_tokens,
@@ -112,8 +112,6 @@ class SlowLLM:
 def corrected_experience(entry: dict, decision: str, reasoning: str, frame, source: str, episode_id: str,
                          accident_index: int, model: str) -> Experience:
     """One corrected experience from an endpoint's answer, shaped as the analytic reflection's."""
-    from workbench.logs.schema import ego_state_vector
-
     exp = Experience(id=f"{entry['id']}#reflection",
                      source_ref=SourceRef(source, episode_id, frame.index, frame.timestamp_us),
                      description=entry["description"], ego_text=entry["ego_text"], reasoning=reasoning,

@@ -20,7 +20,8 @@ import numpy as np
 
 from workbench.logs.schema import Controls, Frame
 from workbench.sim.highway import ContinuousAction, HighwaySim, SimConfig, StepRecord
-from workbench.sim.recorder import label_frame, snapshot_frame
+from workbench.sim.highway_scene import snapshot_frame
+from workbench.sim.labels import label_frame
 
 __all__ = ["ClosedLoopEnv", "ContinuousAction", "Events", "Observation"]
 

@@ -11,7 +11,7 @@ is, as the schema defines it, the object's own velocity expressed in the ego fra
 at the ego's speed has velocity (v, 0)). The velocity relative to the ego (object velocity minus ego
 velocity, ego frame, m/s; that car: about (0, 0)) is logged per frame in
 ``Frame.extras["object_relative_velocity"]`` as ``{track_id: [forward, left]}``, for every logged object:
-``Object.velocity - Ego.velocity``, the same difference ``runtime.scene`` takes. An object's velocity is
+``Object.velocity - Ego.velocity``, the same difference ``agent.scene`` takes. An object's velocity is
 its speed along its heading; the ego's includes its slip angle (the kinematic bicycle model's), so it is
 exactly the ego's motion.
 
@@ -34,6 +34,7 @@ name stays importable from here.
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 from typing import Any
 
 from workbench.sim import ensure_headless
@@ -63,6 +64,7 @@ from workbench.sim.highway_scene import (  # noqa: E402
     road_objects,
     route_command,
 )
+from workbench.sim.view import BevView  # noqa: E402
 
 HARD_BRAKE_RANGE_M = 50.0  # a hard-braking leader is chosen only this close ahead
 HARD_BRAKE_HOLD_S = 3.0  # a hard-braking leader waits this long once stopped, then drives off
@@ -84,7 +86,6 @@ class HighwaySim:
     def __init__(self, config: SimConfig):
         config.validate()
         self.cfg = config
-        from workbench.sim.view import BevView
 
         self.speed_limit_mps = 0.0  # set by reset()
         centering = config.centering or ((0.5, 0.8) if config.view == "ego" else
@@ -353,8 +354,6 @@ class HighwaySim:
 
     def episode_extras(self) -> dict[str, Any]:
         """Metadata for the episode's ``episode.json``: parameters, units, image scale and orientation."""
-        from dataclasses import asdict
-
         return {
             "scenario": self.cfg.scenario, "params": asdict(self.params) if self.params else None,
             "decision_hz": self.cfg.policy_hz, "simulation_hz": self.cfg.sim_hz,

@@ -11,6 +11,7 @@ import numpy as np
 
 from workbench.errors import ConfigError
 from workbench.sim import SCENARIOS
+from workbench.sim.view import VIEWS
 
 RAMP_START_M = (30.0, 90.0)  # merge scenario: where on the on-ramp an ego that starts there is placed
 
@@ -62,8 +63,6 @@ class SimConfig:
             self.pixels_per_metre = 5.0 if ego else 5.5
 
     def validate(self) -> None:
-        from workbench.sim.view import VIEWS
-
         if self.view not in VIEWS:
             raise ConfigError(f"sim.view {self.view!r} is not one of {VIEWS}")
         if self.deadlock_s <= 0 or not 0.0 <= self.merge_ramp_prob <= 1.0:

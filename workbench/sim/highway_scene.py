@@ -18,7 +18,8 @@ ensure_headless()
 import numpy as np  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 
-from workbench.logs.schema import Box2D, Box3D, Ego, Object  # noqa: E402
+from workbench.logs.categories import HIGHWAY, map_category  # noqa: E402
+from workbench.logs.schema import Box2D, Box3D, Camera, Ego, Frame, Object  # noqa: E402
 from workbench.sim import labels  # noqa: E402
 from workbench.sim.ego import EgoVehicle  # noqa: E402
 
@@ -97,8 +98,6 @@ def road_objects(road: Any, ego: EgoVehicle, ego_velocity: tuple[float, float], 
     logged ``Ego.velocity``, ego frame; see :mod:`workbench.sim.highway`). ``image_size`` is the camera's
     (width, height) in px, ``step_index`` the decision step (for errors), ``track_id`` and ``pixel_box`` the
     simulation's (:meth:`~workbench.sim.highway.HighwaySim.track_id`, ``pixel_box``)."""
-    from workbench.logs.categories import HIGHWAY, map_category
-
     h = float(ego.heading)
     ego_vel = np.asarray(ego_velocity, dtype=float)
     rel: dict[str, list[float]] = {}
@@ -163,9 +162,18 @@ def route_command(ego: EgoVehicle, network: Any, turn: str | None, entry_road: t
 
 
 def adjacent_lanes(ego: EgoVehicle, network: Any) -> dict[str, bool]:
-    """Which neighbour lanes of the ego's road a lane change may enter (``runtime.facts.lane_exists``): they
+    """Which neighbour lanes of the ego's road a lane change may enter (``agent.facts.lane_exists``): they
     exist and are not the merge's ending acceleration lane (``forbidden``, which ``EgoVehicle`` never enters)."""
     _from, _to, lane_id = ego.lane_index
     lanes = network.graph[_from][_to]
     ok = {i: not getattr(lanes[i], "forbidden", False) for i in range(len(lanes))}
     return {"left": ok.get(lane_id - 1, False), "right": ok.get(lane_id + 1, False)}
+
+
+def snapshot_frame(episode_id: str, index: int, timestamp_us: int, snap, image_path: str = "") -> Frame:
+    """A schema ``Frame`` from a :class:`~workbench.sim.highway.Snapshot` (no controls / meta-action yet)."""
+    h, w = (snap.image.shape[:2] if snap.image.size else (0, 0))
+    return Frame(episode_id=episode_id, index=index, timestamp_us=timestamp_us, token=f"{episode_id}/{index}",
+                 cameras={CAMERA: Camera(name=CAMERA, image_path=image_path, width=int(w), height=int(h))},
+                 ego=snap.ego, command=snap.command, objects=list(snap.objects), crashed=snap.crashed,
+                 off_road=snap.off_road, extras=dict(snap.extras))

@@ -48,8 +48,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
-from workbench.logs.schema import Controls
+from workbench.logs.schema import Controls, Frame
 
 STEER_MAX_RAD = math.pi / 3  # highway-env ControlledVehicle.MAX_STEERING_ANGLE; steer 1.0 = 60° front wheel
 THROTTLE_FULL_MPS2 = 3.0  # throttle 1.0 = +3 m/s² (also the ego's acceleration bound)
@@ -126,3 +127,15 @@ def nav_command(*, turn: str | None = None, on_entry_road: bool = False, entry_r
     if lane_drop_side and lane_drop_remaining_m <= LANE_DROP_COMMAND_DISTANCE_M:
         return "CHANGE_LANE_LEFT" if lane_drop_side < 0 else "CHANGE_LANE_RIGHT"
     return "LANE_FOLLOW"
+
+
+def label_frame(frame: Frame, step, decision: Any, future_min_speed_mps: float | None = None) -> None:
+    """Fill ``controls``, ``meta_action`` and the decision from what happened in the interval
+    (``future_min_speed_mps``: the lowest speed within the STOP horizon after the frame, when known)."""
+    frame.controls = controls_from(step.mean_steer_rad, step.mean_accel_mps2)
+    frame.meta_action = meta_action(step.v_start_mps, step.v_end_mps, step.mean_accel_mps2,
+                                    step.lane_change_sides, future_min_speed_mps)
+    frame.extras["decision"] = decision if isinstance(decision, str) else {"steer": decision.steer,
+                                                                          "acceleration": decision.acceleration}
+    frame.extras["steer_rad"] = round(step.mean_steer_rad, 6)
+    frame.extras["accel_mps2"] = round(step.mean_accel_mps2, 6)

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from workbench.agent.rules import decide_frame
 from workbench.errors import ConfigError
 from workbench.logs.schema import META_ACTIONS
 
@@ -44,7 +45,7 @@ class TeacherPolicy(Policy):
     """The teacher drives: each frame's meta-action is ``decide(frame)`` (a meta-action string, or an object
     with ``.action`` such as the rule table's ``Decision``), applied as a discrete meta-action (the ego's
     IDM does not step in: the teacher's mistakes become accidents). ``decide`` defaults to
-    ``workbench.runtime.rules.decide_frame``, imported on first use."""
+    ``workbench.agent.rules.decide_frame``, imported on first use."""
 
     name = "teacher"
 
@@ -66,10 +67,6 @@ class TeacherPolicy(Policy):
 
 
 def _rule_table() -> Callable[[Any], Any]:
-    try:
-        from workbench.runtime.rules import decide_frame
-    except ImportError as e:
-        raise ConfigError(f"policy 'teacher' needs workbench.runtime.rules.decide_frame ({e})") from None
     return decide_frame
 
 

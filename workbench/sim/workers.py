@@ -14,8 +14,14 @@ collection with a clear error instead of hanging; workers exit with the parent.
 
 from __future__ import annotations
 
+import ctypes
+import faulthandler
 import multiprocessing as mp
 import os
+import pickle
+import signal
+import sys
+import threading
 import time
 import traceback
 from collections.abc import Iterable, Iterator
@@ -23,6 +29,8 @@ from multiprocessing.connection import wait
 from typing import Any
 
 from workbench.errors import WorkbenchError
+from workbench.sim.env import ClosedLoopEnv
+from workbench.sim.episode import record_episode
 
 
 class WorkerState:
@@ -33,8 +41,6 @@ class WorkerState:
         self._envs: dict[str, Any] = {}
 
     def env(self, sim_cfg: Any) -> Any:
-        from workbench.sim.env import ClosedLoopEnv
-
         key = repr(sim_cfg)
         if key not in self._envs:
             env = ClosedLoopEnv(config=sim_cfg)
@@ -45,8 +51,6 @@ class WorkerState:
     def run(self, job: tuple) -> dict[str, Any]:
         """Record one episode: ``job = (task, sim_cfg, out_dir, write_thread)``, ``sim_cfg`` the task's checked
         :class:`~workbench.sim.highway.SimConfig` (``CollectConfig.sim_config(task.scenario)``)."""
-        from workbench.sim.recorder import record_episode
-
         task, cfg, out_dir, write_thread = job
         t0, c0 = time.perf_counter(), time.process_time()
         out = record_episode(task, cfg, out_dir, task.policy, env=self.env(cfg), write_thread=write_thread)
@@ -73,9 +77,6 @@ class WorkerState:
 
 def _worker_main(conn: Any, parent: int) -> None:
     """A worker process: answer ``("warm", sim_cfgs)`` and ``("run", job)`` messages until None."""
-    import faulthandler
-    import sys
-
     if os.environ.get("WORKBENCH_DEBUG_WORKERS"):
         faulthandler.dump_traceback_later(20, file=sys.stderr)
     _exit_with_parent(parent)
@@ -95,12 +96,7 @@ def _worker_main(conn: Any, parent: int) -> None:
 def _exit_with_parent(parent: int) -> None:
     """A worker whose collection was killed (SIGKILL, OOM) exits too, instead of finishing its episode
     as an orphan that would race a resumed run over the same temp folder."""
-    import signal
-    import threading
-
     try:  # Linux: the kernel signals us when the parent dies
-        import ctypes
-
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
@@ -205,8 +201,6 @@ class WorkerPool:
 def _portable(err: Exception) -> Exception:
     """``err`` if it survives pickling (LogError's keyword-only arguments do not), else a WorkbenchError
     (user-facing errors) or RuntimeError with its message."""
-    import pickle
-
     try:
         pickle.loads(pickle.dumps(err))
         return err

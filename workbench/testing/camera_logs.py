@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.logs.native import write_episode
 from workbench.logs.schema import Box2D, Box3D, Camera, Controls, Ego, Episode, Frame, Object
 
 SYNTH_CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
@@ -88,8 +89,6 @@ def make_synthetic_log(root: str | Path, n_episodes: int = 2, n_frames: int = 6,
                        height: int = 180, cameras: tuple[str, ...] = SYNTH_CAMERAS, image_ext: str = ".png",
                        seed: int = 0) -> Path:
     """Write ``n_episodes`` synthetic native episodes (``ep000``, ``ep001`` …) under ``root``."""
-    from workbench.logs.native import write_episode
-
     root = Path(root)
     for e in range(n_episodes):
         ep, imgs = synthetic_episode(f"ep{e:03d}", n_frames, width=width, height=height, cameras=cameras, seed=seed + e)

@@ -15,6 +15,7 @@ import os
 import random
 from pathlib import Path
 
+from workbench.logs.native import write_episode
 from workbench.logs.schema import Box3D, Controls, Ego, Episode, Frame, Object
 
 
@@ -85,8 +86,6 @@ def synthetic_episode(episode_id: str, num_frames: int = 50, hz: float = 10.0, s
 def write_synthetic_logs(root: str | os.PathLike, episodes: int, frames_per_episode: int = 50, *,
                          crash_every: int = 0, seed: int = 0) -> Path:
     """Write ``episodes`` synthetic episodes in the native format under ``root`` (every ``crash_every``-th crashes)."""
-    from workbench.logs.native import write_episode
-
     root = Path(root)
     for e in range(episodes):
         crash = bool(crash_every) and e % crash_every == crash_every - 1

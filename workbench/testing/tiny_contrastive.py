@@ -14,6 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.agent.positives import steer_bin
+from workbench.builders.contrastive import ContrastiveConfig
+from workbench.builders.manifest import write_manifest
+
 STEER_LEVELS = (-0.6, -0.3, 0.0, 0.3, 0.6)
 
 
@@ -35,10 +39,6 @@ def make_tiny_contrastive(root: str | os.PathLike, episodes: dict[str, int] | No
     """Write ``root/{split}.jsonl`` + PNGs + ``manifest.json`` (a finished ``build contrastive`` folder in its jsonl
     format, loadable with ``load_dataset_dir``); ``episodes`` maps split -> episode count (default 4 train, 2 val)."""
     import cv2
-
-    from workbench.builders.contrastive import ContrastiveConfig
-    from workbench.builders.manifest import write_manifest
-    from workbench.builders.positives import steer_bin
 
     root = Path(root)
     rng = np.random.default_rng(seed)

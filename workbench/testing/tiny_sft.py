@@ -9,10 +9,16 @@ builder (ego-state key: no embedding model), never from the query's own episode.
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 import numpy as np
+
+from workbench.agent.memory import Experience, MemoryBank, SourceRef
+from workbench.agent.memory_config import FewShotConfig
+from workbench.builders.memory.fewshot import build_fewshot
+from workbench.train.harness import train
 
 KINDS = {
     "red": ("A red traffic light is ahead.", "The light ahead is red. Rule: stop at a red light.", "STOP"),
@@ -27,8 +33,6 @@ KINDS = {
 
 def tiny_experiences(episodes: dict[str, int] | None = None, frames: int = 8, seed: int = 0) -> list:
     """Experiences of ``episodes`` (split -> count; default 6 train, 3 val) x ``frames``, kinds cycling."""
-    from workbench.runtime.memory import Experience, SourceRef
-
     rng = np.random.default_rng(seed)
     kinds = list(KINDS)
     out = []
@@ -52,10 +56,6 @@ def tiny_experiences(episodes: dict[str, int] | None = None, frames: int = 8, se
 def make_tiny_sft(root: str | os.PathLike, k: int = 1, episodes: dict[str, int] | None = None, frames: int = 8,
                   seed: int = 0) -> Path:
     """Write the bank and its few-shot SFT examples under ``root``; returns ``root/sft``."""
-    from workbench.builders.memory.config import FewShotConfig
-    from workbench.builders.memory.fewshot import build_fewshot
-    from workbench.runtime.memory import MemoryBank
-
     root = Path(root)
     bank = MemoryBank(tiny_experiences(episodes, frames, seed))
     bank.save(root, overwrite=True)
@@ -65,8 +65,6 @@ def make_tiny_sft(root: str | os.PathLike, k: int = 1, episodes: dict[str, int] 
 
 def sft_texts(sft_dir: str | os.PathLike) -> list[str]:
     """Every message text of an SFT folder (to train a test tokenizer on)."""
-    import json
-
     texts = []
     for f in sorted(Path(sft_dir).glob("*.jsonl")):
         for line in f.read_text().splitlines():
@@ -82,14 +80,11 @@ TINY_SCRATCH = ["model.scratch.vocab_size=800", "model.scratch.hidden_size=64", 
 
 def train_tiny_fast_llm(out: str | os.PathLike, sft_dir: str | os.PathLike, epochs: int = 12,
                         extra: list[str] | None = None) -> Path:
-    """Train the CPU recipe, shrunk, on a tiny SFT set through the real CLI; returns the run folder. After
-    the default 12 epochs over ``make_tiny_sft``'s 48 examples it answers in the ``## Decision`` format."""
-    from workbench.cli import main
-
+    """Train the CPU recipe, shrunk, on a tiny SFT set (the ``workbench train`` function); returns the run
+    folder. After the default 12 epochs over ``make_tiny_sft``'s 48 examples it answers in the ``## Decision``
+    format."""
     recipe = Path(__file__).resolve().parents[2] / "recipes" / "fast_llm_cpu.yaml"
-    rc = main(["train", str(recipe), f"data.dataset={sft_dir}", f"run.output_dir={out}", *TINY_SCRATCH,
-               f"optim.epochs={epochs}", "optim.lr=0.005", "optim.warmup_steps=5", "run.progress=false", "run.threads=1",
-               "run.tensorboard=false", "run.checkpoint_every_steps=0", *(extra or [])])
-    if rc != 0:
-        raise RuntimeError(f"training the tiny fast_llm failed (exit {rc})")
+    train(recipe, [f"data.dataset={sft_dir}", f"run.output_dir={out}", *TINY_SCRATCH,
+                   f"optim.epochs={epochs}", "optim.lr=0.005", "optim.warmup_steps=5", "run.progress=false",
+                   "run.threads=1", "run.tensorboard=false", "run.checkpoint_every_steps=0", *(extra or [])])
     return Path(out)

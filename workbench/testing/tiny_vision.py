@@ -13,6 +13,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from workbench.fileio import write_text_atomic
+
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 TINY_VIT = {"image_size": 32, "patch_size": 8, "num_layers": 2, "num_heads": 2, "hidden_dim": 64, "mlp_dim": 128}
@@ -31,8 +33,6 @@ def build_tiny_vit(out_dir: str | Path, seed: int = 0, **overrides: int) -> Any:
     """Build a random tiny ViT (``TINY_VIT`` with ``overrides``, e.g. ``image_size=64``), save it, reload it."""
     import torch
     from safetensors.torch import save_file
-
-    from workbench.fileio import write_text_atomic
 
     cfg = {**TINY_VIT, **overrides}
     torch.manual_seed(seed)

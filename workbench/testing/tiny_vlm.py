@@ -14,6 +14,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from workbench.builders.instruct import InstructConfig, build_instruct
+from workbench.config import load_config
+from workbench.logs.spec import adhoc_spec
+from workbench.testing import tiny_models
+from workbench.testing.camera_logs import SYNTH_CAMERAS, make_synthetic_log
+
 TINY_MIN_PIXELS = 56 * 56
 TINY_MAX_PIXELS = 112 * 112
 BOX_FORMAT = {"qwen2.5-vl": "qwen2.5-vl", "qwen2-vl": "qwen2-vl", "internvl": "internvl"}
@@ -29,11 +35,6 @@ def make_tiny_instruct(root: str | os.PathLike, box_format: str = "qwen2.5-vl", 
                        image_size: int = 112, cameras: int = 1) -> Path:
     """Build a tiny instruct dataset under ``root`` (module docstring; ``cameras`` 1-3 synthetic views per
     sample, source frames 16:9 of at least 320 px and ``image_size`` wide); returns its folder."""
-    from workbench.builders.instruct import InstructConfig, build_instruct
-    from workbench.config import load_config
-    from workbench.logs.spec import adhoc_spec
-    from workbench.testing.camera_logs import SYNTH_CAMERAS, make_synthetic_log
-
     root = Path(root)
     views = SYNTH_CAMERAS[:cameras]
     width = max(320, image_size)
@@ -51,8 +52,6 @@ def make_tiny_instruct(root: str | os.PathLike, box_format: str = "qwen2.5-vl", 
 def build_tiny_vlm(family: str, out_dir: str | os.PathLike, seed: int = 0) -> Path:
     """The tiny model + processor of ``family`` saved under ``out_dir`` (initialised at
     ``tiny_models.LEARNABLE_INIT_STD`` so a few LoRA steps visibly lower the loss); returns it."""
-    from workbench.testing import tiny_models
-
     out = Path(out_dir)
     std = tiny_models.LEARNABLE_INIT_STD
     if family == "qwen2.5-vl":

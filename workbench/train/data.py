@@ -19,13 +19,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from workbench.data import ContrastiveDataset, load_dataset_dir
 from workbench.errors import ConfigError
+from workbench.models.encoder_io import (
+    EGO_VY,
+)
 
 #: Ego-vector index pairs a mirror image swaps (EGO_STATE_LAYOUT: LEFT, RIGHT, STRAIGHT, LANE_FOLLOW,
 #: CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, vx, vy, speed) and the lateral velocity it negates.
 EGO_MIRROR_SWAPS = ((0, 1), (4, 5))
-EGO_VY = 7
-EGO_DIM = 9
 
 
 @dataclass
@@ -76,8 +78,6 @@ def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
 def load_contrastive_split(dataset_dir: str | os.PathLike, split: str) -> FrameRows:
     """One split of a contrastive set (``workbench build contrastive`` output), read through the one loader
     of built datasets (``workbench.data.load_dataset_dir``: manifest checked, image paths made absolute)."""
-    from workbench.data import ContrastiveDataset, load_dataset_dir
-
     root = Path(dataset_dir)
     ds = load_dataset_dir(root)
     if not isinstance(ds, ContrastiveDataset):
@@ -131,16 +131,6 @@ class AugmentConfig:
             raise ConfigError("augment.flip_prob must be in [0, 1] and augment.crop_margin >= 0")
 
 
-def stored_size(input_px: int, crop_margin: float) -> int:
-    return int(round(input_px * (1.0 + crop_margin)))
-
-
-def center_crop(images: torch.Tensor, size: int) -> torch.Tensor:
-    h, w = images.shape[-2:]
-    top, left = (h - size) // 2, (w - size) // 2
-    return images[..., top:top + size, left:left + size]
-
-
 def mirror_ego(ego: torch.Tensor) -> torch.Tensor:
     """Mirror ego vectors [B, 9] (or [B, 9 + 3k]: velocity changes appended, see :func:`temporal_ego`):
     swap the left/right commands, negate every lateral velocity (change)."""
@@ -149,36 +139,6 @@ def mirror_ego(ego: torch.Tensor) -> torch.Tensor:
         out[:, a], out[:, b] = ego[:, b], ego[:, a]
     out[:, EGO_VY::3] = -ego[:, EGO_VY::3]
     return out
-
-
-def temporal_ego(ego: np.ndarray, idx: np.ndarray, prev: np.ndarray | None, frames: int) -> torch.Tensor:
-    """Ego vectors [b, 9 + 3 * (frames - 1)] of rows ``idx``: with ``frames=2`` the change of vx, vy, speed
-    since the previous record appended (m/s; braking shows in the speed change, which one frame lacks)."""
-    idx = np.asarray(idx)
-    e = torch.as_tensor(np.asarray(ego)[idx])
-    if frames == 1:
-        return e
-    if frames != 2 or prev is None:
-        raise ConfigError(f"model.frames={frames}: only 1 or 2 frames are supported, and 2 needs previous rows")
-    before = torch.as_tensor(np.asarray(ego)[np.asarray(prev)[idx]])
-    return torch.cat([e, e[:, EGO_VY - 1:EGO_DIM] - before[:, EGO_VY - 1:EGO_DIM]], dim=1)
-
-
-def temporal_inputs(images: torch.Tensor, ego: np.ndarray, idx: np.ndarray, prev: np.ndarray | None,
-                    frames: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Encoder inputs of rows ``idx``: uint8 frames [b, V, 3 * frames, S, S] (this frame's channels first,
-    then the previous record's) and :func:`temporal_ego`. Inputs that are already stacked (3 * frames
-    channels, 9 + 3 * (frames - 1) ego values) with ``prev=None`` pass through: a closed loop stacks its
-    previous frame itself."""
-    idx = np.asarray(idx)
-    if frames > 1 and prev is None and images.shape[2] == 3 * frames and np.shape(ego)[1] == EGO_DIM + 3 * (frames - 1):
-        # already stacked by the caller (a closed loop keeping its previous frame and ego state)
-        return images[torch.as_tensor(idx)], torch.as_tensor(np.asarray(ego)[idx])
-    e = temporal_ego(ego, idx, prev, frames)
-    ims = images[torch.as_tensor(idx)]
-    if frames == 1:
-        return ims, e
-    return torch.cat([ims, images[torch.as_tensor(np.asarray(prev)[idx])]], dim=2), e
 
 
 def augment(images: torch.Tensor, ego: torch.Tensor, steer: torch.Tensor, size: int, cfg: AugmentConfig,

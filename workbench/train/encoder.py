@@ -6,24 +6,33 @@ builder's ``weight`` column, two independently augmented views per frame (the qu
 the key view for the momentum encoder), labels per view. One checkpoint per epoch (and every
 ``run.checkpoint_every_steps``) holds the model, momentum encoder, queue, optimizer, scheduler, augmentation
 RNG and the sampler position, so a resumed run's loss curve equals an uninterrupted one. At the end the query
-encoder goes to ``RUN/encoder.safetensors`` + ``RUN/encoder.yaml``; :func:`load_encoder` reads a run folder.
+encoder goes to ``RUN/encoder.safetensors`` + ``RUN/encoder.yaml`` + ``RUN/preprocess.yaml``
+(:mod:`workbench.models.encoder_io` reads the folder back).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from workbench.builders.positives import acc_positive_mask, act_positive_mask, steer_bin
-from workbench.config import load_config, save_config
+from workbench.agent.positives import acc_positive_mask, act_positive_mask, steer_bin
 from workbench.errors import ConfigError
+from workbench.fileio import atomic_path, write_bytes_atomic
 from workbench.models.encoder import EncoderConfig, SceneEncoder
+from workbench.models.encoder_io import (
+    Preprocess,
+    center_crop,
+    embed_images,
+    save_encoder,
+    stored_size,
+    temporal_ego,
+    temporal_inputs,
+)
 from workbench.models.moco import MoCo, MoCoConfig, labelled_contrastive_loss
 from workbench.train import data as D
 from workbench.train.harness import Run, RunConfig
@@ -109,26 +118,6 @@ def _schedule(opt: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int):
     return torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
-@torch.no_grad()
-def embed_images(encoder: SceneEncoder, images_u8: torch.Tensor, ego: np.ndarray, batch_size: int = 64,
-                 device: torch.device | str = "cpu", prev: np.ndarray | None = None,
-                 index: np.ndarray | None = None) -> np.ndarray:
-    """Tokens float32 [N, 256] of uint8 frames (center crop to the encoder's input size, no augmentation).
-    ``prev``: each row's previous row (``FrameRows.prev_index``), needed by a ``frames=2`` encoder;
-    ``index``: embed only these rows (in this order)."""
-    was = encoder.training
-    encoder.eval()
-    out = []
-    size = encoder.cfg.image_size_px
-    index = np.arange(len(images_u8)) if index is None else np.asarray(index)
-    for s in range(0, len(index), batch_size):
-        ims, e = D.temporal_inputs(images_u8, ego, index[s:s + batch_size], prev, encoder.cfg.frames)
-        x = D.center_crop(ims, size).float().div(255).to(device)
-        out.append(encoder(x, e.to(device)).float().cpu().numpy())
-    encoder.train(was)
-    return np.concatenate(out) if out else np.zeros((0, encoder.cfg.token_dim), np.float32)
-
-
 def quick_p_at_1(q_tok: np.ndarray, q_rows: D.FrameRows, b_tok: np.ndarray, b_rows: D.FrameRows,
                  sigma: float) -> dict[str, float]:
     """Per-epoch check: P@1 per space (top-1 by each space's own half of the token, other episodes only)."""
@@ -157,7 +146,7 @@ def _subsample(n_rows: int, n: int, seed: int) -> np.ndarray:
 
 def _batch(images, rows, prev, idx, cfg: Config, gen, device):
     """Query and key views of one batch, with per-view labels."""
-    ims, ego = D.temporal_inputs(images, rows.ego, idx, prev, cfg.model.frames)
+    ims, ego = temporal_inputs(images, rows.ego, idx, prev, cfg.model.frames)
     steer = torch.as_tensor(rows.steer[idx])
     brake = torch.as_tensor(rows.brake_on[idx])
     size = cfg.model.image_size_px
@@ -172,16 +161,15 @@ def patch_cache(encoder: SceneEncoder, images_u8: torch.Tensor, path: Path, devi
     ``path`` (.npy) and memory-mapped on later runs, so only pooling, ego MLP and heads train."""
     if path.exists():
         return torch.from_numpy(np.load(path, mmap_mode="r")[:].copy())
-    from workbench.fileio import atomic_path
 
     size = encoder.cfg.image_size_px
     feats = []
     with torch.no_grad():
         encoder.eval()
         for s in range(0, len(images_u8), batch_size):
-            ims, _ = D.temporal_inputs(images_u8, np.zeros((len(images_u8), 9), np.float32),
+            ims, _ = temporal_inputs(images_u8, np.zeros((len(images_u8), 9), np.float32),
                                        np.arange(s, min(s + batch_size, len(images_u8))), prev, encoder.cfg.frames)
-            x = D.center_crop(ims, size).float().div(255).to(device)
+            x = center_crop(ims, size).float().div(255).to(device)
             feats.append(encoder.patch_features(x).half().cpu())
     out = torch.cat(feats)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
@@ -224,7 +212,8 @@ def train(cfg: Config, run: Run) -> dict:
     if not ds_dir:
         raise ConfigError("data.dataset: name the contrastive set to train on (data.dataset=DIR)")
     rows = D.load_contrastive_split(ds_dir, cfg.data.train_split)
-    s0 = D.stored_size(cfg.model.image_size_px, cfg.augment.crop_margin)
+    s0 = stored_size(cfg.model.image_size_px, cfg.augment.crop_margin)
+    preprocess = Preprocess(crop_margin=cfg.augment.crop_margin)
     images = D.decode_images(rows, s0, progress=run.is_main and run.run_cfg.progress)
     prev = rows.prev_index if cfg.model.frames > 1 else None
     held = (D.holdout_mask(rows.groups, cfg.data.holdout_episodes) if cfg.data.holdout_episodes > 0
@@ -289,21 +278,20 @@ def train(cfg: Config, run: Run) -> dict:
             metrics = _validate(moco, val, cfg, run, step, epoch)
             if cfg.data.select_by and (score := _selection_score(metrics, cfg.data.select_by)) > best["score"]:
                 best = {"epoch": epoch, "score": score}
-                save_encoder(moco.encoder_q, run.dir / "best")
+                save_encoder(moco.encoder_q, run.dir / "best", preprocess)
         checkpoint(epoch, 0)  # after the check, so a resumed run knows the best epoch so far
     bar.close()
     out = {}
     if run.is_main and not stop:
         if cfg.data.select_by:
-            out = {**save_encoder(moco.encoder_q, run.dir / "last"), "selected_epoch": best["epoch"],
+            out = {**save_encoder(moco.encoder_q, run.dir / "last", preprocess), "selected_epoch": best["epoch"],
                    "selected_score": best["score"], "select_by": cfg.data.select_by}
-            from workbench.fileio import write_bytes_atomic
 
-            for name in ("encoder.safetensors", "encoder.yaml"):  # the selected epoch is the run's encoder
+            for name in ("encoder.safetensors", "encoder.yaml", "preprocess.yaml"):  # the selected epoch is the run's encoder
                 write_bytes_atomic(run.dir / name, (run.dir / "best" / name).read_bytes())
             out["encoder"] = str(run.dir / "encoder.safetensors")
         else:
-            out = save_encoder(moco.encoder_q, run.dir)
+            out = save_encoder(moco.encoder_q, run.dir, preprocess)
     if run.world_size > 1:
         torch.distributed.barrier()
     return {"steps": step, "epochs": epoch, "last": last, "run_dir": str(run.dir),
@@ -323,7 +311,7 @@ def _step(model, moco, opt, sched, cfg: Config, data, cached, idx, gen, device) 
         q, keys = model((xq, eq), (xk, ek), sk, brake)
     else:  # frozen backbone: the same (unaugmented) patch features feed both encoders
         p = cached[torch.as_tensor(idx)].to(device)
-        eq = D.temporal_ego(rows.ego, idx, prev, cfg.model.frames).to(device)
+        eq = temporal_ego(rows.ego, idx, prev, cfg.model.frames).to(device)
         sq = torch.as_tensor(rows.steer[idx]).to(device)
         brake = torch.as_tensor(rows.brake_on[idx]).to(device)
         q, keys = model((p, eq), (p, eq), sq, brake, method="from_patches")
@@ -333,41 +321,3 @@ def _step(model, moco, opt, sched, cfg: Config, data, cached, idx, gen, device) 
     opt.step()
     sched.step()
     return stats
-
-
-def save_encoder(encoder: SceneEncoder, run_dir: str | os.PathLike) -> dict[str, str]:
-    from safetensors.torch import save_file
-
-    from workbench.fileio import atomic_path
-
-    path = Path(run_dir) / "encoder.safetensors"
-    with atomic_path(path) as tmp:
-        save_file({k: v.contiguous() for k, v in encoder.state_dict().items()}, str(tmp))
-    save_config(encoder.cfg, Path(run_dir) / "encoder.yaml")
-    return {"encoder": str(path)}
-
-
-def load_encoder(run_dir: str | os.PathLike, map_location: str = "cpu") -> SceneEncoder:
-    """The query encoder of a run folder: ``encoder.safetensors`` when training finished, else the latest
-    checkpoint's. The architecture comes from the run alone (``encoder.yaml`` / the checkpoint)."""
-    run_dir = Path(run_dir)
-    final = run_dir / "encoder.safetensors"
-    if final.exists():
-        from safetensors.torch import load_file
-
-        cfg = load_config(EncoderConfig, run_dir / "encoder.yaml")
-        cfg.pretrained = None  # the weights below replace any initial backbone weights
-        enc = SceneEncoder(cfg)
-        enc.load_state_dict(load_file(str(final), device=map_location))
-        return enc.eval()
-    latest = run_dir / "checkpoints" / "latest.txt"
-    if not latest.exists():
-        raise ConfigError(f"{run_dir}: not a scene-encoder run (no encoder.safetensors, no checkpoints/latest.txt)")
-    state = torch.load(run_dir / "checkpoints" / latest.read_text().strip(), map_location=map_location,
-                       weights_only=False)
-    cfg = state["model_config"]
-    cfg.pretrained = None
-    enc = SceneEncoder(cfg)
-    enc.load_state_dict({k.removeprefix("encoder_q."): v for k, v in state["moco"].items()
-                         if k.startswith("encoder_q.")})
-    return enc.eval()

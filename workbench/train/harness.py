@@ -25,6 +25,7 @@ import json
 import logging
 import os
 import random
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ import torch
 
 from workbench.config import load_config, load_yaml, save_config, to_dict
 from workbench.errors import ConfigError
+from workbench.fileio import atomic_path, write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -161,8 +163,6 @@ class Run:
                 if diff:
                     raise ConfigError(f"{saved}: resuming with a different config: {diff}")
             elif run.dir.exists() and rc.overwrite:
-                import shutil
-
                 shutil.rmtree(run.dir)
             run.dir.mkdir(parents=True, exist_ok=True)
             save_config(cfg, saved)
@@ -221,7 +221,6 @@ class Run:
         """Write ``state`` + RNG states as ``checkpoints/step-N.pt`` (atomically) and point latest.txt at it."""
         if not self.is_main:
             return None
-        from workbench.fileio import atomic_path, write_text_atomic
 
         path = self.ckpt_dir / f"step-{step:08d}.pt"
         with atomic_path(path) as tmp:
@@ -250,8 +249,6 @@ class Run:
     def mark_checkpoint(self, name: str) -> None:
         """Point ``checkpoints/latest.txt`` at ``checkpoints/NAME`` (a file or folder the recipe wrote)."""
         if self.is_main:
-            from workbench.fileio import write_text_atomic
-
             write_text_atomic(self.ckpt_dir / "latest.txt", name)
 
     def resume_point(self) -> Path | None:
@@ -264,8 +261,6 @@ class Run:
             return
         p = self.dir / "metrics.jsonl"
         if p.exists():
-            from workbench.fileio import write_text_atomic
-
             keep = [ln for ln in p.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
             write_text_atomic(p, "".join(ln + "\n" for ln in keep))
 

@@ -32,13 +32,15 @@ from typing import Any, Literal
 import torch
 from transformers import TrainerCallback
 
+from workbench.agent.prompts import PROMPT_VERSION
 from workbench.errors import ConfigError
 from workbench.fileio import write_json_atomic
-from workbench.runtime.prompts import PROMPT_VERSION
 from workbench.train import sft_data
 from workbench.train.harness import Run, RunConfig
 from workbench.train.llm_scratch import ScratchModelConfig, build_model, train_tokenizer
+from workbench.train.padding import drop_right_padding_mask
 from workbench.train.sampling import with_mega_batches
+from workbench.train.token_loss import AnswerLossSFTTrainer, digit_token_weights
 
 log = logging.getLogger(__name__)
 MODEL_DIR = "model"
@@ -269,19 +271,19 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
     if not cfg.data.dataset:
         raise ConfigError("data.dataset: name the SFT folder to train on (data.dataset=OUT/sft)")
     rows = sft_data.load_sft_rows(cfg.data.dataset, cfg.data.train_split, cfg.data.max_examples)
-    sft_data.prompt_layout(rows, cfg.data.dataset)  # data the runtime cannot render: an error now, not in the runner
+    layout = sft_data.prompt_layout(rows, cfg.data.dataset)  # data the agent layer cannot render: an error now
     version = sft_data.prompt_version(rows)
     tok, model = load_tokenizer_and_model(cfg, run, rows)
     if tok.pad_token is None:
         tok.pad_token = tok.eos_token
     train_ds, eval_ds, counts = make_datasets(cfg, tok, rows)
     counts["prompt_version"] = version
+    counts["prompt_layout"] = layout
+    counts.update(sft_data.exemplar_counts(rows))
     cb = HarnessCallback(run, cfg.run.max_steps)
     kwargs: dict[str, Any] = {}
     trainer_cls = SFTTrainer
     if cfg.train.answer_logits_only or cfg.train.digit_loss_weight != 1.0:
-        from workbench.train.token_loss import AnswerLossSFTTrainer, digit_token_weights
-
         trainer_cls = AnswerLossSFTTrainer
         if cfg.train.digit_loss_weight != 1.0:
             kwargs["token_weights"] = digit_token_weights(tok, cfg.train.digit_loss_weight)
@@ -292,8 +294,6 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
                           processing_class=tok, peft_config=peft_config(cfg.lora) if cfg.lora.enabled else None,
                           callbacks=[cb], **kwargs)
     if cfg.train.drop_padding_mask:
-        from workbench.train.padding import drop_right_padding_mask
-
         drop_right_padding_mask(trainer.model)  # the PEFT wrapper when LoRA: its forward is what the trainer calls
     return trainer, cb, counts
 
@@ -330,6 +330,9 @@ def save_final(trainer: Any, run: Run, cfg: Config, counts: dict) -> Path:
     tok.save_pretrained(str(out))
     write_json_atomic(out / MODEL_INFO, {
         "prompt_version": counts.get("prompt_version") or PROMPT_VERSION, "recipe": cfg.recipe,
+        # what the model can read: its prompt layout and how many memories its training prompts showed
+        "prompt_layout": counts.get("prompt_layout"), "k": counts.get("k"), "k_values": counts.get("k_values"),
+        "k_zero_share": counts.get("k_zero_share"),
         "lora": cfg.lora.enabled, "base_model": cfg.model.path or None, "from_scratch": cfg.model.from_scratch,
         "dataset": cfg.data.dataset, "run_dir": str(run.dir)})
     return out

@@ -21,9 +21,9 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from workbench.agent.prompts import layout_of, parse_answer, prompt_messages, render_prompt
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import iter_jsonl
-from workbench.runtime.prompts import layout_of, parse_answer
 
 
 def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
@@ -81,20 +81,8 @@ def load_sft_rows(dataset_dir: str | os.PathLike, split: str, max_rows: int = 0)
     return rows
 
 
-def prompt_messages(row: dict) -> list[dict]:
-    """Every message before the final assistant turn."""
-    return [{"role": m["role"], "content": m["content"]} for m in row["messages"][:-1]]
-
-
 def answer(row: dict) -> str:
     return row["messages"][-1]["content"]
-
-
-def render_prompt(tokenizer: Any, messages: list[dict]) -> str:
-    """The generation prompt in the tokenizer's chat template (what the model sees at inference)."""
-    if not getattr(tokenizer, "chat_template", None):
-        raise ConfigError(f"tokenizer {getattr(tokenizer, 'name_or_path', '')!r} has no chat template")
-    return tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
 
 
 def prompt_completion(rows: list[dict], tokenizer: Any) -> list[dict]:
@@ -127,9 +115,18 @@ def prompt_version(rows: list[dict]) -> str | None:
     return versions.pop()
 
 
+def exemplar_counts(rows: list[dict]) -> dict[str, Any]:
+    """How many retrieved memories the rows' prompts show: ``{"k": the most, "k_values": every count seen,
+    "k_zero_share": the share shown none}`` (what a model trained on them can read)."""
+    counts = Counter(len(r.get("exemplar_ids") or []) for r in rows)
+    n = sum(counts.values())
+    return {"k": max(counts, default=0), "k_values": sorted(counts),
+            "k_zero_share": round(counts.get(0, 0) / n, 6) if n else 0.0}
+
+
 def prompt_layout(rows: list[dict], source: str | os.PathLike) -> str:
-    """The prompt layout of the rows' version (the one the runtime renders for a model trained on them); a version
-    the runtime does not know (older data) is an error naming ``source``."""
+    """The prompt layout of the rows' version (the one the agent layer renders for a model trained on them); a version
+    the agent layer does not know (older data) is an error naming ``source``."""
     try:
         return layout_of(prompt_version(rows))
     except ConfigError as e:

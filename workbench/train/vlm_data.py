@@ -30,6 +30,8 @@ from typing import Any
 
 import torch
 
+from workbench.builders.instruct_rows import to_hf_messages
+from workbench.data import InstructDataset, load_dataset_dir
 from workbench.errors import ConfigError
 
 IGNORE = -100
@@ -71,8 +73,6 @@ def model_class(fam: Family) -> Any:
 # ------------------------------------------------------------------------------------------- dataset
 def load_instruct(dataset_dir: str, fam: Family) -> Any:
     """The instruct dataset at ``dataset_dir``; its manifest's ``box_format`` must be the family's."""
-    from workbench.data import InstructDataset, load_dataset_dir
-
     if not dataset_dir:
         raise ConfigError("data.dataset: name the instruct folder to train on (data.dataset=OUT of build instruct)")
     ds = load_dataset_dir(dataset_dir)
@@ -116,8 +116,6 @@ def split_rows(ds: Any, split: str, max_rows: int = 0) -> list[dict]:
 def hf_messages(row: dict) -> list[dict]:
     """The row's messages as chat-template input: image parts in place of ``<image>``; text-only messages keep
     a plain string content (every family's template takes that)."""
-    from workbench.builders.instruct_rows import to_hf_messages
-
     out = []
     for m in to_hf_messages(row, "/"):
         if all(p["type"] == "text" for p in m["content"]):

@@ -4,13 +4,13 @@ import shutil
 import numpy as np
 import pytest
 
+from workbench.agent.memory import MemoryBank, experience_dict
+from workbench.agent.memory_config import MemoryConfig
 from workbench.builders.memory.bank import build_memory
-from workbench.builders.memory.config import MemoryConfig
 from workbench.config import load_config
 from workbench.errors import ConfigError
 from workbench.logs.native import write_episode
 from workbench.logs.spec import adhoc_spec
-from workbench.runtime.memory import MemoryBank, experience_dict
 from workbench.testing.drive_logs import synthetic_episode, write_synthetic_logs
 
 
@@ -37,8 +37,8 @@ def test_build_records_and_round_trip(logs, tmp_path):
     assert e.origin == "analytic" and e.extras["decision_source"] == "teacher"
     assert e.teacher["name"] == "analytic" and e.teacher["rule"] and e.teacher["rule_id"]
     # The teacher decides; the expert label is kept as its own field (source labels / trajectory labels).
-    from workbench.builders.labels import label_episode
-    from workbench.runtime.rules import decide_frame
+    from workbench.agent.labels import label_episode
+    from workbench.agent.rules import decide_frame
 
     ep = next(iter(spec.reader().iter_episodes()))
     labels = label_episode(ep.frames)
@@ -84,7 +84,7 @@ def test_teacher_decides_without_expert_labels(logs, tmp_path):
 
 
 def test_explain_expert_mode_keeps_the_expert_label(logs, tmp_path):
-    from workbench.builders.labels import label_episode
+    from workbench.agent.labels import label_episode
 
     spec = spec_of(logs)
     build_memory(spec, tmp_path / "b", load_config(MemoryConfig, {}, ["teacher_mode=explain_expert"]))
@@ -264,8 +264,8 @@ def test_cli_mix_joins_specs(logs, tmp_path):
 def test_teacher_belongs_to_the_processor_not_the_process():
     import pickle
 
+    from workbench.agent.teachers import AnalyticTeacher, AnalyticTeacherConfig
     from workbench.builders.memory.bank import EpisodeProcessor
-    from workbench.builders.memory.teachers import AnalyticTeacher, AnalyticTeacherConfig
 
     a = EpisodeProcessor(MemoryConfig(analytic=AnalyticTeacherConfig(min_gap_m=3.0)))
     b = EpisodeProcessor(MemoryConfig())

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from workbench.agent.memory import Experience
 from workbench.builders.memory.leapad import (
     NOTICES,
     export_leapad,
@@ -18,7 +19,6 @@ from workbench.builders.memory.leapad import (
     parse_leapad_user,
 )
 from workbench.errors import LogError
-from workbench.runtime.memory import Experience
 
 FIX = Path(__file__).resolve().parents[2] / "fixtures" / "leapad_memory_format"
 JSON, NPY = FIX / "memory_sample.json", FIX / "memory_sample.npy"

@@ -1,7 +1,9 @@
 import json
 
+from workbench.agent.memory import Experience, MemoryBank, SourceRef
+from workbench.agent.memory_config import MemoryConfig
+from workbench.agent.vocabulary import TRAFFIC_RULES
 from workbench.builders.memory.bank import build_memory
-from workbench.builders.memory.config import MemoryConfig
 from workbench.builders.memory.quality import (
     ends_in_decision,
     fewshot_agreement,
@@ -12,8 +14,6 @@ from workbench.builders.memory.quality import (
 from workbench.config import load_config
 from workbench.logs.schema import NAV_COMMANDS
 from workbench.logs.spec import adhoc_spec
-from workbench.runtime.memory import Experience, MemoryBank, SourceRef
-from workbench.runtime.vocabulary import TRAFFIC_RULES
 from workbench.testing.drive_logs import write_synthetic_logs
 
 D = ("Navigation: follow the lane. Ego drives at 20.0 m/s; the speed limit is 25.0 m/s. Lead vehicle: a car 25 m "

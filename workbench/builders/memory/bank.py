@@ -1,11 +1,11 @@
 """The memory bank of the fast system: build it from driving logs (the record and the bank's load/save are the
-runtime's, ``workbench.runtime.memory``).
+agent layer's, ``workbench.agent.memory``).
 
 ``workbench build memory --spec datasets/X.yaml --out DIR [teacher=analytic|llm|import] [fewshot.enabled=true]
 [reflection.enabled=true] [key=value ...]`` writes::
 
     DIR/
-      bank.jsonl        one Experience per line (runtime/memory.py): D, ego text, R, S, outcome, origin, split, ...
+      bank.jsonl        one Experience per line (agent/memory.py): D, ego text, R, S, outcome, origin, split, ...
       tokens.npy        float32 [N, D] scene tokens (row = Experience.token_index), only once attached
       stats.json        counts per split / decision / origin / outcome, teacher failures, prompt_version
       timings.json      build seconds and records/s (apart, so the other files are byte-reproducible)
@@ -19,12 +19,12 @@ runtime's, ``workbench.runtime.memory``).
 One experience per kept frame (every ``stride``-th frame):
 
 * **D** (scene description): the frame's VLM summary ``frame.extras[description_key]`` when present, else
-  ``workbench.runtime.facts_text.describe_facts`` of the frame's scene facts: every fact the rule table cites, never
+  ``workbench.agent.facts_text.describe_facts`` of the frame's scene facts: every fact the rule table cites, never
   the manoeuvre the ego is about to make (the critical objects of ``policy`` below go to the teacher).
-* **ego text**: ``workbench.runtime.prompts.ego_text`` ("Your current speed is 8.3 m/s, acceleration 0.4 m/s²,
+* **ego text**: ``workbench.agent.prompts.ego_text`` ("Your current speed is 8.3 m/s, acceleration 0.4 m/s²,
   navigation: follow the lane.").
 * **S**: the teacher's own decision (``teacher_mode=decide``, the default: the slow system decides, the analytic
-  teacher by the rule table ``workbench.runtime.rules``); the expert label (the frame's own ``meta_action``, else
+  teacher by the rule table ``workbench.agent.rules``); the expert label (the frame's own ``meta_action``, else
   ``labels.meta_action_from_trajectory``, when ``expert_labels`` allows it) is kept in ``Experience.expert_action``.
   ``teacher_mode=explain_expert`` restores the older behaviour: S is the expert label and the teacher explains it.
   **R**: the teacher's reasoning (``teacher=analytic`` or ``llm``; ``teacher=import`` loads a LeapAD memory file
@@ -53,7 +53,14 @@ from typing import Any
 
 import numpy as np
 
-from workbench.builders.labels import label_episode
+from workbench.agent.experiences import experience_id, frame_request, has_expert, make_experience
+from workbench.agent.labels import label_episode
+from workbench.agent.memory import BANK_FILE, STATS_FILE, Experience, MemoryBank, experience_dict
+from workbench.agent.memory_config import MemoryConfig
+from workbench.agent.prompts import PROMPT_VERSION
+from workbench.agent.reflection import reflect_episode, write_reflection
+from workbench.agent.retrieval import TextEmbeddingKey
+from workbench.agent.teachers import Teacher, TeachRequest, TeachResult, get_teacher
 from workbench.builders.manifest import (
     TIMINGS_FILE,
     memory_manifest_info,
@@ -61,13 +68,9 @@ from workbench.builders.manifest import (
     split_timings,
     write_manifest,
 )
-from workbench.builders.memory.config import MemoryConfig
-from workbench.builders.memory.experiences import experience_id, frame_request, has_expert, make_experience
 from workbench.builders.memory.fewshot import build_fewshot
 from workbench.builders.memory.leapad import export_leapad, import_leapad
 from workbench.builders.memory.quality import memory_quality
-from workbench.builders.memory.reflection import reflect_episode, write_reflection
-from workbench.builders.memory.teachers import Teacher, TeachRequest, TeachResult, get_teacher
 from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
 from workbench.config import check, to_dict
 from workbench.errors import ConfigError, LogError
@@ -75,9 +78,6 @@ from workbench.fileio import write_json_atomic
 from workbench.logs.native import EPISODE_FILE, finished_episode_dirs, read_episode_dir
 from workbench.logs.schema import Episode, Frame
 from workbench.logs.spec import DatasetSpec
-from workbench.runtime.memory import BANK_FILE, STATS_FILE, Experience, MemoryBank, experience_dict
-from workbench.runtime.prompts import PROMPT_VERSION
-from workbench.runtime.retrieval import TextEmbeddingKey
 
 log = logging.getLogger(__name__)
 
@@ -194,10 +194,10 @@ _CARD = """# Memory bank: {name}
 Built by `workbench build memory` from `{datasets}` with teacher `{teacher}`.
 {records} experiences ({splits}); decisions {decisions}; outcomes {outcomes}; teacher failures {failed}.
 
-Each line of `bank.jsonl` is an experience (`workbench.runtime.memory.Experience`): scene description
+Each line of `bank.jsonl` is an experience (`workbench.agent.memory.Experience`): scene description
 D, ego-state text, reasoning R, decision S in AC/DC/LCL/LCR/IDLE/STOP, outcome, origin, split, the 9-value ego
 state, and `token_index` into `tokens.npy` once scene tokens are attached. Load with
-`workbench.runtime.memory.MemoryBank.load(DIR)`; `.to_hf_dataset()` gives a `datasets.Dataset`.
+`workbench.agent.memory.MemoryBank.load(DIR)`; `.to_hf_dataset()` gives a `datasets.Dataset`.
 Prompt version: `{prompt_version}`.
 """
 

@@ -7,7 +7,7 @@ One example per usable experience (decision present, outcome ``ok`` unless ``inc
                   {"role": "user", "content": <k retrieved experiences> + <current D> + <ego state>},
                   {"role": "assistant", "content": "## Reasoning\\n...\\n## Decision\\n<ACTION>"}]}
 
-``FewShotConfig.layout`` picks the prompt layout (``runtime.prompts``): ``compact`` (default, version ``fast-v4``:
+``FewShotConfig.layout`` picks the prompt layout (``agent.prompts``): ``compact`` (default, version ``fast-v4``:
 short system prompt, exemplars as D + decision) or ``paper`` (``fast-v4-paper``: LeapAD's, every rule in the system
 prompt, exemplars with D, ego state, R and S; for the Qwen LoRA recipes).
 
@@ -17,7 +17,7 @@ k=0 row has ``exemplar_ids == []``.
 
 Exemplars come only from the **training split** of the bank (``pool_splits``), never from the query's own episode (so never
 the sample itself), and never have a failed teacher or an accident outcome. Retrieval uses the key of
-``FewShotConfig.key`` (see ``workbench.runtime.retrieval.make_key``: scene tokens, else all-MiniLM-L6-v2 on D, else ego state).
+``FewShotConfig.key`` (see ``workbench.agent.retrieval.make_key``: scene tokens, else all-MiniLM-L6-v2 on D, else ego state).
 Files: ``sft/train.jsonl``, ``sft/val.jsonl``, ``sft/dataset_info.json`` (LLaMA-Factory, sharegpt),
 ``sft/config.yaml``.
 
@@ -38,22 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.builders.memory.config import FewShotConfig
+from workbench.agent.memory import Experience, MemoryBank, usable
+from workbench.agent.memory_config import FewShotConfig
+from workbench.agent.prompts import prompt_version, sft_example
+from workbench.agent.retrieval import Retriever, TextEmbeddingKey, group_of, make_key
 from workbench.builders.memory.quality import fewshot_agreement
 from workbench.config import save_config
 from workbench.fileio import write_jsonl_atomic
-from workbench.runtime.memory import Experience, MemoryBank
-from workbench.runtime.prompts import DEFAULT_LAYOUT, chat_messages, prompt_version
-from workbench.runtime.retrieval import Retriever, TextEmbeddingKey, group_of, make_key
-
-
-def sft_example(query: Experience, exemplars: list[Experience], scores: list[float] | None = None,
-                layout: str = DEFAULT_LAYOUT) -> dict:
-    return {"id": query.id, "split": query.split, "prompt_version": prompt_version(layout),
-            "exemplar_ids": [e.id for e in exemplars],
-            "exemplar_scores": [round(float(s), 6) for s in (scores or [])],
-            "messages": [*chat_messages(query, exemplars, layout),
-                         {"role": "assistant", "content": query.answer_text()}]}
 
 
 def zero_shot(query_id: str, k_zero_share: float) -> bool:
@@ -61,10 +52,6 @@ def zero_shot(query_id: str, k_zero_share: float) -> bool:
     (sha256, not Python's salted ``hash``) below ``k_zero_share``."""
     u = int.from_bytes(hashlib.sha256(query_id.encode("utf-8")).digest()[:8], "big") / 2.0**64
     return u < k_zero_share
-
-
-def usable(e: Experience, include_accidents: bool = False) -> bool:
-    return e.decision is not None and not e.teacher.get("failed") and (include_accidents or e.outcome == "ok")
 
 
 def retrieve_fewshot(bank: MemoryBank, queries: list[Experience], cfg: FewShotConfig, *,

@@ -43,11 +43,11 @@ from typing import Any
 
 import numpy as np
 
+from workbench.agent.memory import Experience
+from workbench.agent.prompts import parse_answer
 from workbench.errors import LogError
 from workbench.fileio import atomic_path, write_text_atomic
 from workbench.logs.schema import EGO_STATE_DIM, NAV_COMMANDS, Object
-from workbench.runtime.memory import Experience
-from workbench.runtime.prompts import parse_answer
 
 SCENE_HEAD = "## Scene Description\n The important object information from the front view: \n"
 FOCUS_HEAD = "The traffic light information from the far-sighted view: \n"

@@ -9,9 +9,9 @@
   (``a car 23 m ahead``) must have that distance in a clause of D naming that noun.
 * ``heldout``: accuracy of predicting S on **held-out episodes** (``GroupKFold`` over episodes, up to 5 folds,
   scikit-learn) from (a) the navigation command alone (a decision tree on its one-hot), (b) D's structured facts
-  (``facts``: a decision tree on ``extras["facts_vector"]``, ``runtime.facts.FACT_FEATURES``: the facts and the
+  (``facts``: a decision tree on ``extras["facts_vector"]``, ``agent.facts.FACT_FEATURES``: the facts and the
   derived quantities the rules threshold on; ``facts_predicates``: the same plus ``extras["rule_predicates"]``,
-  each rule row's condition on those facts, ``runtime.rules.PREDICATE_FEATURES``, so the tree's splits can mirror
+  each rule row's condition on those facts, ``agent.rules.PREDICATE_FEATURES``, so the tree's splits can mirror
   the table's compound conditions; the analytic teacher's S is a function of them, so this approaches 1 — measured
   0.96 on 16 simulator episodes, limited by rules that fire in one episode only; single-threaded on purpose:
   OpenMP-based boosting stalls on a loaded machine), (c) TF-IDF of D + logistic regression, next to ``majority`` (the training
@@ -29,10 +29,12 @@ import re
 from collections import Counter
 from collections.abc import Sequence
 
+import numpy as np
+
+from workbench.agent.checklist import THRESHOLD_PHRASE_RE
+from workbench.agent.memory import Experience
+from workbench.agent.vocabulary import TRAFFIC_RULES
 from workbench.logs.schema import META_ACTIONS, NAV_COMMANDS
-from workbench.runtime.checklist import THRESHOLD_PHRASE_RE
-from workbench.runtime.memory import Experience
-from workbench.runtime.vocabulary import TRAFFIC_RULES
 
 _NUM = re.compile(r"(?<![\w.])\d+(?:\.\d+)?")
 _ACTION_END = re.compile(r"\((AC|DC|LCL|LCR|IDLE|STOP)\)\.?\s*$")
@@ -92,7 +94,6 @@ def heldout_accuracy(exps: Sequence[Experience], max_folds: int = 5) -> dict:
     if folds < 2 or len(set(e.decision for e in rows)) < 2:
         return {"skipped": f"needs >= 2 episodes and >= 2 decisions (have {len(set(groups))}, "
                            f"{len(set(e.decision for e in rows))})"}
-    import numpy as np
     from sklearn.feature_extraction.text import TfidfVectorizer
     from sklearn.linear_model import LogisticRegression
     from sklearn.model_selection import GroupKFold
@@ -166,7 +167,6 @@ def _command_lane_change(rows: Sequence[Experience], max_folds: int) -> dict:
     folds = min(max_folds, len(set(groups)))
     if folds < 2 or n_lc == 0 or n_lc == len(rows):
         return {**res, "skipped": "needs >= 2 episodes and both lane changes and other decisions"}
-    import numpy as np
     from sklearn.model_selection import GroupKFold
     from sklearn.tree import DecisionTreeClassifier
 

@@ -1,0 +1,147 @@
+import math
+import random
+
+import pytest
+
+from workbench.agent.facts import FACT_FEATURES, facts_from_frame, facts_vector, stop_need
+from workbench.agent.facts_text import describe_facts
+from workbench.logs.schema import Box3D, Ego, Frame, Object
+
+
+def car(tid, x, y=0.0, vx=0.0, vy=0.0, lane=None, attrs=(), cat="car", length=5.0):
+    return Object(tid, cat, Box3D((x, y, 0.75), (length, 2.0, 1.5)), velocity=(vx, vy), attributes=list(attrs),
+                  lane_relation=lane)
+
+
+def frame(v, objects=(), limit=25.0, command="LANE_FOLLOW", **extras):
+    ex = {"speed_limit_mps": limit} if limit is not None else {}
+    ex.update(extras)
+    return Frame("e", 0, 0, ego=Ego(speed=v, velocity=(v, 0.0)), command=command, objects=list(objects), extras=ex)
+
+
+def test_lead_gap_closing_time_gap_and_ttc():
+    f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane"), car("b", 50.0, vx=15.0, lane="ego_lane")]))
+    lead = f.lead
+    # Stored as D states them: the gap 30 - 2.5 - 2.4 = 25.1 m in whole metres, TTC from it to 0.1 s.
+    assert lead.track_id == "a" and lead.gap_m == 25.0
+    assert lead.closing_mps == pytest.approx(5.0) and lead.ttc_s == 5.0
+    assert f.obstacle is None and f.stop_need_mps2 is None
+    assert f.stopping_distance_m == 33.0  # 20² / 12 = 33.3 m
+    d = describe_facts(f, random.Random(0))
+    assert ("a car 25 m ahead in the ego lane, at 15.0 m/s, 10.0 m/s below the speed limit, closing at 5.0 m/s (time gap "
+            "1.2 s, time to collision 5.0 s)") in d
+    assert "ego stops within 33 m" in d and "the speed limit is 25.0 m/s" in d
+
+
+def test_stopped_and_crashed_vehicles():
+    # No attribute, but standing still in the ego lane: stopped; the crashed one carries the simulator's mark.
+    f = facts_from_frame(frame(10.0, [car("s", 20.0, lane="ego_lane"),
+                                      car("c", 15.0, y=-4.0, lane="right_lane", attrs=["vehicle.crashed"])]))
+    assert f.obstacle is f.lead and f.obstacle.stopped and not f.obstacle.crashed
+    assert f.stop_need_mps2 == 3.8  # 10² / (2 (15 - 2)) with the 15 m gap D states
+    assert [o.track_id for o in f.stationary] == ["c", "s"]
+    assert f.right.ahead.crashed and not f.right.free
+    d = describe_facts(f, random.Random(1))
+    assert "a stopped car 15 m ahead in the ego lane" in d and "a crashed car 10 m ahead in the right lane" in d
+    assert "needs 3.8 m/s² (braking limit 6.0 m/s²)" in d
+    assert stop_need(10.0, 2.0, 2.0) == math.inf and stop_need(0.0, 1.0, 2.0) == 0.0
+
+
+def test_adjacent_lane_existence_and_gap_acceptance():
+    base = [car("l", 40.0, y=3.5, vx=20.0, lane="left_lane")]
+    f = facts_from_frame(frame(20.0, base))
+    assert f.left.exists and f.left.free and f.right.exists is None and not f.right.free
+    assert "Right lane: not known to exist." in describe_facts(f, random.Random(0))
+    f = facts_from_frame(frame(20.0, [], adjacent_lanes={"left": False, "right": True}))
+    assert f.left.exists is False and f.right.free and "Left lane: none (ego is in the leftmost lane)." in \
+        describe_facts(f, random.Random(0))
+    assert facts_from_frame(frame(20.0, [], lane_id=2)).left.exists is True
+    assert facts_from_frame(frame(20.0, [], lane_id=0)).left.exists is None
+    # Beside: blocked. A fast follower 10 m back closing at 8 m/s (reaches in 1.3 s < 4 s): blocked.
+    assert not facts_from_frame(frame(20.0, [car("b", 1.0, y=3.5, vx=20.0, lane="left_lane")])).left.free
+    f = facts_from_frame(frame(20.0, [car("r", -15.0, y=3.5, vx=28.0, lane="left_lane")]))
+    assert f.left.behind.gap_m == 10.0 and f.left.behind.closing_mps == pytest.approx(8.0)
+    assert not f.left.free and "the gap behind" in f.left.blocked_by
+    # A slow car 30 m ahead in the target lane: gap 25 m >= 20 m but reached in 25/8 = 3.1 s < 4 s.
+    assert not facts_from_frame(frame(20.0, [car("a", 30.0, y=3.5, vx=12.0, lane="left_lane")])).left.free
+    assert facts_from_frame(frame(20.0, [car("a", 30.0, y=3.5, vx=19.0, lane="left_lane")])).left.free
+
+
+def test_crossing_conflict_and_traffic_control():
+    crosser = car("x", 20.0, y=10.0, vy=-5.0, lane="crossing")  # reaches the path as ego does
+    f = facts_from_frame(frame(10.0, [crosser], limit=12.0))
+    assert f.crossing[0].conflict_ttc_s == pytest.approx(2.0, abs=0.05)
+    assert "crossing ego's path from the left at 5.0 m/s, passing close to ego in 2.0 s" in describe_facts(f, random.Random(0))
+    light = Object("tl", "traffic_light", Box3D((30.0, 4.0, 5.0), (0.5, 0.5, 1.0)), attributes=["traffic_light.red"])
+    f = facts_from_frame(frame(10.0, [light]))
+    assert f.light.state == "red" and f.light.distance_m == 28.0 and f.light.stop_need_mps2 == 1.9
+    assert "Traffic control: a red traffic light, 28 m ahead, stopping 2 m short of it needs 1.9 m/s²." in \
+        describe_facts(f, random.Random(0))
+    sign = Object("s", "stop_sign", Box3D((12.0, 3.0, 1.0), (0.5, 0.5, 2.0)))
+    assert facts_from_frame(frame(10.0, [sign])).light.state == "stop"
+
+
+def test_description_never_states_the_manoeuvre_and_is_seeded():
+    f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=12.0, lane="ego_lane")], adjacent_lanes={"left": True}))
+    texts = {describe_facts(f, random.Random(s)) for s in range(20)}
+    assert len(texts) > 1 and describe_facts(f, random.Random(3)) == describe_facts(f, random.Random(3))
+    for t in texts:
+        assert "changing" not in t and "overtak" not in t and "change to" not in t
+    f = facts_from_frame(frame(20.0, [], command="CHANGE_LANE_RIGHT"))
+    assert "Navigation: change to the right lane." in describe_facts(f, random.Random(0))  # the route's instruction
+
+
+def test_description_ends_with_the_ego_lane_ahead():
+    # The lead sentence (then an obstacle beyond it) closes D, after the lanes and the traffic, for every wording.
+    f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane"), car("l", 40.0, y=3.5, vx=20.0,
+                                                                                   lane="left_lane")]))
+    for seed in range(6):
+        d = describe_facts(f, random.Random(seed))
+        tail = d[d.index("ead vehicle"):]
+        assert tail.endswith("(time gap 1.2 s, time to collision 5.0 s).") and "Left lane" not in tail
+        assert d.index("Left lane: ") < d.index("Right lane: ") < d.index("ead vehicle") and "oncoming traffic." in d
+    f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane"), car("s", 50.0, lane="ego_lane")]))
+    d = describe_facts(f, random.Random(0))
+    assert d.index("ead vehicle") < d.index("Farther ahead, ") and d.endswith("(braking limit 6.0 m/s²).")
+    assert describe_facts(facts_from_frame(frame(20.0, [])), random.Random(0)).endswith(" within range.")
+
+
+def test_description_states_speeds_against_the_limit_and_the_lead_as_one_number():
+    # Overtaking weighs the lead against the limit and the other lane's vehicle ahead against the lead: D states
+    # each difference, from the same rounded speeds it prints, so no rule needs a subtraction across sentences.
+    f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane"),
+                                      car("l", 60.0, y=3.5, vx=17.5, lane="left_lane")], limit=25.0))
+    d = describe_facts(f, random.Random(0))
+    assert "in the ego lane, at 15.0 m/s, 10.0 m/s below the speed limit, closing at 5.0 m/s" in d
+    assert "in the left lane at 17.5 m/s, 2.5 m/s faster than the lead (" in d
+    no_lead = facts_from_frame(frame(20.0, [car("l", 60.0, y=3.5, vx=26.0, lane="left_lane")], limit=25.0))
+    assert "at 26.0 m/s, 1.0 m/s above the speed limit (" in describe_facts(no_lead, random.Random(0))
+    at = facts_from_frame(frame(20.0, [car("a", 30.0, vx=25.0, lane="ego_lane")], limit=25.0))
+    assert "at 25.0 m/s, at the speed limit, " in describe_facts(at, random.Random(0))
+    unknown = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane")], limit=None))
+    assert "speed limit," not in describe_facts(unknown, random.Random(0))
+
+
+def test_crossing_traffic_is_stated_against_the_stopping_time():
+    # yield_stop stops only when ego can stop before the conflict: D says by how much it can (after) or cannot
+    # (before), the difference of the two times it states.
+    seen = set()
+    for v in (6.0, 12.0):
+        f = facts_from_frame(frame(v, [car("x", 14.0, y=6.0, vy=-4.3, lane="crossing")], limit=15.0))
+        t, stop = f.crossing[0].conflict_ttc_s, f.stop_time_s
+        word = "after" if t > stop else "before"
+        d = describe_facts(f, random.Random(0))
+        assert f"passing close to ego in {t:.1f} s, {abs(round(t, 1) - round(stop, 1)):.1f} s {word} ego could stop" in d
+        seen.add(word)
+    assert seen == {"after", "before"}
+    standing = facts_from_frame(frame(0.0, [car("x", 8.0, y=12.0, vx=-2.0, vy=-3.0, lane="crossing")]))
+    assert "could stop" not in describe_facts(standing, random.Random(0))
+
+
+def test_facts_vector_layout():
+    f = facts_from_frame(frame(20.0, [car("a", 30.0, vx=15.0, lane="ego_lane")]))
+    vec = facts_vector(f.to_dict())
+    assert len(vec) == len(FACT_FEATURES)
+    row = dict(zip(FACT_FEATURES, vec, strict=True))
+    assert row["lead"] == 1.0 and row["lead_gap_m"] == 25.0 and row["cmd_LANE_FOLLOW"] == 1.0
+    assert row["over_limit_mps"] == pytest.approx(-5.0) and row["obstacle"] == 0.0

@@ -1,0 +1,224 @@
+import json
+
+import pytest
+
+from workbench.agent.memory import MemoryBank
+from workbench.agent.memory_config import MemoryConfig, ReflectionConfig
+from workbench.agent.reflection import (
+    accident_queue,
+    collision_object,
+    reflect_episode,
+    safe_action,
+)
+from workbench.agent.teachers import AnalyticTeacher
+from workbench.builders.memory.bank import build_memory
+from workbench.config import load_config
+from workbench.errors import ConfigError
+from workbench.logs.schema import Box3D, Ego, Frame, Object
+from workbench.logs.spec import adhoc_spec
+from workbench.testing.drive_logs import synthetic_episode, write_synthetic_logs
+
+
+def frames_at(hz, seconds):
+    return [Frame("e", i, int(i * 1e6 / hz)) for i in range(int(seconds * hz) + 1)]
+
+
+def test_queue_is_the_last_m_frames_at_1hz():
+    fr = frames_at(10, 12.0)  # 121 frames, crash at t = 12 s
+    q = accident_queue(fr, 120, m=10, hz=1.0)
+    assert [fr[j].timestamp_us for j in q] == [int(t * 1e6) for t in range(2, 12)]
+    # A short log gives fewer frames; nothing before the log starts.
+    fr = frames_at(10, 3.5)
+    assert [fr[j].timestamp_us / 1e6 for j in accident_queue(fr, 35, m=10)] == [0.5, 1.5, 2.5]
+    # Irregular timestamps: the latest frame at or before each second.
+    fr = [Frame("e", i, t) for i, t in enumerate([0, 700_000, 1_300_000, 2_200_000, 3_000_000])]
+    assert accident_queue(fr, 4, m=3) == [0, 1, 2]
+    fr = [Frame("e", i, t) for i, t in enumerate([0, 2_500_000, 3_000_000])]
+    assert accident_queue(fr, 2, m=3) == [0]  # a gap in the log: the same frame is not queued twice
+
+
+def obj(tid, x, y=0.0, cat="car"):
+    return Object(tid, cat, Box3D((x, y, 0.8), (4.0, 1.9, 1.5)))
+
+
+def test_collision_object():
+    f = Frame("e", 0, 0, objects=[obj("far", 30), obj("near", 4.5), obj("named", 10), obj("beside", 1.0, 3.6)])
+    assert collision_object(f).track_id == "near"  # least box clearance, not least centre distance
+    f.objects[0].attributes.append("vehicle.crashed")
+    assert collision_object(f).track_id == "far"
+    f.extras["collision_track_id"] = "named"
+    assert collision_object(f).track_id == "named"
+    assert collision_object(Frame("e", 0, 0)) is None
+
+
+@pytest.mark.parametrize("x,y,speed,original,expected", [
+    (40.0, 0.0, 10.0, "AC", "DC"),  # far ahead: slow down
+    (12.0, 0.0, 10.0, "AC", "STOP"),  # 10 m gap < 10²/8 + 2 m stopping need
+    (20.0, 3.5, 10.0, "LCL", "IDLE"),  # the target lane was occupied: abort the change
+    (-6.0, 0.0, 5.0, "STOP", "IDLE"),  # rear-ended while braking
+    (1.0, 3.0, 10.0, "IDLE", "DC"),  # beside, close
+])
+def test_safe_action(x, y, speed, original, expected):
+    f = Frame("e", 0, 0, ego=Ego(speed=speed))
+    new, rule, why = safe_action(f, obj("o", x, y), original, ReflectionConfig())
+    assert new == expected and why
+    assert safe_action(f, None, "AC", ReflectionConfig())[0] == "DC"
+
+
+def test_reflect_episode_prompt_and_corrections():
+    ep = synthetic_episode("crash", 60, crash=True)
+    crash = next(f for f in ep.frames if f.crashed)
+    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    prompt, corrected = rows[0], rows[1:]
+    assert prompt["kind"] == "prompt" and prompt["collision_track_id"] == "lead"
+    assert prompt["accident_frame_index"] == crash.index
+    assert len(prompt["queue"]) == min(10, int(crash.timestamp_us / 1e6))
+    assert [q["seconds_before"] for q in prompt["queue"]] == sorted((q["seconds_before"] for q in prompt["queue"]),
+                                                                    reverse=True)
+    user = prompt["messages"][1]["content"]
+    assert "collided with a car (track lead)" in user and user.count("## Decision") == len(prompt["queue"])
+    assert corrected, "the ego never braked for the closing lead car, so something must be corrected"
+    queued = {q["id"]: q for q in prompt["queue"]}
+    for c in corrected:
+        assert c["kind"] == "corrected" and c["origin"] == "reflection" and c["outcome"] == "ok"
+        orig = queued[c["extras"]["reflection_of"]]
+        assert c["decision"] != orig["decision"] == c["extras"]["original_decision"]
+        assert c["decision"] in ("DC", "STOP") and c["id"].endswith("#reflection")
+        assert f"### t-{orig['seconds_before']:.0f}s" in prompt["reference"]
+    # The agent's own logged decisions win over the bank's.
+    for f in ep.frames:
+        f.extras["decision"] = "AC"
+        f.extras["reasoning"] = "Go."
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    assert all(q["decision"] == "AC" and q["agent"] for q in rows[0]["queue"])
+    # Accelerating into the lead car is always wrong, but 1 s before the crash (10 m behind a car 5.5 m/s
+    # slower) not even 6 m/s² braking avoids it: that frame gets no correction.
+    assert [c["extras"]["seconds_before_accident"] for c in rows[1:]] == [5.0, 4.0, 3.0, 2.0]
+    assert rows[1]["extras"]["earliest_avoidable"] and not rows[2]["extras"]["earliest_avoidable"]
+    assert all(c["extras"]["reflection_physics"]["required_decel_mps2"] <= 6.0 for c in rows[1:])
+    assert reflect_episode(synthetic_episode("ok", 20), "ds", "train", cfg, {}, AnalyticTeacher()) == []
+    # A non-action "decision" (the simulator logs the policy name there) is ignored, not a hole in the queue.
+    for f in ep.frames:
+        f.extras["decision"] = "EXPERT"
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    assert len(rows[0]["queue"]) == len(prompt["queue"]) and not any(q["agent"] for q in rows[0]["queue"])
+
+
+def test_build_memory_with_reflection(tmp_path):
+    logs = write_synthetic_logs(tmp_path / "logs", 4, 40, crash_every=2)
+    stats = build_memory(adhoc_spec("native", str(logs)),
+                         tmp_path / "b", load_config(MemoryConfig, {}, ["reflection.enabled=true"]))
+    prompts = [json.loads(x) for x in (tmp_path / "b" / "reflection" / "prompts.jsonl").read_text().splitlines()]
+    assert len(prompts) == 2 == stats["reflection"]["prompts"]
+    bank = MemoryBank.load(tmp_path / "b")
+    refl = [e for e in bank if e.origin == "reflection"]
+    assert refl and stats["origins"]["reflection"] == len(refl)
+    ids = {e.id for e in bank}
+    assert all(e.extras["reflection_of"] in ids for e in refl)
+    stats2 = build_memory(adhoc_spec("native", str(logs)),
+                          tmp_path / "b2", load_config(MemoryConfig, {}, ["reflection.enabled=true",
+                                                                           "reflection.add_to_bank=false"]))
+    assert "reflection" not in stats2["origins"] and stats2["reflection"]["prompts"] == 2
+    with pytest.raises(ConfigError):
+        load_config(ReflectionConfig, {}, ["m=0"])
+
+
+@pytest.mark.parametrize("x,y,speed,original,expected", [
+    (12.0, 0.0, 10.0, "STOP", "STOP"),  # already the safe action: kept, never "corrected" to DC
+    (40.0, 0.0, 10.0, "STOP", "STOP"),  # more cautious than the DC the object calls for: kept
+    (10.4, -3.1, 2.6, "LCL", "STOP"),  # object on the right: a left change is no abort, but it is 6 m ahead
+    (10.4, 3.5, 2.6, "LCR", "STOP"),
+    (7.6, -5.1, 4.0, "AC", "STOP"),  # ahead off the lane (it later entered the path), 4 m clearance
+    (-6.0, 0.0, 5.0, "IDLE", "IDLE"),  # rear-ended while not braking: nothing to correct
+    (-40.0, 0.0, 5.0, "DC", "DC"),  # a follower 35 m back (8.5 m/s x 2 s + 2 m = 19 m) is no reason
+    (-20.0, 0.0, 5.0, "DC", "IDLE"),  # ... one 15 m back is
+])
+def test_safe_action_keeps_safe_originals(x, y, speed, original, expected):
+    f = Frame("e", 0, 0, ego=Ego(speed=speed))
+    o = obj("o", x, y)
+    o.velocity = (8.5, 0.0)
+    new, rule, why = safe_action(f, o, original, ReflectionConfig())
+    assert new == expected
+    assert bool(why) == (new != original)
+
+
+def test_crossing_object_ahead_cites_yielding():
+    f = Frame("e", 0, 0, ego=Ego(speed=4.0))  # stopping need 4²/8 + 2 = 4 m
+    o = Object("x", "car", Box3D((9.0, 6.0, 0.8), (4.0, 1.9, 1.5)), lane_relation="crossing")  # 6.1 m clearance
+    new, rule, why = safe_action(f, o, "IDLE", ReflectionConfig())
+    assert (new, rule) == ("STOP", "yield_crossing") and "in the path I am about to take" in why
+    assert "closer than 8 m" in why and "stopping distance" not in why
+    o.box = Box3D((5.0, 0.0, 0.8), (4.0, 1.9, 1.5))  # 3 m gap in my lane
+    new, rule, why = safe_action(f, o, "IDLE", ReflectionConfig())
+    assert (new, rule) == ("STOP", "safe_gap") and "is 3 m ahead in my lane, within my stopping distance of 4 m" in why
+    f.ego.speed, o.box = 5.0, Box3D((-8.0, 0.0, 0.8), (4.0, 1.9, 1.5))  # rear-ended while stopping
+    o.velocity = (6.0, 0.0)
+    assert safe_action(f, o, "STOP", ReflectionConfig())[:2] == ("IDLE", "keep_lane")
+
+
+def test_corrected_reasoning_does_not_know_the_future():
+    ep = synthetic_episode("crash", 60, crash=True)
+    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    prompt, corrected = rows[0], rows[1:]
+    assert corrected
+    for c in corrected:
+        assert "a collision" not in c["reasoning"] and "accident" not in c["reasoning"]
+        assert c["reasoning"].endswith(f"({c['decision']}).") and "Rule: " in c["reasoning"]
+        assert "which led to the accident" in c["extras"]["reflection_note"]
+        assert f"Reflection: {c['extras']['reflection_note']} {c['reasoning']}" in prompt["reference"]
+
+
+def _straight_episode(v0, obstacle_x, seconds, *, hz=2.0, left_free=False, crash_at=None):
+    """Ego at v0 m/s along world x (never braking) towards a crashed car standing at world x = obstacle_x;
+    frames at ``hz``; the last frame is the crash. With ``left_free`` the left lane is known and empty."""
+    from workbench.logs.schema import Episode
+
+    frames = []
+    n = int(seconds * hz)
+    for i in range(n + 1):
+        x = v0 * i / hz if crash_at is None else crash_at - v0 * (n - i) / hz
+        car = Object("c", "car", Box3D((obstacle_x - x, 0.0, 0.75), (5.0, 2.0, 1.5)), attributes=["vehicle.crashed"],
+                     lane_relation="ego_lane")
+        extras = {"speed_limit_mps": v0, "adjacent_lanes": {"left": left_free, "right": False}}
+        frames.append(Frame("s", i, int(i * 1e6 / hz), ego=Ego(position=(x, 0.0, 0.0), speed=v0, velocity=(v0, 0.0)),
+                            objects=[car] if obstacle_x - x <= 70.0 else [], command="LANE_FOLLOW",
+                            meta_action="IDLE", crashed=i == n, extras=extras))
+    return Episode("s", "sim", "straight", hz, frames)
+
+
+def test_corrections_respect_the_braking_bound():
+    # 20 m/s towards a crashed car, crash after 12 s; D states it from a 60 m gap (t-3 s). Stopping from 20 m/s
+    # takes 33 m at 6 m/s², so t-3 s (60 m) and t-2 s (40 m) can be corrected, t-1 s (20 m) cannot.
+    ep = _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9)
+    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    prompt, corrected = rows[0], rows[1:]
+    assert len(prompt["queue"]) == 10 and prompt["queue_complete"]
+    assert corrected, "the car is seen at 60 m: braking at <= 6 m/s² can stop the ego"
+    for c in corrected:
+        gap = 20.0 * c["extras"]["seconds_before_accident"]  # bumper gap at that frame
+        assert c["extras"]["reflection_physics"]["required_decel_mps2"] <= 6.0
+        assert 20.0 ** 2 / (2 * 6.0) < gap, "a STOP the brakes cannot deliver is no correction"
+        assert c["decision"] == "STOP" and c["extras"]["original_decision"] == "IDLE"
+        assert "In my way is a crashed car" in c["reasoning"] and "a crashed car" in c["description"]
+    assert [c["extras"]["seconds_before_accident"] for c in corrected] == [3.0, 2.0]
+    assert corrected[0]["extras"]["earliest_avoidable"]
+    # A free left lane is taken (the rule table's evade row) while the car is >= 1.5 s away.
+    ep = _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9, left_free=True)
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    assert [c["decision"] for c in rows[1:]] == ["LCL", "LCL"] and "Left lane: no vehicle within range" in rows[1]["reasoning"]
+
+
+def test_short_episode_says_so_and_unavoidable_accidents_are_not_corrected():
+    ep = _straight_episode(25.0, 40.0, 1.5, crash_at=40.0 - 4.9)  # 37 m of room at 25 m/s: nothing avoids it
+    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    prompt = rows[0]
+    assert len(rows) == 1 and len(prompt["queue"]) == 1 and not prompt["queue_complete"]
+    assert "only 1 of 10 frames" in prompt["queue_note"] and prompt["queue_note"] in prompt["messages"][1]["content"]
+    assert prompt["reference"].startswith("No queued decision could have avoided the accident")
+    # The queued frame carries D, R and S: the bank's D, the executed IDLE and a reasoning (never empty).
+    q = prompt["queue"][0]
+    assert q["description"] and q["reasoning"] and q["decision"] == "IDLE"

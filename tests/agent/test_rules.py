@@ -1,0 +1,179 @@
+import random
+import re
+
+import pytest
+
+from workbench.agent.facts import facts_from_frame
+from workbench.agent.facts_text import describe_facts
+from workbench.agent.rules import RULE_IDS, TABLE, decide, decide_frame
+from workbench.agent.teachers import AnalyticTeacher, TeachRequest
+from workbench.agent.vocabulary import ACTION_WORDS, TRAFFIC_RULES
+from workbench.logs.schema import META_ACTIONS, Box3D, Ego, Frame, Object
+
+
+def car(tid, x, y=0.0, vx=0.0, vy=0.0, lane=None, attrs=(), cat="car"):
+    return Object(tid, cat, Box3D((x, y, 0.75), (5.0, 2.0, 1.5)), velocity=(vx, vy), attributes=list(attrs),
+                  lane_relation=lane)
+
+
+def frame(v, objects=(), limit=25.0, command="LANE_FOLLOW", left=None, right=None):
+    ex = {"speed_limit_mps": limit} if limit is not None else {}
+    if left is not None or right is not None:
+        ex["adjacent_lanes"] = {k: b for k, b in (("left", left), ("right", right)) if b is not None}
+    return Frame("e", 0, 0, ego=Ego(speed=v, velocity=(v, 0.0)), command=command, objects=list(objects), extras=ex)
+
+
+RED = Object("tl", "traffic_light", Box3D((20.0, 4.0, 5.0), (0.5, 0.5, 1.0)), attributes=["traffic_light.red"])
+FAR_RED = Object("tl", "traffic_light", Box3D((55.0, 4.0, 5.0), (0.5, 0.5, 1.0)), attributes=["traffic_light.red"])
+SIGN = Object("s", "stop_sign", Box3D((15.0, 3.0, 1.0), (0.5, 0.5, 2.0)))
+FAR_SIGN = Object("s", "stop_sign", Box3D((55.0, 3.0, 1.0), (0.5, 0.5, 2.0)))
+CRASHED = car("c", 50.0, lane="ego_lane", attrs=["vehicle.crashed"])
+SLOW = car("s", 40.0, vx=12.0, lane="ego_lane")
+
+# One scene per rule (ego speed m/s, objects, limit, command, left / right lane existence).
+SCENES = {
+    "red_light_stop": frame(10.0, [RED]),  # 10² / 2(15.6 - 2) = 3.7 m/s² >= 2
+    "red_light_approach": frame(10.0, [FAR_RED]),
+    "stop_sign_stop": frame(8.0, [SIGN]),
+    "stop_sign_approach": frame(8.0, [FAR_SIGN]),
+    "evade_left": frame(25.0, [CRASHED], left=True),
+    "evade_right": frame(25.0, [CRASHED], left=False, right=True),
+    "obstacle_stop": frame(25.0, [CRASHED], left=False, right=False),  # needs 25² / 2(43 - 2) = 7.6 m/s²
+    "obstacle_approach": frame(10.0, [car("c", 50.0, lane="ego_lane", attrs=["vehicle.stopped"])]),
+    "yield_stop": frame(8.0, [car("x", 14.0, y=6.0, vy=-4.3, lane="crossing")], limit=10.0),
+    "yield": frame(8.0, [car("x", 30.0, y=14.0, vy=-3.7, lane="crossing")], limit=10.0),
+    "route_left": frame(20.0, [], command="CHANGE_LANE_LEFT", left=True),
+    "route_right": frame(20.0, [], command="CHANGE_LANE_RIGHT", right=True),
+    "overtake_left": frame(22.0, [SLOW], left=True),
+    "overtake_right": frame(22.0, [SLOW], left=False, right=True),
+    "headway": frame(22.0, [SLOW], left=False, right=False),
+    "over_limit": frame(28.0, []),
+    "keep_right": frame(25.0, [car("r", 80.0, y=-3.5, vx=20.0, lane="right_lane")], right=True),  # 3.0 s ahead
+    "route_wait": frame(20.0, [car("b", 0.0, y=3.5, vx=20.0, lane="left_lane")], command="CHANGE_LANE_LEFT"),
+    "below_limit": frame(20.0, []),
+    "keep": frame(25.0, []),
+}
+
+
+@pytest.mark.parametrize("rule_id", RULE_IDS)
+def test_every_rule_fires_on_its_scene(rule_id):
+    d = decide_frame(SCENES[rule_id])
+    assert d.rule_id == rule_id
+    assert d.action == next(r.action for r in TABLE if r.rule_id == rule_id)
+    assert d.reasoning.endswith(f"Therefore I should {ACTION_WORDS[d.action]} ({d.action}).")
+    assert f"Rule: {TRAFFIC_RULES[d.traffic_rule]}" in d.reasoning
+
+
+def test_every_action_is_reachable():
+    assert {decide_frame(f).action for f in SCENES.values()} == set(META_ACTIONS)
+
+
+def _numbers(text):
+    for r in TRAFFIC_RULES.values():
+        text = text.replace(r, "")
+    return set(re.findall(r"\d+(?:\.\d+)?", text))
+
+
+@pytest.mark.parametrize("rule_id", RULE_IDS)
+def test_reasoning_cites_only_numbers_the_description_states(rule_id):
+    facts = facts_from_frame(SCENES[rule_id])
+    d = decide(facts)
+    for seed in range(3):
+        desc = describe_facts(facts, random.Random(seed))
+        assert _numbers(d.reasoning) <= _numbers(desc), (rule_id, d.reasoning, desc)
+
+
+def test_stop_is_physical():
+    # A crashed car 150 m ahead is beyond range; 54 m ahead at 25 m/s (needs 25² / 2(54 - 2) = 6.0 m/s²) the ego
+    # must stop now; at 10 m/s the car 45 m ahead needs 1.2 m/s²: slow down (DC), a STOP later.
+    assert decide_frame(frame(22.0, [car("c", 150.0, lane="ego_lane", attrs=["vehicle.crashed"])],
+                              left=False, right=False)).action == "AC"
+    assert decide_frame(frame(25.0, [car("c", 59.0, lane="ego_lane", attrs=["vehicle.crashed"])],
+                              left=False, right=False)).action == "STOP"
+    assert decide_frame(frame(10.0, [CRASHED], left=False, right=False)).action == "DC"
+    # Standing behind it: hold when close, and a free lane takes the ego around it.
+    close = [car("c", 12.0, lane="ego_lane", attrs=["vehicle.crashed"])]
+    assert decide_frame(frame(0.0, close, left=False, right=False)).rule_id == "obstacle_stop"
+    assert decide_frame(frame(0.0, close, left=True)).rule_id == "evade_left"
+    # Too close to swerve (25 m at 25 m/s = 1.0 s < 1.5 s): stop even though the left lane is free.
+    near = [car("c", 30.0, lane="ego_lane", attrs=["vehicle.crashed"])]
+    assert decide_frame(frame(25.0, near, left=True)).rule_id == "obstacle_stop"
+
+
+def test_overtake_needs_a_better_lane():
+    # The left lane holds an equally slow car just ahead of the lead's position: no gain, keep the gap.
+    blocked = [SLOW, car("l", 42.0, y=3.5, vx=12.0, lane="left_lane")]
+    assert decide_frame(frame(22.0, blocked, left=True, right=False)).rule_id == "headway"
+    # Pulling away fast lead at a short gap is no reason to brake.
+    assert decide_frame(frame(20.0, [car("a", 30.0, vx=24.0, lane="ego_lane")], limit=22.0)).action == "IDLE"
+
+
+def test_analytic_teacher_decides_with_the_table():
+    f = SCENES["overtake_left"]
+    facts = facts_from_frame(f)
+    req = TeachRequest(id="r", description=describe_facts(facts, random.Random(0)), ego_text="", facts=facts)
+    res = AnalyticTeacher().teach([req])[0]
+    d = decide(facts)
+    assert (res.decision, res.reasoning, res.rule, res.rule_id) == (d.action, d.reasoning, d.traffic_rule, d.rule_id)
+    # Without facts, the request's own objects / speed / limit are used.
+    req = TeachRequest(id="r", description="", ego_text="", objects=list(f.objects), speed_mps=22.0,
+                       command="LANE_FOLLOW", speed_limit_mps=25.0)
+    assert AnalyticTeacher().teach([req])[0].rule_id == "headway"  # no lane is known to exist
+
+
+def test_keep_right_only_into_a_lane_that_is_no_worse():
+    # The car ahead in the right lane is 1.4 s away and slower than the lead: staying is right (no re-overtake).
+    near_slow = car("r", 40.0, y=-3.5, vx=15.0, lane="right_lane")
+    lead = car("l", 60.0, vx=25.0, lane="ego_lane")
+    assert decide_frame(frame(25.0, [near_slow, lead], right=True)).action != "LCR"
+    # As fast as the lead and 2 s or more away: return right.
+    same = car("r", 57.0, y=-3.5, vx=25.0, lane="right_lane")
+    d = decide_frame(frame(25.0, [same, lead], right=True))
+    assert (d.action, d.rule_id) == ("LCR", "keep_right")
+    # No right lane, or a route lane change asked for: no keep-right.
+    assert decide_frame(frame(25.0, [], right=False)).rule_id == "keep"
+    assert decide_frame(frame(25.0, [], right=True, command="CHANGE_LANE_LEFT")).rule_id != "keep_right"
+
+
+def test_yielding_at_a_standstill_holds_it():
+    # Standing with crossing traffic passing close within 5 s: STOP (hold), never DC at 0 m/s.
+    crossing = car("x", 8.0, y=12.0, vx=-2.0, vy=-3.0, lane="crossing")  # heads at ego: close in 4 s
+    d = decide_frame(frame(0.0, [crossing], limit=10.0))
+    assert (d.action, d.rule_id) == ("STOP", "yield_stop")
+    assert decide_frame(frame(8.0, [car("x", 30.0, y=14.0, vy=-3.7, lane="crossing")], limit=10.0)).action == "DC"
+
+
+def test_lane_existence_from_the_lane_index():
+    # The simulator logs the ego's lane id (0 = leftmost) among lane_count lanes of its road.
+    def lanes(lane_id, count):
+        f = facts_from_frame(Frame("e", 0, 0, ego=Ego(speed=20.0, velocity=(20.0, 0.0)), command="LANE_FOLLOW",
+                                   extras={"lane_id": lane_id, "lane_count": count, "speed_limit_mps": 25.0}))
+        return f.left.exists, f.right.exists, f.left.free, f.right.free
+
+    assert lanes(0, 3) == (False, True, False, True)
+    assert lanes(1, 3) == (True, True, True, True)
+    assert lanes(2, 3) == (True, False, True, False)
+    assert lanes(0, 1) == (False, False, False, False)
+    # From the leftmost of two free lanes on a clear road the teacher keeps right.
+    ex = {"lane_id": 0, "lane_count": 2, "speed_limit_mps": 25.0}
+    assert decide_frame(Frame("e", 0, 0, ego=Ego(speed=25.0, velocity=(25.0, 0.0)), extras=ex)).action == "LCR"
+
+
+@pytest.mark.parametrize("reasoning", ["cited", "checklist"])
+def test_yield_stops_only_when_the_ego_can_stop_before_the_conflict(reasoning):
+    # The same crossing car passes close within 2 s; slow enough to stop first: STOP, too fast: DC. R and D state
+    # the stopping time the choice rests on, so the two decisions never read alike.
+    seen = set()
+    for v in (6.0, 8.0, 10.0, 12.0):
+        f = facts_from_frame(frame(v, [car("x", 14.0, y=6.0, vy=-4.3, lane="crossing")], limit=15.0))
+        t = f.crossing[0].conflict_ttc_s
+        assert t <= 2.0
+        d = decide(f, reasoning=reasoning)
+        assert d.action == ("STOP" if f.stop_time_s <= t else "DC"), (v, f.stop_time_s, t)
+        assert f"stopping takes me {f.stop_time_s:.1f} s" in d.reasoning
+        assert f"in {f.stop_time_s:.1f} s." in describe_facts(f, random.Random(0))
+        seen.add(d.action)
+    assert seen == {"STOP", "DC"}
+    standing = decide(facts_from_frame(frame(0.3, [car("x", 8.0, y=12.0, vx=-2.0, vy=-3.0, lane="crossing")])),
+                      reasoning=reasoning)
+    assert standing.action == "STOP" and "I am standing" in standing.reasoning

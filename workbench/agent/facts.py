@@ -1,0 +1,388 @@
+"""Scene facts: the typed, rounded facts of one frame that the slow system's rule table decides from, and the
+scene description D that states every one of them.
+
+``facts_from_frame(frame) -> SceneFacts`` reads a schema ``Frame`` (ego frame: x forward, y left, metres,
+m/s). ``describe_facts(facts, rng) -> str`` (:mod:`workbench.agent.facts_text`) renders D. The rule table (:mod:`workbench.agent.rules`) and
+its reasoning R use only these facts and the *same* formatters (:func:`fmt_m`, :func:`fmt_mps`, ...), so
+every number R cites appears verbatim in D. D states the navigation instruction (the route command) but
+never the manoeuvre the ego is about to make.
+
+Definitions
+-----------
+* **gap** (m): bumper to bumper along the ego's x axis, ego length 4.8 m (``EGO_HALF_LENGTH_M``); an object
+  whose box overlaps the ego's length is *beside* (gap 0).
+* **closing** (m/s): the rate the gap shrinks (ahead: ego vx - object vx; behind: object vx - ego vx).
+* **time gap** (s): lead gap / ego speed. **TTC** (s): gap / closing, only while closing (> 0.1 m/s).
+* **lead**: the nearest object ahead in the ego lane within ``range_ahead_m`` (any category but traffic
+  elements). **obstacle**: the nearest *stationary* one there: a vehicle marked ``vehicle.stopped`` /
+  ``vehicle.crashed`` or slower than ``stopped_speed_mps``, a static obstacle (cone, barrier, debris), or a
+  pedestrian / cyclist / animal in the lane. ``stop_need_mps2`` = v² / (2 (gap - ``stop_margin_m``)), the
+  constant deceleration that stops the ego ``stop_margin_m`` short of it (inf when already that close).
+* **adjacent lane** (left / right): ``exists`` (:func:`lane_exists`) from ``frame.extras["adjacent_lanes"]``
+  (``{"left": bool, "right": bool}``, when the source gives it: the simulator logs it, leaving out the merge's
+  ending acceleration lane), else from the ego's lane index ``extras["lane_id"]`` among ``extras["lane_count"]``
+  lanes of its road (0 = leftmost, as highway-env counts), else True when an object is seen in that lane or, for
+  the left lane, when ``lane_id > 0``, else unknown (None).
+  It is **free** for a lane change when it exists, nothing is beside the ego there, the gap to the vehicle
+  ahead in it is >= max(``lc_min_gap_m``, ``lc_front_time_gap_s`` x ego speed) and it is not reached within
+  ``lc_ttc_s``, and the gap to the vehicle behind is >= ``lc_min_gap_m`` and the follower does not reach the
+  ego within ``lc_ttc_s``.
+* **crossing / oncoming**: vehicles and road users ahead whose lane relation is crossing / oncoming, within
+  ``range_ahead_m``; ``conflict_ttc_s`` is the constant-velocity time of closest approach when they pass
+  within 2.5 m of the ego (``scene.time_to_collision``), else None.
+* **light**: the nearest traffic control ahead: a traffic light with a known state (``red`` / ``yellow`` /
+  ``green``), else a stop sign (state ``stop``, obeyed like a red light).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+from workbench.agent.scene import CriticalObjectPolicy, light_state, motion_of, time_to_collision
+from workbench.agent.scene import lane_of as _lane_of
+from workbench.agent.vocabulary import CONTROLS, OBSTACLES, VRUS, category_noun
+from workbench.logs.schema import NAV_COMMANDS, Frame
+
+EGO_HALF_LENGTH_M = 2.4
+MAX_BRAKE_MPS2 = 6.0  # the simulator's (and a car's) emergency deceleration bound
+NAV_TEXT = {"LEFT": "turn left at the next intersection", "RIGHT": "turn right at the next intersection",
+            "STRAIGHT": "go straight at the next intersection", "LANE_FOLLOW": "follow the lane",
+            "CHANGE_LANE_LEFT": "change to the left lane", "CHANGE_LANE_RIGHT": "change to the right lane"}
+
+
+@dataclass
+class FactsConfig:
+    """Ranges and gap-acceptance thresholds of the facts (metres, seconds, m/s)."""
+
+    lane_half_width_m: float = 1.75
+    adjacent_lane_m: float = 5.25
+    range_ahead_m: float = 60.0
+    range_behind_m: float = 30.0
+    stopped_speed_mps: float = 0.5
+    max_brake_mps2: float = MAX_BRAKE_MPS2
+    stop_margin_m: float = 2.0
+    lc_min_gap_m: float = 8.0
+    lc_front_time_gap_s: float = 1.0
+    lc_ttc_s: float = 4.0
+
+
+# -------------------------------------------------------------------------------------------- formatting
+# The one place numbers are rounded: D and R both call these, so R's numbers are D's numbers.
+
+def fmt_m(x: float) -> str:
+    return f"{x:.0f} m"
+
+
+def fmt_mps(x: float) -> str:
+    return f"{x:.1f} m/s"
+
+
+def fmt_s(x: float) -> str:
+    return f"{x:.1f} s"
+
+
+def fmt_mps2(x: float) -> str:
+    return f"{x:.1f} m/s²" if math.isfinite(x) else "more than any car can brake"
+
+
+@dataclass
+class ObjectFact:
+    """One object as the rules see it."""
+
+    track_id: str
+    category: str
+    noun: str  # "car", "traffic cone", "cyclist"
+    lane: str  # ego_lane | left_lane | right_lane | crossing | oncoming | other
+    x_m: float
+    y_m: float
+    distance_m: float
+    gap_m: float  # bumper-to-bumper along x, 0 when beside
+    position: str  # ahead | behind | beside
+    speed_mps: float  # own speed
+    closing_mps: float  # rate the gap shrinks (> 0: closing)
+    stopped: bool
+    crashed: bool
+    conflict_ttc_s: float | None = None  # crossing / oncoming: time of a close approach
+
+    @property
+    def ttc_s(self) -> float | None:
+        ok = self.closing_mps > 0.1 and self.position != "beside"
+        return round(self.gap_m / self.closing_mps, 1) if ok else None
+
+    def phrase(self) -> str:
+        """``a crashed car 40 m ahead in the ego lane``: the object as D and R name it."""
+        qual = "crashed " if self.crashed else ("stopped " if self.stopped and self.category not in OBSTACLES else "")
+        noun = qual + self.noun
+        art = "an" if noun[0] in "aeiou" else "a"
+        where = "beside ego" if self.position == "beside" else f"{fmt_m(self.gap_m)} {self.position}"
+        lane = {"ego_lane": " in the ego lane", "left_lane": " in the left lane", "right_lane": " in the right lane",
+                "crossing": " crossing ego's path", "oncoming": " oncoming"}.get(self.lane, "")
+        side = "" if self.lane != "crossing" or self.position != "ahead" else (" from the left" if self.y_m > 0
+                                                                               else " from the right")
+        return f"{art} {noun} {where}{lane}{side}"
+
+
+@dataclass
+class LaneFacts:
+    side: str  # left | right
+    exists: bool | None  # None: unknown
+    ahead: ObjectFact | None = None
+    behind: ObjectFact | None = None
+    beside: ObjectFact | None = None
+    free: bool = False
+    blocked_by: str = ""  # why it is not free (text stated in D)
+    ahead_time_gap_s: float | None = None  # gap to ``ahead`` / ego speed (None when the ego nearly stands)
+
+
+@dataclass
+class LightFact:
+    state: str  # red | yellow | green | stop (a stop sign)
+    distance_m: float
+    stop_need_mps2: float
+
+
+STANDSTILL_MPS = 0.5  # at or below it the ego stands: no time gap is defined, yielding holds the standstill
+
+
+@dataclass
+class SceneFacts:
+    ego_speed_mps: float
+    speed_limit_mps: float | None
+    command: str | None
+    stopping_distance_m: float  # at the max_brake_mps2 bound
+    max_brake_mps2: float
+    stop_margin_m: float
+    lead: ObjectFact | None
+    obstacle: ObjectFact | None
+    stop_need_mps2: float | None  # to stop short of ``obstacle``
+    left: LaneFacts
+    right: LaneFacts
+    crossing: list[ObjectFact] = field(default_factory=list)
+    oncoming: list[ObjectFact] = field(default_factory=list)
+    stationary: list[ObjectFact] = field(default_factory=list)  # stopped / crashed vehicles in range, any lane
+    light: LightFact | None = None
+
+    def lane(self, side: str) -> LaneFacts:
+        return self.left if side == "left" else self.right
+
+    def nearest_conflict(self) -> ObjectFact | None:
+        """The crossing / oncoming vehicle that passes close to the ego soonest (None: none does)."""
+        close = [o for o in self.crossing + self.oncoming if o.conflict_ttc_s is not None]
+        return min(close, key=lambda o: o.conflict_ttc_s) if close else None
+
+    @property
+    def ego_standing(self) -> bool:
+        """The ego stands (at most ``STANDSTILL_MPS``): rules hold a standstill instead of slowing down."""
+        return self.ego_speed_mps <= STANDSTILL_MPS
+
+    @property
+    def stop_time_s(self) -> float:
+        """Seconds to a standstill at the ``max_brake_mps2`` bound (rounded as D states it)."""
+        return round(self.ego_speed_mps / self.max_brake_mps2, 1)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def stop_need(speed_mps: float, gap_m: float, margin_m: float) -> float:
+    """Constant deceleration (m/s², rounded as D states it) that stops from ``speed_mps`` ``margin_m`` short of
+    a gap of ``gap_m``."""
+    room = gap_m - margin_m
+    if speed_mps <= 0.05:
+        return 0.0
+    return round(speed_mps * speed_mps / (2 * room), 1) if room > 0 else math.inf
+
+
+def time_gap_s(o: ObjectFact, speed_mps: float) -> float | None:
+    """Gap / ego speed (s, rounded as D states it); None when the ego (nearly) stands."""
+    return round(o.gap_m / speed_mps, 1) if speed_mps > STANDSTILL_MPS else None
+
+
+def _object_fact(o, frame: Frame, cfg: FactsConfig, policy: CriticalObjectPolicy) -> ObjectFact | None:
+    if o.box is None:
+        return None
+    x, y = float(o.box.center[0]), float(o.box.center[1])
+    motion, speed = motion_of(o, policy)
+    lane = _lane_of(o, motion, policy)
+    half = o.box.size[0] / 2
+    if x - half > EGO_HALF_LENGTH_M:
+        position, gap, closing = "ahead", x - half - EGO_HALF_LENGTH_M, frame.ego.velocity[0] - o.velocity[0]
+    elif x + half < -EGO_HALF_LENGTH_M:
+        position, gap, closing = "behind", -x - half - EGO_HALF_LENGTH_M, o.velocity[0] - frame.ego.velocity[0]
+    else:
+        position, gap, closing = "beside", 0.0, 0.0
+    attrs = set(o.attributes)
+    crashed = "vehicle.crashed" in attrs
+    stopped = crashed or "vehicle.stopped" in attrs or speed < cfg.stopped_speed_mps or o.category in OBSTACLES
+    conflict = None
+    if lane in ("crossing", "oncoming"):
+        conflict = time_to_collision(o, frame, policy)
+    # Stored as D states them (gaps in whole metres, speeds and times to 0.1), so the rules decide on D's numbers.
+    return ObjectFact(o.track_id, o.category, category_noun(o.category), lane, round(x, 1), round(y, 1),
+                      round(math.hypot(x, y), 1), float(round(max(gap, 0.0))), position, round(speed, 1),
+                      round(closing, 1), stopped, crashed, None if conflict is None else round(conflict, 1))
+
+
+def object_fact(o, frame: Frame, cfg: FactsConfig | None = None) -> ObjectFact | None:
+    """The :class:`ObjectFact` of one object of ``frame`` (None without a 3-D box)."""
+    cfg = cfg or FactsConfig()
+    return _object_fact(o, frame, cfg, _policy(cfg))
+
+
+def _policy(cfg: FactsConfig) -> CriticalObjectPolicy:
+    return CriticalObjectPolicy(require_box_2d=False, lane_half_width_m=cfg.lane_half_width_m,
+                                adjacent_lane_m=cfg.adjacent_lane_m, stationary_speed_mps=cfg.stopped_speed_mps)
+
+
+def lane_exists(side: str, extras: dict, seen: bool = False) -> bool | None:
+    """Whether the ``side`` (left | right) lane exists for a lane change (module docstring): the source's
+    ``adjacent_lanes``, else its lane index among ``lane_count`` lanes (0 = leftmost), else True when an object
+    was ``seen`` in it, else unknown (None)."""
+    given = extras.get("adjacent_lanes")
+    if isinstance(given, dict) and isinstance(given.get(side), bool):
+        return given[side]
+    lane_id, count = extras.get("lane_id"), extras.get("lane_count")
+    if isinstance(lane_id, int) and isinstance(count, int) and 0 <= lane_id < count:
+        return lane_id > 0 if side == "left" else lane_id < count - 1
+    if seen:
+        return True
+    if side == "left" and isinstance(lane_id, int) and lane_id > 0:
+        return True  # highway-env counts lanes from the left
+    return None
+
+
+def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfig) -> LaneFacts:
+    mine = [o for o in objs if o.lane == f"{side}_lane"]
+    exists = lane_exists(side, frame.extras, bool(mine))
+    lf = LaneFacts(side, exists)
+    ahead = [o for o in mine if o.position == "ahead" and o.gap_m <= cfg.range_ahead_m]
+    behind = [o for o in mine if o.position == "behind" and o.gap_m <= cfg.range_behind_m]
+    beside = [o for o in mine if o.position == "beside"]
+    lf.ahead = min(ahead, key=lambda o: o.gap_m) if ahead else None
+    lf.behind = min(behind, key=lambda o: o.gap_m) if behind else None
+    lf.beside = beside[0] if beside else None
+    v = round(max(frame.ego.speed, 0.0), 1)
+    lf.ahead_time_gap_s = time_gap_s(lf.ahead, v) if lf.ahead is not None else None
+    need_front = float(round(max(cfg.lc_min_gap_m, cfg.lc_front_time_gap_s * v)))
+    if exists is not True:
+        lf.blocked_by = "it is not known to exist" if exists is None else "there is no such lane"
+    elif lf.beside is not None:
+        lf.blocked_by = f"{lf.beside.phrase()}"
+    elif lf.ahead is not None and (lf.ahead.gap_m < need_front or (lf.ahead.ttc_s or math.inf) < cfg.lc_ttc_s):
+        lf.blocked_by = f"the gap ahead is under {fmt_m(need_front)} or closes within {fmt_s(cfg.lc_ttc_s)}"
+    elif lf.behind is not None and (lf.behind.gap_m < cfg.lc_min_gap_m or (lf.behind.ttc_s or math.inf) < cfg.lc_ttc_s):
+        lf.blocked_by = f"the gap behind is under {fmt_m(cfg.lc_min_gap_m)} or closes within {fmt_s(cfg.lc_ttc_s)}"
+    lf.free = exists is True and not lf.blocked_by
+    return lf
+
+
+def facts_from_frame(frame: Frame, cfg: FactsConfig | None = None) -> SceneFacts:
+    """The :class:`SceneFacts` of one frame (see the module docstring for every definition)."""
+    cfg = cfg or FactsConfig()
+    policy = _policy(cfg)
+    v = round(max(float(frame.ego.speed), 0.0), 1)
+    objs = [f for f in (_object_fact(o, frame, cfg, policy) for o in frame.objects
+                        if o.category not in CONTROLS and o.category != "traffic_sign") if f is not None]
+    in_lane = sorted((o for o in objs if o.lane == "ego_lane" and o.position == "ahead" and o.gap_m <= cfg.range_ahead_m),
+                     key=lambda o: o.gap_m)
+    lead = in_lane[0] if in_lane else None
+    obstacle = next((o for o in in_lane if o.stopped or o.category in VRUS), None)
+    limit = frame.extras.get("speed_limit_mps")
+    light = None
+    controls = [o for o in frame.objects if o.box is not None and 0 < o.box.center[0] <= cfg.range_ahead_m]
+    lights = sorted((o for o in controls if o.category == "traffic_light" and light_state(o)), key=lambda o: o.box.center[0])
+    signs = sorted((o for o in controls if o.category == "stop_sign"), key=lambda o: o.box.center[0])
+    if lights or signs:
+        o = (lights or signs)[0]
+        d = float(round(max(float(o.box.center[0]) - EGO_HALF_LENGTH_M, 0.0)))
+        light = LightFact(light_state(o) if lights else "stop", max(d, 0.0), stop_need(v, d, cfg.stop_margin_m))
+    ahead_in_range = [o for o in objs if o.position == "ahead" and o.distance_m <= cfg.range_ahead_m]
+    stationary = sorted((o for o in objs if o.stopped and o.category not in OBSTACLES and o.category not in VRUS
+                         and (o.gap_m <= (cfg.range_ahead_m if o.position != "behind" else cfg.range_behind_m))),
+                        key=lambda o: (o.position == "behind", o.gap_m))[:3]
+    return SceneFacts(
+        ego_speed_mps=v, speed_limit_mps=round(float(limit), 1) if isinstance(limit, (int, float)) else None,
+        command=frame.command if frame.command in NAV_COMMANDS else None,
+        stopping_distance_m=float(round(v * v / (2 * cfg.max_brake_mps2))), max_brake_mps2=cfg.max_brake_mps2,
+        stop_margin_m=cfg.stop_margin_m, lead=lead, obstacle=obstacle,
+        stop_need_mps2=None if obstacle is None else stop_need(v, obstacle.gap_m, cfg.stop_margin_m),
+        left=_lane_facts("left", objs, frame, cfg), right=_lane_facts("right", objs, frame, cfg),
+        crossing=sorted((o for o in ahead_in_range if o.lane == "crossing"), key=lambda o: o.distance_m)[:3],
+        oncoming=sorted((o for o in ahead_in_range if o.lane == "oncoming"), key=lambda o: o.distance_m)[:2],
+        stationary=stationary, light=light)
+
+
+# ------------------------------------------------------------------------------------------ feature vector
+
+FACT_FEATURES: tuple[str, ...] = (
+    "speed_mps", "limit_known", "over_limit_mps", "lead", "lead_gap_m", "lead_closing_mps", "lead_time_gap_s",
+    "lead_ttc_s", "lead_stopped", "lead_speed_mps", "lead_below_target_mps", "obstacle", "obstacle_gap_m",
+    "obstacle_time_gap_s", "stop_need_mps2", "left_exists", "left_free",
+    "right_exists", "right_free", "left_ahead_gap_m", "left_ahead_speed_mps", "right_ahead_gap_m",
+    "right_ahead_speed_mps", "left_gain_mps", "left_gain_m", "right_gain_mps", "right_gain_m", "crossing_conflict_s",
+    "oncoming_conflict_s", "light_red", "light_need_mps2",
+    *(f"cmd_{c}" for c in NAV_COMMANDS),
+    # Derived quantities the rule table thresholds on (so a classifier's splits can mirror its predicates).
+    "time_to_stop_s", "conflict_s", "conflict_minus_stop_s", "obstacle_vru", "obstacle_blocking",
+    "left_better", "right_better", "right_ahead_time_gap_s", "right_ahead_below_target_mps", "light_yellow",
+    "light_stop_sign", "lead_pulling_away")
+_BIG = 999.0
+
+
+def facts_vector(d: dict) -> list[float]:
+    """A fixed-length numeric vector (``FACT_FEATURES``) of a ``SceneFacts.to_dict()`` (for classifiers)."""
+    def fin(x):
+        return _BIG if x is None or not math.isfinite(x) else float(min(x, _BIG))
+
+    v = d["ego_speed_mps"]
+    lim = d["speed_limit_mps"]
+    lead, obs = d["lead"], d["obstacle"]
+
+    def ttc(o):
+        ok = o and o["closing_mps"] > 0.1 and o["position"] != "beside"
+        return round(o["gap_m"] / o["closing_mps"], 1) if ok else None
+
+    def gap_s(o):  # time_gap_s on an object's dict
+        return round(o["gap_m"] / v, 1) if o and v > STANDSTILL_MPS else None
+
+    def lane(side):
+        lf = d[side]
+        a = lf["ahead"]
+        return [float(lf["exists"] is True), float(lf["free"]), fin(a["gap_m"] if a else None),
+                fin(a["speed_mps"] if a else None)]
+    left, right = lane("left"), lane("right")
+
+    def gain(side):  # how much faster / farther the target lane's vehicle ahead is than the lead (overtaking)
+        a = d[side]["ahead"]
+        if lead is None:
+            return [0.0, 0.0]
+        return [_BIG if a is None else a["speed_mps"] - lead["speed_mps"], _BIG if a is None else a["gap_m"] - lead["gap_m"]]
+    conflicts = [o["conflict_ttc_s"] for o in d["crossing"] if o["conflict_ttc_s"] is not None]
+    onc = [o["conflict_ttc_s"] for o in d["oncoming"] if o["conflict_ttc_s"] is not None]
+    light = d["light"]
+    target = lim if lim is not None else v
+    conflict = min(conflicts + onc) if conflicts or onc else None
+    stop_s = v / d["max_brake_mps2"]
+
+    def better(side):  # rule_predicates._better: the target lane's vehicle ahead is faster or farther than the lead
+        a = d[side]["ahead"]
+        return float(lead is not None and (a is None or a["speed_mps"] >= lead["speed_mps"] + 1.0
+                                           or a["gap_m"] >= lead["gap_m"] + 10.0))
+    ra = d["right"]["ahead"]
+    state = light["state"] if light else None
+    derived = [stop_s, fin(conflict), fin(conflict - stop_s if conflict is not None else None),
+               float(bool(obs and obs["category"] in VRUS)), float(bool(obs and obs["category"] not in VRUS)),
+               better("left"), better("right"), fin(gap_s(ra)),
+               (target - ra["speed_mps"]) if ra else -_BIG, float(state == "yellow"), float(state == "stop"),
+               float(bool(lead and lead["closing_mps"] <= -1.0))]
+    return [v, float(lim is not None), (v - lim) if lim is not None else 0.0, float(lead is not None),
+            fin(lead["gap_m"] if lead else None), lead["closing_mps"] if lead else 0.0,
+            fin(gap_s(lead)), fin(ttc(lead)), float(bool(lead and lead["stopped"])),
+            fin(lead["speed_mps"] if lead else None), ((lim if lim is not None else v) - lead["speed_mps"]) if lead else -_BIG,
+            float(obs is not None), fin(obs["gap_m"] if obs else None),
+            fin(gap_s(obs)), fin(d["stop_need_mps2"]),
+            left[0], left[1], right[0], right[1], left[2], left[3], right[2], right[3], *gain("left"), *gain("right"),
+            fin(min(conflicts) if conflicts else None), fin(min(onc) if onc else None),
+            float(bool(light and light["state"] in ("red", "yellow", "stop"))), fin(light["stop_need_mps2"] if light else None),
+            *(float(d["command"] == c) for c in NAV_COMMANDS), *derived]

@@ -1,0 +1,168 @@
+"""The rule table's thresholds and predicates: does a row's condition hold on the scene facts?
+
+:mod:`workbench.agent.rules` orders them into the table (its docstring lists every row with its condition) and
+writes the reasoning; the checklist styles (:mod:`workbench.agent.checklist`) receive their verdicts. v = ego
+speed (m/s); thresholds are :class:`RuleConfig` fields.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from workbench.agent.facts import LaneFacts, ObjectFact, SceneFacts, time_gap_s
+from workbench.agent.vocabulary import VRUS
+
+
+@dataclass
+class RuleConfig:
+    """Thresholds of the rule table (m/s², s, m, m/s)."""
+
+    stop_brake_mps2: float = 2.0  # an obstacle that needs this much to stop short of it: brake to a stop now
+    hold_gap_m: float = 10.0  # this close behind an obstacle the ego stops (or holds)
+    evade_min_time_s: float = 1.5  # a lane change around an obstacle needs it at least this far in time
+    yield_stop_ttc_s: float = 2.0
+    yield_ttc_s: float = 5.0
+    overtake_gain_mps: float = 1.0  # 1 m/s and 4 s: teacher-driven highway episodes overtake (and return right)
+    overtake_time_gap_s: float = 4.0
+    min_time_gap_s: float = 2.0
+    ttc_dc_s: float = 6.0
+    limit_tolerance_mps: float = 1.0
+    clear_time_gap_s: float = 3.0
+    clear_ttc_s: float = 10.0
+
+def _light_need(f: SceneFacts) -> float:
+    return f.light.stop_need_mps2 if f.light is not None else 0.0
+
+
+def red_stop(f: SceneFacts, c: RuleConfig) -> bool:
+    if f.light is None or f.light.state in ("green", "stop"):
+        return False
+    need = _light_need(f)
+    if f.light.state == "yellow":
+        return c.stop_brake_mps2 <= need <= f.max_brake_mps2
+    return need >= c.stop_brake_mps2 or f.ego_standing
+
+
+def sign_stop(f: SceneFacts, c: RuleConfig) -> bool:
+    # Standing at the sign the ego has stopped: it goes on when no other rule holds it (yield, obstacle).
+    return (f.light is not None and f.light.state == "stop" and not f.ego_standing
+            and _light_need(f) >= c.stop_brake_mps2)
+
+
+def blocking(f: SceneFacts) -> bool:
+    """A vehicle or static obstacle (not a road user) stands ahead in the ego lane."""
+    return f.obstacle is not None and f.obstacle.category not in VRUS
+
+
+def evade(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
+    def when(f: SceneFacts, c: RuleConfig) -> bool:
+        if not blocking(f) or not f.lane(side).free or (side == "right" and f.left.free):
+            return False
+        return f.ego_speed_mps < 1.0 or time_gap_s(f.obstacle, f.ego_speed_mps) >= c.evade_min_time_s
+    return when
+
+
+def obstacle_stop(f: SceneFacts, c: RuleConfig) -> bool:
+    if f.obstacle is None:
+        return False
+    return f.obstacle.gap_m <= c.hold_gap_m or (not f.ego_standing and (f.stop_need_mps2 or 0.0) >= c.stop_brake_mps2)
+
+
+def nearest_conflict_s(f: SceneFacts) -> float:
+    o = f.nearest_conflict()
+    return o.conflict_ttc_s if o is not None else math.inf
+
+
+def yield_stop(f: SceneFacts, c: RuleConfig) -> bool:
+    t = nearest_conflict_s(f)
+    if f.ego_standing:  # standing: yielding is holding the standstill (STOP), not slowing down
+        return t <= c.yield_ttc_s
+    return t <= c.yield_stop_ttc_s and f.stop_time_s <= t
+
+
+def route(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
+    return lambda f, c: f.command == f"CHANGE_LANE_{side.upper()}" and f.lane(side).free
+
+
+def target_speed_mps(f: SceneFacts) -> float:
+    return f.speed_limit_mps if f.speed_limit_mps is not None else f.ego_speed_mps
+
+
+def lead_slower(f: SceneFacts, c: RuleConfig) -> bool:
+    """The lead is at least ``overtake_gain_mps`` slower than ego's target (its speed only; ``slow_lead`` also
+    asks for the time gap)."""
+    return f.lead is not None and f.lead.speed_mps <= target_speed_mps(f) - c.overtake_gain_mps
+
+
+def slow_lead(f: SceneFacts, c: RuleConfig) -> bool:
+    o = f.lead
+    if o is None or o.stopped or f.ego_standing:
+        return False
+    return lead_slower(f, c) and time_gap_s(o, f.ego_speed_mps) <= c.overtake_time_gap_s
+
+
+def _better(lf: LaneFacts, f: SceneFacts) -> bool:
+    a = lf.ahead
+    return a is None or a.speed_mps >= f.lead.speed_mps + 1.0 or a.gap_m >= f.lead.gap_m + 10.0
+
+
+def no_better_lanes(f: SceneFacts) -> list[str]:
+    """The free lanes that are not better than the ego lane (no lead: none)."""
+    if f.lead is None:
+        return []
+    return [side for side in ("left", "right") if f.lane(side).free and not _better(f.lane(side), f)]
+
+
+def overtake(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
+    def when(f: SceneFacts, c: RuleConfig) -> bool:
+        if not slow_lead(f, c) or not f.lane(side).free or not _better(f.lane(side), f):
+            return False
+        return side == "left" or not (f.left.free and _better(f.left, f))
+    return when
+
+
+def keep_right(f: SceneFacts, c: RuleConfig) -> bool:
+    """The right lane is free and no worse: nothing ahead there within ``clear_time_gap_s``, or its vehicle ahead
+    is at least ``min_time_gap_s`` away and no slower than the lead (without a lead: than ego's target less
+    ``overtake_gain_mps``), so the ego would not have to overtake it again."""
+    if not f.right.free or f.ego_standing or f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT"):
+        return False
+    a, gap_s = f.right.ahead, f.right.ahead_time_gap_s  # D: "(2.5 s away)"
+    if a is None or gap_s >= c.clear_time_gap_s:
+        return True
+    ref = f.lead.speed_mps if f.lead is not None else target_speed_mps(f) - c.overtake_gain_mps
+    return a.speed_mps >= ref and gap_s >= c.min_time_gap_s
+
+
+def pulls_away(o: ObjectFact) -> bool:
+    """Pulling away at 1 m/s or more: a short time gap to such a lead does not call for slowing down."""
+    return o.closing_mps <= -1.0
+
+
+def headway(f: SceneFacts, c: RuleConfig) -> bool:
+    o = f.lead
+    if o is None or f.ego_standing:
+        return False
+    short = time_gap_s(o, f.ego_speed_mps) < c.min_time_gap_s and not pulls_away(o)
+    return short or (o.ttc_s is not None and o.ttc_s < c.ttc_dc_s)
+
+
+def over_limit(f: SceneFacts, c: RuleConfig) -> bool:
+    return f.speed_limit_mps is not None and f.ego_speed_mps > f.speed_limit_mps + c.limit_tolerance_mps
+
+
+def clear_ahead(f: SceneFacts, c: RuleConfig) -> bool:
+    o = f.lead
+    if o is None or f.ego_standing:
+        return True
+    return time_gap_s(o, f.ego_speed_mps) >= c.clear_time_gap_s and (o.ttc_s is None or o.ttc_s >= c.clear_ttc_s)
+
+
+def under_limit(f: SceneFacts, c: RuleConfig) -> bool:
+    return f.speed_limit_mps is not None and f.ego_speed_mps < f.speed_limit_mps - c.limit_tolerance_mps
+
+
+def below_limit(f: SceneFacts, c: RuleConfig) -> bool:
+    return under_limit(f, c) and clear_ahead(f, c)

@@ -1,0 +1,282 @@
+"""The slow system's rule table: a meta-action from the scene facts, with a reasoning that cites exactly them.
+
+``decide(facts) -> Decision(action, rule_id, reasoning, traffic_rule)``; ``decide_frame(frame)`` =
+``decide(facts_from_frame(frame))``. The reasoning names only facts that the description D
+(:func:`workbench.agent.facts_text.describe_facts`) states, in the same rounding, quotes the traffic rule
+(``vocabulary.TRAFFIC_RULES``, the sentences of the fast system's system prompt) and ends in
+``Therefore I should <word> (<ACTION>).`` (``ACTION_WORDS``). The answer format stays
+``## Reasoning\\n<R>\\n## Decision\\n<ACTION>``.
+
+The table (first match wins; v = ego speed, m/s; thresholds are :class:`RuleConfig` fields; a_stop = the
+deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2(gap - margin)):
+
+====  =====================  ======  ==========================================================================
+ #    rule_id                action  fires when
+====  =====================  ======  ==========================================================================
+ 1    red_light_stop         STOP    red light ahead with a_stop >= ``stop_brake_mps2`` (brake to a standstill
+                                     now; at v = 0 the ego holds), or a yellow one that can still be stopped for
+                                     (a_stop <= the 6 m/s² bound)
+ 2    red_light_approach     DC      red / yellow light ahead, a_stop below ``stop_brake_mps2``
+ 2a   stop_sign_stop         STOP    stop sign ahead, ego moving, a_stop >= ``stop_brake_mps2`` (standing at it,
+                                     the ego goes on unless a later rule holds it)
+ 2b   stop_sign_approach     DC      stop sign ahead, ego moving
+ 3    evade_left             LCL     stationary vehicle / static obstacle ahead in the ego lane, the left lane is
+                                     free and the obstacle is at least ``evade_min_time_s`` away (gap / v)
+ 4    evade_right            LCR     the same through the right lane (left not free)
+ 5    obstacle_stop          STOP    obstacle (as 3, or a pedestrian / cyclist / animal) in the ego lane with
+                                     a_stop >= ``stop_brake_mps2``, or it is within ``hold_gap_m``
+ 6    obstacle_approach      DC      an obstacle ahead in the ego lane (farther), ego moving
+ 7    yield_stop             STOP    crossing / oncoming traffic passes close within ``yield_stop_ttc_s`` and the
+                                     ego can stop before (D's stopping time v / 6 m/s² <= that time), or, standing
+                                     (v <= 0.5), within ``yield_ttc_s`` (it holds the standstill)
+ 8    yield                  DC      crossing / oncoming traffic passes close within ``yield_ttc_s``
+ 9    route_left/right       LCL/R   the route command is CHANGE_LANE_LEFT/RIGHT and that lane is free
+ 10   overtake_left          LCL     the lead is slower than ego's target (the limit, else ego's speed) by
+                                     >= ``overtake_gain_mps``, within ``overtake_time_gap_s``, the left lane is free
+                                     and better (nothing ahead there, or it is faster than the lead by >= 1 m/s,
+                                     or >= 10 m farther)
+ 11   overtake_right         LCR     the same on the right (left not free)
+ 12   headway                DC      lead time gap < ``min_time_gap_s`` (2 s) unless it pulls away at > 1 m/s,
+                                     or time to collision < ``ttc_dc_s``
+ 13   over_limit             DC      v > limit + ``limit_tolerance_mps``
+ 13a  keep_right             LCR     the right lane is free and no worse: nothing ahead there within
+                                     ``clear_time_gap_s``, or that vehicle is >= ``min_time_gap_s`` away and no
+                                     slower than the lead (no lead: than the target less ``overtake_gain_mps``);
+                                     no route lane change asked for; ego moving
+ 14   route_wait             IDLE    the route command asks for a lane change that is not free
+ 15   below_limit            AC      v < limit - ``limit_tolerance_mps`` and the way ahead is clear (no lead, or
+                                     time gap >= ``clear_time_gap_s`` and no time to collision under ``clear_ttc_s``)
+ 16   keep                   IDLE    otherwise
+====  =====================  ======  ==========================================================================
+
+Every action is reachable (tests/agent/test_rules.py holds one scene per rule). STOP therefore always means
+"come to (or hold) a standstill now", a slowing that does not end in a stop is DC.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from workbench.agent.checklist import checklist_text
+from workbench.agent.facts import (
+    FactsConfig,
+    SceneFacts,
+    facts_from_frame,
+    fmt_m,
+    fmt_mps,
+    fmt_mps2,
+    fmt_s,
+)
+from workbench.agent.facts_text import (
+    control_name,
+    lane_sentence,
+    lead_sentence,
+    obstacle_sentence,
+    stop_time_phrase,
+)
+from workbench.agent.rule_predicates import (
+    RuleConfig,
+    below_limit,
+    blocking,
+    clear_ahead,
+    evade,
+    headway,
+    keep_right,
+    lead_slower,
+    nearest_conflict_s,
+    no_better_lanes,
+    obstacle_stop,
+    over_limit,
+    overtake,
+    pulls_away,
+    red_stop,
+    route,
+    sign_stop,
+    slow_lead,
+    target_speed_mps,
+    under_limit,
+    yield_stop,
+)
+from workbench.agent.vocabulary import ACTION_WORDS, TRAFFIC_RULES
+from workbench.logs.schema import Frame
+
+
+@dataclass
+class Decision:
+    action: str  # one of META_ACTIONS
+    rule_id: str  # the row of the table
+    reasoning: str  # R, ending in "Therefore I should <word> (<ACTION>)."
+    traffic_rule: str  # key of vocabulary.TRAFFIC_RULES quoted in R
+
+
+@dataclass
+class Rule:
+    rule_id: str
+    action: str
+    traffic_rule: str
+    when: Callable[[SceneFacts, RuleConfig], bool]
+    why: Callable[[SceneFacts, RuleConfig], str]  # the fact sentences R cites (without the rule and the decision)
+
+
+# ----------------------------------------------------------------------------------------------- reasonings
+
+def _speed(f: SceneFacts) -> str:
+    lim = (f"the speed limit is {fmt_mps(f.speed_limit_mps)}" if f.speed_limit_mps is not None
+           else "no speed limit is known")
+    return f"I drive at {fmt_mps(f.ego_speed_mps)} and {lim}."
+
+
+def _lead_text(f: SceneFacts) -> str:
+    return "The ego lane is clear ahead within range." if f.lead is None else f"The lead vehicle is {lead_sentence(f)}."
+
+
+def _light_text(f: SceneFacts, c: RuleConfig) -> str:
+    lf = f.light
+    head = f"{control_name(lf)[0].upper()}{control_name(lf)[1:]} is {fmt_m(lf.distance_m)} ahead"
+    if f.ego_speed_mps <= 0.05:
+        return f"{head} and I am standing still."
+    return f"{head}; stopping {fmt_m(f.stop_margin_m)} short of it needs {fmt_mps2(lf.stop_need_mps2)}."
+
+
+def _obstacle_text(f: SceneFacts, c: RuleConfig) -> str:
+    return f"In my way is {obstacle_sentence(f)}. {_speed(f)}"
+
+
+def _evade_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
+    def why(f: SceneFacts, c: RuleConfig) -> str:
+        return f"{_obstacle_text(f, c)} {lane_sentence(f, side)}"
+    return why
+
+
+def _stop_text(f: SceneFacts, c: RuleConfig) -> str:
+    if f.ego_standing:
+        return f"In my way is {obstacle_sentence(f)}. I stand close behind it and hold."
+    if f.obstacle.gap_m <= c.hold_gap_m:
+        return f"{_obstacle_text(f, c)} I am close behind it and stop."
+    lanes = " ".join(lane_sentence(f, side) for side in ("left", "right")) if blocking(f) else ""
+    return f"{_obstacle_text(f, c)} {lanes} I must brake to a standstill now."
+
+
+def _conflict_text(f: SceneFacts, c: RuleConfig) -> str:
+    o = f.nearest_conflict()
+    return (f"{o.phrase()[0].upper()}{o.phrase()[1:]}, at {fmt_mps(o.speed_mps)}, passes close to me in "
+            f"{fmt_s(o.conflict_ttc_s)}; {stop_time_phrase(f)}. {_speed(f)}")
+
+
+def _route_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
+    return lambda f, c: f"The navigation asks me to change to the {side} lane. {lane_sentence(f, side)}"
+
+
+def _overtake_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
+    def why(f: SceneFacts, c: RuleConfig) -> str:
+        other = "" if side == "left" else f" {lane_sentence(f, 'left')}"
+        return (f"{_lead_text(f)} It is slower than my {fmt_mps(target_speed_mps(f))} target. {_speed(f)} "
+                f"{lane_sentence(f, side)}{other}")
+    return why
+
+
+def _keep_right_text(f: SceneFacts, c: RuleConfig) -> str:
+    return f"{_lead_text(f)} {_speed(f)} {lane_sentence(f, 'right')}"
+
+
+def _headway_text(f: SceneFacts, c: RuleConfig) -> str:
+    # a slow lead this close is not overtaken because no lane is free and better: D's lane sentences say why
+    lanes = " ".join(lane_sentence(f, side) for side in ("left", "right")) if slow_lead(f, c) else ""
+    return f"{_lead_text(f)} {_speed(f)}" + (f" {lanes}" if lanes else "")
+
+
+def _over_text(f: SceneFacts, c: RuleConfig) -> str:
+    return f"{_speed(f)} I am over the limit."
+
+
+def _wait_text(f: SceneFacts, c: RuleConfig) -> str:
+    side = "left" if f.command == "CHANGE_LANE_LEFT" else "right"
+    return f"The navigation asks me to change to the {side} lane. {lane_sentence(f, side)} I wait for a gap."
+
+
+def _below_text(f: SceneFacts, c: RuleConfig) -> str:
+    return f"{_lead_text(f)} {_speed(f)}"
+
+
+def _keep_text(f: SceneFacts, c: RuleConfig) -> str:
+    if f.lead is not None:
+        return f"{_lead_text(f)} {_speed(f)} The gap is safe and I keep it."
+    return f"{_lead_text(f)} {_speed(f)}"
+
+
+#: The ordered rule table (see the module docstring).
+TABLE: tuple[Rule, ...] = (
+    Rule("red_light_stop", "STOP", "red_light", red_stop, lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
+    Rule("red_light_approach", "DC", "red_light",
+         lambda f, c: f.light is not None and f.light.state in ("red", "yellow") and not f.ego_standing,
+         lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
+    Rule("stop_sign_stop", "STOP", "stop_sign", sign_stop, lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
+    Rule("stop_sign_approach", "DC", "stop_sign",
+         lambda f, c: f.light is not None and f.light.state == "stop" and not f.ego_standing,
+         lambda f, c: f"{_light_text(f, c)} {_speed(f)}"),
+    Rule("evade_left", "LCL", "obstacle", evade("left"), _evade_text("left")),
+    Rule("evade_right", "LCR", "obstacle", evade("right"), _evade_text("right")),
+    Rule("obstacle_stop", "STOP", "obstacle", obstacle_stop, _stop_text),
+    Rule("obstacle_approach", "DC", "obstacle", lambda f, c: f.obstacle is not None and not f.ego_standing,
+         lambda f, c: f"{_obstacle_text(f, c)} I slow down before it."),
+    Rule("yield_stop", "STOP", "yield_crossing", yield_stop, _conflict_text),
+    Rule("yield", "DC", "yield_crossing", lambda f, c: nearest_conflict_s(f) <= c.yield_ttc_s, _conflict_text),
+    Rule("route_left", "LCL", "route_lane_change", route("left"), _route_text("left")),
+    Rule("route_right", "LCR", "route_lane_change", route("right"), _route_text("right")),
+    Rule("overtake_left", "LCL", "overtake", overtake("left"), _overtake_text("left")),
+    Rule("overtake_right", "LCR", "overtake", overtake("right"), _overtake_text("right")),
+    Rule("headway", "DC", "safe_gap", headway, _headway_text),
+    Rule("over_limit", "DC", "speed_limit", over_limit, _over_text),
+    Rule("keep_right", "LCR", "keep_right", keep_right, _keep_right_text),
+    Rule("route_wait", "IDLE", "safe_lane_change",
+         lambda f, c: f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT"), _wait_text),
+    Rule("below_limit", "AC", "speed_limit", below_limit, _below_text),
+    Rule("keep", "IDLE", "keep_lane", lambda f, c: True, _keep_text),
+)
+RULE_IDS: tuple[str, ...] = tuple(r.rule_id for r in TABLE)
+
+
+#: One feature per rule row but the last (``keep`` always fires): does its condition hold? What a classifier of
+#: S from the facts needs to mirror the table's compound predicates (builders.memory.quality).
+PREDICATE_FEATURES: tuple[str, ...] = tuple(f"when_{r.rule_id}" for r in TABLE[:-1])
+
+
+def predicate_vector(facts: SceneFacts, cfg: RuleConfig | None = None) -> list[float]:
+    """1.0 / 0.0 per :data:`PREDICATE_FEATURES`: each row's condition on these facts, whichever row decides."""
+    cfg = cfg or RuleConfig()
+    return [float(bool(r.when(facts, cfg))) for r in TABLE[:-1]]
+
+
+REASONING_STYLES = ("cited", "checklist", "quoted", "quoted_first", "stepwise", "stepwise_quoted", "verdicts")
+
+
+def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "cited") -> Decision:
+    """The first rule of :data:`TABLE` that fires, with its reasoning: ``cited`` (the deciding rule's facts) or
+    ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.agent.checklist`)
+    or ``quoted`` (the checklist citing D's own phrases), ``quoted_first`` (those phrases, then each verdict),
+    ``stepwise`` (quoted_first, the lead's numbers each against its threshold) or ``verdicts`` (the verdicts alone)."""
+    if reasoning not in REASONING_STYLES:
+        raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
+    cfg = cfg or RuleConfig()
+    for rule in TABLE:
+        if rule.when(facts, cfg):
+            if reasoning != "cited":  # a checklist style
+                holds = {"clear": clear_ahead(facts, cfg), "below": under_limit(facts, cfg),
+                         "slow_lead": slow_lead(facts, cfg), "no_better": no_better_lanes(facts), "cfg": cfg,
+                         "lead_slower": lead_slower(facts, cfg),
+                         "pulls_away": facts.lead is not None and pulls_away(facts.lead)}
+                why = checklist_text(facts, rule.rule_id, holds, style=reasoning)
+            else:
+                why = " ".join(rule.why(facts, cfg).split())
+            text = f"{why} Rule: {TRAFFIC_RULES[rule.traffic_rule]} Therefore I should {ACTION_WORDS[rule.action]} ({rule.action})."
+            return Decision(rule.action, rule.rule_id, text, rule.traffic_rule)
+    raise AssertionError("the last rule always fires")
+
+
+def decide_frame(frame: Frame, cfg: RuleConfig | None = None, facts_cfg: FactsConfig | None = None) -> Decision:
+    return decide(facts_from_frame(frame, facts_cfg), cfg)
+
+
+__all__ = ["PREDICATE_FEATURES", "REASONING_STYLES", "RULE_IDS", "TABLE", "Decision", "Rule", "RuleConfig", "decide",
+           "decide_frame", "predicate_vector"]
