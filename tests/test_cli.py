@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from workbench.cli import COMMANDS, _load, main
+from workbench.cli import COMMANDS, _load, build_parser, main, subcommands
 
 REPO = Path(__file__).resolve().parents[1]
 SPEC = str(REPO / "datasets" / "carla-tiny.yaml")
@@ -37,10 +37,21 @@ ARGV: dict[str, list[str]] = {
 
 
 def _commands() -> list[str]:
+    """Every command; a module whose subcommands differ in taking key=value settings (``TAKES_OVERRIDES``, a
+    set of names) counts each of its subcommands as a command of its own."""
+    parsers = subcommands(build_parser())
     out = []
     for name, target in COMMANDS.items():
         subs = {name: target} if isinstance(target, str) else {f"{name} {k}": v for k, v in target.items()}
-        out += [full for full, module in subs.items() if _load(module) is not None]
+        for full, module in subs.items():
+            mod = _load(module)
+            if mod is None:
+                continue
+            if isinstance(getattr(mod, "TAKES_OVERRIDES", False), bool):
+                out.append(full)
+            else:
+                p = parsers[name] if isinstance(target, str) else subcommands(parsers[name])[full.split()[-1]]
+                out += [f"{full} {k}" for k in subcommands(p)]
     return out
 
 

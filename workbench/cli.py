@@ -5,7 +5,8 @@ The CLI only dispatches: each command lives in ``workbench/commands/<module>.py`
 
 ``key=value`` words are settings. A command module that takes them sets ``TAKES_OVERRIDES = True`` and hands
 them to the strict config loader (``workbench.config``), which rejects unknown keys naming the known ones;
-for every other command ``main`` rejects them here, before any work starts.
+for every other command ``main`` rejects them here, before any work starts. A module with subcommands whose
+subcommands differ sets ``TAKES_OVERRIDES`` to the set of the subcommand names that take them.
 """
 
 from __future__ import annotations
@@ -28,10 +29,7 @@ COMMANDS: dict[str, str | dict[str, str]] = {
     "eval": "evaluate",
     "export": "export",
     "drive": "drive",
-    "bench": {"read": "bench_read", "collect": "bench_collect", "build-instruct": "bench_build_instruct",
-              "build-memory": "bench_build_memory", "train-encoder": "bench_train_encoder", "retrieval": "bench_retrieval",
-              "train-llm": "bench_train_llm", "llm-sampling": "bench_llm_sampling", "train-vlm": "bench_train_vlm",
-              "drive": "bench_drive"},
+    "bench": "bench",
 }
 
 
@@ -44,6 +42,20 @@ def _load(module: str):
         raise
 
 
+def subcommands(p: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The subcommand parsers of ``p`` by name (none for a command without subcommands)."""
+    return {k: q for a in p._actions if isinstance(a, argparse._SubParsersAction) for k, q in a.choices.items()}
+
+
+def _wire(p: argparse.ArgumentParser, mod) -> None:
+    """Add ``mod``'s arguments to ``p`` and record how to run it and whether it takes ``key=value`` settings."""
+    mod.add_arguments(p)
+    takes = getattr(mod, "TAKES_OVERRIDES", False)
+    p.set_defaults(_run=mod.run, _takes_overrides=takes is True, _prog=p.prog)
+    for k, q in subcommands(p).items():  # a subcommand's defaults win over its parent's
+        q.set_defaults(_prog=q.prog, **({} if isinstance(takes, bool) else {"_takes_overrides": k in takes}))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="workbench", description="LeapVAD Workbench: driving logs -> "
                                      "training data -> training -> evaluation -> export -> closed loop.")
@@ -54,9 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
             mod = _load(target)
             if mod is None:
                 continue
-            p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
-            mod.add_arguments(p)
-            p.set_defaults(_run=mod.run, _takes_overrides=getattr(mod, "TAKES_OVERRIDES", False), _prog=p.prog)
+            _wire(sub.add_parser(name, help=mod.HELP, description=mod.HELP), mod)
         else:
             mods = {k: _load(v) for k, v in target.items()}
             mods = {k: m for k, m in mods.items() if m is not None}
@@ -65,9 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
             p = sub.add_parser(name, help=f"{name}: {', '.join(mods)}")
             subsub = p.add_subparsers(dest="subcommand", metavar="KIND", required=True)
             for k, mod in mods.items():
-                q = subsub.add_parser(k, help=mod.HELP, description=mod.HELP)
-                mod.add_arguments(q)
-                q.set_defaults(_run=mod.run, _takes_overrides=getattr(mod, "TAKES_OVERRIDES", False), _prog=q.prog)
+                _wire(subsub.add_parser(k, help=mod.HELP, description=mod.HELP), mod)
     return parser
 
 

@@ -45,7 +45,7 @@ def test_the_command_writes_json(sft, tmp_path):
 
 
 def test_variants_from_the_command_line(sft, tmp_path):
-    from workbench.commands.bench_llm_sampling import parse_variants
+    from workbench.commands.bench import parse_variants
     from workbench.errors import ConfigError
 
     assert parse_variants([]) is None

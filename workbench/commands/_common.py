@@ -8,17 +8,30 @@ from typing import TypeVar
 
 from workbench.config import deep_merge, from_dict, load_yaml, parse_overrides, to_dict
 from workbench.errors import ConfigError
+from workbench.logs.base import discover_readers
 from workbench.logs.spec import DatasetSpec, adhoc_spec, load_spec
 
 T = TypeVar("T")
 
-SOURCES = ("nuscenes", "lyft", "carla", "drivelm", "native")
+
+class _Sources:
+    """``--source`` choices: the registered readers' names, looked up (importing the readers) only when argparse
+    checks a given value or prints the help, never when the parser is built."""
+
+    def __contains__(self, name: object) -> bool:
+        return name in discover_readers()
+
+    def __iter__(self):
+        return iter(sorted(discover_readers()))
+
+
+SOURCES = _Sources()
 
 
 def add_log_input_arguments(p: argparse.ArgumentParser, *, required: bool = True) -> None:
     g = p.add_argument_group("log input (a dataset spec, or a source and a path)")
     g.add_argument("--spec", help="dataset spec YAML (datasets/*.yaml)")
-    g.add_argument("--source", choices=SOURCES, help="source type for an ad-hoc input")
+    g.add_argument("--source", choices=SOURCES, metavar="SOURCE", help="source type for an ad-hoc input: %(choices)s")
     g.add_argument("--input", help="path of the ad-hoc input")
     g.add_argument("--cameras", help="comma-separated camera names (default: the spec's, else all)")
     p.set_defaults(_log_input_required=required)

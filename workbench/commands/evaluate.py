@@ -1,95 +1,52 @@
-"""``workbench eval KIND ...``: evaluations. ``retrieval``: scene-encoder retrieval vs baselines; ``llm``: the
-fast-system LLM's decisions and its memory ablation; ``vlm``: the VLM's grounded answers (P/R/F1, ROUGE-L)."""
+"""``workbench eval KIND ...``: one subcommand per registered evaluation (:mod:`workbench.evaluate.registry`)."""
 
 from __future__ import annotations
 
 import argparse
-from typing import Any
+import importlib
+from pathlib import Path
+
+from workbench.evaluate.registry import EVALUATIONS, Evaluation
 
 TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
-HELP = ("evaluate: retrieval (scene encoder P@k, balanced P@1, PR/AP, t-SNE vs baselines), llm (decision accuracy, "
-        "memory ablation), vlm (grounding P/R/F1, ROUGE-L)")
+HELP = "evaluate: " + "; ".join(f"{e.name} ({e.help.split(':')[0]})" for e in EVALUATIONS.values())
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="eval_kind", metavar="KIND", required=True)
-    r = sub.add_parser("retrieval", help="scene-encoder retrieval: P@1/P@k, chance, balanced P@1, PR + AP, t-SNE",
-                       description="Embed bank and queries with each encoder and the baselines, retrieve by "
-                                   "cosine top-k (never from the query's own episode), write results.json + "
-                                   "report.md + PNGs.")
-    r.add_argument("--bank", required=True, help="contrastive set DIR[:split] to retrieve from (default split train)")
-    r.add_argument("--queries", required=True, help="contrastive set DIR[:split] of the queries (default split val)")
-    r.add_argument("--encoder", action="append", default=[], metavar="RUN",
-                   help="a trained encoder's run folder (repeatable: each is a row)")
-    r.add_argument("--out", required=True, help="output folder")
-    r.add_argument("--config", help="YAML with RetrievalEvalConfig fields (key=value overrides win)")
-    r.epilog = ("key=value overrides: baselines=[random,ego,text,untrained] ks=[1,3,5] sigma_act=0.04 "
-                "steer_bins=20 max_pairs=1000000 tsne=false device=cpu")
-    r.set_defaults(_eval=_run_retrieval)
-    m = sub.add_parser("llm", help="fast-system LLM: decision accuracy, per-class P/R, parse failures, latency, "
-                                   "memory ablation (k=0 / text / ego / tokens / random)",
-                       description="Generate answers on held-out SFT examples (or score --predictions), parse "
-                                   "'## Decision X', write results.json + report.md + confusion.png.")
-    m.add_argument("--model", default="", help="fast_llm run folder, its model/, or an exported model folder")
-    m.add_argument("--data", required=True, help="SFT folder DIR[:split] (default split val)")
-    m.add_argument("--out", required=True, help="output folder")
-    m.add_argument("--predictions", help="JSONL {id, prediction[, setting]} of answers produced elsewhere")
-    m.epilog = ("key=value overrides: bank=DIR tokens=FILE.npy ablation=[k0,k3_text,k3_ego,k3_tokens,k3_random] "
-                "max_examples=0 batch_size=8 latency_examples=32 max_new_tokens=320 device=cpu threads=0 seed=0")
-    m.set_defaults(_eval=_run_llm)
-    v = sub.add_parser("vlm", help="VLM grounding: precision / recall / F1 of <ref>/<box> objects (IoU >= 0.5, "
-                                   "Hungarian, per camera), ROUGE-L, unparseable rate, latency",
-                       description="Generate answers on held-out instruction samples (or score --predictions), "
-                                   "parse every <ref>In CAMERA, ...</ref><box>...</box> back to pixels, match to "
-                                   "the reference answer's objects, write results.json + report.md.")
-    v.add_argument("--model", default="", help="VLM run folder, its model/, an export, or a Qwen2.5-VL / Qwen2-VL / InternVL checkpoint")
-    v.add_argument("--data", required=True, help="instruction set DIR[:split] (default split val)")
-    v.add_argument("--out", required=True, help="output folder")
-    v.add_argument("--predictions", help="JSONL {id, prediction} of answers produced elsewhere")
-    v.epilog = ("key=value overrides: turns=last|all iou_threshold=0.5 max_examples=0 batch_size=4 "
-                "max_new_tokens=512 processor_pixels=auto|dataset|model device=cpu threads=0")
-    v.set_defaults(_eval=_run_vlm)
+    for ev in EVALUATIONS.values():
+        q = sub.add_parser(ev.name, help=ev.help, description=ev.description, epilog=ev.epilog)
+        for f in ev.flags:
+            q.add_argument(f.name, dest=f.field, required=f.required, help=f.help, metavar=f.metavar,
+                           **({"action": "append", "default": []} if f.repeat else {}))
+        q.add_argument("--config", help=f"YAML with {ev.config} fields (flags and key=value overrides win)")
+        q.set_defaults(_eval=ev)
 
 
-def _run_retrieval(args: argparse.Namespace) -> int:
-    from workbench.config import load_config, load_yaml
-    from workbench.evaluate.retrieval import RetrievalEvalConfig, evaluate_retrieval
-
-    base = load_yaml(args.config) if args.config else {}
-    base = {**base, "bank": args.bank, "queries": args.queries, "out": args.out,
-            "encoders": list(base.get("encoders", [])) + args.encoder}
-    cfg = load_config(RetrievalEvalConfig, base, args.overrides)
-    evaluate_retrieval(cfg)
-    print((__import__("pathlib").Path(args.out) / "report.md").read_text())
-    print(f"wrote {args.out}")
-    return 0
-
-
-def _run_generative(kind: str, config_cls: type, evaluate: Any, args: argparse.Namespace) -> int:
-    """``eval llm`` / ``eval vlm``: a model to generate with, or answers made elsewhere (``--predictions``)."""
+def run_evaluation(ev: Evaluation, settings: dict, overrides: list[str] | None = None) -> dict:
+    """Load the evaluation's config from ``settings`` + ``key=value`` overrides and run it; returns results."""
     from workbench.config import load_config
     from workbench.errors import ConfigError
 
-    if not args.model and not args.predictions:
-        raise ConfigError(f"eval {kind}: pass --model RUN_OR_DIR or --predictions FILE")
-    base = {"model": args.model, "data": args.data, "out": args.out, "predictions": args.predictions}
-    evaluate(load_config(config_cls, base, args.overrides))
-    print((__import__("pathlib").Path(args.out) / "report.md").read_text())
-    print(f"wrote {args.out}")
-    return 0
-
-
-def _run_llm(args: argparse.Namespace) -> int:
-    from workbench.evaluate.llm import LLMEvalConfig, evaluate_llm
-
-    return _run_generative("llm", LLMEvalConfig, evaluate_llm, args)
-
-
-def _run_vlm(args: argparse.Namespace) -> int:
-    from workbench.evaluate.vlm import VLMEvalConfig, evaluate_vlm
-
-    return _run_generative("vlm", VLMEvalConfig, evaluate_vlm, args)
+    mod = importlib.import_module(ev.module)
+    cfg = load_config(getattr(mod, ev.config), settings, overrides or [])
+    if ev.needs_one_of and not any(getattr(cfg, f) for f in ev.needs_one_of):
+        raise ConfigError(f"eval {ev.name}: pass " + " or ".join(f"--{f}" for f in ev.needs_one_of))
+    return getattr(mod, ev.run)(cfg)
 
 
 def run(args: argparse.Namespace) -> int:
-    return args._eval(args)
+    from workbench.config import load_yaml
+
+    ev: Evaluation = args._eval
+    settings = load_yaml(args.config) if args.config else {}
+    for f in ev.flags:
+        value = getattr(args, f.field)
+        if f.repeat:
+            settings[f.field] = list(settings.get(f.field) or []) + value
+        elif value is not None:
+            settings[f.field] = value
+    run_evaluation(ev, settings, args.overrides)
+    print((Path(settings["out"]) / "report.md").read_text())
+    print(f"wrote {settings['out']}")
+    return 0

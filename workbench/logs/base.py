@@ -4,12 +4,23 @@ A reader streams :class:`~workbench.logs.schema.Episode` objects one at a time (
 never pixels), so a full nuScenes trainval or a 100k-frame CARLA set never sits in memory as images.
 Each reader declares an ``Options`` dataclass; a dataset spec's ``options:`` mapping (and ``key=value``
 overrides on the command line) are loaded into it strictly.
+
+The registry is the only list of readers: a reader is a class decorated with ``@register_reader`` in a module of
+``workbench.logs``. Those modules are found by their source text and imported on the first lookup
+(:func:`discover_readers`), so ``workbench.logs.schema`` and this module stay importable without the readers'
+dependencies.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import importlib.util
 import json
+import pkgutil
+import re
+import sys
+import threading
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -97,7 +108,15 @@ class LogReader(ABC):
         return False
 
 
+#: source name -> reader class: every class of a ``workbench.logs`` module decorated with ``@register_reader``.
+#: Filled on first use (:func:`discover_readers`); adding a reader is adding such a module.
 READERS: dict[str, type[LogReader]] = {}
+_discovered = False
+_discovery_lock = threading.RLock()  # re-entrant: a reader module may look readers up while it loads
+_DECORATOR = re.compile(r"^@(?:\w+\.)*register_reader\b", re.MULTILINE)
+#: auto-detection tries these sources first, in this order (the most specific layouts and cheapest checks first:
+#: a CARLA walk over a large tree is slow), then every other registered reader by name. Not a list of readers.
+DETECT_FIRST = ("native", "drivelm", "lyft", "nuscenes", "carla")
 
 
 def register_reader(cls: type[LogReader]) -> type[LogReader]:
@@ -105,23 +124,47 @@ def register_reader(cls: type[LogReader]) -> type[LogReader]:
     return cls
 
 
-def _load_builtin_readers() -> None:
-    # Imported lazily so ``workbench.logs.schema`` stays importable without every reader's dependencies.
-    import importlib
-
-    for name in ("native", "nuscenes", "carla", "drivelm"):
+def _reader_modules() -> list[str]:
+    """Names of the ``workbench.logs`` modules whose source declares a ``@register_reader`` class (read as text,
+    so the other modules and the readers' heavy dependencies are not imported to find out)."""
+    package = importlib.import_module(__package__)
+    names = []
+    for info in pkgutil.iter_modules(package.__path__, f"{__package__}."):
+        if info.name in sys.modules:
+            continue  # imported already: its readers are registered
+        spec = importlib.util.find_spec(info.name)
+        origin = Path(spec.origin) if spec and spec.origin else None
+        if origin is None or origin.suffix != ".py":
+            names.append(info.name)  # no source to read (compiled only): import it to see
+            continue
         try:
-            importlib.import_module(f"workbench.logs.{name}")
-        except ModuleNotFoundError as e:
-            if e.name != f"workbench.logs.{name}":
+            if _DECORATOR.search(origin.read_text(encoding="utf-8")):
+                names.append(info.name)
+        except (OSError, UnicodeDecodeError):
+            names.append(info.name)
+    return names
+
+
+def discover_readers() -> dict[str, type[LogReader]]:
+    """:data:`READERS`, after importing (once, on first use) every reader module of ``workbench.logs``."""
+    global _discovered
+    with _discovery_lock:
+        if not _discovered:
+            _discovered = True  # before importing, so a lookup made while a reader module loads does not recurse
+            try:
+                for name in _reader_modules():
+                    importlib.import_module(name)
+            except BaseException:
+                _discovered = False
                 raise
+    return READERS
 
 
 def get_reader_class(source: str) -> type[LogReader]:
-    _load_builtin_readers()
-    if source not in READERS:
-        raise LogError(f"unknown source {source!r}; known: {sorted(READERS)}")
-    return READERS[source]
+    readers = discover_readers()
+    if source not in readers:
+        raise LogError(f"unknown source {source!r}; known: {sorted(readers)}")
+    return readers[source]
 
 
 def open_reader(source: str, input_path: str | Path, cameras: list[str] | None = None,
@@ -143,19 +186,18 @@ def read_json_list(path: Path, what: str) -> list:
 
 def detect_source(path: str | Path) -> str:
     """Guess the source type of a path; raises LogError naming the path when nothing matches."""
-    _load_builtin_readers()
+    readers = discover_readers()
     path = Path(path)
     if not path.exists():
         raise LogError("path does not exist", file=str(path))
-    # Order matters: the most specific layouts first.
-    for name in ("native", "drivelm", "lyft", "nuscenes", "carla"):
-        cls = READERS.get(name)
-        if cls is not None and cls.detect(path):
+    order = [n for n in DETECT_FIRST if n in readers] + sorted(set(readers) - set(DETECT_FIRST))
+    for name in order:
+        if readers[name].detect(path):
             return name
     if path.is_file() and path.suffix.lower() == ".json":
         try:
             json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise LogError(f"malformed JSON: {e}", file=str(path)) from None
-    raise LogError("cannot tell the source type of this path (native frame folder, nuScenes tables, "
-                   "CARLA frame folder or DriveLM JSON); pass --source", file=str(path))
+    raise LogError(f"cannot tell the source type of this path (no reader recognises it; known: {order}); "
+                   "pass --source", file=str(path))
