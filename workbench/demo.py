@@ -57,7 +57,7 @@ class Size:
 
 
 DEMO = Size(episodes=8, encoder=["optim.epochs=2"], llm=["run.max_steps=12"],
-            eval_llm=["max_examples=6", "ablation=[k0,k3_ego]", "max_new_tokens=64", "latency_examples=2"],
+            eval_llm=["max_examples=6", "ablation=[k0,ego]", "max_new_tokens=64", "latency_examples=2"],
             drive=["llm.max_new_tokens=48"])
 FULL = Size(episodes=32, drive_episodes=20, drive_steps=30, drive_configs=FULL_DRIVE_CONFIGS)
 

@@ -65,7 +65,7 @@ def test_predictions_file_is_scored_with_the_shared_parser(sft, tmp_path):
     assert set(res["per_class"]) == {"AC", "DC", "LCL", "LCR", "IDLE", "STOP"}
     assert sum(c["support"] for c in res["per_class"].values()) == n
     assert res["memory_ablation"]["k0"] == {"accuracy": 0.0, "parse_failure_rate": pytest.approx((n - 1) / n), "n": n}
-    assert "skipped" in res["memory_ablation"]["k3_ego"]
+    assert "skipped" in res["memory_ablation"]["ego"]
     assert (out / "confusion.png").read_bytes()[:4] == b"\x89PNG"
     assert "decision accuracy" in (out / "report.md").read_text()
     # This tiny bank's R cite no numbers (tests/evaluate/test_llm_diagnostics.py counts them). Per rule: every
@@ -113,14 +113,25 @@ def test_trained_model_with_memory_ablation(sft, tmp_path):
     # here (the arithmetic of the metrics is, in the tests above; accuracy is measured on real data).
     assert res["parse_failure_rate"] <= 0.2, res
     abl = res["memory_ablation"]
-    assert set(abl) == {"k0", "k3_text", "k3_ego", "k3_tokens", "k3_random"}
+    # the retrieval settings show the k the model was trained on (the tiny SFT set's k=1)
+    assert (res["ablation_k"], res["ablation_k_source"], res["trained_k"]) == (1, "model", 1)
+    assert set(abl) == {"k0", "text", "ego", "tokens", "random"}
     assert all("accuracy" in v and v["n"] == 24 for v in abl.values()), abl
-    assert abl["k0"]["exemplar_vote_accuracy"] is None and 0 <= abl["k3_ego"]["exemplar_vote_accuracy"] <= 1
+    assert abl["k0"]["exemplar_vote_accuracy"] is None and 0 <= abl["ego"]["exemplar_vote_accuracy"] <= 1
     episode = {e.id: e.source_ref.episode_id for e in bank.experiences}
     split = {e.id: e.split for e in bank.experiences}
     preds = [json.loads(ln) for ln in (out / "predictions.jsonl").read_text().splitlines()]
     assert len(preds) == 24 * 6
     for p in preds:
         ex = p["exemplar_ids"]
-        assert len(ex) == (0 if p["setting"] == "k0" else 3 if p["setting"] else 1)
+        assert len(ex) == (0 if p["setting"] == "k0" else 1)
         assert all(episode[e] != episode[p["id"]] and split[e] == "train" for e in ex)
+
+
+def test_ablation_k_comes_from_the_model_unless_asked():
+    from workbench.evaluate.llm import ablation_k
+
+    assert ablation_k(None, 3) == (3, "model")
+    assert ablation_k(None, 0) == (3, "default (the model was trained at k=0)")
+    assert ablation_k(None, None) == (3, "default (the model records no k)")
+    assert ablation_k(5, 1) == (5, "requested")

@@ -32,7 +32,6 @@ job array), then merged: weights and statistics need every record, so they are c
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -52,7 +51,14 @@ from workbench.builders.contrastive_records import ContrastiveProcessor as Contr
 from workbench.builders.contrastive_records import _safe as _safe
 from workbench.builders.contrastive_records import pick_cameras as pick_cameras
 from workbench.builders.contrastive_stats import render_card, split_stats
-from workbench.builders.manifest import MANIFEST_FILE, read_manifest, write_manifest
+from workbench.builders.manifest import (
+    MANIFEST_FILE,
+    fingerprint,
+    item_ids_digest,
+    read_manifest,
+    settings_without,
+    write_manifest,
+)
 from workbench.builders.shards import Tasks, WorkItem, run_shards
 from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError
@@ -133,12 +139,8 @@ def _work_items(specs: list[DatasetSpec]) -> list[WorkItem]:
 
 
 def _fingerprint(cfg: ContrastiveConfig, specs: list[DatasetSpec], items: list[WorkItem]) -> str:
-    conf = to_dict(cfg)
-    for k in ("workers", "overwrite"):
-        conf.pop(k)
-    ids = hashlib.sha256("\n".join(f"{i.split}:{i.item_id}" for i in items).encode()).hexdigest()
-    blob = json.dumps([conf, [to_dict(s) for s in specs], ids], sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return fingerprint([settings_without(cfg, "workers", "overwrite"), [to_dict(s) for s in specs],
+                        item_ids_digest(items)])
 
 
 def _assign_weights(records: list[dict], cfg: ContrastiveConfig) -> None:

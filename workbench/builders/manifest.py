@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -187,3 +188,23 @@ def memory_manifest_info(out_dir: str | os.PathLike) -> dict:
     return {"tokens": "tokens.npy" if (out / "tokens.npy").exists() else None, "sft": rel("sft", "*.jsonl"),
             "reflection": rel("reflection", "*.jsonl"), "leapad": rel("leapad", "*"),
             "timings": TIMINGS_FILE}
+
+
+def fingerprint(settings: Any) -> str:
+    """16 hex digits of sha256 over ``settings`` as sorted-key JSON: what a build's resumable state is keyed by,
+    so a rerun with other settings never mixes its shards with these."""
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def item_ids_digest(items: Sequence[Any]) -> str:
+    """sha256 of the planned work items (``split:item_id``, in order): the build covers exactly these."""
+    return hashlib.sha256("\n".join(f"{i.split}:{i.item_id}" for i in items).encode()).hexdigest()
+
+
+def settings_without(cfg: Any, *keys: str) -> dict:
+    """``cfg`` as a dict without the options that do not change the rows (parallelism, overwrite, ...)."""
+    d = to_dict(cfg)
+    for k in keys:
+        d.pop(k, None)
+    return d
+

@@ -16,13 +16,14 @@ the first run's architecture); then every ``--encoder`` run.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from workbench.agent.positives import SIGMA_ACT, steer_bin
+from workbench.agent.positives import steer_bin
 from workbench.agent.retrieval import TextEmbeddingKey
 from workbench.agent.scene_text import describe_frame
 from workbench.builders.manifest import read_manifest
@@ -55,7 +56,7 @@ class RetrievalEvalConfig:
     encoders: list[str] = field(default_factory=list)  # run folders of trained encoders
     out: str = "eval_out/retrieval"
     ks: list[int] = field(default_factory=lambda: [1, 3, 5])
-    sigma_act: float = SIGMA_ACT
+    sigma_act: float | None = None  # ACT relevance |Δsteer| bound; None: the contrastive set's (its manifest)
     steer_bins: int = 20  # for the balanced P@1 (equal-width bins over [-1, 1], as the builder's)
     baselines: list[str] = field(default_factory=lambda: list(BASELINES))
     max_pairs: int = 1_000_000  # (query, bank) pairs scored for PR/AP (deterministic subsample)
@@ -222,6 +223,11 @@ def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
         raise ConfigError("eval retrieval needs --bank DATA[:split] and --queries DATA[:split]")
     bank_ref, q_ref = parse_data_ref(cfg.bank, "train"), parse_data_ref(cfg.queries, "val")
     b, q = load_contrastive_split(*bank_ref), load_contrastive_split(*q_ref)
+    if cfg.sigma_act is None:
+        if b.sigma_act != q.sigma_act:
+            raise ConfigError(f"the bank ({cfg.bank}, sigma_act {b.sigma_act}) and the queries ({cfg.queries}, "
+                              f"sigma_act {q.sigma_act}) define ACT positives differently; set sigma_act=")
+        cfg = dataclasses.replace(cfg, sigma_act=q.sigma_act)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     allowed = np.asarray(q.groups)[:, None] != np.asarray(b.groups)[None, :]

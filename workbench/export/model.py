@@ -123,6 +123,8 @@ def export_model(run: str, out_dir: str, merge: bool = False, *, overwrite: bool
         return export
     tok = AutoTokenizer.from_pretrained(src, local_files_only=True)
     model, merged = _write_weights(src, _load_source(src), out, merge)
+    if info:  # the training record (prompt layout, trained k) travels with the weights
+        write_json_atomic(out / MODEL_INFO, info)
     tok.save_pretrained(out)
     generation_config(model, tok, max_new_tokens).save_pretrained(out)
     dtype = next(model.parameters()).dtype

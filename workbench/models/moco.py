@@ -38,7 +38,9 @@ class MoCoConfig:
     queue_size: int = 4096  # K keys (with labels) kept across batches
     momentum: float = 0.999  # θ_k <- m θ_k + (1 - m) θ_q
     temperature: float = 0.07
-    sigma_act: float = SIGMA_ACT
+    # ACT positives' |Δsteer| bound for training (steer in [-1, 1]); None: the contrastive set's own sigma_act,
+    # from its manifest (the label definition the set was built and described with)
+    sigma_act: float | None = None
     loss: str = "paper"  # paper | supcon
     lambda_act: float = 1.0
     lambda_acc: float = 1.0
@@ -48,7 +50,7 @@ class MoCoConfig:
             raise ConfigError(f"moco.queue_size must be >= 0, got {self.queue_size}")
         if not 0.0 <= self.momentum <= 1.0:
             raise ConfigError(f"moco.momentum must be in [0, 1], got {self.momentum}")
-        if self.temperature <= 0 or self.sigma_act <= 0:
+        if self.temperature <= 0 or (self.sigma_act is not None and self.sigma_act <= 0):
             raise ConfigError("moco.temperature and moco.sigma_act must be > 0")
         if self.loss not in LOSSES:
             raise ConfigError(f"moco.loss {self.loss!r} is not one of {LOSSES}")
@@ -178,7 +180,8 @@ def labelled_contrastive_loss(q: torch.Tensor, q_steer: torch.Tensor, q_brake: t
     """L = λ_act L_act + λ_acc L_acc over the two halves of the tokens; also returns logging stats."""
     h = q.shape[1] // 2
     valid = keyset.valid[None, :]
-    act_pos = act_positive_mask(q_steer.float(), keyset.steer.float(), cfg.sigma_act)
+    act_pos = act_positive_mask(q_steer.float(), keyset.steer.float(),
+                                cfg.sigma_act if cfg.sigma_act is not None else SIGMA_ACT)
     acc_pos = acc_positive_mask(q_brake.bool(), keyset.brake.bool())
     stats: dict[str, float] = {"queries": float(len(q)), "keys": float(keyset.valid.sum())}
     total = q.new_zeros(())

@@ -20,10 +20,9 @@ import numpy as np
 from workbench.agent.experiences import frame_request
 from workbench.agent.memory import Experience, usable
 from workbench.agent.retrieval import Retriever, TextEmbeddingKey, group_of
-from workbench.agent.rules import decide_frame
 from workbench.logs.schema import ego_state_vector
 from workbench.runner.config import AgentConfig
-from workbench.sim.policies import EXPERT, RandomPolicy
+from workbench.sim.policies import Policy, make_policy
 
 
 @dataclass
@@ -112,34 +111,24 @@ class Agent:
         raise NotImplementedError
 
 
-class ExpertAgent(Agent):
-    name = "expert"
+class PolicyAgent(Agent):
+    """A collection policy (``sim.policies``: expert, teacher, random) driving the loop: the same drivers that
+    ``workbench collect`` records, so a baseline here is the one the bank's episodes were recorded with."""
 
-    def _decide(self, obs, d, ego):
-        return StepDecision(EXPERT, d, ego)
-
-
-class TeacherAgent(Agent):
-    name = "teacher"
-
-    def _decide(self, obs, d, ego):
-        t0 = time.perf_counter()
-        dec = decide_frame(obs.frame)
-        return StepDecision(dec.action, d, ego, reasoning=dec.reasoning, latency_s={"decide": time.perf_counter() - t0})
-
-
-class RandomAgent(Agent):
-    name = "random"
-
-    def __init__(self, perception: Perception):
+    def __init__(self, perception: Perception, policy: Policy):
         super().__init__(perception)
-        self.policy = RandomPolicy()
+        self.policy, self.name, self.step = policy, policy.name, 0
 
     def reset(self, seed: int) -> None:
         self.policy.reset(seed)
+        self.step = 0
 
     def _decide(self, obs, d, ego):
-        return StepDecision(self.policy(0, obs.frame), d, ego)
+        t0 = time.perf_counter()
+        action = self.policy(self.step, obs.frame)
+        self.step += 1
+        return StepDecision(action, d, ego, reasoning=getattr(self.policy, "reasoning", None),
+                            latency_s={"decide": time.perf_counter() - t0})
 
 
 class FastAgent(Agent):
@@ -182,10 +171,6 @@ class FastAgent(Agent):
 
 
 def make_agent(cfg: AgentConfig, perception: Perception, bundle=None, fast_system=None, k: int = 3) -> Agent:
-    if cfg.policy == "expert":
-        return ExpertAgent(perception)
-    if cfg.policy == "teacher":
-        return TeacherAgent(perception)
-    if cfg.policy == "random":
-        return RandomAgent(perception)
+    if cfg.policy != "fast":
+        return PolicyAgent(perception, make_policy(cfg.policy))
     return FastAgent(perception, bundle, fast_system, cfg.k if cfg.k is not None else k, cfg.key, cfg.reflection)

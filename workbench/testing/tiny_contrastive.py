@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.agent.positives import steer_bin
+from workbench.agent.positives import SIGMA_ACT, steer_bin
 from workbench.builders.contrastive import ContrastiveConfig
 from workbench.builders.manifest import write_manifest
 
@@ -35,14 +35,14 @@ def _image(steer: float, brake: bool, size: int, rng: np.random.Generator) -> np
 
 
 def make_tiny_contrastive(root: str | os.PathLike, episodes: dict[str, int] | None = None, frames: int = 12,
-                          size_px: int = 40, seed: int = 0) -> Path:
+                          size_px: int = 40, seed: int = 0, sigma_act: float = SIGMA_ACT) -> Path:
     """Write ``root/{split}.jsonl`` + PNGs + ``manifest.json`` (a finished ``build contrastive`` folder in its jsonl
     format, loadable with ``load_dataset_dir``); ``episodes`` maps split -> episode count (default 4 train, 2 val)."""
     import cv2
 
     root = Path(root)
     rng = np.random.default_rng(seed)
-    cfg = ContrastiveConfig(format="jsonl", image_size=size_px, image_ext=".png")
+    cfg = ContrastiveConfig(format="jsonl", image_size=size_px, image_ext=".png", sigma_act=sigma_act)
     counts, splits = {}, {}
     for split, n_ep in (episodes or {"train": 4, "val": 2}).items():
         rows = []

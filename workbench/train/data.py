@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from workbench.agent.positives import SIGMA_ACT
 from workbench.data import ContrastiveDataset, load_dataset_dir
 from workbench.errors import ConfigError
 from workbench.models.encoder_io import (
@@ -44,6 +45,7 @@ class FrameRows:
     frame_index: np.ndarray  # int [N]
     dataset_dir: str
     split: str
+    sigma_act: float = SIGMA_ACT  # the set's ACT positive bound (its manifest's), steer in [-1, 1]
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -64,7 +66,7 @@ class FrameRows:
         idx = np.asarray(idx, dtype=int)
         return FrameRows([self.ids[i] for i in idx], [self.images[i] for i in idx], self.ego[idx], self.steer[idx],
                          self.brake_on[idx], [self.groups[i] for i in idx], self.weight[idx],
-                         self.frame_index[idx], self.dataset_dir, self.split)
+                         self.frame_index[idx], self.dataset_dir, self.split, self.sigma_act)
 
 
 def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
@@ -96,7 +98,7 @@ def load_contrastive_split(dataset_dir: str | os.PathLike, split: str) -> FrameR
         steer=cols["steer"], brake_on=cols["brake_on"],
         groups=[f"{d}/{e}" for d, e in zip(cols["dataset"], cols["episode_id"])],
         weight=cols["weight"], frame_index=frame_index,
-        dataset_dir=str(root), split=split)
+        dataset_dir=str(root), split=split, sigma_act=ds.sigma_act)
 
 
 def decode_images(rows: FrameRows, size_px: int, progress: bool = False) -> torch.Tensor:

@@ -12,6 +12,7 @@ encoder goes to ``RUN/encoder.safetensors`` + ``RUN/encoder.yaml`` + ``RUN/prepr
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -212,6 +213,9 @@ def train(cfg: Config, run: Run) -> dict:
     if not ds_dir:
         raise ConfigError("data.dataset: name the contrastive set to train on (data.dataset=DIR)")
     rows = D.load_contrastive_split(ds_dir, cfg.data.train_split)
+    sigma_source = "moco.sigma_act" if cfg.moco.sigma_act is not None else "dataset manifest"
+    cfg = dataclasses.replace(cfg, moco=dataclasses.replace(
+        cfg.moco, sigma_act=cfg.moco.sigma_act if cfg.moco.sigma_act is not None else rows.sigma_act))
     s0 = stored_size(cfg.model.image_size_px, cfg.augment.crop_margin)
     preprocess = Preprocess(crop_margin=cfg.augment.crop_margin)
     images = D.decode_images(rows, s0, progress=run.is_main and run.run_cfg.progress)
@@ -295,6 +299,7 @@ def train(cfg: Config, run: Run) -> dict:
     if run.world_size > 1:
         torch.distributed.barrier()
     return {"steps": step, "epochs": epoch, "last": last, "run_dir": str(run.dir),
+            "sigma_act": cfg.moco.sigma_act, "sigma_act_source": sigma_source,
             "holdout_episodes": len(set(np.asarray(rows.groups)[held])), **out}
 
 

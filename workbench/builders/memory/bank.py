@@ -40,7 +40,6 @@ the same arguments redoes only unfinished shards and ends with the same bytes.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import os
@@ -63,8 +62,10 @@ from workbench.agent.retrieval import TextEmbeddingKey
 from workbench.agent.teachers import Teacher, TeachRequest, TeachResult, get_teacher
 from workbench.builders.manifest import (
     TIMINGS_FILE,
+    fingerprint,
     memory_manifest_info,
     merge_timings,
+    settings_without,
     split_timings,
     write_manifest,
 )
@@ -177,16 +178,13 @@ def _work_items(spec: DatasetSpec) -> Iterator[WorkItem]:
 
 def _fingerprint(cfg: MemoryConfig, specs: list[DatasetSpec]) -> str:
     # Options that do not change the rows (parallelism, overwrite, the post-processing steps) are left out.
-    d = to_dict(cfg)
-    for k in ("workers", "overwrite", "fewshot", "skip_bad", "export_leapad"):
-        d.pop(k, None)
+    d = settings_without(cfg, "workers", "overwrite", "fewshot", "skip_bad", "export_leapad")
     for k in ("analytic", "llm"):  # only the chosen teacher's section changes the rows
         if k != cfg.teacher:
             d.pop(k)
     if not cfg.reflection.enabled:
         d.pop("reflection", None)
-    blob = json.dumps({"cfg": d, "specs": [to_dict(s) for s in specs]}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return fingerprint({"cfg": d, "specs": [to_dict(s) for s in specs]})
 
 
 _CARD = """# Memory bank: {name}
