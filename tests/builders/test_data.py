@@ -115,8 +115,9 @@ def test_instruct_moves_without_its_logs(tmp_path):
         rows = list(ds.rows(split))
         assert len(rows) == ds.counts[split]
         for r in rows:
-            assert all(cv2.imread(p).shape == (36, 64, 3) for p in r["images"])  # 160x90, aspect kept
-    assert ds.hf("val")[0]["images"][0].size == (64, 36)
+            # 160x90 at 64 px is below Qwen2.5-VL's min_pixels: written at the size its processor feeds, 84x56
+            assert all(cv2.imread(p).shape == (56, 84, 3) for p in r["images"])
+    assert ds.hf("val")[0]["images"][0].size == (84, 56)
 
 
 def test_memory_moves_and_loads(tmp_path):

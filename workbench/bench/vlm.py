@@ -18,11 +18,12 @@ from pathlib import Path
 import torch
 
 from workbench.bench.llm import timed_steps
+from workbench.models.vlm import trainable_families
 from workbench.testing.tiny_vlm import BOX_FORMAT, ON_CPU, RECIPE, build_tiny_vlm, make_tiny_instruct
 from workbench.train.vlm import build_trainer
 
 REPO = Path(__file__).resolve().parents[2]
-FAMILIES = ("qwen2.5-vl", "qwen2-vl", "internvl")
+FAMILIES = tuple(trainable_families())
 GOAL_COLLATE_SHARE = 0.10
 
 

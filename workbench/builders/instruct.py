@@ -62,13 +62,19 @@ from workbench.builders.instruct_rows import (
     to_hf_messages,
     validate_row,
 )
-from workbench.builders.manifest import MANIFEST_FILE, write_manifest
+from workbench.builders.manifest import (
+    MANIFEST_FILE,
+    fingerprint,
+    item_ids_digest,
+    settings_without,
+    write_manifest,
+)
 from workbench.builders.scene_answer import Layout
 from workbench.builders.shards import Tasks, WorkItem, run_shards
 from workbench.builders.vlm_images import encode_resized, image_tokens, output_size
 from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError, LogError
-from workbench.fileio import write_bytes_atomic
+from workbench.fileio import output_lock, write_bytes_atomic
 from workbench.logs.schema import QA_KINDS, Frame
 
 __all__ = ["CAMERA_ORDER", "IMAGE_TOKEN", "MODES", "OBJECTS_COLUMN", "RESIZE_MODES", "InstructConfig",
@@ -224,12 +230,8 @@ def plan_items(spec: Any, cfg: InstructConfig, counters: dict[str, int] | None =
 
 
 def _fingerprint(spec: Any, cfg: InstructConfig, items: list[WorkItem]) -> str:
-    conf = to_dict(cfg)
-    for k in ("workers", "overwrite", "skip_bad"):
-        conf.pop(k)
     spec_d = {k: v for k, v in to_dict(spec).items() if k != "spec_path"}
-    ids = hashlib.sha256("\n".join(f"{i.split}:{i.item_id}" for i in items).encode()).hexdigest()
-    return hashlib.sha256(json.dumps([conf, spec_d, ids], sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return fingerprint([settings_without(cfg, "workers", "overwrite", "skip_bad"), spec_d, item_ids_digest(items)])
 
 
 # ------------------------------------------------------------------------------------------- build
@@ -241,11 +243,15 @@ def build_instruct(spec: Any, out_dir: str | os.PathLike, cfg: InstructConfig, p
 
     ``tasks``: build only one task's shards of a job array; the last task to finish (or
     ``Tasks(finalize_only=True)``) merges them and writes the outputs; the others return their status
-    (``complete: False``)."""
+    (``complete: False``). The folder is locked for the build (another build into it fails at once)."""
     check(cfg)
     tasks = tasks or Tasks()
+    with output_lock(out_dir, tasks.num_tasks, tasks.task_index, tasks.finalize_only):
+        return _build(spec, Path(out_dir), cfg, progress, tasks)
+
+
+def _build(spec: Any, out: Path, cfg: InstructConfig, progress: bool, tasks: Tasks) -> dict:
     tasks.check_overwrite(cfg.overwrite)
-    out = Path(out_dir)
     if cfg.overwrite and (out / "shards").is_dir():
         # Only a folder this builder made is cleared (it has shards/), so stale shards never mix in.
         for name in ("shards", "data", "images", "preview"):

@@ -17,15 +17,13 @@ from typing import Any
 
 from workbench.builders.instruct_length import recommended_cutoff
 from workbench.builders.instruct_rows import OBJECTS_COLUMN, iter_rows
-from workbench.builders.vlm_images import TEMPLATES, aspect_error
+from workbench.builders.vlm_images import aspect_error
 from workbench.fileio import write_bytes_atomic
+from workbench.models.vlm import get_family
 
 log = logging.getLogger(__name__)
 _REF_BOX = re.compile(r"<ref>.*?</ref>(?:<box>.*?</box>)?", re.S)
 _NUM = re.compile(r"\d+(?:\.\d+)?")
-#: Models each box format's card names (the family's public checkpoints).
-MODELS = {"qwen-vl": "Qwen/Qwen-VL-Chat", "qwen2-vl": "Qwen/Qwen2-VL-2B-Instruct",
-          "qwen2.5-vl": "Qwen/Qwen2.5-VL-3B-Instruct", "internvl": "OpenGVLab/InternVL3-1B-hf"}
 
 
 def skeleton(text: str) -> str:
@@ -53,7 +51,7 @@ def _answer_stats(answers: list[str], questions: list[str]) -> dict:
 
 
 def compute_stats(out: Path, index: dict, cfg: Any, plan_counters: dict[str, int] | None = None) -> dict:
-    """``stats.json`` of a merged build (FORMATS.md lists the keys)."""
+    """``stats.json`` of a merged build (docs/formats.md lists the keys)."""
     counters = {**(plan_counters or {}), **index["counters"]}
     cats: Counter[str] = Counter()
     boxes_hist: Counter[int] = Counter()
@@ -134,16 +132,16 @@ LEARNS = {
 
 
 def _commands(cfg: Any, splits: list[str], cutoff: int) -> str:
-    lf_template, swift_template = TEMPLATES[cfg.box_format]
+    fam = get_family(cfg.box_format)
+    lf_template, swift_template = fam.lf_template, fam.swift_template
     names = dataset_names(cfg, splits)
     train = [n for s, n in names.items() if s != "val"]
     lf = ["dataset_dir: PATH/TO/THIS/FOLDER", f"dataset: {','.join(train)}"]
     if "val" in names:
         lf.append(f"eval_dataset: {names['val']}")
     lf += [f"template: {lf_template}", f"cutoff_len: {cutoff}", f"image_max_pixels: {cfg.max_pixels}"]
-    if cfg.box_format == "internvl":  # tiles by aspect ratio, as the image tokens were counted (and ms-swift does)
-        lf.append("crop_to_patches: true")
-    swift = ["swift sft", f"--model {MODELS[cfg.box_format]}", f"--template {swift_template}"]
+    lf += list(fam.lf_options)
+    swift = ["swift sft", f"--model {fam.hub_model}", f"--template {swift_template}"]
     swift += [f"--dataset {s}.jsonl" for s in splits if s != "val"]
     if "val" in names:
         swift.append("--val_dataset val.jsonl")
@@ -158,14 +156,16 @@ def _commands(cfg: Any, splits: list[str], cutoff: int) -> str:
 def write_card(out: Path, cfg: Any, spec: Any, stats: dict) -> None:
     splits = list(stats["samples"])
     data_files = "\n".join(f"  - split: {s}\n    path: data/{s}-*.parquet" for s in splits)
-    fmt = {"qwen-vl": "`(x1,y1),(x2,y2)` on 0–1000", "qwen2-vl": "`(x1,y1),(x2,y2)` on 0–1000",
-           "qwen2.5-vl": "`[x1, y1, x2, y2]` absolute pixels on the image as the Qwen2.5-VL processor resizes it "
-                         f"(min_pixels {cfg.min_pixels}, max_pixels {cfg.max_pixels})",
-           "internvl": "`[[x1, y1, x2, y2]]` on 0–1000"}[cfg.box_format]
-    size = {"square": f"{cfg.image_size}×{cfg.image_size} px (aspect ratio NOT kept)",
-            "longest": f"longest side {cfg.image_size} px, aspect ratio kept",
-            "aspect": f"longest side {cfg.image_size} px rounded to the model family's patch multiple, aspect ratio "
-                      "kept"}[cfg.resize_mode] if cfg.image_size else "original size"
+    fam = get_family(cfg.box_format)
+    fmt = fam.box_description(cfg.min_pixels, cfg.max_pixels)
+    if not cfg.image_size:
+        size = "original size"
+    elif cfg.resize_mode == "aspect":  # the family's own geometry, told by the family from the sizes written
+        written = {(int(w), int(h)) for s in splits for r in iter_rows(out, s) for w, h in r["image_sizes"]}
+        size = fam.geometry_description(cfg.image_size, cfg.min_pixels, cfg.max_pixels, written)
+    else:
+        size = {"square": f"{cfg.image_size}×{cfg.image_size} px (aspect ratio NOT kept)",
+                "longest": f"longest side {cfg.image_size} px, aspect ratio kept"}[cfg.resize_mode]
     n_max = stats["num_tokens"].get("max", 0)
     method = stats["length_method"]
     how = ("counted with the tokenizer given at build time (`tokenizer=`), image tokens by the processor rule"
@@ -220,6 +220,6 @@ LLaMA-Factory truncates silently (into image tokens) and ms-swift deletes the ro
   (strings): `workbench.builders.instruct.load_instruct_dataset(dir, split)` resolves and decodes them.
 * `stats.json`, `config.yaml` (the resolved build config: rebuild with `workbench build instruct --config`),
   `manifest.json` (sha256 of every file; `workbench.data.load_dataset_dir(dir)` checks it), `images/`;
-  `shards/` is build state. All formats: `workbench/builders/FORMATS.md` in the workbench.
+  `shards/` is build state. All formats: `docs/formats.md` in the workbench.
 """
     write_bytes_atomic(out / "README.md", text.encode())

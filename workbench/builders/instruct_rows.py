@@ -13,6 +13,7 @@ ms-swift 4.x treats a top-level ``objects`` column as its own grounding data (a 
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from collections.abc import Iterator
@@ -90,8 +91,6 @@ def parquet_schema() -> Any:
 
 def iter_rows(out_dir: str | os.PathLike, split: str) -> Iterator[dict]:
     """Rows of ``OUT/{split}.jsonl`` as written."""
-    import json
-
     with open(Path(out_dir) / f"{split}.jsonl") as fh:
         for line in fh:
             yield json.loads(line)

@@ -2,25 +2,23 @@
 
 Resize (``InstructConfig.resize_mode``)
 ---------------------------------------
-* ``aspect`` (default): the aspect ratio is kept. The longest side becomes ``image_size`` and both sides are
-  rounded to the target family's **patch multiple** (:data:`PATCH_MULTIPLE`: 28 px for Qwen2-VL / Qwen2.5-VL,
-  whose 14-px patches are merged 2×2; 28 px for InternVL, 14-px patches with a 0.5 pixel shuffle; 14 px for
-  Qwen-VL), so the processor feeds the file as written and the boxes rendered for it are exact. A 1600×900
-  nuScenes frame becomes 448×252 (ratio 1.778, the source's 1.778). When snapping would change the ratio by
-  more than 2 % (small ``image_size``), the exact longest-side size is written instead.
+* ``aspect`` (default): the target family's own geometry
+  (:meth:`~workbench.models.vlm.VLMFamily.written_size`), so the file written is the image its processor
+  works on and the boxes rendered for it are exact. Qwen2-VL / Qwen2.5-VL: the aspect-kept size with the
+  longest side ``image_size``, then the processor's ``smart_resize`` (sides multiples of 28, total pixels in
+  ``[min_pixels, max_pixels]``): the processor feeds the file unchanged. InternVL and Qwen-VL, whose
+  processors stretch every image to fixed tiles: longest side ``image_size`` and the source's aspect ratio to
+  the pixel, sides not rounded (the ratio picks InternVL's tile grid). A 1600×900 nuScenes frame becomes
+  448×252 for every family (ratio 1.778, the source's 1.778); the simulator's 160×352 ego view becomes
+  196×448 for Qwen2/2.5-VL (ratio 0.4375 for 0.4545: what the processor fed before anyway;
+  ``aspect_error_max`` in ``stats.json`` reports it) and 204×448 for InternVL.
 * ``square``: ``image_size`` × ``image_size`` (the aspect ratio is lost; kept as an option for models trained
   that way).
 * ``longest``: longest side exactly ``image_size``, not rounded (the contrastive builder's mode).
 
-Image tokens per family (:func:`image_tokens`, start/end markers included)
--------------------------------------------------------------------------
-* ``qwen2-vl`` / ``qwen2.5-vl``: ``smart_resize`` of the file with ``min_pixels``/``max_pixels``, then
-  (h/14 · w/14)/4 ``<|image_pad|>`` + ``<|vision_start|>``/``<|vision_end|>``.
-* ``internvl``: the native (transformers) ``InternVLProcessor``: ``crop_to_patches`` on, 448-px tiles, the
-  grid of at most ``internvl_max_tiles`` tiles whose aspect ratio is closest to the image's
-  (``GotOcr2ImageProcessor.get_optimal_tiled_canvas``), plus a thumbnail tile when there is more than one;
-  256 ``<IMG_CONTEXT>`` per tile + ``<img>``/``</img>``. A 448×252 file: 2×1 tiles + thumbnail = 770 tokens.
-* ``qwen-vl``: 256 + 2 (a fixed 448² resize).
+Image tokens (:func:`image_tokens`, start/end markers included) are the family's rule for the written file
+(:meth:`~workbench.models.vlm.VLMFamily.image_tokens`): Qwen2/2.5-VL (h/14 · w/14)/4 + 2; InternVL 256 per
+448-px tile of its tiling (at most ``internvl_max_tiles``, a thumbnail when more than one) + 2; Qwen-VL 258.
 """
 
 from __future__ import annotations
@@ -28,37 +26,22 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from workbench.builders.boxes import qwen_image_tokens
 from workbench.errors import LogError
 from workbench.fileio import write_bytes_atomic
-
-#: Side multiple the processor of each box format's family works in (px).
-PATCH_MULTIPLE = {"qwen-vl": 14, "qwen2-vl": 28, "qwen2.5-vl": 28, "internvl": 28}
-#: Template names per box format: (LLaMA-Factory ``template``, ms-swift ``--template``); LLaMA-Factory 0.9.5
-#: has no Qwen-VL (v1) template.
-TEMPLATES = {"qwen-vl": (None, "qwen_vl"), "qwen2-vl": ("qwen2_vl", "qwen2_vl"),
-             "qwen2.5-vl": ("qwen2_vl", "qwen2_5_vl"), "internvl": ("intern_vl", "internvl_hf")}
-MAX_SNAP_ASPECT_ERROR = 0.02  # aspect mode snaps to the patch multiple only within this ratio change
-INTERNVL_TILE = 448
-INTERNVL_TILE_TOKENS = 256
+from workbench.models.vlm import get_family
 
 
 def output_size(width: int, height: int, cfg: Any) -> tuple[int, int]:
     """(width, height) an image of this size is written at (``cfg``: ``image_size``, ``resize_mode`` and,
-    for ``aspect``, ``box_format``; see the module docstring)."""
+    for ``aspect``, ``box_format``, ``min_pixels``, ``max_pixels``; see the module docstring)."""
     if cfg.image_size == 0:
         return width, height
     if cfg.resize_mode == "square":
         return cfg.image_size, cfg.image_size
-    s = cfg.image_size / max(width, height)
     if cfg.resize_mode == "longest":
+        s = cfg.image_size / max(width, height)
         return max(1, round(width * s)), max(1, round(height * s))
-    exact = max(1, round(width * s)), max(1, round(height * s))
-    m = PATCH_MULTIPLE.get(getattr(cfg, "box_format", ""), 28)
-    snapped = max(m, round(width * s / m) * m), max(m, round(height * s / m) * m)
-    # Small targets cannot always be snapped without bending the ratio: then the exact size is written and
-    # the processor's own rounding applies (the boxes follow it, see boxes.qwen25_pixels).
-    return snapped if aspect_error(snapped, (width, height)) <= MAX_SNAP_ASPECT_ERROR else exact
+    return get_family(cfg.box_format).written_size(width, height, cfg.image_size, cfg.min_pixels, cfg.max_pixels)
 
 
 def encode_resized(src: str, dst: Path, size: tuple[int, int], cfg: Any,
@@ -93,39 +76,11 @@ def encode_resized(src: str, dst: Path, size: tuple[int, int], cfg: Any,
     write_bytes_atomic(dst, buf.tobytes())
 
 
-def internvl_grid(width: int, height: int, max_tiles: int = 12, min_tiles: int = 1,
-                  tile: int = INTERNVL_TILE) -> tuple[int, int]:
-    """(columns, rows) of 448-px tiles the native InternVL image processor cuts an image into: the same rule as
-    ``transformers``' ``get_optimal_tiled_canvas`` (closest aspect ratio; ties go to more tiles while the tiles
-    cover less than twice the image's area)."""
-    grids = sorted(((c, r) for c in range(1, max_tiles + 1) for r in range(1, max_tiles + 1)
-                    if min_tiles <= c * r <= max_tiles), key=lambda g: g[0] * g[1])
-    aspect = width / height
-    area = width * height
-    best, best_diff = (1, 1), float("inf")
-    for g in grids:
-        diff = abs(aspect - g[0] / g[1])
-        if diff < best_diff:
-            best, best_diff = g, diff
-        elif diff == best_diff and area > 0.5 * tile * tile * g[0] * g[1]:
-            best = g
-    return best
-
-
-def internvl_tiles(width: int, height: int, max_tiles: int = 12) -> int:
-    """Tiles (thumbnail included) the native InternVL processor feeds for one image."""
-    c, r = internvl_grid(width, height, max_tiles)
-    return c * r + (1 if c * r > 1 else 0)
-
-
 def image_tokens(size: tuple[int, int], cfg: Any) -> int:
     """Tokens one image file of ``size`` = (w, h) costs the target model, start/end markers included
     (module docstring; ``cfg``: ``box_format``, ``min_pixels``, ``max_pixels``, ``internvl_max_tiles``)."""
-    if cfg.box_format in ("qwen2-vl", "qwen2.5-vl"):
-        return qwen_image_tokens(size[1], size[0], cfg.min_pixels, cfg.max_pixels) + 2
-    if cfg.box_format == "internvl":
-        return INTERNVL_TILE_TOKENS * internvl_tiles(size[0], size[1], cfg.internvl_max_tiles) + 2
-    return 256 + 2
+    return get_family(cfg.box_format).image_tokens(tuple(size), min_pixels=cfg.min_pixels, max_pixels=cfg.max_pixels,
+                                                   max_tiles=cfg.internvl_max_tiles)
 
 
 def aspect_error(written: tuple[int, int], original: tuple[int, int]) -> float:

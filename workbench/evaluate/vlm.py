@@ -28,7 +28,7 @@ the full text (``rouge_l``) and with the box coordinates and tags removed (``rou
 unparseable rate: items with malformed box text, or with no parseable ref + box where the reference has one;
 mean generation latency per item (batch time / batch size).
 
-Outputs in ``out``: ``results.json`` (``workbench/builders/FORMATS.md``), ``report.md``, ``predictions.jsonl``.
+Outputs in ``out``: ``results.json`` (``docs/formats.md``), ``report.md``, ``predictions.jsonl``.
 """
 
 from __future__ import annotations
@@ -40,12 +40,11 @@ from pathlib import Path
 from typing import Literal
 
 from workbench.config import check
-from workbench.data import InstructDataset, load_dataset_dir
+from workbench.data import InstructDataset, load_dataset_dir, parse_data_ref
 from workbench.errors import ConfigError, LogError
 from workbench.evaluate import grounding
 from workbench.evaluate.vlm_generate import generate_answers
 from workbench.fileio import iter_jsonl, write_json_atomic, write_jsonl_atomic, write_text_atomic
-from workbench.train.sft_data import parse_data_ref
 
 log = logging.getLogger(__name__)
 ROUGE_BETA = 1.0  # rouge-score's F-measure (pycocoevalcap: 1.2)

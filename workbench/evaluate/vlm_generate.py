@@ -24,7 +24,8 @@ import time
 from typing import Any
 
 from workbench.errors import ConfigError
-from workbench.train.vlm import load_trained, model_info, set_pixel_bounds
+from workbench.models.vlm import get_family
+from workbench.train.vlm import load_trained, model_info
 from workbench.train.vlm_data import encode
 
 log = logging.getLogger(__name__)
@@ -32,33 +33,37 @@ log = logging.getLogger(__name__)
 
 def resize_bounds(mode: str, info: dict, box_format: str, data_pixels: tuple[int, int],
                   manifest: str) -> tuple[int, int] | None:
-    """The (min, max) pixels generation feeds a Qwen2/2.5-VL processor (None: the processor's own); checks
-    that ``qwen2.5-vl`` boxes stay in the frame they are parsed in (module docstring)."""
-    if info["family"] == "internvl":
+    """The (min, max) pixels generation feeds a processor with pixel bounds (Qwen2/2.5-VL; None: the
+    processor's own, or a family without bounds); checks that boxes in resized pixels (``qwen2.5-vl``) stay in
+    the frame they are parsed in (module docstring)."""
+    if not get_family(info["family"]).has_pixel_bounds:
         return None
+    resized = get_family(box_format).boxes_in_resized_pixels
     trained = (info["min_pixels"], info["max_pixels"]) if "min_pixels" in info and "max_pixels" in info else None
     trained = tuple(int(v) for v in trained) if trained else None
     if mode == "auto":
-        if trained and box_format == "qwen2.5-vl" and trained != data_pixels:
+        if trained and resized and trained != data_pixels:
             raise ConfigError(f"{info['path']}: trained with min_pixels/max_pixels {trained}, but {manifest} was "
-                              f"built with {data_pixels}; qwen2.5-vl boxes are pixels of the resized image, so the "
+                              f"built with {data_pixels}; {box_format} boxes are pixels of the resized image, so the "
                               "model would answer in another frame (rebuild the set, or processor_pixels=dataset)")
         return trained or data_pixels
     if mode == "dataset":
         if trained and trained != data_pixels:
             log.warning("processor_pixels=dataset: the model was trained at %s, fed %s", trained, data_pixels)
         return data_pixels
-    if box_format == "qwen2.5-vl":
-        log.warning("processor_pixels=model: the model's resize may differ from the build's %s; qwen2.5-vl "
-                    "boxes are pixels of the build's resize", data_pixels)
+    if resized:
+        log.warning("processor_pixels=model: the model's resize may differ from the build's %s; %s "
+                    "boxes are pixels of the build's resize", data_pixels, box_format)
     return None
 
 
 class VLMGenerator:
     """Greedy answers of a VLM for instruct-row prompts, timed per batch; counts the image tokens fed."""
 
-    def __init__(self, model: Any, processor: Any, proc_kwargs: dict, max_new_tokens: int, device: str = "cpu"):
+    def __init__(self, model: Any, processor: Any, proc_kwargs: dict, max_new_tokens: int, device: str = "cpu",
+                 generation: dict | None = None):
         self.model, self.proc, self.kw, self.max_new, self.device = model, processor, proc_kwargs, max_new_tokens, device
+        self.generation = dict(generation or {"do_sample": False})  # the family's generate() settings: greedy
         tok = processor.tokenizer
         # Stop on the tokenizer's eos (the chat template's end of turn) and on every id the model's generation
         # config names (Qwen: <|im_end|> and <|endoftext|>), those inside the vocabulary.
@@ -79,8 +84,8 @@ class VLMGenerator:
             self.image_tokens += int((enc["input_ids"] == self.image_token).sum())
         t0 = time.perf_counter()
         with torch.inference_mode():
-            out = self.model.generate(**enc, max_new_tokens=self.max_new, do_sample=False, eos_token_id=self.eos,
-                                      pad_token_id=self.pad)
+            out = self.model.generate(**enc, max_new_tokens=self.max_new, eos_token_id=self.eos, pad_token_id=self.pad,
+                                      **self.generation)
         seconds = time.perf_counter() - t0
         gen = out[:, enc["input_ids"].shape[1]:]
         return self.proc.batch_decode(gen, skip_special_tokens=True), seconds
@@ -105,9 +110,10 @@ def generate_answers(cfg: Any, items: list, box_format: str, min_pixels: int, ma
         torch.set_num_threads(cfg.threads)
     try:
         model, proc, info = load_trained(cfg.model, cfg.device)
+        fam = get_family(info["family"])
         if pixels:
-            set_pixel_bounds(proc, *pixels)
-        gen = VLMGenerator(model, proc, info["processor_kwargs"], cfg.max_new_tokens, cfg.device)
+            fam.set_pixel_bounds(proc, *pixels)
+        gen = VLMGenerator(model, proc, info["processor_kwargs"], cfg.max_new_tokens, cfg.device, fam.generation)
         answers: list[str] = []
         total_s = 0.0
         for s in range(0, len(items), cfg.batch_size):

@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from workbench.data import load_dataset_dir
+from workbench.data import load_dataset_dir, parse_data_ref
 from workbench.export.check import ExportError, compare_and_generate, generation_config
+from workbench.models.vlm import VLMFamily
 from workbench.train import vlm_data
-from workbench.train.sft_data import parse_data_ref
 from workbench.train.vlm import load_trained
 
 ADAPTER_FILES = ("adapter_config.json", "adapter_model.safetensors")
@@ -59,7 +59,7 @@ def _inputs(processor: Any, row: dict, proc_kwargs: dict) -> Any:
     return vlm_data.encode(processor, [{**row, "messages": row["messages"][:-1]}], proc_kwargs, generation=True)
 
 
-def smoke_check(out: Path, reference: Any, fam: vlm_data.Family, row: dict, proc_kwargs: dict,
+def smoke_check(out: Path, reference: Any, fam: VLMFamily, row: dict, proc_kwargs: dict,
                 max_new_tokens: int, atol: float) -> dict:
     """Reload ``out``, compare with ``reference`` on ``row``'s prompt and generate (module docstring)."""
     from transformers import AutoProcessor, GenerationConfig
@@ -99,7 +99,7 @@ def export_vlm(src: Path, out: Path, info: dict, merge: bool, smoke_data: str | 
     proc.save_pretrained(out)
     tok = proc.tokenizer
     gen = generation_config(model, tok, max_new_tokens)
-    gen.eos_token_id = tok.convert_tokens_to_ids(info.get("turn_end", "<|im_end|>"))
+    gen.eos_token_id = tok.convert_tokens_to_ids(info.get("turn_end") or fam.turn_end)
     gen.save_pretrained(out)
     dtype = next(model.parameters()).dtype
     tol = atol if atol is not None else (1e-4 if dtype == torch.float32 else 5e-2)

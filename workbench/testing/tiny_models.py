@@ -12,15 +12,10 @@ processor and a random-weight Qwen2.5-VL model, all saved to disk and loaded bac
 * :func:`build_tiny_qwen25vl_processor(out_dir, min_pixels, max_pixels)` — ``Qwen2_5_VLProcessor`` =
   that tokenizer + ``Qwen2VLImageProcessor`` (14-px patches, 2×2 merge, pixel bounds given) + video
   processor; returns the reloaded processor.
-* :func:`build_tiny_qwen25vl_model(out_dir)` — processor + ``Qwen2_5_VLForConditionalGeneration`` with
-  random weights (hidden 64, 2 layers; vision depth 2), saved and reloaded; returns ``(model, processor)``.
-* :func:`build_tiny_qwen2vl_model(out_dir)` — ``Qwen2VLProcessor`` over the same tokenizer +
-  ``Qwen2VLForConditionalGeneration`` (hidden 64, 2 layers; vision depth 2, ``embed_dim`` 32).
-* :func:`build_tiny_internvl_model(out_dir)` — native ``InternVLProcessor`` (``GotOcr2ImageProcessor``, 56-px
-  tiles, 4 tokens per tile) over a tokenizer with InternVL's named image tokens (``<img>``, ``</img>``,
-  ``<IMG_CONTEXT>``, ``<video>``) + ``InternVLForConditionalGeneration`` (Qwen2 text, hidden 64, 2 layers).
-  ``init_std`` (all VLM builders): the text ``initializer_range``; :data:`LEARNABLE_INIT_STD` makes a few
-  LoRA steps visibly lower the loss.
+* :func:`build_tiny_qwen25vl_model`, :func:`build_tiny_qwen2vl_model`, :func:`build_tiny_internvl_model` — each
+  family's tiny random-weight model and processor, as its module in :mod:`workbench.models.vlm` defines them
+  (``build_tiny``), over this module's tokenizer; returns ``(model, processor)``. ``init_std``: the text
+  ``initializer_range``; :data:`LEARNABLE_INIT_STD` makes a few LoRA steps visibly lower the loss.
 * :func:`build_tiny_causal_lm(out_dir)` — a text-only ``Qwen2ForCausalLM`` (hidden 64, 2 layers) with its own
   tokenizer: the same BPE, Qwen's text special tokens only (``<|endoftext|>`` pad, ``<|im_start|>``,
   ``<|im_end|>`` eos) and a ChatML template (:data:`CHATML_TEMPLATE`, assistant turns inside
@@ -36,6 +31,8 @@ from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
+
+from workbench.models.vlm import get_family
 
 SPECIAL_TOKENS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
                   "<|image_pad|>", "<|video_pad|>"]
@@ -129,49 +126,9 @@ def build_tiny_qwen25vl_processor(out_dir: str | Path, min_pixels: int = 56 * 56
     return AutoProcessor.from_pretrained(out)
 
 
-def tiny_qwen25vl_config(tokenizer: Any, init_std: float | None = None) -> Any:
-    """A Qwen2.5-VL config of a few hundred thousand parameters matching ``tokenizer``'s ids (``init_std``:
-    the text model's ``initializer_range``; see :data:`LEARNABLE_INIT_STD`)."""
-    from transformers import Qwen2_5_VLConfig
-
-    text = {"vocab_size": len(tokenizer), "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
-            "num_attention_heads": 4, "num_key_value_heads": 2, "max_position_embeddings": 4096,
-            "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]},
-            **_text_ids(tokenizer, init_std)}
-    vision = {"depth": 2, "hidden_size": 32, "intermediate_size": 64, "num_heads": 2, "out_hidden_size": 64,
-              "fullatt_block_indexes": [1], "patch_size": 14, "spatial_merge_size": 2, "temporal_patch_size": 2,
-              "window_size": 56}
-    ids = {k: tokenizer.convert_tokens_to_ids(t) for k, t in
-           (("image_token_id", "<|image_pad|>"), ("video_token_id", "<|video_pad|>"),
-            ("vision_start_token_id", "<|vision_start|>"), ("vision_end_token_id", "<|vision_end|>"))}
-    return Qwen2_5_VLConfig(text_config=text, vision_config=vision, **ids)
-
-
-def _text_ids(tok: Any, init_std: float | None) -> dict:
-    """Text-config token ids from the tokenizer (not Qwen's 151k defaults) and the init scale."""
-    ids = {"pad_token_id": tok.pad_token_id, "eos_token_id": tok.convert_tokens_to_ids("<|im_end|>"),
-           "bos_token_id": None}
-    return {**ids, **({"initializer_range": init_std} if init_std else {})}
-
-
 #: ``initializer_range`` that makes a tiny random model learnable by LoRA in a few steps: at transformers'
 #: default 0.02 its logits are nearly uniform (std ~0.2), and LoRA on the layers cannot move them far.
 LEARNABLE_INIT_STD = 0.25
-
-
-def build_tiny_qwen25vl_model(out_dir: str | Path, seed: int = 0, min_pixels: int = 56 * 56,
-                              max_pixels: int = 224 * 224, init_std: float | None = None) -> tuple[Any, Any]:
-    """Save and reload a random-weight tiny Qwen2.5-VL model and its processor; returns (model, processor)."""
-    import torch
-    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
-
-    out = Path(out_dir)
-    build_tiny_qwen25vl_processor(out, min_pixels, max_pixels)
-    proc = AutoProcessor.from_pretrained(out)
-    torch.manual_seed(seed)
-    model = Qwen2_5_VLForConditionalGeneration(tiny_qwen25vl_config(proc.tokenizer, init_std))
-    model.save_pretrained(out)
-    return Qwen2_5_VLForConditionalGeneration.from_pretrained(out), proc
 
 
 def build_tiny_causal_lm(out_dir: str | Path, seed: int = 0) -> tuple[Any, Any]:
@@ -191,111 +148,27 @@ def build_tiny_causal_lm(out_dir: str | Path, seed: int = 0) -> tuple[Any, Any]:
     return AutoModelForCausalLM.from_pretrained(out), AutoTokenizer.from_pretrained(out)
 
 
-# ---------------------------------------------------------------------------------------------- Qwen2-VL
+# ------------------------------------------------------------------------------------------ VLM families
+def _family_tiny(name: str, out_dir: str | Path, seed: int, min_pixels: int, max_pixels: int,
+                 init_std: float | None) -> tuple[Any, Any]:
+    """The family module's tiny model (``workbench.models.vlm``: one definition per family), over this module's
+    tiny tokenizer."""
+    return get_family(name).build_tiny(out_dir, build_tiny_tokenizer, seed, min_pixels, max_pixels, init_std=init_std)
+
+
+def build_tiny_qwen25vl_model(out_dir: str | Path, seed: int = 0, min_pixels: int = 56 * 56,
+                              max_pixels: int = 224 * 224, init_std: float | None = None) -> tuple[Any, Any]:
+    """Save and reload a random-weight tiny Qwen2.5-VL model and its processor; returns (model, processor)."""
+    return _family_tiny("qwen2.5-vl", out_dir, seed, min_pixels, max_pixels, init_std)
+
+
 def build_tiny_qwen2vl_model(out_dir: str | Path, seed: int = 0, min_pixels: int = 56 * 56,
                              max_pixels: int = 224 * 224, init_std: float | None = None) -> tuple[Any, Any]:
-    """Save and reload a random-weight tiny ``Qwen2VLForConditionalGeneration`` (hidden 64, 2 layers; vision
-    depth 2, width 32) with a ``Qwen2VLProcessor`` over the tiny tokenizer (Qwen's vision tokens, the same
-    ChatML template); returns (model, processor)."""
-    import torch
-    from transformers import (
-        AutoProcessor,
-        Qwen2VLConfig,
-        Qwen2VLForConditionalGeneration,
-        Qwen2VLImageProcessor,
-        Qwen2VLProcessor,
-        Qwen2VLVideoProcessor,
-    )
-
-    out = Path(out_dir)
-    tok = build_tiny_tokenizer(out / "_tokenizer")
-    size = {"shortest_edge": min_pixels, "longest_edge": max_pixels}
-    proc = Qwen2VLProcessor(image_processor=Qwen2VLImageProcessor(size=size, patch_size=14, merge_size=2,
-                                                                  temporal_patch_size=2),
-                            video_processor=Qwen2VLVideoProcessor(size=size, patch_size=14, merge_size=2,
-                                                                  temporal_patch_size=2),
-                            tokenizer=tok, chat_template=CHAT_TEMPLATE)
-    proc.save_pretrained(out)
-    proc = AutoProcessor.from_pretrained(out)
-    tok = proc.tokenizer
-    text = {"vocab_size": len(tok), "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
-            "num_attention_heads": 4, "num_key_value_heads": 2, "max_position_embeddings": 4096,
-            "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]},
-            **_text_ids(tok, init_std)}
-    vision = {"depth": 2, "embed_dim": 32, "hidden_size": 64, "mlp_ratio": 2, "num_heads": 2, "patch_size": 14,
-              "spatial_merge_size": 2, "temporal_patch_size": 2}
-    ids = {k: tok.convert_tokens_to_ids(t) for k, t in
-           (("image_token_id", "<|image_pad|>"), ("video_token_id", "<|video_pad|>"),
-            ("vision_start_token_id", "<|vision_start|>"), ("vision_end_token_id", "<|vision_end|>"))}
-    torch.manual_seed(seed)
-    Qwen2VLForConditionalGeneration(Qwen2VLConfig(text_config=text, vision_config=vision, **ids)).save_pretrained(out)
-    return Qwen2VLForConditionalGeneration.from_pretrained(out), proc
+    """Save and reload a random-weight tiny ``Qwen2VLForConditionalGeneration`` with its processor."""
+    return _family_tiny("qwen2-vl", out_dir, seed, min_pixels, max_pixels, init_std)
 
 
-# ---------------------------------------------------------------------------------------------- InternVL
-#: The native (``-hf``) InternVL tokenizer's named special tokens (``InternVLProcessor`` reads them).
-INTERNVL_NAMED_TOKENS = {"start_image_token": "<img>", "end_image_token": "</img>",
-                         "context_image_token": "<IMG_CONTEXT>", "video_token": "<video>"}
-INTERNVL_SPECIAL_TOKENS = [*TEXT_SPECIAL_TOKENS, *INTERNVL_NAMED_TOKENS.values()]
-
-#: InternVL-hf's ChatML layout: an image part becomes ``<IMG_CONTEXT>\n`` (the processor expands it to
-#: ``<img>`` + image_seq_length x tiles ``<IMG_CONTEXT>`` + ``</img>``); assistant turns inside generation.
-INTERNVL_CHAT_TEMPLATE = (
-    "{%- for message in messages -%}"
-    "{%- if message['content'] is string -%}{%- set content = message['content'] -%}"
-    "{%- else -%}{%- set content = namespace(t='') -%}"
-    "{%- for part in message['content'] -%}"
-    "{%- if part['type'] == 'image' -%}{%- set content.t = content.t + '<IMG_CONTEXT>\\n' -%}"
-    "{%- elif part['type'] == 'video' -%}{%- set content.t = content.t + '<video>\\n' -%}"
-    "{%- elif part['type'] == 'text' -%}{%- set content.t = content.t + part['text'] -%}{%- endif -%}"
-    "{%- endfor -%}{%- set content = content.t -%}{%- endif -%}"
-    "{%- if message['role'] == 'assistant' -%}"
-    "{{ '<|im_start|>assistant\\n' }}{% generation %}{{ content + '<|im_end|>' }}{% endgeneration %}{{ '\\n' }}"
-    "{%- else -%}"
-    "{{ '<|im_start|>' + message['role'] + '\\n' + content + '<|im_end|>\\n' }}"
-    "{%- endif -%}"
-    "{%- endfor -%}"
-    "{%- if add_generation_prompt -%}{{ '<|im_start|>assistant\\n' }}{%- endif -%}"
-)
-
-
-def build_tiny_internvl_model(out_dir: str | Path, seed: int = 0, tile_px: int = 56,
-                              init_std: float | None = None) -> tuple[Any, Any]:
-    """Save and reload a random-weight tiny native ``InternVLForConditionalGeneration`` (Qwen2 text, hidden 64,
-    2 layers; vision 2 layers, width 32, ``tile_px`` tiles of 14-px patches, pixel shuffle 0.5) with an
-    ``InternVLProcessor`` (``GotOcr2ImageProcessor``) over a tokenizer carrying InternVL's named image tokens;
-    returns (model, processor). ``image_seq_length`` = (tile_px/14)² / 4 tokens per tile."""
-    import torch
-    from transformers import (
-        AutoProcessor,
-        GotOcr2ImageProcessor,
-        InternVLConfig,
-        InternVLForConditionalGeneration,
-        InternVLProcessor,
-        InternVLVideoProcessor,
-    )
-
-    out = Path(out_dir)
-    tok = build_tiny_tokenizer(out / "_tokenizer", special_tokens=INTERNVL_SPECIAL_TOKENS,
-                               chat_template=INTERNVL_CHAT_TEMPLATE, named_tokens=INTERNVL_NAMED_TOKENS)
-    seq = (tile_px // 14) ** 2 // 4
-    size = {"height": tile_px, "width": tile_px}
-    proc = InternVLProcessor(image_processor=GotOcr2ImageProcessor(size=size, crop_to_patches=False),
-                             video_processor=InternVLVideoProcessor(size=size), tokenizer=tok,
-                             image_seq_length=seq, chat_template=INTERNVL_CHAT_TEMPLATE)
-    proc.save_pretrained(out)
-    proc = AutoProcessor.from_pretrained(out)
-    tok = proc.tokenizer
-    text = {"model_type": "qwen2", "vocab_size": len(tok), "hidden_size": 64, "intermediate_size": 128,
-            "num_hidden_layers": 2, "num_attention_heads": 4, "num_key_value_heads": 2,
-            "max_position_embeddings": 4096, "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0},
-            "tie_word_embeddings": False, **_text_ids(tok, init_std)}
-    vision = {"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64,
-              "image_size": [tile_px, tile_px], "patch_size": [14, 14]}
-    cfg = InternVLConfig(text_config=text, vision_config=vision, image_token_id=proc.image_token_id,
-                         image_seq_length=seq, downsample_ratio=0.5, tie_word_embeddings=False)
-    torch.manual_seed(seed)
-    InternVLForConditionalGeneration(cfg).save_pretrained(out)
-    return InternVLForConditionalGeneration.from_pretrained(out), proc
-
-
+def build_tiny_internvl_model(out_dir: str | Path, seed: int = 0, init_std: float | None = None) -> tuple[Any, Any]:
+    """Save and reload a random-weight tiny native ``InternVLForConditionalGeneration`` (56-px tiles) with its
+    ``InternVLProcessor``; returns (model, processor)."""
+    return _family_tiny("internvl", out_dir, seed, 56 * 56, 224 * 224, init_std)

@@ -5,8 +5,10 @@ of each family (:mod:`workbench.testing.tiny_models`) whose processor matches it
 * :func:`make_tiny_instruct(root, box_format)` — ``build instruct`` over 2 synthetic episodes (train
   ``ep000``, val ``ep001``) × ``n_frames`` frames, front camera only, images written at 112 px (aspect kept),
   Qwen pixel bounds 56²..112² (so Qwen2.5-VL boxes are exact for the tiny processor). Returns ``root/out``.
-* :func:`build_tiny_vlm(family, out_dir)` — the family's tiny random model + processor, saved; returns the
-  folder. :data:`TINY_MIN_PIXELS` / :data:`TINY_MAX_PIXELS` are the bounds both sides use.
+* :func:`build_tiny_vlm(family, out_dir)` — the family's tiny random model + processor
+  (:meth:`workbench.models.vlm.VLMFamily.build_tiny`, over the tiny tokenizer of
+  :mod:`workbench.testing.tiny_models`), saved; returns the folder. :data:`TINY_MIN_PIXELS` /
+  :data:`TINY_MAX_PIXELS` are the bounds both sides use.
 """
 
 from __future__ import annotations
@@ -17,12 +19,14 @@ from pathlib import Path
 from workbench.builders.instruct import InstructConfig, build_instruct
 from workbench.config import load_config
 from workbench.logs.spec import adhoc_spec
+from workbench.models.vlm import get_family, trainable_families
 from workbench.testing import tiny_models
 from workbench.testing.camera_logs import SYNTH_CAMERAS, make_synthetic_log
 
 TINY_MIN_PIXELS = 56 * 56
 TINY_MAX_PIXELS = 112 * 112
-BOX_FORMAT = {"qwen2.5-vl": "qwen2.5-vl", "qwen2-vl": "qwen2-vl", "internvl": "internvl"}
+#: The box format each trainable family's tiny instruct set is built in (its own).
+BOX_FORMAT = {name: get_family(name).box_format for name in trainable_families()}
 RECIPE = {"qwen2.5-vl": "vlm_qwen25vl_7b_lora.yaml", "qwen2-vl": "vlm_qwen2vl_7b_lora.yaml",
           "internvl": "vlm_internvl_8b_lora.yaml"}
 #: Overrides that run a GPU recipe on the tiny models on CPU in seconds.
@@ -53,13 +57,8 @@ def build_tiny_vlm(family: str, out_dir: str | os.PathLike, seed: int = 0) -> Pa
     """The tiny model + processor of ``family`` saved under ``out_dir`` (initialised at
     ``tiny_models.LEARNABLE_INIT_STD`` so a few LoRA steps visibly lower the loss); returns it."""
     out = Path(out_dir)
-    std = tiny_models.LEARNABLE_INIT_STD
-    if family == "qwen2.5-vl":
-        tiny_models.build_tiny_qwen25vl_model(out, seed, TINY_MIN_PIXELS, TINY_MAX_PIXELS, init_std=std)
-    elif family == "qwen2-vl":
-        tiny_models.build_tiny_qwen2vl_model(out, seed, TINY_MIN_PIXELS, TINY_MAX_PIXELS, init_std=std)
-    elif family == "internvl":
-        tiny_models.build_tiny_internvl_model(out, seed, init_std=std)
-    else:
-        raise ValueError(f"no tiny model for family {family!r}")
+    if family not in trainable_families():
+        raise ValueError(f"no tiny model for family {family!r} (trainable: {trainable_families()})")
+    get_family(family).build_tiny(out, tiny_models.build_tiny_tokenizer, seed, TINY_MIN_PIXELS, TINY_MAX_PIXELS,
+                                  init_std=tiny_models.LEARNABLE_INIT_STD)
     return out

@@ -20,6 +20,7 @@ and ``workbench_model.json`` (family, box format, processor settings).
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ import torch
 
 from workbench.errors import ConfigError
 from workbench.fileio import write_json_atomic
+from workbench.models.vlm import VLMFamily, family_of_model_type, trainable_families
 from workbench.train import llm, vlm_data
 from workbench.train.harness import Run, RunConfig
 from workbench.train.llm import (
@@ -61,8 +63,9 @@ class VLMModelConfig:
     max_patches: int = 12
     freeze_vision: bool = True  # the vision tower is never trained unless this is false (full fine-tuning only)
     train_projector: bool = False  # train the projector too (LoRA: saved whole through modules_to_save)
-    turn_end: str = "<|im_end|>"  # end-of-turn token: labelled after each answer, the eos of generation
-    assistant_header: str = "<|im_start|>assistant\n"  # what the template puts before each assistant turn
+    # "" (default): the family's (workbench.models.vlm: "<|im_end|>" / "<|im_start|>assistant\n" for all three)
+    turn_end: str = ""  # end-of-turn token: labelled after each answer, the eos of generation
+    assistant_header: str = ""  # what the template puts before each assistant turn
 
     def validate(self) -> None:
         if self.dtype not in DTYPES:
@@ -101,10 +104,15 @@ class Config:
 
 # ------------------------------------------------------------------------------------------- processor
 def processor_kwargs(cfg: VLMModelConfig) -> dict:
-    """Per-call image-processor settings (InternVL's processor turns tiling on unless told otherwise)."""
-    if cfg.family == "internvl":
-        return {"crop_to_patches": cfg.crop_to_patches, "max_patches": cfg.max_patches}
-    return {}
+    """Per-call image-processor settings, the family's (InternVL's processor turns tiling on unless told
+    otherwise; Qwen's take none)."""
+    return vlm_data.family(cfg.family).processor_kwargs(cfg.crop_to_patches, cfg.max_patches)
+
+
+def turn_markers(cfg: VLMModelConfig) -> tuple[str, str]:
+    """(end-of-turn token, assistant header): the recipe's, else the family's."""
+    fam = vlm_data.family(cfg.family)
+    return cfg.turn_end or fam.turn_end, cfg.assistant_header or fam.assistant_header
 
 
 def load_processor(cfg: VLMModelConfig) -> Any:
@@ -115,26 +123,14 @@ def load_processor(cfg: VLMModelConfig) -> Any:
         raise ConfigError(f"model.path {cfg.path!r}: not a local checkpoint directory with config.json "
                           "(nothing is downloaded; point it at the downloaded model)")
     proc = AutoProcessor.from_pretrained(path, local_files_only=True)
-    if cfg.family != "internvl" and cfg.max_pixels:
-        set_pixel_bounds(proc, cfg.min_pixels, cfg.max_pixels)
+    fam = vlm_data.family(cfg.family)
+    if fam.has_pixel_bounds and cfg.max_pixels:
+        fam.set_pixel_bounds(proc, cfg.min_pixels, cfg.max_pixels)
     return proc
 
 
-def set_pixel_bounds(proc: Any, min_pixels: int, max_pixels: int) -> None:
-    """Qwen2/2.5-VL resize bounds (total pixels); ``size`` is what transformers 5 reads (``min_pixels`` /
-    ``max_pixels`` are deprecated aliases of it)."""
-    proc.image_processor.size = {"shortest_edge": int(min_pixels), "longest_edge": int(max_pixels)}
-
-
-def pixel_bounds(proc: Any) -> tuple[int, int]:
-    size = proc.image_processor.size
-    return int(size["shortest_edge"]), int(size["longest_edge"])
-
-
 # ------------------------------------------------------------------------------------------- model
-def load_model(cfg: VLMModelConfig, fam: vlm_data.Family) -> Any:
-    import json
-
+def load_model(cfg: VLMModelConfig, fam: VLMFamily) -> Any:
     mtype = json.loads((Path(cfg.path) / "config.json").read_text()).get("model_type")
     if mtype not in fam.model_types:
         raise ConfigError(f"{cfg.path}/config.json: model_type {mtype!r} is not a {cfg.family} checkpoint "
@@ -147,7 +143,7 @@ def _under(name: str, prefix: str) -> bool:
     return name == prefix or name.startswith(prefix + ".")
 
 
-def lora_target_regex(model: torch.nn.Module, fam: vlm_data.Family, targets: list[str]) -> str:
+def lora_target_regex(model: torch.nn.Module, fam: VLMFamily, targets: list[str]) -> str:
     """A PEFT ``target_modules`` regex naming only the language model's linears whose leaf name is in
     ``targets`` (``["all-linear"]``: every one of its linear leaves). The vision tower and the projector are
     never matched."""
@@ -162,7 +158,7 @@ def lora_target_regex(model: torch.nn.Module, fam: vlm_data.Family, targets: lis
     return rf"^{re.escape(fam.language)}\..*\.({'|'.join(sorted(leaves))})$"
 
 
-def prepare_model(model: Any, cfg: Config, fam: vlm_data.Family) -> Any:
+def prepare_model(model: Any, cfg: Config, fam: VLMFamily) -> Any:
     """Freeze the vision tower (and the projector unless trained); returns the PEFT config (or None)."""
     m = cfg.model
     names = [n for n, _ in model.named_parameters()]
@@ -192,8 +188,8 @@ def prepare_data(cfg: Config) -> tuple[Any, Any, dict, list[dict], list[dict] | 
     ds = vlm_data.load_instruct(d.dataset, fam)
     proc = load_processor(cfg.model)
     kw = processor_kwargs(cfg.model)
-    if fam.box_format == "qwen2.5-vl":
-        vlm_data.check_pixel_bounds(ds, fam, *pixel_bounds(proc))
+    if fam.boxes_in_resized_pixels:  # the boxes are pixels of the resize with the build's bounds
+        vlm_data.check_pixel_bounds(ds, fam, *fam.pixel_bounds(proc))
     rows = vlm_data.split_rows(ds, d.train_split, d.max_examples)
     lengths = vlm_data.sample_lengths(rows, proc, fam, kw)
     vlm_data.check_budget(rows, lengths, d.max_length)
@@ -221,8 +217,7 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
     args = llm.sft_config(cfg, run)
     args.remove_unused_columns = False  # the collator needs messages, images and ids as written
     args.dataset_kwargs = {"skip_prepare_dataset": True}
-    collator = vlm_data.VLMCollator(proc, fam, processor_kwargs(cfg.model), cfg.model.turn_end,
-                                    cfg.model.assistant_header)
+    collator = vlm_data.VLMCollator(proc, fam, processor_kwargs(cfg.model), *turn_markers(cfg.model))
     cb = HarnessCallback(run, cfg.run.max_steps)
     trainer = SFTTrainer(model=model, args=args, train_dataset=datasets.Dataset.from_list(vlm_data.train_items(rows)),
                          eval_dataset=datasets.Dataset.from_list(vlm_data.train_items(erows)) if erows else None,
@@ -236,9 +231,10 @@ def save_final(trainer: Any, run: Run, cfg: Config, counts: dict) -> Path:
     out = run.dir / MODEL_DIR
     proc = trainer.processing_class
     tok = proc.tokenizer
+    turn_end = turn_markers(cfg.model)[0]
     gen = getattr(trainer.model, "generation_config", None)
     if gen is not None:
-        gen.eos_token_id = tok.convert_tokens_to_ids(cfg.model.turn_end)
+        gen.eos_token_id = tok.convert_tokens_to_ids(turn_end)
         gen.pad_token_id, gen.do_sample = tok.pad_token_id, False
     trainer.save_model(str(out))
     proc.save_pretrained(str(out))
@@ -248,9 +244,9 @@ def save_final(trainer: Any, run: Run, cfg: Config, counts: dict) -> Path:
     info = {"recipe": cfg.recipe, "family": cfg.model.family, "box_format": fam.box_format,
             "model_class": fam.model_class, "lora": cfg.lora.enabled, "base_model": cfg.model.path,
             "dataset": cfg.data.dataset, "run_dir": str(run.dir), "processor_kwargs": processor_kwargs(cfg.model),
-            "turn_end": cfg.model.turn_end, "train_projector": cfg.model.train_projector}
-    if fam.box_format != "internvl":
-        info["min_pixels"], info["max_pixels"] = pixel_bounds(proc)
+            "turn_end": turn_end, "train_projector": cfg.model.train_projector}
+    if fam.has_pixel_bounds:
+        info["min_pixels"], info["max_pixels"] = fam.pixel_bounds(proc)
     write_json_atomic(out / MODEL_INFO, info)
     return out
 
@@ -266,18 +262,16 @@ EXPORT_INFO = "workbench_export.json"  # written by ``workbench export model`` (
 
 def _family_of_checkpoint(path: Path) -> str:
     """The family of a folder without workbench info, from its ``config.json`` (an adapter's: its base's)."""
-    import json
-
     cfg = path / "config.json"
     if not cfg.exists() and (path / "adapter_config.json").exists():
         cfg = Path(json.loads((path / "adapter_config.json").read_text()).get("base_model_name_or_path") or "")
         cfg = cfg / "config.json"
     mtype = json.loads(cfg.read_text()).get("model_type") if cfg.is_file() else None
-    for name, fam in vlm_data.FAMILIES.items():
-        if mtype in fam.model_types:
-            return name
-    raise ConfigError(f"{path}: no {MODEL_INFO} / {EXPORT_INFO}, and config.json model_type {mtype!r} is none of "
-                      f"the VLM families {sorted(vlm_data.FAMILIES)}")
+    fam = family_of_model_type(mtype)
+    if fam is None or not fam.model_class:
+        raise ConfigError(f"{path}: no {MODEL_INFO} / {EXPORT_INFO}, and config.json model_type {mtype!r} is none "
+                          f"of the VLM families {sorted(trainable_families())}")
+    return fam.name
 
 
 def model_info(ref: str | Path) -> tuple[Path, dict]:
@@ -285,8 +279,6 @@ def model_info(ref: str | Path) -> tuple[Path, dict]:
     without loading weights. ``info``: ``family``, ``box_format``, ``processor_kwargs`` (what every processor
     call must pass: training's, generation's, the export smoke check's) and, for Qwen, the trained
     ``min_pixels``/``max_pixels`` (absent for a checkpoint the workbench did not train: its processor's own)."""
-    import json
-
     path = llm.resolve_model_dir(ref)
     info: dict = {}
     for name in (MODEL_INFO, EXPORT_INFO):
@@ -304,8 +296,6 @@ def load_trained(ref: str | Path, device: str = "cpu", merge: bool = True, dtype
     loader of training's output (``eval vlm``, ``export model``). A LoRA adapter is loaded onto its base
     (``base_model_name_or_path``, a local path) and, with ``merge``, merged in memory; the processor is the
     folder's (the one trained with), else the adapter's base's."""
-    import json
-
     from transformers import AutoProcessor
 
     path, info = model_info(ref)

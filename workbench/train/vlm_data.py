@@ -1,14 +1,15 @@
 """The VLM recipe's data side: model families, the instruct builder's rows as written, the image-token budget
 and the collator that masks everything but the assistant turns.
 
-* **Families** (:data:`FAMILIES`): Qwen2.5-VL, Qwen2-VL and native (``-hf``) InternVL, each with the box
-  format its grounding text must be in, its transformers class, the module prefixes of its vision tower,
-  projector and language model (LoRA goes into the language model only), and the extra tokens its processor
-  wraps around each image's expansion (InternVL's ``<img>``/``</img>``).
+* **Families**: the trainable ones of the registry (:func:`workbench.models.vlm.trainable_families`:
+  Qwen2.5-VL, Qwen2-VL and native (``-hf``) InternVL), each with the box format its grounding text must be
+  in, its transformers class, the module prefixes of its vision tower, projector and language model (LoRA
+  goes into the language model only), and the extra tokens its processor wraps around each image's
+  expansion (InternVL's ``<img>``/``</img>``); :func:`family` looks one up for a recipe.
 * **Rows**: ``workbench.data.load_dataset_dir(DIR)`` -> ``InstructDataset.rows(split)``, used as written:
   each ``<image>`` placeholder becomes an image part (``workbench.builders.instruct_rows.to_hf_messages``) and
-  the processor's own chat template renders it (Qwen: ``<|vision_start|><|image_pad|><|vision_end|>``,
-  InternVL: ``<IMG_CONTEXT>``).
+  the processor's own chat template renders it (the family's ``image_placeholder``, which the processor
+  expands).
 * **Budget** (:func:`sample_lengths`): the exact length of every sample after image expansion — the text as
   rendered, tokenized, plus each image's token count from the processor's own rule
   (``_get_num_multimodal_tokens`` with the recipe's pixel/tile settings; image headers read, never decoded).
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,45 +33,26 @@ import torch
 from workbench.builders.instruct_rows import to_hf_messages
 from workbench.data import InstructDataset, load_dataset_dir
 from workbench.errors import ConfigError
+from workbench.models.vlm import VLMFamily, get_family, trainable_families
 
 IGNORE = -100
 
 
-@dataclass(frozen=True)
-class Family:
-    box_format: str  # the instruct builder's box_format this family is trained on
-    model_class: str  # transformers class name
-    model_types: tuple[str, ...]  # config.model_type values of its checkpoints
-    vision: str  # module prefix of the vision tower (frozen; never a LoRA target)
-    projector: str  # module prefix of the vision -> text projector (optionally trained)
-    language: str  # module prefix of the language model (the LoRA targets live here)
-    image_wrap_tokens: int  # tokens the processor adds around one image's expansion
+def family(name: str) -> VLMFamily:
+    """The trainable family ``model.family`` names (ConfigError otherwise)."""
+    if name not in trainable_families():
+        raise ConfigError(f"model.family {name!r} is not one of {sorted(trainable_families())}")
+    return get_family(name)
 
 
-FAMILIES = {
-    "qwen2.5-vl": Family("qwen2.5-vl", "Qwen2_5_VLForConditionalGeneration", ("qwen2_5_vl",), "model.visual",
-                         "model.visual.merger", "model.language_model", 0),
-    "qwen2-vl": Family("qwen2-vl", "Qwen2VLForConditionalGeneration", ("qwen2_vl",), "model.visual",
-                       "model.visual.merger", "model.language_model", 0),
-    "internvl": Family("internvl", "InternVLForConditionalGeneration", ("internvl",), "model.vision_tower",
-                       "model.multi_modal_projector", "model.language_model", 2),
-}
-
-
-def family(name: str) -> Family:
-    if name not in FAMILIES:
-        raise ConfigError(f"model.family {name!r} is not one of {sorted(FAMILIES)}")
-    return FAMILIES[name]
-
-
-def model_class(fam: Family) -> Any:
+def model_class(fam: VLMFamily) -> Any:
     import transformers
 
     return getattr(transformers, fam.model_class)
 
 
 # ------------------------------------------------------------------------------------------- dataset
-def load_instruct(dataset_dir: str, fam: Family) -> Any:
+def load_instruct(dataset_dir: str, fam: VLMFamily) -> Any:
     """The instruct dataset at ``dataset_dir``; its manifest's ``box_format`` must be the family's."""
     if not dataset_dir:
         raise ConfigError("data.dataset: name the instruct folder to train on (data.dataset=OUT of build instruct)")
@@ -87,10 +68,11 @@ def load_instruct(dataset_dir: str, fam: Family) -> Any:
     return ds
 
 
-def check_pixel_bounds(ds: Any, fam: Family, min_pixels: int, max_pixels: int) -> None:
-    """Qwen2.5-VL grounds in absolute pixels of the image *as its processor resizes it*: the dataset's boxes are
-    right only when the recipe's pixel bounds are the ones it was built with."""
-    if fam.box_format != "qwen2.5-vl":
+def check_pixel_bounds(ds: Any, fam: VLMFamily, min_pixels: int, max_pixels: int) -> None:
+    """Qwen2.5-VL grounds in absolute pixels of the image *as its processor resizes it*
+    (``boxes_in_resized_pixels``): the dataset's boxes are right only when the recipe's pixel bounds are the
+    ones it was built with."""
+    if not fam.boxes_in_resized_pixels:
         return
     built = (ds.config.get("min_pixels"), ds.config.get("max_pixels"))
     if built != (min_pixels, max_pixels):
@@ -138,7 +120,7 @@ def image_size_hw(path: str) -> tuple[int, int]:
         return im.height, im.width
 
 
-def image_token_counts(processor: Any, fam: Family, paths: list[str], proc_kwargs: dict) -> list[int]:
+def image_token_counts(processor: Any, fam: VLMFamily, paths: list[str], proc_kwargs: dict) -> list[int]:
     """Tokens each image expands to in the model input (the processor's rule, wrap tokens included)."""
     if not paths:
         return []
@@ -168,7 +150,7 @@ def encode(processor: Any, rows: list[dict], proc_kwargs: dict, *, generation: b
                      return_tensors="pt", **proc_kwargs)
 
 
-def sample_lengths(rows: list[dict], processor: Any, fam: Family, proc_kwargs: dict) -> list[int]:
+def sample_lengths(rows: list[dict], processor: Any, fam: VLMFamily, proc_kwargs: dict) -> list[int]:
     """Exact input length of every row after image expansion (module docstring)."""
     tok = processor.tokenizer
     out = []
@@ -218,9 +200,11 @@ class VLMCollator:
     """Rows -> a padded batch (``input_ids``, ``attention_mask``, ``labels``, ``pixel_values`` and the
     family's grid tensors). Images are decoded here; nothing is truncated. Keeps its own wall time."""
 
-    def __init__(self, processor: Any, fam: Family, proc_kwargs: dict, turn_end: str = "<|im_end|>",
-                 assistant_header: str = "<|im_start|>assistant\n"):
+    def __init__(self, processor: Any, fam: VLMFamily, proc_kwargs: dict, turn_end: str | None = None,
+                 assistant_header: str | None = None):
         tok = processor.tokenizer
+        turn_end = turn_end or fam.turn_end  # the recipe may override the family's chat markers
+        assistant_header = assistant_header or fam.assistant_header
         self.processor, self.fam, self.proc_kwargs = processor, fam, dict(proc_kwargs)
         self.end_id = tok.convert_tokens_to_ids(turn_end)
         if self.end_id is None or self.end_id == tok.unk_token_id:
