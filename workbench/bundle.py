@@ -46,7 +46,7 @@ def _file_table(root: Path) -> dict[str, dict]:
     out = {}
     for p in sorted(root.rglob("*")):
         rel = p.relative_to(root).as_posix()
-        if p.is_file() and rel not in (MANIFEST, APPENDED):
+        if p.is_file() and rel not in (MANIFEST, APPENDED) and not p.name.endswith(".lock"):  # a drive's log lock
             out[rel] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
     return out
 

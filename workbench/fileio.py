@@ -8,6 +8,7 @@ Temporary names are ``.NAME.tmp-PID-THREAD`` (hidden, unique per process and thr
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import threading
@@ -15,7 +16,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from workbench.errors import LogError
+from workbench.errors import LogError, WorkbenchError
 
 
 def temp_path(path: str | os.PathLike) -> Path:
@@ -78,3 +79,67 @@ def iter_jsonl(path: str | os.PathLike) -> Iterator[tuple[int, Any]]:
                 yield lineno, json.loads(line)
             except json.JSONDecodeError as e:
                 raise LogError(f"malformed JSON: {e.msg}", file=str(p), record=f"line {lineno}") from None
+
+
+class InUseError(WorkbenchError):
+    """Another process holds the output this one would write."""
+
+
+class OutputLock:
+    """An advisory lock (``fcntl.flock``) on an output: a folder or a log file, held until :meth:`release` or
+    the process ends (the kernel drops it even on ``kill -9``, so a crashed run never wedges the next one).
+    The lock file ``.NAME.lock`` sits beside the output, not inside it, so replacing the output (a rename or an
+    overwrite) keeps it; it holds the holder's PID for the error message. ``scope`` names a part of the output
+    that may be written alongside others (a cluster task's share: ``task-2-of-8``); ``shared`` locks let such
+    parts share the whole output while keeping out a run that wants all of it.
+    """
+
+    def __init__(self, target: str | os.PathLike, scope: str = "", *, shared: bool = False):
+        self.target = Path(target)
+        suffix = f".{scope}" if scope else ""
+        self.path = self.target.with_name(f".{self.target.name}{suffix}.lock")
+        self.shared = shared
+        self._fd: int | None = None
+
+    def acquire(self) -> OutputLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, (fcntl.LOCK_SH if self.shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode("ascii", "replace").split() or ["?"]
+            os.close(fd)
+            raise InUseError(f"{self.target} is in use by PID {', '.join(holder)} (another run writes it); wait "
+                             f"for that run to end or choose another output") from None
+        if not self.shared:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock
+            self._fd = None
+
+    def __enter__(self) -> OutputLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+@contextlib.contextmanager
+def output_lock(out: str | os.PathLike, num_tasks: int = 1, task_index: int = 0,
+                finalize: bool = False) -> Iterator[None]:
+    """Hold an output folder for this process (:class:`OutputLock`): a one-machine run holds it alone; the
+    tasks of a job array (``num_tasks`` > 1, or the merge step ``finalize``) share it, each holding its own
+    share, so two runs never write one folder at once."""
+    with contextlib.ExitStack() as stack:
+        if num_tasks == 1 and not finalize:
+            stack.enter_context(OutputLock(out))
+        else:
+            stack.enter_context(OutputLock(out, shared=True))
+            stack.enter_context(OutputLock(out, "finalize" if finalize else f"task-{task_index}-of-{num_tasks}"))
+        yield
+

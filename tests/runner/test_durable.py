@@ -7,10 +7,12 @@ import signal
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
 from workbench.errors import LogError
+from workbench.fileio import InUseError
 from workbench.runner.durable import DurableLog
 
 
@@ -72,3 +74,30 @@ def test_kill_9_loses_and_duplicates_nothing(tmp_path):
     final = [r["id"] for r in DurableLog(p).records]
     assert final == [f"r{i}" for i in range(len(ids) + 50)]
     assert len(p.read_text().splitlines()) == len(final)
+
+
+def test_a_second_writer_is_refused_and_nothing_is_cut(tmp_path):
+    # Two runs sharing a log: the second fails at once, naming the holder; what the first wrote stays.
+    p = tmp_path / "shared.jsonl"
+    first = DurableLog(p, lock=True)
+    first.append({"id": "a"})
+    with pytest.raises(InUseError, match=rf"shared.jsonl is in use by PID {os.getpid()}"):
+        DurableLog(p, lock=True)
+    reader = DurableLog(p)  # reading needs no lock
+    assert [r["id"] for r in reader.records] == ["a"]
+    first.append({"id": "b"})
+    first.close()
+    reader.append({"id": "c"})  # a reader turning writer re-reads under the lock: b is kept, not cut
+    reader.close()
+    assert [r["id"] for r in DurableLog(p).records] == ["a", "b", "c"]
+
+
+def test_the_lock_dies_with_its_process(tmp_path):
+    p = tmp_path / "log.jsonl"
+    code = ("import os, sys; from workbench.runner.durable import DurableLog; "
+            "log = DurableLog(sys.argv[1], lock=True); log.append({'id': 'x'}); os.kill(os.getpid(), 9)")
+    proc = subprocess.run([sys.executable, "-c", code, str(p)], cwd=Path(__file__).resolve().parents[2])
+    assert proc.returncode == -9
+    log = DurableLog(p, lock=True)  # a killed holder never wedges the next run
+    assert [r["id"] for r in log.records] == ["x"] and log.append({"id": "y"})
+    log.close()

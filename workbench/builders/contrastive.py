@@ -12,7 +12,7 @@
       work/                        the sharded, resumable build (per-episode shards + .done markers)
 
 Load it with ``workbench.data.load_dataset_dir(DIR)`` (or :func:`load_contrastive`); every format is in
-``workbench/builders/FORMATS.md``. A record (all units in the field names or below):
+``docs/formats.md``. A record (all units in the field names or below):
 
 ``id`` ``"<dataset>/<episode>/<frame index>"``; ``images`` paths relative to the folder (``images=copy``) or
 to the dataset's image root recorded in the manifest (``images=reference``), one per camera in ``cameras``
@@ -62,7 +62,7 @@ from workbench.builders.manifest import (
 from workbench.builders.shards import Tasks, WorkItem, run_shards
 from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError
-from workbench.fileio import atomic_path, write_bytes_atomic, write_jsonl_atomic
+from workbench.fileio import atomic_path, output_lock, write_bytes_atomic, write_jsonl_atomic
 from workbench.logs.spec import DatasetSpec
 
 log = logging.getLogger(__name__)
@@ -269,9 +269,12 @@ def build_contrastive(specs: list[DatasetSpec], out_dir: str | os.PathLike, cfg:
     returns that task's status (``complete: False``). A finished folder (``manifest.json``) is only
     replaced with ``cfg.overwrite``.
     """
-    cfg = cfg or ContrastiveConfig()
-    check(cfg)
     tasks = tasks or Tasks()
+    with output_lock(out_dir, tasks.num_tasks, tasks.task_index, tasks.finalize_only):
+        return _build(specs, Path(out_dir), check(cfg or ContrastiveConfig()), tasks, progress)
+
+
+def _build(specs: list[DatasetSpec], out: Path, cfg: ContrastiveConfig, tasks: Tasks, progress: bool) -> dict:
     if not specs:
         raise ConfigError("build contrastive: no input dataset")
     names = [s.name for s in specs]
@@ -280,7 +283,6 @@ def build_contrastive(specs: list[DatasetSpec], out_dir: str | os.PathLike, cfg:
     unknown = sorted(set(cfg.dataset_weights) - set(names))
     if unknown:
         raise ConfigError(f"dataset_weights name unknown dataset(s) {unknown}; the inputs are {names}")
-    out = Path(out_dir)
     _check_output(out, cfg, tasks)
     for spec in specs:
         if spec.source == "nuscenes" and spec.split.mode != "source":

@@ -95,6 +95,10 @@ def load_bundle(path: str | os.PathLike, *, memory_log: str | os.PathLike | None
     bank = MemoryBank.load(root / "memory")
     if bank.tokens is None or any(e.token_index is None for e in bank.experiences):
         raise BundleError(f"part memory: {root / 'memory'} has records without scene tokens")
-    log = DurableLog(memory_log or root / APPENDED)
-    _check_log(log, embedder.dim)
+    log = DurableLog(memory_log or root / APPENDED, lock=True)  # one drive per memory log
+    try:
+        _check_log(log, embedder.dim)
+    except BundleError:
+        log.close()
+        raise
     return Bundle(root, manifest, embedder, bank, log)

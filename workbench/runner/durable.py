@@ -7,6 +7,10 @@ mid-write can leave at most one partial last line (no newline); readers skip it 
 it off before appending (so it never glues onto a new record). Records carry a key (``key_field``);
 appending a key already in the log is a no-op, so a restarted run that redoes an unfinished episode never
 duplicates what that episode had already written.
+
+One writer at a time: a writer holds an exclusive lock on the log (:class:`~workbench.fileio.OutputLock`)
+from its first append (or from opening, with ``lock=True``, so a second run fails before doing any work) until
+:meth:`DurableLog.close`; under the lock it re-reads the log, so nothing another run wrote is lost or cut.
 """
 
 from __future__ import annotations
@@ -17,19 +21,24 @@ from pathlib import Path
 from typing import Any
 
 from workbench.errors import LogError
+from workbench.fileio import OutputLock
 
 
 class DurableLog:
-    def __init__(self, path: str | os.PathLike, key_field: str = "id"):
+    def __init__(self, path: str | os.PathLike, key_field: str = "id", *, lock: bool = False):
         self.path = Path(path)
         self.key_field = key_field
         self.records: list[dict] = []
         self.keys: set[str] = set()
         self._fd: int | None = None
         self._valid_bytes = 0
+        self._lock = OutputLock(self.path)
+        if lock:
+            self._lock.acquire()
         self._read()
 
     def _read(self) -> None:
+        self.records, self.keys, self._valid_bytes = [], set(), 0
         if not self.path.exists():
             return
         data = self.path.read_bytes()
@@ -49,6 +58,9 @@ class DurableLog:
 
     def _open(self) -> int:
         if self._fd is None:
+            if self._lock._fd is None:  # a reader turning writer: lock, then see what others wrote meanwhile
+                self._lock.acquire()
+                self._read()
             self.path.parent.mkdir(parents=True, exist_ok=True)
             created = not self.path.exists()
             fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
@@ -87,6 +99,7 @@ class DurableLog:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+        self._lock.release()
 
     def __enter__(self) -> DurableLog:
         return self

@@ -171,7 +171,7 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
     fast = None
     slow = make_slow_system(cfg)
     try:
-        with DurableLog(out / "episodes.jsonl", key_field="key") as done:
+        with DurableLog(out / "episodes.jsonl", key_field="key", lock=True) as done:
             todo = [(n, t) for n in cfg.configs for t in tasks if f"{n}/{t['index']}" not in done.keys]
             bar = tqdm(total=len(todo), desc="drive", unit="ep", disable=not progress)
             for name in cfg.configs:

@@ -25,6 +25,7 @@ import numpy as np
 
 from workbench.config import check, load_yaml, save_config, to_dict
 from workbench.errors import ConfigError
+from workbench.fileio import output_lock
 from workbench.logs.native import FRAMES_FILE, finished_episode_dirs
 from workbench.sim import SCENARIOS
 from workbench.sim.episode import EpisodeTask
@@ -108,12 +109,18 @@ def collect(cfg: CollectConfig, out_dir: str | Path, *, workers: int = 1, progre
     once every planned episode is finished, ``stats.json``; returns a summary.
 
     ``pool``: warm workers to use (``workers`` is then ignored); otherwise ``workers`` > 1 starts a pool for
-    this call and 1 runs in this process."""
+    this call and 1 runs in this process. The folder is locked for the run (another collection into it, other
+    than a task of the same job array, fails at once naming its PID)."""
+    check(cfg)
+    with output_lock(out_dir, num_tasks, task_index):
+        return _collect(cfg, Path(out_dir), workers, progress, num_tasks, task_index, pool)
+
+
+def _collect(cfg: CollectConfig, out: Path, workers: int, progress: bool, num_tasks: int, task_index: int,
+             pool: WorkerPool | None) -> dict[str, Any]:
     from tqdm import tqdm
 
-    check(cfg)
     mine = task_range(cfg.episodes, num_tasks, task_index)
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, cfg)
     save_config(cfg, out / CONFIG_FILE)

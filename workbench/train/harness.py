@@ -34,8 +34,8 @@ import numpy as np
 import torch
 
 from workbench.config import load_config, load_yaml, save_config, to_dict
-from workbench.errors import ConfigError
-from workbench.fileio import atomic_path, write_text_atomic
+from workbench.errors import ConfigError, LogError
+from workbench.fileio import OutputLock, atomic_path, write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 RECIPES = {"scene_encoder": "workbench.train.encoder", "fast_llm": "workbench.train.llm", "vlm": "workbench.train.vlm"}
 RESUME = ("auto", "never", "must")
 #: Keys that may change between a run and its resumption.
+SUMMARY_FILE = "summary.json"  # written when a run finishes
 RESUME_FREE_KEYS = ("resume", "progress", "overwrite", "max_steps", "threads")
 
 
@@ -60,7 +61,7 @@ class RunConfig:
     progress: bool = True  # tqdm bar
     device: str = "auto"  # auto | cpu | cuda
     # torch CPU threads (0: torch's default, one per core). On a machine shared with other jobs, 1 avoids
-    # OpenMP oversubscription, which made 2-thread steps 5-10x slower than 1-thread ones here.
+    # OpenMP oversubscription, which can make 2-thread steps several times slower than 1-thread ones.
     threads: int = 0
 
     def validate(self) -> None:
@@ -137,6 +138,7 @@ class Run:
         self.is_main = rank == 0
         self._tb = None
         self._threads_before = 0
+        self._lock: OutputLock | None = None
         rc = self.run_cfg
         self.device = torch.device("cuda" if rc.device == "auto" and torch.cuda.is_available()
                                    else ("cpu" if rc.device == "auto" else rc.device))
@@ -147,12 +149,32 @@ class Run:
         device = "cuda" if rc.device == "auto" and torch.cuda.is_available() else rc.device.replace("auto", "cpu")
         rank, ws = init_distributed(device)
         run = cls(cfg, rank, ws)
+        if run.is_main:  # one run per folder (the ranks of one DDP run share it through rank 0)
+            run._lock = OutputLock(run.dir).acquire()
+        try:
+            run._prepare_folder()
+        except BaseException:
+            run.close()
+            raise
+        if ws > 1:
+            torch.distributed.barrier()
+        seed_everything(rc.seed + rank)
+        if rc.threads > 0:
+            run._threads_before = torch.get_num_threads()  # restored by close(): no process-wide side effect
+            torch.set_num_threads(rc.threads)
+        return run
+
+    def _prepare_folder(self) -> None:
+        """Check the folder against the config (resume, restart, refuse) and save the config."""
+        cfg, rc, run = self.cfg, self.run_cfg, self
         have = run.latest_checkpoint() is not None
         if rc.resume == "must" and not have:
             raise ConfigError(f"{run.dir}: run.resume=must but there is no checkpoint to resume from")
         if run.is_main:
             saved = run.dir / "config.yaml"
-            if saved.exists() and (rc.resume == "never" or not have):
+            if saved.exists() and not have and rc.resume == "auto" and not (run.dir / SUMMARY_FILE).exists():
+                _restart_unstarted(run.dir, saved, cfg)
+            elif saved.exists() and (rc.resume == "never" or not have):
                 if not rc.overwrite and any(run.dir.iterdir()):
                     raise ConfigError(f"{run.dir} already holds a run; resume it (run.resume=auto) or pass "
                                       "run.overwrite=true to start over")
@@ -166,13 +188,6 @@ class Run:
                 shutil.rmtree(run.dir)
             run.dir.mkdir(parents=True, exist_ok=True)
             save_config(cfg, saved)
-        if ws > 1:
-            torch.distributed.barrier()
-        seed_everything(rc.seed + rank)
-        if rc.threads > 0:
-            run._threads_before = torch.get_num_threads()  # restored by close(): no process-wide side effect
-            torch.set_num_threads(rc.threads)
-        return run
 
     # ---- logging -------------------------------------------------------------------------------------
     def log(self, step: int, metrics: dict[str, float], epoch: int | None = None) -> None:
@@ -208,6 +223,9 @@ class Run:
             self._tb.close()
         if self._threads_before:
             torch.set_num_threads(self._threads_before)
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     # ---- checkpoints ---------------------------------------------------------------------------------
     def latest_checkpoint(self) -> Path | None:
@@ -261,13 +279,41 @@ class Run:
             return
         p = self.dir / "metrics.jsonl"
         if p.exists():
-            keep = [ln for ln in p.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+            keep = [json.dumps(r) for r in read_metrics(self.dir) if r["step"] <= step]
             write_text_atomic(p, "".join(ln + "\n" for ln in keep))
 
 
 def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
+    """The rows of ``RUN/metrics.jsonl``. A torn last line (the run was killed while logging) is dropped with a
+    warning; a malformed line before it is an error naming the file and line."""
     p = Path(run_dir) / "metrics.jsonl"
-    return [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []
+    if not p.exists():
+        return []
+    lines = p.read_text().splitlines()
+    rows = []
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            if i < len(lines):
+                raise LogError("malformed metrics row", file=str(p), record=f"line {i}") from None
+            log.warning("%s: dropped a torn last line (line %d; the run was killed while logging)", p, i)
+    return rows
+
+
+def _restart_unstarted(run_dir: Path, saved: Path, cfg: Any) -> None:
+    """A run killed before its first checkpoint left a config and maybe some logs, nothing to resume from:
+    the same config starts it again (a requeued job must not wedge); another config is refused."""
+    diff = [d for d in _config_diff(load_yaml(saved), to_dict(cfg))
+            if d.split(":")[0] not in {f"run.{k}" for k in RESUME_FREE_KEYS}]
+    if diff:
+        raise ConfigError(f"{saved}: {run_dir} holds an unfinished run with a different config: {diff}; pass "
+                          "run.overwrite=true to replace it")
+    log.warning("%s: the run stopped before its first checkpoint; starting it again", run_dir)
+    for p in run_dir.iterdir():
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
 
 
 def train(source: str | os.PathLike | dict, overrides: list[str] | None = None) -> dict:
@@ -277,6 +323,9 @@ def train(source: str | os.PathLike | dict, overrides: list[str] | None = None) 
         raise ConfigError(f"recipe {cfg.recipe!r}: its Config has no 'run' section")
     run = Run.open(cfg)
     try:
-        return mod.train(cfg, run)
+        summary = mod.train(cfg, run)
+        if run.is_main:  # the finished-run marker: a later run into the folder resumes nothing, restarts nothing
+            write_text_atomic(run.dir / SUMMARY_FILE, json.dumps(summary, indent=1, default=str))
+        return summary
     finally:
         run.close()

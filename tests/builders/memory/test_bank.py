@@ -105,10 +105,11 @@ def test_parallel_equals_serial_and_resume(logs, tmp_path):
     # A finished bank is never replaced silently.
     with pytest.raises(ConfigError, match="finished"):
         build_memory(spec, tmp_path / "w1", MemoryConfig(shard_size=2))
-    # Simulate a kill: the bank files and one shard are missing; a rerun redoes that shard only.
+    # Simulate a kill: the bank files (manifest.json, written last, first of all) and one shard are missing;
+    # a rerun redoes that shard only.
     out = tmp_path / "w1"
     ref = (out / "bank.jsonl").read_bytes()
-    for name in ("stats.json", "bank.jsonl"):
+    for name in ("manifest.json", "stats.json", "bank.jsonl"):
         (out / name).unlink()
     done = sorted((out / "work" / "shards").glob("*.done"))
     done[0].unlink()
@@ -116,7 +117,7 @@ def test_parallel_equals_serial_and_resume(logs, tmp_path):
     build_memory(spec, out, MemoryConfig(shard_size=2))
     assert (out / "bank.jsonl").read_bytes() == ref and done[1].read_bytes() == other
     # A different config over the same partial build is refused.
-    (out / "stats.json").unlink()
+    (out / "manifest.json").unlink()
     with pytest.raises(ConfigError, match="other arguments"):
         build_memory(spec, out, MemoryConfig(shard_size=2, stride=3))
 

@@ -61,6 +61,7 @@ from workbench.agent.reflection import reflect_episode, write_reflection
 from workbench.agent.retrieval import TextEmbeddingKey
 from workbench.agent.teachers import Teacher, TeachRequest, TeachResult, get_teacher
 from workbench.builders.manifest import (
+    MANIFEST_FILE,
     TIMINGS_FILE,
     fingerprint,
     memory_manifest_info,
@@ -75,7 +76,7 @@ from workbench.builders.memory.quality import memory_quality
 from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
 from workbench.config import check, to_dict
 from workbench.errors import ConfigError, LogError
-from workbench.fileio import write_json_atomic
+from workbench.fileio import output_lock, write_json_atomic
 from workbench.logs.native import EPISODE_FILE, finished_episode_dirs, read_episode_dir
 from workbench.logs.schema import Episode, Frame
 from workbench.logs.spec import DatasetSpec
@@ -239,16 +240,21 @@ def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os
                  cfg: MemoryConfig | None = None, *, tasks: Tasks | None = None) -> dict:
     """Build a memory bank (and optionally SFT examples and reflection prompts) into ``out_dir``; returns stats.
 
-    ``spec`` may be ``None`` only with ``teacher=import``. A finished bank (``stats.json`` present) is never
-    replaced unless ``cfg.overwrite``. ``tasks``: build only one task's shards of a job array; the last task
-    to finish (or ``Tasks(finalize_only=True)``) merges them and writes the bank; the others return their status.
+    ``spec`` may be ``None`` only with ``teacher=import``. A finished bank (``manifest.json`` present, written
+    last) is never replaced unless ``cfg.overwrite``; anything short of it resumes. ``tasks``: build only one
+    task's shards of a job array; the last task to finish (or ``Tasks(finalize_only=True)``) merges them and
+    writes the bank; the others return their status. The folder is locked for the build (another build into
+    it fails at once, naming its PID).
     """
-    cfg = check(cfg or MemoryConfig())
     tasks = tasks or Tasks()
+    with output_lock(out_dir, tasks.num_tasks, tasks.task_index, tasks.finalize_only):
+        return _build_memory(spec, Path(out_dir), check(cfg or MemoryConfig()), tasks)
+
+
+def _build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out: Path, cfg: MemoryConfig, tasks: Tasks) -> dict:
     tasks.check_overwrite(cfg.overwrite)
     specs = [] if spec is None else (list(spec) if isinstance(spec, (list, tuple)) else [spec])
-    out = Path(out_dir)
-    if (out / STATS_FILE).exists() and not cfg.overwrite and not tasks.finalize_only:
+    if (out / MANIFEST_FILE).exists() and not cfg.overwrite and not tasks.finalize_only:
         raise ConfigError(f"{out} holds a finished memory bank; pass overwrite=true to rebuild it")
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
