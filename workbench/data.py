@@ -13,7 +13,7 @@ present (with ``verify_hashes=True`` also each sha256) and returns
 
 A folder that is not a finished build is rejected with a :class:`~workbench.errors.LogError` naming what is
 missing (no such folder, no manifest.json (an unfinished build says so), a key of the manifest, a listed
-file). Formats: ``workbench/builders/FORMATS.md``.
+file). Formats: ``docs/formats.md``.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ class InstructDataset(BuiltDataset):
     builder = "instruct"
 
     def rows(self, split: str = "train") -> Iterator[dict]:
-        """Rows of ``split`` as written (see FORMATS.md) with ``images`` resolved to absolute paths."""
+        """Rows of ``split`` as written (see docs/formats.md) with ``images`` resolved to absolute paths."""
         self._check_split(split)
         with open(self.root / self.manifest["splits"][split]) as fh:
             for line in fh:
@@ -197,6 +197,14 @@ class MemoryDataset(BuiltDataset):
 
 
 _TYPES: dict[str, type[BuiltDataset]] = {c.builder: c for c in (InstructDataset, ContrastiveDataset, MemoryDataset)}
+
+
+def parse_data_ref(ref: str | os.PathLike, default_split: str) -> tuple[str, str]:
+    """``"DIR:split"`` or ``"DIR"`` -> (dir, split): how every command names one split of a built dataset."""
+    head, sep, tail = str(ref).rpartition(":")
+    if sep and tail and "/" not in tail and head:
+        return head, tail
+    return str(ref), default_split
 
 
 def load_dataset_dir(path: str | os.PathLike, *, verify_hashes: bool = False,

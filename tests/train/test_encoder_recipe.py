@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from workbench.data import parse_data_ref
 from workbench.models.encoder_io import temporal_inputs
 from workbench.testing.tiny_contrastive import TINY_RECIPE, make_tiny_contrastive
 from workbench.train import data as D
@@ -93,8 +94,8 @@ def test_flip_negates_steer_and_swaps_left_right_in_the_ego_vector():
 def test_relative_image_paths_resolve_against_the_dataset(tiny_set):
     rows = D.load_contrastive_split(tiny_set, "train")
     assert rows.images[0][0].startswith(str(tiny_set)) and len(set(rows.groups)) == 4
-    assert D.parse_data_ref(f"{tiny_set}:val", "train") == (str(tiny_set), "val")
-    assert D.parse_data_ref(str(tiny_set), "train") == (str(tiny_set), "train")
+    assert parse_data_ref(f"{tiny_set}:val", "train") == (str(tiny_set), "val")
+    assert parse_data_ref(str(tiny_set), "train") == (str(tiny_set), "train")
 
 
 def test_rank_batches_cover_the_epoch_with_equal_counts():

@@ -54,6 +54,7 @@ from workbench.agent.memory_config import FewShotConfig
 from workbench.agent.prompts import prompt_messages, render_prompt, user_prompt
 from workbench.agent.retrieval import TextEmbeddingKey, group_of
 from workbench.builders.memory.fewshot import retrieve_fewshot, usable
+from workbench.data import parse_data_ref
 from workbench.errors import ConfigError, LogError
 from workbench.evaluate.decision_metrics import decision_of, plot_confusion, score
 from workbench.evaluate.llm_diagnostics import diagnostics, report_lines
@@ -210,7 +211,7 @@ def evaluate_llm(cfg: LLMEvalConfig) -> dict:
     """Score the model (or the predictions file) on ``cfg.data``; writes ``cfg.out``; returns results.json."""
     if not cfg.out:
         raise ConfigError("out: name the output folder")
-    data_dir, split = sft_data.parse_data_ref(cfg.data, "val")
+    data_dir, split = parse_data_ref(cfg.data, "val")
     rows = sft_data.load_sft_rows(data_dir, split)
     if 0 < cfg.max_examples < len(rows):  # rows are in episode order: the first N would be a few episodes
         step = len(rows) / cfg.max_examples

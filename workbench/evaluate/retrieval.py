@@ -27,6 +27,7 @@ from workbench.agent.positives import steer_bin
 from workbench.agent.retrieval import TextEmbeddingKey
 from workbench.agent.scene_text import describe_frame
 from workbench.builders.manifest import read_manifest
+from workbench.data import parse_data_ref
 from workbench.errors import ConfigError, WorkbenchError
 from workbench.evaluate import metrics as M
 from workbench.evaluate.plots import plot_pr, plot_tsne
@@ -35,7 +36,7 @@ from workbench.fileio import write_json_atomic, write_text_atomic
 from workbench.logs.native import read_episode_dir
 from workbench.models.encoder import EncoderConfig, SceneEncoder
 from workbench.models.encoder_io import embed_images, load_encoder, load_preprocess, stored_size
-from workbench.train.data import FrameRows, decode_images, load_contrastive_split, parse_data_ref
+from workbench.train.data import FrameRows, decode_images, load_contrastive_split
 
 log = logging.getLogger(__name__)
 

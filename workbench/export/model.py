@@ -32,6 +32,7 @@ from workbench.agent.prompts import (
     render_prompt,
     user_prompt,
 )
+from workbench.data import parse_data_ref
 from workbench.errors import ConfigError
 from workbench.export.check import EXPORT_INFO, ExportError, compare_and_generate, generation_config
 from workbench.export.vlm import export_vlm
@@ -52,7 +53,7 @@ class _Shot:
 def sample_messages(smoke_data: str | None) -> list[dict]:
     """The smoke check's prompt: the first example of ``smoke_data`` (SFT DIR[:split]), else a built-in scene."""
     if smoke_data:
-        d, split = sft_data.parse_data_ref(smoke_data, "val")
+        d, split = parse_data_ref(smoke_data, "val")
         return prompt_messages(sft_data.load_sft_rows(d, split, 1)[0])
     return [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": user_prompt(_Shot(), [])}]
 

@@ -69,14 +69,6 @@ class FrameRows:
                          self.frame_index[idx], self.dataset_dir, self.split, self.sigma_act)
 
 
-def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
-    """``"DIR:split"`` or ``"DIR"`` -> (dir, split)."""
-    head, sep, tail = ref.rpartition(":")
-    if sep and tail and "/" not in tail and head:
-        return head, tail
-    return ref, default_split
-
-
 def load_contrastive_split(dataset_dir: str | os.PathLike, split: str) -> FrameRows:
     """One split of a contrastive set (``workbench build contrastive`` output), read through the one loader
     of built datasets (``workbench.data.load_dataset_dir``: manifest checked, image paths made absolute)."""

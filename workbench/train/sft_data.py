@@ -26,14 +26,6 @@ from workbench.errors import ConfigError, LogError
 from workbench.fileio import iter_jsonl
 
 
-def parse_data_ref(ref: str, default_split: str) -> tuple[str, str]:
-    """``"DIR:split"`` or ``"DIR"`` -> (dir, split)."""
-    head, sep, tail = str(ref).rpartition(":")
-    if sep and tail and "/" not in tail and head:
-        return head, tail
-    return str(ref), default_split
-
-
 def sft_file(dataset_dir: str | os.PathLike, split: str) -> Path:
     """``DIR/{split}.jsonl``; ``DIR`` may also be a memory build folder holding ``sft/``."""
     root = Path(dataset_dir)
