@@ -1,20 +1,12 @@
 # workbench train recipes/fast_llm_cpu.yaml data.dataset=data/memory/sft run.output_dir=runs/fast_llm_cpu
-# The fast system's LLM for the CPU demo and the closed-loop runner: a small Qwen2 (4 layers, width 192, full
-# multi-head attention, about 1.9 M parameters) trained from scratch with a BPE learnt on the training split's
-# text (Qwen's special tokens, ChatML template), full fine-tuning on the memory builder's SFT examples, loss on the answer only.
-# Data: the terse prompt layout (fast-v4-terse: the compact prompt with a one-line system turn) with the stepwise
-# reasoning at k = 0 (~395 tokens per example with the answer):
-#   build memory ... --fewshot fewshot.k=0 analytic.reasoning=stepwise fewshot.layout=terse
-# Rare decisions repeated (data.balance=sqrt: DC x2, LCL x3, LCR x4, STOP x4), 1.76 epochs over them (~1,190 steps),
-# in micro-batches of one example (no padding; the same examples and loss per step as a batch of 8), the LM head
-# on the answer positions only (train.answer_logits_only; the same loss).
-# Held-out decision accuracy on 160 mix episodes (seed 41; majority 0.541, the D-facts classifier 0.968; goals
-# 0.841 and 0.871): seeds 0 / 2 / 3: 0.891 / 0.846 / 0.891 (mean 0.876); in padded batches of 8 (the same
-# training) seeds 0 / 1 0.902 / 0.889; 1.5 epochs, seeds 0 / 2 / 3: 0.899 / 0.830 / 0.863 (mean 0.864).
-# Every figure, lever and command: recipes/fast_llm_cpu.md.
-# Training time, 2 threads on a shared 2-core AMD EPYC VM whose speed drifts by a fifth: 13.2 / 13.6 / 13.4 min
-# (seeds 0 / 2 / 3, train_runtime, nothing else running), against ~25 min in padded batches of 8. On a machine
-# shared with other jobs use run.threads=1.
+# Trains the fast system's LLM on a CPU, from scratch: a small Qwen2 (4 layers, width 192, 8 heads with their own
+# keys and values) with a BPE learnt on the training text (Qwen's special tokens, ChatML), full fine-tuning, loss on
+# the answer only; rare decisions repeated (data.balance=sqrt), 1.76 epochs, micro-batches of one, the LM head on the
+# answer positions only. The model the CPU demo and the closed-loop runner drive with. On a shared machine add
+# run.threads=1.
+# Data (terse layout, stepwise reasoning, k = 0):
+#   workbench build memory --source native --input runs/collect --out data/memory --fewshot fewshot.k=0 analytic.reasoning=stepwise fewshot.layout=terse
+# Result: held-out decision accuracy 0.891 / 0.846 / 0.891 (seeds 0 / 2 / 3) in about 13 min each on 2 CPU cores; docs/results.md.
 recipe: fast_llm
 run:
   output_dir: runs/fast_llm_cpu

@@ -1,9 +1,10 @@
 # workbench train recipes/fast_llm_qwen15_1p8b_lora.yaml model.path=models/Qwen1.5-1.8B-Chat data.dataset=data/memory/sft
 # Multi-GPU: accelerate launch --config_file recipes/accelerate/ddp.yaml -m workbench.cli train recipes/fast_llm_qwen15_1p8b_lora.yaml ...
-# The paper's fast-system recipe (LeapAD/LeapVAD fast system): Qwen1.5-1.8B-Chat, LoRA SFT on the memory
-# builder's few-shot examples (loss on the answer only), AdamW beta 0.9/0.95, cosine from lr 1e-5, global
-# batch 8 (per-device batch x accumulation x GPUs; the accumulation is derived), 5 epochs, bf16, gradient
-# checkpointing. model.path is the local download of Qwen1.5-1.8B-Chat (nothing is fetched).
+# Trains the fast system's LLM as in the paper: LoRA SFT of Qwen1.5-1.8B-Chat (model.path, a local download; nothing
+# is fetched), loss on the answer only, AdamW beta 0.9/0.95, cosine from lr 1e-5, global batch 8 (the accumulation is
+# derived from the GPU count), 5 epochs, bf16, gradient checkpointing.
+# Data: workbench build memory --source native --input runs/collect --out data/memory --fewshot fewshot.layout=paper
+# Result: not measured yet; measured figures go to docs/results.md.
 recipe: fast_llm
 run:
   output_dir: runs/fast_llm_qwen15_1p8b_lora

@@ -1,9 +1,10 @@
 # workbench train recipes/fast_llm_qwen25_1p5b_lora.yaml model.path=models/Qwen2.5-1.5B-Instruct data.dataset=data/memory/sft
 # Multi-GPU: accelerate launch --config_file recipes/accelerate/ddp.yaml -m workbench.cli train recipes/fast_llm_qwen25_1p5b_lora.yaml ...
-# The paper's settings on Qwen2.5-1.5B-Instruct: LoRA SFT on the memory
-# builder's few-shot examples (loss on the answer only), AdamW beta 0.9/0.95, cosine from lr 1e-5, global
-# batch 8 (per-device batch x accumulation x GPUs; the accumulation is derived), 5 epochs, bf16, gradient
-# checkpointing. model.path is the local download of Qwen2.5-1.5B-Instruct (nothing is fetched).
+# Trains the fast system's LLM with the paper's settings on Qwen2.5-1.5B-Instruct (model.path, a local download):
+# LoRA SFT, loss on the answer only, AdamW beta 0.9/0.95, cosine from lr 1e-5, global batch 8 (the accumulation is
+# derived from the GPU count), 5 epochs, bf16, gradient checkpointing.
+# Data: workbench build memory --source native --input runs/collect --out data/memory --fewshot fewshot.layout=paper
+# Result: not measured yet; measured figures go to docs/results.md.
 recipe: fast_llm
 run:
   output_dir: runs/fast_llm_qwen25_1p5b_lora

@@ -1,15 +1,10 @@
 # workbench train recipes/scene_encoder_cpu.yaml data.dataset=data/contrastive run.output_dir=runs/scene_encoder_cpu
-# Scene encoder (dual-space MoCo) for a 2-core CPU on a few thousand frames: a 4-layer, width-128 ViT at
-# 112 px, AdamW (SGD 0.03 is the GPU/paper setting and is slow to start on CPU-sized runs), batch 64, a
-# 2048-key queue. Variants: model.pooling=attention|flatten, model.use_ego=false, moco.loss=supcon,
-# model.frames=2 (recipes/scene_encoder_cpu_temporal.yaml: needs the previous frame at inference).
-#
-# freeze_backbone: the randomly initialised ViT stays fixed and only the projection, ego MLP and heads train on
-# its cached patch features. On 120 simulator episodes (2,735 train / 1,335 held-out frames) that beat
-# training the whole ViT on held-out episodes (ACT balanced P@1 0.296 vs 0.252, ACC P@1 0.640 vs 0.607; the
-# whole ViT over-fits 83 training episodes) and trains in ~3 min instead of ~7-10 on one thread.
-# model.freeze_backbone=false trains everything (with model.pretrained=WEIGHTS it fine-tunes them).
-# moco.sigma_act 0.08 is the training positives' |Δsteer| (the eval keeps 0.04): 0.302 / 0.654 vs 0.296 / 0.640.
+# Trains the scene encoder (MoCo in the ACT and ACC spaces) on a 2-core CPU: a 4-layer, width-128 ViT at 112 px whose
+# randomly initialised backbone stays frozen (only pooling, ego MLP and heads train on its cached patch features),
+# AdamW, batch 64, a 2048-key queue. model.freeze_backbone=false trains everything (with model.pretrained=WEIGHTS
+# it fine-tunes them); ablations: model.pooling=attention|flatten, model.use_ego=false, moco.loss=supcon.
+# Data: workbench build contrastive --source native --input runs/collect --out data/contrastive
+# Result: held-out ACT P@1 0.834, ACC P@1 0.654 on 120 simulator episodes (ego-state baseline 0.774 / 0.616); docs/results.md.
 recipe: scene_encoder
 run:
   output_dir: runs/scene_encoder_cpu

@@ -1,15 +1,10 @@
 # workbench train recipes/scene_encoder_cpu_temporal.yaml data.dataset=data/contrastive run.output_dir=runs/enc2f
-# The CPU recipe with model.frames=2: the previous record of the episode (0.5 s earlier at the simulator's 2 Hz)
-# is stacked as 3 more image channels and the change of vx, vy, speed since it is appended to the ego vector.
-# Braking follows the speed change and the closing speed, which one frame does not show: on 120 simulator
-# episodes (2,735 train / 1,335 held-out frames) held-out ACC P@1 0.782 vs 0.640 for the 1-frame recipe (ego
-# state alone 0.616, ego + previous velocities 0.777). Inference needs the previous frame and ego state
-# (train.data.temporal_inputs; an episode's first frame uses itself as its previous one).
-# Training positives at |Δsteer| < 0.08 (the eval keeps 0.04): ACT balanced P@1 0.285 vs 0.278 at 0.04.
-# The encoder kept is the epoch best on 15 % of the training episodes held out of training (data.holdout_episodes,
-# data.select_by=mean of ACT balanced and ACC P@1), never on the eval's queries: on 160 mix episodes (seed 41),
-# seeds 0 / 1 / 2, held-out ACC P@1 0.821 / 0.808 / 0.825 and ACT balanced 0.328 / 0.340 / 0.318, against
-# 0.800 / 0.814 / 0.807 and 0.319 / 0.319 / 0.289 for the last of 8 epochs on all training episodes.
+# Trains the scene encoder with two frames (model.frames=2): the episode's previous record is stacked as 3 more image
+# channels and the change of vx, vy, speed since it is appended to the ego vector, so inference needs the previous
+# frame (train.data.temporal_inputs). The encoder kept is the epoch best on 15 % of the training episodes held out of
+# training (data.holdout_episodes, data.select_by=mean), never on the evaluation's queries.
+# Data: workbench build contrastive --source native --input runs/collect --out data/contrastive
+# Result: held-out ACC P@1 0.818 (mean of 3 seeds; best baseline 0.808) on 160 simulator episodes; docs/results.md.
 recipe: scene_encoder
 run:
   output_dir: runs/scene_encoder_cpu_temporal

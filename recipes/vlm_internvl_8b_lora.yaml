@@ -1,13 +1,12 @@
 # workbench train recipes/vlm_internvl_8b_lora.yaml model.path=models/InternVL3-8B-hf data.dataset=data/instruct_internvl
 # Multi-GPU: accelerate launch --config_file recipes/accelerate/ddp.yaml -m workbench.cli train recipes/vlm_internvl_8b_lora.yaml ...
 # (zero2.yaml / zero3.yaml / fsdp.yaml likewise; multi-node: sbatch recipes/slurm/train_multinode.sbatch recipes/vlm_internvl_8b_lora.yaml ...)
-# LoRA SFT of native InternVL (the transformers `-hf` checkpoints, InternVLForConditionalGeneration; no remote
-# code) on `workbench build instruct` output built with box_format=internvl ([[x1, y1, x2, y2]] on 0-1000).
-# 448 px input: one 448-px tile per image (model.crop_to_patches=false; true tiles into up to max_patches
-# tiles + a thumbnail, 256 tokens each). The paper's InternVL settings: AdamW beta 0.9/0.99, cosine from
-# lr 4e-5, global batch 8, 5 epochs, bf16, gradient checkpointing; vision tower frozen and outside the LoRA
-# targets (its attention also has q_proj: targets are restricted to model.language_model), projector frozen
-# by default (model.train_projector=true trains model.multi_modal_projector).
+# Trains the slow system's VLM: LoRA SFT of native InternVL (the transformers `-hf` checkpoints, no remote code) at
+# 448 px, one 448-px tile per image (model.crop_to_patches=false). The paper's InternVL settings: AdamW beta 0.9/0.99,
+# cosine from lr 4e-5, global batch 8, 5 epochs, bf16, gradient checkpointing; vision tower frozen and outside the
+# LoRA targets, projector frozen unless model.train_projector=true.
+# Data: workbench build instruct --spec datasets/nuscenes-scene0061.yaml --out data/instruct_internvl box_format=internvl
+# Result: not measured yet; measured figures go to docs/results.md.
 recipe: vlm
 run:
   output_dir: runs/vlm_internvl_8b_lora

@@ -1,13 +1,12 @@
 # workbench train recipes/vlm_qwen25vl_7b_lora.yaml model.path=models/Qwen2.5-VL-7B-Instruct data.dataset=data/instruct
 # Multi-GPU: accelerate launch --config_file recipes/accelerate/ddp.yaml -m workbench.cli train recipes/vlm_qwen25vl_7b_lora.yaml ...
 # (zero2.yaml / zero3.yaml / fsdp.yaml likewise; multi-node: sbatch recipes/slurm/train_multinode.sbatch recipes/vlm_qwen25vl_7b_lora.yaml ...)
-# The default slow-system VLM: LoRA SFT of Qwen2.5-VL-7B-Instruct on `workbench build instruct` output built
-# with box_format=qwen2.5-vl (the default) and the same pixel bounds (min_pixels 56x56, max_pixels 448x448 =
-# the builder's defaults: boxes are pixels of the resized image, a mismatch is an error). The paper's
-# settings: AdamW beta 0.9/0.95, cosine from lr 1e-5, global batch 8 (per-device batch x accumulation x GPUs;
-# the accumulation is derived), 5 epochs, 448 px input, bf16, gradient checkpointing; vision tower frozen and
-# never a LoRA target (targets are restricted to model.language_model), projector frozen (model.train_projector=true
-# trains it). Samples longer than data.max_length after image expansion stop the run before training.
+# Trains the slow system's VLM (the default family): LoRA SFT of Qwen2.5-VL-7B-Instruct at 448 px. The paper's
+# settings: AdamW beta 0.9/0.95, cosine from lr 1e-5, global batch 8, 5 epochs, bf16, gradient checkpointing; vision
+# tower frozen and outside the LoRA targets, projector frozen unless model.train_projector=true. The set's pixel
+# bounds must equal the recipe's (boxes are pixels of the resized image); over-long samples stop the run first.
+# Data: workbench build instruct --spec datasets/nuscenes-scene0061.yaml --out data/instruct box_format=qwen2.5-vl
+# Result: not measured yet; measured figures go to docs/results.md.
 recipe: vlm
 run:
   output_dir: runs/vlm_qwen25vl_7b_lora

@@ -1,10 +1,11 @@
 # workbench train recipes/vlm_qwen2vl_7b_lora.yaml model.path=models/Qwen2-VL-7B-Instruct data.dataset=data/instruct_qwen2vl
 # Multi-GPU: accelerate launch --config_file recipes/accelerate/ddp.yaml -m workbench.cli train recipes/vlm_qwen2vl_7b_lora.yaml ...
 # (zero2.yaml / zero3.yaml / fsdp.yaml likewise; multi-node: sbatch recipes/slurm/train_multinode.sbatch recipes/vlm_qwen2vl_7b_lora.yaml ...)
-# LoRA SFT of Qwen2-VL-7B-Instruct on `workbench build instruct` output built with box_format=qwen2-vl
-# (boxes (x1,y1),(x2,y2) on 0-1000, so any pixel bounds work; 448 px input: max_pixels 448x448). The paper's
-# settings as in vlm_qwen25vl_7b_lora.yaml: AdamW beta 0.9/0.95, cosine from lr 1e-5, global batch 8, 5 epochs,
-# bf16, gradient checkpointing, vision tower frozen and outside the LoRA targets, projector frozen by default.
+# Trains the slow system's VLM: LoRA SFT of Qwen2-VL-7B-Instruct at 448 px (boxes on 0-1000, so any pixel bounds
+# work). The paper's settings: AdamW beta 0.9/0.95, cosine from lr 1e-5, global batch 8, 5 epochs, bf16, gradient
+# checkpointing; vision tower frozen and outside the LoRA targets, projector frozen by default.
+# Data: workbench build instruct --spec datasets/nuscenes-scene0061.yaml --out data/instruct_qwen2vl box_format=qwen2-vl
+# Result: not measured yet; measured figures go to docs/results.md.
 recipe: vlm
 run:
   output_dir: runs/vlm_qwen2vl_7b_lora

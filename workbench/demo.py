@@ -6,10 +6,10 @@ documentation of the commands. Outputs go to ``demo_out/``; a finished stage's o
 stage skipped on the next run (delete ``demo_out/`` or pass ``--fresh`` to start over).
 
 ``--full`` (``make demo DEMO_ARGS=--full``) runs the same stages at full size instead of demo size: the CPU
-recipes as written (``scene_encoder_cpu.yaml``: 8 epochs; ``fast_llm_cpu.yaml``: 1.39 epochs over its
-rare-decision-repeated rows), 32 collected episodes, ``eval llm`` on every held-out query with every ablation,
-and a drive of every configuration over 20 episodes of 30 steps. It writes to ``demo_out/full/`` (never mixing
-with demo-size outputs) and takes far longer than the demo (an hour or more on 2 cores, not timed here).
+recipes as written (``recipes/scene_encoder_cpu.yaml``, ``recipes/fast_llm_cpu.yaml``), 32 collected episodes,
+``eval llm`` on every held-out query with every ablation, and a drive of every configuration over 20 episodes of
+30 steps. It writes to ``demo_out/full/`` (never mixing with demo-size outputs) and takes an hour or more on two
+cores.
 ``--dry-run`` prints the commands only.
 """
 

@@ -44,13 +44,10 @@ weighs, copied, then compared with its one threshold; the free lanes judged for 
     10.4 m/s below the speed limit, slower than my target; left lane: nothing ahead there, better, so slower than
     my target, I overtake on the left.
 
-Why: copied first, the lead verdict was still wrong on a third of the exactly copied time gaps (stop 25): it
-weighs up to five numbers at one token. Here each comparison is one number against one threshold, right after
-its copy, and the verdict reads the bands (the table's order: a better free lane, then too close, then far
-enough), as a scratchpad takes an arithmetic problem one digit at a time. Measured on the CPU model (README):
-the verdict read off the bands is learnt (right on 336 of 338 checks whose bands are the teacher's), the bands
-are not reliably (the model writes its own numbers beside them), and three seeds score no better than the
-checklist's.
+Why: with the numbers copied first, the lead verdict still weighs up to five numbers at one token. Here each
+comparison is one number against one threshold, right after its copy, and the verdict reads the bands (the
+table's order: a better free lane, then too close, then far enough), as a scratchpad takes an arithmetic problem
+one digit at a time. docs/results.md has what the CPU model learns of each style.
 """
 
 from __future__ import annotations

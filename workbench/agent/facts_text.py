@@ -169,12 +169,11 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
     """The scene description D: every fact the rules cite, in the formatters' rounding (module docstring).
 
     The ego lane ahead (lead vehicle, then an obstacle beyond it) comes last, next to the prompt's short ego line:
-    the fast system's CPU model, trained from scratch for minutes, reads the numbers closest to its answer first,
-    and the lead's time gap decides more rules than any other number (lead last: held-out decision accuracy 0.844
-    against 0.831 with it second, mean of three seeds, README). The differences the rules compare across sentences
-    (the lead against the limit, a lane's vehicle ahead against the lead, crossing traffic against the stopping
-    time) are stated as one number each: the same mean, 0.844, and the seeds' spread from 0.05 to 0.005. ``rng``
-    varies the framing words only (seed it per frame for deterministic text)."""
+    a small model trained from scratch reads the numbers closest to its answer most reliably, and the lead's time
+    gap decides more rules than any other number. The differences the rules compare across sentences (the lead
+    against the limit, a lane's vehicle ahead against the lead, crossing traffic against the stopping time) are
+    stated as one number each, so no rule needs arithmetic across sentences (docs/results.md has the measured
+    effect of both choices). ``rng`` varies the framing words only (seed it per frame for deterministic text)."""
     out = [f"Navigation: {NAV_TEXT.get(f.command or '', 'none given')}."]
     limit = (f"the speed limit is {fmt_mps(f.speed_limit_mps)}" if f.speed_limit_mps is not None
              else "no speed limit is known")

@@ -98,8 +98,7 @@ def ego_text(frame: Frame) -> str:
 def limit_margin_text(speed_mps: float, limit_mps: float) -> str:
     """``"you are 2.3 m/s below it"`` / ``"… above it"`` / ``"you are at it"``: the speedometer's reading against
     the limit. A model trained from scratch reads "AC or DC or IDLE" off this one number more easily than it learns
-    to subtract two numbers written digit by digit (CPU recipe, 160 episodes, k = 0: held-out accuracy 0.72 with
-    it, 0.68 without — part of that gap came from a longer generation limit in the second evaluation)."""
+    to subtract two numbers written digit by digit."""
     return "you are " + difference_text(speed_mps, limit_mps, "it", LIMIT_WORDS)
 
 

@@ -125,7 +125,7 @@ Columns: `id`, `images` (paths relative to {image_base}), `cameras`, `ego_state`
 RIGHT, STRAIGHT, LANE_FOLLOW, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, then vx, vy, speed in m/s), `steer`,
 `brake_on`, `brake`, `throttle`, `speed_mps`, `meta_action`, `episode_id`, `frame_index`, `timestamp_us`,
 `dataset`, `source`, `split`, `steer_bin`, `weight` (class-balanced x dataset-mixing sampling weight, mean 1
-per split). All formats: `workbench/builders/FORMATS.md`.
+per split). All formats: `docs/formats.md`.
 
 Load: `workbench.data.load_dataset_dir(DIR)` (a `ContrastiveDataset`: rows with absolute image paths, numpy
 arrays, a `datasets.Dataset`).

@@ -1,7 +1,7 @@
 """``manifest.json``: what makes a built dataset folder self-describing and checkable.
 
 Every builder (instruct, contrastive, memory) writes ``manifest.json`` as the **last** file of a build, so its
-presence marks a finished folder. It holds (see ``workbench/builders/FORMATS.md``)::
+presence marks a finished folder. It holds (see ``docs/formats.md``)::
 
     format, format_version      "leapvad-workbench-dataset", 1
     builder                     instruct | contrastive | memory
@@ -207,4 +207,3 @@ def settings_without(cfg: Any, *keys: str) -> dict:
     for k in keys:
         d.pop(k, None)
     return d
-

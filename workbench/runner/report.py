@@ -1,4 +1,4 @@
-"""The drive's results: ``results.json`` (schema in ``workbench/builders/FORMATS.md``), ``report.md`` and two
+"""The drive's results: ``results.json`` (schema in ``docs/formats.md``), ``report.md`` and two
 figures — the continual-learning curve (running success rate and cumulative collisions against the episode
 index, and success against the bank size, every configuration on the same seeds) and the mean latency of
 each stage per configuration."""

@@ -54,10 +54,9 @@ def record_episode(task: EpisodeTask, sim_cfg, out_dir: str | Path, policy: Any 
 
     ``write_thread``: encode and write frames on one background thread (``timings["write"]`` is then only
     the time the loop waits for the writer) instead of inline. cv2 releases the GIL while encoding, but the
-    writer's Python parts then contend for the GIL with the simulation: ``workbench bench collect`` measured
-    the thread 10-25 points *slower* than inline on the 2-core reference machine even with a core idle, and
-    it costs more CPU (so also with every core running a worker). Off by default; the bytes written are the
-    same either way.
+    writer's Python parts then contend for the GIL with the simulation, so the thread is slower than inline
+    even with a core idle (``workbench bench collect`` compares them) and costs more CPU. Off by default; the
+    bytes written are the same either way.
     """
     own_env = env is None
     env = env if env is not None else ClosedLoopEnv(config=sim_cfg, sim=sim)

@@ -87,7 +87,7 @@ class DataConfig:
     balance: Literal["none", "sqrt"] = "none"
     balance_max_repeat: int = 4
     # true: the prompt is under the loss too (LLaMA-Factory's train_on_prompt); false (every recipe): the answer
-    # and its stop token only. The CPU recipe scored lower with it (README)
+    # and its stop token only. The CPU recipe scores lower with it (docs/results.md)
     train_on_prompt: bool = False
 
 

@@ -3,9 +3,8 @@
 In a right-padded batch every real token comes before every pad, so causal attention alone keeps the real tokens
 from seeing pads, positions are 0..n-1 either way, and the pads' own outputs are outside the loss (label -100):
 the loss and its gradients are those of the masked batch. Without a mask transformers builds no 4-D mask and
-calls SDPA with ``is_causal=True``, whose kernels skip the blocks above the diagonal (on the CPU recipe's shapes a
-fifth of the attention time in a profile, within the 2-core VM's drift per step; a GPU's SDPA may then pick its
-flash kernel, which takes no mask).
+calls SDPA with ``is_causal=True``, whose kernels skip the blocks above the diagonal (a GPU's SDPA may then pick
+its flash kernel, which takes no mask).
 
 The trainer's batch keeps its ``attention_mask`` (TRL counts tokens with it); a forward pre-hook on the model
 drops it from the model call, only in training mode and only for a right-padded batch. Left-padded batches (as

@@ -7,9 +7,9 @@ of them. A k = 0 memory example is ~270 prompt tokens and ~125 answer tokens, so
 thrown away; the model's own ``logits_to_keep`` projects only the positions whose next token is a label.
 
 Why digit weights (``train.digit_loss_weight`` < 1): a model trained from scratch on a few million tokens is slow
-to learn to copy D's numbers into R, so it guesses them. In the CPU recipe's answers the digits were 12 % of the
-tokens and 90 % of the loss (1.5 nats each against 0.02 for the rest, measured on 120 held-out answers), so their
-guessing drowns the gradient of the verdict words ("too close", "over the limit") that the decision follows.
+to learn to copy D's numbers into R, so it guesses them. The digits are a small share of an answer's tokens but
+most of its loss, so their guessing drowns the gradient of the verdict words ("too close", "over the limit")
+that the decision follows.
 
 The loss is ``sum(weight * nll) / n`` with ``n`` the label tokens of the whole (accumulated, all-rank) batch, as
 TRL normalises its own, so gradient accumulation and DDP give the same step as one large batch, and with every

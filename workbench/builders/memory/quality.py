@@ -12,9 +12,9 @@
   (``facts``: a decision tree on ``extras["facts_vector"]``, ``agent.facts.FACT_FEATURES``: the facts and the
   derived quantities the rules threshold on; ``facts_predicates``: the same plus ``extras["rule_predicates"]``,
   each rule row's condition on those facts, ``agent.rules.PREDICATE_FEATURES``, so the tree's splits can mirror
-  the table's compound conditions; the analytic teacher's S is a function of them, so this approaches 1 — measured
-  0.96 on 16 simulator episodes, limited by rules that fire in one episode only; single-threaded on purpose:
-  OpenMP-based boosting stalls on a loaded machine), (c) TF-IDF of D + logistic regression, next to ``majority`` (the training
+  the table's compound conditions; the analytic teacher's S is a function of them, so this approaches 1, short of
+  it only by rules that fire in one held-out episode; single-threaded on purpose: OpenMP-based boosting stalls on
+  a loaded machine), (c) TF-IDF of D + logistic regression, next to ``majority`` (the training
   folds' most common decision). Each with per-class recall. Reflection records are left out.
 * ``lane_change_from_command``: can the command alone tell lane changes apart (:func:`lane_change_from_command`):
   held-out balanced accuracy (chance 0.5) on all records and on the discretionary ones (no lane-change command).
