@@ -8,7 +8,7 @@ dependencies.
     agent                                     what training and serving agree on (vocabulary, labels, prompts,
                                               slow system, reflection, LLM client, memory, retrieval)
     models, bundle                            scene encoder (+ its folder), embedder; the bundle's layout
-    sim                                       the simulator and its driving policies
+    sim                                       the simulator, its driving policies and episode replay
     builders -> data -> train -> evaluate -> export
     runner                                    the closed loop: agent, models, sim, bundle and the log schema only
     jobs, bench, testing, commands, cli, demo the entry points on top
@@ -36,7 +36,7 @@ ALLOWED: dict[str, set[str]] = {
     "models": CORE | {"logs", "agent"},
     "bundle": CORE | {"logs", "agent", "models"},
     "sim": CORE | {"logs", "agent"},
-    "builders": CORE | {"logs", "agent", "models"},
+    "builders": CORE | {"logs", "agent", "models", "sim"},  # sim: counterfactual replay of logged episodes
     "data": CORE | {"logs", "agent", "models", "builders"},
     "train": CORE | {"logs", "agent", "models", "builders", "data"},
     "evaluate": CORE | {"logs", "agent", "models", "builders", "data", "train"},

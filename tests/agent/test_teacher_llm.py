@@ -60,8 +60,15 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Length", str(len(body)))
         for k, v in (headers or {}).items():
             self.send_header(k, v)
+        self._done()  # before the reply leaves: the client may send its next request as soon as it has it
         self.end_headers()
         self.wfile.write(body)
+
+    def _done(self) -> None:
+        if not getattr(self, "_counted_out", False):
+            self._counted_out = True
+            with self.server.lock:
+                self.server.in_flight -= 1
 
     def _reply(self, text: str) -> None:
         self._send(200, {"id": "x", "object": "chat.completion", "model": "m",
@@ -121,8 +128,7 @@ class _Handler(BaseHTTPRequestHandler):
                 return self._reply("<think>hmm</think>\n**Reasoning:** Red light ahead.\n\n**Decision:** `<STOP>`.")
             return self._send(400, {"error": f"unknown tag {tag}"})
         finally:
-            with srv.lock:
-                srv.in_flight -= 1
+            self._done()
 
 
 @pytest.fixture

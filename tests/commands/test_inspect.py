@@ -206,3 +206,20 @@ def test_text_output_caps_each_kind_of_problem():
     assert lines[0] == "[error] /d/sample.json:s0:next: 't0' points to no sample record"
     assert len(lines) == 12 and lines[10] == "[warning] scene-0001:can_bus: no CAN"
     assert lines[11] == "[error] ... 15 more sample.json:next problem(s) like the above (--json lists all)"
+
+
+def test_inspect_check_verifies_a_built_folder(tmp_path, capsys):
+    from workbench.testing.tiny_contrastive import make_tiny_contrastive
+
+    built = make_tiny_contrastive(tmp_path / "con", {"train": 2, "val": 1})
+    assert main(["inspect", str(built), "--check"]) == 0
+    assert "every file matches its sha256" in capsys.readouterr().out
+    first = next(built.glob("images/*/*.png"))
+    first.write_bytes(first.read_bytes()[:-1] + b"\0")  # same size, other bytes
+    assert main(["inspect", str(built)]) == 0  # sizes only
+    assert main(["inspect", str(built), "--check"]) == 2
+    assert "changed since the build" in capsys.readouterr().err
+    (built / "manifest.json").unlink()
+    (built / "shards").mkdir()
+    assert main(["inspect", str(built), "--check"]) == 2
+    assert "an unfinished build" in capsys.readouterr().err

@@ -115,3 +115,20 @@ def test_prompt_version_mismatch_and_missing_part_are_refused(bundle_copy):
     (bundle_copy / MANIFEST).unlink()
     with pytest.raises(BundleError, match="no manifest.json"):
         verify_bundle(bundle_copy)
+
+
+def test_export_refuses_a_truncated_or_unsealed_bank(tiny_bundle_parts, tmp_path, capsys):
+    from workbench.errors import LogError
+    from workbench.export.bundle import export_bundle
+
+    _, parts = tiny_bundle_parts
+    bank = tmp_path / "mem"
+    shutil.copytree(parts["memory"], bank)
+    lines = (bank / "bank.jsonl").read_text().splitlines(keepends=True)
+    (bank / "bank.jsonl").write_text("".join(lines[:-2]))  # two records lost
+    with pytest.raises(LogError, match="changed since the build"):
+        export_bundle(parts["encoder"], bank, parts["llm"], tmp_path / "b1")
+    (bank / "manifest.json").unlink()  # no manifest at all: an unfinished build
+    with pytest.raises(LogError, match="an unfinished build"):
+        export_bundle(parts["encoder"], bank, parts["llm"], tmp_path / "b2")
+    assert not (tmp_path / "b1").exists() and not (tmp_path / "b2").exists()

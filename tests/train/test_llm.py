@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,8 +16,8 @@ import yaml
 from workbench.agent.prompts import PROMPT_VERSION
 from workbench.cli import main
 from workbench.config import load_yaml
-from workbench.errors import ConfigError
-from workbench.testing.tiny_sft import make_tiny_sft, sft_texts
+from workbench.errors import ConfigError, LogError
+from workbench.testing.tiny_sft import make_tiny_sft, seal, sft_texts
 from workbench.train.harness import Run, load_recipe_config, read_metrics
 from workbench.train.llm_scratch import family_chat_template, save_family_tiny_lm
 
@@ -56,7 +57,7 @@ def rare_stop_sft(tmp_path_factory, sft) -> Path:
     keep = stops[:1] + [r for r, d in zip(rows, decisions, strict=True) if d != "STOP"]
     (out / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in keep))
     (out / "val.jsonl").write_text((sft / "val.jsonl").read_text())
-    return out
+    return seal(out)
 
 
 def _lora_cfg(recipe: str, model_dir: Path, sft: Path, out: Path, extra: list[str] = ()):
@@ -245,7 +246,27 @@ def test_data_of_a_prompt_version_the_runtime_cannot_render_is_refused(sft, tmp_
     old.mkdir()
     rows = [json.loads(line) for line in (sft / "train.jsonl").read_text().splitlines()]
     (old / "train.jsonl").write_text("".join(json.dumps({**r, "prompt_version": "fast-v2"}) + "\n" for r in rows))
+    seal(old)
     _, cfg = load_recipe_config(RECIPES / "fast_llm_cpu.yaml", [f"data.dataset={old}", *TINY_SCRATCH,
                                                                f"run.output_dir={tmp_path / 'run'}"])
     with pytest.raises(ConfigError, match=r"old: unknown prompt version 'fast-v2'.*rebuild"):
         build_trainer(cfg, Run.open(cfg))
+
+
+def test_a_changed_sft_split_is_refused_before_training(sft, tmp_path):
+    # 5 rows deleted from a built split: training on what is left would be silent data loss.
+    from workbench.train.llm import build_trainer
+
+    bad = tmp_path / "mem"
+    shutil.copytree(sft.parent, bad)
+    lines = (bad / "sft" / "train.jsonl").read_text().splitlines(keepends=True)
+    (bad / "sft" / "train.jsonl").write_text("".join(lines[:-5]))
+    _, cfg = load_recipe_config(RECIPES / "fast_llm_cpu.yaml", [f"data.dataset={bad / 'sft'}", *TINY_SCRATCH,
+                                                               f"run.output_dir={tmp_path / 'run'}"])
+    run = Run.open(cfg)
+    try:
+        with pytest.raises(LogError, match=r"sft/train.jsonl: changed since the build"):
+            build_trainer(cfg, run)
+    finally:
+        run.close()
+

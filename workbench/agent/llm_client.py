@@ -1,24 +1,25 @@
 """One OpenAI-compatible chat-completions endpoint: HTTP with retries, a reply cache, key redaction, counters.
 
 The LLM teacher (:mod:`workbench.agent.teacher_llm`, whose docstring states the behaviour) and the
-closed-loop runner's endpoint client ask through it. Only the standard library is used for HTTP.
+closed-loop runner's endpoint client ask through it. HTTP is httpx; ``timeout_s`` is the **total** wall-clock
+time of one attempt (connect, send, every read): a server that drips its answer byte by byte is cut at the
+deadline like one that never answers, since a per-read timeout alone would wait for it forever.
 """
 
 from __future__ import annotations
 
 import hashlib
-import http.client
 import json
 import logging
 import socket
 import threading
 import time
-import urllib.error
 import urllib.parse
-import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import httpx
 
 from workbench.fileio import write_text_atomic
 
@@ -60,6 +61,16 @@ def safe_url(url: str) -> str:
                                     p.path, "", ""))
 
 
+def _shut_down(resp: httpx.Response) -> None:
+    stream = resp.extensions.get("network_stream")
+    sock = stream.get_extra_info("socket") if stream is not None else None
+    if sock is not None:
+        try:
+            sock.shutdown(socket.SHUT_RDWR)
+        except OSError:  # already closed
+            pass
+
+
 class ChatEndpoint:
     """``POST {base_url}/chat/completions`` for ``cfg`` (the teacher config's model, sampling, timeout, retry and
     cache fields); ``stats`` and ``lock`` are the owner's counters (requests, retries, cache_hits, http_errors,
@@ -69,6 +80,9 @@ class ChatEndpoint:
         self.cfg, self._key, self.stats, self._lock = cfg, key, stats, lock
         self.url = cfg.base_url.rstrip("/") + "/chat/completions"
         self.cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else None
+        # One client (connection pool) per endpoint; the environment's proxy settings are not applied, so a
+        # local server is reached directly.
+        self._client = httpx.Client(timeout=httpx.Timeout(cfg.timeout_s), trust_env=False)
 
     def redact(self, text: str) -> str:
         return text.replace(self._key, "***") if self._key and len(self._key) >= 4 else text
@@ -125,29 +139,43 @@ class ChatEndpoint:
         headers = {"Content-Type": "application/json", "Accept": "application/json"}
         if self._key:
             headers["Authorization"] = f"Bearer {self._key}"
-        request = urllib.request.Request(self.url, data=payload, headers=headers, method="POST")
+        timeout_s = self.cfg.timeout_s
+        deadline = time.monotonic() + timeout_s
         try:
-            with urllib.request.urlopen(request, timeout=self.cfg.timeout_s) as resp:
-                body = resp.read()
-        except urllib.error.HTTPError as e:
-            text = e.read().decode("utf-8", "replace")[:500]
-            with self._lock:
-                self.stats["http_errors"][e.code] = self.stats["http_errors"].get(e.code, 0) + 1
-            if e.code == 429 or e.code >= 500:
-                retry_after = None
+            with self._client.stream("POST", self.url, content=payload, headers=headers) as resp:
+                # At the deadline the watchdog shuts the socket down, which ends a read still waiting for bytes.
+                watchdog = threading.Timer(max(0.0, deadline - time.monotonic()), _shut_down, (resp,))
+                watchdog.daemon = True
+                watchdog.start()
                 try:
-                    retry_after = float(e.headers.get("Retry-After", ""))
-                except (TypeError, ValueError):
-                    pass
-                raise _Retryable(f"HTTP {e.code}: {text}", retry_after) from None
-            raise _Fatal(f"HTTP {e.code} (not retried): {text}") from None
-        except urllib.error.URLError as e:
-            refused = isinstance(e.reason, (ConnectionRefusedError, socket.gaierror))
-            raise _Retryable(f"connection error: {e.reason}", reached=not refused) from None
-        except TimeoutError:  # socket.timeout is an alias
-            raise _Retryable(f"timed out after {self.cfg.timeout_s} s") from None
-        except (ConnectionError, http.client.HTTPException, OSError) as e:
+                    body = b""
+                    for chunk in resp.iter_bytes():
+                        body += chunk
+                        if time.monotonic() > deadline:
+                            raise TimeoutError
+                finally:
+                    watchdog.cancel()
+                status = resp.status_code
+                retry_after_header = resp.headers.get("Retry-After", "")
+        except (TimeoutError, httpx.TimeoutException):
+            raise _Retryable(f"timed out after {timeout_s} s") from None
+        except httpx.ConnectError as e:
+            raise _Retryable(f"connection error: {e}", reached=False) from None
+        except (httpx.HTTPError, OSError) as e:
+            if time.monotonic() >= deadline:  # the watchdog closed it
+                raise _Retryable(f"timed out after {timeout_s} s") from None
             raise _Retryable(f"connection error: {type(e).__name__}: {e}") from None
+        if status >= 400:
+            text = body.decode("utf-8", "replace")[:500]
+            with self._lock:
+                self.stats["http_errors"][status] = self.stats["http_errors"].get(status, 0) + 1
+            if status == 429 or status >= 500:
+                try:
+                    retry_after = float(retry_after_header)
+                except (TypeError, ValueError):
+                    retry_after = None
+                raise _Retryable(f"HTTP {status}: {text}", retry_after)
+            raise _Fatal(f"HTTP {status} (not retried): {text}")
         try:
             data = json.loads(body)
         except ValueError:

@@ -1,7 +1,7 @@
 """LLM-endpoint teacher: asks any OpenAI-compatible chat-completions server for ``## Reasoning … ## Decision X``.
 
 Works with GPT-4o, vLLM (``vllm serve``), Ollama (``/v1``), ``transformers serve`` and anything else that speaks
-``POST {base_url}/chat/completions``. Only the standard library is used for HTTP (``urllib.request``).
+``POST {base_url}/chat/completions``. HTTP goes through :mod:`workbench.agent.llm_client` (httpx, a total deadline per attempt).
 
 Behaviour:
 
@@ -67,7 +67,7 @@ class LLMTeacherConfig:
     api_key_env: str = ""  # NAME of the env var holding the key ("" = send no Authorization header)
     temperature: float = 0.0
     max_tokens: int = 512
-    timeout_s: float = 60.0  # socket timeout per attempt (connect and each read)
+    timeout_s: float = 60.0  # total wall-clock time of one attempt (connect, send, every read)
     max_retries: int = 4  # extra attempts after the first, on timeouts / connection errors / 429 / 5xx
     backoff_s: float = 1.0  # first retry delay; doubles each retry
     backoff_max_s: float = 30.0  # cap of one retry delay (also caps Retry-After)

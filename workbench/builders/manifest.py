@@ -148,6 +148,23 @@ def verify_files(root: str | os.PathLike, manifest: dict, *, hashes: bool = Fals
                            f"{', '.join(names[:10])}{more}", file=str(root / MANIFEST_FILE), field="files")
 
 
+def verify_built_file(path: str | os.PathLike, *, hashes: bool = True, levels: int = 2) -> None:
+    """``path`` is a file of a finished build (its folder or one of ``levels`` folders above holds the
+    ``manifest.json`` that lists it) with the listed size and, with ``hashes``, sha256: what a consumer checks
+    before training or evaluating on it. Raises :class:`LogError` naming the file otherwise."""
+    path = Path(path)
+    root = next((d for d in [path.parent, *path.parents][:levels + 1] if (d / MANIFEST_FILE).is_file()), None)
+    if root is None:
+        raise LogError("not part of a finished build: no manifest.json beside it or above it (an unfinished or "
+                       "hand-made folder; rebuild it with `workbench build`)", file=str(path))
+    meta = read_manifest(root)["files"].get(path.relative_to(root).as_posix())
+    if meta is None:
+        raise LogError("not listed in its build's manifest.json (added after the build?)", file=str(path))
+    if path.stat().st_size != meta["bytes"] or (hashes and _sha256(path) != meta["sha256"]):
+        raise LogError("changed since the build (size or sha256 differs from manifest.json): truncated or "
+                       "edited; rebuild it", file=str(path))
+
+
 # ------------------------------------------------------------------------------ timings, memory specifics
 
 TIMINGS_FILE = "timings.json"  # wall-clock figures of a build: kept apart, never hashed, never compared

@@ -7,8 +7,8 @@ import json
 import os
 import sys
 
-HELP = ("summarise a log source (auto-detected path or dataset spec) or an export bundle; --check validates it "
-        "(for a bundle: every file's sha256)")
+HELP = ("summarise a log source (auto-detected path or dataset spec), a built dataset folder or an export "
+        "bundle; --check validates it (for a built folder or a bundle: every file's sha256)")
 TAKES_OVERRIDES = True  # key=value settings go to the strict config loader
 
 
@@ -38,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
     args.target = given[0]
     if os.path.isfile(os.path.join(args.target, "manifest.json")) and os.path.isdir(os.path.join(args.target, "llm")):
         return _inspect_bundle(args)
+    if os.path.isfile(os.path.join(args.target, "manifest.json")) or _unfinished_build(args.target):
+        return _inspect_built(args)
     cameras = args.cameras.split(",") if args.cameras else None
     res = inspect(args.target, source=args.source, cameras=cameras, check=args.check,
                   decode_images=not args.no_decode, overrides=args.overrides, progress=not args.json)
@@ -52,6 +54,34 @@ def run(args: argparse.Namespace) -> int:
                 print(format_problems(res["problems"]))
             print(f"check: {res['errors']} error(s), {res['warnings']} warning(s)")
     return 1 if args.check and res["errors"] else 0
+
+
+def _unfinished_build(path: str) -> bool:
+    return any(os.path.isdir(os.path.join(path, *p)) for p in (("shards",), ("work", "shards")))
+
+
+def _inspect_built(args: argparse.Namespace) -> int:
+    """A built dataset folder (``workbench build``): its manifest; ``--check`` verifies every file's sha256. An
+    unfinished or changed build is an error (exit 2) naming the file."""
+    from workbench.data import load_dataset_dir
+    from workbench.errors import ConfigError
+
+    if args.overrides:
+        raise ConfigError(f"inspect DATASET takes no key=value settings, got {args.overrides}")
+    ds = load_dataset_dir(args.target, verify_hashes=args.check)
+    m = ds.manifest
+    summary = {"builder": m["builder"], "counts": m["counts"], "files": len(m["files"]),
+               "bytes": sum(f["bytes"] for f in m["files"].values()), "workbench_version": m["workbench_version"],
+               "prompt_version": m.get("prompt_version")}
+    if args.json:
+        json.dump(summary, sys.stdout, indent=1)
+        print()
+    else:
+        print(f"built dataset  {args.target}  (builder {summary['builder']}, workbench {summary['workbench_version']})")
+        print(f"splits         {summary['counts']}")
+        print(f"files          {summary['files']} ({summary['bytes'] / 1e6:.1f} MB), sha256 in manifest.json")
+        print(f"check: {'every file matches its sha256' if args.check else 'every file present with its size'}")
+    return 0
 
 
 def _inspect_bundle(args: argparse.Namespace) -> int:

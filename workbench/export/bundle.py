@@ -37,6 +37,7 @@ from workbench.agent.prompts import PROMPT_VERSIONS, layout_of, system_prompt, u
 from workbench.agent.vocabulary import META_ACTIONS
 from workbench.bundle import DEFAULT_K, INDEXES, MANIFEST, METRIC, SCHEMA_VERSION, BundleError, _file_table
 from workbench.config import load_yaml
+from workbench.data import MemoryDataset, load_dataset_dir
 from workbench.errors import ConfigError
 from workbench.export.check import EXPORT_INFO
 from workbench.export.model import export_model
@@ -81,6 +82,9 @@ def _export_encoder(run: Path, out: Path) -> tuple[Any, dict]:
 
 
 def _export_memory(memory: Path, embedder: Any, out: Path, index: str) -> dict:
+    # A truncated or hand-edited bank must not be sealed into a bundle that then verifies as whole.
+    if not isinstance(load_dataset_dir(memory, verify_hashes=True), MemoryDataset):
+        raise ConfigError(f"--memory {memory}: not a memory bank (workbench build memory)")
     bank = MemoryBank.load(memory)
     tokens = bank_tokens(memory, embedder, bank.experiences)
     bank.attach_tokens(tokens)

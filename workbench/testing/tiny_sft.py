@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.agent.memory import Experience, MemoryBank, SourceRef
+from workbench.agent.memory import BANK_FILE, Experience, MemoryBank, SourceRef
 from workbench.agent.memory_config import FewShotConfig
+from workbench.builders.manifest import write_manifest
 from workbench.builders.memory.fewshot import build_fewshot
 from workbench.train.harness import train
 
@@ -55,12 +56,25 @@ def tiny_experiences(episodes: dict[str, int] | None = None, frames: int = 8, se
 
 def make_tiny_sft(root: str | os.PathLike, k: int = 1, episodes: dict[str, int] | None = None, frames: int = 8,
                   seed: int = 0) -> Path:
-    """Write the bank and its few-shot SFT examples under ``root``; returns ``root/sft``."""
+    """Write the bank, its few-shot SFT examples and the build's ``manifest.json`` (what consumers check) under
+    ``root``; returns ``root/sft``."""
     root = Path(root)
     bank = MemoryBank(tiny_experiences(episodes, frames, seed))
     bank.save(root, overwrite=True)
-    build_fewshot(bank, root / "sft", FewShotConfig(enabled=True, k=k, key="ego"))
+    cfg = FewShotConfig(enabled=True, k=k, key="ego")
+    build_fewshot(bank, root / "sft", cfg)
+    seal(root, cfg, {s: BANK_FILE for s in bank.compute_stats()["splits"]})
     return root / "sft"
+
+
+def seal(folder: str | os.PathLike, config: object = None, splits: dict[str, str] | None = None) -> Path:
+    """Write ``manifest.json`` over a hand-made SFT folder, as a build does last (consumers refuse files no
+    manifest lists): for tests that edit rows on purpose."""
+    folder = Path(folder)
+    splits = splits or {p.stem: p.name for p in sorted(folder.glob("*.jsonl"))}
+    counts = {s: sum(1 for line in open(folder / f) if line.strip()) for s, f in splits.items()}
+    write_manifest(folder, builder="memory", config=config or {}, specs=[], counts=counts, splits=splits)
+    return folder
 
 
 def sft_texts(sft_dir: str | os.PathLike) -> list[str]:

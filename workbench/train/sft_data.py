@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from workbench.agent.prompts import layout_of, parse_answer, prompt_messages, render_prompt
+from workbench.builders.manifest import verify_built_file
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import iter_jsonl
 
@@ -60,9 +61,12 @@ def _check_row(row: Any, path: Path, lineno: int) -> dict:
     return row
 
 
-def load_sft_rows(dataset_dir: str | os.PathLike, split: str, max_rows: int = 0) -> list[dict]:
-    """The rows of one SFT split (``max_rows`` > 0: the first that many)."""
+def load_sft_rows(dataset_dir: str | os.PathLike, split: str, max_rows: int = 0, *,
+                  check_hashes: bool = True) -> list[dict]:
+    """The rows of one SFT split (``max_rows`` > 0: the first that many), after checking the file against its
+    build's manifest (size always, sha256 with ``check_hashes``): a truncated or edited split is refused."""
     path = sft_file(dataset_dir, split)
+    verify_built_file(path, hashes=check_hashes)
     rows = []
     for lineno, row in iter_jsonl(path):
         rows.append(_check_row(row, path, lineno))
