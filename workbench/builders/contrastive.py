@@ -63,6 +63,7 @@ from workbench.builders.shards import Tasks, WorkItem, run_shards
 from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError
 from workbench.fileio import atomic_path, output_lock, write_bytes_atomic, write_jsonl_atomic
+from workbench.logs.check import valid_episodes
 from workbench.logs.spec import DatasetSpec
 
 log = logging.getLogger(__name__)
@@ -132,7 +133,7 @@ class ContrastiveConfig:
 def _work_items(specs: list[DatasetSpec]) -> list[WorkItem]:
     items = []
     for spec in specs:
-        for ep in spec.reader().iter_episodes():
+        for ep in valid_episodes(spec.reader()):
             split = spec.split_of(ep)
             items.append(WorkItem(f"{spec.name}/{ep.episode_id}", split, (spec.name, split, ep)))
     return items

@@ -75,6 +75,7 @@ from workbench.builders.vlm_images import encode_resized, image_tokens, output_s
 from workbench.config import check, save_config, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import output_lock, write_bytes_atomic
+from workbench.logs.check import valid_episodes
 from workbench.logs.schema import QA_KINDS, Frame
 
 __all__ = ["CAMERA_ORDER", "IMAGE_TOKEN", "MODES", "OBJECTS_COLUMN", "RESIZE_MODES", "InstructConfig",
@@ -200,7 +201,7 @@ def plan_items(spec: Any, cfg: InstructConfig, counters: dict[str, int] | None =
     cameras = cfg.cameras if cfg.cameras else (spec.cameras or None)
     by_split: dict[str, list[tuple[WorkItem, bool]]] = {}
     hasher, seen = _ClipHasher(), set()
-    for ep in spec.reader().iter_episodes():
+    for ep in valid_episodes(spec.reader()):
         split = spec.split_of(ep)
         frames, layout = ep.frames, episode_layout(ep)
         ts = [f.timestamp_us for f in frames]

@@ -142,6 +142,26 @@ def check_frame(frame: Frame, file: str | None, decode_images: bool = True,
     return out
 
 
+def require_valid_values(ep: Episode, file: str | None) -> Episode:
+    """``ep`` when every frame's values pass :func:`check_frame` (non-finite numbers, out-of-range controls,
+    unknown categories, commands or meta-actions; images are not opened), else a :class:`LogError` naming the
+    first bad file, record and field: what the builders read, so a NaN never reaches training data."""
+    for frame in ep.frames:
+        errors = [p for p in check_frame(frame, file, decode_images=False, report_missing_images=False)
+                  if p.severity == "error"]
+        if errors:
+            p = errors[0]
+            more = f" (and {len(errors) - 1} more in this frame; `workbench inspect --check` lists all)" if len(errors) > 1 else ""
+            raise LogError(p.message + more, file=p.file, record=p.record, field=p.field)
+    return ep
+
+
+def valid_episodes(reader: LogReader) -> Iterator[Episode]:
+    """The reader's episodes, each checked by :func:`require_valid_values`."""
+    for ep in reader.iter_episodes():
+        yield require_valid_values(ep, reader.episode_file(ep))
+
+
 def check_episodes(spec_or_reader: DatasetSpec | LogReader, *, decode_images: bool = True,
                    progress: bool = False) -> list[Problem]:
     """Validate every frame of a source; returns all problems found (errors and warnings)."""
