@@ -12,6 +12,7 @@ subcommands differ sets ``TAKES_OVERRIDES`` to the set of the subcommand names t
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
 import os
@@ -79,6 +80,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def os_error_text(e: OSError) -> str:
+    """One line for an OS error: what failed, on which path, and what to do. Outputs are written under temp
+    names and renamed when complete, so nothing half-written is left to load as valid."""
+    where = f": {e.filename}" if e.filename else ""
+    what = e.strerror or str(e)
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        todo = "free disk space (or choose another output folder) and run the same command again: finished work is kept"
+    elif e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        todo = "the folder is not writable: choose another output folder or fix its permissions"
+    else:
+        todo = "nothing was left half-written under a final name; fix the cause and run the same command again"
+    return f"{what}{where} ({todo})"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
@@ -109,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
         # Output piped into a reader that closed early (`| head`): stop quietly, like other Unix tools.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except OSError as e:  # disk full, permissions, ...: one line, not a traceback
+        print(f"error: {os_error_text(e)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ depends on the number of workers or tasks), so a 3-task build gives the bytes of
 from __future__ import annotations
 
 import ctypes
+import errno
 import hashlib
 import json
 import multiprocessing as mp
@@ -49,6 +50,8 @@ from typing import Any
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import atomic_path, write_bytes_atomic
 
+#: OS errors of the output side (disk full, quota, read-only or forbidden folder): never a bad input record.
+_DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES)
 SHARDS_DIR = "shards"
 DATA_DIR = "data"
 SHARD_INDEX = "index.json"  # under shards/: the merged shard list (the builder's manifest.json is the dataset's)
@@ -123,7 +126,15 @@ def _run_one(shard: Shard, process: Callable[[Any], ItemOutput], out_dir: str, f
     for it in shard.items:
         try:
             res = process(it.payload)
-        except (LogError, OSError, ValueError) as e:
+        except OSError as e:
+            if e.errno in _DISK_ERRNOS:  # the output side failed, not this record: stop the build
+                raise
+            info = {"item": it.item_id, "error": f"{type(e).__name__}: {e}"}
+            if not skip_bad:
+                return {"error": info}
+            bad.append(info)
+            continue
+        except (LogError, ValueError) as e:
             info = {"item": it.item_id, "error": f"{type(e).__name__}: {e}"}
             if not skip_bad:
                 return {"error": info}
@@ -272,8 +283,9 @@ def _load_markers(out: Path, shards: list[Shard], fingerprint: str, overwrite: b
 
 def _raise_bad(res: dict) -> None:
     info = res["error"]
-    raise LogError(f"bad record (item {info['item']}): {info['error']} — pass --skip-bad to count and continue",
-                   record=info["item"])
+    raise LogError(f"bad record (item {info['item']}): {info['error']} — fix the input (`workbench inspect "
+                   "--check` lists every problem), or count and skip such records with skip_bad=true where the "
+                   "builder has it (build instruct, build memory)", record=info["item"])
 
 
 def process_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Callable[[Any], ItemOutput], *,

@@ -20,6 +20,7 @@ numpy and torch RNG states, so a resumed run continues exactly where it stopped.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import importlib
 import json
 import logging
@@ -242,7 +243,11 @@ class Run:
 
         path = self.ckpt_dir / f"step-{step:08d}.pt"
         with atomic_path(path) as tmp:
-            torch.save({**state, "step": step, "rng": rng_state()}, tmp)
+            try:
+                torch.save({**state, "step": step, "rng": rng_state()}, tmp)
+            except RuntimeError as e:  # torch's writer reports a full disk as "[enforce fail at ...]"
+                raise OSError(errno.ENOSPC if "enforce fail" in str(e) else errno.EIO,
+                              f"could not write the checkpoint ({str(e).splitlines()[0][:120]})", str(path)) from None
         write_text_atomic(self.ckpt_dir / "latest.txt", path.name)
         for old in sorted(self.ckpt_dir.glob("step-*.pt"))[: -self.run_cfg.keep_checkpoints]:
             old.unlink()
