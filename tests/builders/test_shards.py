@@ -40,11 +40,13 @@ def test_run_resume_and_errors(tmp_path):
     run_shards(b, its, square, fingerprint="f1", shard_size=3, schema=schema, workers=2, progress=False)
     for name in ("train.jsonl", "val.jsonl", "shards/index.json", "data/train-00002.parquet"):
         assert (a / name).read_bytes() == (b / name).read_bytes()
-    # Resume: a finished shard is not recomputed (its marker is trusted), a missing one is.
+    # Resume: a finished shard whose files match its marker is not recomputed, a missing one is.
     (b / "shards" / "train-00001.done").unlink()
-    (b / "shards" / "train-00000.jsonl").write_text('{"x": -1}\n')  # would show if shard 0 were redone
+    kept = (b / "shards" / "train-00000.done").stat().st_mtime_ns
     run_shards(b, its, square, fingerprint="f1", shard_size=3, schema=schema, progress=False)
-    assert (b / "train.jsonl").read_text().startswith('{"x": -1}')
+    assert (b / "shards" / "train-00000.done").stat().st_mtime_ns == kept
+    assert (b / "shards" / "train-00001.done").exists()
+    assert (b / "train.jsonl").read_bytes() == (a / "train.jsonl").read_bytes()
     with pytest.raises(ConfigError, match="other arguments"):
         run_shards(b, its, square, fingerprint="f2", shard_size=3, progress=False)
     # A bad item stops the run naming it, or is counted with skip_bad.
@@ -53,3 +55,21 @@ def test_run_resume_and_errors(tmp_path):
     man = run_shards(tmp_path / "d", items(), square, fingerprint="f1", shard_size=3, skip_bad=True, workers=2,
                      progress=False)
     assert [x["item"] for x in man["bad"]] == ["n013"] and man["splits"]["train"] == 15
+
+
+def test_a_damaged_shard_is_rebuilt_not_merged_short(tmp_path, caplog):
+    items = [WorkItem(f"i{k}", "train", k) for k in range(10)]
+
+    def process(k):
+        return ItemOutput([{"id": k, "v": k * k}])
+
+    out = tmp_path / "b"
+    run_shards(out, items, process, fingerprint="fp", shard_size=5)
+    whole = (out / "train.jsonl").read_bytes()
+    shard = sorted((out / "shards").glob("*.jsonl"))[0]
+    shard.write_bytes(b"".join(shard.read_bytes().splitlines(keepends=True)[:2]))  # 3 of its 5 rows lost
+    (out / "train.jsonl").unlink()
+    (out / "shards" / "index.json").unlink()
+    run_shards(out, items, process, fingerprint="fp", shard_size=5)
+    assert (out / "train.jsonl").read_bytes() == whole  # all 10 rows, not 7
+    assert "damaged or incomplete" in caplog.text

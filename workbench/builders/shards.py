@@ -36,6 +36,7 @@ import ctypes
 import errno
 import hashlib
 import json
+import logging
 import multiprocessing as mp
 import os
 import shutil
@@ -47,13 +48,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from workbench.builders.shard_markers import (
+    DATA_DIR,
+    SHARDS_DIR,
+    file_sha256,
+    intact,
+    load_markers,
+    read_marker,
+    sweep_temp,
+)
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import atomic_path, write_bytes_atomic
 
+log = logging.getLogger(__name__)
+
 #: OS errors of the output side (disk full, quota, read-only or forbidden folder): never a bad input record.
 _DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES)
-SHARDS_DIR = "shards"
-DATA_DIR = "data"
 SHARD_INDEX = "index.json"  # under shards/: the merged shard list (the builder's manifest.json is the dataset's)
 FINALIZE_CLAIM = "finalize.claim"  # under shards/: created by the one task of an array that merges the shards
 
@@ -143,11 +153,14 @@ def _run_one(shard: Shard, process: Callable[[Any], ItemOutput], out_dir: str, f
         rows.extend(res.rows)
         for k, v in res.counters.items():
             counters[k] = counters.get(k, 0) + int(v)
-    write_bytes_atomic(out / SHARDS_DIR / f"{shard.name}.jsonl", _jsonl(rows))
+    data = _jsonl(rows)
+    write_bytes_atomic(out / SHARDS_DIR / f"{shard.name}.jsonl", data)
+    sha = {f"{SHARDS_DIR}/{shard.name}.jsonl": hashlib.sha256(data).hexdigest()}
     if schema is not None and rows:
         _write_parquet(out / DATA_DIR / f"{shard.name}.parquet", rows, schema)
+        sha[f"{DATA_DIR}/{shard.name}.parquet"] = file_sha256(out / DATA_DIR / f"{shard.name}.parquet")
     marker = {"fingerprint": fingerprint, "shard": shard.name, "items": len(shard.items), "items_digest": shard.digest(),
-              "rows": len(rows), "counters": dict(sorted(counters.items())), "bad": bad}
+              "rows": len(rows), "counters": dict(sorted(counters.items())), "bad": bad, "sha256": sha}
     write_bytes_atomic(out / SHARDS_DIR / f"{shard.name}.done", json.dumps(marker, indent=1).encode())
     return marker
 
@@ -158,17 +171,6 @@ def _worker_init() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
-
-
-def _marker(out: Path, shard: Shard) -> dict | None:
-    p = out / SHARDS_DIR / f"{shard.name}.done"
-    if not p.exists():
-        return None
-    try:
-        return json.loads(p.read_text())
-    except json.JSONDecodeError:
-        return None  # a torn marker cannot exist (atomic writes), but treat it as unfinished anyway
-
 
 
 # ------------------------------------------------------------------------------------------------ tasks
@@ -261,26 +263,6 @@ class ShardState:
                 "shards_total": len(self.shards), "missing_shards": missing[:20], "note": note}
 
 
-def _sweep_temp(out: Path) -> None:
-    # Temp files of a killed run (".NAME.tmp-PID-THREAD") are garbage: the final names are only renamed into.
-    for d in (out / SHARDS_DIR, out / DATA_DIR):
-        for p in d.glob(".*.tmp-*") if d.exists() else ():
-            p.unlink(missing_ok=True)
-
-
-def _load_markers(out: Path, shards: list[Shard], fingerprint: str, overwrite: bool) -> dict[str, dict]:
-    markers: dict[str, dict] = {}
-    for sh in shards:
-        m = _marker(out, sh)
-        if m is None or overwrite:
-            continue
-        if m.get("fingerprint") != fingerprint or m.get("items_digest") != sh.digest():
-            raise ConfigError(f"{out} already holds shard {sh.name} built with other arguments or input; "
-                              "use a new output folder or overwrite=true")
-        markers[sh.name] = m
-    return markers
-
-
 def _raise_bad(res: dict) -> None:
     info = res["error"]
     raise LogError(f"bad record (item {info['item']}): {info['error']} — fix the input (`workbench inspect "
@@ -315,8 +297,8 @@ def process_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Call
 
         pa.Table.from_pylist([], schema=schema)
     if tasks.single:  # with several tasks another one may be writing right now
-        _sweep_temp(out)
-    markers = _load_markers(out, shards, fingerprint, overwrite)
+        sweep_temp(out)
+    markers = load_markers(out, shards, fingerprint, overwrite)
     if overwrite:
         (out / SHARDS_DIR / SHARD_INDEX).unlink(missing_ok=True)
     todo = [sh for k, sh in enumerate(shards) if tasks.owns(k) and sh.name not in markers]
@@ -351,8 +333,9 @@ def process_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Call
     # Other tasks' shards finished meanwhile count too: the last task to finish sees them all.
     for sh in shards:
         if sh.name not in markers:
-            m = _marker(out, sh)
-            if m is not None and m.get("fingerprint") == fingerprint and m.get("items_digest") == sh.digest():
+            m = read_marker(out, sh)
+            if (m is not None and m.get("fingerprint") == fingerprint and m.get("items_digest") == sh.digest()
+                    and intact(out, m)):
                 markers[sh.name] = m
     return state
 
