@@ -11,6 +11,7 @@ import contextlib
 import fcntl
 import json
 import os
+import shutil
 import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -143,3 +144,21 @@ def output_lock(out: str | os.PathLike, num_tasks: int = 1, task_index: int = 0,
             stack.enter_context(OutputLock(out, "finalize" if finalize else f"task-{task_index}-of-{num_tasks}"))
         yield
 
+
+def staged_dir(final: str | os.PathLike) -> Path:
+    """An empty folder beside ``final`` to write a folder (a model) into before :func:`publish_dir` renames it
+    into place, so a save killed halfway never leaves a half folder under ``final``."""
+    final = Path(final)
+    tmp = final.with_name(f".{final.name}.partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    return tmp
+
+
+def publish_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> Path:
+    """Rename the finished staging folder ``tmp`` to ``final`` (replacing an older one)."""
+    final = Path(final)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final

@@ -4,6 +4,7 @@ parseable answer; a broken export fails loudly."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -111,3 +112,18 @@ def test_broken_export_fails_loudly(scratch_run, sft, tmp_path):
     (out / "model.safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(ExportError, match="does not load"):
         smoke_check(out, other, sample_messages(None), 8, 1e-4)
+
+
+def test_a_half_written_model_is_refused_by_name(scratch_run, sft, tmp_path, capsys):
+    # RUN/model is renamed into place whole; a model truncated later (a copy cut short) is a clear error.
+    assert (scratch_run / "model" / "workbench_model.json").exists()
+    assert not list(scratch_run.glob(".model.partial"))
+    run = tmp_path / "run"
+    shutil.copytree(scratch_run, run)
+    weights = run / "model" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    assert main(["export", "model", str(run), "--out", str(tmp_path / "x")]) == 2
+    assert "the model does not load" in capsys.readouterr().err
+    assert main(["eval", "llm", "--model", str(run), "--data", f"{sft}:val", "--out", str(tmp_path / "e"),
+                 "ablation=[]", "max_examples=2"]) == 2
+    assert "the model does not load" in capsys.readouterr().err

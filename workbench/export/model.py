@@ -61,11 +61,15 @@ def sample_messages(smoke_data: str | None) -> list[dict]:
 def _load_source(path: Path) -> Any:
     from transformers import AutoModelForCausalLM
 
-    if (path / "adapter_config.json").exists():
-        from peft import AutoPeftModelForCausalLM
+    try:
+        if (path / "adapter_config.json").exists():
+            from peft import AutoPeftModelForCausalLM
 
-        return AutoPeftModelForCausalLM.from_pretrained(path, local_files_only=True, dtype="auto")
-    return AutoModelForCausalLM.from_pretrained(path, local_files_only=True, dtype="auto")
+            return AutoPeftModelForCausalLM.from_pretrained(path, local_files_only=True, dtype="auto")
+        return AutoModelForCausalLM.from_pretrained(path, local_files_only=True, dtype="auto")
+    except Exception as e:  # a truncated safetensors file, a missing shard, ...: a broken folder
+        raise ExportError(f"{path}: the model does not load ({type(e).__name__}: {str(e)[:200]}); a save or copy "
+                          "that did not finish? train again (the run resumes) or copy it again") from None
 
 
 def _write_weights(src_dir: Path, model: Any, out: Path, merge: bool) -> tuple[Any, bool]:

@@ -34,7 +34,7 @@ from transformers import TrainerCallback
 
 from workbench.agent.prompts import PROMPT_VERSION
 from workbench.errors import ConfigError
-from workbench.fileio import write_json_atomic
+from workbench.fileio import publish_dir, staged_dir, write_json_atomic
 from workbench.train import sft_data
 from workbench.train.harness import Run, RunConfig
 from workbench.train.llm_scratch import ScratchModelConfig, build_model, train_tokenizer
@@ -319,8 +319,10 @@ def _rank_digests(model: torch.nn.Module, run: Run) -> list[str]:
 
 
 def save_final(trainer: Any, run: Run, cfg: Config, counts: dict) -> Path:
-    """``RUN/model``: weights (or the adapter), tokenizer + chat template, generation config, model info."""
-    out = run.dir / MODEL_DIR
+    """``RUN/model``: weights (or the adapter), tokenizer + chat template, generation config, model info
+    (written into a staging folder, renamed into place when whole)."""
+    final = run.dir / MODEL_DIR
+    out = staged_dir(final)
     tok = trainer.processing_class
     model = trainer.model
     gen = getattr(model, "generation_config", None)
@@ -335,7 +337,7 @@ def save_final(trainer: Any, run: Run, cfg: Config, counts: dict) -> Path:
         "k_zero_share": counts.get("k_zero_share"),
         "lora": cfg.lora.enabled, "base_model": cfg.model.path or None, "from_scratch": cfg.model.from_scratch,
         "dataset": cfg.data.dataset, "run_dir": str(run.dir)})
-    return out
+    return publish_dir(out, final)
 
 
 def train(cfg: Config, run: Run, *, build: Any = None, save: Any = None) -> dict:
@@ -384,11 +386,20 @@ def resolve_model_dir(ref: str | Path) -> Path:
 def load_trained(ref: str | Path, device: str = "cpu", merge: bool = True) -> tuple[Any, Any, dict]:
     """(model in eval mode, tokenizer, model info) of a run or model folder; a LoRA adapter is loaded onto
     its base (``base_model_name_or_path``, a local path) and, with ``merge``, merged in memory."""
-    from transformers import AutoModelForCausalLM, AutoTokenizer
 
     path = resolve_model_dir(ref)
     info_file = path / MODEL_INFO
     info = json.loads(info_file.read_text()) if info_file.exists() else {}
+    try:
+        return _load(path, info, device, merge)
+    except Exception as e:  # safetensors, JSON or shape errors: any of them means a broken folder
+        raise ConfigError(f"{path}: the model does not load ({type(e).__name__}: {str(e)[:200]}); a save or copy "
+                          "that did not finish? train again (the run resumes) or export it again") from None
+
+
+def _load(path: Path, info: dict, device: str, merge: bool) -> tuple[Any, Any, dict]:
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
     tok = AutoTokenizer.from_pretrained(path, local_files_only=True)
     dtype = torch.float32 if device == "cpu" else "auto"  # CPU kernels are fastest (and exact) in float32
     if (path / "adapter_config.json").exists():

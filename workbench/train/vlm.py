@@ -30,7 +30,7 @@ from typing import Any, Literal
 import torch
 
 from workbench.errors import ConfigError
-from workbench.fileio import write_json_atomic
+from workbench.fileio import publish_dir, staged_dir, write_json_atomic
 from workbench.models.vlm import VLMFamily, family_of_model_type, trainable_families
 from workbench.train import llm, vlm_data
 from workbench.train.harness import Run, RunConfig
@@ -227,8 +227,10 @@ def build_trainer(cfg: Config, run: Run) -> tuple[Any, HarnessCallback, dict]:
 
 
 def save_final(trainer: Any, run: Run, cfg: Config, counts: dict) -> Path:
-    """``RUN/model``: adapter (or weights), processor + chat template, generation config, model info."""
-    out = run.dir / MODEL_DIR
+    """``RUN/model``: adapter (or weights), processor + chat template, generation config, model info (staged and
+    renamed into place when whole, as the LLM recipe's)."""
+    final = run.dir / MODEL_DIR
+    out = staged_dir(final)
     proc = trainer.processing_class
     tok = proc.tokenizer
     turn_end = turn_markers(cfg.model)[0]
@@ -248,7 +250,7 @@ def save_final(trainer: Any, run: Run, cfg: Config, counts: dict) -> Path:
     if fam.has_pixel_bounds:
         info["min_pixels"], info["max_pixels"] = fam.pixel_bounds(proc)
     write_json_atomic(out / MODEL_INFO, info)
-    return out
+    return publish_dir(out, final)
 
 
 def train(cfg: Config, run: Run) -> dict:
