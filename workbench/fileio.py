@@ -11,6 +11,7 @@ import contextlib
 import fcntl
 import json
 import os
+import re
 import shutil
 import threading
 from collections.abc import Iterable, Iterator
@@ -18,6 +19,40 @@ from pathlib import Path
 from typing import Any
 
 from workbench.errors import LogError, WorkbenchError
+
+_TEMP_NAME = re.compile(r"^\..+\.(?:tmp-(\d+)(?:-\d+)?|partial)$")
+
+
+def sweep_stale_temps(folder: str | os.PathLike, depth: int = 3) -> int:
+    """Remove the temp files and staging folders (``.NAME.tmp-PID[-THREAD]``, ``.NAME.partial``) a killed run
+    left under ``folder`` (``depth`` levels); only an exclusive lock holder calls it, so no live writer owns
+    them, and a ``tmp-PID`` of a live process is kept anyway. Returns how many were removed."""
+    root, removed = Path(folder), 0
+    if not root.is_dir():
+        return 0
+    for dirpath, dirnames, filenames in os.walk(root):
+        rel_depth = len(Path(dirpath).relative_to(root).parts)
+        for name in [*filenames, *dirnames]:
+            m = _TEMP_NAME.match(name)
+            if not m or (m.group(1) and _alive(int(m.group(1)))):
+                continue
+            p = Path(dirpath) / name
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+            removed += 1
+        dirnames[:] = [d for d in dirnames if not _TEMP_NAME.match(d)] if rel_depth < depth else []
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # this process's own leftovers cannot be live: it is only starting
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def temp_path(path: str | os.PathLike) -> Path:
@@ -115,6 +150,7 @@ class OutputLock:
         if not self.shared:
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            sweep_stale_temps(self.target)  # the sole writer now: what a killed run left is garbage
         self._fd = fd
         return self
 
