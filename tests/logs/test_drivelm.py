@@ -391,3 +391,20 @@ def test_join_with_nuscenes_tables(tmp_path):
     assert r.warning_counts["not_in_nuscenes"] == 2
     assert all(g.controls is None and g.cameras == {} for g in ep.frames[3:])
     assert ep.frames[3].timestamp_us == 1533280045112460
+
+
+def test_key_frames_missing_a_field_are_said_not_dropped_silently(tmp_path):
+    path = _copy_fixture(tmp_path)
+    data = json.loads(path.read_text())
+    frames = list(data[SCENE]["key_frames"].values())
+    del frames[0]["QA"]
+    frames[1]["key_object_infos"] = {}
+    del frames[2]["image_paths"]
+    first = next(iter(frames[3]["key_object_infos"].values()))
+    first.pop("2d_bbox", None)
+    path.write_text(json.dumps(data))
+    problems = DriveLMReader(path).check()
+    quirks = {p.message.rsplit("[", 1)[-1].rstrip("]"): p for p in problems}
+    assert {"missing_qa", "missing_key_object_infos", "missing_image_paths", "missing_2d_bbox"} <= set(quirks)
+    assert quirks["missing_image_paths"].severity == "error" and quirks["missing_qa"].severity == "warning"
+    assert quirks["missing_image_paths"].field == "image_paths" and quirks["missing_qa"].field == "QA"

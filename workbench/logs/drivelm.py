@@ -105,7 +105,8 @@ from workbench.logs.schema import QA, QA_KINDS, Box2D, Camera, Episode, Frame, O
 logger = logging.getLogger(__name__)
 
 MAX_QUIRKS_KEPT = 10_000  # quirk records kept for check(); the counts are always complete
-ERROR_QUIRKS = frozenset({"bad_image"})  # quirks ``inspect --check`` counts as errors
+# quirks ``inspect --check`` counts as errors: a key frame without images cannot be built into anything
+ERROR_QUIRKS = frozenset({"bad_image", "missing_image_paths"})
 QUIRK_FIELDS = {  # the JSON field of a key frame each quirk concerns
     "bad_key_frame": "key_frames", "not_in_nuscenes": "key_frames", "duplicate_timestamp": "image_paths",
     "bad_image_paths": "image_paths", "missing_image": "image_paths", "bad_image": "image_paths",
@@ -113,6 +114,8 @@ QUIRK_FIELDS = {  # the JSON field of a key frame each quirk concerns
     "bad_key_object_infos": "key_object_infos", "bad_ctag": "key_object_infos", "ctag_coords": "key_object_infos",
     "unknown_category": "key_object_infos", "bad_2d_bbox": "key_object_infos", "duplicate_ctag": "key_object_infos",
     "join_unmatched": "key_object_infos", "bad_qa": "QA", "unknown_qa_kind": "QA", "can_gap": "image_paths",
+    "missing_image_paths": "image_paths", "missing_qa": "QA", "missing_key_object_infos": "key_object_infos",
+    "missing_2d_bbox": "key_object_infos",
 }
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -257,6 +260,12 @@ class DriveLMReader(DriveLMNuScenesMixin, LogReader):
         cameras: dict[str, Camera] = {}
         timestamp = -1
         log_name = ""
+        # A key frame without one of DriveLM's fields is kept but said (builds drop what they cannot use).
+        for key, quirk, what in (("image_paths", "missing_image_paths", "no cameras: no sample can be built from it"),
+                                 ("QA", "missing_qa", "no QA: left out of drivelm_qa dialogues"),
+                                 ("key_object_infos", "missing_key_object_infos", "no objects: nothing to refer to")):
+            if not kf.get(key):
+                self._warn(quirk, record, f"key frame has no {key} ({what})")
         paths = kf.get("image_paths") or {}
         if not isinstance(paths, dict):
             self._warn("bad_image_paths", record, "image_paths is not a mapping; no cameras")
@@ -324,6 +333,8 @@ class DriveLMReader(DriveLMNuScenesMixin, LogReader):
                 boxes[tag.camera] = Box2D(xyxy=box, visibility=1.0)
             elif bbox is not None:
                 self._warn("bad_2d_bbox", record, f"unusable 2d_bbox {bbox!r} for {tag.id}")
+            else:
+                self._warn("missing_2d_bbox", record, f"{tag.id} has no 2d_bbox: it has no box to ground")
             if tag.id in kept:
                 self._warn("duplicate_ctag", record, f"c-tag id {tag.id} appears twice; second kept as {tag.id}_dup")
                 tag.id = f"{tag.id}_dup"
