@@ -59,3 +59,12 @@ def test_a_bank_killed_between_stats_and_manifest_resumes(spec, tmp_path):
     assert (out / "stats.json").exists()
     build_memory(spec, out, MemoryConfig())  # not "finished": it completes
     assert (out / "manifest.json").exists() and (out / "bank.jsonl").read_bytes() == ref
+
+
+def test_a_task_lock_never_sweeps_the_shared_folder(tmp_path):
+    # Another task of the array is writing its episode under a staging name: a task's lock must keep it.
+    out = tmp_path / "out"
+    (out / ".ep-00002.partial").mkdir(parents=True)
+    with output_lock(out, 3, 0):
+        pass
+    assert (out / ".ep-00002.partial").is_dir()

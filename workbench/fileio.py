@@ -135,6 +135,7 @@ class OutputLock:
         suffix = f".{scope}" if scope else ""
         self.path = self.target.with_name(f".{self.target.name}{suffix}.lock")
         self.shared = shared
+        self.whole = not scope and not shared  # the sole writer of all of the output
         self._fd: int | None = None
 
     def acquire(self) -> OutputLock:
@@ -150,7 +151,8 @@ class OutputLock:
         if not self.shared:
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-            sweep_stale_temps(self.target)  # the sole writer now: what a killed run left is garbage
+            if self.whole:  # the sole writer now: what a killed run left is garbage (not so for a task's share)
+                sweep_stale_temps(self.target)
         self._fd = fd
         return self
 

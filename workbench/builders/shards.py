@@ -266,8 +266,8 @@ class ShardState:
 def _raise_bad(res: dict) -> None:
     info = res["error"]
     raise LogError(f"bad record (item {info['item']}): {info['error']} — fix the input (`workbench inspect "
-                   "--check` lists every problem), or count and skip such records with skip_bad=true where the "
-                   "builder has it (build instruct, build memory)", record=info["item"])
+                   "--check` lists every problem), or count and skip such records: build instruct --skip-bad, build "
+                   "memory skip_bad=true", record=info["item"])
 
 
 def process_shards(out_dir: str | Path, items: Sequence[WorkItem], process: Callable[[Any], ItemOutput], *,
