@@ -145,3 +145,80 @@ def test_facts_vector_layout():
     row = dict(zip(FACT_FEATURES, vec, strict=True))
     assert row["lead"] == 1.0 and row["lead_gap_m"] == 25.0 and row["cmd_LANE_FOLLOW"] == 1.0
     assert row["over_limit_mps"] == pytest.approx(-5.0) and row["obstacle"] == 0.0
+
+
+def conflicts(**t_s):
+    """``extras["path_conflicts"]`` as the simulator logs it: every assessed object, with its time or None."""
+    return {tid: {"t_s": t, "gap_m": 0.0 if t is not None else 5.0} for tid, t in t_s.items()}
+
+
+def test_crossing_and_oncoming_vehicles_level_with_the_ego_are_listed():
+    # A crosser overlapping the ego's length 15 m to the left (straight-line test: closest approach in 15 / 8 =
+    # 1.9 s), and an
+    # oncoming car beside; a crosser 15 m behind that passes nowhere near is left out, one 3 m behind is not.
+    objs = [car("x", 1.0, y=15.0, vy=-8.0, lane="crossing"), car("o", -1.0, y=4.0, vx=-8.0, lane="oncoming"),
+            car("b", -20.0, y=-15.0, vy=-8.0, lane="crossing"), car("n", -8.0, y=-15.0, vy=8.0, lane="crossing")]
+    f = facts_from_frame(frame(0.0, objs))
+    assert [(o.track_id, o.position, o.gap_m) for o in f.crossing] == [("x", "beside", 0.0), ("n", "behind", 3.0)]
+    assert f.crossing[0].conflict_ttc_s == 1.9
+    assert [(o.track_id, o.position, o.conflict_ttc_s) for o in f.oncoming] == [("o", "beside", None)]
+    d = describe_facts(f, random.Random(0))
+    assert (f"Crossing traffic: a car beside ego crossing ego's path from the left at 8.0 m/s, 15 m to the left, "
+            f"passing close to ego in {f.crossing[0].conflict_ttc_s:.1f} s; a car 3 m behind crossing ego's path "
+            f"from the right at 8.0 m/s, not on a collision course.") in d
+    assert "Oncoming traffic: a car beside ego oncoming at 8.0 m/s, 4 m to the left." in d
+
+
+def test_the_sources_path_prediction_replaces_the_straight_line_test():
+    # "c" drives a curve the straight line misses; "s" is on a straight line at the ego but the simulator's paths
+    # (its route turns away) never meet; "n" was not assessed: the straight-line test still judges it.
+    objs = [car("c", 20.0, y=12.0, vx=6.0, vy=0.5, lane="crossing"), car("s", 20.0, y=10.0, vy=-5.0, lane="crossing"),
+            car("n", 25.0, y=-10.0, vy=4.0, lane="crossing")]
+    straight = facts_from_frame(frame(10.0, objs))
+    assert {o.track_id: o.conflict_ttc_s for o in straight.crossing} == {"c": None, "s": 2.0, "n": 2.5}
+    f = facts_from_frame(frame(10.0, objs, path_conflicts=conflicts(c=3.2, s=None)))
+    assert {o.track_id: o.conflict_ttc_s for o in f.crossing} == {"c": 3.2, "s": None, "n": 2.5}
+    assert f.nearest_conflict().track_id == "n"
+    # Beyond the neighbour lanes ("other") but its path meets the ego's: it is crossing traffic.
+    far = car("r", 30.0, y=14.0, vx=7.0, lane="other")
+    f = facts_from_frame(frame(10.0, [far], path_conflicts=conflicts(r=2.4)))
+    assert [(o.track_id, o.lane, o.conflict_ttc_s) for o in f.crossing] == [("r", "crossing", 2.4)]
+    assert not facts_from_frame(frame(10.0, [far], path_conflicts=conflicts(r=None))).crossing
+
+
+def test_every_vehicle_that_comes_close_is_listed_and_a_close_one_behind_too():
+    near = [car(f"n{i}", 10.0 + i, y=20.0, vy=-5.0, lane="crossing") for i in range(3)]
+    late = car("late", 45.0, y=-20.0, vy=5.0, lane="crossing")
+    behind = car("behind", -8.0, y=10.0, vx=6.0, vy=-6.0, lane="crossing")  # on the ring, about to cut in
+    given = conflicts(n0=None, n1=None, n2=None, late=4.0, behind=1.5)
+    f = facts_from_frame(frame(8.0, [*near, late, behind], path_conflicts=given))
+    assert [o.track_id for o in f.crossing] == ["behind", "n0", "late"]  # nearest first; the closing ones kept
+    assert "a car 3 m behind crossing ego's path from the left at 8.5 m/s, passing close to ego in 1.5 s" in \
+        describe_facts(f, random.Random(0))
+
+
+def test_lane_kinds_name_the_acceleration_oncoming_and_closed_lanes():
+    accel = {"left": {"kind": "lane"}, "right": {"kind": "acceleration", "ends_m": 42.4}}
+    objs = [car("a", 12.0, y=-4.0, vx=18.0, lane="right_lane"), car("o", 30.0, y=4.0, vx=-9.0, lane="oncoming")]
+    f = facts_from_frame(frame(20.0, objs, adjacent_lanes={"left": True, "right": False}, lane_kinds=accel))
+    assert (f.right.kind, f.right.exists, f.right.free, f.right.ends_m) == ("acceleration", True, False, 42.0)
+    assert f.left.kind is None and f.left.free
+    d = describe_facts(f, random.Random(0))
+    assert "Right lane: a car 7 m ahead in the right lane at 18.0 m/s, 7.0 m/s below the speed limit" in d
+    assert d.count("not free for a lane change (it is the acceleration lane, which ends in 42 m).") == 1
+    onc = {"left": {"kind": "oncoming"}, "right": {"kind": "none"}}
+    f = facts_from_frame(frame(8.0, objs, adjacent_lanes={"left": False, "right": False}, lane_kinds=onc))
+    assert f.left.kind == "oncoming" and f.left.ahead.track_id == "o" and not f.left.free
+    assert f.right.exists is False and f.right.kind is None
+    d = describe_facts(f, random.Random(0))
+    assert ("Left lane: a car 25 m ahead oncoming at 9.0 m/s, closing at 17.0 m/s; not free for a lane change (it "
+            "is the oncoming lane).") in d
+    assert "Right lane: none (ego is in the rightmost lane)." in d and "Oncoming traffic: a car 25 m ahead" in d
+    closed = {"left": {"kind": "closed"}, "right": {"kind": "none"}}
+    f = facts_from_frame(frame(20.0, [car("m", 0.0, y=4.0, vx=25.0, lane="left_lane")], lane_kinds=closed,
+                               adjacent_lanes={"left": False, "right": False}))
+    assert ("Left lane: a car beside ego in the left lane at 25.0 m/s; not free for a lane change (it is another "
+            "road's lane, not to be entered here).") in describe_facts(f, random.Random(0))
+    # Without lane kinds (nuScenes, CARLA) nothing changes.
+    plain = facts_from_frame(frame(20.0, objs, adjacent_lanes={"left": True, "right": False}))
+    assert plain.right.exists is False and plain.right.kind is None

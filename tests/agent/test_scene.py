@@ -52,3 +52,20 @@ def test_summary_has_refs_without_boxes_and_is_deterministic():
                             "Ego drives at 10.0 m/s"))
     empty = render_summary(_frame([]), [], random.Random(0))
     assert "critical" in empty.lower() or "clear" in empty.lower()
+
+
+def test_collision_risk_follows_the_sources_path_prediction():
+    # Straight-line: the crosser 20 m ahead and 10 m to the left reaches the ego's path as the ego does (2 s).
+    crosser = _obj("x", "car", 20.0, 10.0, vy=-5.0)
+    f = _frame([crosser])
+    [ctx] = critical_contexts(f, CriticalObjectPolicy())
+    assert ctx.reasons[0] == "collision_risk" and ctx.ttc_s == pytest.approx(2.0, abs=0.1)
+    # The simulator's paths say its route turns away (no conflict): 10 m to the side, nothing makes it critical.
+    f.extras["path_conflicts"] = {"x": {"t_s": None, "gap_m": 6.0}}
+    assert critical_contexts(f, CriticalObjectPolicy()) == []
+    # ... or that they meet in 1.2 s, where the straight line says they never would.
+    f.extras["path_conflicts"] = {"x": {"t_s": 1.2, "gap_m": -1.0}}
+    apart = _obj("x", "car", 20.0, 10.0, vy=5.0)
+    f.objects = [apart]
+    [ctx] = critical_contexts(f, CriticalObjectPolicy())
+    assert ctx.reasons[0] == "collision_risk" and ctx.ttc_s == 1.2

@@ -18,18 +18,28 @@ Definitions
   ``vehicle.crashed`` or slower than ``stopped_speed_mps``, a static obstacle (cone, barrier, debris), or a
   pedestrian / cyclist / animal in the lane. ``stop_need_mps2`` = v² / (2 (gap - ``stop_margin_m``)), the
   constant deceleration that stops the ego ``stop_margin_m`` short of it (inf when already that close).
-* **adjacent lane** (left / right): ``exists`` (:func:`lane_exists`) from ``frame.extras["adjacent_lanes"]``
-  (``{"left": bool, "right": bool}``, when the source gives it: the simulator logs it, leaving out the merge's
-  ending acceleration lane), else from the ego's lane index ``extras["lane_id"]`` among ``extras["lane_count"]``
-  lanes of its road (0 = leftmost, as highway-env counts), else True when an object is seen in that lane or, for
-  the left lane, when ``lane_id > 0``, else unknown (None).
+* **adjacent lane** (left / right): ``exists`` (:func:`~workbench.agent.lanes.lane_exists`) from
+  ``frame.extras["adjacent_lanes"]`` (``{"left": bool, "right": bool}``, when the source gives it: the simulator
+  logs it, leaving out the merge's ending acceleration lane), else from the ego's lane index ``extras["lane_id"]``
+  among ``extras["lane_count"]`` lanes of its road (0 = leftmost, as highway-env counts), else True when an object
+  is seen in that lane or, for the left lane, when ``lane_id > 0``, else unknown (None).
+  ``kind`` (:func:`~workbench.agent.lanes.lane_kind`, from ``extras["lane_kinds"]`` when the source gives it: the
+  simulator) names a lane beside the ego that a lane change may not enter: ``acceleration`` (it ends ``ends_m``
+  ahead: the merge's acceleration lane and on-ramp), ``oncoming`` (its traffic comes towards the ego: the oncoming
+  vehicles on that side are its vehicles) or ``closed`` (another road's lane in the ego's direction). Such a lane
+  exists and is never free; D names it and what is in it.
   It is **free** for a lane change when it exists, nothing is beside the ego there, the gap to the vehicle
   ahead in it is >= max(``lc_min_gap_m``, ``lc_front_time_gap_s`` x ego speed) and it is not reached within
   ``lc_ttc_s``, and the gap to the vehicle behind is >= ``lc_min_gap_m`` and the follower does not reach the
   ego within ``lc_ttc_s``.
-* **crossing / oncoming**: vehicles and road users ahead whose lane relation is crossing / oncoming, within
-  ``range_ahead_m``; ``conflict_ttc_s`` is the constant-velocity time of closest approach when they pass
-  within 2.5 m of the ego (``scene.time_to_collision``), else None.
+* **crossing / oncoming**: vehicles and road users ahead of or level with the ego whose lane relation is crossing /
+  oncoming, within ``range_ahead_m``; behind it, when they come close, or crossing within ``traffic_behind_m`` (a
+  roundabout's traffic comes round behind the ego; an oncoming car behind has passed). ``conflict_ttc_s`` is when one comes close to the ego
+  (``scene.conflict_time``): the source's prediction along the lanes' paths and routes when it logs one
+  (``extras["path_conflicts"]``: the simulator), else the constant-velocity time of closest approach when it passes
+  within 2.5 m of the ego (``scene.time_to_collision``); None when it does not. An object of lane relation
+  ``other`` whose predicted path meets the ego's is crossing. Every one that comes close is listed, then the
+  nearest others up to 3 crossing and 2 oncoming.
 * **light**: the nearest traffic control ahead: a traffic light with a known state (``red`` / ``yellow`` /
   ``green``), else a stop sign (state ``stop``, obeyed like a red light).
 """
@@ -39,7 +49,14 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
-from workbench.agent.scene import CriticalObjectPolicy, light_state, motion_of, time_to_collision
+from workbench.agent.lanes import KIND_BLOCKED, lane_exists, lane_kind
+from workbench.agent.scene import (
+    CriticalObjectPolicy,
+    light_state,
+    motion_of,
+    predicted_conflict,
+    time_to_collision,
+)
 from workbench.agent.scene import lane_of as _lane_of
 from workbench.agent.vocabulary import CONTROLS, OBSTACLES, VRUS, category_noun
 from workbench.logs.schema import NAV_COMMANDS, Frame
@@ -59,6 +76,7 @@ class FactsConfig:
     adjacent_lane_m: float = 5.25
     range_ahead_m: float = 60.0
     range_behind_m: float = 30.0
+    traffic_behind_m: float = 12.0  # crossing vehicles this close behind are listed (a roundabout's traffic)
     stopped_speed_mps: float = 0.5
     max_brake_mps2: float = MAX_BRAKE_MPS2
     stop_margin_m: float = 2.0
@@ -118,8 +136,7 @@ class ObjectFact:
         where = "beside ego" if self.position == "beside" else f"{fmt_m(self.gap_m)} {self.position}"
         lane = {"ego_lane": " in the ego lane", "left_lane": " in the left lane", "right_lane": " in the right lane",
                 "crossing": " crossing ego's path", "oncoming": " oncoming"}.get(self.lane, "")
-        side = "" if self.lane != "crossing" or self.position != "ahead" else (" from the left" if self.y_m > 0
-                                                                               else " from the right")
+        side = "" if self.lane != "crossing" else (" from the left" if self.y_m > 0 else " from the right")
         return f"{art} {noun} {where}{lane}{side}"
 
 
@@ -133,6 +150,8 @@ class LaneFacts:
     free: bool = False
     blocked_by: str = ""  # why it is not free (text stated in D)
     ahead_time_gap_s: float | None = None  # gap to ``ahead`` / ego speed (None when the ego nearly stands)
+    kind: str | None = None  # acceleration | oncoming | closed (module docstring); None: an ordinary lane, or none
+    ends_m: float | None = None  # an acceleration lane: where it ends, m ahead
 
 
 @dataclass
@@ -215,9 +234,12 @@ def _object_fact(o, frame: Frame, cfg: FactsConfig, policy: CriticalObjectPolicy
     attrs = set(o.attributes)
     crashed = "vehicle.crashed" in attrs
     stopped = crashed or "vehicle.stopped" in attrs or speed < cfg.stopped_speed_mps or o.category in OBSTACLES
+    assessed, predicted = predicted_conflict(o, frame)
+    if lane == "other" and predicted is not None:
+        lane = "crossing"  # beyond the neighbour lanes, but its path meets the ego's (a roundabout's curve)
     conflict = None
     if lane in ("crossing", "oncoming"):
-        conflict = time_to_collision(o, frame, policy)
+        conflict = predicted if assessed else time_to_collision(o, frame, policy)
     # Stored as D states them (gaps in whole metres, speeds and times to 0.1), so the rules decide on D's numbers.
     return ObjectFact(o.track_id, o.category, category_noun(o.category), lane, round(x, 1), round(y, 1),
                       round(math.hypot(x, y), 1), float(round(max(gap, 0.0))), position, round(speed, 1),
@@ -235,27 +257,15 @@ def _policy(cfg: FactsConfig) -> CriticalObjectPolicy:
                                 adjacent_lane_m=cfg.adjacent_lane_m, stationary_speed_mps=cfg.stopped_speed_mps)
 
 
-def lane_exists(side: str, extras: dict, seen: bool = False) -> bool | None:
-    """Whether the ``side`` (left | right) lane exists for a lane change (module docstring): the source's
-    ``adjacent_lanes``, else its lane index among ``lane_count`` lanes (0 = leftmost), else True when an object
-    was ``seen`` in it, else unknown (None)."""
-    given = extras.get("adjacent_lanes")
-    if isinstance(given, dict) and isinstance(given.get(side), bool):
-        return given[side]
-    lane_id, count = extras.get("lane_id"), extras.get("lane_count")
-    if isinstance(lane_id, int) and isinstance(count, int) and 0 <= lane_id < count:
-        return lane_id > 0 if side == "left" else lane_id < count - 1
-    if seen:
-        return True
-    if side == "left" and isinstance(lane_id, int) and lane_id > 0:
-        return True  # highway-env counts lanes from the left
-    return None
-
-
 def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfig) -> LaneFacts:
-    mine = [o for o in objs if o.lane == f"{side}_lane"]
-    exists = lane_exists(side, frame.extras, bool(mine))
-    lf = LaneFacts(side, exists)
+    kind, ends = lane_kind(side, frame.extras)
+    if kind == "oncoming":  # its vehicles are the oncoming ones on that side, within the neighbour lane
+        mine = [o for o in objs if o.lane == "oncoming" and (o.y_m > 0) == (side == "left")
+                and abs(o.y_m) <= cfg.adjacent_lane_m]
+    else:
+        mine = [o for o in objs if o.lane == f"{side}_lane"]
+    exists = True if kind else lane_exists(side, frame.extras, bool(mine))
+    lf = LaneFacts(side, exists, kind=kind, ends_m=ends)
     ahead = [o for o in mine if o.position == "ahead" and o.gap_m <= cfg.range_ahead_m]
     behind = [o for o in mine if o.position == "behind" and o.gap_m <= cfg.range_behind_m]
     beside = [o for o in mine if o.position == "beside"]
@@ -265,7 +275,9 @@ def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfi
     v = round(max(frame.ego.speed, 0.0), 1)
     lf.ahead_time_gap_s = time_gap_s(lf.ahead, v) if lf.ahead is not None else None
     need_front = float(round(max(cfg.lc_min_gap_m, cfg.lc_front_time_gap_s * v)))
-    if exists is not True:
+    if kind:
+        lf.blocked_by = KIND_BLOCKED[kind].format(ends=fmt_m(ends) if ends is not None else "a few metres")
+    elif exists is not True:
         lf.blocked_by = "it is not known to exist" if exists is None else "there is no such lane"
     elif lf.beside is not None:
         lf.blocked_by = f"{lf.beside.phrase()}"
@@ -275,6 +287,15 @@ def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfi
         lf.blocked_by = f"the gap behind is under {fmt_m(cfg.lc_min_gap_m)} or closes within {fmt_s(cfg.lc_ttc_s)}"
     lf.free = exists is True and not lf.blocked_by
     return lf
+
+
+def _traffic(movers: list[ObjectFact], lane: str, count: int) -> list[ObjectFact]:
+    """The ``lane`` (crossing | oncoming) vehicles D lists, nearest first: every one that comes close to the ego,
+    then the nearest others up to ``count``."""
+    mine = sorted((o for o in movers if o.lane == lane), key=lambda o: o.distance_m)
+    close = [o for o in mine if o.conflict_ttc_s is not None]
+    rest = [o for o in mine if o.conflict_ttc_s is None][:max(0, count - len(close))]
+    return sorted(close + rest, key=lambda o: o.distance_m)
 
 
 def facts_from_frame(frame: Frame, cfg: FactsConfig | None = None) -> SceneFacts:
@@ -297,7 +318,9 @@ def facts_from_frame(frame: Frame, cfg: FactsConfig | None = None) -> SceneFacts
         o = (lights or signs)[0]
         d = float(round(max(float(o.box.center[0]) - EGO_HALF_LENGTH_M, 0.0)))
         light = LightFact(light_state(o) if lights else "stop", max(d, 0.0), stop_need(v, d, cfg.stop_margin_m))
-    ahead_in_range = [o for o in objs if o.position == "ahead" and o.distance_m <= cfg.range_ahead_m]
+    movers = [o for o in objs if o.lane in ("crossing", "oncoming") and o.distance_m <= cfg.range_ahead_m
+              and (o.position != "behind" or o.conflict_ttc_s is not None
+                   or (o.lane == "crossing" and o.gap_m <= cfg.traffic_behind_m))]
     stationary = sorted((o for o in objs if o.stopped and o.category not in OBSTACLES and o.category not in VRUS
                          and (o.gap_m <= (cfg.range_ahead_m if o.position != "behind" else cfg.range_behind_m))),
                         key=lambda o: (o.position == "behind", o.gap_m))[:3]
@@ -308,8 +331,7 @@ def facts_from_frame(frame: Frame, cfg: FactsConfig | None = None) -> SceneFacts
         stop_margin_m=cfg.stop_margin_m, lead=lead, obstacle=obstacle,
         stop_need_mps2=None if obstacle is None else stop_need(v, obstacle.gap_m, cfg.stop_margin_m),
         left=_lane_facts("left", objs, frame, cfg), right=_lane_facts("right", objs, frame, cfg),
-        crossing=sorted((o for o in ahead_in_range if o.lane == "crossing"), key=lambda o: o.distance_m)[:3],
-        oncoming=sorted((o for o in ahead_in_range if o.lane == "oncoming"), key=lambda o: o.distance_m)[:2],
+        crossing=_traffic(movers, "crossing", 3), oncoming=_traffic(movers, "oncoming", 2),
         stationary=stationary, light=light)
 
 

@@ -97,6 +97,8 @@ def traffic_item(o: ObjectFact, f: SceneFacts, crossing: bool = False) -> str:
     """One crossing / oncoming vehicle as D lists it (``..., passing close to ego in 4.3 s, 1.2 s after ego could
     stop`` when it does)."""
     head = f"{o.phrase()} at {fmt_mps(o.speed_mps)}"
+    if o.position == "beside":  # level with the ego: how far to the side it is
+        head += f", {fmt_m(abs(o.y_m))} to the {'left' if o.y_m > 0 else 'right'}"
     if o.conflict_ttc_s is not None:
         before = stop_before_text(o, f)
         return f"{head}, passing close to ego in {fmt_s(o.conflict_ttc_s)}" + (f", {before}" if before else "")
@@ -156,7 +158,9 @@ def lane_sentence(f: SceneFacts, side: str) -> str:
     parts = []
     if lf.beside is not None:
         parts.append(f"{lf.beside.phrase()} at {fmt_mps(lf.beside.speed_mps)}")
-    if lf.ahead is not None:
+    if lf.ahead is not None and lf.kind == "oncoming":  # its traffic comes towards the ego: nothing to compare
+        parts.append(f"{lf.ahead.phrase()} at {fmt_mps(lf.ahead.speed_mps)}, {closing_text(lf.ahead)}")
+    elif lf.ahead is not None:
         parts.append(lane_ahead_phrase(f, side))
     if lf.behind is not None:
         parts.append(f"{lf.behind.phrase()} at {fmt_mps(lf.behind.speed_mps)}, {closing_text(lf.behind)}")
@@ -189,8 +193,9 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
         out.append("Oncoming traffic: " + "; ".join(traffic_item(o, f) for o in f.oncoming) + ".")
     if not f.crossing and not f.oncoming:
         out.append(rng.choice(["No crossing or oncoming traffic.", "There is no crossing or oncoming traffic."]))
-    others = [o for o in f.stationary if o is not f.lead and o is not f.obstacle
-              and all(o is not x for lf in (f.left, f.right) for x in (lf.ahead, lf.behind, lf.beside))]
+    listed = [f.lead, f.obstacle, *f.crossing, *f.oncoming, *(x for lf in (f.left, f.right)
+                                                                for x in (lf.ahead, lf.behind, lf.beside))]
+    others = [o for o in f.stationary if all(o is not x for x in listed)]
     if others:
         out.append("Also stationary: " + "; ".join(o.phrase() for o in others) + ".")
     if f.light is not None:

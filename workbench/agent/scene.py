@@ -8,8 +8,9 @@ Selection policy (all distances horizontal, metres, ego frame: x forward, y left
 An object is *critical* when any rule fires; its importance is the best rule's priority plus a
 closeness bonus ``1 / (1 + distance)``:
 
-1. ``collision_risk`` (priority 6): constant-velocity time to closest approach ≤ ``ttc_s`` with a miss
-   distance under ``collision_radius_m``.
+1. ``collision_risk`` (priority 6): the time the object comes close to the ego is ≤ ``ttc_s``: the source's
+   prediction along the lanes' paths when it logs one (``frame.extras["path_conflicts"]``, the simulator), else
+   the constant-velocity time to closest approach with a miss distance under ``collision_radius_m``.
 2. ``traffic_control`` (5): traffic light or stop sign ahead (x > 0) within ``control_distance_m``.
 3. ``vru_near_path`` (4): pedestrian / cyclist / animal ahead within ``vru_distance_m`` and laterally
    within ``vru_lateral_m`` of the ego path.
@@ -223,6 +224,26 @@ def time_to_collision(obj: Object, frame: Frame, policy: CriticalObjectPolicy) -
     return t if miss <= radius else None
 
 
+def predicted_conflict(obj: Object, frame: Frame) -> tuple[bool, float | None]:
+    """(assessed, time s) of the source's own conflict prediction for ``obj``: the simulator follows every
+    crossing / oncoming road user and the ego along their lanes and routes (``frame.extras["path_conflicts"]``,
+    :mod:`workbench.sim.highway_paths`: ``{track_id: {"t_s": first time they come close, or None}}``).
+    ``(False, None)`` when the source predicted nothing for it (nuScenes, CARLA: use :func:`time_to_collision`)."""
+    given = frame.extras.get("path_conflicts")
+    if not isinstance(given, dict) or not isinstance(given.get(obj.track_id), dict):
+        return False, None
+    t = given[obj.track_id].get("t_s")
+    return True, (float(t) if isinstance(t, (int, float)) else None)
+
+
+def conflict_time(obj: Object, frame: Frame, policy: CriticalObjectPolicy) -> float | None:
+    """When ``obj`` comes close to the ego (s), None when it does not: the source's prediction along the lanes'
+    paths when it made one (:func:`predicted_conflict`), else the constant-velocity straight-line test
+    (:func:`time_to_collision`)."""
+    assessed, t = predicted_conflict(obj, frame)
+    return t if assessed else time_to_collision(obj, frame, policy)
+
+
 def project_object(obj: Object, camera: Camera) -> Box2D | None:
     """2-D box of ``obj``'s 3-D box in ``camera`` (needs intrinsics and cam_to_ego), clipped to the image;
     None when it does not project (behind the camera, outside the image, no calibration)."""
@@ -265,7 +286,7 @@ def _located_reasons(obj: Object, xy: tuple[float, float], dist: float | None, l
     """The rules (module docstring, 1-5) that fire for an object with a 3-D position, and its TTC (s)."""
     x, y = xy
     cat = obj.category
-    ttc = time_to_collision(obj, frame, policy)
+    ttc = conflict_time(obj, frame, policy)
     if ttc is not None and ttc > policy.ttc_s:
         ttc = None
     near = dist is not None
