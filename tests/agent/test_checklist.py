@@ -5,7 +5,7 @@ import random
 import pytest
 
 from tests.agent.test_rules import SCENES, _numbers, car, frame
-from workbench.agent.checklist import VERDICTS
+from workbench.agent.checklist import PULLS_AWAY, VERDICTS
 from workbench.agent.facts import facts_from_frame
 from workbench.agent.facts_text import describe_facts, lead_sentence
 from workbench.agent.memory_config import MemoryConfig
@@ -249,5 +249,8 @@ def test_stepwise_lead_bands_follow_the_numbers_they_follow(style):
             assert (m.group(2) == "slower than my target") == (float(m.group(1)) >= 1.0), lead
         slow = "the speed limit, slower than my target" in lead
         gap_ok = bool(re.search(r"time gap [\d.]+ s, (under 2|2 to 3|3 to 4)", lead))
-        assert (" lane: " in lead) == (slow and gap_ok and (facts.left.free or facts.right.free)), lead
+        away = "pulling away at" in own  # a lead getting away is not overtaken: no lane is judged for it
+        assert (" lane: " in lead) == (slow and gap_ok and not away and (facts.left.free or facts.right.free)), lead
+        verdict = d.reasoning.split("Lead: ")[1].split(" Rule: ")[0].split(", so ")[1]
+        assert (PULLS_AWAY in verdict) == (slow and gap_ok and away), verdict
     assert seen == set(bands)  # every band occurs

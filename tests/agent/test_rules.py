@@ -5,7 +5,7 @@ import pytest
 
 from workbench.agent.facts import facts_from_frame
 from workbench.agent.facts_text import describe_facts
-from workbench.agent.rules import RULE_IDS, TABLE, decide, decide_frame
+from workbench.agent.rules import RULE_IDS, TABLE, Manoeuvre, decide, decide_frame
 from workbench.agent.teachers import AnalyticTeacher, TeachRequest
 from workbench.agent.vocabulary import ACTION_WORDS, TRAFFIC_RULES
 from workbench.logs.schema import META_ACTIONS, Box3D, Ego, Frame, Object
@@ -177,3 +177,76 @@ def test_yield_stops_only_when_the_ego_can_stop_before_the_conflict(reasoning):
     standing = decide(facts_from_frame(frame(0.3, [car("x", 8.0, y=12.0, vx=-2.0, vy=-3.0, lane="crossing")])),
                       reasoning=reasoning)
     assert standing.action == "STOP" and "I am standing" in standing.reasoning
+
+
+# --------------------------------------------------------------------------------- manoeuvres under way
+
+def test_a_lead_pulling_away_is_not_overtaken():
+    # 19 m/s against the 25 m/s limit, 1.3 s ahead, the left lane free and empty: slower than the target, but
+    # faster than the 17 m/s ego, so the gap grows: overtaking gains nothing.
+    away = car("a", 30.0, vx=19.0, lane="ego_lane")
+    for style in ("cited", "checklist"):
+        d = decide(facts_from_frame(frame(17.0, [away], left=True, right=False)), reasoning=style)
+        assert d.action not in ("LCL", "LCR") and d.rule_id == "keep", d.reasoning
+        assert "pulls away" in d.reasoning
+    # the same lead, the ego now faster than it (the gap shrinks): overtaken
+    assert decide_frame(frame(22.0, [away], left=True, right=False)).rule_id == "overtake_left"
+    # a lead at a steady gap (D: "at a steady gap", closing 0.1 m/s or less) is still overtaken
+    steady = car("a", 30.0, vx=19.1, lane="ego_lane")
+    assert decide_frame(frame(19.0, [steady], left=True, right=False)).rule_id == "overtake_left"
+
+
+KEEP_RIGHT = SCENES["keep_right"]  # the table changes to the right lane here
+
+
+@pytest.mark.parametrize("reasoning", ["cited", "checklist"])
+def test_a_lane_change_back_within_the_hold_time_is_suppressed(reasoning):
+    facts = facts_from_frame(KEEP_RIGHT)
+    assert decide(facts, reasoning=reasoning).action == "LCR"
+    just_left = Manoeuvre(last_lane_change=-1, since_lane_change_s=2.0)
+    d = decide(facts, reasoning=reasoning, manoeuvre=just_left)
+    assert d.action not in ("LCL", "LCR") and d.rule_id == "keep"
+    assert "I have just changed to the left lane" in d.reasoning
+    if reasoning == "checklist":  # a check of its own after the lanes, read by check_verdicts
+        from workbench.agent.checklist import check_verdicts
+
+        assert check_verdicts(d.reasoning)[1] == ("Manoeuvre", "I have just changed to the left lane, I do not "
+                                                               "change back yet")
+        assert ("Right lane", "I stay") in check_verdicts(d.reasoning)
+    # the hold is over, or the last change went the same way: the table decides
+    assert decide(facts, manoeuvre=Manoeuvre(last_lane_change=-1, since_lane_change_s=5.0)).action == "LCR"
+    assert decide(facts, manoeuvre=Manoeuvre(last_lane_change=1, since_lane_change_s=1.0)).action == "LCR"
+    # an overtake back to the right is held too: an obstacle ahead is braked for instead
+    blocked = facts_from_frame(frame(25.0, [CRASHED], left=False, right=True))
+    assert decide(blocked).rule_id == "evade_right"
+    assert decide(blocked, manoeuvre=just_left).rule_id in ("obstacle_stop", "obstacle_approach")
+
+
+@pytest.mark.parametrize("reasoning", ["cited", "checklist", "stepwise"])
+def test_a_decision_mid_lane_change_continues_it(reasoning):
+    changing = Manoeuvre(lane_change=-1, lane_change_rule="overtake", last_lane_change=-1, since_lane_change_s=0.5)
+    behind_lead = frame(22.0, [car("n", 38.0, vx=20.0, lane="ego_lane")], left=False, right=False)  # 1.4 s, 15.5 s
+    assert decide_frame(behind_lead).rule_id == "headway"
+    scenes = {**SCENES, "headway_not_urgent": behind_lead}
+    for scene in ("keep_right", "below_limit", "headway_not_urgent", "keep", "over_limit"):
+        d = decide(facts_from_frame(scenes[scene]), reasoning=reasoning, manoeuvre=changing)
+        assert (d.action, d.rule_id, d.traffic_rule) == ("LCL", "continue_left", "overtake"), scene
+        assert d.reasoning.endswith(f"Rule: {TRAFFIC_RULES['overtake']} Therefore I should "
+                                    f"{ACTION_WORDS['LCL']} (LCL).")
+        assert "changing to the left lane" in d.reasoning
+    # a STOP the table asks for wins over the change, and so does braking for a lead nearer than a lane change
+    # accepts (the headway scene's: 1.6 s away, closing within 3.5 s)
+    d = decide(facts_from_frame(SCENES["obstacle_stop"]), reasoning=reasoning, manoeuvre=changing)
+    assert (d.action, d.rule_id) == ("STOP", "obstacle_stop")
+    d = decide(facts_from_frame(SCENES["headway"]), reasoning=reasoning, manoeuvre=changing)
+    assert (d.action, d.rule_id) == ("DC", "headway")
+    right = decide(facts_from_frame(SCENES["keep"]), manoeuvre=Manoeuvre(lane_change=1))
+    assert (right.action, right.rule_id, right.traffic_rule) == ("LCR", "continue_right", "safe_lane_change")
+
+
+def test_a_stop_is_carried_through_to_a_standstill():
+    stopping = Manoeuvre(stopping_rule="red_light")
+    moving = decide(facts_from_frame(SCENES["below_limit"]), manoeuvre=stopping)  # the light went green
+    assert (moving.action, moving.rule_id, moving.traffic_rule) == ("STOP", "continue_stop", "red_light")
+    standing = decide(facts_from_frame(frame(0.0, [])), manoeuvre=stopping)  # stands: the table decides again
+    assert (standing.action, standing.rule_id) == ("AC", "below_limit")

@@ -21,17 +21,19 @@ LANE = ("0", "1", 1)
 
 def _drive(controller, decisions: dict[int, str], v0_mps: float = 20.0, seconds: int = 8) -> np.ndarray:
     """Rows (t s, speed m/s, lateral offset to the target lane's centre m, wheel angle rad) per 0.1 s sub-step
-    of an ego alone on a straight 3-lane road, ``decisions`` at 2 Hz (index -> meta-action, else IDLE)."""
+    of an ego alone on a straight 3-lane road, ``decisions`` at 2 Hz (index -> meta-action; none at the other
+    steps, so the targets the last one set are tracked)."""
     net = RoadNetwork.straight_road_network(lanes=3, length=10_000)
     road = Road(network=net, np_random=np.random.RandomState(0))
     lane = net.get_lane(LANE)
     ego = EgoVehicle(road, lane.position(50.0, 0.0), lane.heading_at(50.0), v0_mps)
     ego.lane_index = ego.target_lane_index = LANE
-    ego.target_speed, ego.dt, ego.controller = v0_mps, 1.0 / SIM_HZ, controller
+    ego.target_speed, ego.dt, ego.controller, ego.mode = v0_mps, 1.0 / SIM_HZ, controller, "meta"
     road.vehicles.append(ego)
     rows = []
     for k in range(seconds * 2):
-        ego.decide(decisions.get(k, "IDLE"))
+        if k in decisions:
+            ego.decide(decisions[k])
         for _ in range(SIM_HZ // 2):
             ego.act()
             ego.step(1.0 / SIM_HZ)
@@ -55,11 +57,12 @@ def test_pid_tracks_a_target_speed_step():
     assert _first(rows, v >= 24.99) >= 5.0 / 3.0 - 0.1
 
 
-def test_pid_stops_within_the_braking_bound_and_never_reverses():
-    rows = _drive(PIDControl(), {0: "STOP"})
+@pytest.mark.parametrize("controller", [PIDControl(), None])
+def test_stop_brakes_at_the_bound_to_a_standstill_under_either_controller(controller):
+    rows = _drive(controller, {0: "STOP"})  # rows hold the speed after each 0.1 s sub-step
     v = rows[:, 1]
-    assert 20.0 / 6.0 - 0.1 <= _first(rows, v < 0.5) <= 4.5  # at most 6 m/s² of braking, and no dawdling
-    assert v.min() >= 0.0 and v[-1] < 0.05
+    assert np.allclose(np.diff(np.r_[20.0, v[:33]]), -0.6)  # 6 m/s² from the first sub-step on, no creeping tail
+    assert v.min() >= 0.0 and (v[34:] == 0.0).all()  # standing after 20 / 6 = 3.3 s, never reversing
 
 
 @pytest.mark.parametrize("v0_mps", [8.0, 20.0, 35.0])

@@ -270,3 +270,89 @@ def test_deadlock_ends_the_episode(tmp_path):
     assert all(f["controls"]["steer"] == 0.0 for f in stopped)
     meta = json.loads((tmp_path / "dl" / "episode.json").read_text())
     assert meta["extras"]["end"] == "deadlock"
+
+
+def _scene(t_s: float, objects=(), lane_id: int = 1, episode: str = "e", **extra):
+    """A 3-lane highway frame at ``t_s`` (ego at 25 m/s, limit 25 m/s) in lane ``lane_id``, settled there."""
+    from workbench.logs.schema import Ego, Frame
+
+    lane = ["a", "b", lane_id]
+    ex = {"speed_limit_mps": 25.0, "lane_id": lane_id, "lane_count": 3, "lane_index": lane,
+          "target_lane_index": list(lane), **extra}
+    return Frame(episode, round(t_s * 2), round(t_s * 1e6), ego=Ego(speed=25.0, velocity=(25.0, 0.0)),
+                 command="LANE_FOLLOW", objects=list(objects), extras=ex)
+
+
+def test_teacher_policy_carries_a_lane_change_through_and_holds_it():
+    """The teacher's state (the same in collection and ``workbench drive``): a lane change is continued until the
+    ego has settled, then not undone within the hold time."""
+    from tests.agent.test_rules import car
+    from workbench.agent.rule_predicates import RuleConfig
+    from workbench.sim.policies import LANE_CHANGE_S, TeacherPolicy
+
+    slow = car("s", 40.0, vx=12.0, lane="ego_lane")
+    right_car = car("r", 80.0, y=-3.5, vx=20.0, lane="right_lane")  # 3 s ahead: keep_right would go back right
+    hold_s = RuleConfig().lane_change_hold_s
+    teacher = TeacherPolicy()
+    assert teacher(0, _scene(0.0, [slow], lane_id=1)) == "LCL" and "overtake" in teacher.reasoning.lower()
+    # the ego has crossed into lane 0 within the interval: the change is under way (the label says LCL)
+    decisions = [teacher(k, _scene(k / 2, [right_car], lane_id=0)) for k in range(1, round(LANE_CHANGE_S * 2))]
+    assert decisions == ["LCL"] * len(decisions) and "complete the change" in teacher.reasoning
+    held = [teacher(k, _scene(k / 2, [right_car], lane_id=0)) for k in range(round(LANE_CHANGE_S * 2), round(hold_s * 2))]
+    assert held and "LCR" not in held and "LCL" not in held  # settled; keep_right is held back
+    assert teacher(99, _scene(hold_s, [right_car], lane_id=0)) == "LCR"  # the hold is over
+    # the frame's own lane-change state wins over the time estimate, both ways
+    teacher = TeacherPolicy()
+    teacher(0, _scene(0.0, [slow], lane_id=1))
+    assert teacher(1, _scene(3.0, [right_car], lane_id=0, lane_change=-1)) == "LCL"
+    assert teacher(2, _scene(3.5, [right_car], lane_id=0, lane_change=0)) != "LCL"
+    # a lane change the ego did not make (the lane did not change) is not under way
+    teacher = TeacherPolicy()
+    teacher(0, _scene(0.0, [slow], lane_id=1))
+    assert teacher(1, _scene(0.5, [right_car], lane_id=1)) != "LCL"
+    # a new episode starts from nothing, announced (reset) or not
+    teacher = TeacherPolicy()
+    teacher(0, _scene(0.0, [slow], lane_id=1))
+    assert teacher(0, _scene(0.0, [right_car], lane_id=0, episode="other")) == "LCR"
+    teacher(0, _scene(0.0, [slow], lane_id=1))
+    teacher.reset(1)
+    assert teacher(0, _scene(0.5, [right_car], lane_id=0)) == "LCR"
+
+
+def test_teacher_policy_carries_a_stop_through():
+    from tests.agent.test_rules import car
+    from workbench.sim.policies import TeacherPolicy
+
+    crashed = car("c", 50.0, lane="ego_lane", attrs=["vehicle.crashed"])  # 25² / 2(43 - 2) = 7.6 m/s²: STOP
+    teacher = TeacherPolicy()
+    assert teacher(0, _scene(0.0, [crashed], adjacent_lanes={"left": False, "right": False})) == "STOP"
+    # the crashed car is out of sight a moment later (say): the stop still completes
+    assert teacher(1, _scene(0.5, [])) == "STOP" and "complete the stop" in teacher.reasoning
+
+
+def test_teacher_episodes_decide_what_they_execute(tmp_path):
+    """Recorded teacher episodes: every IDLE holds the speed, AC / DC change it their way, a STOP from 12 m/s or
+    less stands within 2 s, and no lane change is undone within the hold time."""
+    from workbench.agent.rule_predicates import RuleConfig
+
+    cfg = SimConfig(scenario="highway", image_width=64, image_height=96, steps=30)
+    frames = []
+    for seed in (3, 11):
+        record_episode(EpisodeTask(0, "highway", seed, f"t{seed}", "teacher"), cfg, tmp_path, "teacher")
+        frames.append([json.loads(line) for line in (tmp_path / f"t{seed}" / "frames.jsonl").read_text().splitlines()])
+    hold = round(RuleConfig().lane_change_hold_s * cfg.policy_hz)
+    seen = set()
+    for ep in frames:
+        dec = [f["extras"]["decision"] for f in ep]
+        for i, f in enumerate(ep):
+            dv = f["extras"]["accel_mps2"] * 0.5
+            seen.add(dec[i])
+            if dec[i] == "IDLE":
+                assert abs(dv) <= labels.SPEED_CHANGE_MPS, (i, f["meta_action"])
+            elif dec[i] in ("AC", "DC"):
+                assert dv * (1 if dec[i] == "AC" else -1) > labels.SPEED_CHANGE_MPS, i
+            elif dec[i] == "STOP" and f["ego"]["speed"] <= 12.0:
+                assert f["meta_action"] == "STOP"
+            if dec[i] in ("LCL", "LCR") and (i == 0 or dec[i - 1] != dec[i]):
+                assert ({"LCL", "LCR"} - {dec[i]}).isdisjoint(dec[i + 1:i + hold]), (i, dec)
+    assert {"IDLE", "AC", "DC"} <= seen and seen & {"LCL", "LCR"}

@@ -105,13 +105,18 @@ STEPWISE_STYLES = ("stepwise", "stepwise_quoted")
 #: the stepwise lead check's threshold phrases (``under 2 s``, ``6 to 10 s``, ``1 m/s or more``): the rule table's
 #: constants, not D's numbers (``builders.memory.quality`` strips them, as it strips the quoted rules)
 THRESHOLD_PHRASE_RE = re.compile(r"\b(?:(?:under|over) \d+ (?:s|m/s)|\d+ to \d+ s|\d+ (?:s|m/s) or more)\b")
+#: the check of a manoeuvre under way (a lane change or a stop carried through, a lane change not undone yet:
+#: ``rules.decide(..., manoeuvre=...)``), right after the lanes
+MANOEUVRE_LABEL = "Manoeuvre"
 #: the labels a checklist R's checks open with
-CHECK_LABELS = frozenset({"Lanes", *LABELS.values()})
+CHECK_LABELS = frozenset({"Lanes", MANOEUVRE_LABEL, *LABELS.values()})
 #: added to a quiet lead verdict when the lead is slow enough to overtake but no free lane is better
 NOT_OVERTAKEN = "slower than my target, but no free lane is better"
+#: added to a quiet lead verdict when the lead is slower than the target but pulls away (it is not overtaken)
+PULLS_AWAY = "slower than my target, but it pulls away"
 
 
-def _lane_word(lf: LaneFacts) -> str:
+def lane_word(lf: LaneFacts) -> str:
     if lf.exists is False:
         return "none"
     if lf.exists is None:
@@ -149,7 +154,7 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
         return f"{o.phrase()} passes close to me in {fmt_s(o.conflict_ttc_s)}; {stop_time_phrase(f)}"
     if topic == "route":
         side = "left" if f.command == "CHANGE_LANE_LEFT" else "right"
-        return f"it asks for the {side} lane, which is {_lane_word(f.lane(side))}"
+        return f"it asks for the {side} lane, which is {lane_word(f.lane(side))}"
     if topic == "lead":
         o = f.lead
         if o is None:
@@ -270,15 +275,16 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
     ``holds``: ``{"clear": the way ahead is clear for speeding up, "below": below the limit less the
     tolerance, "slow_lead": the lead is slow enough to overtake, "no_better": the free lanes that are no better
     for it, "lead_slower": the lead's speed at least the overtaking gain below the target, "pulls_away": the lead
-    pulls away at 1 m/s or more, "cfg": the table's config}`` (the table's predicates, passed in so the checklist
-    never re-implements them). ``style``:
+    pulls away at 1 m/s or more, "away": the lead is slower than the target but pulls away, so it is not
+    overtaken, "cfg": the table's config}`` (the table's predicates, passed in so the checklist never
+    re-implements them). ``style``:
     ``checklist`` (each verdict with D's numbers), ``quoted`` (each check cites D's own phrases: ``Lead: safe: a
     car 51 m ahead in the ego lane, at 23.8 m/s, ...``), ``quoted_first`` (the same phrases, then the verdict:
     ``Lead: a car 51 m ahead ... (time gap 2.0 s), so safe.``), ``stepwise`` (quoted_first, the lead check's
     numbers each with its band: ``Lead: a car 51 m ahead in the ego lane; time gap 2.0 s, 2 to 3 s; ..., so safe.``;
     ``holds["cfg"]``, the rule table's config, gives the thresholds) or ``verdicts`` (the verdicts alone: ``Lead:
     safe. Speed: over the limit.``)."""
-    lines = [f"Lanes: left {_lane_word(f.left)}, right {_lane_word(f.right)}."]
+    lines = [f"Lanes: left {lane_word(f.left)}, right {lane_word(f.right)}."]
     for topic, rule_ids in TOPICS:
         if not _present(topic, f):
             continue
@@ -289,6 +295,8 @@ def checklist_text(f: SceneFacts, rule_id: str, holds: dict, style: str = "check
         passed_over = _passed_over(topic, f, rule_id, deciding, holds)
         if passed_over:  # say why a slow lead is not overtaken there (the rule's "better"), so that R explains S
             verdict = OVERTAKE_RIGHT_PAST_LEFT if rule_id == "overtake_right" else f"{verdict}, {NOT_OVERTAKEN}"
+        elif topic == "lead" and holds.get("away") and (not deciding or rule_id == "headway"):
+            verdict = f"{verdict}, {PULLS_AWAY}"  # slow but getting away: why it is not overtaken
         label = LABELS[topic]
         if style in STEPWISE_STYLES and topic == "lead" and f.lead is not None:
             cited = _lead_steps(f, holds, quote=style == "stepwise_quoted")  # its steps judge the free lanes

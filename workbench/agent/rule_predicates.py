@@ -31,6 +31,42 @@ class RuleConfig:
     limit_tolerance_mps: float = 1.0
     clear_time_gap_s: float = 3.0
     clear_ttc_s: float = 10.0
+    # After a lane change is decided, no lane change back to the other side for this long: an overtake is not
+    # undone by keep_right (or a second overtake) while the overtaken car is still beside or just behind.
+    lane_change_hold_s: float = 5.0
+    # A lane change under way is carried through unless the vehicle ahead in the lane the ego is now in is this
+    # close (the gap acceptance a free lane needs ahead): then the table's braking decides (the change goes on).
+    continue_min_time_gap_s: float = 1.0
+    continue_min_ttc_s: float = 4.0
+
+
+@dataclass(frozen=True)
+class Manoeuvre:
+    """What the ego is already doing, which one frame's facts do not say. The teacher policy
+    (``sim.policies.TeacherPolicy``) keeps it from its own decisions and the frame's lane-change state; the
+    stateless table (``decide(facts)``, the memory builder's teacher) runs without one."""
+
+    lane_change: int = 0  # -1 / +1: a lane change to the left / right is under way
+    lane_change_rule: str = ""  # the traffic rule (vocabulary.TRAFFIC_RULES key) it was decided for
+    last_lane_change: int = 0  # the side of the last lane change decided (0: none yet)
+    since_lane_change_s: float = math.inf  # seconds since that lane change was decided
+    stopping_rule: str = ""  # a STOP is being carried out: the traffic rule it was decided for ("" = none)
+
+    def holds_back(self, action: str, c: RuleConfig) -> bool:
+        """A lane change ``action`` back to the side the last one came from, within ``lane_change_hold_s``."""
+        side = {"LCL": -1, "LCR": 1}.get(action, 0)
+        return side != 0 and side == -self.last_lane_change and self.since_lane_change_s < c.lane_change_hold_s
+
+
+def lead_too_close_to_continue(f: SceneFacts, c: RuleConfig) -> bool:
+    """The vehicle ahead in the ego lane is nearer than a lane change accepts (time gap or time to collision):
+    braking comes before completing a lane change under way."""
+    o = f.lead
+    if o is None or f.ego_standing:
+        return False
+    return time_gap_s(o, f.ego_speed_mps) < c.continue_min_time_gap_s or (o.ttc_s is not None
+                                                                           and o.ttc_s < c.continue_min_ttc_s)
+
 
 def _light_need(f: SceneFacts) -> float:
     return f.light.stop_need_mps2 if f.light is not None else 0.0
@@ -96,11 +132,27 @@ def lead_slower(f: SceneFacts, c: RuleConfig) -> bool:
     return f.lead is not None and f.lead.speed_mps <= target_speed_mps(f) - c.overtake_gain_mps
 
 
-def slow_lead(f: SceneFacts, c: RuleConfig) -> bool:
+def lead_pulling_away(f: SceneFacts) -> bool:
+    """The lead gets away from the ego (it is faster, the gap grows), as D says ``pulling away``: overtaking it
+    gains nothing, it is not overtaken."""
+    return f.lead is not None and f.lead.closing_mps < -0.1
+
+
+def _slow_near_lead(f: SceneFacts, c: RuleConfig) -> bool:
     o = f.lead
     if o is None or o.stopped or f.ego_standing:
         return False
     return lead_slower(f, c) and time_gap_s(o, f.ego_speed_mps) <= c.overtake_time_gap_s
+
+
+def slow_lead(f: SceneFacts, c: RuleConfig) -> bool:
+    """A lead to overtake: slower than the target, within ``overtake_time_gap_s``, and not pulling away."""
+    return _slow_near_lead(f, c) and not lead_pulling_away(f)
+
+
+def slow_lead_away(f: SceneFacts, c: RuleConfig) -> bool:
+    """A lead that would be overtaken (slower than the target, within the time gap) but pulls away."""
+    return _slow_near_lead(f, c) and lead_pulling_away(f)
 
 
 def _better(lf: LaneFacts, f: SceneFacts) -> bool:

@@ -51,6 +51,22 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
 
 Every action is reachable (tests/agent/test_rules.py holds one scene per rule). STOP therefore always means
 "come to (or hold) a standstill now", a slowing that does not end in a stop is DC.
+
+A lead that is pulling away (D's ``pulling away``: it is faster than the ego, the gap grows) is never overtaken:
+overtaking gains nothing on it (rows 10-11 need ``slow_lead``, which excludes it).
+
+Manoeuvres under way (``decide(facts, manoeuvre=Manoeuvre(...))``; the teacher policy passes what it is doing,
+the stateless table of the memory builder passes nothing):
+
+* **continue_left / continue_right** (LCL / LCR): a lane change under way is carried through: no new decision
+  until the ego has settled in the new lane (what ``sim.labels`` labels LCL / LCR), unless the table asks for a
+  STOP; with the vehicle ahead nearer than ``continue_min_time_gap_s`` / ``continue_min_ttc_s`` the table
+  without its lane-change rows decides instead (it brakes; the lane change goes on, as DC keeps the target lane). The decision says the change is continuing, so it is what is
+  executed (``sim.ego.EgoVehicle.decide`` keeps the target lane on a repeated LCL / LCR).
+* **continue_stop** (STOP): a STOP is carried through to a standstill, whatever the table says meanwhile, so a
+  STOP decision stops (a brake that is let go half way is a DC).
+* **hold** (no row of its own): within ``lane_change_hold_s`` of a lane change, no rule changes lanes back to
+  the side it came from; the next rule that fires decides, and R says why the lane is kept.
 """
 
 from __future__ import annotations
@@ -58,7 +74,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from workbench.agent.checklist import checklist_text
+from workbench.agent.checklist import MANOEUVRE_LABEL, checklist_text, lane_word
 from workbench.agent.facts import (
     FactsConfig,
     SceneFacts,
@@ -76,6 +92,7 @@ from workbench.agent.facts_text import (
     stop_time_phrase,
 )
 from workbench.agent.rule_predicates import (
+    Manoeuvre,
     RuleConfig,
     below_limit,
     blocking,
@@ -84,6 +101,7 @@ from workbench.agent.rule_predicates import (
     headway,
     keep_right,
     lead_slower,
+    lead_too_close_to_continue,
     nearest_conflict_s,
     no_better_lanes,
     obstacle_stop,
@@ -94,6 +112,7 @@ from workbench.agent.rule_predicates import (
     route,
     sign_stop,
     slow_lead,
+    slow_lead_away,
     target_speed_mps,
     under_limit,
     yield_stop,
@@ -201,7 +220,8 @@ def _below_text(f: SceneFacts, c: RuleConfig) -> str:
 
 def _keep_text(f: SceneFacts, c: RuleConfig) -> str:
     if f.lead is not None:
-        return f"{_lead_text(f)} {_speed(f)} The gap is safe and I keep it."
+        away = " It pulls away, so I do not overtake it." if slow_lead_away(f, c) else ""
+        return f"{_lead_text(f)} {_speed(f)} The gap is safe and I keep it.{away}"
     return f"{_lead_text(f)} {_speed(f)}"
 
 
@@ -251,32 +271,95 @@ def predicate_vector(facts: SceneFacts, cfg: RuleConfig | None = None) -> list[f
 REASONING_STYLES = ("cited", "checklist", "quoted", "quoted_first", "stepwise", "stepwise_quoted", "verdicts")
 
 
-def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "cited") -> Decision:
-    """The first rule of :data:`TABLE` that fires, with its reasoning: ``cited`` (the deciding rule's facts) or
-    ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.agent.checklist`)
-    or ``quoted`` (the checklist citing D's own phrases), ``quoted_first`` (those phrases, then each verdict),
-    ``stepwise`` (quoted_first, the lead's numbers each against its threshold) or ``verdicts`` (the verdicts alone)."""
-    if reasoning not in REASONING_STYLES:
-        raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
-    cfg = cfg or RuleConfig()
+SIDE_WORDS = {-1: "left", 1: "right"}
+#: The manoeuvre rows: what the ego is doing is carried through (module docstring).
+CONTINUE_IDS = ("continue_left", "continue_right", "continue_stop")
+
+
+def _holds(facts: SceneFacts, cfg: RuleConfig) -> dict:
+    """The table's predicates a checklist R states (``checklist.checklist_text``'s ``holds``)."""
+    return {"clear": clear_ahead(facts, cfg), "below": under_limit(facts, cfg), "slow_lead": slow_lead(facts, cfg),
+            "no_better": no_better_lanes(facts), "cfg": cfg, "lead_slower": lead_slower(facts, cfg),
+            "pulls_away": facts.lead is not None and pulls_away(facts.lead),
+            "away": slow_lead_away(facts, cfg)}
+
+
+def _decision(rule_id: str, action: str, traffic_rule: str, why: str) -> Decision:
+    text = f"{why} Rule: {TRAFFIC_RULES[traffic_rule]} Therefore I should {ACTION_WORDS[action]} ({action})."
+    return Decision(action, rule_id, text, traffic_rule)
+
+
+def _lanes(facts: SceneFacts) -> str:
+    return f"Lanes: left {lane_word(facts.left)}, right {lane_word(facts.right)}."
+
+
+def _continued(facts: SceneFacts, m: Manoeuvre, cited: bool) -> Decision | None:
+    """The manoeuvre row that carries on what the ego is doing, or None (nothing under way)."""
+    if m.stopping_rule and not facts.ego_standing:
+        why = "I am braking to a standstill and complete the stop."
+        return _decision("continue_stop", "STOP", m.stopping_rule,
+                         why if cited else f"{_lanes(facts)} {MANOEUVRE_LABEL}: I am stopping, I complete the stop.")
+    if m.lane_change:
+        side = SIDE_WORDS[m.lane_change]
+        action = "LCL" if m.lane_change < 0 else "LCR"
+        why = f"I am changing to the {side} lane and complete the change."
+        return _decision(f"continue_{side}", action, m.lane_change_rule or "safe_lane_change",
+                         why if cited else f"{_lanes(facts)} {MANOEUVRE_LABEL}: I am changing to the {side} lane, "
+                                           "I complete the change.")
+    return None
+
+
+def _walk(facts: SceneFacts, cfg: RuleConfig, reasoning: str, m: Manoeuvre | None, lane_changes: bool = True) -> Decision:
+    """The first row of the table that fires (its lane-change rows only with ``lane_changes``), the rows that
+    would change lanes back within the hold time passed over."""
+    held = []  # lane changes back within the hold time, passed over
     for rule in TABLE:
-        if rule.when(facts, cfg):
-            if reasoning != "cited":  # a checklist style
-                holds = {"clear": clear_ahead(facts, cfg), "below": under_limit(facts, cfg),
-                         "slow_lead": slow_lead(facts, cfg), "no_better": no_better_lanes(facts), "cfg": cfg,
-                         "lead_slower": lead_slower(facts, cfg),
-                         "pulls_away": facts.lead is not None and pulls_away(facts.lead)}
-                why = checklist_text(facts, rule.rule_id, holds, style=reasoning)
-            else:
-                why = " ".join(rule.why(facts, cfg).split())
-            text = f"{why} Rule: {TRAFFIC_RULES[rule.traffic_rule]} Therefore I should {ACTION_WORDS[rule.action]} ({rule.action})."
-            return Decision(rule.action, rule.rule_id, text, rule.traffic_rule)
+        if not rule.when(facts, cfg):
+            continue
+        if rule.action in ("LCL", "LCR") and not lane_changes:
+            continue
+        if m is not None and m.holds_back(rule.action, cfg):
+            held.append(rule.action)
+            continue
+        if reasoning != "cited":  # a checklist style
+            why = checklist_text(facts, rule.rule_id, _holds(facts, cfg), style=reasoning)
+        else:
+            why = " ".join(rule.why(facts, cfg).split())
+        if held:  # why the lane change the table asks for is not made
+            side = SIDE_WORDS[m.last_lane_change]
+            if reasoning == "cited":
+                why = f"I have just changed to the {side} lane and do not change back yet. {why}"
+            else:  # a check of its own, right after the lanes
+                lanes, rest = why.split(". ", 1)
+                why = f"{lanes}. {MANOEUVRE_LABEL}: I have just changed to the {side} lane, I do not change back yet. {rest}"
+        return _decision(rule.rule_id, rule.action, rule.traffic_rule, why)
     raise AssertionError("the last rule always fires")
 
 
-def decide_frame(frame: Frame, cfg: RuleConfig | None = None, facts_cfg: FactsConfig | None = None) -> Decision:
-    return decide(facts_from_frame(frame, facts_cfg), cfg)
+def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "cited",
+           manoeuvre: Manoeuvre | None = None) -> Decision:
+    """The first rule of :data:`TABLE` that fires, with its reasoning: ``cited`` (the deciding rule's facts) or
+    ``checklist`` (every check up to the deciding one, each with its verdict: :mod:`workbench.agent.checklist`)
+    or ``quoted`` (the checklist citing D's own phrases), ``quoted_first`` (those phrases, then each verdict),
+    ``stepwise`` (quoted_first, the lead's numbers each against its threshold) or ``verdicts`` (the verdicts alone).
+
+    ``manoeuvre``: what the ego is already doing (the teacher policy's; module docstring): a lane change or a
+    STOP under way is carried through, and no lane change goes back within the hold time."""
+    if reasoning not in REASONING_STYLES:
+        raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
+    cfg = cfg or RuleConfig()
+    first = _walk(facts, cfg, reasoning, manoeuvre)
+    if manoeuvre is None or first.action == "STOP":
+        return first
+    if manoeuvre.lane_change and not manoeuvre.stopping_rule and lead_too_close_to_continue(facts, cfg):
+        return _walk(facts, cfg, reasoning, manoeuvre, lane_changes=False)  # brake first; the change goes on
+    return _continued(facts, manoeuvre, reasoning == "cited") or first
 
 
-__all__ = ["PREDICATE_FEATURES", "REASONING_STYLES", "RULE_IDS", "TABLE", "Decision", "Rule", "RuleConfig", "decide",
-           "decide_frame", "predicate_vector"]
+def decide_frame(frame: Frame, cfg: RuleConfig | None = None, facts_cfg: FactsConfig | None = None,
+                 manoeuvre: Manoeuvre | None = None) -> Decision:
+    return decide(facts_from_frame(frame, facts_cfg), cfg, manoeuvre=manoeuvre)
+
+
+__all__ = ["CONTINUE_IDS", "PREDICATE_FEATURES", "REASONING_STYLES", "RULE_IDS", "TABLE", "Decision", "Manoeuvre",
+           "Rule", "RuleConfig", "decide", "decide_frame", "predicate_vector"]

@@ -1,17 +1,20 @@
 """Low-level control for ``control=pid``: two PID controllers that track the targets a meta-action sets.
 
 The meta-action -> target mapping is the simulator ego's own (``sim.ego.EgoVehicle.decide``), shared by both
-controllers so a decision means the same target under either: the **speed ladder** AC / DC = target speed
-+/- ``speed_delta`` m/s (5 on highway and merge, 2.5 in the roundabout and intersection) within [0, 40] m/s,
-STOP = 0, IDLE keeps it; LCL / LCR = the neighbouring lane as the **target lane**, IDLE keeps it. What differs
-is how the targets are tracked, once per simulation sub-step (10 Hz):
+controllers so a decision means the same under either: the **target speed** is set from the current speed v,
+AC / DC = v +/- ``speed_delta`` m/s (5 on highway and merge, 2.5 in the roundabout and intersection) within
+[0, 40] m/s, IDLE, LCL and LCR hold v (a lane change at least 5 m/s); LCL / LCR = the neighbouring lane as the
+**target lane** (a repeat continues the change under way), IDLE keeps it. STOP brakes at the 6 m/s² bound to a
+standstill under either controller (the ego overrides the longitudinal output), so it stops within 2 s from up
+to 12 m/s. What differs is how the targets are tracked, once per simulation sub-step (10 Hz):
 
 * ``control=highway`` (default): highway-env's ``ControlledVehicle`` controllers, a P speed controller
   (1/0.6 s) and a cascaded lateral-position -> heading -> steering P controller.
 * ``control=pid`` (:class:`PIDControl`): the paper's PID controllers.
 
   - **Longitudinal**: error = target speed - speed (m/s) -> acceleration (m/s²), gains 1.95 / 0.05 / 0.2; the
-    derivative acts on the measured speed (no kick when a decision steps the target).
+    derivative acts on the measured speed (no kick when a decision steps the target), and the integral restarts
+    with each new target speed (an IDLE holds the speed it was decided at, not that plus the old integral).
   - **Lateral**: error = the angle (rad) between the heading and the direction to a look-ahead point on the
     target lane's centre line, ``max(min_lookahead_m, lookahead_s * speed)`` ahead (CARLA's lateral PID form)
     -> normalised steering [-1, 1] (x 60° front-wheel angle), gains 1.0 / 0.05 / 0.
@@ -117,12 +120,13 @@ class PIDControl:
         self.steer = PID(self.cfg.lateral, -1.0, 1.0)
         self._prev_speed: float | None = None
         self._lane = None
+        self._target_mps: float | None = None
 
     def reset(self) -> None:
         """A new episode (a new ego)."""
         self.speed.reset()
         self.steer.reset()
-        self._prev_speed, self._lane = None, None
+        self._prev_speed, self._lane, self._target_mps = None, None, None
 
     def heading_error(self, vehicle) -> float:
         """Angle (rad, + towards higher heading = right in highway-env) from the heading to the look-ahead point."""
@@ -136,6 +140,9 @@ class PIDControl:
         if vehicle.target_lane_index != self._lane:  # a new target lane: no integral carried over from the old
             self.steer.reset()
             self._lane = vehicle.target_lane_index
+        if vehicle.target_speed != self._target_mps:  # a new target speed: no integral carried over from the old
+            self.speed.reset()
+            self._target_mps = vehicle.target_speed
         v = float(vehicle.speed)
         # derivative on measurement: d(target - v)/dt = -dv/dt while the target holds
         rate = None if self._prev_speed is None else -(v - self._prev_speed) / dt_s

@@ -19,6 +19,7 @@ from workbench.sim import labels  # noqa: E402
 
 EXPERT = "EXPERT"  # decision meaning "let the ego's IDM + MOBIL drive this interval"
 MAX_TARGET_SPEED_MPS = 40.0
+LANE_CHANGE_MIN_SPEED_MPS = 5.0  # a lane change from (near) a standstill pulls out at this speed: it needs motion
 
 
 @dataclass
@@ -33,10 +34,18 @@ class EgoVehicle(IDMVehicle):
     """The ego: IDM + MOBIL (expert), discrete meta-actions, or direct control, always with bounded acceleration.
 
     Acceleration is clipped to [-``labels.BRAKE_FULL_MPS2``, +``labels.THROTTLE_FULL_MPS2``] = [-6, +3] m/s²
-    and never reverses the car; the stock speed controller's unbounded jumps (e.g. to a target speed of 0)
-    become a realistic bounded stop. Meta-actions: AC/DC change the target speed by ``speed_delta`` m/s,
-    LCL/LCR pick the neighbouring lane (as highway-env's LANE_LEFT/LANE_RIGHT), IDLE keeps, STOP sets the
-    target speed to 0.
+    and never reverses the car. A meta-action means what the log labels it (``sim.labels``) when it is executed,
+    under either low-level controller (highway-env's or ``controller``), and sets the target speed from the
+    current speed v, so each decision acts in its own interval:
+
+    * ``AC``: v + ``speed_delta`` (at most 40 m/s); ``DC``: v - ``speed_delta`` (at least 0).
+    * ``IDLE``: v: the speed is held (not a target set by an earlier decision).
+    * ``STOP``: braking at the 6 m/s² bound to a standstill, then holding it: from up to 12 m/s the ego stands
+      within 2 s (the STOP label's horizon); no creeping tail of a speed controller.
+    * ``LCL`` / ``LCR``: the neighbouring lane (as highway-env's LANE_LEFT / LANE_RIGHT), the speed held (at least
+      ``LANE_CHANGE_MIN_SPEED_MPS``: pulling out from behind an obstacle needs motion). While a lane change to
+      that side is under way (:attr:`lane_change`) it is continued: the target lane is kept, not moved one lane
+      further. The other side aborts it (back to the lane it came from).
     """
 
     mode: str = "expert"
@@ -63,6 +72,16 @@ class EgoVehicle(IDMVehicle):
     # controllers: an object with ``control(vehicle, dt_s) -> (front-wheel angle rad, m/s²)``, e.g.
     # ``runner.control.PIDControl``. None: highway-env's own steering_control / speed_control.
     controller: Any = None
+    # -1 / +1 while a lane change to the left / right is under way, until settled in the new lane
+    # (``labels.lane_change_state``, the label's rule), updated after every sub-step's decision and at decide().
+    lane_change: int = 0
+    stopping: bool = False  # a STOP is being executed: full braking to a standstill
+
+    def update_lane_change(self) -> int:
+        """The lane change under way now (:attr:`lane_change`, updated from the current position)."""
+        offset_m = float(self.lane.local_coordinates(self.position)[1])
+        self.lane_change = labels.lane_change_state(self.lane_change, self.lane_index, self.target_lane_index, offset_m)
+        return self.lane_change
 
     def decide(self, decision: str | ContinuousAction | None) -> None:
         """Apply one decision (at the start of a decision interval)."""
@@ -74,22 +93,25 @@ class EgoVehicle(IDMVehicle):
             self.control = (float(decision.steer) * labels.STEER_MAX_RAD, float(decision.acceleration))
             return
         self.mode = "meta"
-        if decision == "AC":
-            self.target_speed = min(MAX_TARGET_SPEED_MPS, max(self.target_speed, 0.0) + self.speed_delta)
-        elif decision == "DC":
-            self.target_speed = max(0.0, self.target_speed - self.speed_delta)
-        elif decision == "STOP":
-            self.target_speed = 0.0
-        elif decision in ("LCL", "LCR"):
+        if decision not in ("AC", "DC", "IDLE", "STOP", "LCL", "LCR"):
+            raise ValueError(f"unknown decision {decision!r}; expected one of AC, DC, LCL, LCR, IDLE, STOP, "
+                             f"{EXPERT!r} or a ContinuousAction")
+        v = max(float(self.speed), 0.0)
+        self.stopping = decision == "STOP"
+        self.target_speed = {"AC": min(MAX_TARGET_SPEED_MPS, v + self.speed_delta), "DC": max(0.0, v - self.speed_delta),
+                             "STOP": 0.0, "LCL": max(v, LANE_CHANGE_MIN_SPEED_MPS),
+                             "LCR": max(v, LANE_CHANGE_MIN_SPEED_MPS)}.get(decision, v)
+        if decision in ("LCL", "LCR"):
+            side = -1 if decision == "LCL" else 1
+            if self.update_lane_change() == side:
+                return  # continuing the lane change under way: the target lane stays
             _from, _to, _id = self.target_lane_index
             n = len(self.road.network.graph[_from][_to])
-            lane = (_from, _to, int(np.clip(_id + (1 if decision == "LCR" else -1), 0, n - 1)))
+            lane = (_from, _to, int(np.clip(_id + side, 0, n - 1)))
             target = self.road.network.get_lane(lane)
             if target.is_reachable_from(self.position) and not getattr(target, "forbidden", False):
                 self.target_lane_index = lane  # (never into the merge's ending acceleration lane)
-        elif decision != "IDLE":
-            raise ValueError(f"unknown decision {decision!r}; expected one of AC, DC, LCL, LCR, IDLE, STOP, "
-                             f"{EXPERT!r} or a ContinuousAction")
+            self.update_lane_change()
 
     def mobil(self, lane_index: tuple) -> bool:
         """highway-env's MOBIL, with the keep-right bias of asymmetric MOBIL (Kesting et al. 2007): changing
@@ -118,6 +140,8 @@ class EgoVehicle(IDMVehicle):
                 steer, acc = self.controller.control(self, self.dt)
             else:
                 steer, acc = self.steering_control(self.target_lane_index), self.speed_control(self.target_speed)
+            if self.stopping:
+                acc = -labels.BRAKE_FULL_MPS2  # clipped below to what stops without reversing
         else:
             self.follow_road()
             steer, acc = self.control
@@ -127,3 +151,4 @@ class EgoVehicle(IDMVehicle):
         if self.speed < labels.STANDSTILL_MPS:
             steer = 0.0  # a standing car's wheel angle does nothing; no full lock held at zero speed
         Vehicle.act(self, {"steering": steer, "acceleration": acc})
+        self.update_lane_change()  # after this sub-step's target lane (also MOBIL's), as the label reads it

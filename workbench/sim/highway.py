@@ -19,6 +19,11 @@ Speed limit. ``Frame.extras["speed_limit_mps"]`` is the road's posted speed in t
 expert cruises at, drawn per episode and changed mid-episode at ``TrafficParams.speed_changes`` (the same for
 every policy, so a runner's log says the limit the expert would have kept).
 
+Paths and lanes. ``Frame.extras["path_conflicts"]`` (``{track_id: {"t_s", "gap_m"}}``) says, for every crossing,
+oncoming and ``other`` road user, when it comes close to the ego along both their lanes and routes (None: not within
+5 s); ``Frame.extras["lane_kinds"]`` says what lies beside the ego (``lane``, ``acceleration`` with where it ends,
+``oncoming``, ``closed``, ``none``). Both are defined in :mod:`workbench.sim.highway_paths`.
+
 Image. One top-down camera, ``BEV``, ego-centred and heading-up by default (``SimConfig.view``); the
 projection and the 2D boxes are documented in :mod:`workbench.sim.view`.
 
@@ -52,6 +57,7 @@ from workbench.sim.highway_config import _SCENARIO_RANGES as _SCENARIO_RANGES  #
 from workbench.sim.highway_config import RAMP_START_M as RAMP_START_M  # noqa: E402
 from workbench.sim.highway_config import EpisodeParams as EpisodeParams  # noqa: E402
 from workbench.sim.highway_config import SimConfig as SimConfig  # noqa: E402
+from workbench.sim.highway_paths import ASSESSED, lane_kinds, path_conflicts  # noqa: E402
 from workbench.sim.highway_scene import BOX_HEIGHT_M as BOX_HEIGHT_M  # noqa: E402
 from workbench.sim.highway_scene import CAMERA as CAMERA  # noqa: E402
 from workbench.sim.highway_scene import Snapshot as Snapshot  # noqa: E402
@@ -246,6 +252,16 @@ class HighwaySim:
             self.env.road, ego, state.velocity, radius_m=self.cfg.object_radius_m,
             image_size=(self.cfg.image_width, self.cfg.image_height), step_index=self.step_index,
             track_id=self.track_id, pixel_box=self.pixel_box)
+        # Predicted conflicts along the lanes' paths and the kinds of the lanes beside the ego (highway_paths).
+        # A vehicle two lanes over on the ego's own road drives parallel to it: nothing to predict.
+        logged = {o.track_id: o.lane_relation for o in objects}
+        others = [(tid, obj) for obj, tid in self._track_ids.values() if logged.get(tid) in ASSESSED
+                  and not (logged[tid] == "other" and tuple(getattr(obj, "lane_index", ())[:2]) == ego.lane_index[:2])]
+        extras["path_conflicts"] = path_conflicts(ego, others, self.env.road.network, self.speed_limit_mps)
+        # -1 / +1 while a lane change is under way (the ego's own state, the label's rule): at 2 Hz the ego crosses
+        # the line within one interval, so the lanes alone cannot tell a policy that a change is still going on
+        extras["lane_change"] = int(ego.update_lane_change()) if hasattr(ego, "update_lane_change") else 0
+        extras["lane_kinds"] = lane_kinds(ego, self.env.road.network)
         command = route_command(ego, self.env.road.network, self._turn, self._entry_road, self._exit_road)
         return Snapshot(image=img, ego=state, objects=objects, crashed=bool(ego.crashed),
                         off_road=not ego.on_road, command=command, extras=extras)

@@ -85,6 +85,17 @@ def lane_change_side(lane_index: Sequence, target_lane_index: Sequence) -> int:
     return (d > 0) - (d < 0)
 
 
+def lane_change_state(prev_side: int, lane_index: Sequence, target_lane_index: Sequence, lateral_offset_m: float) -> int:
+    """-1 / +1 while a lane change to the left / right is under way (rule 2 of the module docstring), else 0:
+    from the decision (the target lane beside the current one) until the ego is within :data:`LANE_SETTLED_M`
+    of its lane's centre line (``lateral_offset_m``). ``prev_side``: the state one sub-step before, so that
+    settling in the new lane after crossing its line still counts as the change."""
+    side = lane_change_side(lane_index, target_lane_index)
+    if side:
+        return side
+    return prev_side if prev_side and abs(lateral_offset_m) > LANE_SETTLED_M else 0
+
+
 def meta_action(v_start_mps: float, v_end_mps: float, mean_accel_mps2: float, lane_change_sides: Sequence[int],
                 future_min_speed_mps: float | None = None) -> str:
     """The meta-action label of one decision interval (rules in the module docstring).

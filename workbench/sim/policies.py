@@ -10,14 +10,17 @@ command, ``extras.speed_limit_mps``; no controls or meta-action yet). The decisi
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-from workbench.agent.rules import decide_frame
+from workbench.agent.facts import STANDSTILL_MPS, facts_from_frame
+from workbench.agent.rules import Manoeuvre, RuleConfig, decide
 from workbench.errors import ConfigError
 from workbench.logs.schema import META_ACTIONS
+from workbench.sim import labels
 
 EXPERT = "EXPERT"  # same value as workbench.sim.highway.EXPERT (kept import-light here)
 
@@ -41,22 +44,69 @@ class ExpertPolicy(Policy):
         return EXPERT
 
 
+#: Without the ego's lane-change state in the frame (``extras["lane_change"]``), a lane change the teacher decided
+#: counts as under way for this long once the ego has reached the new lane: at 2 Hz the ego crosses the line
+#: within the first interval, and settles within 0.2 m of the new centre 1-1.5 s after the decision under either
+#: controller. The shorter end: a decision made too late would read as a second lane change.
+LANE_CHANGE_S = 1.5
+
+
 class TeacherPolicy(Policy):
-    """The teacher drives: each frame's meta-action is ``decide(frame)`` (a meta-action string, or an object
-    with ``.action`` such as the rule table's ``Decision``), applied as a discrete meta-action (the ego's
-    IDM does not step in: the teacher's mistakes become accidents). ``decide`` defaults to
-    ``workbench.agent.rules.decide_frame``, imported on first use."""
+    """The teacher drives: each frame's meta-action is the slow system's rule table, applied as a discrete
+    meta-action (the ego's IDM does not step in: the teacher's mistakes become accidents).
+
+    Default (no ``decide``): :func:`workbench.agent.rules.decide` with the :class:`Manoeuvre` this policy keeps,
+    the same in collection and in ``workbench drive`` (``runner.agents.PolicyAgent``): a lane change or a STOP
+    under way is carried through, and no lane change goes back within ``RuleConfig.lane_change_hold_s`` of the
+    last. A lane change is under way while the frame says so (``extras["lane_change"]``, the ego's own state,
+    when logged; else its target lane beside its lane), or, once the ego has reached the lane it changed to,
+    for :data:`LANE_CHANGE_S` after the decision.
+
+    ``decide(frame)``: any other decision function instead (a meta-action string, or an object with ``.action``
+    and ``.reasoning``), called with the frame alone."""
 
     name = "teacher"
 
-    def __init__(self, decide: Callable[[Any], Any] | None = None):
+    def __init__(self, decide: Callable[[Any], Any] | None = None, cfg: RuleConfig | None = None):
         self._decide = decide
+        self.cfg = cfg or RuleConfig()
         self.reasoning: str | None = None  # the last decision's ``.reasoning``, logged as ``extras.reasoning``
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self._episode: tuple[str, float] | None = None  # (episode id, last frame time s)
+        self._lc_side, self._lc_at_s, self._lc_from, self._lc_rule = 0, -math.inf, None, ""
+        self._stop_rule = ""
+
+    def manoeuvre(self, frame: Any) -> Manoeuvre:
+        """What the ego is doing at ``frame``, from the frame and this policy's earlier decisions."""
+        t_s = frame.timestamp_us / 1e6
+        if self._episode is None or self._episode[0] != frame.episode_id or t_s < self._episode[1]:
+            self.reset(0)  # a new episode that nobody announced
+        self._episode = (frame.episode_id, t_s)
+        since_s = t_s - self._lc_at_s
+        return Manoeuvre(lane_change=self._lane_change(frame, since_s), lane_change_rule=self._lc_rule,
+                         last_lane_change=self._lc_side, since_lane_change_s=since_s,
+                         stopping_rule=self._stop_rule)
+
+    def _lane_change(self, frame: Any, since_s: float) -> int:
+        ex = frame.extras
+        state = ex.get("lane_change")
+        if isinstance(state, int) and not isinstance(state, bool):
+            return state  # the ego's own (sim.ego.EgoVehicle.lane_change)
+        lane, target = ex.get("lane_index"), ex.get("target_lane_index")
+        if lane and target and (side := labels.lane_change_side(lane, target)):
+            return side
+        arrived = self._lc_from is not None and ex.get("lane_id") == self._lc_from + self._lc_side
+        return self._lc_side if arrived and since_s < LANE_CHANGE_S else 0
 
     def __call__(self, step: int, frame: Any) -> str:
-        if self._decide is None:
-            self._decide = _rule_table()
-        out = self._decide(frame)
+        if self._decide is not None:
+            out = self._decide(frame)
+        else:
+            manoeuvre = self.manoeuvre(frame)
+            out = decide(facts_from_frame(frame), self.cfg, manoeuvre=manoeuvre)
+            self._remember(frame, out, manoeuvre)
         action = getattr(out, "action", out)
         reasoning = getattr(out, "reasoning", None)
         self.reasoning = reasoning if isinstance(reasoning, str) else None
@@ -65,9 +115,13 @@ class TeacherPolicy(Policy):
                              f"expected one of {META_ACTIONS}")
         return str(action)
 
-
-def _rule_table() -> Callable[[Any], Any]:
-    return decide_frame
+    def _remember(self, frame: Any, out: Any, m: Manoeuvre) -> None:
+        """Keep what a decision starts: a lane change (side, time, the lane it leaves, why) or a STOP."""
+        self._stop_rule = out.traffic_rule if out.action == "STOP" and frame.ego.speed > STANDSTILL_MPS else ""
+        side = {"LCL": -1, "LCR": 1}.get(out.action, 0)
+        if side and m.lane_change != side:  # a new lane change, not the one under way
+            self._lc_side, self._lc_at_s, self._lc_rule = side, frame.timestamp_us / 1e6, out.traffic_rule
+            self._lc_from = frame.extras.get("lane_id")
 
 
 class RandomPolicy(Policy):
