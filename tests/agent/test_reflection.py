@@ -9,6 +9,7 @@ from workbench.agent.reflection import (
     collision_object,
     reflect_episode,
     safe_action,
+    verification_counts,
 )
 from workbench.agent.teachers import AnalyticTeacher
 from workbench.builders.memory.bank import build_memory
@@ -17,6 +18,10 @@ from workbench.errors import ConfigError
 from workbench.logs.schema import Box3D, Ego, Frame, Object
 from workbench.logs.spec import adhoc_spec
 from workbench.testing.drive_logs import synthetic_episode, write_synthetic_logs
+
+# The constant-deceleration check on the logged future alone (logs without a simulator); replay-verified
+# reflection is tested below with a stand-in for the replay and in tests/sim on the simulator itself.
+PHYSICS = ReflectionConfig(enabled=True, verify="physics")
 
 
 def frames_at(hz, seconds):
@@ -68,7 +73,7 @@ def test_safe_action(x, y, speed, original, expected):
 def test_reflect_episode_prompt_and_corrections():
     ep = synthetic_episode("crash", 60, crash=True)
     crash = next(f for f in ep.frames if f.crashed)
-    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    cfg = MemoryConfig(reflection=PHYSICS)
     rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
     prompt, corrected = rows[0], rows[1:]
     assert prompt["kind"] == "prompt" and prompt["collision_track_id"] == "lead"
@@ -107,8 +112,20 @@ def test_reflect_episode_prompt_and_corrections():
 
 def test_build_memory_with_reflection(tmp_path):
     logs = write_synthetic_logs(tmp_path / "logs", 4, 40, crash_every=2)
+    # Synthetic logs have no simulator to replay them: by default nothing is written, and the stats say why.
+    stats = build_memory(adhoc_spec("native", str(logs)), tmp_path / "b0",
+                         load_config(MemoryConfig, {}, ["reflection.enabled=true"]))
+    assert "reflection" not in stats["origins"]
+    assert stats["reflection"]["verification"] == {
+        "accidents": 2, "verified": 0, "unverified_written": 0, "unverified_dropped": 6, "avoidable": 0,
+        "corrected": 0, "corrected_at_earliest": 0, "unavoidable": 0, "not_verifiable": 2}
+    prompts = [json.loads(x) for x in (tmp_path / "b0" / "reflection" / "prompts.jsonl").read_text().splitlines()]
+    assert all(p["verification"]["error"].startswith("no replay: source") for p in prompts)
+    assert all(p["reference"].startswith("No correction could be verified: no replay") for p in prompts)
     stats = build_memory(adhoc_spec("native", str(logs)),
-                         tmp_path / "b", load_config(MemoryConfig, {}, ["reflection.enabled=true"]))
+                         tmp_path / "b", load_config(MemoryConfig, {}, ["reflection.enabled=true",
+                                                                        "reflection.verify=physics"]))
+    assert stats["reflection"]["verification"]["unverified_written"] == stats["origins"]["reflection"] > 0
     prompts = [json.loads(x) for x in (tmp_path / "b" / "reflection" / "prompts.jsonl").read_text().splitlines()]
     assert len(prompts) == 2 == stats["reflection"]["prompts"]
     bank = MemoryBank.load(tmp_path / "b")
@@ -118,10 +135,13 @@ def test_build_memory_with_reflection(tmp_path):
     assert all(e.extras["reflection_of"] in ids for e in refl)
     stats2 = build_memory(adhoc_spec("native", str(logs)),
                           tmp_path / "b2", load_config(MemoryConfig, {}, ["reflection.enabled=true",
+                                                                           "reflection.verify=physics",
                                                                            "reflection.add_to_bank=false"]))
     assert "reflection" not in stats2["origins"] and stats2["reflection"]["prompts"] == 2
     with pytest.raises(ConfigError):
         load_config(ReflectionConfig, {}, ["m=0"])
+    with pytest.raises(ConfigError, match="FLY"):
+        load_config(ReflectionConfig, {}, ["replay_candidates=[DC,FLY]"])
 
 
 @pytest.mark.parametrize("x,y,speed,original,expected", [
@@ -159,7 +179,7 @@ def test_crossing_object_ahead_cites_yielding():
 
 def test_corrected_reasoning_does_not_know_the_future():
     ep = synthetic_episode("crash", 60, crash=True)
-    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    cfg = MemoryConfig(reflection=PHYSICS)
     rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
     prompt, corrected = rows[0], rows[1:]
     assert corrected
@@ -192,7 +212,7 @@ def test_corrections_respect_the_braking_bound():
     # 20 m/s towards a crashed car, crash after 12 s; D states it from a 60 m gap (t-3 s). Stopping from 20 m/s
     # takes 33 m at 6 m/s², so t-3 s (60 m) and t-2 s (40 m) can be corrected, t-1 s (20 m) cannot.
     ep = _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9)
-    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    cfg = MemoryConfig(reflection=PHYSICS)
     rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
     prompt, corrected = rows[0], rows[1:]
     assert len(prompt["queue"]) == 10 and prompt["queue_complete"]
@@ -213,7 +233,7 @@ def test_corrections_respect_the_braking_bound():
 
 def test_short_episode_says_so_and_unavoidable_accidents_are_not_corrected():
     ep = _straight_episode(25.0, 40.0, 1.5, crash_at=40.0 - 4.9)  # 37 m of room at 25 m/s: nothing avoids it
-    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    cfg = MemoryConfig(reflection=PHYSICS)
     rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
     prompt = rows[0]
     assert len(rows) == 1 and len(prompt["queue"]) == 1 and not prompt["queue_complete"]
@@ -222,3 +242,89 @@ def test_short_episode_says_so_and_unavoidable_accidents_are_not_corrected():
     # The queued frame carries D, R and S: the bank's D, the executed IDLE and a reasoning (never empty).
     q = prompt["queue"][0]
     assert q["description"] and q["reasoning"] and q["decision"] == "IDLE"
+
+
+class FakeReplay:
+    """A stand-in for the simulator's replay (``workbench.sim.replay.Verifier``): ``avoids(frame_index,
+    decision)`` says which replays end without the collision; None asks for the logged decision (the control)."""
+
+    def __init__(self, avoids, error=None):
+        self.avoids, self.error, self.calls = avoids, error, []
+
+    def __call__(self, frame_index, decision):
+        self.calls.append((frame_index, decision))
+        ok = self.avoids(frame_index, decision)
+        return {"collided": not ok, "min_gap_m": 3.25 if ok else 0.1, "frames": 26 if ok else 24,
+                "end": "horizon" if ok else "collision", "crash_index": None if ok else 24, "error": self.error}
+
+
+def _replayed(avoids, error=None):
+    # 20 m/s towards a crashed car, frames at 2 Hz, crash at frame 24; D states the car from t-3 s (frame 18)
+    ep = _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9)
+    fake = FakeReplay(avoids, error)
+    rows = reflect_episode(ep, "ds", "train", MemoryConfig(reflection=ReflectionConfig(enabled=True)), {},
+                           AnalyticTeacher(), fake)
+    return rows[0], rows[1:], fake
+
+
+def test_corrections_are_written_only_where_the_replay_avoids_the_accident():
+    prompt, corrected, fake = _replayed(lambda j, d: d == "STOP" and 18 <= j <= 20 or d == "DC" and j == 20)
+    v = prompt["verification"]
+    assert [c["source_ref"]["frame_index"] for c in corrected] == [18, 20]
+    assert [c["decision"] for c in corrected] == ["STOP", "STOP"]  # the physics' proposal is replayed first
+    assert v["verified"] == 2 and v["corrected"] and v["corrected_at_earliest"] and v["earliest_frame_index"] == 18
+    assert v["unverified_dropped"] == 0 and v["error"] is None
+    first = corrected[0]["extras"]
+    assert first["verified"] and first["earliest_avoidable"] and not corrected[1]["extras"]["earliest_avoidable"]
+    assert first["replay"] == {"frame_index": 18, "decision": "STOP", "collided": False, "min_gap_m": 3.25,
+                               "frames": 26, "end": "horizon", "then": "teacher", "hold_s": 1.0,
+                               "control": {"collided": True, "min_gap_m": 0.1, "frames": 24, "end": "collision",
+                                           "crash_index": 24, "decision": "IDLE"}}
+    assert "replayed with STOP here (held 1 s, then the teacher), the ego does not collide and keeps at least 3.2 m" \
+        in first["reflection_note"]
+    assert first["reflection_physics"]["required_decel_mps2"] <= 6.0
+    # t-1 s: the control and every candidate collide (the left and right lanes are not known to exist)
+    last = next(f for f in v["frames"] if f["frame_index"] == 22)
+    assert last["found"] is None and [t["decision"] for t in last["tried"]] == ["DC", "STOP"]
+    assert (22, None) in fake.calls and (22, "LCL") not in fake.calls
+    # frames where D does not state the car are replayed too (nothing avoids there), but never corrected
+    assert {f["frame_index"] for f in v["frames"] if not f["stated"]} == set(range(4, 18, 2))
+    assert verification_counts([prompt]) == {"accidents": 1, "verified": 2, "unverified_written": 0,
+                                             "unverified_dropped": 0, "avoidable": 1, "corrected": 1,
+                                             "corrected_at_earliest": 1, "unavoidable": 0, "not_verifiable": 0}
+
+
+def test_a_frame_whose_own_decision_did_not_cause_the_accident_is_not_corrected():
+    # With the logged decision held at t-3 s the replay avoids it: that decision needs no correction.
+    prompt, corrected, _ = _replayed(lambda j, d: (d is None and j == 18) or (d == "STOP" and 18 <= j <= 20))
+    assert [c["source_ref"]["frame_index"] for c in corrected] == [20]
+    f18 = next(f for f in prompt["verification"]["frames"] if f["frame_index"] == 18)
+    assert f18["control"]["collided"] is False and f18["tried"] == []
+
+
+def test_unavoidable_only_when_no_replayed_decision_avoids_it():
+    prompt, corrected, fake = _replayed(lambda j, d: False)
+    assert corrected == [] and prompt["verification"]["avoidable"] is False
+    assert prompt["reference"].startswith("No queued decision could have avoided the accident: each replayed with "
+                                          "DC, STOP, LCL, LCR, IDLE instead")
+    assert verification_counts([prompt])["unavoidable"] == 1
+    assert verification_counts([prompt])["unverified_dropped"] == 2  # the physics' t-3 s and t-2 s proposals
+    assert {j for j, _ in fake.calls} == set(range(4, 24, 2))  # every queued frame was replayed
+    # Avoidable only where D does not state the car (braking 7 s before): said so, and nothing is written.
+    prompt, corrected, _ = _replayed(lambda j, d: d == "DC" and j == 10)
+    v = prompt["verification"]
+    assert corrected == [] and v["avoidable"] and not v["corrected"] and not v["corrected_at_earliest"]
+    assert v["earliest_avoiding"] == {"frame_index": 10, "seconds_before": 7.0, "decision": "DC", "stated": False}
+    assert prompt["reference"].startswith("Replayed with DC 7 s before the accident") and "no correction" in \
+        prompt["reference"]
+
+
+def test_nothing_is_written_without_a_replay_that_reproduces_the_log():
+    ep = _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9)
+    cfg = MemoryConfig(reflection=ReflectionConfig(enabled=True))
+    rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
+    assert len(rows) == 1 and rows[0]["verification"]["error"] == "no replay of this episode"
+    assert rows[0]["verification"]["unverified_dropped"] == 2
+    prompt, corrected, _ = _replayed(lambda j, d: True, error="no verification: the replay parts from the log")
+    assert corrected == [] and prompt["reference"].startswith("No correction could be verified: no verification")
+    assert verification_counts([prompt])["not_verifiable"] == 1

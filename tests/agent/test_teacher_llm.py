@@ -316,3 +316,34 @@ def test_build_memory_cli_with_llm_teacher(server, key_env, tmp_path, capsys, ca
     files = [f for f in tmp_path.rglob("*") if f.is_file() and f.suffix in (".json", ".jsonl", ".yaml", ".md")]
     assert files and all(SECRET not in f.read_text() for f in files)
     assert SECRET not in capsys.readouterr().out + caplog.text
+
+
+def test_a_teacher_that_fails_every_frame_fails_the_build(key_env, tmp_path, capsys):
+    """An endpoint answering 503 to everything: the build stops with an error naming the failure share; no
+    bank of decision-less records is written."""
+    from workbench.cli import main
+    from workbench.testing.drive_logs import write_synthetic_logs
+
+    class Down(BaseHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+        def do_POST(self):  # noqa: N802 (http.server API)
+            self.rfile.read(int(self.headers["Content-Length"]))
+            self.send_response(503)
+            self.send_header("Content-Length", "2")
+            self.end_headers()
+            self.wfile.write(b"{}")
+
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), Down)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        logs = write_synthetic_logs(tmp_path / "logs", 2, 6)
+        rc = main(["build", "memory", "--source", "native", "--input", str(logs), "--out", str(tmp_path / "bank"),
+                   "teacher=llm", f"llm.base_url=http://127.0.0.1:{srv.server_address[1]}/v1",
+                   f"llm.api_key_env={KEY_ENV}", "llm.max_retries=0", "expert_labels=never"])
+    finally:
+        srv.shutdown()
+    assert rc == 2
+    assert "the llm teacher failed on 12 of 12 frames" in capsys.readouterr().err
+    assert not (tmp_path / "bank" / "manifest.json").exists() and not (tmp_path / "bank" / "bank.jsonl").exists()

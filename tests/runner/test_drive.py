@@ -132,7 +132,7 @@ def test_kill_9_mid_drive_then_restart(bundle, tmp_path, chat_server):
     args = ["--episodes", "3", "--steps", "30", "--configs", "fast_tokens_reflect", "--endpoint", server.url,
             "plots=false"]
     clean = tmp_path / "clean"
-    _drive(bundle, clean, *args, f"memory_log={tmp_path / 'clean.jsonl'}")
+    clean_results = _drive(bundle, clean, *args, f"memory_log={tmp_path / 'clean.jsonl'}")
     want = [r["id"] for r in DurableLog(tmp_path / "clean.jsonl").records]
     assert len(want) >= 2
     log = tmp_path / "killed.jsonl"
@@ -150,9 +150,12 @@ def test_kill_9_mid_drive_then_restart(bundle, tmp_path, chat_server):
     child.wait()
     before = [r["id"] for r in DurableLog(log).records]
     assert before, "the drive was killed before reflection appended anything"
-    _drive(bundle, out, *args, f"memory_log={log}")
+    results = _drive(bundle, out, *args, f"memory_log={log}")
     after = [r["id"] for r in DurableLog(log).records]
     assert after[:len(before)] == before
+    # the report counts what this drive appended, the killed attempt's records included
+    assert (results["configs"]["fast_tokens_reflect"]["appended_experiences"]
+            == clean_results["configs"]["fast_tokens_reflect"]["appended_experiences"] == len(want))
     assert [i.replace("drive/run.", "drive/clean.", 1) for i in after] == want  # ids name their run folder
     assert len(Path(log).read_text().splitlines()) == len(want)
 

@@ -99,3 +99,69 @@ def test_bad_or_unreachable_reflection_endpoint_is_counted_and_falls_back(bundle
     else:  # the analytic slow system's corrections instead
         assert recs and all(x["experience"]["teacher"]["name"] == "analytic" for x in recs)
     assert "Reflection endpoint failures" in (tmp_path / "run" / "report.md").read_text()
+
+
+class _Bank:
+    """What reflect() needs of a bundle: an embedder and a durable append."""
+
+    def __init__(self):
+        self.appended = []
+        self.embedder = self
+
+    def embed_many(self, views, ego):
+        import numpy as np
+
+        return np.zeros((len(views), 4), np.float32)
+
+    def append(self, e, tok, written_by):
+        self.appended.append(e)
+        return True
+
+
+def _crashed_live_episode():
+    """A random-policy highway episode driven as the runner drives it (seed 1's first episode crashes)."""
+    from workbench.runner.reflect import FrameQueue
+    from workbench.sim.env import ClosedLoopEnv
+    from workbench.sim.highway import SimConfig
+    from workbench.sim.policies import RandomPolicy
+    from workbench.sim.recorder import episode_seed
+
+    seed = episode_seed(1, 0)
+    env = ClosedLoopEnv(config=SimConfig(steps=16, vehicles=30))
+    policy = RandomPolicy()
+    policy.reset(seed)
+    obs = env.reset(seed, episode_id="drive-highway-test")
+    queue = FrameQueue(10, 1.0, 2)
+    for i in range(16):
+        d = policy(i, obs.frame)
+        queue.push(obs.frame, obs.image, d, None, f"D{i}")
+        obs, ev = env.step(d)
+        if ev.done:
+            break
+    assert ev.collision
+    queue.push(obs.frame, obs.image, "IDLE", None, "")
+    return env, queue, seed
+
+
+def test_runner_reflection_is_proven_by_replaying_the_live_env():
+    from workbench.agent.memory_config import MemoryConfig
+    from workbench.runner.reflect import make_verifier, reflect
+
+    env, queue, seed = _crashed_live_episode()
+    with env:
+        v = make_verifier(env, queue, seed, MemoryConfig().reflection)
+        assert v.reproduced and v.baseline["crash_index"] == queue.frames[-1][0].index
+        bank = _Bank()
+        r = reflect(bank, queue, "run.fast.0000", "highway", MemoryConfig(), 10, 1.0, {"seed": seed}, env=env)
+        counts = r["verification"]
+        assert r["accident"] and r["replays"] > 1 and counts["not_verifiable"] == 0
+        assert counts["verified"] == len(bank.appended) == r["appended"]
+        assert counts["unverified_written"] == 0
+        for e in bank.appended:  # each written correction carries the replay that proves it
+            rp = e.extras["replay"]
+            assert e.extras["verified"] and rp["collided"] is False and rp["control"]["collided"] is True
+            assert rp["frame_index"] == e.source_ref.frame_index and rp["decision"] == e.decision
+            assert v(rp["frame_index"], e.decision)["collided"] is False  # the same answer replayed again
+        # Without the env nothing can be replayed: the physics-checked corrections are counted as unverified.
+        r = reflect(_Bank(), queue, "run.fast.0000", "highway", MemoryConfig(), 10, 1.0, {"seed": seed})
+        assert r["verification"]["unverified_written"] == r["corrected"] and "replays" not in r

@@ -13,6 +13,7 @@ from workbench.agent.rules import REASONING_STYLES
 from workbench.agent.scene import CriticalObjectPolicy
 from workbench.agent.teacher_llm import LLMTeacherConfig
 from workbench.agent.teachers import AnalyticTeacherConfig
+from workbench.agent.vocabulary import META_ACTIONS
 from workbench.errors import ConfigError
 
 TeacherName = Literal["analytic", "llm", "import"]
@@ -70,12 +71,27 @@ class ReflectionConfig:
     max_brake_mps2: float = 6.0  # the deceleration bound a braking correction must stay within
     reasoning_key: str = "reasoning"  # frame.extras keys of the agent's own R / S
     decision_key: str = "decision"
+    # replay: a correction is written only when a counterfactual replay of the episode (workbench.sim.replay)
+    # avoids the accident; logs that cannot be replayed get none. physics: the constant-deceleration check on
+    # the logged future alone (for logs without a simulator), each record marked unverified.
+    verify: Literal["replay", "physics"] = "replay"
+    replay_then: Literal["teacher", "expert", "hold"] = "teacher"  # who drives after the corrected decision
+    replay_hold_s: float = 1.0  # the corrected decision is held this long (the reaction time) before ``then``
+    replay_margin_s: float = 2.0  # the replay runs this long past the original crash time
+    # tried in order after the physics' own proposal; AC is left out: a lesson to speed past a hazard is one
+    # the fast system must not learn from a lucky replay
+    replay_candidates: list[str] = field(default_factory=lambda: ["DC", "STOP", "LCL", "LCR", "IDLE"])
 
     def validate(self) -> None:
         if self.m < 1:
             raise ConfigError(f"reflection.m must be >= 1, got {self.m}")
         if self.hz <= 0:
             raise ConfigError(f"reflection.hz must be > 0, got {self.hz}")
+        if self.replay_hold_s < 0 or self.replay_margin_s < 0:
+            raise ConfigError("reflection.replay_hold_s and reflection.replay_margin_s must be >= 0")
+        bad = [d for d in self.replay_candidates if d not in META_ACTIONS]
+        if bad:
+            raise ConfigError(f"reflection.replay_candidates: {bad} are not meta-actions {META_ACTIONS}")
 
 
 def _memory_policy() -> CriticalObjectPolicy:
@@ -103,6 +119,9 @@ class MemoryConfig:
     workers: int = 1
     shard_size: int = 8  # episodes per shard (the unit of resumption)
     skip_bad: bool = False  # count a bad episode and go on instead of stopping
+    # The build fails when the teacher fails on more than this share of frames (an unreachable endpoint must
+    # not give a bank of decision-less records); 1.0 never fails.
+    max_teacher_failure_share: float = 0.5
     overwrite: bool = False
     fewshot: FewShotConfig = field(default_factory=FewShotConfig)
     reflection: ReflectionConfig = field(default_factory=ReflectionConfig)
@@ -118,6 +137,8 @@ class MemoryConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.accident_horizon_s < 0:
             raise ConfigError(f"accident_horizon_s must be >= 0, got {self.accident_horizon_s}")
+        if not 0.0 <= self.max_teacher_failure_share <= 1.0:
+            raise ConfigError(f"max_teacher_failure_share must be in [0, 1], got {self.max_teacher_failure_share}")
         if self.analytic.reasoning not in REASONING_STYLES:
             raise ConfigError(f"analytic.reasoning={self.analytic.reasoning!r}: choose one of {REASONING_STYLES}")
         for sub in (self.policy, self.labels, self.fewshot, self.reflection):

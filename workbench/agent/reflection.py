@@ -37,6 +37,17 @@ For the first crashed frame of an episode (``Frame.crashed``) at time t_c:
    ``<original id>#reflection`` and ``extras`` naming the original decision, the accident frame and the seconds
    before it.
 
+4. **Proof by replay** (``reflection.verify=replay``, the default): a correction is written only when the
+   counterfactual replay of the episode (the caller's ``verify``, built from ``workbench.sim.replay``: the
+   logged decisions up to the frame, the correction there, held ``replay_hold_s``, then ``replay_then``, to
+   the crash time plus ``replay_margin_s``) avoids the accident while the logged decision, replayed the same
+   way, does not (:func:`~workbench.agent.reflection_actions.replay_search`: the physics' proposal above
+   first, then ``replay_candidates``). Every queued frame is replayed, oldest first; only frames where D states
+   the collision object are corrected. The record carries the evidence (``extras["replay"]``), the prompt row
+   a ``verification`` summary (:func:`verification_counts` adds them up); an accident is called unavoidable
+   only when no replayed decision avoids it. ``verify=physics`` keeps the physics alone, for logs no simulator
+   can replay (records marked ``verified: False``).
+
 The queue entry of a frame is the agent's own D / R / S when it logged a reasoning with its decision; else the
 bank's D, with the decision that was executed (the frame's logged policy decision, else its ``meta_action``, else
 the expert label the bank recorded) and the
@@ -59,6 +70,7 @@ from workbench.agent.memory_config import MemoryConfig, ReflectionConfig
 from workbench.agent.prompts import rules_text
 from workbench.agent.reflection_actions import _CAUTION as _CAUTION
 from workbench.agent.reflection_actions import _EGO_HALF_LENGTH_M as _EGO_HALF_LENGTH_M
+from workbench.agent.reflection_actions import Verify as Verify
 from workbench.agent.reflection_actions import _clearance as _clearance
 from workbench.agent.reflection_actions import _ego_travel as _ego_travel
 from workbench.agent.reflection_actions import _keep_cautious as _keep_cautious
@@ -68,10 +80,11 @@ from workbench.agent.reflection_actions import _world_xy as _world_xy
 from workbench.agent.reflection_actions import avoiding_action as avoiding_action
 from workbench.agent.reflection_actions import braking_avoids as braking_avoids
 from workbench.agent.reflection_actions import collision_object as collision_object
+from workbench.agent.reflection_actions import replay_search as replay_search
 from workbench.agent.reflection_actions import required_decel as required_decel
 from workbench.agent.reflection_actions import safe_action as safe_action
 from workbench.agent.teachers import Teacher
-from workbench.agent.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES
+from workbench.agent.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES, VRUS
 from workbench.fileio import write_jsonl_atomic
 from workbench.logs.schema import Episode, Frame, Object, ego_state_vector
 
@@ -110,7 +123,8 @@ def _corrected_reasoning(f: Frame, tid: str, action: str, rule_id: str) -> tuple
         if rule_id.startswith("evade"):
             why, rule = f"In my way is {of.phrase()}. {speed} {lane_sentence(facts, side)}", "obstacle"
         else:
-            why, rule = f"{of.phrase()[0].upper()}{of.phrase()[1:]}. {speed}", "safe_lane_change"
+            why, rule = f"{of.phrase()[0].upper()}{of.phrase()[1:]}. {speed} {lane_sentence(facts, side)}", \
+                "safe_lane_change"
     elif action == "IDLE":
         why = f"{of.phrase()[0].upper()}{of.phrase()[1:]}. {speed}"
         rule = "safe_lane_change" if rule_id == "abort_lane_change" else "keep_lane"
@@ -122,8 +136,10 @@ def _corrected_reasoning(f: Frame, tid: str, action: str, rule_id: str) -> tuple
             why = f"The lead vehicle is {lead_sentence(facts)}. {speed}"
         else:
             why = f"{of.phrase()[0].upper()}{of.phrase()[1:]}, at {fmt_mps(of.speed_mps)}. {speed}"
+        # yield only to what D puts on a collision course; braking for anything else D states is margin
         rule = ("obstacle" if facts.obstacle is not None and facts.obstacle.track_id == tid
-                else "safe_gap" if of.lane == "ego_lane" else "yield_crossing")
+                else "safe_gap" if of.lane == "ego_lane" else "yield_pedestrian" if obj.category in VRUS
+                else "yield_crossing" if of.conflict_ttc_s is not None else "smooth_speed")
     return f"{why} Rule: {TRAFFIC_RULES[rule]} Therefore I should {ACTION_WORDS[action]} ({action}).", rule
 
 
@@ -180,54 +196,126 @@ def _queue(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, rows_by_ind
     return entries
 
 
-def _corrections(ep: Episode, split: str, entries: list[tuple[int, dict]], crash: int, tid: str | None,
-                 rc: ReflectionConfig) -> tuple[list[dict], list[str], bool]:
-    """The ``corrected`` experience rows, the reference answers and whether any queued frame was avoidable."""
-    frames = ep.frames
-    out: list[dict] = []
-    answers, started = [], False
+def _correction_row(ep: Episode, split: str, e: dict, f: Frame, crash: int, tid: str | None, new: str,
+                    rule_id: str, how: str, first: bool, evidence: dict, rc: ReflectionConfig) -> tuple[dict, str]:
+    """(the ``corrected`` experience row, its reference-answer block)."""
+    orig = e["decision"]
+    # R_n reads as a reasoning about the scene itself (the fast system cannot know the future); the
+    # look-back ("I chose X, which led to the accident") is the slow system's, kept in the reference answer.
+    reasoning, rule = _corrected_reasoning(f, tid, new, rule_id)
+    note = (f"{e['seconds_before']:.0f} s before a collision, I chose {orig} ({ACTION_WORDS.get(orig, orig)}), "
+            f"which led to the accident; {how}.")
+    answer = f"### t-{e['seconds_before']:.0f}s\n## Reasoning\nReflection: {note} {reasoning}\n## Decision\n{new}"
+    exp = Experience(
+        id=f"{e['id']}#reflection",
+        source_ref=SourceRef(ep.source, ep.episode_id, f.index, f.timestamp_us),
+        description=e["description"], ego_text=e["ego_text"], reasoning=reasoning, decision=new, outcome="ok",
+        origin="reflection", split=split, ego_state=[float(v) for v in ego_state_vector(f)],
+        teacher={"name": "analytic", "rule": rule, "rule_id": rule_id},
+        extras={"reflection_of": e["id"], "original_decision": orig, "reflection_note": note,
+                "seconds_before_accident": e["seconds_before"], "earliest_avoidable": first,
+                "accident_frame_index": ep.frames[crash].index, "collision_track_id": tid, **evidence})
+    exp.validate()
+    return {"kind": "corrected", **exp.to_dict()}, answer
+
+
+def _physics_how(physics: dict, rc: ReflectionConfig) -> str:
+    if "required_decel_mps2" in physics:
+        return (f"braking at {physics['required_decel_mps2']:.1f} m/s² (of at most {rc.max_brake_mps2:.0f}) would "
+                "have avoided it")
+    if "lane_free" in physics:
+        return f"the free {physics['lane_free']} lane would have avoided it"
+    why = physics.get("why", "")
+    return why[:1].lower() + why[1:]
+
+
+def _physics_corrections(ep: Episode, split: str, entries: list[tuple[int, dict]], crash: int, tid: str | None,
+                         rc: ReflectionConfig) -> tuple[list[dict], list[str], dict]:
+    """Corrections checked against the logged future alone (``verify=physics``), each marked unverified."""
+    out, answers, first_j = [], [], None
     for j, e in entries:
-        found = avoiding_action(frames, j, crash, tid, e["decision"], rc)
+        found = avoiding_action(ep.frames, j, crash, tid, e["decision"], rc)
         if found is None:
             continue
+        first_j = j if first_j is None else first_j
         new, rule_id, physics = found
-        first = not started
-        started = True
         if new == e["decision"]:
             continue
-        f, orig = frames[j], e["decision"]
-        # R_n reads as a reasoning about the scene itself (the fast system cannot know the future); the
-        # look-back ("I chose X, which led to the accident") is the slow system's, kept in the reference answer.
-        reasoning, rule = _corrected_reasoning(f, tid, new, rule_id)
-        how = (f"braking at {physics['required_decel_mps2']:.1f} m/s² (of at most {rc.max_brake_mps2:.0f}) would "
-               "have avoided it" if "required_decel_mps2" in physics else
-               f"the free {physics['lane_free']} lane would have avoided it" if "lane_free" in physics else
-               (physics.get("why", "")[:1].lower() + physics.get("why", "")[1:]))
-        note = (f"{e['seconds_before']:.0f} s before a collision, I chose {orig} ({ACTION_WORDS.get(orig, orig)}), "
-                f"which led to the accident; {how}.")
-        answers.append(f"### t-{e['seconds_before']:.0f}s\n## Reasoning\nReflection: {note} {reasoning}\n"
-                       f"## Decision\n{new}")
-        exp = Experience(
-            id=f"{e['id']}#reflection",
-            source_ref=SourceRef(ep.source, ep.episode_id, f.index, f.timestamp_us),
-            description=e["description"], ego_text=e["ego_text"], reasoning=reasoning, decision=new, outcome="ok",
-            origin="reflection", split=split, ego_state=[float(v) for v in ego_state_vector(f)],
-            teacher={"name": "analytic", "rule": rule, "rule_id": rule_id},
-            extras={"reflection_of": e["id"], "original_decision": orig, "reflection_note": note,
-                    "seconds_before_accident": e["seconds_before"], "earliest_avoidable": first,
-                    "reflection_physics": physics, "accident_frame_index": frames[crash].index,
-                    "collision_track_id": tid})
-        exp.validate()
-        out.append({"kind": "corrected", **exp.to_dict()})
-    return out, answers, started
+        row, answer = _correction_row(ep, split, e, ep.frames[j], crash, tid, new, rule_id, _physics_how(physics, rc),
+                                      j == first_j, {"reflection_physics": physics, "verified": False}, rc)
+        out.append(row)
+        answers.append(answer)
+    return out, answers, {"mode": "physics", "avoidable": first_j is not None, "corrected": bool(out), "verified": 0,
+                          "unverified_written": len(out), "unverified_dropped": 0}
+
+
+def _replay_corrections(ep: Episode, split: str, entries: list[tuple[int, dict]], crash: int, tid: str | None,
+                        rc: ReflectionConfig, verify: Verify | None) -> tuple[list[dict], list[str], dict]:
+    """Corrections the counterfactual replay proves (``verify=replay``): at each queued frame where D states
+    the collision object and the logged decision (held, then ``replay_then``) still collides, the first
+    candidate whose replay avoids the accident. The physics' proposals the replay does not confirm, or that
+    cannot be replayed, are counted (``unverified_dropped``) and not written."""
+    frames = ep.frames
+    out, answers, evidence = [], [], []
+    info = {"mode": "replay", "corrected": False, "verified": 0, "unverified_dropped": 0, "error": None,
+            "earliest_frame_index": None, "earliest_avoiding": None, "then": rc.replay_then,
+            "hold_s": rc.replay_hold_s}
+    for j, e in entries:
+        proposal = avoiding_action(frames, j, crash, tid, e["decision"], rc)
+        proposed = proposal is not None and proposal[0] != e["decision"]
+        if verify is None or info["error"]:
+            info["unverified_dropped"] += int(proposed)
+            continue
+        res = replay_search(frames, j, crash, tid, e["decision"], rc, verify)
+        evidence.append({k: v for k, v in res.items() if k != "found"} | {"found": res["found"] and res["found"][0]})
+        if res["error"]:
+            info["error"] = res["error"]
+            info["unverified_dropped"] += int(proposed)
+            continue
+        if res["found"] is not None and info["earliest_avoiding"] is None:
+            info["earliest_avoiding"] = {"frame_index": frames[j].index, "seconds_before": e["seconds_before"],
+                                         "decision": res["found"][0], "stated": res["stated"]}
+        if res["found"] is None or not res["stated"]:
+            info["unverified_dropped"] += int(proposed)
+            continue
+        new, rule_id, outcome = res["found"]
+        first = not info["corrected"]
+        info["corrected"] = True
+        info["earliest_frame_index"] = info["earliest_frame_index"] if not first else frames[j].index
+        replay = {"frame_index": frames[j].index, "decision": new, "collided": outcome["collided"],
+                  "min_gap_m": outcome.get("min_gap_m"), "frames": outcome.get("frames"), "end": outcome.get("end"),
+                  "then": rc.replay_then, "hold_s": rc.replay_hold_s,
+                  "control": res["control"] | {"decision": e["decision"]}}
+        gap = outcome.get("min_gap_m")
+        how = (f"replayed with {new} here ({_after(rc)}), the ego does not collide"
+               + (f" and keeps at least {gap:.1f} m from it" if gap is not None else ""))
+        extras = {"replay": replay, "verified": True}
+        if proposal is not None and "required_decel_mps2" in proposal[2]:
+            extras["reflection_physics"] = proposal[2]
+        row, answer = _correction_row(ep, split, e, frames[j], crash, tid, new, rule_id, how, first, extras, rc)
+        out.append(row)
+        answers.append(answer)
+        info["verified"] += 1
+    info["avoidable"] = info["earliest_avoiding"] is not None
+    info["corrected_at_earliest"] = info["corrected"] and \
+        info["earliest_frame_index"] == info["earliest_avoiding"]["frame_index"]
+    info["frames"] = evidence
+    return out, answers, info
+
+
+def _after(rc: ReflectionConfig) -> str:
+    """What drives after the corrected decision in the replay, in words."""
+    return "held to the end" if rc.replay_then == "hold" else f"held {rc.replay_hold_s:g} s, then the {rc.replay_then}"
 
 
 def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, rows_by_index: dict[int, dict],
-                    teacher: Teacher) -> list[dict]:
+                    teacher: Teacher, verify: Verify | None = None) -> list[dict]:
     """Reflection rows of an episode with an accident: one ``prompt`` row and ``corrected`` experience rows.
 
     ``rows_by_index`` maps frame index -> the bank row (``Experience.to_dict()``) made from it; queued frames the
-    bank skipped (``stride``) are described here with ``teacher``.
+    bank skipped (``stride``) are described here with ``teacher``. ``verify``: the episode's counterfactual
+    replay (``reflection_actions.Verify``); with ``reflection.verify=replay`` and no ``verify`` nothing is
+    written. The prompt row's ``verification`` says what was proven.
     """
     rc = cfg.reflection
     frames = ep.frames
@@ -237,12 +325,17 @@ def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, ro
     obj = collision_object(frames[crash])
     tid = None if obj is None else obj.track_id
     entries = _queue(ep, dataset, split, cfg, rows_by_index, teacher, crash)
-    out, answers, avoidable = _corrections(ep, split, entries, crash, tid, rc)
-    return [_prompt_row(ep, dataset, split, crash, tid, obj, entries, answers, rc, avoidable), *out]
+    if rc.verify == "physics":
+        out, answers, info = _physics_corrections(ep, split, entries, crash, tid, rc)
+    else:
+        out, answers, info = _replay_corrections(ep, split, entries, crash, tid, rc, verify)
+        if verify is None:
+            info["error"] = "no replay of this episode"
+    return [_prompt_row(ep, dataset, split, crash, tid, obj, entries, answers, rc, info), *out]
 
 
 def _prompt_row(ep: Episode, dataset: str, split: str, crash: int, tid: str | None, obj: Object | None,
-                entries: list[tuple[int, dict]], answers: list[str], rc: ReflectionConfig, avoidable: bool) -> dict:
+                entries: list[tuple[int, dict]], answers: list[str], rc: ReflectionConfig, info: dict) -> dict:
     frames = ep.frames
     hit = "an unknown object" if obj is None else f"a {obj.category.replace('_', ' ')} (track {tid})"
     short = len(entries) < rc.m
@@ -257,7 +350,18 @@ def _prompt_row(ep: Episode, dataset: str, split: str, crash: int, tid: str | No
     lines.append("Which decisions led to the accident? Give the corrected reasoning and decision for each.")
     if answers:
         reference = "\n\n".join(answers)
-    elif avoidable:
+    elif info["mode"] == "replay" and info.get("error"):
+        reference = f"No correction could be verified: {info['error']}."
+    elif info["mode"] == "replay" and info["avoidable"]:
+        ea = info["earliest_avoiding"]
+        reference = (f"Replayed with {ea['decision']} {ea['seconds_before']:.0f} s before the accident ({_after(rc)}), "
+                     "the ego would not have collided, but the scene description does not state the collision "
+                     "object there, nor at a later queued decision that avoids it: no correction can cite it.")
+    elif info["mode"] == "replay":
+        reference = ("No queued decision could have avoided the accident: each replayed with "
+                     f"{', '.join(rc.replay_candidates)} instead (a lane change only into a lane stated free; "
+                     f"{_after(rc)}) still ends in the collision.")
+    elif info["avoidable"]:
         reference = "No decision needs correcting."
     else:
         reference = ("No queued decision could have avoided the accident: the collision object was not in view, or "
@@ -268,7 +372,7 @@ def _prompt_row(ep: Episode, dataset: str, split: str, crash: int, tid: str | No
             "queue": [e for _, e in entries], "queue_complete": not short, "queue_note": note,
             "messages": [{"role": "system", "content": REFLECTION_SYSTEM_PROMPT},
                          {"role": "user", "content": "\n\n".join(lines)}],
-            "reference": reference}
+            "reference": reference, "verification": info}
 
 
 def write_reflection(rows: list[dict], out_dir: str | os.PathLike) -> dict:
@@ -277,4 +381,23 @@ def write_reflection(rows: list[dict], out_dir: str | os.PathLike) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     prompts = [r for r in rows if r.get("kind", "prompt") == "prompt"]
     write_jsonl_atomic(out / "prompts.jsonl", ({k: v for k, v in r.items() if k != "kind"} for r in prompts))
-    return {"prompts": len(prompts), "queued_frames": sum(len(r["queue"]) for r in prompts)}
+    return {"prompts": len(prompts), "queued_frames": sum(len(r["queue"]) for r in prompts),
+            "verification": verification_counts(prompts)}
+
+
+def verification_counts(prompts: list[dict]) -> dict:
+    """What the replay proved over the prompt rows: written corrections ``verified`` (``unverified_written``:
+    ``verify=physics`` only), physics proposals ``unverified_dropped``; accidents ``avoidable`` (some queued
+    decision replayed otherwise avoids it), ``corrected`` (a verified correction is written),
+    ``corrected_at_earliest`` (from the earliest avoiding queued frame), ``unavoidable`` (every queued decision
+    replayed, none avoids it) and ``not_verifiable`` (no replay, or one that does not reproduce the log)."""
+    info = [p.get("verification") or {} for p in prompts]
+    replayed = [i for i in info if i.get("mode") == "replay"]
+    return {"accidents": len(prompts), "verified": sum(i.get("verified", 0) for i in info),
+            "unverified_written": sum(i.get("unverified_written", 0) for i in info),
+            "unverified_dropped": sum(i.get("unverified_dropped", 0) for i in info),
+            "avoidable": sum(bool(i.get("avoidable")) for i in info),
+            "corrected": sum(bool(i.get("corrected")) for i in info),
+            "corrected_at_earliest": sum(bool(i.get("corrected_at_earliest")) for i in replayed),
+            "unavoidable": sum(not i.get("avoidable") and not i.get("error") for i in replayed),
+            "not_verifiable": sum(bool(i.get("error")) for i in replayed)}

@@ -6,6 +6,8 @@ braking physics (required deceleration on the logged future) behind the correcte
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
+from typing import Any
 
 from workbench.agent.facts import SceneFacts, facts_from_frame, object_fact, time_gap_s
 from workbench.agent.memory_config import ReflectionConfig
@@ -188,3 +190,90 @@ def _stated(facts: SceneFacts, tid: str) -> bool:
     # lane_sentence lists a lane's vehicles only for a lane known to exist
     named += [x for lf in (facts.left, facts.right) if lf.exists is True for x in (lf.ahead, lf.behind, lf.beside)]
     return any(o is not None and o.track_id == tid for o in named)
+
+
+# -------------------------------------------------------------------------------- replay-verified corrections
+
+#: ``verify(frame_index, decision) -> outcome``: the counterfactual replay of the episode with ``decision`` at
+#: that frame (None: the logged one), held for the reaction time, then a stated policy, to the original crash
+#: time plus a margin (``workbench.sim.replay.Verifier``). The outcome has at least ``collided`` (bool),
+#: ``min_gap_m``, ``frames``, ``end`` and ``error`` (None, or why the replay could not answer).
+Verify = Callable[[int, "str | None"], Mapping[str, Any]]
+
+
+def replay_candidates(frames: list[Frame], j: int, crash: int, tid: str | None, original: str | None,
+                      cfg: ReflectionConfig) -> tuple[list[tuple[str, str]], bool]:
+    """(``(decision, rule_id)`` worth replaying at queued frame ``j``, whether D states the collision object
+    there). The physics' own proposal first, then ``cfg.replay_candidates`` in order; a lane change only into a
+    lane D states free (a correction must not contradict D). Where D does not state the object the candidates
+    are still replayed, to tell an accident no decision avoids from one whose cause D does not show, but
+    nothing is written there (a correction must cite what it avoids): their rule_id is ``unstated``."""
+    f = frames[j]
+    facts = facts_from_frame(f)
+    stated = tid is not None and _stated(facts, tid)
+    obj = next((o for o in f.objects if o.track_id == tid and o.box is not None), None) if stated else None
+    of = object_fact(obj, f) if obj is not None else None
+    out: list[tuple[str, str]] = []
+    found = avoiding_action(frames, j, crash, tid, original, cfg) if stated else None
+    if found is not None and found[0] != original:
+        out.append((found[0], found[1]))
+    for d in cfg.replay_candidates:
+        if d == original or any(d == c for c, _ in out):
+            continue
+        side = {"LCL": "left", "LCR": "right"}.get(d)
+        if side is not None and not facts.lane(side).free:
+            continue
+        out.append((d, "unstated" if of is None else _rule_id(d, side, of, facts, tid, original, f.ego.speed)))
+    return out, stated
+
+
+def _rule_id(d: str, side: str | None, of: Any, facts: SceneFacts, tid: str, original: str | None,
+             v_mps: float) -> str:
+    """The rule-table row a replayed decision corresponds to, judged on what D states (an evasion only while
+    the object is at least ``evade_min_time_s`` away, as the obstacle rule says; yielding only to an object on
+    a collision course; other braking is margin)."""
+    in_path = of.lane == "ego_lane" and of.position == "ahead"
+    if side is not None:
+        tg = time_gap_s(of, v_mps)
+        evade = in_path and (tg is None or tg >= RuleConfig().evade_min_time_s)
+        return f"evade_{side}" if evade else "safe_lane_change"
+    if d in ("DC", "STOP"):
+        standing = facts.obstacle is not None and facts.obstacle.track_id == tid
+        return ("obstacle_stop" if standing and d == "STOP" else "obstacle_approach" if standing else
+                "headway" if in_path else "yield" if of.conflict_ttc_s is not None else "margin")
+    return "abort_lane_change" if original in ("LCL", "LCR") else "keep"
+
+
+def replay_search(frames: list[Frame], j: int, crash: int, tid: str | None, original: str | None,
+                  cfg: ReflectionConfig, verify: Verify) -> dict:
+    """What the replay says of queued frame ``j``: ``control`` (the logged decision, held, then the stated
+    policy), every candidate ``tried`` and the first that avoids the accident (``found``: decision, rule_id,
+    outcome), or an ``error``. A candidate counts only when the control collides: otherwise this frame's
+    decision was not what led to the accident."""
+    f = frames[j]
+    cands, stated = replay_candidates(frames, j, crash, tid, original, cfg)
+    res: dict = {"frame_index": f.index, "original": original, "stated": stated, "control": None, "tried": [],
+                 "found": None, "error": None}
+    if not cands:
+        return res
+    control = dict(verify(f.index, None))
+    res["control"] = _brief(control)
+    if control.get("error"):
+        res["error"] = control["error"]
+        return res
+    if not control["collided"]:
+        return res
+    for d, rule_id in cands:
+        out = dict(verify(f.index, d))
+        res["tried"].append({"decision": d, **_brief(out)})
+        if out.get("error"):
+            res["error"] = out["error"]
+            return res
+        if not out["collided"]:
+            res["found"] = (d, rule_id, out)
+            break
+    return res
+
+
+def _brief(outcome: Mapping[str, Any]) -> dict:
+    return {k: outcome.get(k) for k in ("collided", "min_gap_m", "frames", "end", "crash_index")}

@@ -115,7 +115,7 @@ def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, epis
         queue.push(obs.frame, obs.image, "IDLE", None, "")
         if reflect_on and bundle is not None:
             refl = reflect(bundle, queue, episode_id, task["scenario"], memory_config, cfg.queue_m, cfg.queue_hz,
-                           {"config": name, "episode_id": episode_id, "seed": task["seed"]}, slow)
+                           {"config": name, "episode_id": episode_id, "seed": task["seed"]}, slow, env=env)
             if refl["appended"]:
                 agent.refresh()
     period_s = 1.0 / env.config.policy_hz

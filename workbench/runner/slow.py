@@ -11,6 +11,8 @@ its action is out of vocabulary; an answer without blocks that says no decision 
 prompt's reference wording) writes nothing; a block whose decision equals the original one is no correction and is
 dropped. The whole answer **fails** (``error``: no reply, a timeout or an HTTP error; ``unparseable``: no block
 survives) and the caller falls back (``reflection_llm.on_failure``: the analytic reflection, or nothing).
+The caller (:mod:`workbench.runner.reflect`) then replays the episode with each surviving correction and
+appends only those whose replay avoids the accident, with that evidence in ``extras["replay"]``.
 """
 
 from __future__ import annotations

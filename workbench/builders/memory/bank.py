@@ -57,7 +57,7 @@ from workbench.agent.labels import label_episode
 from workbench.agent.memory import BANK_FILE, STATS_FILE, Experience, MemoryBank, experience_dict
 from workbench.agent.memory_config import MemoryConfig
 from workbench.agent.prompts import PROMPT_VERSION
-from workbench.agent.reflection import reflect_episode, write_reflection
+from workbench.agent.reflection import reflect_episode, verification_counts, write_reflection
 from workbench.agent.retrieval import TextEmbeddingKey
 from workbench.agent.teachers import Teacher, TeachRequest, TeachResult, get_teacher
 from workbench.builders.manifest import (
@@ -70,6 +70,7 @@ from workbench.builders.manifest import (
     split_timings,
     write_manifest,
 )
+from workbench.builders.memory.coverage import log_extras
 from workbench.builders.memory.fewshot import build_fewshot
 from workbench.builders.memory.leapad import export_leapad, import_leapad
 from workbench.builders.memory.quality import memory_quality
@@ -77,9 +78,15 @@ from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
 from workbench.config import check, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import output_lock, write_json_atomic
-from workbench.logs.native import EPISODE_FILE, finished_episode_dirs, read_episode_dir
+from workbench.logs.check import require_valid_values
+from workbench.logs.native import EPISODE_FILE, FRAMES_FILE, finished_episode_dirs, read_episode_dir
 from workbench.logs.schema import Episode, Frame
 from workbench.logs.spec import DatasetSpec
+
+try:  # the sim extra: reflections on simulated logs are proven by replaying the episode
+    from workbench.sim import replay as sim_replay
+except ImportError:  # without highway-env no log can be replayed: reflection writes no corrections
+    sim_replay = None
 
 log = logging.getLogger(__name__)
 
@@ -112,8 +119,10 @@ class EpisodeProcessor:
         """``payload`` is ``("native", episode_dir, cameras, dataset, split)`` (read here, in the worker) or
         ``("episode", Episode, None, dataset, split)``."""
         kind, ep, cameras, dataset, split = payload
+        ep_dir = Path(ep) if kind == "native" else None
         if kind == "native":
             ep = read_episode_dir(Path(ep), cameras)
+        require_valid_values(ep, str(ep_dir / FRAMES_FILE) if ep_dir else None)  # no NaN into the bank
         cfg, teacher = self.cfg, self.teacher
         frames = ep.frames
         experts = label_episode(frames, cfg.labels) if frames else []
@@ -133,16 +142,38 @@ class EpisodeProcessor:
             exp = make_experience(req, res, f, source=ep.source, split=split, teacher_name=teacher.name,
                                   outcome="accident" if accident else "ok", description_origin=origin,
                                   expert_action=expert)
+            exp.extras.update(log_extras(ep, f, req.facts))  # what D names and whether the view draws it
             rows.append({"kind": "experience", **experience_dict(exp)})
             counters["experiences"] += 1
             counters["teacher_failed"] += int(res.failed)
             counters[f"description_{origin}"] += 1
         if cfg.reflection.enabled and crash_times:
             by_index = {r["source_ref"]["frame_index"]: r for r in rows if r.get("source_ref")}
-            for row in reflect_episode(ep, dataset, split, cfg, by_index, teacher):
+            for row in self._reflect(ep, ep_dir, dataset, split, by_index):
                 rows.append(row)
                 counters[f"reflection_{row['kind']}"] += 1
+                for k, n in verification_counts([row]).items() if row["kind"] == "prompt" else ():
+                    counters[f"reflection_{k}"] += n
         return ItemOutput(rows=rows, counters=dict(counters))
+
+    def _reflect(self, ep: Episode, ep_dir: Path | None, dataset: str, split: str,
+                 by_index: dict[int, dict]) -> list[dict]:
+        """Reflection rows, each correction proven by a counterfactual replay of the episode
+        (``workbench.sim.replay``) when ``reflection.verify=replay``; an episode that cannot be replayed gets
+        none, and its prompt row says why."""
+        rc = self.cfg.reflection
+        verifier, why = None, "the simulator extra (highway-env) is not installed"
+        if rc.verify == "replay" and sim_replay is not None:
+            verifier, why = sim_replay.verifier_for_episode(ep, ep_dir, then=rc.replay_then, hold_s=rc.replay_hold_s,
+                                                            margin_s=rc.replay_margin_s)
+        try:
+            out = reflect_episode(ep, dataset, split, self.cfg, by_index, self.teacher, verifier)
+        finally:
+            if verifier is not None:
+                verifier.close()
+        if out and rc.verify == "replay" and verifier is None:
+            out[0]["verification"]["error"] = f"no replay: {why}"
+        return out
 
     def _teach(self, ep: Episode, reqs: list[TeachRequest]) -> list[TeachResult]:
         results: list[TeachResult] = []
@@ -236,6 +267,17 @@ def _build_rows(specs: list[DatasetSpec], out: Path, cfg: MemoryConfig, stats: d
     return experiences, reflections, None
 
 
+def _check_teacher(experiences: list[Experience], cfg: MemoryConfig) -> None:
+    """A teacher that failed on most frames (an unreachable or broken endpoint) fails the build: a bank of
+    decision-less records would train on nothing."""
+    failed = sum(1 for e in experiences if e.teacher.get("failed"))
+    if experiences and failed / len(experiences) > cfg.max_teacher_failure_share:
+        example = next((e.teacher.get("error") for e in experiences if e.teacher.get("failed")), None)
+        raise LogError(f"the {cfg.teacher} teacher failed on {failed} of {len(experiences)} frames (more than "
+                       f"max_teacher_failure_share={cfg.max_teacher_failure_share}); first error: {example}. "
+                       "Nothing was written; fix the teacher (endpoint, key) and run the same command again")
+
+
 def build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out_dir: str | os.PathLike,
                  cfg: MemoryConfig | None = None, *, tasks: Tasks | None = None) -> dict:
     """Build a memory bank (and optionally SFT examples and reflection prompts) into ``out_dir``; returns stats.
@@ -268,6 +310,7 @@ def _build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out: Path, cfg: 
     if isinstance(built, dict):
         return built
     experiences, reflections, tokens = built
+    _check_teacher(experiences, cfg)
     if cfg.reflection.enabled and not cfg.reflection.add_to_bank:
         experiences = [e for e in experiences if e.origin != "reflection"]
     bank = MemoryBank(experiences, tokens)
@@ -277,7 +320,7 @@ def _build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out: Path, cfg: 
         stats["reflection"] = write_reflection(reflections, out / "reflection")
     # One text key for the SFT step and the LeapAD export: the export re-uses the vectors the SFT step embedded.
     text_key = TextEmbeddingKey(batch_size=cfg.fewshot.batch_size) if TextEmbeddingKey.available() else None
-    stats["quality"] = memory_quality(bank.experiences)
+    stats["quality"] = memory_quality(bank.experiences, reflection=stats.get("reflection"))
     if cfg.fewshot.enabled:
         t1 = time.perf_counter()
         stats["fewshot"] = build_fewshot(bank, out / "sft", cfg.fewshot, text_key=text_key)
