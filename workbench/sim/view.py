@@ -1,33 +1,78 @@
-"""The top-down camera ``BEV``: highway-env's own render, world-fixed or ego-centred and heading-up.
+"""The top-down camera ``BEV``: highway-env's own render, world-fixed or ego-centred and heading-up, and
+whether an object of a logged frame is drawn in it (:func:`visible`).
 
 ``view="ego"`` (default). The image is centred on the ego and turned with it: the ego is drawn at
-``centering`` (fractions of width, height; default (0.5, 0.8): bottom centre) looking up. A point at
-``forward`` / ``left`` metres in the ego frame (``Object.box.center``) projects to
+``centering`` (fractions of width, height) looking up. A point at ``forward`` / ``left`` metres in the ego frame
+(``Object.box.center``) projects to
 
     u = u0 - left * s,   v = v0 - forward * s,   (u0, v0) = (centering[0] * W, centering[1] * H)
 
-with s = ``pixels_per_metre``. The defaults (160 x 352 px at 5 px/m) show 56 m ahead, 14 m behind and
-±16 m to each side, so at a 128 px encoder input a car (5 m) is about 9 px long at any distance, and road
-curvature, the lead vehicle and the neighbouring lanes are in view. highway-env renders a world-aligned
-square around the ego big enough for every heading; it is rotated and cropped with one affine warp
-(bilinear). Boxes come from the vehicles' rectangles through the same transform: exact up to the
-renderer's truncation of vehicle centres to whole pixels (< 1 px).
+with s = ``pixels_per_metre``. The view covers every object the scene description D can name
+(:func:`d_extent_m`, from ``agent.facts.FactsConfig``): vehicles in the ego and neighbour lanes up to
+``range_ahead_m`` (60 m) ahead and ``range_behind_m`` (30 m) behind, bumper to bumper, so 68 m ahead and 38 m
+behind the ego's centre; sideways the whole road on the highway and the merge (±16 m: four 4 m lanes from the
+outermost one), and at a roundabout or an intersection the crossing and oncoming traffic D names within 60 m
+(±63 m). At the default 5 px/m (:func:`ego_view_geometry`) that is 160 x 530 px (highway, merge) and 630 x 530 px
+(roundabout, intersection), the ego at (0.5, 0.642); a car is 25 x 10 px at any distance. highway-env renders a
+world-aligned square around the ego big enough for every heading; it is rotated and cropped with one affine warp
+(bilinear). Boxes come from the vehicles' rectangles through the same transform: exact up to the renderer's
+truncation of vehicle centres to whole pixels (< 1 px).
 
 ``view="world"``. The highway-env render itself, north-up and world-aligned (not rotated with the ego):
 image x = highway-env x, image y = highway-env y; ``u = (x - ox) * s``, ``v = (y - oy) * s`` with (ox, oy)
 the view origin logged per frame as ``extras.bev_origin`` (highway-env coordinates, metres). Boxes use the
 renderer's own transform (vehicle centres truncated to whole pixels, headings under 2° drawn unrotated).
+
+**Drawn.** :func:`drawn_fraction` projects a logged object's footprint (``Object.box``: ego-frame centre, size,
+yaw) with the camera's geometry (a :class:`BevView`, or the ``episode.json`` camera entry that
+:meth:`BevView.describe` writes) and returns the share of its pixel box inside the image, as the logged
+``Box2D.visibility``; :func:`visible` says whether at least half of it is drawn. The memory build's quality check
+(``builders.memory.quality``) reports the share of D-named objects drawn with it.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
+from workbench.agent.facts import EGO_HALF_LENGTH_M, FactsConfig
+
 VIEWS = ("ego", "world")
 ROAD_GREY = (100, 100, 100)  # highway-env's background colour, for pixels outside its render
+CAMERA = "BEV"
+VEHICLE_LENGTH_M = 5.0  # highway-env's vehicles, the longest objects the simulator logs
+LANE_ROAD_HALF_WIDTH_M = 16.0  # highway / merge: four 4 m lanes seen from the outermost one, and the on-ramp
+LANE_SCENARIOS = ("highway", "merge")  # the others are junctions, with crossing and oncoming traffic
+DRAWN_FRACTION = 0.5  # visible(): at least this share of an object's pixel box is inside the image
+EGO_PIXELS_PER_METRE = 5.0
+WORLD_DEFAULTS = {"width": 640, "height": 360, "pixels_per_metre": 5.5}
+
+
+def d_extent_m(scenario: str, facts_cfg: FactsConfig | None = None) -> dict[str, float]:
+    """The ego-frame region (metres from the ego's centre: ``ahead``, ``behind``, ``left``, ``right``) that holds
+    every object D names in ``scenario``, whole objects included, rounded up to whole metres.
+
+    D names lane vehicles up to ``range_ahead_m`` / ``range_behind_m`` bumper to bumper (``agent.facts``: gap =
+    centre distance - half the object - ``EGO_HALF_LENGTH_M``), hence the ego's and one vehicle's length on top.
+    Sideways, on a lane road only the road itself holds objects; at a junction D names crossing / oncoming traffic
+    and stopped vehicles within ``range_ahead_m`` of the ego, seen from any side."""
+    cfg = facts_cfg or FactsConfig()
+    ahead = math.ceil(cfg.range_ahead_m + EGO_HALF_LENGTH_M + VEHICLE_LENGTH_M)
+    behind = math.ceil(cfg.range_behind_m + EGO_HALF_LENGTH_M + VEHICLE_LENGTH_M)
+    side = LANE_ROAD_HALF_WIDTH_M if scenario in LANE_SCENARIOS else math.ceil(cfg.range_ahead_m + VEHICLE_LENGTH_M / 2)
+    return {"ahead": float(ahead), "behind": float(behind), "left": float(side), "right": float(side)}
+
+
+def ego_view_geometry(scenario: str, pixels_per_metre: float = EGO_PIXELS_PER_METRE,
+                      facts_cfg: FactsConfig | None = None) -> tuple[int, int, tuple[float, float]]:
+    """(width px, height px, centering) of the ego view that shows :func:`d_extent_m` at ``pixels_per_metre``."""
+    e = d_extent_m(scenario, facts_cfg)
+    width_m, height_m = e["left"] + e["right"], e["ahead"] + e["behind"]
+    width, height = math.ceil(width_m * pixels_per_metre - 1e-9), math.ceil(height_m * pixels_per_metre - 1e-9)
+    return width, height, (e["left"] / width_m, e["ahead"] / height_m)
 
 
 class BevView:
@@ -43,6 +88,28 @@ class BevView:
             cx, cy = self.centering[0] * self.width, self.centering[1] * self.height
             reach_px = math.hypot(max(cx, self.width - cx), max(cy, self.height - cy))
             self.render_px = 2 * math.ceil(reach_px) + 2  # square, even: the ego is drawn at its exact centre
+
+    @classmethod
+    def for_scenario(cls, view: str, scenario: str, width: int | None = None, height: int | None = None,
+                     pixels_per_metre: float | None = None, centering: tuple[float, float] | None = None) -> BevView:
+        """The camera of ``scenario`` with every setting left None at its default: the ego view shows what D
+        names (:func:`ego_view_geometry`), the world view is highway-env's 640 x 360 px at 5.5 px/m, the ego at
+        (0.3, 0.5) on a lane road and (0.5, 0.5) at a junction."""
+        if view == "ego":
+            scale = EGO_PIXELS_PER_METRE if pixels_per_metre is None else float(pixels_per_metre)
+            w, h, c = ego_view_geometry(scenario, scale)
+        else:
+            scale = WORLD_DEFAULTS["pixels_per_metre"] if pixels_per_metre is None else float(pixels_per_metre)
+            w, h = WORLD_DEFAULTS["width"], WORLD_DEFAULTS["height"]
+            c = (0.3, 0.5) if scenario in LANE_SCENARIOS else (0.5, 0.5)
+        return cls(view, w if width is None else width, h if height is None else height, scale,
+                   c if centering is None else centering)
+
+    @classmethod
+    def from_description(cls, camera: Mapping[str, Any]) -> BevView:
+        """The camera an ``episode.json`` entry (``extras.cameras.BEV``, :meth:`describe`) was recorded with."""
+        return cls(str(camera["view"]), int(camera["width"]), int(camera["height"]),
+                   float(camera["pixels_per_metre"]), tuple(camera["ego_centering"]))
 
     def env_config(self) -> dict[str, Any]:
         """highway-env's screen settings for this view."""
@@ -126,3 +193,50 @@ class BevView:
                              "left": round(u0 / self.scale, 3), "right": round((self.width - u0) / self.scale, 3)},
                 "projection": "u = ego_pixel[0] - left * pixels_per_metre, v = ego_pixel[1] - forward * "
                               "pixels_per_metre, (forward, left) in the ego frame (m), as Object.box.center"}
+
+
+# ------------------------------------------------------------------------------------- drawn objects of a log
+
+def _footprint_ego_m(obj: Any) -> np.ndarray:
+    """The 4 corners (forward, left) m of a logged object's box in the ego frame."""
+    b = obj.box
+    c, sn = math.cos(b.yaw), math.sin(b.yaw)
+    half_l, half_w = b.size[0] / 2, b.size[1] / 2
+    return np.array([[b.center[0] + a * half_l * c - w * half_w * sn, b.center[1] + a * half_l * sn + w * half_w * c]
+                     for a in (-1, 1) for w in (-1, 1)])
+
+
+def footprint_pixels(frame: Any, obj: Any, camera: BevView | Mapping[str, Any]) -> np.ndarray:
+    """Pixel (u, v) of the corners of a logged object's footprint (4 x 2), in the view of ``camera``."""
+    view = camera if isinstance(camera, BevView) else BevView.from_description(camera)
+    fl = _footprint_ego_m(obj)
+    if view.view == "ego":
+        u0, v0 = view.centering[0] * view.width, view.centering[1] * view.height
+        return np.stack([u0 - fl[:, 1] * view.scale, v0 - fl[:, 0] * view.scale], axis=1)
+    # world view: ego frame -> world (x east, y north; Ego.heading CCW) -> highway-env (x, -y) -> pixels
+    h = float(frame.ego.heading)
+    wx = frame.ego.position[0] + fl[:, 0] * math.cos(h) - fl[:, 1] * math.sin(h)
+    wy = frame.ego.position[1] + fl[:, 0] * math.sin(h) + fl[:, 1] * math.cos(h)
+    ox, oy = frame.extras["bev_origin"]
+    return np.stack([(wx - ox) * view.scale, (-wy - oy) * view.scale], axis=1)
+
+
+def drawn_fraction(frame: Any, obj: Any, camera: BevView | Mapping[str, Any]) -> float:
+    """Share of ``obj``'s pixel box (the box of its projected footprint) inside the image of ``camera``: 1.0 fully
+    drawn, 0.0 off-image, as ``Box2D.visibility``; 0.0 for an object without a 3-D box."""
+    if obj.box is None:
+        return 0.0
+    view = camera if isinstance(camera, BevView) else BevView.from_description(camera)
+    uv = footprint_pixels(frame, obj, view)
+    (u1, v1), (u2, v2) = uv.min(axis=0), uv.max(axis=0)
+    full = (u2 - u1) * (v2 - v1)
+    if full <= 0:
+        return 0.0
+    inside = max(0.0, min(u2, view.width) - max(u1, 0.0)) * max(0.0, min(v2, view.height) - max(v1, 0.0))
+    return float(inside / full)
+
+
+def visible(frame: Any, obj: Any, camera: BevView | Mapping[str, Any], min_fraction: float = DRAWN_FRACTION) -> bool:
+    """Whether at least ``min_fraction`` of ``obj`` (an ``Object`` of ``frame``) is drawn in the image of ``camera``
+    (a :class:`BevView` or its ``episode.json`` entry)."""
+    return drawn_fraction(frame, obj, camera) >= min_fraction

@@ -75,6 +75,12 @@ def test_every_build_writes_quality(tmp_path):
     assert h["facts"]["accuracy"] > h["majority"]["accuracy"] + 0.05 and h["facts"]["accuracy"] > h["command"]["accuracy"]
     assert set(h["command"]) == {"accuracy", "recall"}
     assert q["teacher_expert"]["records"] == stats["records"] and sum(q["rules"].values()) == stats["records"]
+    # the analytic teacher decides by the table on the facts D states: re-read from D's text, every S follows
+    follow = q["decisions_follow_d"]
+    assert follow["records"] == stats["records"] and follow["follows"] == 1.0 and follow["rule_agreement"] == 1.0
+    assert follow["unparsed"] == 0 and len(follow["per_decision"]) >= 3
+    assert set(q["train_classes"]["counts"]) == {"AC", "DC", "LCL", "LCR", "IDLE", "STOP"}
+    assert isinstance(q["warnings"], list) and q["lane_change_reversals"]["decision"]["lane_changes"] >= 0
     few = stats["fewshot"]["exemplar_decisions"]["ego"]
     assert set(few) >= {"train"} and 0.0 <= few["train"]["all"]["exemplar_share"] <= 1.0
     bank = MemoryBank.load(tmp_path / "b")
@@ -119,3 +125,110 @@ def test_lane_change_from_command_sees_a_leaked_command():
     lc = lane_change_from_command(exps)
     assert lc["all"]["balanced_accuracy"] == 1.0 and lc["all"]["lane_changes"] == 16
     assert lc["discretionary"]["lane_changes"] == 0 and "skipped" in lc["discretionary"]
+
+
+# ------------------------------------------------------------------------------------ checks that can fail
+
+_HEAD = ("Navigation: follow the lane. Ego drives at 20.0 m/s; the speed limit is 25.0 m/s. Braking at the 6.0 m/s² "
+         "limit, ego stops within 33 m in 3.3 s. Left lane: none (ego is in the leftmost lane). Right lane: none (ego "
+         "is in the rightmost lane). No crossing or oncoming traffic. ")
+D_CLEAR = _HEAD + "The ego lane is clear ahead within range."  # below the limit, nothing ahead: AC
+D_CLOSE = _HEAD + ("Lead vehicle: a car 10 m ahead in the ego lane, at 12.0 m/s, 13.0 m/s below the speed limit, "
+                   "closing at 8.0 m/s (time gap 0.5 s, time to collision 1.2 s).")  # far too close: DC
+
+
+def _rec(i, decision, description="d", episode="a", split="train", expert=None, **extras):
+    e = _exp(i, decision, expert, episode, split, description)
+    e.extras.update(extras)
+    return e
+
+
+def test_decisions_follow_d_fails_on_a_contradictory_record():
+    from workbench.builders.memory.quality import decisions_follow_d
+
+    good = decisions_follow_d([_rec(0, "AC", D_CLEAR), _rec(1, "DC", D_CLOSE)])
+    assert good["records"] == 2 and good["follows"] == 1.0 and good["ok"]
+    bad = decisions_follow_d([_rec(0, "AC", D_CLEAR), _rec(1, "AC", D_CLOSE)])  # accelerating 10 m behind a slow car
+    assert bad["follows"] == 0.5 and not bad["ok"] and bad["per_decision"] == {"AC": 0.5}
+    assert bad["mismatches"] == [{"id": "1", "decision": "AC", "table": "DC", "table_rule": "headway"}]
+    # a D that states a different scene than the one S was decided on: the time gap grew, the table says AC
+    far = D_CLOSE.replace("10 m ahead", "70 m ahead").replace("time gap 0.5 s, time to collision 1.2 s",
+                                                             "time gap 3.5 s, time to collision 8.8 s")
+    assert decisions_follow_d([_rec(0, "DC", far)])["mismatches"][0]["table_rule"] != "headway"
+    vlm = decisions_follow_d([_rec(0, "AC", "A car is ahead.", description_source="vlm"), _rec(1, "AC", "free text")])
+    assert vlm["records"] == 0 and vlm["unparsed"] == 1  # a VLM's D is not parsed; unparseable text is counted
+    q = memory_quality([_rec(0, "AC", D_CLEAR), _rec(1, "AC", D_CLOSE)], classifiers=False)
+    assert any("follow the rule table" in w for w in q["warnings"])
+
+
+def test_lane_change_reversals():
+    from workbench.builders.memory.quality import lane_change_reversals
+
+    back = lane_change_reversals([_rec(0, "LCL", expert="LCL"), _rec(1, "LCR", expert="LCL"), _rec(2, "IDLE")])
+    assert back["decision"] == {"lane_changes": 2, "reversals": 1, "share": 0.5, "episodes": {"s/a": 1}}
+    assert back["executed"]["reversals"] == 0 and not back["ok"]
+    fine = lane_change_reversals([_rec(0, "LCL"), _rec(1, "IDLE"), _rec(2, "LCR"), _rec(3, "LCR", episode="b"),
+                                  _rec(4, "LCL", episode="c")])
+    assert fine["decision"]["reversals"] == 0 and fine["decision"]["lane_changes"] == 4 and fine["ok"]
+
+
+def test_executed_vs_decided():
+    from workbench.builders.memory.quality import executed_vs_decided
+
+    recs = [_rec(i, "DC", expert="DC" if i < 3 else "IDLE", logged_decision="DC") for i in range(4)]
+    recs += [_rec(9, "IDLE", expert="AC", logged_decision="IDLE"), _rec(10, "AC", expert="AC")]  # 10: no logged one
+    out = executed_vs_decided(recs)
+    assert out["records"] == 5 and out["per_decided_action"] == {"DC": 0.75, "IDLE": 0.0} and not out["ok"]
+    assert out["confusion"]["DC"] == {"DC": 3, "IDLE": 1}
+    assert executed_vs_decided(recs[:4])["ok"]
+    assert "skipped" in executed_vs_decided([_rec(0, "AC", expert="AC")])
+
+
+def test_train_classes_warns_on_a_rare_action():
+    from workbench.builders.memory.quality import train_classes
+
+    recs = [_rec(i, a) for i, a in enumerate(["AC", "DC", "IDLE", "STOP", "LCL", "LCR"] * 10)]
+    assert train_classes(recs)["ok"]
+    recs = [r for r in recs if r.decision != "LCR" or int(r.id) < 6] + [_rec(99, "LCR", split="val")] * 20
+    out = train_classes(recs)
+    assert out["counts"]["LCR"] == 1 and out["shares"]["LCR"] == round(1 / 51, 4) and out["below_min"] == ["LCR"]
+    assert not out["ok"]
+    assert "LCR is 2.0% of the training split (< 3%)" in memory_quality(recs, classifiers=False)["warnings"]
+
+
+def test_view_coverage_fails_when_d_names_what_is_not_drawn():
+    from workbench.builders.memory.coverage import view_coverage
+
+    def objs(*drawn):
+        return [{"role": "crossing" if k else "lead", "id": f"v{k}", "drawn": x} for k, x in enumerate(drawn)]
+    recs = [_rec(i, "IDLE", d_objects=objs(1.0, 1.0), d_conflict=None) for i in range(30)]
+    assert view_coverage(recs)["drawn"] == 1.0 and view_coverage(recs)["ok"]
+    yielding = _rec(70, "DC", d_objects=objs(1.0, 0.2), d_conflict="v1")
+    yielding.teacher = {"rule_id": "yield"}
+    out = view_coverage(recs + [yielding])
+    assert out["named"] == 62 and out["drawn"] == round(61 / 62, 4) and not out["ok"]  # 98.4 % < 99 %
+    assert out["per_role"] == {"crossing": round(30 / 31, 4), "lead": 1.0}
+    assert out["yield_object_drawn"] == {"yield": 0.0} and out["frames_all_drawn"] == round(30 / 31, 4)
+    assert "skipped" in view_coverage([_rec(0, "AC")])
+
+
+def test_log_extras_names_and_measures_d_objects():
+    from workbench.agent.facts import facts_from_frame
+    from workbench.builders.memory.coverage import log_extras
+    from workbench.logs.schema import Box3D, Ego, Episode, Frame, Object
+    from workbench.sim.view import BevView
+
+    def car(tid, x, y, lane):
+        return Object(track_id=tid, category="car", box=Box3D(center=(x, y, 0.75), size=(5.0, 2.0, 1.5)),
+                      velocity=(15.0, 0.0), lane_relation=lane)
+    frame = Frame(episode_id="e", index=0, timestamp_us=0, token="e/0", ego=Ego(speed=20.0, velocity=(20.0, 0.0)),
+                  objects=[car("lead", 30.0, 0.0, "same_lane"), car("left", 56.32, 4.0, "left_lane")],
+                  extras={"adjacent_lanes": {"left": True, "right": False}, "decision": "DC"})
+    camera = BevView("ego", 160, 352, 5.0, (0.5, 0.8)).describe()  # 56.32 m ahead: half the left car drawn
+    ep = Episode(episode_id="e", source="s", frames=[frame], extras={"cameras": {"BEV": camera}})
+    out = log_extras(ep, frame, facts_from_frame(frame))
+    assert out["logged_decision"] == "DC" and out["d_conflict"] is None
+    assert out["d_objects"] == [{"role": "left_ahead", "id": "left", "drawn": 0.5},
+                                {"role": "lead", "id": "lead", "drawn": 1.0}]
+    bare = Episode(episode_id="e", source="s", frames=[frame])  # no camera entry: the logged 2-D boxes decide
+    assert [o["drawn"] for o in log_extras(bare, frame, facts_from_frame(frame))["d_objects"]] == [0.0, 0.0]

@@ -21,6 +21,25 @@
 * ``teacher_expert``: where the expert's action is known, the share of agreement overall and per expert class,
   and the confusion ``{expert: {teacher: n}}``.
 * ``decisions`` / ``rules``: the decision histogram (counts and shares) and the rule-table rows that decided.
+
+Checks that can fail, each with ``ok`` and, when not ok, a line in ``warnings``:
+
+* ``decisions_follow_d``: share of template-D records whose S is the rule table's decision on D's own text:
+  :func:`~workbench.builders.memory.description_parser.parse_description` reads D back into facts,
+  ``agent.rules.decide`` decides on them (all thresholds of the table, not a subset); ``rule_agreement`` compares
+  the deciding row too. ok at 1.0. Reflection records (corrected on purpose) and VLM descriptions are left out.
+* ``lane_change_reversals``: per episode, a lane change followed at the next record by the opposite one, for S
+  and for the executed label (``expert_action``: the log's own meta-action when it has one). ok at 0 in S.
+* ``executed_vs_decided``: where the log has both, the frame's logged decision (``extras.logged_decision``, the
+  policy's meta-action) against its executed ``meta_action`` label, per decided action. ok when every decided
+  action is executed at least half the time.
+* ``train_classes``: the decision histogram of the training split; ok when every action is >= 3 %.
+* ``view_coverage``: share of the objects D names that the image shows (``extras.d_objects``,
+  :mod:`workbench.builders.memory.coverage`), per role, and whether the object that decides a ``yield`` /
+  ``yield_stop`` is drawn. ok at >= 99 %.
+
+``coverage.log_extras`` is what a record needs from its log for the last two (the bank builder stores it in
+``Experience.extras``); records without it are skipped, saying so.
 """
 
 from __future__ import annotations
@@ -33,7 +52,10 @@ import numpy as np
 
 from workbench.agent.checklist import THRESHOLD_PHRASE_RE
 from workbench.agent.memory import Experience
+from workbench.agent.rules import decide
 from workbench.agent.vocabulary import TRAFFIC_RULES
+from workbench.builders.memory.coverage import view_coverage
+from workbench.builders.memory.description_parser import DescriptionParseError, parse_description
 from workbench.logs.schema import META_ACTIONS, NAV_COMMANDS
 
 _NUM = re.compile(r"(?<![\w.])\d+(?:\.\d+)?")
@@ -202,8 +224,130 @@ def teacher_expert_agreement(exps: Sequence[Experience]) -> dict:
             "per_expert_class": per, "confusion": {ex: dict(sorted(c.items())) for ex, c in sorted(conf.items())}}
 
 
-def memory_quality(exps: Sequence[Experience], classifiers: bool = True) -> dict:
-    """The ``stats.json["quality"]`` section of a bank (module docstring)."""
+# ------------------------------------------------------------------------------------ checks that can fail
+
+MIN_TRAIN_SHARE = 0.03
+_OPPOSITE = {"LCL": "LCR", "LCR": "LCL"}
+
+
+def _scored(exps: Sequence[Experience]) -> list[Experience]:
+    return [e for e in exps if e.decision is not None and e.origin != "reflection"]
+
+
+def decisions_follow_d(exps: Sequence[Experience]) -> dict:
+    """Does S follow the rule table from D's own text (module docstring)?"""
+    rows = [e for e in _scored(exps) if e.extras.get("description_source", "template") == "template"]
+    follows = rule_same = ruled = 0
+    unparsed, misses = [], []
+    per: dict[str, list[int]] = {}
+    for e in rows:
+        try:
+            table = decide(parse_description(e.description))
+        except DescriptionParseError as err:
+            unparsed.append({"id": e.id, "error": str(err)[:120]})
+            continue
+        ok = table.action == e.decision
+        follows += ok
+        per.setdefault(e.decision, [0, 0])[0] += ok
+        per[e.decision][1] += 1
+        if e.teacher.get("rule_id"):
+            ruled += 1
+            rule_same += table.rule_id == e.teacher["rule_id"]
+        if not ok and len(misses) < 5:
+            misses.append({"id": e.id, "decision": e.decision, "table": table.action, "table_rule": table.rule_id})
+    n = len(rows) - len(unparsed)
+    if n == 0:
+        return {"records": 0, "unparsed": len(unparsed), "ok": True, "skipped": "no template D to re-parse"}
+    share = round(follows / n, 4)
+    return {"records": n, "follows": share, "ok": share == 1.0, "unparsed": len(unparsed),
+            "unparsed_examples": unparsed[:5], "rule_agreement": round(rule_same / ruled, 4) if ruled else None,
+            "per_decision": {a: round(k / m, 4) for a, (k, m) in sorted(per.items())}, "mismatches": misses}
+
+
+def _episodes(exps: Sequence[Experience]) -> dict[str, list[Experience]]:
+    out: dict[str, list[Experience]] = {}
+    for e in exps:
+        if e.source_ref is not None and e.origin != "reflection":
+            out.setdefault(f"{e.source_ref.source}/{e.source_ref.episode_id}", []).append(e)
+    return {k: sorted(v, key=lambda e: e.source_ref.frame_index) for k, v in out.items()}
+
+
+def lane_change_reversals(exps: Sequence[Experience]) -> dict:
+    """Lane changes undone at the very next record of the same episode, in S and in the executed label."""
+    out: dict = {}
+    for name, label in (("decision", lambda e: e.decision), ("executed", lambda e: e.expert_action)):
+        changes, per_ep = 0, Counter()
+        for ep, rows in _episodes(exps).items():
+            labels = [label(e) for e in rows]
+            changes += sum(x in _OPPOSITE for x in labels)
+            per_ep[ep] = sum(_OPPOSITE.get(a) == b for a, b in zip(labels, labels[1:]))
+        n = sum(per_ep.values())
+        out[name] = {"lane_changes": changes, "reversals": n, "share": round(n / changes, 4) if changes else 0.0,
+                     "episodes": dict(sorted((k, v) for k, v in per_ep.items() if v)[:10])}
+    out["ok"] = out["decision"]["reversals"] == 0
+    return out
+
+
+def executed_vs_decided(exps: Sequence[Experience], min_agreement: float = 0.5) -> dict:
+    """Per decided action, how often the log's executed label (``expert_action``) is that action, where the
+    log has both the policy's decision (``extras.logged_decision``) and the label."""
+    conf: dict[str, Counter] = {}
+    for e in _scored(exps):
+        d = e.extras.get("logged_decision")
+        if d in META_ACTIONS and e.expert_action is not None:
+            conf.setdefault(d, Counter())[e.expert_action] += 1
+    if not conf:
+        return {"records": 0, "ok": True, "skipped": "no record carries both a logged decision and a label"}
+    per = {d: round(c[d] / sum(c.values()), 4) for d, c in sorted(conf.items())}
+    return {"records": sum(sum(c.values()) for c in conf.values()), "per_decided_action": per,
+            "ok": min(per.values()) >= min_agreement, "min_agreement": min_agreement,
+            "confusion": {d: dict(sorted(c.items())) for d, c in sorted(conf.items())}}
+
+
+def train_classes(exps: Sequence[Experience], min_share: float = MIN_TRAIN_SHARE) -> dict:
+    """The decision histogram of the training split, and the actions below ``min_share`` of it."""
+    counts = Counter(e.decision for e in exps if e.decision is not None and e.split == "train")
+    n = sum(counts.values())
+    shares = {a: round(counts.get(a, 0) / n, 4) if n else 0.0 for a in META_ACTIONS}
+    low = [a for a in META_ACTIONS if shares[a] < min_share]
+    return {"records": n, "counts": {a: counts.get(a, 0) for a in META_ACTIONS}, "shares": shares,
+            "min_share": min_share, "below_min": low, "ok": n == 0 or not low}
+
+
+def _warnings(q: dict) -> list[str]:
+    out = []
+    if not q["decisions_follow_d"]["ok"]:
+        out.append(f"only {q['decisions_follow_d']['follows']:.1%} of decisions follow the rule table from D's text")
+    if not q["lane_change_reversals"]["ok"]:
+        out.append(f"{q['lane_change_reversals']['decision']['reversals']} lane changes are reversed at the next frame")
+    ex = q["executed_vs_decided"]
+    if not ex["ok"]:
+        low = {a: s for a, s in ex["per_decided_action"].items() if s < ex["min_agreement"]}
+        out.append(f"decided actions executed less than {ex['min_agreement']:.0%} of the time: {low}")
+    for a in q["train_classes"]["below_min"] if not q["train_classes"]["ok"] else []:
+        out.append(f"{a} is {q['train_classes']['shares'][a]:.1%} of the training split (< {MIN_TRAIN_SHARE:.0%})")
+    if not q["view_coverage"]["ok"]:
+        out.append(f"only {q['view_coverage']['drawn']:.1%} of the objects D names are drawn in the image")
+    rv = q["reflection_verified"]
+    if not rv["ok"]:
+        out.append(f"{rv['corrections'] - rv['verified']} of {rv['corrections']} corrected memories are not "
+                   "verified by replay")
+    return out
+
+
+def reflection_verified(exps: Sequence[Experience], verification: dict | None = None) -> dict:
+    """Corrected memories proven by counterfactual replay (``extras.verified``, written by the reflection of
+    ``agent.reflection``): ``ok`` only when every correction in the bank is; ``verification`` is the builder's
+    count of what the replay decided (verified, dropped, unavoidable, ...)."""
+    corrected = [e for e in exps if e.origin == "reflection"]
+    verified = sum(1 for e in corrected if e.extras.get("verified") is True)
+    return {"corrections": len(corrected), "verified": verified, "ok": verified == len(corrected),
+            "verification": verification or {}}
+
+
+def memory_quality(exps: Sequence[Experience], classifiers: bool = True, reflection: dict | None = None) -> dict:
+    """The ``stats.json["quality"]`` section of a bank (module docstring); ``reflection``: the builder's
+    reflection stats (their replay verification counts)."""
     with_s = [e for e in exps if e.decision is not None]
     n = max(len(with_s), 1)
     bad_end = [e.id for e in with_s if not ends_in_decision(e.reasoning, e.decision)]
@@ -220,7 +364,12 @@ def memory_quality(exps: Sequence[Experience], classifiers: bool = True) -> dict
         "decision_shares": {a: round(counts.get(a, 0) / n, 4) for a in META_ACTIONS},
         "rules": dict(sorted(Counter(e.teacher.get("rule_id") for e in with_s if e.teacher.get("rule_id")).items())),
         "teacher_expert": teacher_expert_agreement(exps),
+        "decisions_follow_d": decisions_follow_d(exps), "lane_change_reversals": lane_change_reversals(exps),
+        "executed_vs_decided": executed_vs_decided(exps), "train_classes": train_classes(exps),
+        "view_coverage": view_coverage(exps),
+        "reflection_verified": reflection_verified(exps, (reflection or {}).get("verification")),
     }
+    out["warnings"] = _warnings(out)
     if classifiers:
         out["heldout"] = heldout_accuracy(exps)
         out["lane_change_from_command"] = lane_change_from_command(exps)
