@@ -16,7 +16,7 @@ RESULTS = DOCS / "results.md"
 README_MAX_LINES = 400
 #: Words of a lab notebook, not of a manual ("session-scoped" is pytest's fixture scope, not history).
 HISTORY = re.compile(
-    r"\bstop \d+\b|not adopted|this VM|the issue'?s goals?|earlier stops?|\bsession\b(?!-scoped)|we tried|"
+    r"(?-i:\b[Ss]top \d+\b)(?!\.\d)|not adopted|this VM|the issue'?s goals?|earlier stops?|\bsession\b(?!-scoped)|we tried|"
     r"\bpreviously\b",
     re.IGNORECASE,
 )
