@@ -33,6 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "  policy.FIELD=V (critical objects, as in build instruct)  labels.FIELD=V (meta-action thresholds)\n"
         "  fewshot.enabled=true fewshot.k=3 fewshot.key=auto|tokens|text|ego fewshot.tokens=PATH.npy\n"
         "  reflection.enabled=true reflection.m=10 reflection.hz=1.0 reflection.add_to_bank=true  overwrite=true\n"
+        "  reflection.verify=replay|physics (replay: a correction is written only when a replay of the episode\n"
+        "   proves it avoids the accident)  max_teacher_failure_share=0.5 (fail the build above it)\n"
         "  export_leapad=true (also write leapad/memory.json + memory.npy in LeapAD's memory-bank layout)\n"
         "  (fewshot.key=text embeds every distinct D with all-MiniLM-L6-v2: ~60 texts/s on 2 free cores, the slow\n"
         "   step for big banks; fewshot.key=ego takes seconds)\n"
