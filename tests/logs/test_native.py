@@ -113,3 +113,26 @@ def test_png_encoders_are_lossless(tmp_path, monkeypatch, encoder):
     img[5:20, 5:30] = (200, 30, 90)  # a flat patch, like a rendered vehicle
     native._encode_image(tmp_path / "a.png", img)
     assert (cv2.imread(str(tmp_path / "a.png"))[:, :, ::-1] == img).all()
+
+
+def test_an_unfinished_collection_is_refused_until_finished(tmp_path, capsys):
+    """A collection killed before its last episode (no stats.json yet) is not built into a finished bank."""
+    from workbench.agent.memory_config import MemoryConfig
+    from workbench.builders.memory.bank import build_memory
+    from workbench.cli import main
+    from workbench.config import load_config
+    from workbench.errors import LogError
+    from workbench.logs.spec import adhoc_spec
+    from workbench.sim.recorder import CollectConfig, collect
+
+    out = tmp_path / "sim"
+    collect(load_config(CollectConfig, None, ["episodes=2", "sim.steps=3"]), out, progress=False)
+    (out / "stats.json").unlink()  # as if killed before the last episode's stats
+    with pytest.raises(LogError, match=r"unfinished collection \(2 of 2 planned"):
+        build_memory(adhoc_spec("native", str(out)), tmp_path / "m", MemoryConfig())
+    with pytest.raises(LogError, match="unfinished collection"):
+        list(NativeReader(out).iter_episodes())
+    assert main(["inspect", str(out), "--check", "--no-decode"]) == 1
+    assert "unfinished collection" in capsys.readouterr().out
+    spec = adhoc_spec("native", str(out), overrides=["options.allow_unfinished=true"])
+    assert build_memory(spec, tmp_path / "m2", MemoryConfig())["records"] > 0

@@ -26,9 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.errors import LogError
+from workbench.config import load_yaml
+from workbench.errors import ConfigError, LogError
 from workbench.fileio import iter_jsonl
-from workbench.logs.base import LogReader, register_reader
+from workbench.logs.base import LogReader, Problem, register_reader
 from workbench.logs.schema import SCHEMA_VERSION, Episode, Frame
 
 EPISODE_FILE = "episode.json"
@@ -196,7 +197,25 @@ def read_episode_dir(ep_dir: Path, cameras: list[str] | None = None) -> Episode:
 
 @dataclass
 class NativeOptions:
-    pass
+    # A collection whose collect run has not finished (collect_config.yaml without stats.json) is refused: its
+    # episodes are a prefix of the planned ones, so a bank built from it would be silently partial.
+    allow_unfinished: bool = False
+
+
+def unfinished_collection(path: str | Path) -> str | None:
+    """Why the collection at ``path`` is unfinished (``workbench collect`` writes ``stats.json`` once every
+    planned episode is), or None for a finished collection or a folder that is not one."""
+    root = Path(path)
+    cfg_file = root / "collect_config.yaml"
+    if not cfg_file.is_file() or (root / "stats.json").is_file():
+        return None
+    try:
+        planned = int(load_yaml(cfg_file).get("episodes", 0))
+    except (ConfigError, TypeError, ValueError):
+        planned = 0
+    done = len(finished_episode_dirs(root))
+    return (f"an unfinished collection ({done} of {planned or '?'} planned episodes finished, no stats.json): run "
+            "the same `workbench collect` command again to finish it, or pass options.allow_unfinished=true")
 
 
 @register_reader
@@ -219,7 +238,15 @@ class NativeReader(LogReader):
                 ids.append(d.name)
         return ids
 
+    def check(self) -> list[Problem]:
+        why = unfinished_collection(self.input_path)
+        return [Problem("warning" if self.options.allow_unfinished else "error", why, str(self.input_path),
+                        None, "stats.json")] if why else []
+
     def iter_episodes(self) -> Iterator[Episode]:
+        why = None if self.options.allow_unfinished else unfinished_collection(self.input_path)
+        if why:
+            raise LogError(why, file=str(self.input_path))
         dirs = finished_episode_dirs(self.input_path)
         if not dirs:
             raise LogError("no native episodes here (expected EPISODE/episode.json + frames.jsonl)",

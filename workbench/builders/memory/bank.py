@@ -79,7 +79,13 @@ from workbench.config import check, to_dict
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import output_lock, write_json_atomic
 from workbench.logs.check import require_valid_values
-from workbench.logs.native import EPISODE_FILE, FRAMES_FILE, finished_episode_dirs, read_episode_dir
+from workbench.logs.native import (
+    EPISODE_FILE,
+    FRAMES_FILE,
+    finished_episode_dirs,
+    read_episode_dir,
+    unfinished_collection,
+)
 from workbench.logs.schema import Episode, Frame
 from workbench.logs.spec import DatasetSpec
 
@@ -190,6 +196,9 @@ class EpisodeProcessor:
 def _work_items(spec: DatasetSpec) -> Iterator[WorkItem]:
     """One work item per episode; native episodes are read by the worker, others by the main process."""
     if spec.source == "native":
+        why = None if spec.options.get("allow_unfinished") else unfinished_collection(spec.resolve(spec.input))
+        if why:
+            raise LogError(why, file=str(spec.resolve(spec.input)))
         dirs = finished_episode_dirs(spec.resolve(spec.input))
         if not dirs:
             raise LogError("no native episodes here (expected EPISODE/episode.json + frames.jsonl)",
