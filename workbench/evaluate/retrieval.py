@@ -61,6 +61,7 @@ class RetrievalEvalConfig:
     steer_bins: int = 20  # for the balanced P@1 (equal-width bins over [-1, 1], as the builder's)
     baselines: list[str] = field(default_factory=lambda: list(BASELINES))
     max_pairs: int = 1_000_000  # (query, bank) pairs scored for PR/AP (deterministic subsample)
+    check_hashes: bool = True  # verify the sets' files against their manifests' sha256 (sizes always)
     tsne: bool = True
     tsne_max_points: int = 1500
     batch_size: int = 64
@@ -223,7 +224,8 @@ def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
     if not cfg.bank or not cfg.queries:
         raise ConfigError("eval retrieval needs --bank DATA[:split] and --queries DATA[:split]")
     bank_ref, q_ref = parse_data_ref(cfg.bank, "train"), parse_data_ref(cfg.queries, "val")
-    b, q = load_contrastive_split(*bank_ref), load_contrastive_split(*q_ref)
+    b = load_contrastive_split(*bank_ref, check_hashes=cfg.check_hashes)
+    q = load_contrastive_split(*q_ref, check_hashes=cfg.check_hashes and q_ref[0] != bank_ref[0])
     if cfg.sigma_act is None:
         if b.sigma_act != q.sigma_act:
             raise ConfigError(f"the bank ({cfg.bank}, sigma_act {b.sigma_act}) and the queries ({cfg.queries}, "

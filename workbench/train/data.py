@@ -69,11 +69,12 @@ class FrameRows:
                          self.frame_index[idx], self.dataset_dir, self.split, self.sigma_act)
 
 
-def load_contrastive_split(dataset_dir: str | os.PathLike, split: str) -> FrameRows:
+def load_contrastive_split(dataset_dir: str | os.PathLike, split: str, *, check_hashes: bool = True) -> FrameRows:
     """One split of a contrastive set (``workbench build contrastive`` output), read through the one loader
-    of built datasets (``workbench.data.load_dataset_dir``: manifest checked, image paths made absolute)."""
+    of built datasets (``workbench.data.load_dataset_dir``: every file checked against the manifest, by sha256
+    with ``check_hashes``; image paths made absolute)."""
     root = Path(dataset_dir)
-    ds = load_dataset_dir(root)
+    ds = load_dataset_dir(root, verify_hashes=check_hashes)
     if not isinstance(ds, ContrastiveDataset):
         raise ConfigError(f"{root}: a {ds.builder!r} dataset, not a contrastive set (workbench build contrastive)")
     if split not in ds.splits:

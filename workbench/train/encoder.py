@@ -47,6 +47,7 @@ class DataConfig:
     train_split: str = "train"
     val_split: str = "val"  # "" for none; used for the per-epoch retrieval check
     weighted_sampling: bool = True  # draw by the builder's class-balancing weight column
+    check_hashes: bool = True  # verify every file of the set against its manifest's sha256 (sizes always)
     val_max_queries: int = 300  # per-epoch P@1 check (0: off): queries from val, bank from train
     val_max_bank: int = 1500
     cache_patch_features: bool = True  # with model.freeze_backbone: backbone features computed once (RUN/cache/)
@@ -212,7 +213,7 @@ def train(cfg: Config, run: Run) -> dict:
     ds_dir = cfg.data.dataset
     if not ds_dir:
         raise ConfigError("data.dataset: name the contrastive set to train on (data.dataset=DIR)")
-    rows = D.load_contrastive_split(ds_dir, cfg.data.train_split)
+    rows = D.load_contrastive_split(ds_dir, cfg.data.train_split, check_hashes=cfg.data.check_hashes)
     sigma_source = "moco.sigma_act" if cfg.moco.sigma_act is not None else "dataset manifest"
     cfg = dataclasses.replace(cfg, moco=dataclasses.replace(
         cfg.moco, sigma_act=cfg.moco.sigma_act if cfg.moco.sigma_act is not None else rows.sigma_act))
@@ -231,7 +232,7 @@ def train(cfg: Config, run: Run) -> dict:
             val = ((rows, images, prev, hold_idx[_subsample(len(hold_idx), cfg.data.val_max_queries, cfg.run.seed)]),
                    bank)
         else:
-            vrows = D.load_contrastive_split(ds_dir, cfg.data.val_split)
+            vrows = D.load_contrastive_split(ds_dir, cfg.data.val_split, check_hashes=False)  # checked just above
             val = ((vrows, D.decode_images(vrows, s0), vrows.prev_index if prev is not None else None,
                     _subsample(len(vrows), cfg.data.val_max_queries, cfg.run.seed)), bank)
     moco, model, opt, sched, gen, total = _setup(cfg, run, len(train_idx))
