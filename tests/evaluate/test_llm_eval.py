@@ -118,6 +118,7 @@ def test_trained_model_with_memory_ablation(sft, tmp_path):
     assert set(abl) == {"k0", "text", "ego", "tokens", "random"}
     assert all("accuracy" in v and v["n"] == 24 for v in abl.values()), abl
     assert abl["k0"]["exemplar_vote_accuracy"] is None and 0 <= abl["ego"]["exemplar_vote_accuracy"] <= 1
+    assert abl["k0"]["exemplar_agreement"] is None and 0 <= abl["ego"]["exemplar_agreement"] <= 1
     episode = {e.id: e.source_ref.episode_id for e in bank.experiences}
     split = {e.id: e.split for e in bank.experiences}
     preds = [json.loads(ln) for ln in (out / "predictions.jsonl").read_text().splitlines()]
@@ -135,3 +136,16 @@ def test_ablation_k_comes_from_the_model_unless_asked():
     assert ablation_k(None, 0) == (3, "default (the model was trained at k=0)")
     assert ablation_k(None, None) == (3, "default (the model records no k)")
     assert ablation_k(5, 1) == (5, "requested")
+
+
+def test_exemplar_agreement_counts_exemplars_sharing_the_target():
+    from workbench.agent.memory import MemoryBank
+    from workbench.evaluate.llm import _agreement
+    from workbench.testing.tiny_sft import tiny_experiences
+
+    bank = MemoryBank(tiny_experiences({"train": 1}, frames=6))
+    by = {e.decision: e.id for e in bank.experiences}  # one id per decision (AC, DC, IDLE)
+    ex_ids = [[by["AC"], by["DC"]], [by["IDLE"], by["IDLE"]]]
+    assert _agreement(ex_ids, ["AC", "IDLE"], bank) == 0.75  # 1 of 2, then 2 of 2
+    assert _agreement([[], []], ["AC", "DC"], bank) is None
+

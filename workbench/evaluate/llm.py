@@ -285,7 +285,8 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
         got, _, _ = gen.answer_all([render_prompt(tok, m) for m in msgs], cfg.batch_size)
         m = score(targets, [decision_of(g) for g in got])
         ablation[s] = {"accuracy": m["accuracy"], "parse_failure_rate": m["parse_failure_rate"], "n": m["n"],
-                       "exemplar_vote_accuracy": _vote_accuracy(ex_ids, targets, bank) if s != "k0" else None}
+                       "exemplar_vote_accuracy": _vote_accuracy(ex_ids, targets, bank) if s != "k0" else None,
+                       "exemplar_agreement": _agreement(ex_ids, targets, bank) if s != "k0" else None}
         pred_rows += [{"id": r["id"], "setting": s, "prediction": g, "target": t, "exemplar_ids": e}
                       for r, g, t, e in zip(rows, got, targets, ex_ids, strict=True)]
         log.info("ablation %s: accuracy %.3f", s, m["accuracy"])
@@ -295,6 +296,14 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
                               "p95": float(np.percentile(ms, 95)) if len(ms) else None, "n": len(ms), "batch_size": 1},
                "tokens_per_decision": float(np.mean(lengths)) if lengths else 0.0}
     return answers, ablation, results, pred_rows
+
+
+def _agreement(ex_ids: list[list[str]], targets: list[str], bank: MemoryBank) -> float | None:
+    """The share of retrieved exemplars whose decision is the query's target: how much of what a retrieval shows
+    is the experience that decides (chance is the pool's class share)."""
+    decision = {e.id: e.decision for e in bank.experiences}
+    pairs = [(decision[i], t) for ids, t in zip(ex_ids, targets, strict=True) for i in ids]
+    return round(sum(d == t for d, t in pairs) / len(pairs), 4) if pairs else None
 
 
 def _vote_accuracy(ex_ids: list[list[str]], targets: list[str], bank: MemoryBank) -> float:
@@ -328,14 +337,16 @@ def report_md(r: dict, cfg: LLMEvalConfig) -> str:
     lines += ["", "## Memory ablation (same model, same queries; exemplars never from the query's episode)", "",
               f"Retrieval settings show k = {r['ablation_k']} memories ({r['ablation_k_source']}; the model was "
               f"trained at k = {r.get('trained_k')}).", "",
-              "| setting | accuracy | parse-failure rate | n | exemplar-vote accuracy |", "|---|---|---|---|---|",
-              f"| as built (the SFT file's prompts) | {r['accuracy']:.3f} | {r['parse_failure_rate']:.3f} | {r['n']} | |"]
+              "| setting | accuracy | parse-failure rate | n | exemplar-vote accuracy | exemplar agreement |",
+              "|---|---|---|---|---|---|",
+              f"| as built (the SFT file's prompts) | {r['accuracy']:.3f} | {r['parse_failure_rate']:.3f} | {r['n']} | | |"]
     for s, v in r["memory_ablation"].items():
-        vote = v.get("exemplar_vote_accuracy")
-        lines.append(f"| {s} | skipped: {v['skipped']} | | | |" if "skipped" in v else
+        vote, agree = v.get("exemplar_vote_accuracy"), v.get("exemplar_agreement")
+        lines.append(f"| {s} | skipped: {v['skipped']} | | | | |" if "skipped" in v else
                      f"| {s} | {v['accuracy']:.3f} | {v['parse_failure_rate']:.3f} | {v['n']} | "
-                     f"{'' if vote is None else f'{vote:.3f}'} |")
-    lines += ["", "Exemplar vote: answering with the majority decision of the retrieved exemplars alone (no LLM)."]
+                     f"{'' if vote is None else f'{vote:.3f}'} | {'' if agree is None else f'{agree:.3f}'} |")
+    lines += ["", "Exemplar vote: answering with the majority decision of the retrieved exemplars alone (no LLM). "
+              "Exemplar agreement: the share of retrieved exemplars whose decision is the query's."]
     lines += report_lines(r.get("diagnostics") or {})
     lines += ["", "Confusion matrix: `confusion.png` (rows: target, columns: predicted, INVALID = no parseable "
               "decision). Answers: `predictions.jsonl`."]
