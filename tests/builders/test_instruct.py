@@ -415,3 +415,18 @@ def test_tokenizer_belongs_to_the_processor(tmp_path):
     assert copy._tokenizer is None and copy.tokenizer is not tok
     assert not hasattr(instruct, "_TOKENIZERS")
 
+
+
+def test_drivelm_key_frames_without_qa_are_counted(tmp_path):
+    # A QA build leaves out key frames without QA: counted in stats.json, not silently.
+    src = tmp_path / "drivelm"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "fixtures" / "drivelm", src)
+    path = next(src.rglob("*.json"))
+    data = json.loads(path.read_text())
+    scene = next(iter(data))
+    frames = list(data[scene]["key_frames"].values())
+    del frames[0]["QA"]
+    path.write_text(json.dumps(data))
+    stats = build_instruct(adhoc_spec("drivelm", str(src)), tmp_path / "qa",
+                           InstructConfig(mode="drivelm_qa", skip_bad=True), progress=False)
+    assert json.dumps(stats).count('"frames_without_qa": 1') >= 1

@@ -219,6 +219,7 @@ def plan_items(spec: Any, cfg: InstructConfig, counters: dict[str, int] | None =
                     seen.add(digest)
                 payload = Payload(cfg.mode, ep.source, clip, layout)
             elif cfg.mode == "drivelm_qa" and not f.qa:
+                counters["frames_without_qa"] = counters.get("frames_without_qa", 0) + 1  # said, not silent
                 continue
             else:
                 payload = Payload(cfg.mode, ep.source, [f], layout)
