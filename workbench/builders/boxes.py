@@ -33,12 +33,12 @@ import re
 from collections.abc import Sequence
 from typing import Literal, get_args
 
+from workbench.agent.box_coords import normalize_1000  # re-exported for callers
 from workbench.models.vlm import FAMILIES, get_family
 from workbench.models.vlm.qwen2_vl import (  # the Qwen processor's rule, re-exported for callers
     QWEN_DEFAULT_MAX_PIXELS,
     QWEN_DEFAULT_MIN_PIXELS,
     QWEN_FACTOR,
-    normalize_1000,
     qwen25_pixels,
     qwen_image_tokens,
     smart_resize,

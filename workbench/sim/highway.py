@@ -260,7 +260,7 @@ class HighwaySim:
         extras["path_conflicts"] = path_conflicts(ego, others, self.env.road.network, self.speed_limit_mps)
         # -1 / +1 while a lane change is under way (the ego's own state, the label's rule): at 2 Hz the ego crosses
         # the line within one interval, so the lanes alone cannot tell a policy that a change is still going on
-        extras["lane_change"] = int(ego.update_lane_change()) if hasattr(ego, "update_lane_change") else 0
+        extras["lane_change"] = int(ego.update_lane_change())
         extras["lane_kinds"] = lane_kinds(ego, self.env.road.network)
         command = route_command(ego, self.env.road.network, self._turn, self._entry_road, self._exit_road)
         return Snapshot(image=img, ego=state, objects=objects, crashed=bool(ego.crashed),

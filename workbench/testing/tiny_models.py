@@ -33,32 +33,13 @@ from pathlib import Path
 from typing import Any
 
 from workbench.models.vlm import get_family
+from workbench.models.vlm.qwen2_vl import TINY_CHAT_TEMPLATE, TINY_SPECIAL_TOKENS
 
-SPECIAL_TOKENS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
-                  "<|image_pad|>", "<|video_pad|>"]
+SPECIAL_TOKENS = TINY_SPECIAL_TOKENS  # the Qwen family module's: one definition
 TEXT_SPECIAL_TOKENS = SPECIAL_TOKENS[:3]
 REF_TOKENS = ["<ref>", "</ref>", "<box>", "</box>"]
 
-CHAT_TEMPLATE = (
-    "{%- for message in messages -%}"
-    "{%- if loop.first and message['role'] != 'system' -%}"
-    "{{ '<|im_start|>system\\nYou are a helpful assistant.<|im_end|>\\n' }}"
-    "{%- endif -%}"
-    "{%- if message['content'] is string -%}{%- set content = message['content'] -%}"
-    "{%- else -%}{%- set content = namespace(t='') -%}"
-    "{%- for part in message['content'] -%}"
-    "{%- if part['type'] == 'image' -%}{%- set content.t = content.t + '<|vision_start|><|image_pad|><|vision_end|>' -%}"
-    "{%- elif part['type'] == 'video' -%}{%- set content.t = content.t + '<|vision_start|><|video_pad|><|vision_end|>' -%}"
-    "{%- elif part['type'] == 'text' -%}{%- set content.t = content.t + part['text'] -%}{%- endif -%}"
-    "{%- endfor -%}{%- set content = content.t -%}{%- endif -%}"
-    "{%- if message['role'] == 'assistant' -%}"
-    "{{ '<|im_start|>assistant\\n' }}{% generation %}{{ content + '<|im_end|>' }}{% endgeneration %}{{ '\\n' }}"
-    "{%- else -%}"
-    "{{ '<|im_start|>' + message['role'] + '\\n' + content + '<|im_end|>\\n' }}"
-    "{%- endif -%}"
-    "{%- endfor -%}"
-    "{%- if add_generation_prompt -%}{{ '<|im_start|>assistant\\n' }}{%- endif -%}"
-)
+CHAT_TEMPLATE = TINY_CHAT_TEMPLATE
 
 #: Qwen2's ChatML layout for text: ``<|im_start|>role\ncontent<|im_end|>\n``, a default system turn.
 CHATML_TEMPLATE = (

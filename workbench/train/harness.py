@@ -167,17 +167,17 @@ class Run:
 
     def _prepare_folder(self) -> None:
         """Check the folder against the config (resume, restart, refuse) and save the config."""
-        cfg, rc, run = self.cfg, self.run_cfg, self
-        have = run.latest_checkpoint() is not None
+        cfg, rc = self.cfg, self.run_cfg
+        have = self.latest_checkpoint() is not None
         if rc.resume == "must" and not have:
-            raise ConfigError(f"{run.dir}: run.resume=must but there is no checkpoint to resume from")
-        if run.is_main:
-            saved = run.dir / "config.yaml"
-            if saved.exists() and not have and rc.resume == "auto" and not (run.dir / SUMMARY_FILE).exists():
-                _restart_unstarted(run.dir, saved, cfg)
+            raise ConfigError(f"{self.dir}: run.resume=must but there is no checkpoint to resume from")
+        if self.is_main:
+            saved = self.dir / "config.yaml"
+            if saved.exists() and not have and rc.resume == "auto" and not (self.dir / SUMMARY_FILE).exists():
+                _restart_unstarted(self.dir, saved, cfg)
             elif saved.exists() and (rc.resume == "never" or not have):
-                if not rc.overwrite and any(run.dir.iterdir()):
-                    raise ConfigError(f"{run.dir} already holds a run; resume it (run.resume=auto) or pass "
+                if not rc.overwrite and any(self.dir.iterdir()):
+                    raise ConfigError(f"{self.dir} already holds a run; resume it (run.resume=auto) or pass "
                                       "run.overwrite=true to start over")
             if saved.exists() and have and rc.resume != "never":
                 old, new = load_yaml(saved), to_dict(cfg)
@@ -185,9 +185,9 @@ class Run:
                         {f"run.{k}" for k in RESUME_FREE_KEYS}]
                 if diff:
                     raise ConfigError(f"{saved}: resuming with a different config: {diff}")
-            elif run.dir.exists() and rc.overwrite:
-                shutil.rmtree(run.dir)
-            run.dir.mkdir(parents=True, exist_ok=True)
+            elif self.dir.exists() and rc.overwrite:
+                shutil.rmtree(self.dir)
+            self.dir.mkdir(parents=True, exist_ok=True)
             save_config(cfg, saved)
 
     # ---- logging -------------------------------------------------------------------------------------

@@ -35,6 +35,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from workbench.agent.box_coords import aspect_kept_size, from_1000, to_1000
 from workbench.errors import ConfigError
 
 TILE = 448
@@ -66,10 +67,6 @@ TINY_CHAT_TEMPLATE = (
     "{%- endfor -%}"
     "{%- if add_generation_prompt -%}{{ '<|im_start|>assistant\\n' }}{%- endif -%}"
 )
-
-
-def _to_1000(v: float, side: int) -> int:
-    return int(min(max(round(v / side * 1000), 0), 1000))
 
 
 def grid(width: int, height: int, max_tiles: int = 12, min_tiles: int = 1, tile: int = TILE) -> tuple[int, int]:
@@ -121,15 +118,13 @@ class InternVL:
     # ----------------------------------------------------------------------------------- box text
     def format_box(self, xyxy: Sequence[float], size: tuple[int, int], **_: Any) -> str:
         (x1, y1, x2, y2), (w, h) = xyxy, size
-        return f"[[{_to_1000(x1, w)}, {_to_1000(y1, h)}, {_to_1000(x2, w)}, {_to_1000(y2, h)}]]"
+        return f"[[{to_1000(x1, w)}, {to_1000(y1, h)}, {to_1000(x2, w)}, {to_1000(y2, h)}]]"
 
     def format_point(self, xy: Sequence[float], size: tuple[int, int], **_: Any) -> str:
-        return f"[[{_to_1000(xy[0], size[0])}, {_to_1000(xy[1], size[1])}]]"
+        return f"[[{to_1000(xy[0], size[0])}, {to_1000(xy[1], size[1])}]]"
 
     def unformat_box(self, coords: Sequence[float], size: tuple[int, int], **_: Any) -> list[float]:
-        x1, y1, x2, y2 = coords
-        sx, sy = size[0] / 1000.0, size[1] / 1000.0
-        return [x1 * sx, y1 * sy, x2 * sx, y2 * sy]
+        return from_1000(coords, size)
 
     def box_description(self, min_pixels: int, max_pixels: int) -> str:
         return "`[[x1, y1, x2, y2]]` on 0–1000"
@@ -139,8 +134,7 @@ class InternVL:
                      max_pixels: int) -> tuple[int, int]:
         """Longest side ``image_size``, the source's aspect ratio to the pixel (module docstring: the processor
         stretches every image to its tiles, and the ratio picks them)."""
-        s = image_size / max(width, height)
-        return max(1, round(width * s)), max(1, round(height * s))
+        return aspect_kept_size(width, height, image_size)
 
     def geometry_description(self, image_size: int, min_pixels: int, max_pixels: int,
                              written: set[tuple[int, int]]) -> str:

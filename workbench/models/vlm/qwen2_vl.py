@@ -36,6 +36,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from workbench.agent.box_coords import aspect_kept_size, from_1000, normalize_1000
 from workbench.errors import ConfigError
 
 #: Qwen2-VL / Qwen2.5-VL image processor: 14 px patches merged 2×2, so sides are multiples of 28.
@@ -104,22 +105,14 @@ def qwen_image_tokens(height: int, width: int, min_pixels: int = QWEN_DEFAULT_MI
     return (h // 14) * (w // 14) // 4
 
 
-def _clip(v: float, lo: float, hi: float) -> float:
-    return min(max(v, lo), hi)
-
-
-def normalize_1000(xyxy: Sequence[float], size: tuple[int, int]) -> list[int]:
-    """Pixel xyxy on an image of ``size = (width, height)`` -> integers on 0–1000."""
-    w, h = size
-    x1, y1, x2, y2 = xyxy
-    return [int(_clip(round(x1 / w * 1000), 0, 1000)), int(_clip(round(y1 / h * 1000), 0, 1000)),
-            int(_clip(round(x2 / w * 1000), 0, 1000)), int(_clip(round(y2 / h * 1000), 0, 1000))]
-
-
 def resized_size(fed_size: tuple[int, int], min_pixels: int, max_pixels: int) -> tuple[int, int]:
     """(width, height) the processor resizes a file of ``fed_size = (width, height)`` to."""
     rh, rw = smart_resize(fed_size[1], fed_size[0], QWEN_FACTOR, min_pixels, max_pixels)
     return rw, rh
+
+
+def _clip(v: float, lo: float, hi: float) -> float:
+    return min(max(v, lo), hi)
 
 
 def qwen25_pixels(xyxy: Sequence[float], size: tuple[int, int], fed_size: tuple[int, int] | None = None,
@@ -187,9 +180,7 @@ class QwenVL:
         return f"({nx},{ny})"
 
     def unformat_box(self, coords: Sequence[float], size: tuple[int, int], **_: Any) -> list[float]:
-        x1, y1, x2, y2 = coords
-        sx, sy = size[0] / 1000.0, size[1] / 1000.0
-        return [x1 * sx, y1 * sy, x2 * sx, y2 * sy]
+        return from_1000(coords, size)
 
     def box_description(self, min_pixels: int, max_pixels: int) -> str:
         return "`(x1,y1),(x2,y2)` on 0–1000"
@@ -199,8 +190,7 @@ class QwenVL:
                      max_pixels: int) -> tuple[int, int]:
         """Longest side ``image_size``, the source's aspect ratio to the pixel: the processor resizes every
         image to 448² anyway, so no rounding would reach the model."""
-        s = image_size / max(width, height)
-        return max(1, round(width * s)), max(1, round(height * s))
+        return aspect_kept_size(width, height, image_size)
 
     def geometry_description(self, image_size: int, min_pixels: int, max_pixels: int,
                              written: set[tuple[int, int]]) -> str:
