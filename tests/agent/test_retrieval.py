@@ -11,6 +11,7 @@ from workbench.agent.retrieval import (
     TokenKey,
     group_of,
     make_key,
+    score_spread,
 )
 from workbench.errors import ConfigError, LogError
 
@@ -33,6 +34,40 @@ def test_topk_order_and_group_exclusion(backend):
     assert idx.tolist() == [[4, 2, 3]]  # both rows of episode "a" excluded
     idx, _ = r.search(np.array([[1, 0.0]], np.float32), 2, query_ids=["p0"])
     assert idx.tolist() == [[1, 4]]  # the sample itself excluded by id
+
+
+@pytest.mark.parametrize("backend", ["exact", "faiss"])
+def test_distinct_groups_takes_the_best_row_of_each_episode(backend):
+    r = Retriever(POOL, GROUPS, backend=backend)
+    q = np.array([[1, 0.05]], np.float32)
+    idx, sc = r.search(q, 3, distinct_groups=True)
+    assert idx.tolist() == [[0, 4, 2]]  # row 1 (episode "a" again) skipped for the next episode's best
+    assert sc[0, 0] >= sc[0, 1] >= sc[0, 2]
+    idx, _ = r.search(q, 5, query_groups=["d"], distinct_groups=True)
+    assert idx.tolist() == [[0, 2, 3, -1, -1]]  # three other episodes exist: padded after them
+
+
+def test_distinct_groups_exact_and_faiss_agree():
+    rng = np.random.default_rng(1)
+    pool = rng.normal(size=(200, 8)).astype(np.float32)
+    groups = [f"g{i // 9}" for i in range(200)]
+    q = rng.normal(size=(30, 8)).astype(np.float32)
+    a = Retriever(pool, groups, backend="exact").search(q, 4, [f"g{i}" for i in range(30)], distinct_groups=True)[0]
+    b = Retriever(pool, groups, backend="faiss").search(q, 4, [f"g{i}" for i in range(30)], distinct_groups=True)[0]
+    assert (a == b).all()
+    assert all(len({groups[j] for j in row}) == 4 for row in a)
+
+
+def test_score_spread_flags_a_flat_retrieval():
+    r = Retriever(POOL, GROUPS)
+    q = np.array([[1, 0.05]], np.float32)
+    _, sc = r.search(q, 2)
+    med = r.median_similarity(q)
+    assert med[0] == pytest.approx(np.median(POOL @ (q[0] / np.linalg.norm(q[0])) / np.linalg.norm(POOL, axis=1)))
+    good = score_spread(sc, med)
+    assert good["spread"] > 0.2 and good["flagged"] is False
+    flat = score_spread(np.array([[0.99, 0.985]]), np.array([0.98]))
+    assert flat["spread"] == pytest.approx(0.0075) and flat["flagged"] is True
 
 
 def test_padding_when_fewer_rows_are_allowed():

@@ -125,7 +125,8 @@ def test_trained_model_with_memory_ablation(sft, tmp_path):
     assert len(preds) == 24 * 6
     for p in preds:
         ex = p["exemplar_ids"]
-        assert len(ex) == (0 if p["setting"] == "k0" else 1)
+        if p["setting"]:  # "": the SFT file's own prompts (a share of them built at k = 0)
+            assert len(ex) == (0 if p["setting"] == "k0" else 1)
         assert all(episode[e] != episode[p["id"]] and split[e] == "train" for e in ex)
 
 
@@ -140,7 +141,7 @@ def test_ablation_k_comes_from_the_model_unless_asked():
 
 def test_exemplar_agreement_counts_exemplars_sharing_the_target():
     from workbench.agent.memory import MemoryBank
-    from workbench.evaluate.llm import _agreement
+    from workbench.evaluate.llm_memory import agreement as _agreement
     from workbench.testing.tiny_sft import tiny_experiences
 
     bank = MemoryBank(tiny_experiences({"train": 1}, frames=6))

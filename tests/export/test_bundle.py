@@ -37,10 +37,10 @@ def test_bundle_contents_and_tokens(tiny_bundle_parts, tmp_path, capsys):
     m = verify_bundle(bundle)
     assert m["schema_version"] == 1 and m["prompt"]["version"] == PROMPT_VERSION
     assert m["prompt"]["system_prompt"] == system_prompt()
-    # k is the LLM's: the tiny bank's SFT examples show one memory each (fewshot.k=1)
+    # k is the LLM's: the tiny bank's SFT examples show one memory (fewshot.k=1), or none (the default 30 % share)
     assert m["retrieval"] == {"k": 1, "k_source": "llm", "trained_k": 1, "metric": "cosine", "index": "exact",
                               "key": "tokens", "token_dim": 64}
-    assert m["parts"]["llm"]["export"]["prompt_layout"] == "compact" and m["parts"]["llm"]["export"]["k_values"] == [1]
+    assert m["parts"]["llm"]["export"]["prompt_layout"] == "compact" and m["parts"]["llm"]["export"]["k_values"] == [0, 1]
     assert m["meta_actions"] == ["AC", "DC", "LCL", "LCR", "IDLE", "STOP"] and len(m["ego_state_layout"]) == 9
     assert m["parts"]["encoder"]["train_config"]["recipe"] == "scene_encoder"
     assert m["parts"]["llm"]["train_config"]["recipe"] == "fast_llm"

@@ -42,7 +42,10 @@ class FewShotConfig:
     # Share of queries (all splits) whose prompt has no exemplars (k=0); the rest get k. The choice is a hash of
     # the query id (fewshot.zero_shot), so it is the same in every rebuild. A mix teaches a model both to use
     # exemplars and to decide without them (a model trained at k=0 only cannot read k>0 prompts).
-    k_zero_share: float = 0.0
+    k_zero_share: float = 0.3
+    # At most one exemplar per episode: consecutive frames of an episode are near copies, and three of them show
+    # one experience three times.
+    one_per_episode: bool = True
 
     def validate(self) -> None:
         if not 0.0 <= self.k_zero_share <= 1.0:

@@ -12,7 +12,12 @@ else ``ego`` (``key=auto``).
 
 :class:`Retriever` holds the pool (only experiences allowed as exemplars: the caller passes the training split)
 and answers top-k by cosine similarity. A query never gets an exemplar of its own *group* (the episode, so
-neither the sample itself nor its near-duplicate neighbours), and never the sample itself by id.
+neither the sample itself nor its near-duplicate neighbours), and never the sample itself by id. With
+``distinct_groups=True`` a query gets at most one exemplar per group: adjacent frames of one episode are near
+copies of each other, so without it they fill most of the k slots with one experience.
+
+:func:`score_spread` says whether a retrieval discriminates at all: the mean top-k similarity against the median
+similarity to the pool (a spread under ``FLAT_SPREAD`` is flagged: every memory looks alike to that key).
 """
 
 from __future__ import annotations
@@ -34,6 +39,8 @@ KEYS = ("auto", "tokens", "text", "ego")
 BACKENDS = ("auto", "exact", "faiss")
 #: Pools larger than this use FAISS under backend=auto (when faiss is installed).
 FAISS_MIN_POOL = 200_000
+#: A retrieval whose top-k and median similarities differ by less than this does not tell memories apart.
+FLAT_SPREAD = 0.01
 
 
 class RetrievalKey(Protocol):
@@ -216,9 +223,11 @@ class Retriever:
                 self.index.add(self.pool)
 
     def search(self, query_vectors: np.ndarray, k: int, query_groups: Sequence[str] | None = None,
-               query_ids: Sequence[str] | None = None, chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
+               query_ids: Sequence[str] | None = None, chunk: int = 512,
+               distinct_groups: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Top-k pool rows per query: ``(indices [Q, k], scores [Q, k])``, best first; ``-1`` / ``-inf`` pad
-        when fewer than k rows are allowed. Rows of the query's group and the query's own id are excluded."""
+        when fewer than k rows are allowed. Rows of the query's group and the query's own id are excluded;
+        ``distinct_groups``: at most one row per pool group (the best of each)."""
         q = _normalise(query_vectors)
         nq = len(q)
         k_eff = min(k, len(self.pool))
@@ -231,15 +240,46 @@ class Retriever:
         qself = np.asarray([self._id_rows.get(i, -1) for i in query_ids], np.int64) if query_ids is not None \
             else np.full(nq, -1, np.int64)
         if self.index is not None:
-            return self._search_faiss(q, k, qcodes, qself, idx, sc)
+            return self._search_faiss(q, k, qcodes, qself, idx, sc, distinct_groups)
         for s in range(0, nq, chunk):
-            sims = q[s:s + chunk] @ self.pool.T
-            sims[self.group_codes[None, :] == qcodes[s:s + chunk, None]] = -np.inf
-            rows = np.arange(len(sims))
-            own = qself[s:s + chunk]
-            sims[rows[own >= 0], own[own >= 0]] = -np.inf
-            self._take(sims, k, k_eff, idx[s:s + chunk], sc[s:s + chunk])
+            sims = self._allowed_sims(q[s:s + chunk], qcodes[s:s + chunk], qself[s:s + chunk])
+            if distinct_groups:
+                self._take_distinct(sims, k_eff, idx[s:s + chunk], sc[s:s + chunk])
+            else:
+                self._take(sims, k, k_eff, idx[s:s + chunk], sc[s:s + chunk])
         return idx, sc
+
+    def _allowed_sims(self, q: np.ndarray, qcodes: np.ndarray, qself: np.ndarray) -> np.ndarray:
+        sims = q @ self.pool.T
+        sims[self.group_codes[None, :] == qcodes[:, None]] = -np.inf
+        rows = np.arange(len(sims))
+        sims[rows[qself >= 0], qself[qself >= 0]] = -np.inf
+        return sims
+
+    def median_similarity(self, query_vectors: np.ndarray, query_groups: Sequence[str] | None = None,
+                          max_pool: int = 4096, seed: int = 0) -> np.ndarray:
+        """Per query, the median cosine to the allowed pool rows (a deterministic subsample of at most
+        ``max_pool`` rows): the reference :func:`score_spread` sets the top-k against."""
+        q = _normalise(query_vectors)
+        rows = np.arange(len(self.pool))
+        if len(rows) > max_pool:
+            rows = np.sort(np.random.default_rng(seed).choice(rows, size=max_pool, replace=False))
+        sims = q @ self.pool[rows].T
+        if query_groups is not None:
+            qcodes = np.asarray([self._codes.get(g, -1) for g in query_groups], np.int64)
+            sims[self.group_codes[rows][None, :] == qcodes[:, None]] = np.nan
+        return np.nanmedian(sims, axis=1) if sims.shape[1] else np.full(len(q), np.nan)
+
+    def _take_distinct(self, sims: np.ndarray, k_eff: int, idx_out: np.ndarray, sc_out: np.ndarray) -> None:
+        rows = np.arange(len(sims))
+        for c in range(k_eff):
+            best = np.argmax(sims, axis=1)
+            score = sims[rows, best]
+            ok = np.isfinite(score)
+            idx_out[:, c] = np.where(ok, best, -1)
+            sc_out[:, c] = np.where(ok, score, -np.inf)
+            # drop the chosen row's whole group for the next slot
+            sims[self.group_codes[None, :] == self.group_codes[best][:, None]] = -np.inf
 
     @staticmethod
     def _take(sims: np.ndarray, k: int, k_eff: int, idx_out: np.ndarray, sc_out: np.ndarray) -> None:
@@ -252,13 +292,39 @@ class Retriever:
         idx_out[:, :k_eff] = np.where(ok, part, -1)
         sc_out[:, :k_eff] = ps
 
-    def _search_faiss(self, q, k, qcodes, qself, idx, sc):
-        # Over-fetch enough to survive the exclusion of one whole group, then filter; exact for the rest.
-        fetch = min(len(self.pool), k + self.max_group + 1)
+    def _search_faiss(self, q, k, qcodes, qself, idx, sc, distinct_groups: bool = False):
+        # Over-fetch enough to survive the exclusion of one whole group (of k - 1 more groups, distinct), then
+        # filter; exact for the rest.
+        fetch = min(len(self.pool), (k + 1) * self.max_group + 1 if distinct_groups else k + self.max_group + 1)
         d, i = self.index.search(q, fetch)
         for r in range(len(q)):
-            keep = [(j, s) for j, s in zip(i[r], d[r], strict=True)
-                    if j >= 0 and self.group_codes[j] != qcodes[r] and j != qself[r]][:k]
+            seen: set[int] = set()
+            keep = []
+            for j, s in zip(i[r], d[r], strict=True):
+                if j < 0 or self.group_codes[j] == qcodes[r] or j == qself[r]:
+                    continue
+                if distinct_groups:
+                    if self.group_codes[j] in seen:
+                        continue
+                    seen.add(int(self.group_codes[j]))
+                keep.append((j, s))
+                if len(keep) == k:
+                    break
             for c, (j, s) in enumerate(keep):
                 idx[r, c], sc[r, c] = j, s
         return idx, sc
+
+
+def score_spread(top_scores: np.ndarray, median_scores: np.ndarray) -> dict:
+    """How much better the retrieved memories score than a typical one: ``top_k_mean`` (the mean of the finite
+    top-k scores), ``median`` (the mean per-query median to the pool), ``spread`` (their difference) and
+    ``flagged`` (spread < ``FLAT_SPREAD``: the key barely tells memories apart)."""
+    top = np.asarray(top_scores, np.float64)
+    top = top[np.isfinite(top)]
+    med = np.asarray(median_scores, np.float64)
+    med = med[np.isfinite(med)]
+    if not len(top) or not len(med):
+        return {"top_k_mean": None, "median": None, "spread": None, "flagged": None}
+    spread = float(top.mean() - med.mean())
+    return {"top_k_mean": round(float(top.mean()), 4), "median": round(float(med.mean()), 4),
+            "spread": round(spread, 4), "flagged": bool(spread < FLAT_SPREAD)}

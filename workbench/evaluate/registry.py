@@ -63,12 +63,14 @@ EVALUATIONS: dict[str, Evaluation] = {e.name: e for e in (
         flags=(Flag("--model", "model", "fast_llm run folder, its model/, or an exported model folder"),
                Flag("--data", "data", "SFT folder DIR[:split] (default split val)", True),
                _OUT,
-               Flag("--predictions", "predictions", "JSONL {id, prediction[, setting]} of answers produced elsewhere")),
+               Flag("--predictions", "predictions", "JSONL {id, prediction[, setting]} of answers produced elsewhere"),
+               Flag("--encoder", "encoder", "scene-encoder run: embeds the bank's frames for the tokens setting")),
         results_keys=frozenset({"n", "accuracy", "majority_class_rate", "parse_failure_rate", "per_class",
                                 "confusion", "memory_ablation", "ablation_k", "prompt_version", "diagnostics"}),
         needs_one_of=("model", "predictions"),
-        epilog="key=value overrides: bank=DIR tokens=FILE.npy ablation=[k0,text,ego,tokens,random] k=N "
-               "max_examples=0 batch_size=8 latency_examples=32 max_new_tokens=320 device=cpu threads=0 seed=0"),
+        epilog="key=value overrides: bank=DIR tokens=FILE.npy ablation=[k0,tokens,text,ego,random] k=N "
+               "memory_sizes=[90,900] max_examples=0 batch_size=8 latency_examples=32 max_new_tokens=320 "
+               "device=cpu threads=0 seed=0"),
     Evaluation(
         "vlm", "workbench.evaluate.vlm", "VLMEvalConfig", "evaluate_vlm",
         help="VLM grounding: precision / recall / F1 of <ref>/<box> objects (IoU >= 0.5, Hungarian, per camera), "

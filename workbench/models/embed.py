@@ -4,7 +4,9 @@ One preprocessing for both, so a bank embedded here and a query embedded in the 
 embedding space: every camera image (RGB uint8) is squashed to the run's stored size (the input size plus the
 training crop margin of the encoder folder's ``preprocess.yaml``, ``cv2.INTER_AREA``, as
 ``train.data.decode_images`` does) and center-cropped (``models.encoder_io.embed_images``); the ego state is the
-9-value ``ego_state_vector``.
+9-value ``ego_state_vector``. A temporal encoder (``frames=2``) also sees the previous frame: its channels stacked
+after this frame's and the change of vx, vy, speed since it appended to the ego vector, as in training (an
+episode's first frame is its own previous one).
 
 * :class:`FrameEmbedder` — ``FrameEmbedder.from_folder(RUN)`` (a run or an exported encoder folder); ``embed([views...], ego) -> float32 [D]``,
   ``embed_many``.
@@ -28,7 +30,15 @@ from workbench.config import load_yaml
 from workbench.errors import ConfigError, LogError
 from workbench.fileio import atomic_path
 from workbench.logs.native import episode_folder_name, read_episode_dir
-from workbench.models.encoder_io import embed_images, load_encoder, load_preprocess, stored_size
+from workbench.logs.schema import ego_state_vector
+from workbench.models.encoder_io import (
+    EGO_DIM,
+    EGO_VY,
+    embed_images,
+    load_encoder,
+    load_preprocess,
+    stored_size,
+)
 
 
 def squash(image_rgb: np.ndarray, size_px: int) -> np.ndarray:
@@ -55,19 +65,37 @@ class FrameEmbedder:
         """The encoder and preprocessing of an encoder folder (a training run or a bundle's ``encoder/``)."""
         return cls(load_encoder(folder), load_preprocess(folder).crop_margin, device)
 
-    def embed_many(self, views: Sequence[Sequence[np.ndarray]], ego: np.ndarray, batch_size: int = 32) -> np.ndarray:
-        """Tokens float32 [N, D]: ``views[i]`` the camera images of item i, ``ego`` [N, 9]."""
+    @property
+    def frames(self) -> int:
+        """Frames the encoder sees: 2 for a temporal encoder (this frame and the previous one)."""
+        return int(getattr(self.encoder.cfg, "frames", 1))
+
+    def embed_many(self, views: Sequence[Sequence[np.ndarray]], ego: np.ndarray, batch_size: int = 32,
+                   prev_views: Sequence[Sequence[np.ndarray]] | None = None,
+                   prev_ego: np.ndarray | None = None) -> np.ndarray:
+        """Tokens float32 [N, D]: ``views[i]`` the camera images of item i, ``ego`` [N, 9]. A temporal encoder
+        (``frames == 2``) also takes each item's previous frame (``prev_views``, ``prev_ego``; an episode's first
+        frame is its own previous one, as in training); without them the item itself is used."""
         import torch
 
         if len(views) == 0:
             return np.zeros((0, self.dim), np.float32)
         arr = np.stack([np.stack([squash(v, self.stored_px) for v in item]) for item in views])
         ego = np.asarray(ego, np.float32).reshape(len(views), -1)
+        if self.frames == 2:
+            before = arr if prev_views is None else np.stack(
+                [np.stack([squash(v, self.stored_px) for v in item]) for item in prev_views])
+            pego = ego if prev_ego is None else np.asarray(prev_ego, np.float32).reshape(len(views), -1)
+            arr = np.concatenate([arr, before], axis=2)  # [N, V, 6, S, S]: this frame's channels first
+            ego = np.concatenate([ego, ego[:, EGO_VY - 1:EGO_DIM] - pego[:, EGO_VY - 1:EGO_DIM]], axis=1)
         with torch.inference_mode():
             return embed_images(self.encoder, torch.from_numpy(arr), ego, batch_size, self.device).astype(np.float32)
 
-    def embed(self, views: Sequence[np.ndarray], ego: np.ndarray) -> np.ndarray:
-        return self.embed_many([views], np.asarray(ego, np.float32)[None])[0]
+    def embed(self, views: Sequence[np.ndarray], ego: np.ndarray, prev_views: Sequence[np.ndarray] | None = None,
+              prev_ego: np.ndarray | None = None) -> np.ndarray:
+        return self.embed_many([views], np.asarray(ego, np.float32)[None],
+                               prev_views=None if prev_views is None else [prev_views],
+                               prev_ego=None if prev_ego is None else np.asarray(prev_ego, np.float32)[None])[0]
 
 
 def _read_rgb(path: str, record: str) -> np.ndarray:
@@ -79,8 +107,10 @@ def _read_rgb(path: str, record: str) -> np.ndarray:
     return im[:, :, ::-1]
 
 
-def bank_frame_images(bank_dir: str | os.PathLike, experiences: Sequence) -> list[list[str]]:
-    """Image paths (one per camera, sorted by camera name) of each experience's source frame."""
+def bank_frame_images(bank_dir: str | os.PathLike, experiences: Sequence,
+                      previous: bool = False) -> list[list[str]]:
+    """Image paths (one per camera, sorted by camera name) of each experience's source frame (``previous``: of
+    the frame before it in its episode, the first frame's own)."""
     cfg_file = Path(bank_dir) / "config.yaml"
     if not cfg_file.exists():
         raise ConfigError(f"{cfg_file}: the bank's build config is missing; it names the logs whose frames to embed")
@@ -104,7 +134,11 @@ def bank_frame_images(bank_dir: str | os.PathLike, experiences: Sequence) -> lis
             if not ep_dir.is_dir():
                 raise LogError("episode folder missing", file=str(ep_dir), record=e.id, field="source_ref.episode_id")
             ep = read_episode_dir(ep_dir)
-            episodes[key] = {f.index: [f.cameras[c].image_path for c in sorted(f.cameras)] for f in ep.frames}
+            frames = sorted(ep.frames, key=lambda f: f.index)
+            paths_of = {f.index: [f.cameras[c].image_path for c in sorted(f.cameras)] for f in frames}
+            if previous:
+                paths_of = {f.index: paths_of[frames[max(i - 1, 0)].index] for i, f in enumerate(frames)}
+            episodes[key] = paths_of
         paths = episodes[key].get(ref.frame_index)
         if not paths:
             raise LogError(f"frame {ref.frame_index} not in episode {ref.episode_id}", file=spec["input"], record=e.id,
@@ -118,6 +152,9 @@ def bank_tokens(bank_dir: str | os.PathLike, embedder: FrameEmbedder, experience
     """Tokens float32 [N, D], row i for experience i of the bank (default: every record of ``bank.jsonl``)."""
     exps = list(experiences) if experiences is not None else load_experiences(bank_dir)
     paths = bank_frame_images(bank_dir, exps)
+    temporal = embedder.frames == 2
+    prev_paths = bank_frame_images(bank_dir, exps, previous=True) if temporal else None
+    prev_ego = _previous_ego(bank_dir, exps) if temporal else None
     out = []
     for s in range(0, len(exps), batch_size):
         chunk = exps[s:s + batch_size]
@@ -125,8 +162,33 @@ def bank_tokens(bank_dir: str | os.PathLike, embedder: FrameEmbedder, experience
         for e in chunk:
             if len(e.ego_state) != 9:
                 raise LogError(f"ego_state has {len(e.ego_state)} values, expected 9", record=e.id, field="ego_state")
-        out.append(embedder.embed_many(views, np.asarray([e.ego_state for e in chunk], np.float32), batch_size))
+        extra = {}
+        if temporal:
+            extra = {"prev_views": [[_read_rgb(p, e.id) for p in ps]
+                                    for e, ps in zip(chunk, prev_paths[s:s + batch_size], strict=True)],
+                     "prev_ego": prev_ego[s:s + batch_size]}
+        out.append(embedder.embed_many(views, np.asarray([e.ego_state for e in chunk], np.float32), batch_size,
+                                       **extra))
     return np.concatenate(out) if out else np.zeros((0, embedder.dim), np.float32)
+
+
+def _previous_ego(bank_dir: str | os.PathLike, experiences: Sequence) -> np.ndarray:
+    """[N, 9] ego state of the frame before each experience's (its own for an episode's first frame), read from
+    the logs the bank was built from (a bank at stride > 1 holds no record of that frame)."""
+    cfg_file = Path(bank_dir) / "config.yaml"
+    specs = {s.get("name"): s for s in (load_yaml(cfg_file).get("specs") or []) if isinstance(s, dict)}
+    cache: dict[tuple[str, str], dict[int, list[float]]] = {}
+    out = np.zeros((len(experiences), 9), np.float32)
+    for i, e in enumerate(experiences):
+        ref = e.source_ref
+        spec = specs.get(e.id.split("/", 1)[0]) or next(iter(specs.values()))
+        key = (spec["input"], ref.episode_id)
+        if key not in cache:
+            frames = sorted(read_episode_dir(Path(spec["input"]) / episode_folder_name(ref.episode_id)).frames,
+                            key=lambda f: f.index)
+            cache[key] = {f.index: list(ego_state_vector(frames[max(j - 1, 0)])) for j, f in enumerate(frames)}
+        out[i] = cache[key][ref.frame_index]
+    return out
 
 
 def write_bank_tokens(bank_dir: str | os.PathLike, encoder_run: str | os.PathLike, out_file: str | os.PathLike) -> dict:

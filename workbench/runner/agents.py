@@ -79,7 +79,7 @@ class MemoryIndex:
         t0 = time.perf_counter()
         q = token[None] if self.key == "tokens" else self.text_key.encode([description])
         self.encode_s = time.perf_counter() - t0 if self.key == "text" else 0.0
-        idx, sc = self.retriever.search(q, k)
+        idx, sc = self.retriever.search(q, k, distinct_groups=True)  # one per episode, as the SFT examples
         return [(self.experiences[j], float(s)) for j, s in zip(idx[0], sc[0], strict=True) if j >= 0]
 
 
@@ -142,6 +142,10 @@ class FastAgent(Agent):
         self.bundle, self.fast, self.k, self.key, self.include_appended = bundle, fast_system, k, key, include_appended
         self.text_key = TextEmbeddingKey() if key == "text" else None
         self.index = MemoryIndex(bundle, key, include_appended, self.text_key)
+        self.previous: tuple | None = None  # (image, ego state) of the last frame, for a temporal encoder
+
+    def reset(self, seed: int) -> None:
+        self.previous = None
 
     def refresh(self) -> None:
         self.index = MemoryIndex(self.bundle, self.key, self.include_appended, self.text_key)
@@ -153,7 +157,10 @@ class FastAgent(Agent):
     def _decide(self, obs, d, ego):
         lat = {}
         t0 = time.perf_counter()
-        token = self.bundle.embedder.embed([obs.image], ego_state_vector(obs.frame))
+        ego_vec = ego_state_vector(obs.frame)
+        prev_image, prev_ego = self.previous or (obs.image, ego_vec)  # an episode's first frame is its own previous
+        token = self.bundle.embedder.embed([obs.image], ego_vec, prev_views=[prev_image], prev_ego=prev_ego)
+        self.previous = (obs.image, ego_vec)
         t1 = time.perf_counter()
         hits = self.index.query(token, d, self.k)
         t2 = time.perf_counter()

@@ -11,6 +11,7 @@ from workbench.agent.vocabulary import TRAFFIC_RULES
 from workbench.builders.memory.bank import build_memory
 from workbench.builders.memory.fewshot import (
     build_fewshot,
+    exemplar_pool,
     retrieve_fewshot,
     zero_shot,
 )
@@ -43,7 +44,10 @@ def test_no_leakage_from_eval_split_or_own_episode(bank_dir):
     val_episodes = {group_of(e) for e in bank if e.split == "val"}
     for ex in train + val:
         q = by_id[ex["id"]]
-        assert len(ex["exemplar_ids"]) == 3
+        # the default mix: a hashed 30 % of the prompts without exemplars, the rest with 3
+        assert len(ex["exemplar_ids"]) == (0 if zero_shot(ex["id"], FewShotConfig().k_zero_share) else 3)
+        # at most one exemplar per episode
+        assert len({group_of(by_id[e]) for e in ex["exemplar_ids"]}) == len(ex["exemplar_ids"])
         for eid in ex["exemplar_ids"]:
             ref = by_id[eid]
             assert ref.split == "train" and group_of(ref) not in val_episodes  # never the evaluation split
@@ -171,3 +175,16 @@ def test_k_zero_share_mixes_prompts_deterministically(bank_dir, tmp_path):
     assert all(len(r["exemplar_ids"]) == 2 for r in out if not zero_shot(r["id"], 0.5))
     with pytest.raises(ConfigError):
         load_config(FewShotConfig, {}, ["k_zero_share=1.5"])
+
+
+def test_pool_shows_verified_corrections_instead_of_what_they_correct():
+    def exp(i, origin="analytic", **extras):
+        return Experience(id=f"x/ep{i}/0" + ("#reflection" if origin == "reflection" else ""),
+                          source_ref=SourceRef("x", f"ep{i}", 0, 0), description="d", ego_text="e", reasoning="r",
+                          decision="IDLE", origin=origin, split="train", ego_state=[0.0] * 9, extras=extras)
+
+    bank = MemoryBank([exp(0), exp(0, "reflection", reflection_of="x/ep0/0", verified=True),
+                       exp(1), exp(1, "reflection", reflection_of="x/ep1/0", verified=False), exp(2)])
+    # the corrected original (row 0) and the unverified correction (row 3) are never shown
+    assert exemplar_pool(bank, ["train"]) == [1, 2, 4]
+    assert exemplar_pool(bank, ["val"]) == []
