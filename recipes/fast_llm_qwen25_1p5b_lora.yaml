@@ -3,7 +3,9 @@
 # Trains the fast system's LLM with the paper's settings on Qwen2.5-1.5B-Instruct (model.path, a local download):
 # LoRA SFT, loss on the answer only, AdamW beta 0.9/0.95, cosine from lr 1e-5, global batch 8 (the accumulation is
 # derived from the GPU count), 5 epochs, bf16, gradient checkpointing.
-# Data: workbench build memory --source native --input runs/collect --out data/memory --fewshot fewshot.layout=paper
+# Data (the builder's few-shot defaults: k = 3 memories from other training episodes, one per episode, 30 % of the
+# prompts without memories; override: LeapAD's prompt layout):
+#   workbench build memory --source native --input runs/collect --out data/memory --fewshot --reflection fewshot.layout=paper
 # Result: not measured yet; measured figures go to docs/results.md.
 recipe: fast_llm
 run:

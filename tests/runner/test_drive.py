@@ -170,3 +170,17 @@ def test_d_wording_does_not_depend_on_the_run_folder_or_config(bundle, tmp_path)
     assert da == [s["description"] for s in _steps(b, "teacher")] and len(da) >= 4
     first = {s["frame"]: s["description"] for s in _steps(a, "expert") if s["step"] == 0}
     assert first == {s["frame"]: s["description"] for s in _steps(a, "teacher") if s["step"] == 0} and len(first) == 2
+
+
+def test_drive_on_dilus_protocol(bundle, tmp_path):
+    out = tmp_path / "dilu"
+    r = _drive(bundle, out, "--scenario", "dilu", "--episodes", "1", "--steps", "40", "--configs", "teacher",
+               "plots=false")
+    (sc,) = r["scenario_configs"]
+    assert sc["preset"] == "dilu" and sc["sim"] == {"scenario": "highway", "steps": 30, "policy_hz": 2,
+                                                     "vehicles": 15, "lanes": 4, "density": 2.0,
+                                                     "hard_brake_prob": 0.0, "speed_changes": False}
+    (ep,) = r["episodes"]
+    assert ep["scenario"] == "dilu" and ep["steps"] <= 30  # success means 30 decisions without a collision
+    assert ep["success"] == (ep["steps"] == 30 and not ep["collisions"]) or ep["end"] == "road_end"
+    assert "Scenario dilu: 4 lanes, 15 vehicles, density 2.0" in (out / "report.md").read_text()

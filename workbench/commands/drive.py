@@ -12,8 +12,9 @@ TAKES_OVERRIDES = True  # key=value settings go to the strict config loader (Dri
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle", required=True, help="a `workbench export bundle` folder")
     p.add_argument("--sim", default="highway", choices=["highway"], help="simulator (only highway-env)")
-    p.add_argument("--scenario", help="highway | merge | roundabout | intersection, a comma list cycled over "
-                                      "episodes, or 'all' (default highway)")
+    p.add_argument("--scenario", help="highway | merge | roundabout | intersection, or DiLu's protocol dilu | "
+                                      "dilu-l5d2.5 | dilu-l5d3 (fixed traffic, 30 decisions); a comma list cycled "
+                                      "over episodes, or 'all' (the four scenarios; default highway)")
     p.add_argument("--episodes", type=int, help="episodes per configuration (default 4; the same seeds for each)")
     p.add_argument("--seed", type=int, help="base seed (default 0)")
     p.add_argument("--steps", type=int, help="decisions per episode at most (2 Hz; default 40)")

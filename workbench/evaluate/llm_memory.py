@@ -34,6 +34,7 @@ from workbench.agent.retrieval import TextEmbeddingKey, group_of
 from workbench.builders.memory.fewshot import exemplar_pool, retrieve_fewshot
 from workbench.errors import ConfigError
 from workbench.fileio import atomic_path
+from workbench.models.embed import FrameEmbedder, bank_tokens
 
 log = logging.getLogger(__name__)
 SETTINGS = ("k0", "tokens", "text", "ego", "random")
@@ -75,8 +76,6 @@ def skip_reason(method: str, bank_dir: Path | None, tokens: str | None) -> str |
 
 def encoder_tokens(encoder_run: str, bank_dir: Path, out: Path) -> str:
     """Embed every frame of the bank with ``encoder_run``; returns the written ``OUT/tokens_bank.npy``."""
-    from workbench.models.embed import FrameEmbedder, bank_tokens  # torch + the encoder: only when asked
-
     path = out / TOKENS_FILE
     tokens = bank_tokens(bank_dir, FrameEmbedder.from_folder(encoder_run))
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:

@@ -28,7 +28,7 @@ from typing import Literal
 from workbench.errors import ConfigError
 from workbench.runner.control import PIDConfig
 from workbench.runner.slow import SlowLLMConfig
-from workbench.sim import SCENARIOS
+from workbench.sim.presets import SCENARIO_NAMES
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,9 @@ class LLMConfig:
 class DriveConfig:
     bundle: str = ""
     out: str = ""
-    scenarios: list[str] = field(default_factory=lambda: ["highway"])  # cycled over the episodes
+    # cycled over the episodes: simulator scenarios or presets (sim.presets: dilu, dilu-l5d2.5, dilu-l5d3, whose
+    # protocol fixes the traffic and the 30 decisions of an episode)
+    scenarios: list[str] = field(default_factory=lambda: ["highway"])
     episodes: int = 4  # per configuration, the same seeds for every configuration
     seed: int = 0  # base seed; episode i has seed episode_seed(seed, i) (as `workbench collect`)
     steps: int = 40  # decision steps (2 Hz) per episode at most
@@ -99,9 +101,9 @@ class DriveConfig:
     def validate(self) -> None:
         if not self.bundle or not self.out:
             raise ConfigError("drive needs --bundle BUNDLE and --out RUN")
-        bad = [s for s in self.scenarios if s not in SCENARIOS]
+        bad = [s for s in self.scenarios if s not in SCENARIO_NAMES]
         if bad or not self.scenarios:
-            raise ConfigError(f"scenario(s) {bad or self.scenarios} not in {SCENARIOS}")
+            raise ConfigError(f"scenario(s) {bad or self.scenarios} not in {list(SCENARIO_NAMES)}")
         unknown = [c for c in self.configs if c not in PRESETS]
         if unknown or not self.configs:
             raise ConfigError(f"unknown configuration(s) {unknown or self.configs}; known: {list(PRESETS)}")

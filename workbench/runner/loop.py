@@ -37,8 +37,8 @@ from workbench.runner.reflect import FrameQueue, reflect
 from workbench.runner.report import write_results
 from workbench.runner.slow import SlowLLM
 from workbench.sim.env import ClosedLoopEnv
-from workbench.sim.highway import SimConfig
 from workbench.sim.policies import EXPERT
+from workbench.sim.presets import sim_config
 from workbench.sim.recorder import episode_seed
 
 log = logging.getLogger(__name__)
@@ -185,8 +185,7 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
                     if f"{name}/{task['index']}" in done.keys:
                         continue
                     sc = task["scenario"]
-                    env = envs.get(sc) or envs.setdefault(sc, ClosedLoopEnv(config=SimConfig(scenario=sc,
-                                                                                             steps=cfg.steps),
+                    env = envs.get(sc) or envs.setdefault(sc, ClosedLoopEnv(config=sim_config(sc, steps=cfg.steps),
                                                                             controller=make_controller(cfg)))
                     episode_id = f"{out.name}.{name}.{task['index']:04d}"
                     res, rows = run_episode(env, agent, task, cfg, name, episode_id, bundle, preset.reflection,

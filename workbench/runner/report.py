@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from workbench.fileio import write_json_atomic, write_text_atomic
+from workbench.sim.presets import preset_record, sim_config
 
 CONTROL = {"highway": "highway-env meta-action controller (sim.ego.EgoVehicle)",
            "pid": "PID controllers on the meta-action targets (runner.control.PIDControl)"}
@@ -59,11 +60,19 @@ def drive_k(requested: int | None, manifest: dict) -> dict:
             "k_differs_from_training": None if trained is None else k != trained}
 
 
+def _preset_note(r: dict) -> str:
+    fixed = [c for c in r.get("scenario_configs", []) if c.get("preset")]
+    return "".join(f" Scenario {c['name']}: {c['sim']['lanes']} lanes, {c['sim']['vehicles']} vehicles, density "
+                   f"{c['sim']['density']}, success = {c['sim']['steps']} decisions without a collision."
+                   for c in fixed)
+
+
 def write_results(out: Path, cfg, records: list[dict], manifest: dict) -> dict:
     order = {n: i for i, n in enumerate(cfg.configs)}
     eps = sorted((r for r in records if r["config"] in order), key=lambda r: (order[r["config"]], r["index"]))
     results = {"configs": summarize(eps, list(cfg.configs)), "episodes": eps,
                "seeds": sorted({r["seed"] for r in eps}), "scenarios": list(cfg.scenarios), "steps_max": cfg.steps,
+               "scenario_configs": [preset_record(sc, sim_config(sc, steps=cfg.steps)) for sc in cfg.scenarios],
                "perception": manifest.get("perception", "ground_truth_templates"),
                "control": CONTROL[cfg.control], "reflection": cfg.reflection,
                "bundle": str(cfg.bundle), "prompt_version": manifest["prompt"]["version"],
@@ -82,7 +91,7 @@ def render_report(r: dict) -> str:
              f"Fast LLM: {r['llm_backend']}, k = {r['k']} ({r.get('k_source')}; trained at k = "
              f"{r.get('trained_k')}{', DIFFERENT' if r.get('k_differs_from_training') else ''}), "
              f"prompt {r['prompt_version']}. "
-             f"Reflection (slow system): {r.get('reflection', 'analytic')}.", "",
+             f"Reflection (slow system): {r.get('reflection', 'analytic')}.{_preset_note(r)}", "",
              "| config | episodes | success | collisions | off-road | mean steps | mean speed (m/s) | fallback rate "
              "| success 1st / 2nd half | appended |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, c in r["configs"].items():

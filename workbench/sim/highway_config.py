@@ -47,6 +47,9 @@ class SimConfig:
     pixels_per_metre: float | None = None  # None: 5.0 (ego view) / 5.5 (world view)
     centering: tuple[float, float] | None = None  # ego position in the image (fractions); None: per view / scenario
     vehicles: int | None = None  # other vehicles at reset; None: drawn per episode (highway, merge, intersection)
+    lanes: int | None = None  # highway lanes; None: drawn per episode
+    density: float | None = None  # highway-env vehicles_density; None: drawn per episode (highway)
+    speed_changes: bool = True  # 1-3 mid-episode changes of the speed limit (the expert's target speed)
     hard_brake_prob: float = 0.5  # chance an episode has its lead vehicle brake to a stop (highway, merge)
     object_radius_m: float = 60.0  # objects logged within this distance of the ego
     image_ext: str = ".png"
@@ -80,6 +83,8 @@ class SimConfig:
             raise ConfigError(f"sim.pixels_per_metre must be > 0, got {self.pixels_per_metre}")
         if not 0.0 <= self.hard_brake_prob <= 1.0:
             raise ConfigError(f"sim.hard_brake_prob {self.hard_brake_prob} is outside [0, 1]")
+        if (self.lanes is not None and self.lanes < 1) or (self.density is not None and self.density <= 0):
+            raise ConfigError(f"sim.lanes ({self.lanes}) must be >= 1 and sim.density ({self.density}) > 0")
         if self.image_ext not in (".png", ".jpg"):
             raise ConfigError(f"sim.image_ext must be .png or .jpg, got {self.image_ext!r}")
 
@@ -113,6 +118,10 @@ class EpisodeParams:
             vehicles = int(rng.integers(r["vehicles"][0], r["vehicles"][1] + 1))
         density = float(rng.uniform(*r["density"])) if r.get("density") else None
         lanes = int(rng.integers(r["lanes"][0], r["lanes"][1] + 1)) if r.get("lanes") else None
+        # fixed settings (a preset such as DiLu's) replace the draws; the draws still run, so every other
+        # parameter of a seed is the same as without them
+        density = cfg.density if cfg.density is not None else density
+        lanes = cfg.lanes if cfg.lanes is not None else lanes
         target = float(rng.uniform(*r["target_speed"]))
         dest = str(rng.choice(r["destinations"])) if r.get("destinations") else None
         hard = None
@@ -123,6 +132,8 @@ class EpisodeParams:
         if cfg.steps >= 8:
             for _ in range(int(rng.integers(1, 4))):
                 changes.append((int(rng.integers(2, cfg.steps)), round(float(rng.uniform(*r["target_speed"])), 3)))
+        if not cfg.speed_changes:
+            changes = []
         gain = round(float(rng.uniform(*r["lane_change_gain"])), 4) if r.get("lane_change_gain") else None
         ramp = None  # drawn last, so the other draws do not depend on it
         if cfg.scenario == "merge" and rng.uniform() < cfg.merge_ramp_prob:
