@@ -31,8 +31,19 @@ def reflection_answer(mode: str, user: str) -> str:
             "garbage": "The accident was unfortunate."}[mode]
 
 
+def recall_answer(user: str) -> str:
+    """A fast system that reads its memories and nothing else: the decision of a memory whose scene is word for
+    word the current one, else AC (which crashes into slower traffic)."""
+    current = re.search(r"### Current scene\nScene: (.*)\n", user)
+    for scene, decision in re.findall(r"### Experience \d+\nScene: (.*)\nDecision: (\w+)", user):
+        if current and scene == current.group(1):
+            return f"## Reasoning\nI have been here before.\n## Decision\n{decision}"
+    return ANSWERS["ac"]
+
+
 class ChatServer:
-    """``mode``: a key of ANSWERS, or ``slow`` (sleeps ``delay_s`` then answers AC). Counts requests.
+    """``mode``: a key of ANSWERS, ``recall`` (:func:`recall_answer`), or ``slow`` (sleeps ``delay_s`` then answers
+    AC). Counts requests.
     ``reflect``: how reflection prompts (system prompt of the slow system) are answered
     (:func:`reflection_answer`); they are counted in ``reflections`` and their messages kept."""
 
@@ -52,7 +63,10 @@ class ChatServer:
                 else:
                     if server.mode == "slow":
                         time.sleep(server.delay_s)
-                    text = ANSWERS["ac" if server.mode == "slow" else server.mode]
+                    if server.mode == "recall":
+                        text = recall_answer(body["messages"][-1]["content"])
+                    else:
+                        text = ANSWERS["ac" if server.mode == "slow" else server.mode]
                 data = json.dumps({"choices": [{"message": {"role": "assistant", "content": text}}]}).encode()
                 try:
                     self.send_response(200)

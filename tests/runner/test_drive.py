@@ -184,3 +184,31 @@ def test_drive_on_dilus_protocol(bundle, tmp_path):
     assert ep["scenario"] == "dilu" and ep["steps"] <= 30  # success means 30 decisions without a collision
     assert ep["success"] == (ep["steps"] == 30 and not ep["collisions"]) or ep["end"] == "road_end"
     assert "Scenario dilu: 4 lanes, 15 vehicles, density 2.0" in (out / "report.md").read_text()
+
+
+def test_reflection_rounds_redrive_failed_seeds_with_the_grown_memory(bundle, tmp_path, chat_server):
+    server = chat_server("recall")  # follows a memory of this very scene, else accelerates into traffic
+    out = tmp_path / "rounds"
+    r = _drive(bundle, out, "--episodes", "3", "--steps", "30", "--configs", "fast_k0,fast_tokens_reflect",
+               "--endpoint", server.url, "--rounds", "2", "plots=false")
+    rounds = r["rounds"]
+    assert [e["round"] for e in rounds] == [0, 1, 2] and {e["config"] for e in rounds} == {"fast_tokens_reflect"}
+    r0, r1, r2 = rounds
+    seeds = sorted(r["seeds"])
+    assert r0["episodes"] == 3 and r0["failed_seeds"] and r0["appended"] >= 1
+    assert r1["episodes"] == len(r0["failed_seeds"])  # only the failed seeds are re-driven ...
+    assert r2["episodes"] == 3  # ... and every seed in the last round
+    assert set(r1["fixed_seeds"]) <= set(r0["failed_seeds"]) and not r1["broken_seeds"]
+    assert r1["success_rate"] == round(1 - len(r1["failed_seeds"]) / 3, 4)
+    # the configuration summary compares round 0 only; every episode is kept
+    assert r["configs"]["fast_tokens_reflect"]["episodes"] == 3
+    assert len([e for e in r["episodes"] if e["config"] == "fast_tokens_reflect"]) == 3 + r1["episodes"] + 3
+    assert all(e.get("round", 0) == 0 for e in r["episodes"] if e["config"] == "fast_k0")
+    # the re-drive retrieves what reflection wrote on that seed, as the exact memory of the scene
+    redrive = [json.loads(line) for f in sorted((out / "steps" / "fast_tokens_reflect").glob("r1-*.jsonl"))
+               for line in open(f)]
+    hits = [x for s in redrive for x in s["retrieved"] if x["id"].endswith("#reflection")]
+    assert hits and max(x["similarity"] for x in hits) > 0.999
+    assert any(s["decision"] != "AC" for s in redrive)  # and follows it
+    assert "## Reflection rounds" in (out / "report.md").read_text()
+    assert set(r0["failed_seeds"]) <= set(seeds)

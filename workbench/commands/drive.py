@@ -18,6 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, help="episodes per configuration (default 4; the same seeds for each)")
     p.add_argument("--seed", type=int, help="base seed (default 0)")
     p.add_argument("--steps", type=int, help="decisions per episode at most (2 Hz; default 40)")
+    p.add_argument("--rounds", type=int, help="reflection rounds: reflection-on configurations re-drive their "
+                                              "failed seeds N times with the grown memory (default 0)")
     p.add_argument("--configs", help="comma list of configurations (default all: expert, teacher, random, fast_k0, "
                                      "fast_tokens, fast_text, fast_tokens_reflect)")
     p.add_argument("--endpoint", help="ask an OpenAI-compatible server (…/v1) instead of the bundle's LLM in-process")
@@ -38,7 +40,7 @@ def drive_config_from_args(args: argparse.Namespace):
     if args.scenario:
         data["scenarios"] = list(SCENARIOS) if args.scenario == "all" else \
             [s.strip() for s in args.scenario.split(",") if s.strip()]
-    for name in ("episodes", "seed", "steps"):
+    for name in ("episodes", "seed", "steps", "rounds"):
         if getattr(args, name) is not None:
             data[name] = getattr(args, name)
     if args.configs:

@@ -78,6 +78,9 @@ class DriveConfig:
     # protocol fixes the traffic and the 30 decisions of an episode)
     scenarios: list[str] = field(default_factory=lambda: ["highway"])
     episodes: int = 4  # per configuration, the same seeds for every configuration
+    # reflection rounds (runner.rounds): reflection-on configurations re-drive their failed seeds this many times
+    # with the memory their reflections grew (the last round re-drives every seed)
+    rounds: int = 0
     seed: int = 0  # base seed; episode i has seed episode_seed(seed, i) (as `workbench collect`)
     steps: int = 40  # decision steps (2 Hz) per episode at most
     configs: list[str] = field(default_factory=lambda: list(DEFAULT_CONFIGS))
@@ -113,6 +116,8 @@ class DriveConfig:
             raise ConfigError("episodes, steps and queue_m must be >= 1 and queue_hz > 0")
         if self.k is not None and self.k < 0:
             raise ConfigError(f"k must be >= 0, got {self.k}")
+        if self.rounds < 0:
+            raise ConfigError(f"rounds must be >= 0, got {self.rounds}")
         self.llm.validate()
         self.pid.validate()
         self.reflection_llm.validate()

@@ -35,6 +35,7 @@ from workbench.runner.durable import DurableLog
 from workbench.runner.fast import EndpointLLM, FastSystem, InProcessLLM
 from workbench.runner.reflect import FrameQueue, reflect
 from workbench.runner.report import write_results
+from workbench.runner.rounds import round_key, round_tasks
 from workbench.runner.slow import SlowLLM
 from workbench.sim.env import ClosedLoopEnv
 from workbench.sim.policies import EXPERT
@@ -144,7 +145,7 @@ def _check_resume(out: Path, cfg: DriveConfig) -> None:
         return
     # through the dataclass, so a setting added since that run reads as its default, not as a change
     old, new = to_dict(from_dict(DriveConfig, load_yaml(path), str(path))), to_dict(cfg)
-    skip = {"episodes", "configs", "plots"}  # growing a run is a resume
+    skip = {"episodes", "configs", "plots", "rounds"}  # growing a run is a resume
     diff = sorted(k for k in set(old) | set(new) if k not in skip and old.get(k) != new.get(k))
     if diff:
         raise ConfigError(f"{path}: {out} holds a drive with different settings ({', '.join(diff)}); use another --out")
@@ -176,23 +177,28 @@ def drive(cfg: DriveConfig, progress: bool = True) -> dict:
             bar = tqdm(total=len(todo), desc="drive", unit="ep", disable=not progress)
             for name in cfg.configs:
                 preset = PRESETS[name]
-                if not any(n == name for n, _ in todo):
-                    continue
-                if preset.policy == "fast" and fast is None:
-                    fast = make_fast_system(cfg, bundle)
-                agent = make_agent(preset, perception, bundle, fast, k)
-                for task in tasks:
-                    if f"{name}/{task['index']}" in done.keys:
-                        continue
-                    sc = task["scenario"]
-                    env = envs.get(sc) or envs.setdefault(sc, ClosedLoopEnv(config=sim_config(sc, steps=cfg.steps),
-                                                                            controller=make_controller(cfg)))
-                    episode_id = f"{out.name}.{name}.{task['index']:04d}"
-                    res, rows = run_episode(env, agent, task, cfg, name, episode_id, bundle, preset.reflection,
-                                            mem_cfg, slow)
-                    write_jsonl_atomic(out / "steps" / name / f"{task['index']:04d}.jsonl", rows)
-                    done.append(res)  # last: the episode counts as finished once its steps are on disk
-                    bar.update(1)
+                agent = None
+                # round 0 drives every seed; rounds 1..N (reflection-on configurations) re-drive (runner.rounds)
+                for rd in range(cfg.rounds + 1 if preset.reflection else 1):
+                    batch = tasks if rd == 0 else round_tasks(done.records, name, tasks, rd, rd == cfg.rounds)
+                    for task in batch:
+                        key = round_key(name, task["index"], rd)
+                        if key in done.keys:
+                            continue
+                        if agent is None:
+                            if preset.policy == "fast" and fast is None:
+                                fast = make_fast_system(cfg, bundle)
+                            agent = make_agent(preset, perception, bundle, fast, k)
+                        sc = task["scenario"]
+                        env = envs.get(sc) or envs.setdefault(sc, ClosedLoopEnv(
+                            config=sim_config(sc, steps=cfg.steps), controller=make_controller(cfg)))
+                        tag = f"{task['index']:04d}" if rd == 0 else f"r{rd}-{task['index']:04d}"
+                        res, rows = run_episode(env, agent, task, cfg, name, f"{out.name}.{name}.{tag}", bundle,
+                                                preset.reflection, mem_cfg, slow)
+                        res.update(key=key, round=rd)
+                        write_jsonl_atomic(out / "steps" / name / f"{tag}.jsonl", rows)
+                        done.append(res)  # last: the episode counts as finished once its steps are on disk
+                        bar.update(int(rd == 0))
             bar.close()
             records = list(done.records)
     finally:

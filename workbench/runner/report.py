@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from workbench.fileio import write_json_atomic, write_text_atomic
+from workbench.runner.rounds import summarize_rounds
 from workbench.sim.presets import preset_record, sim_config
 
 CONTROL = {"highway": "highway-env meta-action controller (sim.ego.EgoVehicle)",
@@ -69,8 +70,11 @@ def _preset_note(r: dict) -> str:
 
 def write_results(out: Path, cfg, records: list[dict], manifest: dict) -> dict:
     order = {n: i for i, n in enumerate(cfg.configs)}
-    eps = sorted((r for r in records if r["config"] in order), key=lambda r: (order[r["config"]], r["index"]))
-    results = {"configs": summarize(eps, list(cfg.configs)), "episodes": eps,
+    every = sorted((r for r in records if r["config"] in order),
+                   key=lambda r: (order[r["config"]], r.get("round", 0), r["index"]))
+    eps = [r for r in every if r.get("round", 0) == 0]  # the summary compares configurations on round 0
+    results = {"configs": summarize(eps, list(cfg.configs)), "episodes": every,
+               "rounds": summarize_rounds(every, list(cfg.configs), getattr(cfg, "rounds", 0)),
                "seeds": sorted({r["seed"] for r in eps}), "scenarios": list(cfg.scenarios), "steps_max": cfg.steps,
                "scenario_configs": [preset_record(sc, sim_config(sc, steps=cfg.steps)) for sc in cfg.scenarios],
                "perception": manifest.get("perception", "ground_truth_templates"),
@@ -108,6 +112,15 @@ def render_report(r: dict) -> str:
               "|---|" + "---|" * len(STAGES)]
     for name, c in r["configs"].items():
         lines.append(f"| {name} | " + " | ".join(f"{c['latency_ms'].get(s, 0.0):.2f}" for s in STAGES) + " |")
+    if r.get("rounds"):
+        lines += ["", "## Reflection rounds", "",
+                  "Each round re-drives the seeds that failed, with the memories reflection wrote on them; the last "
+                  "round re-drives every seed.", "",
+                  "| config | round | episodes | success (every seed, latest) | failed seeds | fixed | broken | "
+                  "appended |", "|---|---|---|---|---|---|---|---|"]
+        for e in r["rounds"]:
+            lines.append(f"| {e['config']} | {e['round']} | {e['episodes']} | {e['success_rate']} | "
+                         f"{e['failed_seeds']} | {e['fixed_seeds']} | {e['broken_seeds']} | {e['appended']} |")
     if r.get("figures"):
         lines += ["", "## Figures", ""] + [f"![{k}]({v})" for k, v in r["figures"].items()]
     return "\n".join(lines) + "\n"
@@ -122,7 +135,7 @@ def plot(out: Path, r: dict) -> dict:
     figs = {}
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     for c, name in enumerate(r["configs"]):
-        eps = [e for e in r["episodes"] if e["config"] == name]
+        eps = [e for e in r["episodes"] if e["config"] == name and e.get("round", 0) == 0]
         x = [e["index"] for e in eps]
         succ = [sum(e["success"] for e in eps[:i + 1]) / (i + 1) for i in range(len(eps))]
         coll = [sum(e["collisions"] for e in eps[:i + 1]) for i in range(len(eps))]
