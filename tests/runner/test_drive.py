@@ -212,3 +212,35 @@ def test_reflection_rounds_redrive_failed_seeds_with_the_grown_memory(bundle, tm
     assert any(s["decision"] != "AC" for s in redrive)  # and follows it
     assert "## Reflection rounds" in (out / "report.md").read_text()
     assert set(r0["failed_seeds"]) <= set(seeds)
+
+
+@pytest.mark.parametrize("fmt", ["gif", "mp4"])
+def test_failed_episodes_get_a_video(bundle, tmp_path, chat_server, fmt):
+    server = chat_server("ac")  # accelerates into slower traffic: the episodes fail
+    out = tmp_path / f"video_{fmt}"
+    r = _drive(bundle, out, "--episodes", "2", "--steps", "30", "--configs", "teacher,fast_tokens_reflect",
+               "--endpoint", server.url, "video=failed", f"video_format={fmt}", "plots=false")
+    failed = [e for e in r["episodes"] if not e["success"]]
+    assert failed and all(e["video"] for e in failed)
+    assert all(e["video"] is None for e in r["episodes"] if e["success"])  # video=failed
+    report = (out / "report.md").read_text()
+    for e in failed:
+        path = out / e["video"]
+        assert path.suffix == f".{fmt}" and f"]({e['video']})" in report
+        if fmt == "gif":
+            from PIL import Image
+
+            with Image.open(path) as im:
+                # one frame per decision at 2 Hz, then the end state, held 1.5 s longer
+                assert im.n_frames == e["steps"] + 1 and im.info["duration"] == 500
+                im.seek(im.n_frames - 1)
+                assert im.info["duration"] == 2000
+                assert im.size[0] > im.size[1] / 3  # the BEV and its side panel
+        else:
+            import cv2
+
+            cap = cv2.VideoCapture(str(path))
+            assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == e["steps"] + 4 and cap.get(cv2.CAP_PROP_FPS) == 2
+            ok, frame = cap.read()
+            cap.release()
+            assert ok and frame.std() > 5  # a picture, not a blank frame

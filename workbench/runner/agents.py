@@ -32,6 +32,7 @@ class StepDecision:
     ego_text: str
     reasoning: str | None = None
     retrieved: list[tuple[str, float]] = field(default_factory=list)
+    retrieved_decisions: list[str | None] = field(default_factory=list)  # the decision S of each retrieved memory
     fallback: str | None = None
     fallback_detail: str | None = None
     raw: str | None = None
@@ -173,7 +174,8 @@ class FastAgent(Agent):
         if self.key == "text":
             lat["embed_text"] = enc  # all-MiniLM-L6-v2 on D: a model call, like the encoder
         return StepDecision(ans.decision, d, ego, reasoning=ans.reasoning,
-                            retrieved=[(e.id, round(s, 5)) for e, s in hits], fallback=ans.fallback,
+                            retrieved=[(e.id, round(s, 5)) for e, s in hits],
+                            retrieved_decisions=[e.decision for e, _ in hits], fallback=ans.fallback,
                             fallback_detail=ans.detail, raw=ans.raw, token=token, latency_s=lat)
 
 

@@ -90,6 +90,8 @@ class DriveConfig:
     queue_m: int = 10  # reflection queue: the last m frames ...
     queue_hz: float = 1.0  # ... at this rate
     plots: bool = True
+    video: Literal["off", "failed", "all"] = "off"  # episode videos (runner.video): none, failed episodes, every one
+    video_format: Literal["gif", "mp4"] = "gif"
     # Who tracks a meta-action's target speed / lane (runner.control): highway-env's own controllers (the
     # default: the bank's teacher episodes were recorded with them, so a decision means in the loop what it
     # meant in the training data) or the paper's PID controllers (gains in ``pid``). Expert steps use IDM.

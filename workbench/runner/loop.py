@@ -37,6 +37,7 @@ from workbench.runner.reflect import FrameQueue, reflect
 from workbench.runner.report import write_results
 from workbench.runner.rounds import round_key, round_tasks
 from workbench.runner.slow import SlowLLM
+from workbench.runner.video import EpisodeVideo
 from workbench.sim.env import ClosedLoopEnv
 from workbench.sim.policies import EXPERT
 from workbench.sim.presets import sim_config
@@ -93,10 +94,15 @@ def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, epis
     bank_size = agent.bank_size
     rows, speeds, fallbacks = [], [], {}
     ev, t_start = None, time.perf_counter()
+    video = EpisodeVideo(f"{name} seed {task['seed']}") if cfg.video != "off" else None
     for i in range(cfg.steps):
         t_step = time.perf_counter()
         out = agent.act(obs)
         frame = obs.frame
+        if video is not None:
+            video.add(obs.image, frame.timestamp_us / 1e6, frame.ego.speed, out.decision, out.fallback,
+                      [(a, s, d) for (a, s), d in zip(out.retrieved, out.retrieved_decisions or
+                                                      [None] * len(out.retrieved), strict=True)])
         queue.push(frame, obs.image, ev_label(out.decision), out.reasoning, out.description)
         t0 = time.perf_counter()
         obs, ev = env.step(out.decision)
@@ -120,11 +126,20 @@ def run_episode(env, agent: Agent, task: dict, cfg: DriveConfig, name: str, epis
             if refl["appended"]:
                 agent.refresh()
     period_s = 1.0 / env.config.policy_hz
+    success = not accident and (ev is None or ev.reason in ("max_steps", "road_end", ""))
+    video_path = None
+    if video is not None and (cfg.video == "all" or not success):
+        f = obs.frame  # the state the episode ended in (the collision itself)
+        video.add(obs.image, f.timestamp_us / 1e6, f.ego.speed, "END", None, [])
+        video.finish(ev.reason if ev else "", bool(ev and ev.collision), refl)
+        tag = episode_id.rsplit(".", 1)[-1] if "." in episode_id else episode_id
+        written = video.write(Path(cfg.out) / "videos" / name / tag, env.config.policy_hz, cfg.video_format)
+        video_path = str(written.relative_to(Path(cfg.out))) if written else None
     steps = len(rows)
     lat_keys = sorted({k for r in rows for k in r["latency_ms"]})
     result = {"key": f"{name}/{task['index']}", "config": name, "index": task["index"], "seed": task["seed"],
               "scenario": task["scenario"], "episode_id": episode_id, "end": ev.reason if ev else "",
-              "success": not accident and (ev is None or ev.reason in ("max_steps", "road_end", "")),
+              "success": success, "video": video_path,
               "collisions": int(bool(ev and ev.collision)), "off_road": bool(ev and ev.off_road), "steps": steps,
               "distance_m": round(sum(speeds) * period_s, 2),
               "mean_speed_mps": round(sum(speeds) / steps, 3) if steps else 0.0,

@@ -121,6 +121,12 @@ def render_report(r: dict) -> str:
         for e in r["rounds"]:
             lines.append(f"| {e['config']} | {e['round']} | {e['episodes']} | {e['success_rate']} | "
                          f"{e['failed_seeds']} | {e['fixed_seeds']} | {e['broken_seeds']} | {e['appended']} |")
+    videos = [e for e in r["episodes"] if e.get("video")]
+    if videos:
+        lines += ["", "## Episode videos", "", "The BEV the agent saw, its decision, the retrieved memories' decisions "
+                  "(R: written by reflection) and the reflection after a collision.", ""]
+        lines += [f"- {e['config']} round {e.get('round', 0)} seed {e['seed']} ({'success' if e['success'] else e['end']}): "
+                  f"[{e['video']}]({e['video']})" for e in videos]
     if r.get("figures"):
         lines += ["", "## Figures", ""] + [f"![{k}]({v})" for k, v in r["figures"].items()]
     return "\n".join(lines) + "\n"
