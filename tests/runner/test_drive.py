@@ -244,3 +244,26 @@ def test_failed_episodes_get_a_video(bundle, tmp_path, chat_server, fmt):
             ok, frame = cap.read()
             cap.release()
             assert ok and frame.std() > 5  # a picture, not a blank frame
+
+
+def test_memory_ablation_configurations(bundle, tmp_path, chat_server):
+    from workbench.runner.agents import MemoryIndex
+    from workbench.runner.bundle import load_bundle
+
+    b = load_bundle(bundle)
+    full = MemoryIndex(b, "tokens", False)
+    small = MemoryIndex(b, "tokens", False, memory_size=5)
+    assert len(small) == 5 < len(full) and {e.id for e in small.experiences} <= {e.id for e in full.experiences}
+    assert [e.id for e in MemoryIndex(b, "tokens", False, memory_size=5).experiences] == \
+        [e.id for e in small.experiences]  # the same subset for every configuration
+    rnd = MemoryIndex(b, "random", False)
+    token = b.bank.tokens[0]
+    got = rnd.query(token, "", 3)
+    assert len(got) == 3 and len({(e.source_ref.source, e.source_ref.episode_id) for e, _ in got}) == 3
+    b.close()  # it holds the memory log's lock
+    server = chat_server("ac")
+    r = _drive(bundle, tmp_path / "abl", "--episodes", "1", "--steps", "4", "--configs",
+               "fast_random,fast_tokens_m90", "--endpoint", server.url, "plots=false")
+    assert set(r["configs"]) == {"fast_random", "fast_tokens_m90"}
+    steps = _steps(tmp_path / "abl", "fast_random")
+    assert all(len(s["retrieved"]) == r["k"] for s in steps)

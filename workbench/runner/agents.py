@@ -52,16 +52,26 @@ class Perception:
 
 
 class MemoryIndex:
-    """The pool of usable experiences (a decision, outcome ok, no failed teacher) with one retrieval key."""
+    """The pool of usable experiences (a decision, outcome ok, no failed teacher) with one retrieval key:
+    ``tokens``, ``text`` or ``random`` (k memories of k different episodes, drawn from ``rng``).
+    ``memory_size``: a random subset of that many base-bank memories (seed 0, the same for every configuration;
+    memories appended by reflection are all kept) — the memory-size ablation."""
 
-    def __init__(self, bundle, key: str, include_appended: bool, text_key: TextEmbeddingKey | None = None):
+    def __init__(self, bundle, key: str, include_appended: bool, text_key: TextEmbeddingKey | None = None,
+                 memory_size: int | None = None):
         exps, tokens = bundle.memory(include_appended)
         keep = [i for i, e in enumerate(exps) if usable(e)]
+        base = len(bundle.bank.experiences)
+        if memory_size is not None and sum(i < base for i in keep) > memory_size:
+            in_base = [i for i in keep if i < base]
+            chosen = set(np.random.default_rng(0).choice(in_base, size=memory_size, replace=False).tolist())
+            keep = [i for i in keep if i >= base or i in chosen]
         self.experiences = [exps[i] for i in keep]
         self.key = key
         self.text_key = text_key
         self.encode_s = 0.0
-        if key == "tokens":
+        self.rng = np.random.default_rng(0)
+        if key in ("tokens", "random"):
             vecs = tokens[keep] if keep else np.zeros((0, tokens.shape[1]), np.float32)
         else:
             vecs = text_key.vectors(self.experiences) if keep else np.zeros((0, 384), np.float32)
@@ -77,6 +87,16 @@ class MemoryIndex:
         self.encode_s = 0.0
         if k == 0 or not self.experiences:
             return []
+        if self.key == "random":
+            groups = [group_of(e) for e in self.experiences]
+            out, seen = [], set()
+            for j in self.rng.permutation(len(self.experiences)):
+                if groups[j] not in seen:
+                    seen.add(groups[j])
+                    out.append((self.experiences[j], float(self.retriever.pool[j] @ token / max(np.linalg.norm(token), 1e-12))))
+                    if len(out) == k:
+                        break
+            return out
         t0 = time.perf_counter()
         q = token[None] if self.key == "tokens" else self.text_key.encode([description])
         self.encode_s = time.perf_counter() - t0 if self.key == "text" else 0.0
@@ -138,18 +158,23 @@ class FastAgent(Agent):
     name = "fast"
     uses_memory = True
 
-    def __init__(self, perception: Perception, bundle, fast_system, k: int, key: str, include_appended: bool):
+    def __init__(self, perception: Perception, bundle, fast_system, k: int, key: str, include_appended: bool,
+                 memory_size: int | None = None):
         super().__init__(perception)
         self.bundle, self.fast, self.k, self.key, self.include_appended = bundle, fast_system, k, key, include_appended
         self.text_key = TextEmbeddingKey() if key == "text" else None
-        self.index = MemoryIndex(bundle, key, include_appended, self.text_key)
+        self.memory_size = memory_size
+        self.index = MemoryIndex(bundle, key, include_appended, self.text_key, memory_size)
         self.previous: tuple | None = None  # (image, ego state) of the last frame, for a temporal encoder
 
     def reset(self, seed: int) -> None:
         self.previous = None
+        self.index.rng = np.random.default_rng(seed)  # random memories: reproducible per episode
 
     def refresh(self) -> None:
-        self.index = MemoryIndex(self.bundle, self.key, self.include_appended, self.text_key)
+        rng = self.index.rng
+        self.index = MemoryIndex(self.bundle, self.key, self.include_appended, self.text_key, self.memory_size)
+        self.index.rng = rng
 
     @property
     def bank_size(self) -> int:
@@ -182,4 +207,5 @@ class FastAgent(Agent):
 def make_agent(cfg: AgentConfig, perception: Perception, bundle=None, fast_system=None, k: int = 3) -> Agent:
     if cfg.policy != "fast":
         return PolicyAgent(perception, make_policy(cfg.policy))
-    return FastAgent(perception, bundle, fast_system, cfg.k if cfg.k is not None else k, cfg.key, cfg.reflection)
+    return FastAgent(perception, bundle, fast_system, cfg.k if cfg.k is not None else k, cfg.key, cfg.reflection,
+                     cfg.memory_size)

@@ -12,7 +12,11 @@ Configurations (``--configs a,b,...``; default :data:`DEFAULT_CONFIGS`):
 ``fast_text``            the same, memories by all-MiniLM-L6-v2 embedding of D (LeapAD's key), reflection off
 ``fast_tokens_reflect``  ``fast_tokens`` with reflection on: each accident's corrected experiences are appended
                          durably to the bank and retrieved from the next decision on
+``fast_random``          the fast LLM shown k random memories (of k different episodes)
+``fast_tokens_m90``      ``fast_tokens`` retrieving from a random 90 of the bank's memories (``_m900``: 900)
 =======================  ===============================================================================
+
+The last three are the memory ablations (not in the default list): the same seeds, the same model.
 
 Reflection-off configurations retrieve from the exported bank only; reflection-on ones also from every
 experience appended to the bundle's log (``BUNDLE/memory/appended.jsonl``, or ``memory_log``), earlier runs'
@@ -35,8 +39,9 @@ from workbench.sim.presets import SCENARIO_NAMES
 class AgentConfig:
     policy: str  # expert | teacher | random | fast
     k: int | None = None  # memories per decision (None: the bundle's k)
-    key: str = "tokens"  # tokens | text
+    key: str = "tokens"  # tokens | text | random
     reflection: bool = False
+    memory_size: int | None = None  # a random subset of this many bank memories (None: all)
 
 
 PRESETS: dict[str, AgentConfig] = {
@@ -47,8 +52,11 @@ PRESETS: dict[str, AgentConfig] = {
     "fast_tokens": AgentConfig("fast"),
     "fast_text": AgentConfig("fast", key="text"),
     "fast_tokens_reflect": AgentConfig("fast", reflection=True),
+    "fast_random": AgentConfig("fast", key="random"),
+    "fast_tokens_m90": AgentConfig("fast", memory_size=90),
+    "fast_tokens_m900": AgentConfig("fast", memory_size=900),
 }
-DEFAULT_CONFIGS = list(PRESETS)
+DEFAULT_CONFIGS = ["expert", "teacher", "random", "fast_k0", "fast_tokens", "fast_text", "fast_tokens_reflect"]
 
 
 @dataclass
