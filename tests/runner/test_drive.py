@@ -267,3 +267,17 @@ def test_memory_ablation_configurations(bundle, tmp_path, chat_server):
     assert set(r["configs"]) == {"fast_random", "fast_tokens_m90"}
     steps = _steps(tmp_path / "abl", "fast_random")
     assert all(len(s["retrieved"]) == r["k"] for s in steps)
+
+
+def test_lockstep_batch_gives_the_decisions_of_one_by_one(bundle, tmp_path):
+    one = _drive(bundle, tmp_path / "one", "--episodes", "3", "--steps", "5", "--configs", "fast_tokens,fast_k0",
+                 "plots=false", "llm.max_new_tokens=48")
+    many = _drive(bundle, tmp_path / "many", "--episodes", "3", "--steps", "5", "--configs", "fast_tokens,fast_k0",
+                  "plots=false", "llm.max_new_tokens=48", "batch=3")
+    for name in ("fast_tokens", "fast_k0"):
+        a, b = _steps(tmp_path / "one", name), _steps(tmp_path / "many", name)
+        assert len(a) == len(b) > 3
+        assert [s["decision"] for s in a] == [s["decision"] for s in b]
+        assert [s["reasoning"] for s in a] == [s["reasoning"] for s in b]  # greedy: the same text, batched or not
+        assert [[x["id"] for x in s["retrieved"]] for s in a] == [[x["id"] for x in s["retrieved"]] for s in b]
+        assert one["configs"][name]["success_rate"] == many["configs"][name]["success_rate"]

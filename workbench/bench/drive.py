@@ -1,4 +1,5 @@
-"""``workbench bench drive``: the closed loop's cost per step, by stage, and the runner's own overhead.
+"""``workbench bench drive``: the closed loop's cost per step, by stage, and the runner's own overhead;
+``--lockstep N``: decisions per second of N episodes one by one against side by side (:func:`bench_lockstep`).
 
 The runner's overhead per step (``latency_ms.overhead`` of every step row) is the step's wall time less the model
 calls (scene encoder, fast LLM) and the simulator (physics + render): D rendering, retrieval, prompt building,
@@ -18,12 +19,49 @@ from workbench.config import check, from_dict
 from workbench.runner.agents import Perception, make_agent
 from workbench.runner.bundle import load_bundle
 from workbench.runner.config import PRESETS, DriveConfig
-from workbench.runner.loop import make_fast_system, plan, run_episode
+from workbench.runner.episode import EpisodeRun, run_episode, run_lockstep
+from workbench.runner.loop import make_fast_system, plan
 from workbench.sim.env import ClosedLoopEnv
 from workbench.sim.highway import SimConfig
 
 MODEL_STAGES = ("embed", "embed_text", "llm", "simulate")
 GOAL_OVERHEAD_MS = 5.0
+
+
+def bench_lockstep(bundle: str, *, episodes: int = 16, steps: int = 10, seed: int = 0, config: str = "fast_tokens",
+                   llm_overrides: dict | None = None) -> dict:
+    """Decisions per second of ``config`` driving ``episodes`` one by one against all of them side by side in
+    lockstep (one batched LLM call per step), on the same seeds in one run, and whether every decision agrees."""
+    cfg = check(from_dict(DriveConfig, {"bundle": bundle, "out": "bench", "episodes": episodes, "steps": steps,
+                                        "seed": seed, "configs": [config], "llm": llm_overrides or {}}))
+    b = load_bundle(bundle)
+    perception = Perception(b.memory_config())
+    fast = make_fast_system(cfg, b)
+    agent = make_agent(PRESETS[config], perception, b, fast, b.k)
+    tasks = plan(cfg)
+    envs = [ClosedLoopEnv(config=SimConfig(steps=steps)) for _ in tasks]
+    try:
+        t0 = time.perf_counter()
+        one = [run_episode(envs[0], agent, t, cfg, config, f"bench.one.{t['index']}")[1] for t in tasks]
+        one_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        runs = [EpisodeRun(env, agent.fork(), t, cfg, config, f"bench.lockstep.{t['index']}")
+                for env, t in zip(envs, tasks, strict=True)]
+        many = [rows for _, rows in run_lockstep(runs, fast)]
+        many_s = time.perf_counter() - t0
+    finally:
+        for env in envs:
+            env.close()
+        b.close()
+    n_one, n_many = sum(map(len, one)), sum(map(len, many))
+    same = [a["decision"] == c["decision"] for ra, rc in zip(one, many, strict=True) for a, c in zip(ra, rc)]
+    return {"config": config, "episodes": episodes, "steps_max": steps,
+            "one_by_one": {"decisions": n_one, "seconds": round(one_s, 3), "decisions_per_s": round(n_one / one_s, 3)},
+            "lockstep": {"decisions": n_many, "seconds": round(many_s, 3),
+                         "decisions_per_s": round(n_many / many_s, 3)},
+            "speedup": round((n_many / many_s) / (n_one / one_s), 3),
+            "same_decisions": sum(same), "compared_decisions": len(same),
+            "same_episode_lengths": [len(r) for r in one] == [len(r) for r in many], "goal_speedup": 4.0}
 
 
 def bench_drive(bundle: str, *, configs: tuple[str, ...] = ("teacher", "fast_tokens"), episodes: int = 2,

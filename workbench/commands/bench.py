@@ -272,12 +272,16 @@ def _drive_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--steps", type=int, default=10, help="decisions per episode at most (default 10)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lockstep", type=int, default=0, metavar="N",
+                   help="instead: decisions/s of N episodes one by one vs side by side in lockstep (batched LLM)")
     p.add_argument("--out", default="bench/drive.json", help="JSON output path")
 
 
 def _drive(args: argparse.Namespace) -> int:
-    from workbench.bench.drive import bench_drive
+    from workbench.bench.drive import bench_drive, bench_lockstep
 
+    if args.lockstep:
+        return _report(bench_lockstep(args.bundle, episodes=args.lockstep, steps=args.steps, seed=args.seed), args.out)
     return _report(bench_drive(args.bundle, configs=tuple(c.strip() for c in args.configs.split(",") if c.strip()),
                                episodes=args.episodes, steps=args.steps, seed=args.seed), args.out)
 

@@ -12,6 +12,7 @@ and asks the fast system (:mod:`workbench.runner.fast`).
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -38,6 +39,17 @@ class StepDecision:
     raw: str | None = None
     token: np.ndarray | None = None
     latency_s: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class Prepared:
+    """A fast agent's step up to the LLM call (:meth:`FastAgent.prepare`)."""
+
+    query: Experience
+    exemplars: list[Experience]
+    hits: list[tuple[Experience, float]]
+    token: np.ndarray
+    latency_s: dict[str, float]
 
 
 class Perception:
@@ -70,7 +82,6 @@ class MemoryIndex:
         self.key = key
         self.text_key = text_key
         self.encode_s = 0.0
-        self.rng = np.random.default_rng(0)
         if key in ("tokens", "random"):
             vecs = tokens[keep] if keep else np.zeros((0, tokens.shape[1]), np.float32)
         else:
@@ -82,15 +93,17 @@ class MemoryIndex:
     def __len__(self) -> int:
         return len(self.experiences)
 
-    def query(self, token: np.ndarray | None, description: str, k: int) -> list[tuple[Experience, float]]:
-        """Top-k (experience, cosine); ``encode_s`` is the time the text key's model took (a model call)."""
+    def query(self, token: np.ndarray | None, description: str, k: int,
+              rng: np.random.Generator | None = None) -> list[tuple[Experience, float]]:
+        """Top-k (experience, cosine); ``encode_s`` is the time the text key's model took (a model call).
+        ``rng``: what the random key draws from."""
         self.encode_s = 0.0
         if k == 0 or not self.experiences:
             return []
         if self.key == "random":
             groups = [group_of(e) for e in self.experiences]
             out, seen = [], set()
-            for j in self.rng.permutation(len(self.experiences)):
+            for j in (rng or np.random.default_rng(0)).permutation(len(self.experiences)):
                 if groups[j] not in seen:
                     seen.add(groups[j])
                     out.append((self.experiences[j], float(self.retriever.pool[j] @ token / max(np.linalg.norm(token), 1e-12))))
@@ -166,42 +179,65 @@ class FastAgent(Agent):
         self.memory_size = memory_size
         self.index = MemoryIndex(bundle, key, include_appended, self.text_key, memory_size)
         self.previous: tuple | None = None  # (image, ego state) of the last frame, for a temporal encoder
+        self.rng = np.random.default_rng(0)
 
     def reset(self, seed: int) -> None:
         self.previous = None
-        self.index.rng = np.random.default_rng(seed)  # random memories: reproducible per episode
+        self.rng = np.random.default_rng(seed)  # random memories: reproducible per episode
 
     def refresh(self) -> None:
-        rng = self.index.rng
         self.index = MemoryIndex(self.bundle, self.key, self.include_appended, self.text_key, self.memory_size)
-        self.index.rng = rng
+
+    def fork(self) -> FastAgent:
+        """An agent for another episode driven alongside (lockstep): its own frame history and random draws, the
+        same memory index, encoder and fast system."""
+        twin = copy.copy(self)
+        twin.previous, twin.rng = None, np.random.default_rng(0)
+        return twin
 
     @property
     def bank_size(self) -> int:
         return len(self.index)
 
-    def _decide(self, obs, d, ego):
-        lat = {}
+    def prepare(self, obs) -> Prepared:
+        """D, scene token and the top-k memories of ``obs``: everything but the LLM's answer."""
         t0 = time.perf_counter()
+        d, ego = self.perception(obs.frame)
+        t1 = time.perf_counter()
         ego_vec = ego_state_vector(obs.frame)
         prev_image, prev_ego = self.previous or (obs.image, ego_vec)  # an episode's first frame is its own previous
         token = self.bundle.embedder.embed([obs.image], ego_vec, prev_views=[prev_image], prev_ego=prev_ego)
         self.previous = (obs.image, ego_vec)
-        t1 = time.perf_counter()
-        hits = self.index.query(token, d, self.k)
         t2 = time.perf_counter()
+        hits = self.index.query(token, d, self.k, self.rng)
+        t3 = time.perf_counter()
         query = Experience(id=obs.frame.token, source_ref=None, description=d, ego_text=ego, reasoning="",
                            decision=None)
-        ans = self.fast.decide(query, [e for e, _ in hits])
-        t3 = time.perf_counter()
         enc = self.index.encode_s
-        lat.update(embed=t1 - t0, retrieve=t2 - t1 - enc, llm=ans.latency_s, prompt=t3 - t2 - ans.latency_s)
+        lat = {"perceive": t1 - t0, "embed": t2 - t1, "retrieve": t3 - t2 - enc}
         if self.key == "text":
             lat["embed_text"] = enc  # all-MiniLM-L6-v2 on D: a model call, like the encoder
-        return StepDecision(ans.decision, d, ego, reasoning=ans.reasoning,
-                            retrieved=[(e.id, round(s, 5)) for e, s in hits],
-                            retrieved_decisions=[e.decision for e, _ in hits], fallback=ans.fallback,
-                            fallback_detail=ans.detail, raw=ans.raw, token=token, latency_s=lat)
+        return Prepared(query, [e for e, _ in hits], hits, token, lat)
+
+    def conclude(self, p: Prepared, ans, llm_s: float | None = None) -> StepDecision:
+        """The StepDecision of a prepared step and the fast system's answer (``llm_s``: the LLM time charged to
+        this decision, default the answer's own)."""
+        return StepDecision(ans.decision, p.query.description, p.query.ego_text, reasoning=ans.reasoning,
+                            retrieved=[(e.id, round(s, 5)) for e, s in p.hits],
+                            retrieved_decisions=[e.decision for e, _ in p.hits], fallback=ans.fallback,
+                            fallback_detail=ans.detail, raw=ans.raw, token=p.token,
+                            latency_s={**p.latency_s, "llm": ans.latency_s if llm_s is None else llm_s})
+
+    def act(self, obs) -> StepDecision:
+        p = self.prepare(obs)
+        t0 = time.perf_counter()
+        ans = self.fast.decide(p.query, p.exemplars)
+        out = self.conclude(p, ans)
+        out.latency_s["prompt"] = time.perf_counter() - t0 - ans.latency_s
+        return out
+
+    def _decide(self, obs, d, ego):  # act() is overridden: D is rendered in prepare()
+        raise NotImplementedError
 
 
 def make_agent(cfg: AgentConfig, perception: Perception, bundle=None, fast_system=None, k: int = 3) -> Agent:

@@ -89,6 +89,9 @@ class DriveConfig:
     # reflection rounds (runner.rounds): reflection-on configurations re-drive their failed seeds this many times
     # with the memory their reflections grew (the last round re-drives every seed)
     rounds: int = 0
+    # fast configurations without reflection drive this many episodes side by side in lockstep, the fast
+    # system answering each step's prompts as one batch (runner.episode.run_lockstep); 1: one by one
+    batch: int = 1
     seed: int = 0  # base seed; episode i has seed episode_seed(seed, i) (as `workbench collect`)
     steps: int = 40  # decision steps (2 Hz) per episode at most
     configs: list[str] = field(default_factory=lambda: list(DEFAULT_CONFIGS))
@@ -126,8 +129,8 @@ class DriveConfig:
             raise ConfigError("episodes, steps and queue_m must be >= 1 and queue_hz > 0")
         if self.k is not None and self.k < 0:
             raise ConfigError(f"k must be >= 0, got {self.k}")
-        if self.rounds < 0:
-            raise ConfigError(f"rounds must be >= 0, got {self.rounds}")
+        if self.rounds < 0 or self.batch < 1:
+            raise ConfigError(f"rounds must be >= 0 and batch >= 1, got {self.rounds} and {self.batch}")
         self.llm.validate()
         self.pid.validate()
         self.reflection_llm.validate()

@@ -15,6 +15,7 @@ table but a stop) with its reason counted: an error or no reply (``error``), an 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -58,14 +59,26 @@ class InProcessLLM:
         self.last_tokens = 0
 
     def complete(self, messages: list[dict]) -> tuple[str | None, str | None]:
+        return self.complete_many([messages])[0]
+
+    def complete_many(self, batch: list[list[dict]]) -> list[tuple[str | None, str | None]]:
+        """Answers of every conversation in one batched ``generate`` (left-padded; greedy, so each answer is the
+        one it gets alone)."""
         import torch
 
-        enc = self.tok(render_prompt(self.tok, messages), return_tensors="pt", add_special_tokens=False)
+        self.tok.padding_side = "left"
+        if self.tok.pad_token is None:
+            self.tok.pad_token = self.tok.eos_token
+        enc = self.tok([render_prompt(self.tok, m) for m in batch], return_tensors="pt", padding=True,
+                       add_special_tokens=False)
         with torch.inference_mode():
-            ids = self.model.generate(**enc, generation_config=self.gen)
-        new = ids[0, enc["input_ids"].shape[1]:]
-        self.last_tokens = int(len(new))
-        return self.tok.decode(new, skip_special_tokens=True), None
+            ids = self.model.generate(**enc, generation_config=self.gen, pad_token_id=self.tok.pad_token_id)
+        out, eos = [], self.tok.eos_token_id
+        for row in ids[:, enc["input_ids"].shape[1]:].tolist():
+            n = row.index(eos) + 1 if eos in row else len(row)
+            out.append((self.tok.decode(row[:n], skip_special_tokens=True), None))
+        self.last_tokens = n
+        return out
 
 
 class EndpointLLM:
@@ -80,6 +93,11 @@ class EndpointLLM:
 
     def complete(self, messages: list[dict]) -> tuple[str | None, str | None]:
         return self.client.complete(messages)
+
+    def complete_many(self, batch: list[list[dict]]) -> list[tuple[str | None, str | None]]:
+        """Concurrent requests (a serving engine batches them itself)."""
+        with ThreadPoolExecutor(max_workers=min(16, len(batch))) as pool:
+            return list(pool.map(self.complete, batch))
 
 
 @dataclass
@@ -108,7 +126,24 @@ class FastSystem:
             raw, err = self.client.complete(messages)
         except Exception as e:  # a broken model or client must not end the episode
             raw, err = None, f"{type(e).__name__}: {e}"
+        return self._judge(raw, err, time.perf_counter() - t0)
+
+    def decide_many(self, queries: list[Experience], exemplars: list[list[Experience]]) -> list[FastAnswer]:
+        """:meth:`decide` for many queries with one batched call of the client (its ``complete_many``, else one
+        call each); each answer's latency is the batch's."""
+        many = getattr(self.client, "complete_many", None)
+        if many is None or len(queries) == 1:
+            return [self.decide(q, ex) for q, ex in zip(queries, exemplars, strict=True)]
+        batch = [prompt_messages(q, ex, self.layout) for q, ex in zip(queries, exemplars, strict=True)]
+        t0 = time.perf_counter()
+        try:
+            replies = many(batch)
+        except Exception as e:  # a broken model or client must not end the episodes
+            replies = [(None, f"{type(e).__name__}: {e}")] * len(batch)
         dt = time.perf_counter() - t0
+        return [self._judge(raw, err, dt) for raw, err in replies]
+
+    def _judge(self, raw: str | None, err: str | None, dt: float) -> FastAnswer:
         if raw is None:  # a socket timeout at the deadline is a missed deadline, anything else an error
             return self._fallback("deadline" if dt >= self.deadline_s else "error", err or "no reply", None, dt)
         if dt > self.deadline_s:
