@@ -150,3 +150,26 @@ def test_exemplar_agreement_counts_exemplars_sharing_the_target():
     assert _agreement(ex_ids, ["AC", "IDLE"], bank) == 0.75  # 1 of 2, then 2 of 2
     assert _agreement([[], []], ["AC", "DC"], bank) is None
 
+
+
+def test_encoder_tokens_and_memory_sizes(tiny_bundle_parts, tmp_path):
+    _, parts = tiny_bundle_parts
+    sft = parts["memory"] / "sft"
+    split = "val" if (sft / "val.jsonl").exists() else "train"
+    out = tmp_path / "eval"
+    res = evaluate_llm(LLMEvalConfig(model=str(parts["llm"]), data=f"{sft}:{split}", out=str(out),
+                                     encoder=str(parts["encoder"]), ablation=["k0", "tokens", "ego", "random"],
+                                     memory_sizes=[3], max_new_tokens=24, max_examples=6, latency_examples=1,
+                                     threads=1))
+    abl = res["memory_ablation"]
+    bank_rows = sum(1 for _ in (parts["memory"] / "bank.jsonl").open())
+    tokens = np.load(out / "tokens_bank.npy")
+    assert res["tokens"] == str(out / "tokens_bank.npy") and tokens.shape[0] == bank_rows
+    assert set(abl) == {"k0", "tokens", "ego", "random", "tokens@3", "ego@3"}  # no size ablation of random
+    assert abl["tokens@3"]["memory_size"] == 3 < abl["tokens"]["memory_size"] and abl["k0"]["memory_size"] == 0
+    assert abl["tokens@3"]["method"] == "tokens" and abl["tokens"]["score_spread"]["spread"] is not None
+    preds = [json.loads(ln) for ln in (out / "predictions.jsonl").read_text().splitlines()]
+    small = {i for p in preds if p["setting"] in ("tokens@3", "ego@3") for i in p["exemplar_ids"]}
+    assert 0 < len(small) <= 3  # every exemplar of both methods from the one 3-memory subset
+    assert res["memory_size_plot"] == "memory_size.png" and (out / "memory_size.png").stat().st_size > 1000
+    assert "memory_size.png" in (out / "report.md").read_text()
