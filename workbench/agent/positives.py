@@ -9,6 +9,10 @@ The scene encoder's two contrastive spaces (LeapVAD, following the paper):
   float32/float64 rounding (``0.30 - 0.26`` is ``0.03999999999999998`` in float64).
 * **ACC** (acceleration / braking): two frames are positives when both brake or both do not
   (``brake_on`` equal).
+* **DEC** (decision, the encoder's optional third space): two frames are positives when the memory bank's
+  decision S of both is known and the same meta-action. Decisions travel as int codes
+  (:func:`decision_codes`: the index in ``META_ACTIONS``, -1 = unknown); an unknown code is neither a positive
+  nor a negative of anything.
 
 The builders (``stats.json``), the encoder's loss and the evaluation all import these functions, so the rules
 cannot drift apart. Inputs may be Python sequences, numpy arrays or torch tensors (torch is only imported if
@@ -27,10 +31,16 @@ from typing import Any
 
 import numpy as np
 
+from workbench.logs.schema import META_ACTIONS
+
 #: Default ACT positive threshold on |Δsteer| (normalised steering units).
 SIGMA_ACT = 0.04
 #: Differences closer than this to sigma count as negatives (float rounding guard).
 BOUNDARY_EPS = 1e-6
+#: The code of a frame whose decision is unknown (the teacher failed, or an older set without decisions).
+UNKNOWN_DECISION = -1
+#: The mirror image of each decision (a horizontal flip swaps the lane changes).
+MIRRORED_DECISION = {"LCL": "LCR", "LCR": "LCL"}
 
 
 def _is_torch(x: Any) -> bool:
@@ -80,6 +90,45 @@ def acc_positive_mask(brake_a: Any, brake_b: Any = None, *, pairwise: bool = Tru
     b = a if brake_b is None else _as_array(brake_b, use_torch, "bool")
     a, b = _pair(a, b, pairwise)
     return a == b
+
+
+def decision_codes(decisions: Any) -> np.ndarray:
+    """int64 codes of meta-action names (index in ``META_ACTIONS``); ``None`` / unknown names -> -1."""
+    index = {a: i for i, a in enumerate(META_ACTIONS)}
+    return np.array([index.get(d, UNKNOWN_DECISION) if isinstance(d, str) else UNKNOWN_DECISION for d in decisions],
+                    dtype=np.int64)
+
+
+def mirror_decision_codes(codes: Any) -> Any:
+    """Codes of the mirrored frames: LCL <-> LCR, the rest unchanged (numpy array or torch tensor)."""
+    lcl, lcr = META_ACTIONS.index("LCL"), META_ACTIONS.index("LCR")
+    if _is_torch(codes):
+        out = codes.clone()
+    else:
+        out = np.array(codes, copy=True)
+    out[codes == lcl] = lcr
+    out[codes == lcr] = lcl
+    return out
+
+
+def dec_positive_mask(code_a: Any, code_b: Any = None, *, pairwise: bool = True) -> tuple[Any, Any]:
+    """(positives, negatives) of the DEC space: both codes known and equal / both known and different.
+
+    ``code_b`` defaults to ``code_a``. An unknown code (< 0) is in neither mask, so a query or key without a
+    decision adds nothing to a loss or a metric.
+    """
+    use_torch = _is_torch(code_a) or _is_torch(code_b)
+    if use_torch:
+        import torch
+
+        a = code_a if _is_torch(code_a) else torch.as_tensor(np.asarray(code_a))
+        b = a if code_b is None else (code_b if _is_torch(code_b) else torch.as_tensor(np.asarray(code_b)))
+    else:
+        a = np.asarray(code_a)
+        b = a if code_b is None else np.asarray(code_b)
+    a, b = _pair(a, b, pairwise)
+    known = (a >= 0) & (b >= 0)
+    return known & (a == b), known & (a != b)
 
 
 def positive_fraction(mask: Any, exclude_self: bool = True) -> float:

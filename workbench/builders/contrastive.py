@@ -20,7 +20,9 @@ to the dataset's image root recorded in the manifest (``images=reference``), one
 ``steer`` normalised [-1, 1] (positive right); ``brake_on`` bool; ``brake`` / ``throttle`` in [0, 1];
 ``speed_mps``; ``meta_action`` (``labels.meta_action_from_trajectory``); ``episode_id``, ``frame_index``,
 ``timestamp_us``; ``dataset`` (spec name), ``source`` (reader source: carla, nuscenes, ...); ``split``;
-``steer_bin``; ``weight`` a sampling weight (class balancing x per-dataset mixing, mean 1 per split).
+``steer_bin``; ``weight`` a sampling weight (class balancing x per-dataset mixing, mean 1 per split);
+``decision`` the analytic teacher's meta-action (the memory bank's S of the same frame id, ``workbench build
+memory`` with its defaults; null where the teacher fails, or for every row with ``decisions=false``).
 
 Splits come from each spec's ``split`` (by episode: 70/30 by a stable hash with the default
 ``split.mode: fraction, val_fraction: 0.3``; nuScenes specs should use ``split.mode: source`` for the
@@ -76,6 +78,8 @@ ResizeMode = Literal["square", "longest"]
 ImageExt = Literal[".jpg", ".jpeg", ".png"]
 FORMATS = get_args(Format)
 WORK_DIR = "work"
+#: What the ``decision`` column holds (the manifest's ``info.decision.source``).
+DECISION_SOURCE = "analytic teacher, workbench build memory defaults (the bank's S of the same frame id)"
 
 
 @dataclass
@@ -109,6 +113,9 @@ class ContrastiveConfig:
     chance_warn_above: float = 0.7  # warn when a space's chance-level P@1 (random retrieval) exceeds this
     near_duplicate_steer: float = 1e-3  # consecutive records closer than this in steer ...
     near_duplicate_ego: float = 0.05  # ... and in every ego-state value, with equal brake_on, are near-duplicates
+    # Label each record with the memory bank's decision S (the analytic teacher on the frame's facts, MemoryConfig
+    # defaults): what a retrieved memory contributes to the fast system, so the encoder can be trained for it.
+    decisions: bool = True
     seed: int = 0
 
     def validate(self) -> None:
@@ -182,7 +189,7 @@ def _SCHEMA():  # noqa: N802 - a lazily built constant
         ("brake", pa.float32()), ("throttle", pa.float32()), ("speed_mps", pa.float32()),
         ("meta_action", pa.string()), ("episode_id", pa.string()), ("frame_index", pa.int64()),
         ("timestamp_us", pa.int64()), ("dataset", pa.string()), ("source", pa.string()), ("split", pa.string()),
-        ("steer_bin", pa.int32()), ("weight", pa.float32()),
+        ("steer_bin", pa.int32()), ("weight", pa.float32()), ("decision", pa.string()),
     ])
 
 
@@ -257,7 +264,9 @@ def _finalize(out: Path, specs: list[DatasetSpec], cfg: ContrastiveConfig, index
                    counts={s: len(rows) for s, rows in by_split.items()},
                    splits={s: f"{s}.{cfg.format}" for s in by_split},
                    info={"images": cfg.images, "image_roots": roots, "cameras": cfg.cameras,
-                         "sigma_act": cfg.sigma_act, "skipped_frames": skipped})
+                         "sigma_act": cfg.sigma_act, "skipped_frames": skipped,
+                         "decision": {"source": DECISION_SOURCE if cfg.decisions else None,
+                                      "histogram": {s: st["decision"] for s, st in stats["splits"].items()}}})
     return {"complete": True, **stats}
 
 

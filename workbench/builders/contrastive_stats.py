@@ -34,6 +34,12 @@ def chance_levels(rows: list[dict], sigma_act: float, bank: list[dict] | None = 
     return out
 
 
+def decision_histogram(rows: list[dict]) -> dict[str, int]:
+    """Records per teacher decision; ``"null"`` counts the frames the teacher could not decide."""
+    counts = Counter("null" if r.get("decision") is None else r["decision"] for r in rows)
+    return dict(sorted(counts.items()))
+
+
 def _positive_fractions(steer: np.ndarray, brake: np.ndarray, cfg: Any, rng: np.random.Generator) -> dict:
     """Mean fraction of positives per query over all pairs (self excluded), on up to stats_max_queries queries."""
     n = len(steer)
@@ -94,6 +100,7 @@ def split_stats(rows: list[dict], cfg: Any, rng: np.random.Generator, train: lis
         "steer_histogram": {"edges": np.linspace(-1, 1, cfg.steer_bins + 1).round(6).tolist(), "counts": hist.tolist()},
         "brake_on": {"true": int(brake.sum()), "false": int(n - brake.sum())},
         "meta_action": dict(sorted(Counter(r["meta_action"] for r in rows).items())),
+        "decision": decision_histogram(rows),
         "datasets": dict(sorted(Counter(r["dataset"] for r in rows).items())),
         "positive_fraction": _positive_fractions(steer, brake, cfg, rng),
         "chance_p_at_1": {**chance_levels(rows, cfg.sigma_act), "sigma_act": cfg.sigma_act,
@@ -125,7 +132,10 @@ Columns: `id`, `images` (paths relative to {image_base}), `cameras`, `ego_state`
 RIGHT, STRAIGHT, LANE_FOLLOW, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, then vx, vy, speed in m/s), `steer`,
 `brake_on`, `brake`, `throttle`, `speed_mps`, `meta_action`, `episode_id`, `frame_index`, `timestamp_us`,
 `dataset`, `source`, `split`, `steer_bin`, `weight` (class-balanced x dataset-mixing sampling weight, mean 1
-per split). All formats: `docs/formats.md`.
+per split), `decision` (the analytic teacher's meta-action, the memory bank's S of the same frame id; null where
+it cannot decide). All formats: `docs/formats.md`.
+
+Decisions per split: {decisions}
 
 Load: `workbench.data.load_dataset_dir(DIR)` (a `ContrastiveDataset`: rows with absolute image paths, numpy
 arrays, a `datasets.Dataset`).
@@ -151,4 +161,5 @@ def render_card(name: str, names: list[str], cfg: Any, stats: dict) -> str:
     return CARD.format(name=name, datasets=", ".join(f"`{n}`" for n in names), stride=cfg.stride,
                        cameras=cfg.cameras or "front", sigma=cfg.sigma_act, rows=table, images=images,
                        image_base="this folder" if copied else "the dataset's image root",
+                       decisions="; ".join(f"{s} {st['decision']}" for s, st in stats["splits"].items()),
                        warnings="; ".join(stats["warnings"]) or "none")

@@ -43,7 +43,8 @@ _OUT = Flag("--out", "out", "output folder (results.json, report.md, figures)", 
 EVALUATIONS: dict[str, Evaluation] = {e.name: e for e in (
     Evaluation(
         "retrieval", "workbench.evaluate.retrieval", "RetrievalEvalConfig", "evaluate_retrieval",
-        help="scene-encoder retrieval: P@1/P@k, chance, balanced P@1, PR + AP, t-SNE",
+        help="scene-encoder retrieval: P@1/P@k, chance, balanced P@1, PR + AP, t-SNE; the decision agreement of "
+             "the top-3 and the score spread per method",
         description="Embed bank and queries with each encoder and the baselines, retrieve by cosine top-k (never "
                     "from the query's own episode), write results.json + report.md + PNGs.",
         flags=(Flag("--bank", "bank", "contrastive set DIR[:split] to retrieve from (default split train)", True),

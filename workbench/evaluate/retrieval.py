@@ -10,7 +10,13 @@ a ``model.frames=2`` encoder gets besides the images, so its gain over this row 
 frames cannot be described or the model is not installed); ``untrained`` (a randomly initialised encoder of
 the first run's architecture); then every ``--encoder`` run.
 
-``OUT/`` gets ``results.json`` (schema in ``RESULTS_SCHEMA``), ``report.md`` (the table), ``pr_act.png``,
+Beside P@1 per space, every method gets the metrics of what the memory does with a retrieval: the fast system's
+exemplars are the top-3 bank rows by cosine similarity of the **whole** vector (an encoder's whole token, every
+head), so ``decision`` scores the decisions of those rows against the query's (the sets' ``decision`` column, the
+memory bank's S; skipped with a recorded reason when either set has none) and ``score_spread`` says how far the
+top-3 similarities stand above the median (a flagged spread < 0.01 ranks almost at random).
+
+``OUT/`` gets ``results.json`` (schema in ``RESULTS_SCHEMA``), ``report.md`` (the tables), ``pr_act.png``,
 ``pr_acc.png``, ``tsne_<method>.png`` per encoder, and ``tokens_<method>_bank.npy`` (rows = bank rows).
 """
 
@@ -34,7 +40,7 @@ from workbench.evaluate.plots import plot_pr, plot_tsne
 from workbench.evaluate.search import VectorIndex
 from workbench.fileio import write_json_atomic, write_text_atomic
 from workbench.logs.native import read_episode_dir
-from workbench.models.encoder import EncoderConfig, SceneEncoder
+from workbench.models.encoder import EncoderConfig, SceneEncoder, token_slices
 from workbench.models.encoder_io import embed_images, load_encoder, load_preprocess, stored_size
 from workbench.train.data import FrameRows, decode_images, load_contrastive_split
 
@@ -43,9 +49,13 @@ log = logging.getLogger(__name__)
 BASELINES = ("random", "ego", "ego_prev", "text", "untrained")
 RESULTS_SCHEMA = """{"n_queries": int, "n_bank": int, "sigma_act": float,
  "chance": {"act": float, "acc": float, "act_balanced": float},
- "constant": {"act": float, "act_balanced": float, "acc": float},
+ "constant": {"act": float, "act_balanced": float, "acc": float, "decision": {...as a method's}},
  "methods": {"<name>": {"act": {"p_at_1": float, "p_at_1_balanced": float, "p_at_k": {"1": float, "3": float,
-   "5": float}, "ap": float}, "acc": {"p_at_1": float, "p_at_k": {...}, "ap": float}}},
+   "5": float}, "ap": float}, "acc": {"p_at_1": float, "p_at_k": {...}, "ap": float},
+   "decision": {"p_at_1": float, "p_at_1_balanced": float, "exemplar_agreement_k3": float,
+   "vote_accuracy_k3": float, "n_queries": int},
+   "score_spread": {"top_k_mean": float, "median": float, "spread": float, "flagged": bool, "k": int}}},
+ "decision_skipped": "reason (only when the sets have no decision column)",
  "skipped": {"<name>": "reason"}, "bank": "DIR:split", "queries": "DIR:split",
  "act_per_bin": {"queries": [int], "bank": [int], "p_at_1": {"<name>": [float or null per steer bin]}}}"""
 
@@ -150,11 +160,13 @@ def encoder_vectors(encoder, images: _Images, q: FrameRows, b: FrameRows, cfg: R
             embed_images(encoder, bi, b.ego, cfg.batch_size, cfg.device, prev=pb))
 
 
-def _split(v: np.ndarray, two_spaces: bool) -> dict[str, np.ndarray]:
-    if not two_spaces:
-        return {"act": v, "acc": v}
-    h = v.shape[1] // 2
-    return {"act": v[:, :h], "acc": v[:, h:]}
+def _split(v: np.ndarray, head_dim: int | None = None) -> dict[str, np.ndarray]:
+    """The vector of each space: an encoder token's heads (``head_dim``), else one vector for both; ``"all"``:
+    the whole vector (what the memory retrieves by)."""
+    if head_dim is None:
+        return {"act": v, "acc": v, "all": v}
+    sl = token_slices(head_dim, v.shape[1])
+    return {"act": v[:, sl["act"]], "acc": v[:, sl["acc"]], "all": v}
 
 
 # ---- scoring ------------------------------------------------------------------------------------------
@@ -181,6 +193,17 @@ def score_method(qv: dict, bv: dict, q: FrameRows, b: FrameRows, rel: dict, pair
     return out, curves
 
 
+def score_memory_use(qv: dict, bv: dict, q: FrameRows, b: FrameRows, allowed: np.ndarray) -> dict:
+    """``decision`` (when both sets have decisions) and ``score_spread`` of retrieval by the whole vector."""
+    qn, bn = M.normalise_pair(qv["all"], bv["all"])
+    sims = qn @ bn.T
+    out: dict = {"score_spread": M.score_spread(sims, allowed, M.DECISION_K)}
+    if q.has_decisions and b.has_decisions:
+        top, _ = VectorIndex(bv["all"], groups=b.groups).search(qv["all"], M.DECISION_K, query_groups=q.groups)
+        out = {"decision": M.decision_metrics(top, q.decision, b.decision, M.DECISION_K), **out}
+    return out
+
+
 def _methods(cfg: RetrievalEvalConfig, q: FrameRows, b: FrameRows, skipped: dict):
     """Yield (name, query vectors per space, bank vectors per space, token or None)."""
     import torch
@@ -194,16 +217,15 @@ def _methods(cfg: RetrievalEvalConfig, q: FrameRows, b: FrameRows, skipped: dict
             name += "_"
         encoders[name] = (load_encoder(run), load_preprocess(run).crop_margin)
     if "random" in cfg.baselines:
-        yield "random", _split(rng.standard_normal((len(q), 64)), False), _split(rng.standard_normal((len(b), 64)), False), None
+        yield "random", _split(rng.standard_normal((len(q), 64))), _split(rng.standard_normal((len(b), 64))), None
     if "ego" in cfg.baselines:
-        yield "ego", _split(ego_vectors(q), False), _split(ego_vectors(b), False), None
+        yield "ego", _split(ego_vectors(q)), _split(ego_vectors(b)), None
     if "ego_prev" in cfg.baselines:
-        yield ("ego_prev", _split(ego_vectors(q, frames=2), False), _split(ego_vectors(b, frames=2), False),
-               None)
+        yield "ego_prev", _split(ego_vectors(q, frames=2)), _split(ego_vectors(b, frames=2)), None
     if "text" in cfg.baselines:
         try:
             tq, tb = text_vectors(q, b)
-            yield "text", _split(tq, False), _split(tb, False), None
+            yield "text", _split(tq), _split(tb), None
         except WorkbenchError as e:
             skipped["text"] = str(e)
             log.warning("text baseline skipped: %s", e)
@@ -213,10 +235,10 @@ def _methods(cfg: RetrievalEvalConfig, q: FrameRows, b: FrameRows, skipped: dict
         torch.manual_seed(cfg.seed)
         arch = EncoderConfig(**{**arch.__dict__, "pretrained": None})
         vq, vb = encoder_vectors(SceneEncoder(arch).eval(), images, q, b, cfg, first[1] if first else 0.0)
-        yield "untrained", _split(vq, True), _split(vb, True), None
+        yield "untrained", _split(vq, arch.head_dim), _split(vb, arch.head_dim), None
     for name, (enc, margin) in encoders.items():
         vq, vb = encoder_vectors(enc, images, q, b, cfg, margin)
-        yield name, _split(vq, True), _split(vb, True), (vq, vb)
+        yield name, _split(vq, enc.cfg.head_dim), _split(vb, enc.cfg.head_dim), (vq, vb)
 
 
 def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
@@ -246,6 +268,13 @@ def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
                             "acc": M.best_constant_level(rel["acc"], allowed)},
                "methods": {}, "skipped": {}, "bank": ":".join(bank_ref), "queries": ":".join(q_ref),
                "n_pairs_scored": len(pairs[0])}
+    if q.has_decisions and b.has_decisions:
+        results["constant"]["decision"] = M.constant_decision_metrics(q.decision, b.decision)
+        results["decision_k"] = M.DECISION_K
+    else:
+        results["decision_skipped"] = ("no decision column in " + " and ".join(
+            ref for ref, rows in ((cfg.queries, q), (cfg.bank, b)) if not rows.has_decisions)
+            + " (a set built before records had one; rebuild it with workbench build contrastive)")
     curves = {"act": {}, "acc": {}}
     qb, bb = steer_bin(q.steer, cfg.steer_bins), steer_bin(b.steer, cfg.steer_bins)
     results["act_per_bin"] = {"queries": np.bincount(qb, minlength=cfg.steer_bins).tolist(),
@@ -253,6 +282,7 @@ def evaluate_retrieval(cfg: RetrievalEvalConfig) -> dict:
     for name, qv, bv, tokens in _methods(cfg, q, b, results["skipped"]):
         log.info("scoring %s", name)
         results["methods"][name], c = score_method(qv, bv, q, b, rel, pairs, cfg)
+        results["methods"][name].update(score_memory_use(qv, bv, q, b, allowed))
         results["act_per_bin"]["p_at_1"][name] = c.pop("act_per_bin")
         for s in c:
             curves[s][name] = c[s]
@@ -285,6 +315,31 @@ def _per_bin_table(r: dict) -> str:
             + "\n".join(rows))
 
 
+def _memory_table(r: dict) -> str:
+    """Decision agreement and score spread of whole-vector retrieval, every method (the memory's view)."""
+    k = r.get("decision_k", M.DECISION_K)
+    head = (f"| method | decision P@1 | decision balanced P@1 | exemplar agreement @{k} | vote accuracy @{k} | "
+            f"top-{k} similarity | median similarity | spread | flagged |")
+    rows = []
+    const = r["constant"].get("decision")
+    if const:
+        rows.append(f"| best constant | {const['p_at_1']:.3f} | {const['p_at_1_balanced']:.3f} | "
+                    f"{const['exemplar_agreement_k3']:.3f} | {const['vote_accuracy_k3']:.3f} | – | – | – | – |")
+    for name, m in r["methods"].items():
+        d, sp = m.get("decision"), m.get("score_spread")
+        dec = ("– | – | – | –" if not d else f"{d['p_at_1']:.3f} | {d['p_at_1_balanced']:.3f} | "
+               f"{d['exemplar_agreement_k3']:.3f} | {d['vote_accuracy_k3']:.3f}")
+        spread = ("– | – | – | –" if not sp else f"{sp['top_k_mean']:.3f} | {sp['median']:.3f} | {sp['spread']:.3f} | "
+                  + ("**yes**" if sp["flagged"] else "no"))
+        rows.append(f"| {name} | {dec} | {spread} |")
+    note = (f"\n\n_Decisions skipped: {r['decision_skipped']}_" if r.get("decision_skipped") else "")
+    return (f"\n\nWhat the memory retrieves (the top-{k} bank rows by cosine similarity of the whole vector: an "
+            f"encoder's whole token). Decision = the rows' `decision` (the memory bank's S) against the query's; "
+            f"agreement = share of the top-{k} with the query's decision; vote = their majority (ties to the "
+            f"best-ranked); spread = top-{k} mean similarity minus the median, flagged below "
+            f"{M.SPREAD_FLAG}.{note}\n\n{head}\n|" + "---|" * (head.count("|") - 1) + "\n" + "\n".join(rows))
+
+
 def render_report(r: dict) -> str:
     ks = [k for k in ("3",) if any(k in m["act"]["p_at_k"] for m in r["methods"].values())]
     head = ("| method | ACT P@1 | ACT balanced P@1 | " + " | ".join(f"ACT P@{k}" for k in ks) + " | ACT AP | ACC P@1 | "
@@ -302,7 +357,7 @@ def render_report(r: dict) -> str:
                     + " | ".join(f"{a['p_at_k'][k]:.3f}" for k in ks) + f" | {a['ap']:.3f} | {b['p_at_1']:.3f} | "
                     + " | ".join(f"{b['p_at_k'][k]:.3f}" for k in ks) + f" | {b['ap']:.3f} |")
     skipped = "".join(f"\n- `{k}` skipped: {v}" for k, v in r["skipped"].items())
-    skipped += _per_bin_table(r)
+    skipped += _memory_table(r) + _per_bin_table(r)
     return (f"# Retrieval evaluation\n\nBank `{r['bank']}` ({r['n_bank']} frames), queries `{r['queries']}` "
             f"({r['n_queries']} frames); σ_act = {r['sigma_act']}; a query never retrieves from its own episode. "
             f"Chance = expected P@1 of a random allowed bank entry; best constant = P@1 of returning one bank entry "

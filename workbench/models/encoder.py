@@ -1,11 +1,16 @@
-"""The scene encoder: camera image(s) + 9-value ego state -> a 256-d scene token (g_act ⊕ g_acc).
+"""The scene encoder: camera image(s) + 9-value ego state -> a scene token (g_act ⊕ g_acc [⊕ g_dec]).
 
 ::
 
     images [B, (V,) 3F, H, W] -> backbone patch features [B, V*T, C] -> pooling (max | attention | flatten)
                                                                                -> scene 256
     ego_state [B, 9 + 3(F-1)]  -> MLP -> ego 256
-    concat(scene, ego)        -> g_act (128, L2-normalised) ⊕ g_acc (128, L2-normalised) = token [B, 256]
+    concat(scene, ego)        -> g_act (128, L2-normalised) ⊕ g_acc (128, L2-normalised)
+                                 [⊕ g_dec (decision_dim, L2-normalised)] = token [B, token_dim]
+
+``decision_dim`` > 0 adds a third head, g_dec, trained on the memory bank's decision S (same decision =
+positives): the memory retrieves by the whole token, so the decision of a retrieved experience is what the
+token must bring together. ``decision_dim=0`` is the two-space encoder (token 2 x head_dim, the same weights).
 
 Backbones (torchvision, random init unless ``pretrained`` names a local file or folder; nothing is downloaded):
 ``vit_small`` (a ``VisionTransformer`` of ``vit_layers`` x ``vit_width``, for CPU at 112-128 px), ``vit_b_16``
@@ -22,6 +27,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -33,6 +39,7 @@ log = logging.getLogger(__name__)
 
 BACKBONES = ("vit_small", "vit_b_16", "resnet18", "resnet50")
 POOLINGS = ("max", "attention", "flatten")
+DECISION_INPUTS = ("fused", "ego")
 EGO_DIM = 9  # workbench.logs.schema.EGO_STATE_DIM: command one-hot (6), vx, vy, speed (m/s)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -54,7 +61,11 @@ class EncoderConfig:
     scene_dim: int = 256
     use_ego: bool = True
     ego_dim: int = 256
-    head_dim: int = 128  # per space; the token is 2 * head_dim
+    head_dim: int = 128  # per space (ACT, ACC)
+    decision_dim: int = 0  # width of the decision head g_dec appended to the token (0: none)
+    # What g_dec reads: fused (scene ⊕ ego features, as g_act / g_acc) | ego (the ego features alone: the
+    # decision without the image features, which a frozen random backbone gives only as episode look-alikes)
+    decision_input: str = "fused"
     pretrained: str | None = None  # local safetensors / torchvision state dict (file or folder) for the backbone
     freeze_backbone: bool = False
     speed_scale_mps: float = 10.0  # ego velocities are divided by this before the MLP
@@ -76,10 +87,16 @@ class EncoderConfig:
             raise ConfigError("model dimensions must be positive")
         if self.frames not in (1, 2):
             raise ConfigError(f"model.frames must be 1 or 2, got {self.frames}")
+        if self.decision_dim < 0:
+            raise ConfigError(f"model.decision_dim must be >= 0 (0: no decision head), got {self.decision_dim}")
+        if self.decision_input not in DECISION_INPUTS:
+            raise ConfigError(f"model.decision_input {self.decision_input!r} is not one of {DECISION_INPUTS}")
+        if self.decision_input == "ego" and not self.use_ego:
+            raise ConfigError("model.decision_input=ego needs model.use_ego=true")
 
     @property
     def token_dim(self) -> int:
-        return 2 * self.head_dim
+        return 2 * self.head_dim + self.decision_dim
 
     @property
     def in_channels(self) -> int:
@@ -225,7 +242,7 @@ def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
 
 
 class SceneEncoder(nn.Module):
-    """Images (+ ego state) -> token [B, 2 * head_dim]: L2-normalised g_act ⊕ L2-normalised g_acc."""
+    """Images (+ ego state) -> token [B, token_dim]: L2-normalised g_act ⊕ g_acc (⊕ g_dec with decision_dim)."""
 
     def __init__(self, cfg: EncoderConfig):
         super().__init__()
@@ -245,6 +262,9 @@ class SceneEncoder(nn.Module):
         fused = cfg.scene_dim + (cfg.ego_dim if cfg.use_ego else 0)
         self.g_act = _mlp(fused, cfg.scene_dim, cfg.head_dim)
         self.g_acc = _mlp(fused, cfg.scene_dim, cfg.head_dim)
+        # Registered only when used, so a two-space encoder keeps exactly its state_dict keys.
+        dec_in = cfg.ego_dim if cfg.decision_input == "ego" else fused
+        self.g_dec = _mlp(dec_in, cfg.scene_dim, cfg.decision_dim) if cfg.decision_dim else None
         f = cfg.frames
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN * f).view(1, 3 * f, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD * f).view(1, 3 * f, 1, 1), persistent=False)
@@ -266,22 +286,27 @@ class SceneEncoder(nn.Module):
         return t.reshape(b, v * t.shape[1], t.shape[2])
 
     def from_patches(self, patches: torch.Tensor, ego_state: torch.Tensor | None) -> torch.Tensor:
-        """Patch tokens [B, T, C] (+ ego [B, 9 + 3 (F - 1)]) -> token [B, 2 * head_dim]."""
+        """Patch tokens [B, T, C] (+ ego [B, 9 + 3 (F - 1)]) -> token [B, token_dim]."""
         t = self.proj(patches.float())
         if self.cfg.pooling == "flatten":
             scene = t  # FlattenPool already gave [B, scene_dim]
         else:
             scene = self.pool(t) if self.pool is not None else t.max(dim=1).values
         feats = [scene]
+        ego = None
         if self.ego is not None:
             if ego_state is None:
                 raise ValueError("this encoder uses the ego state (model.use_ego=true) but none was given")
             e = ego_state.float().clone()
             e[:, 6:9] = e[:, 6:9] / self.cfg.speed_scale_mps
             e[:, 9:] = e[:, 9:] / self.cfg.delta_scale_mps  # frames=2: velocity changes since the previous record
-            feats.append(self.ego(e))
+            ego = self.ego(e)
+            feats.append(ego)
         h = torch.cat(feats, dim=1)
-        return torch.cat([F.normalize(self.g_act(h), dim=1), F.normalize(self.g_acc(h), dim=1)], dim=1)
+        heads = [F.normalize(self.g_act(h), dim=1), F.normalize(self.g_acc(h), dim=1)]
+        if self.g_dec is not None:
+            heads.append(F.normalize(self.g_dec(ego if self.cfg.decision_input == "ego" else h), dim=1))
+        return torch.cat(heads, dim=1)
 
     def forward(self, images: torch.Tensor, ego_state: torch.Tensor | None = None) -> torch.Tensor:
         if self.cfg.freeze_backbone:
@@ -292,10 +317,23 @@ class SceneEncoder(nn.Module):
         return self.from_patches(patches, ego_state)
 
 
-def split_token(token: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(g_act, g_acc) halves of tokens [..., 2 * head_dim]."""
-    h = token.shape[-1] // 2
-    return token[..., :h], token[..., h:]
+def token_slices(head_dim: int, token_dim: int) -> dict[str, slice]:
+    """Where each space lies in a token: ``{"act", "acc"}`` and, when the token is longer than 2 x head_dim,
+    ``"dec"`` (the decision head, the rest of it)."""
+    if token_dim < 2 * head_dim:
+        raise ValueError(f"a token of {token_dim} values has no two heads of {head_dim}")
+    out = {"act": slice(0, head_dim), "acc": slice(head_dim, 2 * head_dim)}
+    if token_dim > 2 * head_dim:
+        out["dec"] = slice(2 * head_dim, token_dim)
+    return out
+
+
+def split_token(token: Any, head_dim: int | None = None) -> tuple[Any, ...]:
+    """(g_act, g_acc) of tokens [..., token_dim], then g_dec when the token has one (torch or numpy).
+    ``head_dim`` None: a two-space token, halved."""
+    d = token.shape[-1]
+    slices = token_slices(d // 2 if head_dim is None else head_dim, d)
+    return tuple(token[..., sl] for sl in slices.values())
 
 
 def build_encoder(cfg: EncoderConfig) -> SceneEncoder:

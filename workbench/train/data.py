@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from workbench.agent.positives import SIGMA_ACT
+from workbench.agent.positives import SIGMA_ACT, decision_codes, mirror_decision_codes
 from workbench.data import ContrastiveDataset, load_dataset_dir
 from workbench.errors import ConfigError
 from workbench.models.encoder_io import (
@@ -46,6 +46,13 @@ class FrameRows:
     dataset_dir: str
     split: str
     sigma_act: float = SIGMA_ACT  # the set's ACT positive bound (its manifest's), steer in [-1, 1]
+    # int64 [N] codes of the memory bank's decision S (positives.decision_codes; -1 = unknown); None: the set
+    # has no decision column (built before it had one), or every row's is unknown
+    decision: np.ndarray | None = None
+
+    @property
+    def has_decisions(self) -> bool:
+        return self.decision is not None and bool((self.decision >= 0).any())
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -66,7 +73,8 @@ class FrameRows:
         idx = np.asarray(idx, dtype=int)
         return FrameRows([self.ids[i] for i in idx], [self.images[i] for i in idx], self.ego[idx], self.steer[idx],
                          self.brake_on[idx], [self.groups[i] for i in idx], self.weight[idx],
-                         self.frame_index[idx], self.dataset_dir, self.split, self.sigma_act)
+                         self.frame_index[idx], self.dataset_dir, self.split, self.sigma_act,
+                         None if self.decision is None else self.decision[idx])
 
 
 def load_contrastive_split(dataset_dir: str | os.PathLike, split: str, *, check_hashes: bool = True) -> FrameRows:
@@ -86,12 +94,15 @@ def load_contrastive_split(dataset_dir: str | os.PathLike, split: str, *, check_
     table = ds.table(split)
     frame_index = (table.column("frame_index").to_numpy().astype(np.int64) if "frame_index" in table.column_names
                    else np.arange(n, dtype=np.int64))
+    decision = decision_codes(table.column("decision").to_pylist()) if "decision" in table.column_names else None
+    if decision is not None and not (decision >= 0).any():
+        decision = None  # a jsonl set of an older builder reads the missing column as nulls
     return FrameRows(
         ids=list(cols["id"]), images=[list(ims) for ims in cols["images"]], ego=cols["ego_state"],
         steer=cols["steer"], brake_on=cols["brake_on"],
         groups=[f"{d}/{e}" for d, e in zip(cols["dataset"], cols["episode_id"])],
         weight=cols["weight"], frame_index=frame_index,
-        dataset_dir=str(root), split=split, sigma_act=ds.sigma_act)
+        dataset_dir=str(root), split=split, sigma_act=ds.sigma_act, decision=decision)
 
 
 def decode_images(rows: FrameRows, size_px: int, progress: bool = False) -> torch.Tensor:
@@ -141,6 +152,19 @@ def augment(images: torch.Tensor, ego: torch.Tensor, steer: torch.Tensor, size: 
     """One random view of a batch: uint8 [B, V, 3 * F, S0, S0] -> float [B, V, 3 * F, size, size] in [0, 1],
     with the ego state and steer of that view (a mirrored view negates steer). Brake labels never change. The
     F stacked frames of a sample share its crop, colour factors and flip."""
+    x, ego, steer, _ = augment_view(images, ego, steer, size, cfg, gen)
+    return x, ego, steer
+
+
+def augment_decisions(decision: torch.Tensor, flip: torch.Tensor) -> torch.Tensor:
+    """Decision codes of a view: a mirrored frame changes lanes the other way (LCL <-> LCR)."""
+    return torch.where(flip, mirror_decision_codes(decision), decision)
+
+
+def augment_view(images: torch.Tensor, ego: torch.Tensor, steer: torch.Tensor, size: int, cfg: AugmentConfig,
+                 gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`augment`, also returning which samples were mirrored (bool [B]), for labels it must follow
+    (:func:`augment_decisions`); the same random draws as :func:`augment`."""
     b, v, c = images.shape[:3]
     images = images.reshape(b, v * (c // 3), 3, *images.shape[3:])
     b, _, _, h, w = images.shape
@@ -165,7 +189,7 @@ def augment(images: torch.Tensor, ego: torch.Tensor, steer: torch.Tensor, size: 
         x[flip] = x[flip].flip(-1)
         ego = torch.where(flip[:, None], mirror_ego(ego), ego)
         steer = torch.where(flip, -steer, steer)
-    return x.reshape(b, v, c, size, size), ego, steer
+    return x.reshape(b, v, c, size, size), ego, steer, flip
 
 
 def holdout_mask(groups: list[str], fraction: float) -> np.ndarray:
@@ -177,6 +201,20 @@ def holdout_mask(groups: list[str], fraction: float) -> np.ndarray:
         raise ConfigError(f"data.holdout_episodes: the training split has {len(names)} episode(s); need >= 2")
     held = set(names[:min(max(1, round(fraction * len(names))), len(names) - 1)])
     return np.array([g in held for g in groups], dtype=bool)
+
+
+def near_duplicate_mask(rows: FrameRows, steer_tol: float = 1e-3, ego_tol: float = 0.05) -> np.ndarray:
+    """Bool [N]: rows that repeat their episode's previous record (``FrameRows.prev_index``): steer within
+    ``steer_tol``, the same brake state and decision, every ego value within ``ego_tol`` (the builder's
+    ``near_duplicate_*`` rule). A long stretch of standing or cruising otherwise weighs as many samples as it
+    has frames."""
+    prev = rows.prev_index
+    other = prev != np.arange(len(rows))
+    same = (np.abs(rows.steer - rows.steer[prev]) < steer_tol) & (rows.brake_on == rows.brake_on[prev])
+    same &= np.abs(rows.ego - rows.ego[prev]).max(axis=1) < ego_tol
+    if rows.decision is not None:
+        same &= rows.decision == rows.decision[prev]
+    return other & same
 
 
 def epoch_order(n: int, weights: np.ndarray | None, seed: int, epoch: int) -> torch.Tensor:

@@ -1,4 +1,6 @@
-"""Recipe ``scene_encoder``: the dual-space (ACT / ACC) MoCo training of :class:`SceneEncoder`.
+"""Recipe ``scene_encoder``: the dual-space (ACT / ACC) MoCo training of :class:`SceneEncoder`, with an optional
+third space for the memory bank's decision (``model.decision_dim`` > 0, ``moco.lambda_dec``; the set's
+``decision`` column).
 
 ``workbench train recipes/scene_encoder_cpu.yaml [key=value ...]`` (multi-GPU: ``torchrun --nproc_per_node N
 -m workbench.cli train ...``). Data: a built contrastive set (``data.dataset``), class-balanced sampling by the
@@ -24,7 +26,7 @@ import torch
 from workbench.agent.positives import acc_positive_mask, act_positive_mask, steer_bin
 from workbench.errors import ConfigError
 from workbench.fileio import atomic_path, write_bytes_atomic
-from workbench.models.encoder import EncoderConfig, SceneEncoder
+from workbench.models.encoder import EncoderConfig, SceneEncoder, token_slices
 from workbench.models.encoder_io import (
     Preprocess,
     center_crop,
@@ -54,9 +56,14 @@ class DataConfig:
     # A fraction of the training split's episodes kept out of training (0: none). They replace val_split as
     # the per-epoch check's queries, so that select_by can pick an epoch without seeing the test queries.
     holdout_episodes: float = 0.0
-    # "": keep the last epoch. acc | act | act_balanced | mean (of act_balanced and acc): RUN/encoder.safetensors
-    # is the epoch best on the hold-out by that P@1 (the last epoch goes to RUN/last/)
+    # "": keep the last epoch. acc | act | act_balanced | mean (of act_balanced and acc) | decision (the
+    # whole-token exemplar decision agreement at k=3) | memory (mean of act_balanced, acc and decision):
+    # RUN/encoder.safetensors is the epoch best on the hold-out by that (the last epoch goes to RUN/last/)
     select_by: str = ""
+    # Train without the records that repeat their episode's previous one (train.data.near_duplicate_mask: same
+    # labels and decision, ego state within near_duplicate_ego); the checks keep every record.
+    drop_near_duplicates: bool = False
+    near_duplicate_ego: float = 0.05
 
     def validate(self) -> None:
         if not 0.0 <= self.holdout_episodes < 1.0:
@@ -70,7 +77,11 @@ class DataConfig:
 
 #: data.select_by -> the per-epoch metric it maximises ("" keeps the last epoch)
 SELECT_BY = {"": None, "acc": ("val_p_at_1_acc",), "act": ("val_p_at_1_act",),
-             "act_balanced": ("val_p_at_1_act_balanced",), "mean": ("val_p_at_1_act_balanced", "val_p_at_1_acc")}
+             "act_balanced": ("val_p_at_1_act_balanced",), "mean": ("val_p_at_1_act_balanced", "val_p_at_1_acc"),
+             "decision": ("val_agreement_k3_dec",),
+             "memory": ("val_p_at_1_act_balanced", "val_p_at_1_acc", "val_agreement_k3_dec")}
+#: Exemplars per query of the per-epoch decision check (the fast system's k).
+CHECK_K = 3
 
 
 @dataclass
@@ -121,12 +132,15 @@ def _schedule(opt: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int):
 
 
 def quick_p_at_1(q_tok: np.ndarray, q_rows: D.FrameRows, b_tok: np.ndarray, b_rows: D.FrameRows,
-                 sigma: float) -> dict[str, float]:
-    """Per-epoch check: P@1 per space (top-1 by each space's own half of the token, other episodes only)."""
-    h = q_tok.shape[1] // 2
+                 sigma: float, head_dim: int | None = None) -> dict[str, float]:
+    """Per-epoch check: P@1 per space (top-1 by each space's own head of the token, other episodes only); with
+    decisions in both row sets also the whole token's (what the memory retrieves by) decision P@1 and exemplar
+    agreement at k=3. ``head_dim`` None: a two-space token, halved."""
+    slices = token_slices(q_tok.shape[1] // 2 if head_dim is None else head_dim, q_tok.shape[1])
     same = np.asarray(q_rows.groups)[:, None] == np.asarray(b_rows.groups)[None, :]
     out = {}
-    for name, sl in (("act", slice(0, h)), ("acc", slice(h, 2 * h))):
+    for name in ("act", "acc"):
+        sl = slices[name]
         sims = q_tok[:, sl] @ b_tok[:, sl].T
         sims[same] = -np.inf
         top = sims.argmax(1)
@@ -137,6 +151,15 @@ def quick_p_at_1(q_tok: np.ndarray, q_rows: D.FrameRows, b_tok: np.ndarray, b_ro
         else:
             hit = acc_positive_mask(q_rows.brake_on, b_rows.brake_on[top], pairwise=False)
         out[f"val_p_at_1_{name}"] = float(np.mean(hit))
+    if q_rows.has_decisions and b_rows.has_decisions:
+        known = q_rows.decision >= 0
+        sims = q_tok @ b_tok.T
+        sims[same] = -np.inf
+        k = min(CHECK_K, sims.shape[1])
+        top = np.argsort(-sims, axis=1, kind="stable")[:, :k]
+        agree = b_rows.decision[top] == q_rows.decision[:, None]
+        out["val_p_at_1_dec"] = float(agree[known, 0].mean()) if known.any() else 0.0
+        out["val_agreement_k3_dec"] = float(agree[known].mean()) if known.any() else 0.0
     return out
 
 
@@ -146,15 +169,24 @@ def _subsample(n_rows: int, n: int, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(n_rows, n, replace=False))
 
 
+def _decisions(rows: D.FrameRows, idx) -> torch.Tensor | None:
+    return None if rows.decision is None else torch.as_tensor(rows.decision[idx])
+
+
 def _batch(images, rows, prev, idx, cfg: Config, gen, device):
-    """Query and key views of one batch, with per-view labels."""
+    """Query and key views of one batch, with per-view labels: (image, ego, steer, decision or None) each,
+    and the brake flags (no view changes them)."""
     ims, ego = temporal_inputs(images, rows.ego, idx, prev, cfg.model.frames)
     steer = torch.as_tensor(rows.steer[idx])
     brake = torch.as_tensor(rows.brake_on[idx])
+    dec = _decisions(rows, idx)
     size = cfg.model.image_size_px
-    xq, eq, sq = D.augment(ims, ego, steer, size, cfg.augment, gen)
-    xk, ek, sk = D.augment(ims, ego, steer, size, cfg.augment, gen)
-    return ([t.to(device) for t in (xq, eq, sq)], [t.to(device) for t in (xk, ek, sk)], brake.to(device))
+    views = []
+    for _ in range(2):  # query, key
+        x, e, st, flip = D.augment_view(ims, ego, steer, size, cfg.augment, gen)
+        d = None if dec is None else D.augment_decisions(dec, flip).to(device)
+        views.append([x.to(device), e.to(device), st.to(device), d])
+    return views[0], views[1], brake.to(device)
 
 
 def patch_cache(encoder: SceneEncoder, images_u8: torch.Tensor, path: Path, device, batch_size: int = 64,
@@ -182,7 +214,8 @@ def patch_cache(encoder: SceneEncoder, images_u8: torch.Tensor, path: Path, devi
 def _setup(cfg: Config, run: Run, n_rows: int):
     """Model (MoCo, DDP-wrapped when distributed), optimizer, schedule, augmentation RNG, total steps."""
     device = run.device
-    moco = MoCo(SceneEncoder(cfg.model), cfg.model.token_dim, cfg.moco.queue_size, cfg.moco.momentum).to(device)
+    moco = MoCo(SceneEncoder(cfg.model), cfg.model.token_dim, cfg.moco.queue_size, cfg.moco.momentum,
+                decisions=cfg.model.decision_dim > 0).to(device)
     model = moco
     if run.world_size > 1:
         if device.type == "cuda":
@@ -202,7 +235,7 @@ def _validate(moco: MoCo, val, cfg: Config, run: Run, step: int, epoch: int) -> 
     (vr, vi, vp, vidx), (br, bi, bp, bidx) = val
     qt = embed_images(moco.encoder_q, vi, vr.ego, device=run.device, prev=vp, index=vidx)
     bt = embed_images(moco.encoder_q, bi, br.ego, device=run.device, prev=bp, index=bidx)
-    m = quick_p_at_1(qt, vr.subset(vidx), bt, br.subset(bidx), cfg.moco.sigma_act)
+    m = quick_p_at_1(qt, vr.subset(vidx), bt, br.subset(bidx), cfg.moco.sigma_act, cfg.model.head_dim)
     run.log(step, m, epoch=epoch)
     log.info("epoch %d: %s", epoch, {k: round(v, 3) for k, v in m.items()})
     return m
@@ -214,6 +247,12 @@ def train(cfg: Config, run: Run) -> dict:
     if not ds_dir:
         raise ConfigError("data.dataset: name the contrastive set to train on (data.dataset=DIR)")
     rows = D.load_contrastive_split(ds_dir, cfg.data.train_split, check_hashes=cfg.data.check_hashes)
+    if cfg.model.decision_dim > 0 and not rows.has_decisions:
+        raise ConfigError(f"model.decision_dim={cfg.model.decision_dim} trains on the set's decision column, and "
+                          f"{ds_dir}:{cfg.data.train_split} has none (rebuild it with workbench build contrastive)")
+    if SELECT_BY[cfg.data.select_by] and "val_agreement_k3_dec" in SELECT_BY[cfg.data.select_by] \
+            and not rows.has_decisions:
+        raise ConfigError(f"data.select_by={cfg.data.select_by} scores decisions; {ds_dir} has no decision column")
     sigma_source = "moco.sigma_act" if cfg.moco.sigma_act is not None else "dataset manifest"
     cfg = dataclasses.replace(cfg, moco=dataclasses.replace(
         cfg.moco, sigma_act=cfg.moco.sigma_act if cfg.moco.sigma_act is not None else rows.sigma_act))
@@ -223,10 +262,13 @@ def train(cfg: Config, run: Run) -> dict:
     prev = rows.prev_index if cfg.model.frames > 1 else None
     held = (D.holdout_mask(rows.groups, cfg.data.holdout_episodes) if cfg.data.holdout_episodes > 0
             else np.zeros(len(rows), dtype=bool))
-    train_idx = np.flatnonzero(~held)  # the rows training draws from (all of them without a hold-out)
+    kept_idx = np.flatnonzero(~held)  # the training episodes' rows (all of them without a hold-out)
+    train_idx = kept_idx  # the rows training draws from
+    if cfg.data.drop_near_duplicates:
+        train_idx = kept_idx[~D.near_duplicate_mask(rows, ego_tol=cfg.data.near_duplicate_ego)[kept_idx]]
     val = None
     if cfg.data.val_max_queries > 0 and (held.any() or cfg.data.val_split):
-        bank = (rows, images, prev, train_idx[_subsample(len(train_idx), cfg.data.val_max_bank, cfg.run.seed + 1)])
+        bank = (rows, images, prev, kept_idx[_subsample(len(kept_idx), cfg.data.val_max_bank, cfg.run.seed + 1)])
         if held.any():
             hold_idx = np.flatnonzero(held)
             val = ((rows, images, prev, hold_idx[_subsample(len(hold_idx), cfg.data.val_max_queries, cfg.run.seed)]),
@@ -312,16 +354,20 @@ def _step(model, moco, opt, sched, cfg: Config, data, cached, idx, gen, device) 
     """One optimizer step on batch ``idx`` of ``data`` = (rows, images, previous-row index or None)
     (augmented views, or cached patch features as both views)."""
     rows, images, prev = data
+    use_dec = cfg.model.decision_dim > 0
     if cached is None:
-        (xq, eq, sq), (xk, ek, sk), brake = _batch(images, rows, prev, idx, cfg, gen, device)
-        q, keys = model((xq, eq), (xk, ek), sk, brake)
+        (xq, eq, sq, dq), (xk, ek, sk, dk), brake = _batch(images, rows, prev, idx, cfg, gen, device)
+        q, keys = model((xq, eq), (xk, ek), sk, brake, k_decision=dk if use_dec else None)
     else:  # frozen backbone: the same (unaugmented) patch features feed both encoders
         p = cached[torch.as_tensor(idx)].to(device)
         eq = temporal_ego(rows.ego, idx, prev, cfg.model.frames).to(device)
         sq = torch.as_tensor(rows.steer[idx]).to(device)
         brake = torch.as_tensor(rows.brake_on[idx]).to(device)
-        q, keys = model((p, eq), (p, eq), sq, brake, method="from_patches")
-    loss, stats = labelled_contrastive_loss(q, sq, brake, keys, cfg.moco)
+        dq = _decisions(rows, idx)
+        dq = None if dq is None else dq.to(device)
+        q, keys = model((p, eq), (p, eq), sq, brake, method="from_patches", k_decision=dq if use_dec else None)
+    loss, stats = labelled_contrastive_loss(q, sq, brake, keys, cfg.moco, head_dim=cfg.model.head_dim,
+                                            q_decision=dq if use_dec else None)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
