@@ -8,6 +8,8 @@
 #   workbench build memory --source native --input runs/collect --out data/memory --fewshot --reflection analytic.reasoning=stepwise fewshot.layout=terse
 # Evaluate (the value of memory: k0 and k3 by scene tokens, text, ego, random, at 90 / 900 / all memories):
 #   workbench eval llm --model runs/fast_llm_cpu_memory --data data/memory/sft:val --encoder runs/scene_encoder --out eval/fast_memory
+# Result (seed 0, 150 held-out queries of 160 simulator episodes): 0.847 on the built prompts, k0 0.813, k3 text
+# 0.827, k3 scene tokens 0.793, k3 random 0.747, no parse failures; 69 min on one shared thread; docs/results.md.
 recipe: fast_llm
 run:
   output_dir: runs/fast_llm_cpu_memory
