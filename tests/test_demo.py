@@ -48,7 +48,7 @@ def test_full_flag_parses_to_the_recipes_as_written(tmp_path, capsys):
     import subprocess
 
     from workbench.demo import DEMO, FULL, main
-    from workbench.runner.config import PRESETS
+    from workbench.runner.config import DEFAULT_CONFIGS
 
     out = tmp_path / "full"
     assert main(["--full", "--dry-run", "--out", str(out)]) == 0
@@ -65,7 +65,7 @@ def test_full_flag_parses_to_the_recipes_as_written(tmp_path, capsys):
     col, drive = full[0].argv, by["drive"]
     assert col[col.index("--episodes") + 1] == "32" and "--episodes 32 " in printed
     assert drive[drive.index("--episodes") + 1] == "20" and drive[drive.index("--steps") + 1] == "30"
-    assert drive[drive.index("--configs") + 1].split(",") == list(PRESETS)  # every configuration
+    assert drive[drive.index("--configs") + 1].split(",") == DEFAULT_CONFIGS  # every default configuration
     assert DEMO.episodes == 8 and str(out / "drive") in printed
     assert main(["--full", "--dry-run", "--episodes", "12"]) == 0
     printed = capsys.readouterr().out

@@ -71,8 +71,9 @@ class InProcessLLM:
             self.tok.pad_token = self.tok.eos_token
         enc = self.tok([render_prompt(self.tok, m) for m in batch], return_tensors="pt", padding=True,
                        add_special_tokens=False)
+        self.gen.pad_token_id = self.tok.pad_token_id
         with torch.inference_mode():
-            ids = self.model.generate(**enc, generation_config=self.gen, pad_token_id=self.tok.pad_token_id)
+            ids = self.model.generate(**enc, generation_config=self.gen)
         out, eos = [], self.tok.eos_token_id
         for row in ids[:, enc["input_ids"].shape[1]:].tolist():
             n = row.index(eos) + 1 if eos in row else len(row)
