@@ -3,7 +3,6 @@ trains g_dec and keeps the codes in its queue, and the per-epoch decision check.
 
 from __future__ import annotations
 
-import copy
 import json
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import torch
 from workbench.builders.contrastive import ContrastiveConfig
 from workbench.builders.manifest import write_manifest
 from workbench.errors import ConfigError
-from workbench.testing.tiny_contrastive import TINY_RECIPE, make_tiny_contrastive
+from workbench.testing.tiny_contrastive import make_tiny_contrastive, tiny_recipe
 from workbench.train import data as D
 from workbench.train.harness import read_metrics, train
 
@@ -52,14 +51,6 @@ def dec_set(tmp_path_factory):
     return make_tiny_decision_set(tmp_path_factory.mktemp("tinydec") / "con")
 
 
-def _recipe(tmp: Path, data: Path, name: str, **over) -> dict:
-    r = copy.deepcopy(TINY_RECIPE)
-    r["run"]["output_dir"] = str(tmp / name)
-    r["data"]["dataset"] = str(data)
-    for k, v in over.items():
-        sec, key = k.split("__")
-        r[sec][key] = v
-    return r
 
 
 def test_rows_carry_decision_codes_and_old_sets_have_none(dec_set, tmp_path):
@@ -90,7 +81,7 @@ def test_a_mirrored_view_swaps_the_lane_change_decisions():
 def test_a_decision_run_trains_g_dec_keeps_codes_in_the_queue_and_checks_decisions(dec_set, tmp_path):
     from workbench.models.encoder_io import load_encoder
 
-    r = _recipe(tmp_path, dec_set, "dec", model__decision_dim=16, optim__epochs=3, data__val_max_queries=20,
+    r = tiny_recipe(tmp_path, dec_set, "dec", model__decision_dim=16, optim__epochs=3, data__val_max_queries=20,
                 moco__lambda_dec=1.0)
     summary = train(r)
     metrics = read_metrics(tmp_path / "dec")
@@ -111,7 +102,7 @@ def test_a_decision_run_trains_g_dec_keeps_codes_in_the_queue_and_checks_decisio
 def test_decision_dim_needs_a_decision_column(tmp_path):
     old = make_tiny_contrastive(tmp_path / "old")
     with pytest.raises(ConfigError, match="decision"):
-        train(_recipe(tmp_path, old, "x", model__decision_dim=8))
+        train(tiny_recipe(tmp_path, old, "x", model__decision_dim=8))
 
 
 def test_quick_check_uses_the_heads_and_the_whole_token_for_decisions(dec_set):
@@ -156,5 +147,5 @@ def test_dropping_near_duplicates_trains_on_fewer_records(tmp_path):
     rows = D.load_contrastive_split(root, "train")
     dup = D.near_duplicate_mask(rows)
     assert dup.sum() == sum(1 for i in range(1, len(rows), 2) if rows.decision[i] == rows.decision[i - 1])
-    summary = train(_recipe(tmp_path, root, "dd", data__drop_near_duplicates=True, optim__epochs=1))
+    summary = train(tiny_recipe(tmp_path, root, "dd", data__drop_near_duplicates=True, optim__epochs=1))
     assert summary["steps"] == int(np.ceil((len(rows) - dup.sum()) / 16)) < int(np.ceil(len(rows) / 16))

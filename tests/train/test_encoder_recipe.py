@@ -1,6 +1,5 @@
 """The scene-encoder recipe on a tiny learnable set: loss falls, P@1 beats chance, exact resume, augmentation."""
 
-import copy
 
 import numpy as np
 import pytest
@@ -8,19 +7,9 @@ import torch
 
 from workbench.data import parse_data_ref
 from workbench.models.encoder_io import temporal_inputs
-from workbench.testing.tiny_contrastive import TINY_RECIPE, make_tiny_contrastive
+from workbench.testing.tiny_contrastive import make_tiny_contrastive, tiny_recipe
 from workbench.train import data as D
 from workbench.train.harness import read_metrics, train
-
-
-def _recipe(tmp, data, name, **over):
-    r = copy.deepcopy(TINY_RECIPE)
-    r["run"]["output_dir"] = str(tmp / name)
-    r["data"]["dataset"] = str(data)
-    for k, v in over.items():
-        sec, key = k.split("__")
-        r[sec][key] = v
-    return r
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +20,7 @@ def tiny_set(tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(tiny_set, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("runs")
-    summary = train(_recipe(tmp, tiny_set, "fit", optim__epochs=8))
+    summary = train(tiny_recipe(tmp, tiny_set, "fit", optim__epochs=8))
     return summary, tmp / "fit"
 
 
@@ -56,8 +45,8 @@ def test_loss_falls_and_retrieval_beats_chance(trained, tiny_set):
 
 
 def test_resumed_run_equals_uninterrupted_run(tiny_set, tmp_path):
-    full = train(_recipe(tmp_path, tiny_set, "full", optim__epochs=2))
-    part = _recipe(tmp_path, tiny_set, "part", optim__epochs=2)
+    full = train(tiny_recipe(tmp_path, tiny_set, "full", optim__epochs=2))
+    part = tiny_recipe(tmp_path, tiny_set, "part", optim__epochs=2)
     part["run"]["max_steps"] = 4  # stops mid-epoch 2 (3 batches per epoch)
     train(part)
     part["run"]["max_steps"] = 0
@@ -109,7 +98,7 @@ def test_frozen_backbone_trains_on_cached_patch_features(tiny_set, tmp_path):
     from workbench.models.encoder import SceneEncoder
     from workbench.models.encoder_io import load_encoder
 
-    r = _recipe(tmp_path, tiny_set, "frozen", model__freeze_backbone=True, optim__epochs=2)
+    r = tiny_recipe(tmp_path, tiny_set, "frozen", model__freeze_backbone=True, optim__epochs=2)
     summary = train(r)
     run_dir = tmp_path / "frozen"
     cache = np.load(run_dir / "cache" / "patches-train.npy")
@@ -154,7 +143,7 @@ def test_two_frame_recipe_trains_and_evaluates(tiny_set, tmp_path):
     from workbench.evaluate.retrieval import RetrievalEvalConfig, evaluate_retrieval
     from workbench.models.encoder_io import load_encoder
 
-    summary = train(_recipe(tmp_path, tiny_set, "two", model__frames=2, optim__epochs=2))
+    summary = train(tiny_recipe(tmp_path, tiny_set, "two", model__frames=2, optim__epochs=2))
     assert summary["steps"] == 6
     enc = load_encoder(tmp_path / "two")
     assert enc.cfg.frames == 2
@@ -180,7 +169,7 @@ def test_holdout_mask_holds_whole_episodes_out_in_a_fixed_order():
 
 
 def _selecting(tmp, data, name, **over):
-    return _recipe(tmp, data, name, optim__epochs=4, data__holdout_episodes=0.5, data__select_by="acc",
+    return tiny_recipe(tmp, data, name, optim__epochs=4, data__holdout_episodes=0.5, data__select_by="acc",
                    data__val_max_queries=100, **over)
 
 
@@ -203,7 +192,7 @@ def test_select_by_makes_the_best_holdout_epoch_the_runs_encoder(tiny_set, tmp_p
     if summary["selected_epoch"] != 4:
         assert any(not torch.equal(final[k], last[k]) for k in final)
     with pytest.raises(ConfigError, match="holdout_episodes"):  # selecting on val_split would tune on the test
-        train(_recipe(tmp_path, tiny_set, "bad", data__select_by="acc", data__val_max_queries=100))
+        train(tiny_recipe(tmp_path, tiny_set, "bad", data__select_by="acc", data__val_max_queries=100))
 
 
 def test_select_by_survives_a_resume(tiny_set, tmp_path):

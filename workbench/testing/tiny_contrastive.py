@@ -8,6 +8,7 @@ Image paths are relative to the set folder (as relocatable datasets store them).
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from pathlib import Path
@@ -81,3 +82,15 @@ TINY_RECIPE = {
     "optim": {"optimizer": "adamw", "lr": 0.003, "weight_decay": 0.0, "batch_size": 16, "epochs": 2,
               "schedule": "constant"},
 }
+
+
+def tiny_recipe(out_root: str | os.PathLike, data: str | os.PathLike, name: str, **overrides) -> dict:
+    """:data:`TINY_RECIPE` training ``data`` into ``out_root/name``; ``section__key=value`` overrides
+    (``optim__epochs=2``)."""
+    r = copy.deepcopy(TINY_RECIPE)
+    r["run"]["output_dir"] = str(Path(out_root) / name)
+    r["data"]["dataset"] = str(data)
+    for k, v in overrides.items():
+        sec, key = k.split("__")
+        r[sec][key] = v
+    return r
