@@ -328,3 +328,16 @@ def score_spread(top_scores: np.ndarray, median_scores: np.ndarray) -> dict:
     spread = float(top.mean() - med.mean())
     return {"top_k_mean": round(float(top.mean()), 4), "median": round(float(med.mean()), 4),
             "spread": round(spread, 4), "flagged": bool(spread < FLAT_SPREAD)}
+
+
+def random_distinct(groups: Sequence[str], k: int, rng: np.random.Generator, exclude: str | None = None) -> list[int]:
+    """k random rows of k different groups (episodes), never of group ``exclude``: the random-memory baseline,
+    drawn as retrieval shows memories (one per episode)."""
+    chosen, seen = [], set()
+    for j in rng.permutation(len(groups)):
+        if groups[j] != exclude and groups[j] not in seen:
+            chosen.append(int(j))
+            seen.add(groups[j])
+            if len(chosen) == k:
+                break
+    return chosen

@@ -30,7 +30,7 @@ import numpy as np
 from workbench.agent.memory import MemoryBank
 from workbench.agent.memory_config import FewShotConfig
 from workbench.agent.prompts import prompt_messages, user_prompt
-from workbench.agent.retrieval import TextEmbeddingKey, group_of
+from workbench.agent.retrieval import TextEmbeddingKey, group_of, random_distinct
 from workbench.builders.memory.fewshot import exemplar_pool, retrieve_fewshot
 from workbench.errors import ConfigError
 from workbench.fileio import atomic_path
@@ -87,18 +87,7 @@ def encoder_tokens(encoder_run: str, bank_dir: Path, out: Path) -> str:
 def _random_exemplars(bank: MemoryBank, queries: list, pool_rows: list[int], k: int, seed: int) -> list[list[int]]:
     rng = np.random.default_rng(seed)
     groups = [group_of(bank.experiences[i]) for i in pool_rows]
-    found = []
-    for q in queries:
-        own = group_of(q)
-        chosen, seen = [], set()
-        for j in rng.permutation(len(pool_rows)):
-            if groups[j] != own and groups[j] not in seen:
-                chosen.append(pool_rows[j])
-                seen.add(groups[j])
-                if len(chosen) == k:
-                    break
-        found.append(chosen)
-    return found
+    return [[pool_rows[j] for j in random_distinct(groups, k, rng, group_of(q))] for q in queries]
 
 
 def setting_prompts(rows: list[dict], setting: Setting, bank: MemoryBank, layout: str, k: int, *,

@@ -20,7 +20,7 @@ import numpy as np
 
 from workbench.agent.experiences import frame_request
 from workbench.agent.memory import Experience, usable
-from workbench.agent.retrieval import Retriever, TextEmbeddingKey, group_of
+from workbench.agent.retrieval import Retriever, TextEmbeddingKey, group_of, random_distinct
 from workbench.logs.schema import ego_state_vector
 from workbench.runner.config import AgentConfig
 from workbench.sim.policies import Policy, make_policy
@@ -101,15 +101,9 @@ class MemoryIndex:
         if k == 0 or not self.experiences:
             return []
         if self.key == "random":
-            groups = [group_of(e) for e in self.experiences]
-            out, seen = [], set()
-            for j in (rng or np.random.default_rng(0)).permutation(len(self.experiences)):
-                if groups[j] not in seen:
-                    seen.add(groups[j])
-                    out.append((self.experiences[j], float(self.retriever.pool[j] @ token / max(np.linalg.norm(token), 1e-12))))
-                    if len(out) == k:
-                        break
-            return out
+            rows = random_distinct([group_of(e) for e in self.experiences], k, rng or np.random.default_rng(0))
+            norm = max(float(np.linalg.norm(token)), 1e-12)
+            return [(self.experiences[j], float(self.retriever.pool[j] @ token / norm)) for j in rows]
         t0 = time.perf_counter()
         q = token[None] if self.key == "tokens" else self.text_key.encode([description])
         self.encode_s = time.perf_counter() - t0 if self.key == "text" else 0.0
