@@ -19,6 +19,7 @@ episode's first frame is its own previous one).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -107,16 +108,25 @@ def _read_rgb(path: str, record: str) -> np.ndarray:
     return im[:, :, ::-1]
 
 
-def bank_frame_images(bank_dir: str | os.PathLike, experiences: Sequence,
-                      previous: bool = False) -> list[list[str]]:
-    """Image paths (one per camera, sorted by camera name) of each experience's source frame (``previous``: of
-    the frame before it in its episode, the first frame's own)."""
+@dataclasses.dataclass(frozen=True)
+class BankFrame:
+    """Where an experience's source frame lives: its image paths (one per camera, sorted by camera name), the
+    previous frame's paths and ego state (an episode's first frame stands for its own previous)."""
+
+    paths: list[str]
+    previous_paths: list[str]
+    previous_ego: list[float]
+
+
+def bank_frames(bank_dir: str | os.PathLike, experiences: Sequence) -> list[BankFrame]:
+    """The :class:`BankFrame` of each experience, read from the logs the bank was built from (one read per
+    episode: a bank at stride > 1 holds no record of the previous frame)."""
     cfg_file = Path(bank_dir) / "config.yaml"
     if not cfg_file.exists():
         raise ConfigError(f"{cfg_file}: the bank's build config is missing; it names the logs whose frames to embed")
     specs = load_yaml(cfg_file).get("specs") or []
     inputs = {s.get("name"): s for s in specs if isinstance(s, dict)}
-    episodes: dict[tuple[str, str], dict[int, list[str]]] = {}
+    episodes: dict[tuple[str, str], dict[int, BankFrame]] = {}
     out = []
     for e in experiences:
         ref = e.source_ref
@@ -133,17 +143,16 @@ def bank_frame_images(bank_dir: str | os.PathLike, experiences: Sequence,
             ep_dir = Path(spec["input"]) / episode_folder_name(ref.episode_id)
             if not ep_dir.is_dir():
                 raise LogError("episode folder missing", file=str(ep_dir), record=e.id, field="source_ref.episode_id")
-            ep = read_episode_dir(ep_dir)
-            frames = sorted(ep.frames, key=lambda f: f.index)
-            paths_of = {f.index: [f.cameras[c].image_path for c in sorted(f.cameras)] for f in frames}
-            if previous:
-                paths_of = {f.index: paths_of[frames[max(i - 1, 0)].index] for i, f in enumerate(frames)}
-            episodes[key] = paths_of
-        paths = episodes[key].get(ref.frame_index)
-        if not paths:
+            frames = sorted(read_episode_dir(ep_dir).frames, key=lambda f: f.index)
+            paths = [[f.cameras[c].image_path for c in sorted(f.cameras)] for f in frames]
+            episodes[key] = {f.index: BankFrame(paths[i], paths[max(i - 1, 0)],
+                                                list(ego_state_vector(frames[max(i - 1, 0)])))
+                             for i, f in enumerate(frames)}
+        frame = episodes[key].get(ref.frame_index)
+        if frame is None or not frame.paths:
             raise LogError(f"frame {ref.frame_index} not in episode {ref.episode_id}", file=spec["input"], record=e.id,
                            field="source_ref.frame_index")
-        out.append(paths)
+        out.append(frame)
     return out
 
 
@@ -151,44 +160,22 @@ def bank_tokens(bank_dir: str | os.PathLike, embedder: FrameEmbedder, experience
                 batch_size: int = 32) -> np.ndarray:
     """Tokens float32 [N, D], row i for experience i of the bank (default: every record of ``bank.jsonl``)."""
     exps = list(experiences) if experiences is not None else load_experiences(bank_dir)
-    paths = bank_frame_images(bank_dir, exps)
+    sources = bank_frames(bank_dir, exps)
     temporal = embedder.frames == 2
-    prev_paths = bank_frame_images(bank_dir, exps, previous=True) if temporal else None
-    prev_ego = _previous_ego(bank_dir, exps) if temporal else None
     out = []
     for s in range(0, len(exps), batch_size):
-        chunk = exps[s:s + batch_size]
-        views = [[_read_rgb(p, e.id) for p in ps] for e, ps in zip(chunk, paths[s:s + batch_size], strict=True)]
-        for e in chunk:
+        chunk = list(zip(exps[s:s + batch_size], sources[s:s + batch_size], strict=True))
+        for e, _ in chunk:
             if len(e.ego_state) != 9:
                 raise LogError(f"ego_state has {len(e.ego_state)} values, expected 9", record=e.id, field="ego_state")
+        views = [[_read_rgb(p, e.id) for p in src.paths] for e, src in chunk]
         extra = {}
         if temporal:
-            extra = {"prev_views": [[_read_rgb(p, e.id) for p in ps]
-                                    for e, ps in zip(chunk, prev_paths[s:s + batch_size], strict=True)],
-                     "prev_ego": prev_ego[s:s + batch_size]}
-        out.append(embedder.embed_many(views, np.asarray([e.ego_state for e in chunk], np.float32), batch_size,
+            extra = {"prev_views": [[_read_rgb(p, e.id) for p in src.previous_paths] for e, src in chunk],
+                     "prev_ego": np.asarray([src.previous_ego for _, src in chunk], np.float32)}
+        out.append(embedder.embed_many(views, np.asarray([e.ego_state for e, _ in chunk], np.float32), batch_size,
                                        **extra))
     return np.concatenate(out) if out else np.zeros((0, embedder.dim), np.float32)
-
-
-def _previous_ego(bank_dir: str | os.PathLike, experiences: Sequence) -> np.ndarray:
-    """[N, 9] ego state of the frame before each experience's (its own for an episode's first frame), read from
-    the logs the bank was built from (a bank at stride > 1 holds no record of that frame)."""
-    cfg_file = Path(bank_dir) / "config.yaml"
-    specs = {s.get("name"): s for s in (load_yaml(cfg_file).get("specs") or []) if isinstance(s, dict)}
-    cache: dict[tuple[str, str], dict[int, list[float]]] = {}
-    out = np.zeros((len(experiences), 9), np.float32)
-    for i, e in enumerate(experiences):
-        ref = e.source_ref
-        spec = specs.get(e.id.split("/", 1)[0]) or next(iter(specs.values()))
-        key = (spec["input"], ref.episode_id)
-        if key not in cache:
-            frames = sorted(read_episode_dir(Path(spec["input"]) / episode_folder_name(ref.episode_id)).frames,
-                            key=lambda f: f.index)
-            cache[key] = {f.index: list(ego_state_vector(frames[max(j - 1, 0)])) for j, f in enumerate(frames)}
-        out[i] = cache[key][ref.frame_index]
-    return out
 
 
 def write_bank_tokens(bank_dir: str | os.PathLike, encoder_run: str | os.PathLike, out_file: str | os.PathLike) -> dict:
