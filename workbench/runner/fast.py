@@ -9,11 +9,13 @@ template by ``agent.prompts.render_prompt`` — the text the model was trained o
 Any failure becomes the **fallback** action (``DC``: slow down, the safe choice in every scene of the rule
 table but a stop) with its reason counted: an error or no reply (``error``), an answer the shared parser rejects
 — unparseable, out of vocabulary, ambiguous (``unparseable``) — or a reply later than ``deadline_s``
-(``deadline``; in-process generation is also cut at that time by ``generate(max_time=...)``).
+(``deadline``; in-process generation is also cut at that time by ``generate(max_time=...)``). Episodes
+driven in lockstep ask in batches; the deadline stays per decision (``FastSystem.decide_many``).
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -61,9 +63,10 @@ class InProcessLLM:
     def complete(self, messages: list[dict]) -> tuple[str | None, str | None]:
         return self.complete_many([messages])[0]
 
-    def complete_many(self, batch: list[list[dict]]) -> list[tuple[str | None, str | None]]:
+    def complete_many(self, batch: list[list[dict]], max_time_s: float | None = None,
+                      ) -> list[tuple[str | None, str | None]]:
         """Answers of every conversation in one batched ``generate`` (left-padded; greedy, so each answer is the
-        one it gets alone)."""
+        one it gets alone), cut at ``max_time_s`` (default: the one-answer deadline)."""
         import torch
 
         self.tok.padding_side = "left"
@@ -72,8 +75,12 @@ class InProcessLLM:
         enc = self.tok([render_prompt(self.tok, m) for m in batch], return_tensors="pt", padding=True,
                        add_special_tokens=False)
         self.gen.pad_token_id = self.tok.pad_token_id
+        gen = self.gen
+        if max_time_s is not None:
+            gen = copy.copy(self.gen)
+            gen.max_time = max_time_s
         with torch.inference_mode():
-            ids = self.model.generate(**enc, generation_config=self.gen)
+            ids = self.model.generate(**enc, generation_config=gen)
         out, eos = [], self.tok.eos_token_id
         for row in ids[:, enc["input_ids"].shape[1]:].tolist():
             n = row.index(eos) + 1 if eos in row else len(row)
@@ -95,8 +102,9 @@ class EndpointLLM:
     def complete(self, messages: list[dict]) -> tuple[str | None, str | None]:
         return self.client.complete(messages)
 
-    def complete_many(self, batch: list[list[dict]]) -> list[tuple[str | None, str | None]]:
-        """Concurrent requests (a serving engine batches them itself)."""
+    def complete_many(self, batch: list[list[dict]], max_time_s: float | None = None,
+                      ) -> list[tuple[str | None, str | None]]:
+        """Concurrent requests (a serving engine batches them itself), each under the one-answer timeout."""
         with ThreadPoolExecutor(max_workers=min(16, len(batch))) as pool:
             return list(pool.map(self.complete, batch))
 
@@ -131,18 +139,19 @@ class FastSystem:
 
     def decide_many(self, queries: list[Experience], exemplars: list[list[Experience]]) -> list[FastAnswer]:
         """:meth:`decide` for many queries with one batched call of the client (its ``complete_many``, else one
-        call each); each answer's latency is the batch's."""
+        call each). The deadline stays per decision: a batch of n answers may take n deadlines, and each answer
+        is judged on its share of the batch's time (batching is an evaluation device; one car asks once)."""
         many = getattr(self.client, "complete_many", None)
         if many is None or len(queries) == 1:
             return [self.decide(q, ex) for q, ex in zip(queries, exemplars, strict=True)]
         batch = [prompt_messages(q, ex, self.layout) for q, ex in zip(queries, exemplars, strict=True)]
         t0 = time.perf_counter()
         try:
-            replies = many(batch)
+            replies = many(batch, max_time_s=self.deadline_s * len(batch))
         except Exception as e:  # a broken model or client must not end the episodes
             replies = [(None, f"{type(e).__name__}: {e}")] * len(batch)
-        dt = time.perf_counter() - t0
-        return [self._judge(raw, err, dt) for raw, err in replies]
+        share_s = (time.perf_counter() - t0) / len(batch)
+        return [self._judge(raw, err, share_s) for raw, err in replies]
 
     def _judge(self, raw: str | None, err: str | None, dt: float) -> FastAnswer:
         if raw is None:  # a socket timeout at the deadline is a missed deadline, anything else an error
