@@ -23,23 +23,36 @@ from workbench.errors import LogError, WorkbenchError
 _TEMP_NAME = re.compile(r"^\..+\.(?:tmp-(\d+)(?:-\d+)?|partial)$")
 
 
-def sweep_stale_temps(folder: str | os.PathLike, depth: int = 3) -> int:
+#: Where a killed run can leave temps under an output it held whole, each listed alone (never walked): the
+#: output itself (its final files, ``.EPISODE.partial`` and ``.model.partial`` staging folders), the shard
+#: builders' state (``shards``, ``data``, under ``work`` for contrastive and memory builds), a training run's
+#: ``checkpoints`` and encoder folders (``best``, ``last``, ``cache``) and a memory build's side outputs.
+#: Image folders are left out: a collection's episode holds thousands of images (its folder is staged whole,
+#: so no temp is ever inside it), and a build's image temp is a hidden file no manifest or reader takes in.
+TEMP_PLACES = ("", "shards", "data", "work", "work/shards", "work/data", "checkpoints", "best", "last", "cache",
+               "sft", "leapad", "reflection")
+
+
+def sweep_stale_temps(folder: str | os.PathLike, places: Iterable[str] = TEMP_PLACES) -> int:
     """Remove the temp files and staging folders (``.NAME.tmp-PID[-THREAD]``, ``.NAME.partial``) a killed run
-    left under ``folder`` (``depth`` levels); only an exclusive lock holder calls it, so no live writer owns
-    them, and a ``tmp-PID`` of a live process is kept anyway. Returns how many were removed."""
+    left in ``places`` (folders relative to ``folder``; :data:`TEMP_PLACES`); only an exclusive lock holder
+    calls it, so no live writer owns them, and a ``tmp-PID`` of a live process is kept anyway. Returns how
+    many were removed."""
     root, removed = Path(folder), 0
-    if not root.is_dir():
-        return 0
-    for dirpath, dirnames, filenames in os.walk(root):
-        rel_depth = len(Path(dirpath).relative_to(root).parts)
-        for name in [*filenames, *dirnames]:
-            m = _TEMP_NAME.match(name)
+    for rel in places:
+        try:
+            entries = list(os.scandir(root / rel))
+        except OSError:  # not there (most places are not, in any one output), or unreadable: nothing to sweep
+            continue
+        for entry in entries:
+            m = _TEMP_NAME.match(entry.name)
             if not m or (m.group(1) and _alive(int(m.group(1)))):
                 continue
-            p = Path(dirpath) / name
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path, ignore_errors=True)
+            else:
+                Path(entry.path).unlink(missing_ok=True)
             removed += 1
-        dirnames[:] = [d for d in dirnames if not _TEMP_NAME.match(d)] if rel_depth < depth else []
     return removed
 
 

@@ -6,7 +6,8 @@ scenario gets every policy), so a result never depends on the number of workers,
 (``num_tasks`` / ``task_index``: task I of N collects only the I-th contiguous range of episodes) or on
 resuming. Each episode is written atomically (``EpisodeWriter``: temp folder + rename); a re-run skips
 finished episodes and redoes unfinished ones. ``collect_config.yaml`` beside the episodes records the
-settings; a re-run with different settings into the same folder is refused rather than mixing two datasets.
+settings and ``sim_fingerprint.json`` the simulator code (:mod:`workbench.sim.fingerprint`); a re-run with
+different settings into the same folder is refused rather than mixing two datasets.
 ``stats.json`` is written by whichever task finds every planned episode finished.
 
 One episode is recorded by :func:`workbench.sim.episode.record_episode`.
@@ -29,6 +30,7 @@ from workbench.fileio import output_lock
 from workbench.logs.native import FRAMES_FILE, finished_episode_dirs
 from workbench.sim import SCENARIOS
 from workbench.sim.episode import EpisodeTask
+from workbench.sim.fingerprint import FINGERPRINT_FILE, record_fingerprint
 from workbench.sim.highway import SimConfig
 from workbench.sim.policies import policy_cycle
 from workbench.sim.stats import write_stats
@@ -124,6 +126,10 @@ def _collect(cfg: CollectConfig, out: Path, workers: int, progress: bool, num_ta
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, cfg)
     save_config(cfg, out / CONFIG_FILE)
+    differs = record_fingerprint(out)  # beside the settings: which simulator code recorded the episodes
+    if differs:
+        log.warning("%s: resuming under other simulator code than %s records: %s; the episodes recorded now may "
+                    "not replay like the earlier ones", out, FINGERPRINT_FILE, differs)
     tasks = plan(cfg)
     done = {d.name for d in finished_episode_dirs(out)} if not (out / FRAMES_FILE).exists() else set()
     todo = [t for t in tasks[mine.start:mine.stop] if t.episode_id not in done]
