@@ -9,7 +9,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -137,17 +136,25 @@ def test_kill_9_mid_drive_then_restart(bundle, tmp_path, chat_server):
     assert len(want) >= 2
     log = tmp_path / "killed.jsonl"
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "workbench.cli", "drive", "--bundle", str(bundle), "--out", str(out), "--no-progress",
-           *args, f"memory_log={log}"]
+    # The child kills itself right after its first append, inside the episode (a deterministic kill point;
+    # polling the log from here races with the episode's own record).
+    kill_after_first_append = (
+        "import os, sys\n"
+        "from workbench.runner import durable\n"
+        "real = durable.DurableLog.append\n"
+        "def append(self, rec):\n"
+        "    r = real(self, rec)\n"
+        "    if r and self.path.name == 'killed.jsonl':\n"
+        "        os.kill(os.getpid(), 9)\n"
+        "    return r\n"
+        "durable.DurableLog.append = append\n"
+        "from workbench.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n")
+    cmd = [sys.executable, "-c", kill_after_first_append, "drive", "--bundle", str(bundle), "--out", str(out),
+           "--no-progress", *args, f"memory_log={log}"]
     child = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": os.getcwd()}, stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and child.poll() is None:
-        if log.exists() and log.read_bytes().count(b"\n") >= 1:
-            break
-        time.sleep(0.02)
-    os.kill(child.pid, signal.SIGKILL)
-    child.wait()
+    assert child.wait(timeout=300) == -signal.SIGKILL
     before = [r["id"] for r in DurableLog(log).records]
     assert before, "the drive was killed before reflection appended anything"
     results = _drive(bundle, out, *args, f"memory_log={log}")
