@@ -1,6 +1,6 @@
-"""Images are written at the target family's own geometry: on a simulator log (the 160x352 ego view the sim
-writes) and synthetic camera logs, each written image is what the family's processor feeds, the boxes are in
-its coordinates and inside the image, and the dataset card says what was done."""
+"""Images are written at the target family's own geometry: on a simulator log (the 160x530 ego view the sim
+writes on the highway) and synthetic camera logs, each written image is what the family's processor feeds, the
+boxes are in its coordinates and inside the image, and the dataset card says what was done."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ FAMILIES = ["qwen2.5-vl", "qwen2-vl", "internvl"]
 
 @pytest.fixture(scope="module")
 def sim_log(tmp_path_factory) -> Path:
-    """One short highway episode from the simulator (default ego view: 160x352 images)."""
+    """One short highway episode from the simulator (default ego view: 160x530 images)."""
     from workbench.sim.highway import SimConfig
     from workbench.sim.recorder import CollectConfig, collect
 
@@ -97,8 +97,8 @@ def test_sim_images_are_written_at_the_familys_geometry(sim_log, tmp_path, famil
     build_instruct(spec, tmp_path / "out", cfg, progress=False)
     rows = check_geometry(tmp_path / "out", cfg)
     sizes = {tuple(s) for r in rows for s in r["image_sizes"]}
-    # 160x352 at 448: 203.6 px wide. Qwen's processor feeds 196 (7 x 28): written so; InternVL keeps the ratio.
-    assert sizes == ({(196, 448)} if family != "internvl" else {(204, 448)})
+    # 160x530 at 448: 135.2 px wide. Qwen's processor feeds 140 (5 x 28): written so; InternVL keeps the ratio.
+    assert sizes == ({(140, 448)} if family != "internvl" else {(135, 448)})
     assert any(r["referred_objects"] for r in rows)  # the check above saw boxes
     card = (tmp_path / "out" / "README.md").read_text()
     if family == "internvl":
@@ -106,7 +106,7 @@ def test_sim_images_are_written_at_the_familys_geometry(sim_log, tmp_path, famil
     else:
         assert "longest side 448 px rounded to the model family's patch multiple, aspect ratio kept, `.jpg`" in card
         stats = json.loads((tmp_path / "out" / "stats.json").read_text())
-        assert stats["aspect_error_max"] == pytest.approx(1 - (196 / 448) / (160 / 352), abs=1e-4)  # 3.75 %, said
+        assert stats["aspect_error_max"] == pytest.approx((140 / 448) / (160 / 530) - 1, abs=1e-4)  # 3.52 %, said
 
 
 @pytest.mark.parametrize("family", ["qwen2.5-vl", "internvl"])

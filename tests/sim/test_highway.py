@@ -26,6 +26,28 @@ def test_episode_params_are_reproducible_and_diverse():
     assert junction.speed_changes and all(5.0 <= v <= 12.0 for _, v in junction.speed_changes)
 
 
+def test_the_default_camera_is_the_scenarios_view_and_explicit_settings_win():
+    """Left None, the image size is the scenario's D-covering view; an explicit width / height still wins."""
+    lane, junction = SimConfig(scenario="highway"), SimConfig(scenario="intersection")
+    assert (lane.image_width, lane.image_height, lane.pixels_per_metre) == (None, None, 5.0)
+    views = {}
+    for cfg in (lane, junction, SimConfig(scenario="merge", image_width=96, image_height=64),
+                SimConfig(scenario="roundabout", view="world")):
+        sim = HighwaySim(cfg)
+        try:
+            sim.reset(1)
+            img = sim.observe().image
+            views[cfg.scenario] = (sim.view.width, sim.view.height, img.shape[:2], sim.centering)
+            assert sim.episode_extras()["cameras"]["BEV"]["width"] == sim.view.width
+        finally:
+            sim.close()
+    ego_at = pytest.approx((0.5, 68 / 106))  # 68 m ahead, 38 m behind the ego's centre
+    assert views["highway"] == (160, 530, (530, 160), ego_at)
+    assert views["intersection"] == (630, 530, (530, 630), ego_at)
+    assert views["merge"] == (96, 64, (64, 96), ego_at)
+    assert views["roundabout"] == (640, 360, (360, 640), (0.5, 0.5))
+
+
 def test_merge_gets_the_drawn_number_of_vehicles_without_overlaps():
     sim = HighwaySim(SimConfig(scenario="merge", vehicles=9, image_width=64, image_height=48))
     try:

@@ -239,7 +239,8 @@ def test_ego_view_boxes_match_the_projected_positions(collected):
     checked = drawn = 0
     for ep_dir in finished_episode_dirs(collected):
         cam = json.loads((ep_dir / "episode.json").read_text())["extras"]["cameras"]["BEV"]
-        assert cam["view"] == "ego" and cam["ego_pixel"] == [160.0, 144.0]  # centering (0.5, 0.8) of 320x180
+        u0, v0 = cam["ego_pixel"]  # the D view's centering (0.5, 68 / 106) of 320x180
+        assert cam["view"] == "ego" and (u0, v0) == pytest.approx((160.0, 180 * 68 / 106))
         s = cam["pixels_per_metre"]
         for line in (ep_dir / "frames.jsonl").read_text().splitlines():
             f = json.loads(line)
@@ -248,7 +249,7 @@ def test_ego_view_boxes_match_the_projected_positions(collected):
             for o in f["objects"]:
                 b = o["boxes_2d"].get("BEV")
                 fwd, left = o["box"]["center"][:2]
-                u, v = 160.0 - left * s, 144.0 - fwd * s
+                u, v = u0 - left * s, v0 - fwd * s
                 if b is None:  # outside the image
                     assert not (0 <= u < 320 and 0 <= v < 180) or max(o["box"]["size"][:2]) * s < 2
                     continue
@@ -260,22 +261,25 @@ def test_ego_view_boxes_match_the_projected_positions(collected):
                 assert width * s - 0.1 <= min(x2 - x1, y2 - y1) and max(x2 - x1, y2 - y1) <= length * s * 1.5 + 0.1
                 checked += 1
                 drawn += int(np.abs(img[int(v), int(u)] - 100).max() > 40)  # not road grey at the centre
-        ego_px = img[144, 160][::-1]  # BGR -> RGB
+        ego_px = img[int(v0), int(u0)][::-1]  # BGR -> RGB
         assert ego_px[1] > 150 and ego_px[0] < 150  # the green ego at the documented pixel
     assert checked >= 10 and drawn >= 0.9 * checked
 
 
-def test_default_view_shows_the_road_ahead_at_encoder_resolution():
+def test_default_view_shows_what_d_names_at_encoder_resolution():
     from workbench.sim.highway import SimConfig
+    from workbench.sim.view import BevView
 
-    cfg = SimConfig()
-    assert (cfg.view, cfg.image_width, cfg.image_height, cfg.pixels_per_metre) == ("ego", 160, 352, 5.0)
-    ahead_m, behind_m, side_m = 0.8 * 352 / 5.0, 0.2 * 352 / 5.0, 80 / 5.0
-    assert 50 <= ahead_m <= 60 and 10 <= behind_m <= 20 and 15 <= side_m <= 20
-    car_px_at_128 = 5.0 * cfg.pixels_per_metre * 128 / max(cfg.image_width, cfg.image_height)
-    assert car_px_at_128 >= 6  # a 5 m car, at any distance, when the frame is squeezed into 128 x 128
-    world = SimConfig(view="world")
-    assert (world.image_width, world.image_height, world.pixels_per_metre) == (640, 360, 5.5)
+    cfg = SimConfig()  # the image size is the scenario's (HighwaySim builds BevView.for_scenario)
+    assert (cfg.view, cfg.image_width, cfg.image_height, cfg.pixels_per_metre) == ("ego", None, None, 5.0)
+    lane, junction = BevView.for_scenario("ego", "merge"), BevView.for_scenario("ego", "roundabout")
+    assert (lane.width, lane.height, junction.width, junction.height) == (160, 530, 630, 530)
+    ahead_m, behind_m = lane.centering[1] * 530 / 5.0, (1 - lane.centering[1]) * 530 / 5.0
+    assert (ahead_m, behind_m, 160 / 5.0 / 2, 630 / 5.0 / 2) == pytest.approx((68, 38, 16, 63))
+    car_px_at_128 = 5.0 * cfg.pixels_per_metre * 128 / max(junction.width, junction.height)
+    assert car_px_at_128 >= 5  # a 5 m car, at any distance, when the junction frame is squeezed into 128 x 128
+    world = BevView.for_scenario("world", "highway")
+    assert (SimConfig(view="world").pixels_per_metre, world.width, world.height) == (5.5, 640, 360)
 
 
 def test_stats_show_diverse_labels(collected):

@@ -69,15 +69,15 @@ def test_visible_on_hand_made_frames():
 
 @pytest.fixture(scope="module")
 def collected(tmp_path_factory):
-    """A roundabout and a merge episode with the D-covering view (2 px/m keeps it quick)."""
+    """A roundabout and a merge episode with the simulator's default view, the D-covering one (2 px/m keeps it
+    quick)."""
     pytest.importorskip("highway_env")
     from workbench.sim.highway import SimConfig
     from workbench.sim.recorder import CollectConfig, collect
 
     out = {}
     for scenario in ("roundabout", "merge"):
-        w, h, c = ego_view_geometry(scenario, 2.0)
-        sim = SimConfig(steps=8, image_width=w, image_height=h, pixels_per_metre=2.0, centering=c)
+        sim = SimConfig(steps=8, pixels_per_metre=2.0)
         out[scenario] = tmp_path_factory.mktemp(scenario) / "c"
         collect(CollectConfig(scenarios=[scenario], episodes=1, seed=5, policy="teacher", sim=sim), out[scenario],
                 progress=False)
@@ -93,6 +93,8 @@ def test_drawn_fraction_is_the_logged_visibility_and_d_objects_are_drawn(collect
         for ep_dir in finished_episode_dirs(root):
             ep = read_episode_dir(ep_dir, None)
             camera = ep.extras["cameras"]["BEV"]
+            w, h, c = ego_view_geometry(ep.extras["scenario"], 2.0)  # the default view of its scenario
+            assert (camera["width"], camera["height"]) == (w, h) and camera["ego_centering"] == pytest.approx(c)
             for fr in ep.frames:
                 by_id = {o.track_id: o for o in fr.objects}
                 for o in fr.objects:

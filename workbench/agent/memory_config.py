@@ -46,8 +46,15 @@ class FewShotConfig:
     # At most one exemplar per episode: consecutive frames of an episode are near copies, and three of them show
     # one experience three times.
     one_per_episode: bool = True
+    # Every decision is at least this share of the training rows (train.jsonl): a rarer one's rows are repeated
+    # the fewest whole times that lift it there (builders.memory.fewshot.class_repeats); 0 keeps the bank's
+    # histogram. 0.03 is the memory quality check's minimum share of the training split.
+    min_class_share: float = 0.03
 
     def validate(self) -> None:
+        if not 0.0 <= self.min_class_share <= 1.0 / len(META_ACTIONS):
+            raise ConfigError(f"fewshot.min_class_share must be in [0, 1/{len(META_ACTIONS)}], got "
+                              f"{self.min_class_share}")
         if not 0.0 <= self.k_zero_share <= 1.0:
             raise ConfigError(f"fewshot.k_zero_share must be in [0, 1], got {self.k_zero_share}")
         if self.layout not in LAYOUTS:

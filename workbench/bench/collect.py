@@ -75,7 +75,6 @@ def bench_collect(scenario: str = "highway", *, episodes: int = 3, steps: int = 
     size = {} if image_size is None else {"image_width": image_size[0], "image_height": image_size[1]}
     sim_fields = check(SimConfig(steps=steps, **size))
     sim_cfg = replace(sim_fields, scenario=scenario)
-    w, h = sim_cfg.image_width, sim_cfg.image_height
     tasks = plan(CollectConfig(scenarios=[scenario], episodes=episodes, seed=seed, sim=sim_fields))
     load_before = _load()
     # best[(episode, mode)] = (wall s, cpu s, frames, timings)
@@ -114,7 +113,7 @@ def bench_collect(scenario: str = "highway", *, episodes: int = 3, steps: int = 
             shares[k] = shares.get(k, 0.0) + v
     share_total = sum(shares.values())
     res = {
-        "scenario": scenario, "image": f"{w}x{h}", "steps": steps, "frames_per_mode": n,
+        "scenario": scenario, "image": f"{sim.view.width}x{sim.view.height}", "steps": steps, "frames_per_mode": n,
         "repeats": repeats, "cpus": available_cpus(), "load_avg_1min_before": load_before,
         "bare_loop_frames_per_s": round(n / total("bare", 0), 2),
         # the recorder as collect runs it (inline writing); per frame, against the bare loop, same episodes

@@ -9,9 +9,10 @@ Resize (``InstructConfig.resize_mode``)
   ``[min_pixels, max_pixels]``): the processor feeds the file unchanged. InternVL and Qwen-VL, whose
   processors stretch every image to fixed tiles: longest side ``image_size`` and the source's aspect ratio to
   the pixel, sides not rounded (the ratio picks InternVL's tile grid). A 1600×900 nuScenes frame becomes
-  448×252 for every family (ratio 1.778, the source's 1.778); the simulator's 160×352 ego view becomes
-  196×448 for Qwen2/2.5-VL (ratio 0.4375 for 0.4545: what the processor fed before anyway;
-  ``aspect_error_max`` in ``stats.json`` reports it) and 204×448 for InternVL.
+  448×252 for every family (ratio 1.778, the source's 1.778); the simulator's ego views (highway and merge
+  160×530, roundabout and intersection 630×530) become 140×448 and 448×364 for Qwen2/2.5-VL (ratios 0.3125
+  for 0.3019 and 1.231 for 1.189: what the processor would feed anyway; ``aspect_error_max`` in
+  ``stats.json`` reports it) and 135×448 and 448×377 for InternVL.
 * ``square``: ``image_size`` × ``image_size`` (the aspect ratio is lost; kept as an option for models trained
   that way).
 * ``longest``: longest side exactly ``image_size``, not rounded (the contrastive builder's mode).

@@ -66,7 +66,7 @@ def _collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="highway", help="scenario (default highway)")
     p.add_argument("--episodes", type=int, default=3, help="episodes per measurement (default 3)")
     p.add_argument("--steps", type=int, default=20, help="decision steps per episode (default 20)")
-    p.add_argument("--image-size", default=None, help="WIDTHxHEIGHT (default: the simulator's, 160x352 ego view)")
+    p.add_argument("--image-size", default=None, help="WIDTHxHEIGHT (default: the scenario's view, 160x530 highway/merge, 630x530 junctions)")
     p.add_argument("--workers", type=int, default=2, help="workers for the parallel measurement (default 2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeats", type=int, default=5, help="runs per episode and mode, keep the fastest (default 5)")

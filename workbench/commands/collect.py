@@ -35,7 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="this task's index in [0, num-tasks): it collects only its range of episodes "
                         "(default $SLURM_ARRAY_TASK_ID or 0)")
     p.add_argument("--steps", type=int, help="decision steps per episode (2 Hz; default 40)")
-    p.add_argument("--image-size", help="WIDTHxHEIGHT of the image (default 160x352 ego view, 640x360 world view)")
+    p.add_argument("--image-size", help="WIDTHxHEIGHT of the image (default: the scenario's view that shows what D names, 160x530 highway/merge, "
+                        "630x530 roundabout/intersection at 5 px/m; world view 640x360)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.epilog = ("key=value overrides set CollectConfig fields, e.g. sim.view=world sim.pixels_per_metre=4 "
                 "sim.vehicles=10 sim.deadlock_s=5 episodes=8. Re-collect a finished collection elsewhere: "

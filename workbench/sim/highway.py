@@ -24,8 +24,9 @@ oncoming and ``other`` road user, when it comes close to the ego along both thei
 5 s); ``Frame.extras["lane_kinds"]`` says what lies beside the ego (``lane``, ``acceleration`` with where it ends,
 ``oncoming``, ``closed``, ``none``). Both are defined in :mod:`workbench.sim.highway_paths`.
 
-Image. One top-down camera, ``BEV``, ego-centred and heading-up by default (``SimConfig.view``); the
-projection and the 2D boxes are documented in :mod:`workbench.sim.view`.
+Image. One top-down camera, ``BEV``, ego-centred and heading-up by default (``SimConfig.view``), its size by
+default the scenario's (``BevView.for_scenario``: every object D names is drawn); the projection and the 2D boxes
+are documented in :mod:`workbench.sim.view`.
 
 Episode ends: collision, off-road, the end of the road, or a **deadlock** (the ego has stood still for
 ``SimConfig.deadlock_s`` with no moving traffic ahead, crossing or oncoming within
@@ -94,11 +95,11 @@ class HighwaySim:
         self.cfg = config
 
         self.speed_limit_mps = 0.0  # set by reset()
-        centering = config.centering or ((0.5, 0.8) if config.view == "ego" else
-                                         (0.3, 0.5) if config.scenario in ("highway", "merge") else (0.5, 0.5))
-        self.centering = tuple(float(c) for c in centering)
-        self.view = BevView(config.view, config.image_width, config.image_height, config.pixels_per_metre,
-                            self.centering)
+        # the scenario's camera: by default the ego view covers every object D names (sim.view)
+        self.view = BevView.for_scenario(config.view, config.scenario, width=config.image_width,
+                                         height=config.image_height, pixels_per_metre=config.pixels_per_metre,
+                                         centering=config.centering)
+        self.centering = self.view.centering
         env_config = {
             "simulation_frequency": config.sim_hz, "policy_frequency": config.policy_hz, **self.view.env_config(),
             "offscreen_rendering": True, "show_trajectories": False, "render_agent": False,
@@ -250,7 +251,7 @@ class HighwaySim:
         state = ego_state(ego)
         objects, extras["object_relative_velocity"] = road_objects(
             self.env.road, ego, state.velocity, radius_m=self.cfg.object_radius_m,
-            image_size=(self.cfg.image_width, self.cfg.image_height), step_index=self.step_index,
+            image_size=(self.view.width, self.view.height), step_index=self.step_index,
             track_id=self.track_id, pixel_box=self.pixel_box)
         # Predicted conflicts along the lanes' paths and the kinds of the lanes beside the ego (highway_paths).
         # A vehicle two lanes over on the ego's own road drives parallel to it: nothing to predict.

@@ -11,7 +11,7 @@ import numpy as np
 
 from workbench.errors import ConfigError
 from workbench.sim import SCENARIOS
-from workbench.sim.view import VIEWS
+from workbench.sim.view import EGO_PIXELS_PER_METRE, VIEWS, WORLD_DEFAULTS
 
 RAMP_START_M = (30.0, 90.0)  # merge scenario: where on the on-ramp an ego that starts there is placed
 
@@ -42,8 +42,11 @@ class SimConfig:
     policy_hz: int = 2  # decisions (= logged frames) per second
     sim_hz: int = 10  # simulation sub-steps per second
     view: str = "ego"  # ego: ego-centred, heading-up; world: highway-env's north-up world-fixed render
-    image_width: int | None = None  # px; None: 160 (ego view) / 640 (world view)
-    image_height: int | None = None  # px; None: 352 (ego view) / 360 (world view)
+    # Image geometry: each None is the scenario's default (``BevView.for_scenario``): the ego view covers every
+    # object D names (160 x 530 px on a lane road, 630 x 530 px at a junction, at 5 px/m), the world view is
+    # 640 x 360 px. Left None here, not filled in, so one config serves every scenario of a collection.
+    image_width: int | None = None  # px
+    image_height: int | None = None  # px
     pixels_per_metre: float | None = None  # None: 5.0 (ego view) / 5.5 (world view)
     centering: tuple[float, float] | None = None  # ego position in the image (fractions); None: per view / scenario
     vehicles: int | None = None  # other vehicles at reset; None: drawn per episode (highway, merge, intersection)
@@ -57,13 +60,8 @@ class SimConfig:
     merge_ramp_prob: float = 0.5  # chance a merge episode starts the ego on the on-ramp (a forced merge)
 
     def __post_init__(self) -> None:
-        ego = self.view == "ego"
-        if self.image_width is None:
-            self.image_width = 160 if ego else 640
-        if self.image_height is None:
-            self.image_height = 352 if ego else 360
         if self.pixels_per_metre is None:
-            self.pixels_per_metre = 5.0 if ego else 5.5
+            self.pixels_per_metre = EGO_PIXELS_PER_METRE if self.view == "ego" else WORLD_DEFAULTS["pixels_per_metre"]
 
     def validate(self) -> None:
         if self.view not in VIEWS:
@@ -77,7 +75,7 @@ class SimConfig:
             raise ConfigError(f"sim.steps must be >= 1, got {self.steps}")
         if self.policy_hz < 1 or self.sim_hz < 1 or self.sim_hz % self.policy_hz:
             raise ConfigError(f"sim.sim_hz ({self.sim_hz}) must be a positive multiple of sim.policy_hz ({self.policy_hz})")
-        if self.image_width < 16 or self.image_height < 16:
+        if any(px is not None and px < 16 for px in (self.image_width, self.image_height)):
             raise ConfigError(f"sim image {self.image_width}x{self.image_height} is too small (>= 16 px each)")
         if self.pixels_per_metre <= 0:
             raise ConfigError(f"sim.pixels_per_metre must be > 0, got {self.pixels_per_metre}")

@@ -10,9 +10,12 @@ from workbench.agent.retrieval import group_of
 from workbench.agent.vocabulary import TRAFFIC_RULES
 from workbench.builders.memory.bank import build_memory
 from workbench.builders.memory.fewshot import (
+    MAX_CLASS_REPEAT,
     build_fewshot,
+    class_repeats,
     exemplar_pool,
     retrieve_fewshot,
+    sample_train_rows,
     zero_shot,
 )
 from workbench.config import load_config
@@ -188,3 +191,51 @@ def test_pool_shows_verified_corrections_instead_of_what_they_correct():
     # the corrected original (row 0) and the unverified correction (row 3) are never shown
     assert exemplar_pool(bank, ["train"]) == [1, 2, 4]
     assert exemplar_pool(bank, ["val"]) == []
+
+
+def test_class_repeats_lift_rare_decisions_to_the_share():
+    # the training split of a 20-episode mix: LCR 6 of 386 (1.6 %) is repeated twice, 12 of 392 (3.1 %)
+    mix = ["AC"] * 87 + ["DC"] * 73 + ["LCL"] * 19 + ["LCR"] * 6 + ["IDLE"] * 175 + ["STOP"] * 26
+    assert class_repeats(mix, 0.03) == {"AC": 1, "DC": 1, "IDLE": 1, "LCL": 1, "LCR": 2, "STOP": 1}
+    # repeating one class grows the total the others are measured against: both end at >= 10 %
+    assert class_repeats(["IDLE"] * 90 + ["LCR"] * 5 + ["STOP"] * 5, 0.1) == {"IDLE": 1, "LCR": 3, "STOP": 3}
+    assert class_repeats(["IDLE"] * 1000 + ["LCR"], 0.03) == {"IDLE": 1, "LCR": MAX_CLASS_REPEAT}  # capped
+    assert class_repeats(mix, 0.0) == dict.fromkeys(["AC", "DC", "IDLE", "LCL", "LCR", "STOP"], 1)
+    rows, stats = sample_train_rows([{"id": "a"}, {"id": "b"}], ["IDLE", "LCR"], 0.0)
+    assert rows == [{"id": "a"}, {"id": "b"}] and stats["repeats"] == {} and stats["before"] == stats["after"]
+    with pytest.raises(ConfigError):
+        load_config(FewShotConfig, {}, ["min_class_share=0.2"])  # over 1/6: six decisions cannot all reach it
+
+
+def test_sft_training_rows_are_sampled_per_class_on_a_sim_collection(tmp_path):
+    """A tiny highway / merge collection: with a share of 15 % every decision of the training split reaches it in
+    train.jsonl (or is repeated the most times allowed), copies follow their original, validation is untouched."""
+    pytest.importorskip("highway_env")
+    from workbench.sim.highway import SimConfig
+    from workbench.sim.recorder import CollectConfig, collect
+
+    collect(CollectConfig(scenarios=["highway", "merge"], episodes=4, seed=21, policy="teacher",
+                          sim=SimConfig(steps=16, pixels_per_metre=2.0)), tmp_path / "sim", progress=False)
+    spec = adhoc_spec("native", str(tmp_path / "sim"), overrides=["split.val_fraction=0.25"])
+    cfg = load_config(MemoryConfig, {}, ["fewshot.enabled=true", "fewshot.key=ego", "fewshot.min_class_share=0.15"])
+    stats = build_memory(spec, tmp_path / "bank", cfg)
+    bank = MemoryBank.load(tmp_path / "bank")
+    classes = stats["fewshot"]["train_classes"]
+    train_decisions = [e.decision for e in bank if e.split == "train" and e.decision is not None and e.outcome == "ok"]
+    assert classes["before"]["counts"] == {a: train_decisions.count(a) for a in META_ACTIONS}
+    assert classes["repeats"]  # something was rare at 15 %
+    train = rows(tmp_path / "bank" / "sft" / "train.jsonl")
+    by_id = {e.id: e for e in bank}
+    got = {a: sum(by_id[r["id"]].decision == a for r in train) for a in META_ACTIONS}
+    assert got == classes["after"]["counts"] and len(train) == classes["after"]["rows"]
+    for a, n in got.items():
+        assert n == 0 or n / len(train) >= 0.15 or classes["repeats"][a] == MAX_CLASS_REPEAT
+    assert classes["after"]["below_min"] == [a for a in META_ACTIONS if got[a] / len(train) < 0.15]
+    for prev, row in zip(train, train[1:]):  # a copy is its original with "repeat" added, right after it
+        if "repeat" in row:
+            assert {k: v for k, v in row.items() if k != "repeat"} == {k: v for k, v in prev.items() if k != "repeat"}
+            assert row["repeat"] == prev.get("repeat", 0) + 1
+    assert sum("repeat" not in r for r in train) == len(train_decisions)
+    val = rows(tmp_path / "bank" / "sft" / "val.jsonl")
+    assert all("repeat" not in r for r in val) and len({r["id"] for r in val}) == len(val)
+    assert stats["quality"]["train_classes"]["sft"]["shares"] == classes["after"]["shares"]

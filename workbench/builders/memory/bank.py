@@ -73,7 +73,7 @@ from workbench.builders.manifest import (
 from workbench.builders.memory.coverage import log_extras
 from workbench.builders.memory.fewshot import build_fewshot
 from workbench.builders.memory.leapad import export_leapad, import_leapad
-from workbench.builders.memory.quality import memory_quality
+from workbench.builders.memory.quality import add_sft_classes, memory_quality
 from workbench.builders.shards import ItemOutput, Tasks, WorkItem, run_shards
 from workbench.config import check, to_dict
 from workbench.errors import ConfigError, LogError
@@ -334,6 +334,7 @@ def _build_memory(spec: DatasetSpec | list[DatasetSpec] | None, out: Path, cfg: 
         t1 = time.perf_counter()
         stats["fewshot"] = build_fewshot(bank, out / "sft", cfg.fewshot, text_key=text_key)
         stats["fewshot"]["seconds"] = round(time.perf_counter() - t1, 3)
+        add_sft_classes(stats["quality"], stats["fewshot"]["train_classes"])
     if cfg.export_leapad:
         t1 = time.perf_counter()
         stats["leapad_export"] = _export_leapad(bank, out / "leapad", text_key)

@@ -16,6 +16,14 @@ rest k of them; which ones is decided by a hash of the query id (``zero_shot``),
 A k=0 row has ``exemplar_ids == []``. A model trained on the mix reads both prompts (one trained at k = 0 alone
 does not parse k = 3 prompts).
 
+``FewShotConfig.min_class_share`` (default 0.03): the training rows are sampled per class so that every decision is
+at least that share of ``train.jsonl``: the rows of a rarer decision are repeated the fewest whole times that lift
+it there (:func:`class_repeats`, at most :data:`MAX_CLASS_REPEAT` times; each copy is its original row with
+``"repeat": 1, 2, ...`` added, right after it), the others once. On a driving mix lane changes to the right are
+about 2 % of the frames, so without it the model would rarely see them. ``stats["train_classes"]`` has the
+histogram before and after, the repeats, and any decision still below the share (absent, or past the cap). The
+validation rows are never sampled.
+
 Exemplars come only from the **training split** of the bank (``pool_splits``), never from the query's own episode (so never
 the sample itself), at most one per episode (``one_per_episode``), and never have a failed teacher or an accident
 outcome. The memory the slow system corrected is what retrieval shows: a verified reflection record
@@ -37,7 +45,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
+from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +60,11 @@ from workbench.agent.retrieval import Retriever, TextEmbeddingKey, group_of, mak
 from workbench.builders.memory.quality import fewshot_agreement
 from workbench.config import save_config
 from workbench.fileio import write_jsonl_atomic
+from workbench.logs.schema import META_ACTIONS
+
+# A decision's training rows are repeated at most this often: past it, copies of a few frames would teach those
+# frames rather than the decision (the decision stays below the share, said in the stats).
+MAX_CLASS_REPEAT = 8
 
 
 def zero_shot(query_id: str, k_zero_share: float) -> bool:
@@ -56,6 +72,42 @@ def zero_shot(query_id: str, k_zero_share: float) -> bool:
     (sha256, not Python's salted ``hash``) below ``k_zero_share``."""
     u = int.from_bytes(hashlib.sha256(query_id.encode("utf-8")).digest()[:8], "big") / 2.0**64
     return u < k_zero_share
+
+
+def class_repeats(decisions: Sequence[str], min_share: float, max_repeat: int = MAX_CLASS_REPEAT) -> dict[str, int]:
+    """Whole repeats per decision so that each is at least ``min_share`` of the repeated rows: the least fixed
+    point of r_d = ceil(min_share * total / n_d) from r = 1 (repeating one decision grows the total the others
+    are measured against), each at most ``max_repeat``; decisions already at the share keep 1."""
+    counts = Counter(decisions)
+    reps = dict.fromkeys(counts, 1)
+    if min_share <= 0:
+        return dict(sorted(reps.items()))
+    while True:
+        total = sum(reps[d] * n for d, n in counts.items())
+        # round() first: 0.07 * 100 / 7 is 1.0000000000000002 in floating point, one repeat and not two
+        new = {d: min(max_repeat, max(reps[d], math.ceil(round(min_share * total / n, 9)))) for d, n in counts.items()}
+        if new == reps:
+            return dict(sorted(reps.items()))
+        reps = new
+
+
+def _class_histogram(counts: Counter, min_share: float) -> dict:
+    n = sum(counts.values())
+    shares = {a: round(counts.get(a, 0) / n, 4) if n else 0.0 for a in META_ACTIONS}
+    return {"rows": n, "counts": {a: counts.get(a, 0) for a in META_ACTIONS}, "shares": shares,
+            "below_min": [a for a in META_ACTIONS if n and counts.get(a, 0) / n < min_share]}
+
+
+def sample_train_rows(rows: list[dict], decisions: list[str], min_share: float) -> tuple[list[dict], dict]:
+    """(training rows with each rare decision's rows repeated, ``stats["train_classes"]``): see
+    :func:`class_repeats` and the module docstring."""
+    reps = class_repeats(decisions, min_share)
+    out = [r if k == 0 else {**r, "repeat": k} for r, d in zip(rows, decisions, strict=True) for k in range(reps[d])]
+    before = Counter(decisions)
+    after = Counter({d: n * reps[d] for d, n in before.items()})
+    return out, {"min_share": min_share, "max_repeat": MAX_CLASS_REPEAT,
+                 "repeats": {d: r for d, r in reps.items() if r > 1},
+                 "before": _class_histogram(before, min_share), "after": _class_histogram(after, min_share)}
 
 
 def exemplar_pool(bank: MemoryBank, splits: list[str]) -> list[int]:
@@ -119,6 +171,7 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     used: dict = {}
     found = retrieve_fewshot(bank, queries, cfg, text_key=text_key, info=used)
     by_split: dict[str, list[dict]] = {}
+    train_decisions: list[str] = []
     short = zero = 0
     for q, (rows, scores) in zip(queries, found, strict=True):
         if cfg.k > 0 and zero_shot(q.id, cfg.k_zero_share):
@@ -128,6 +181,11 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
             short += int(len(rows) < cfg.k)
         exemplars = [bank.experiences[j] for j in rows]
         by_split.setdefault(q.split, []).append(sft_example(q, exemplars, scores, cfg.layout))
+        if q.split == "train":
+            train_decisions.append(q.decision)
+    classes = None
+    if "train" in by_split:
+        by_split["train"], classes = sample_train_rows(by_split["train"], train_decisions, cfg.min_class_share)
     info = {}
     for split, rows in by_split.items():
         write_jsonl_atomic(out / f"{split}.jsonl", rows)
@@ -145,5 +203,5 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
             "prompt_version": prompt_version(cfg.layout), "layout": cfg.layout,
             "skipped_queries": len(bank) - len(queries), "key": used.get("key"), "pool_size": used.get("pool_size"),
             "score_spread": used.get("score_spread"),
-            "reflection_exemplars": sum(e.origin == "reflection" for e in shown),
+            "train_classes": classes, "reflection_exemplars": sum(e.origin == "reflection" for e in shown),
             "exemplar_decisions": {used.get("key") or cfg.key: agree}}

@@ -33,7 +33,9 @@ Checks that can fail, each with ``ok`` and, when not ok, a line in ``warnings``:
 * ``executed_vs_decided``: where the log has both, the frame's logged decision (``extras.logged_decision``, the
   policy's meta-action) against its executed ``meta_action`` label, per decided action. ok when every decided
   action is executed at least half the time.
-* ``train_classes``: the decision histogram of the training split; ok when every action is >= 3 %.
+* ``train_classes``: the decision histogram of the training split; ok when every action is >= 3 %. With SFT
+  rows (``fewshot.enabled``) ``train_classes["sft"]`` is the histogram of ``sft/train.jsonl`` after its per-class
+  sampling (``fewshot.min_class_share``), and the warning for a rare action says its share there.
 * ``view_coverage``: share of the objects D names that the image shows (``extras.d_objects``,
   :mod:`workbench.builders.memory.coverage`), per role, and whether the object that decides a ``yield`` /
   ``yield_stop`` is drawn. ok at >= 99 %.
@@ -324,8 +326,11 @@ def _warnings(q: dict) -> list[str]:
     if not ex["ok"]:
         low = {a: s for a, s in ex["per_decided_action"].items() if s < ex["min_agreement"]}
         out.append(f"decided actions executed less than {ex['min_agreement']:.0%} of the time: {low}")
-    for a in q["train_classes"]["below_min"] if not q["train_classes"]["ok"] else []:
-        out.append(f"{a} is {q['train_classes']['shares'][a]:.1%} of the training split (< {MIN_TRAIN_SHARE:.0%})")
+    tc = q["train_classes"]
+    sft = tc.get("sft")  # the SFT training rows after sampling, when built
+    for a in dict.fromkeys([*(tc["below_min"] if not tc["ok"] else []), *(sft["below_min"] if sft else [])]):
+        after = f"; {sft['shares'][a]:.1%} of the SFT training rows after sampling" if sft else ""
+        out.append(f"{a} is {tc['shares'][a]:.1%} of the training split (< {MIN_TRAIN_SHARE:.0%}){after}")
     if not q["view_coverage"]["ok"]:
         out.append(f"only {q['view_coverage']['drawn']:.1%} of the objects D names are drawn in the image")
     rv = q["reflection_verified"]
@@ -343,6 +348,17 @@ def reflection_verified(exps: Sequence[Experience], verification: dict | None = 
     verified = sum(1 for e in corrected if e.extras.get("verified") is True)
     return {"corrections": len(corrected), "verified": verified, "ok": verified == len(corrected),
             "verification": verification or {}}
+
+
+def add_sft_classes(quality: dict, sft_classes: dict | None) -> None:
+    """Put the SFT training rows' class histogram after sampling (``fewshot``'s ``train_classes``) into
+    ``quality["train_classes"]["sft"]`` and redo the warnings."""
+    if sft_classes is None:
+        return
+    after = sft_classes["after"]
+    quality["train_classes"]["sft"] = {**after, "min_share": sft_classes["min_share"],
+                                       "repeats": sft_classes["repeats"]}
+    quality["warnings"] = _warnings(quality)
 
 
 def memory_quality(exps: Sequence[Experience], classifiers: bool = True, reflection: dict | None = None) -> dict:
