@@ -43,3 +43,24 @@ def test_dilu_episode_has_the_stated_road():
         assert len(env.road.network.all_side_lanes(env.vehicle.lane_index)) == 4
     finally:
         sim.close()
+
+
+def test_a_preset_collection_records_the_preset_road(tmp_path):
+    from workbench.config import load_config
+    from workbench.logs.native import finished_episode_dirs, read_episode_dir
+    from workbench.sim.recorder import CONFIG_FILE, CollectConfig, collect
+
+    cfg = load_config(CollectConfig, None, ["scenarios=[dilu, merge]", "episodes=2", "sim.steps=3",
+                                            "sim.image_width=64", "sim.image_height=48"])
+    collect(cfg, tmp_path / "sim", progress=False)
+    eps = {e.map_name: e for e in (read_episode_dir(d) for d in finished_episode_dirs(tmp_path / "sim"))}
+    assert set(eps) == {"dilu", "merge"}
+    dilu = eps["dilu"]  # the preset's 30 decisions, not sim.steps (unless it crashed before)
+    assert len(eps["merge"].frames) == 3 and (len(dilu.frames) == 30 or dilu.extras["end"] == "crashed")
+    assert len(dilu.frames) > 3
+    assert eps["dilu"].extras["scenario"] == "highway"
+    assert eps["dilu"].extras["params"]["lanes"] == 4 and eps["dilu"].extras["params"]["vehicles"] == 15
+    again = load_config(CollectConfig, tmp_path / "sim" / CONFIG_FILE)  # the saved config reloads the preset
+    assert again.scenarios == ["dilu", "merge"] and again.sim_config("dilu") == cfg.sim_config("dilu")
+    with pytest.raises(ConfigError, match="dilu-l9"):
+        load_config(CollectConfig, None, ["scenarios=[dilu-l9]"]).validate()

@@ -19,8 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML with CollectConfig fields, e.g. a finished collection's "
                                     "OUT/collect_config.yaml (flags and key=value overrides win)")
     p.add_argument("--scenario",
-                   help="highway | merge | roundabout | intersection, or a comma list cycled over episodes, or 'all' "
-                        "(default highway)")
+                   help="highway | merge | roundabout | intersection, a preset (dilu, dilu-l5d2.5, dilu-l5d3: DiLu's "
+                        "highway-env setting), a comma list cycled over episodes, or 'all' (default highway)")
     p.add_argument("--episodes", type=int, help="number of episodes (default 4)")
     p.add_argument("--seed", type=int, help="base seed (default 0); episode i uses a seed derived from (seed, i)")
     p.add_argument("--out", required=True, help="output folder (one sub-folder per episode); re-run to resume")

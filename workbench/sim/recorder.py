@@ -16,6 +16,7 @@ One episode is recorded by :func:`workbench.sim.episode.record_episode`.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field, replace
@@ -28,11 +29,12 @@ from workbench.config import check, load_yaml, save_config, to_dict
 from workbench.errors import ConfigError
 from workbench.fileio import output_lock
 from workbench.logs.native import FRAMES_FILE, finished_episode_dirs
-from workbench.sim import SCENARIOS
 from workbench.sim.episode import EpisodeTask
 from workbench.sim.fingerprint import FINGERPRINT_FILE, record_fingerprint
 from workbench.sim.highway import SimConfig
 from workbench.sim.policies import policy_cycle
+from workbench.sim.presets import SCENARIO_NAMES, SCENARIO_PRESETS
+from workbench.sim.presets import sim_config as preset_sim_config
 from workbench.sim.stats import write_stats
 from workbench.sim.workers import WorkerPool, WorkerState
 
@@ -52,9 +54,9 @@ class CollectConfig:
     sim: SimConfig = field(default_factory=SimConfig)  # every episode's settings; its scenario comes from scenarios
 
     def validate(self) -> None:
-        bad = [s for s in self.scenarios if s not in SCENARIOS]
+        bad = [s for s in self.scenarios if s not in SCENARIO_NAMES]
         if bad or not self.scenarios:
-            raise ConfigError(f"scenario(s) {bad or self.scenarios} not in {SCENARIOS}")
+            raise ConfigError(f"scenario(s) {bad or self.scenarios} not in {list(SCENARIO_NAMES)}")
         if self.episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.sim.scenario != SimConfig.scenario:
@@ -64,6 +66,11 @@ class CollectConfig:
         self.sim_config(self.scenarios[0])  # checks the sim fields
 
     def sim_config(self, scenario: str) -> SimConfig:
+        """The settings of ``scenario``'s episodes: a preset (``dilu``, ...) fixes its own traffic and steps
+        over ``sim`` (``workbench.sim.presets``)."""
+        if scenario in SCENARIO_PRESETS:
+            fields = {k: v for k, v in dataclasses.asdict(self.sim).items() if k != "scenario"}
+            return check(preset_sim_config(scenario, **fields))
         return check(replace(self.sim, scenario=scenario))
 
 
