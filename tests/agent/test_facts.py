@@ -222,3 +222,42 @@ def test_lane_kinds_name_the_acceleration_oncoming_and_closed_lanes():
     # Without lane kinds (nuScenes, CARLA) nothing changes.
     plain = facts_from_frame(frame(20.0, objs, adjacent_lanes={"left": True, "right": False}))
     assert plain.right.exists is False and plain.right.kind is None
+
+
+def test_a_lane_change_under_way_is_a_fact_from_the_frames_own_state():
+    # The simulator logs the ego's lane-change state (extras["lane_change"], the label's rule): D states it.
+    f = facts_from_frame(frame(25.0, lane_change=-1))
+    assert f.lane_change_under_way == -1
+    d = describe_facts(f, random.Random(0))
+    assert "Ego is changing lanes to the left (under way)." in d
+    assert facts_from_frame(frame(25.0, lane_change=1)).lane_change_under_way == 1
+    # without that state, the target lane beside the ego's lane on the same road (lane ids grow to the right)
+    lanes = {"lane_index": ["0", "1", 2], "target_lane_index": ["0", "1", 3]}
+    assert facts_from_frame(frame(25.0, **lanes)).lane_change_under_way == 1
+    assert facts_from_frame(frame(25.0, lane_index=["0", "1", 2], target_lane_index=["1", "2", 1])).lane_change_under_way == 0
+    settled = facts_from_frame(frame(25.0, lane_change=0, **lanes))  # the logged state wins over the lanes
+    assert settled.lane_change_under_way == 0 and "under way" not in describe_facts(settled, random.Random(0))
+    assert facts_from_frame(frame(25.0)).lane_change_under_way == 0
+    row = dict(zip(FACT_FEATURES, facts_vector(f.to_dict()), strict=True))
+    assert row["lane_change_under_way"] == -1.0
+
+
+def test_a_neighbour_lane_vehicle_leaving_its_lane_across_the_ego_path_comes_close():
+    # A ring car beside the ego in the inner (left) lane heads for the exit across the ego's lane: the simulator
+    # predicts the conflict; D states it in the lane sentence and the yield rules see it. Without a prediction
+    # (another source) a neighbour lane's vehicle is not judged by a straight line.
+    ring = car("r", -1.0, y=4.0, vx=10.0, vy=-1.0, lane="left_lane")
+    f = facts_from_frame(frame(1.6, [ring], limit=8.0, adjacent_lanes={"left": True, "right": False},
+                               path_conflicts=conflicts(r=1.0)))
+    assert f.left.beside.conflict_ttc_s == 1.0 and f.nearest_conflict() is f.left.beside
+    assert not f.left.free
+    assert "Left lane: a car beside ego in the left lane at 10.0 m/s, passing close to ego in 1.0 s, 0.7 s after " \
+           "ego could stop; not free for a lane change" in describe_facts(f, random.Random(0))
+    plain = facts_from_frame(frame(1.6, [ring], limit=8.0, adjacent_lanes={"left": True, "right": False}))
+    assert plain.left.beside.conflict_ttc_s is None and plain.nearest_conflict() is None
+    # beside a lane that is not there (a ring's entry lane), a car whose path meets the ego's is crossing traffic
+    entry = car("e", 4.5, y=-1.5, vx=13.6, vy=11.6, lane="right_lane")
+    f = facts_from_frame(frame(9.1, [entry], limit=10.5, adjacent_lanes={"left": True, "right": False},
+                               path_conflicts=conflicts(e=0.0)))
+    assert [(o.track_id, o.lane, o.conflict_ttc_s) for o in f.crossing] == [("e", "crossing", 0.0)]
+    assert "Right lane: none (ego is in the rightmost lane)." in describe_facts(f, random.Random(0))

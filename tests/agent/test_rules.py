@@ -30,6 +30,13 @@ FAR_SIGN = Object("s", "stop_sign", Box3D((55.0, 3.0, 1.0), (0.5, 0.5, 2.0)))
 CRASHED = car("c", 50.0, lane="ego_lane", attrs=["vehicle.crashed"])
 SLOW = car("s", 40.0, vx=12.0, lane="ego_lane")
 
+def merging(v=27.0, x=30.0, vx=18.0):
+    """The ego beside the merge's acceleration lane (it ends in 100 m), a car ahead in it at ``x`` m."""
+    f = frame(v, [car("m", x, y=-4.0, vx=vx, lane="right_lane")], limit=28.0, left=False, right=False)
+    f.extras["lane_kinds"] = {"right": {"kind": "acceleration", "ends_m": 100.0}, "left": {"kind": "none"}}
+    return f
+
+
 # One scene per rule (ego speed m/s, objects, limit, command, left / right lane existence).
 SCENES = {
     "red_light_stop": frame(10.0, [RED]),  # 10² / 2(15.6 - 2) = 3.7 m/s² >= 2
@@ -47,6 +54,7 @@ SCENES = {
     "overtake_left": frame(22.0, [SLOW], left=True),
     "overtake_right": frame(22.0, [SLOW], left=False, right=True),
     "headway": frame(22.0, [SLOW], left=False, right=False),
+    "merge_gap": merging(),  # 25 m ahead at 27 m/s: 0.9 s
     "over_limit": frame(28.0, []),
     "keep_right": frame(25.0, [car("r", 80.0, y=-3.5, vx=20.0, lane="right_lane")], right=True),  # 3.0 s ahead
     "route_wait": frame(20.0, [car("b", 0.0, y=3.5, vx=20.0, lane="left_lane")], command="CHANGE_LANE_LEFT"),
@@ -227,19 +235,21 @@ def test_a_decision_mid_lane_change_continues_it(reasoning):
     changing = Manoeuvre(lane_change=-1, lane_change_rule="overtake", last_lane_change=-1, since_lane_change_s=0.5)
     behind_lead = frame(22.0, [car("n", 38.0, vx=20.0, lane="ego_lane")], left=False, right=False)  # 1.4 s, 15.5 s
     assert decide_frame(behind_lead).rule_id == "headway"
-    scenes = {**SCENES, "headway_not_urgent": behind_lead}
-    for scene in ("keep_right", "below_limit", "headway_not_urgent", "keep", "over_limit"):
+    away = frame(22.0, [car("n", 38.0, vx=24.0, lane="ego_lane")], left=False, right=False)  # 1.4 s, pulling away
+    scenes = {**SCENES, "lead_pulling_away": away}
+    for scene in ("keep_right", "below_limit", "lead_pulling_away", "keep", "over_limit"):
         d = decide(facts_from_frame(scenes[scene]), reasoning=reasoning, manoeuvre=changing)
         assert (d.action, d.rule_id, d.traffic_rule) == ("LCL", "continue_left", "overtake"), scene
         assert d.reasoning.endswith(f"Rule: {TRAFFIC_RULES['overtake']} Therefore I should "
                                     f"{ACTION_WORDS['LCL']} (LCL).")
         assert "changing to the left lane" in d.reasoning
-    # a STOP the table asks for wins over the change, and so does braking for a lead nearer than a lane change
-    # accepts (the headway scene's: 1.6 s away, closing within 3.5 s)
+    # a STOP the table asks for wins over the change, and so does braking for a lead the headway row brakes for
+    # (the headway scene's: 1.6 s away, closing within 3.5 s; a lead 1.4 s away closing slowly): the change goes on
     d = decide(facts_from_frame(SCENES["obstacle_stop"]), reasoning=reasoning, manoeuvre=changing)
     assert (d.action, d.rule_id) == ("STOP", "obstacle_stop")
-    d = decide(facts_from_frame(SCENES["headway"]), reasoning=reasoning, manoeuvre=changing)
-    assert (d.action, d.rule_id) == ("DC", "headway")
+    for scene in (SCENES["headway"], behind_lead):
+        d = decide(facts_from_frame(scene), reasoning=reasoning, manoeuvre=changing)
+        assert (d.action, d.rule_id) == ("DC", "headway")
     right = decide(facts_from_frame(SCENES["keep"]), manoeuvre=Manoeuvre(lane_change=1))
     assert (right.action, right.rule_id, right.traffic_rule) == ("LCR", "continue_right", "safe_lane_change")
 
@@ -250,3 +260,20 @@ def test_a_stop_is_carried_through_to_a_standstill():
     assert (moving.action, moving.rule_id, moving.traffic_rule) == ("STOP", "continue_stop", "red_light")
     standing = decide(facts_from_frame(frame(0.0, [])), manoeuvre=stopping)  # stands: the table decides again
     assert (standing.action, standing.rule_id) == ("AC", "below_limit")
+
+
+def test_a_car_ahead_in_the_acceleration_lane_is_given_room_to_merge():
+    # 0.9 s ahead, 9 m/s slower, in a lane that ends: it will merge in ahead of the ego, which slows down for it
+    d = decide_frame(SCENES["merge_gap"])
+    assert (d.action, d.rule_id, d.traffic_rule) == ("DC", "merge_gap", "safe_gap")
+    assert "it is the acceleration lane, which ends in 100 m" in d.reasoning and "0.9 s ahead of me" in d.reasoning
+    assert decide_frame(merging(x=70.0)).rule_id == "keep"  # 2.4 s ahead: it has room
+    assert decide_frame(merging(vx=30.0)).rule_id == "keep"  # pulling away at 3 m/s
+    lead = frame(27.0, [car("m", 30.0, y=-4.0, vx=18.0, lane="right_lane"), car("l", 20.0, vx=27.0, lane="ego_lane")],
+                 limit=28.0, left=False, right=False)
+    lead.extras["lane_kinds"] = {"right": {"kind": "acceleration", "ends_m": 100.0}}
+    assert decide_frame(lead).rule_id == "headway"  # the lead is nearer: it is what the ego keeps its gap to
+    ordinary = frame(27.0, [car("m", 30.0, y=-4.0, vx=18.0, lane="right_lane")], limit=28.0, left=False, right=True)
+    assert decide_frame(ordinary).rule_id != "merge_gap"  # an ordinary lane's car keeps to its lane
+    checklist = decide(facts_from_frame(SCENES["merge_gap"]), reasoning="checklist").reasoning
+    assert "Merging: it merges in close ahead, I make room (a car 25 m ahead in the right lane" in checklist

@@ -77,6 +77,7 @@ TOPICS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("conflict", ("yield_stop", "yield")),
     ("route", ("route_left", "route_right")),
     ("lead", ("overtake_left", "overtake_right", "headway")),
+    ("merge", ("merge_gap",)),
     ("speed", ("over_limit",)),
     ("keep_right", ("keep_right",)),
     ("route_wait", ("route_wait",)),
@@ -84,7 +85,7 @@ TOPICS: tuple[tuple[str, tuple[str, ...]], ...] = (
 )
 
 LABELS = {"light": "Light", "obstacle": "Obstacle", "conflict": "Crossing", "route": "Navigation", "lead": "Lead",
-          "speed": "Speed", "keep_right": "Right lane", "route_wait": "Navigation", "below": "Road"}
+          "merge": "Merging", "speed": "Speed", "keep_right": "Right lane", "route_wait": "Navigation", "below": "Road"}
 VERDICTS = {
     "red_light_stop": "I stop", "red_light_approach": "I slow down", "stop_sign_stop": "I stop",
     "stop_sign_approach": "I slow down", "evade_left": "I pass it on the left", "evade_right": "I pass it on the right",
@@ -92,6 +93,7 @@ VERDICTS = {
     "yield": "I slow down and yield", "route_left": "I change now", "route_right": "I change now",
     "overtake_left": "slower than my target, I overtake on the left",
     "overtake_right": "slower than my target, I overtake on the right", "headway": "too close",
+    "merge_gap": "it merges in close ahead, I make room",
     "over_limit": "over the limit", "keep_right": "I keep right", "route_wait": "I wait for a gap",
     "below_limit": "the way is clear, I speed up",
 }
@@ -135,7 +137,15 @@ def _present(topic: str, f: SceneFacts) -> bool:
         return f.command in ("CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT")
     if topic == "keep_right":
         return f.right.free
+    if topic == "merge":  # a vehicle ahead in an acceleration lane beside: it has to merge in
+        return _merge_side(f) is not None
     return True  # lead, speed, below: always checked
+
+
+def _merge_side(f: SceneFacts) -> str | None:
+    """The side of the acceleration lane beside the ego with a vehicle ahead (the merge check's), else None."""
+    return next((s for s in ("right", "left") if f.lane(s).kind == "acceleration" and f.lane(s).ahead is not None),
+                None)
 
 
 def _facts_text(topic: str, f: SceneFacts) -> str:
@@ -164,6 +174,8 @@ def _facts_text(topic: str, f: SceneFacts) -> str:
             times.append(f"pulling away at {fmt_mps(-o.closing_mps)}")
         vs_limit = lead_vs_limit(f)  # what "slower than my target" rests on
         return ", ".join([f"{o.phrase()} at {fmt_mps(o.speed_mps)}", *([vs_limit] if vs_limit else []), *times])
+    if topic == "merge":  # D's phrase of that vehicle: its time gap is what the check weighs
+        return lane_ahead_phrase(f, _merge_side(f))
     if topic == "speed":
         lim = f"the limit is {fmt_mps(f.speed_limit_mps)}" if f.speed_limit_mps is not None else "no limit is known"
         return f"I drive at {fmt_mps(f.ego_speed_mps)}, {lim}"
@@ -246,7 +258,7 @@ def _quiet_verdict(topic: str, f: SceneFacts, holds: dict) -> str:
             return "no limit known"
         return "below the limit" if holds["below"] else "near the limit"
     return {"light": "it does not hold me", "obstacle": "it does not hold me", "conflict": "no conflict yet",
-            "route": "not yet", "keep_right": "I stay"}.get(topic, "")
+            "route": "not yet", "keep_right": "I stay", "merge": "it has room"}.get(topic, "")
 
 
 def _passed_over(topic: str, f: SceneFacts, rule_id: str, deciding: bool, holds: dict) -> list[str]:

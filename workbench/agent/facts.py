@@ -34,12 +34,18 @@ Definitions
   ego within ``lc_ttc_s``.
 * **crossing / oncoming**: vehicles and road users ahead of or level with the ego whose lane relation is crossing /
   oncoming, within ``range_ahead_m``; behind it, when they come close, or crossing within ``traffic_behind_m`` (a
-  roundabout's traffic comes round behind the ego; an oncoming car behind has passed). ``conflict_ttc_s`` is when one comes close to the ego
-  (``scene.conflict_time``): the source's prediction along the lanes' paths and routes when it logs one
-  (``extras["path_conflicts"]``: the simulator), else the constant-velocity time of closest approach when it passes
-  within 2.5 m of the ego (``scene.time_to_collision``); None when it does not. An object of lane relation
-  ``other`` whose predicted path meets the ego's is crossing. Every one that comes close is listed, then the
-  nearest others up to 3 crossing and 2 oncoming.
+  roundabout's traffic comes round behind the ego; an oncoming car behind has passed). ``conflict_ttc_s`` is when
+  one comes close to the ego (``scene.conflict_time``): the source's prediction along the lanes' paths and routes
+  when it logs one (``extras["path_conflicts"]``: the simulator), else the constant-velocity time of closest
+  approach when it passes within 2.5 m of the ego (``scene.time_to_collision``); None when it does not. An object
+  of lane relation ``other``, or of a neighbour lane that is not there (a ring's entry lane), whose predicted path
+  meets the ego's is crossing. Every one that comes close is listed, then the nearest others up to 3 crossing and
+  2 oncoming. A neighbour lane's vehicle carries the source's predicted ``conflict_ttc_s`` too (one that leaves its
+  lane across the ego's path: a cut-in, a ring car taking the exit across the ego's lane; no straight-line test):
+  ``SceneFacts.conflicts()`` are all of them, the ones the yield rules weigh.
+* **lane change under way** (``lane_change_under_way``): -1 / +1 from the frame's own lane-change state
+  (``extras["lane_change"]``, logged by the simulator from the decision until the ego has settled in the new lane),
+  else its target lane beside its lane; 0 when the frame logs neither. What the ego is doing, not what it will do.
 * **light**: the nearest traffic control ahead: a traffic light with a known state (``red`` / ``yellow`` /
   ``green``), else a stop sign (state ``stop``, obeyed like a red light).
 """
@@ -49,7 +55,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
-from workbench.agent.lanes import KIND_BLOCKED, lane_exists, lane_kind
+from workbench.agent.lanes import KIND_BLOCKED, lane_change_under_way, lane_exists, lane_kind
 from workbench.agent.scene import (
     CriticalObjectPolicy,
     light_state,
@@ -181,13 +187,20 @@ class SceneFacts:
     oncoming: list[ObjectFact] = field(default_factory=list)
     stationary: list[ObjectFact] = field(default_factory=list)  # stopped / crashed vehicles in range, any lane
     light: LightFact | None = None
+    lane_change_under_way: int = 0  # -1 / +1: the ego is changing lanes to the left / right (module docstring)
 
     def lane(self, side: str) -> LaneFacts:
         return self.left if side == "left" else self.right
 
+    def conflicts(self) -> list[ObjectFact]:
+        """Every vehicle D states comes close to the ego: crossing, oncoming, and those of the neighbour lanes
+        whose path leaves their lane across the ego's."""
+        lanes = [x for lf in (self.left, self.right) for x in (lf.beside, lf.ahead, lf.behind) if x is not None]
+        return [o for o in self.crossing + self.oncoming + lanes if o.conflict_ttc_s is not None]
+
     def nearest_conflict(self) -> ObjectFact | None:
-        """The crossing / oncoming vehicle that passes close to the ego soonest (None: none does)."""
-        close = [o for o in self.crossing + self.oncoming if o.conflict_ttc_s is not None]
+        """The vehicle that passes close to the ego soonest (:meth:`conflicts`; None: none does)."""
+        close = self.conflicts()
         return min(close, key=lambda o: o.conflict_ttc_s) if close else None
 
     @property
@@ -240,6 +253,8 @@ def _object_fact(o, frame: Frame, cfg: FactsConfig, policy: CriticalObjectPolicy
     conflict = None
     if lane in ("crossing", "oncoming"):
         conflict = predicted if assessed else time_to_collision(o, frame, policy)
+    elif lane in ("left_lane", "right_lane"):  # one that leaves its lane across the ego's path (a predicted path only)
+        conflict = predicted
     # Stored as D states them (gaps in whole metres, speeds and times to 0.1), so the rules decide on D's numbers.
     return ObjectFact(o.track_id, o.category, category_noun(o.category), lane, round(x, 1), round(y, 1),
                       round(math.hypot(x, y), 1), float(round(max(gap, 0.0))), position, round(speed, 1),
@@ -305,6 +320,11 @@ def facts_from_frame(frame: Frame, cfg: FactsConfig | None = None) -> SceneFacts
     v = round(max(float(frame.ego.speed), 0.0), 1)
     objs = [f for f in (_object_fact(o, frame, cfg, policy) for o in frame.objects
                         if o.category not in CONTROLS and o.category != "traffic_sign") if f is not None]
+    for side in ("left", "right"):  # beside a lane that is not there: another road's lane (a ring's entry)
+        if lane_kind(side, frame.extras)[0] is None and lane_exists(side, frame.extras, False) is False:
+            for o in objs:
+                if o.lane == f"{side}_lane" and o.conflict_ttc_s is not None:
+                    o.lane = "crossing"  # its path meets the ego's: D lists it with the crossing traffic
     in_lane = sorted((o for o in objs if o.lane == "ego_lane" and o.position == "ahead" and o.gap_m <= cfg.range_ahead_m),
                      key=lambda o: o.gap_m)
     lead = in_lane[0] if in_lane else None
@@ -332,7 +352,7 @@ def facts_from_frame(frame: Frame, cfg: FactsConfig | None = None) -> SceneFacts
         stop_need_mps2=None if obstacle is None else stop_need(v, obstacle.gap_m, cfg.stop_margin_m),
         left=_lane_facts("left", objs, frame, cfg), right=_lane_facts("right", objs, frame, cfg),
         crossing=_traffic(movers, "crossing", 3), oncoming=_traffic(movers, "oncoming", 2),
-        stationary=stationary, light=light)
+        stationary=stationary, light=light, lane_change_under_way=lane_change_under_way(frame.extras))
 
 
 # ------------------------------------------------------------------------------------------ feature vector
@@ -348,7 +368,7 @@ FACT_FEATURES: tuple[str, ...] = (
     # Derived quantities the rule table thresholds on (so a classifier's splits can mirror its predicates).
     "time_to_stop_s", "conflict_s", "conflict_minus_stop_s", "obstacle_vru", "obstacle_blocking",
     "left_better", "right_better", "right_ahead_time_gap_s", "right_ahead_below_target_mps", "light_yellow",
-    "light_stop_sign", "lead_pulling_away")
+    "light_stop_sign", "lead_pulling_away", "lane_change_under_way")
 _BIG = 999.0
 
 
@@ -382,9 +402,11 @@ def facts_vector(d: dict) -> list[float]:
         return [_BIG if a is None else a["speed_mps"] - lead["speed_mps"], _BIG if a is None else a["gap_m"] - lead["gap_m"]]
     conflicts = [o["conflict_ttc_s"] for o in d["crossing"] if o["conflict_ttc_s"] is not None]
     onc = [o["conflict_ttc_s"] for o in d["oncoming"] if o["conflict_ttc_s"] is not None]
+    beside = [o["conflict_ttc_s"] for side in ("left", "right") for k in ("beside", "ahead", "behind")
+              if (o := d[side][k]) is not None and o["conflict_ttc_s"] is not None]  # leaving their lane
     light = d["light"]
     target = lim if lim is not None else v
-    conflict = min(conflicts + onc) if conflicts or onc else None
+    conflict = min(conflicts + onc + beside) if conflicts or onc or beside else None
     stop_s = v / d["max_brake_mps2"]
 
     def better(side):  # rule_predicates._better: the target lane's vehicle ahead is faster or farther than the lead
@@ -397,7 +419,7 @@ def facts_vector(d: dict) -> list[float]:
                float(bool(obs and obs["category"] in VRUS)), float(bool(obs and obs["category"] not in VRUS)),
                better("left"), better("right"), fin(gap_s(ra)),
                (target - ra["speed_mps"]) if ra else -_BIG, float(state == "yellow"), float(state == "stop"),
-               float(bool(lead and lead["closing_mps"] <= -1.0))]
+               float(bool(lead and lead["closing_mps"] <= -1.0)), float(d.get("lane_change_under_way", 0))]
     return [v, float(lim is not None), (v - lim) if lim is not None else 0.0, float(lead is not None),
             fin(lead["gap_m"] if lead else None), lead["closing_mps"] if lead else 0.0,
             fin(gap_s(lead)), fin(ttc(lead)), float(bool(lead and lead["stopped"])),

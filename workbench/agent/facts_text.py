@@ -97,11 +97,10 @@ def traffic_item(o: ObjectFact, f: SceneFacts, crossing: bool = False) -> str:
     """One crossing / oncoming vehicle as D lists it (``..., passing close to ego in 4.3 s, 1.2 s after ego could
     stop`` when it does)."""
     head = f"{o.phrase()} at {fmt_mps(o.speed_mps)}"
-    if o.position == "beside":  # level with the ego: how far to the side it is
+    if o.position == "beside" and o.lane in ("crossing", "oncoming"):  # level with the ego: how far to the side
         head += f", {fmt_m(abs(o.y_m))} to the {'left' if o.y_m > 0 else 'right'}"
     if o.conflict_ttc_s is not None:
-        before = stop_before_text(o, f)
-        return f"{head}, passing close to ego in {fmt_s(o.conflict_ttc_s)}" + (f", {before}" if before else "")
+        return head + conflict_text(o, f)
     return f"{head}, not on a collision course" if crossing else head
 
 
@@ -148,6 +147,14 @@ def lane_ahead_phrase(f: SceneFacts, side: str) -> str:
     return f"{a.phrase()} at {fmt_mps(a.speed_mps)}{vs}{tg}, {closing_text(a)}"
 
 
+def conflict_text(o: ObjectFact, f: SceneFacts) -> str:
+    """``, passing close to ego in 1.4 s, 0.4 s before ego could stop`` for a vehicle that comes close ("" else)."""
+    if o.conflict_ttc_s is None:
+        return ""
+    before = stop_before_text(o, f)
+    return f", passing close to ego in {fmt_s(o.conflict_ttc_s)}" + (f", {before}" if before else "")
+
+
 def lane_sentence(f: SceneFacts, side: str) -> str:
     lf = f.lane(side)
     head = f"{lf.side.capitalize()} lane: "
@@ -156,17 +163,26 @@ def lane_sentence(f: SceneFacts, side: str) -> str:
     if lf.exists is None:
         return head + "not known to exist."
     parts = []
+    # A vehicle there whose path leaves its lane across the ego's says when it comes close (the yield rules').
     if lf.beside is not None:
-        parts.append(f"{lf.beside.phrase()} at {fmt_mps(lf.beside.speed_mps)}")
+        parts.append(f"{lf.beside.phrase()} at {fmt_mps(lf.beside.speed_mps)}{conflict_text(lf.beside, f)}")
     if lf.ahead is not None and lf.kind == "oncoming":  # its traffic comes towards the ego: nothing to compare
-        parts.append(f"{lf.ahead.phrase()} at {fmt_mps(lf.ahead.speed_mps)}, {closing_text(lf.ahead)}")
+        parts.append(f"{lf.ahead.phrase()} at {fmt_mps(lf.ahead.speed_mps)}, {closing_text(lf.ahead)}"
+                     f"{conflict_text(lf.ahead, f)}")
     elif lf.ahead is not None:
-        parts.append(lane_ahead_phrase(f, side))
+        parts.append(lane_ahead_phrase(f, side) + conflict_text(lf.ahead, f))
     if lf.behind is not None:
-        parts.append(f"{lf.behind.phrase()} at {fmt_mps(lf.behind.speed_mps)}, {closing_text(lf.behind)}")
+        parts.append(f"{lf.behind.phrase()} at {fmt_mps(lf.behind.speed_mps)}, {closing_text(lf.behind)}"
+                     f"{conflict_text(lf.behind, f)}")
     body = "; ".join(parts) if parts else "no vehicle within range"
     free = "free for a lane change" if lf.free else f"not free for a lane change ({lf.blocked_by})"
     return head + f"{body}; {free}."
+
+
+def lane_change_sentence(side: int) -> str:
+    """``Ego is changing lanes to the left (under way).``: a lane change the ego has begun (-1 left, +1 right),
+    which the rule table carries through (``rules``: continue_left / continue_right)."""
+    return f"Ego is changing lanes to the {'left' if side < 0 else 'right'} (under way)."
 
 
 def describe_facts(f: SceneFacts, rng: random.Random) -> str:
@@ -185,6 +201,8 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
                            f"The ego vehicle's speed is {fmt_mps(f.ego_speed_mps)} and {limit}."]))
     if f.ego_speed_mps > 0.05:
         out.append(f"Braking at the {fmt_mps2(f.max_brake_mps2)} limit, {stopping_phrase(f)}.")
+    if f.lane_change_under_way:
+        out.append(lane_change_sentence(f.lane_change_under_way))
     out.append(lane_sentence(f, "left"))
     out.append(lane_sentence(f, "right"))
     if f.crossing:

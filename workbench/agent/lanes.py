@@ -1,5 +1,6 @@
 """What a source says about the lanes beside the ego: whether a lane change may enter them and, when it may not,
-what they are (the definitions are :mod:`workbench.agent.facts`' "adjacent lane")."""
+what they are (the definitions are :mod:`workbench.agent.facts`' "adjacent lane"); and whether the ego is
+changing lanes ("lane change under way")."""
 
 from __future__ import annotations
 
@@ -34,3 +35,19 @@ def lane_kind(side: str, extras: dict) -> tuple[str | None, float | None]:
         return None, None
     ends = given.get("ends_m")
     return kind, (float(round(ends)) if isinstance(ends, (int, float)) and kind == "acceleration" else None)
+
+
+def lane_change_under_way(extras: dict) -> int:
+    """-1 / +1 while the frame logs a lane change to the left / right under way, else 0: the ego's own state
+    (``extras["lane_change"]``, the simulator's label rule), else its target lane beside its lane on the same
+    road (``lane_index`` / ``target_lane_index``; lane ids grow to the right, as highway-env counts)."""
+    state = extras.get("lane_change")
+    if isinstance(state, int) and not isinstance(state, bool):
+        return (state > 0) - (state < 0)
+    lane, target = extras.get("lane_index"), extras.get("target_lane_index")
+    if not (isinstance(lane, (list, tuple)) and isinstance(target, (list, tuple)) and len(lane) == len(target) == 3):
+        return 0
+    if tuple(lane[:2]) != tuple(target[:2]):
+        return 0
+    d = int(target[2]) - int(lane[2])
+    return (d > 0) - (d < 0)

@@ -34,10 +34,11 @@ class RuleConfig:
     # After a lane change is decided, no lane change back to the other side for this long: an overtake is not
     # undone by keep_right (or a second overtake) while the overtaken car is still beside or just behind.
     lane_change_hold_s: float = 5.0
-    # A lane change under way is carried through unless the vehicle ahead in the lane the ego is now in is this
-    # close (the gap acceptance a free lane needs ahead): then the table's braking decides (the change goes on).
-    continue_min_time_gap_s: float = 1.0
-    continue_min_ttc_s: float = 4.0
+    # A lane change under way is carried through, but not at the cost of braking for the vehicle ahead in the lane
+    # the ego is now in: with it this close (headway's thresholds) the table's braking decides (the change goes
+    # on). A lead that brakes hard right after the change leaves no time for a later start.
+    continue_min_time_gap_s: float = 2.0
+    continue_min_ttc_s: float = 6.0
 
 
 @dataclass(frozen=True)
@@ -59,13 +60,14 @@ class Manoeuvre:
 
 
 def lead_too_close_to_continue(f: SceneFacts, c: RuleConfig) -> bool:
-    """The vehicle ahead in the ego lane is nearer than a lane change accepts (time gap or time to collision):
-    braking comes before completing a lane change under way."""
+    """The vehicle ahead in the ego lane calls for braking (time gap under ``continue_min_time_gap_s`` unless it
+    pulls away, or time to collision under ``continue_min_ttc_s``): braking comes before completing a lane change
+    under way."""
     o = f.lead
     if o is None or f.ego_standing:
         return False
-    return time_gap_s(o, f.ego_speed_mps) < c.continue_min_time_gap_s or (o.ttc_s is not None
-                                                                           and o.ttc_s < c.continue_min_ttc_s)
+    short = time_gap_s(o, f.ego_speed_mps) < c.continue_min_time_gap_s and not pulls_away(o)
+    return short or (o.ttc_s is not None and o.ttc_s < c.continue_min_ttc_s)
 
 
 def _light_need(f: SceneFacts) -> float:
@@ -199,6 +201,26 @@ def headway(f: SceneFacts, c: RuleConfig) -> bool:
         return False
     short = time_gap_s(o, f.ego_speed_mps) < c.min_time_gap_s and not pulls_away(o)
     return short or (o.ttc_s is not None and o.ttc_s < c.ttc_dc_s)
+
+
+def merging_lane(f: SceneFacts, c: RuleConfig) -> LaneFacts | None:
+    """The acceleration lane beside the ego whose vehicle ahead will merge in close ahead of it: the lane ends, so
+    its traffic joins the ego's lane, and that vehicle is within ``min_time_gap_s`` (D's ``(X s away)``), nearer
+    than the lead and not pulling away at 1 m/s or more. None when there is none or the ego stands."""
+    if f.ego_standing:
+        return None
+    for side in ("right", "left"):
+        lf = f.lane(side)
+        a = lf.ahead
+        if lf.kind != "acceleration" or a is None or lf.ahead_time_gap_s is None:
+            continue
+        if lf.ahead_time_gap_s < c.min_time_gap_s and not pulls_away(a) and (f.lead is None or a.gap_m < f.lead.gap_m):
+            return lf
+    return None
+
+
+def merge_gap(f: SceneFacts, c: RuleConfig) -> bool:
+    return merging_lane(f, c) is not None
 
 
 def over_limit(f: SceneFacts, c: RuleConfig) -> bool:

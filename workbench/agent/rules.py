@@ -30,6 +30,8 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
                                      ego can stop before (D's stopping time v / 6 m/s² <= that time), or, standing
                                      (v <= 0.5), within ``yield_ttc_s`` (it holds the standstill)
  8    yield                  DC      crossing / oncoming traffic passes close within ``yield_ttc_s``
+                                     (rows 7-8: also a neighbour lane's vehicle that leaves its lane across the
+                                     ego's path, ``SceneFacts.conflicts()``)
  9    route_left/right       LCL/R   the route command is CHANGE_LANE_LEFT/RIGHT and that lane is free
  10   overtake_left          LCL     the lead is slower than ego's target (the limit, else ego's speed) by
                                      >= ``overtake_gain_mps``, within ``overtake_time_gap_s``, the left lane is free
@@ -38,6 +40,9 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
  11   overtake_right         LCR     the same on the right (left not free)
  12   headway                DC      lead time gap < ``min_time_gap_s`` (2 s) unless it pulls away at > 1 m/s,
                                      or time to collision < ``ttc_dc_s``
+ 12a  merge_gap              DC      a vehicle ahead in an acceleration lane beside (the lane ends: it merges in)
+                                     is within ``min_time_gap_s``, nearer than the lead, not pulling away at
+                                     >= 1 m/s: the ego makes room for it
  13   over_limit             DC      v > limit + ``limit_tolerance_mps``
  13a  keep_right             LCR     the right lane is free and no worse: nothing ahead there within
                                      ``clear_time_gap_s``, or that vehicle is >= ``min_time_gap_s`` away and no
@@ -56,12 +61,14 @@ A lead that is pulling away (D's ``pulling away``: it is faster than the ego, th
 overtaking gains nothing on it (rows 10-11 need ``slow_lead``, which excludes it).
 
 Manoeuvres under way (``decide(facts, manoeuvre=Manoeuvre(...))``; the teacher policy passes what it is doing,
-the stateless table of the memory builder passes nothing):
+the stateless table of the memory builder passes nothing and carries through the lane change D states is under
+way, ``SceneFacts.lane_change_under_way``, so S follows from D on those frames too):
 
 * **continue_left / continue_right** (LCL / LCR): a lane change under way is carried through: no new decision
   until the ego has settled in the new lane (what ``sim.labels`` labels LCL / LCR), unless the table asks for a
-  STOP; with the vehicle ahead nearer than ``continue_min_time_gap_s`` / ``continue_min_ttc_s`` the table
-  without its lane-change rows decides instead (it brakes; the lane change goes on, as DC keeps the target lane). The decision says the change is continuing, so it is what is
+  STOP; when the vehicle ahead calls for braking (time gap under ``continue_min_time_gap_s`` unless it pulls
+  away, or time to collision under ``continue_min_ttc_s``: the headway row's thresholds) the table without its
+  lane-change rows decides instead (it brakes; the lane change goes on, as DC keeps the target lane). The decision says the change is continuing, so it is what is
   executed (``sim.ego.EgoVehicle.decide`` keeps the target lane on a repeated LCL / LCR).
 * **continue_stop** (STOP): a STOP is carried through to a standstill, whatever the table says meanwhile, so a
   STOP decision stops (a brake that is let go half way is a DC).
@@ -102,6 +109,8 @@ from workbench.agent.rule_predicates import (
     keep_right,
     lead_slower,
     lead_too_close_to_continue,
+    merge_gap,
+    merging_lane,
     nearest_conflict_s,
     no_better_lanes,
     obstacle_stop,
@@ -205,6 +214,12 @@ def _headway_text(f: SceneFacts, c: RuleConfig) -> str:
     return f"{_lead_text(f)} {_speed(f)}" + (f" {lanes}" if lanes else "")
 
 
+def _merge_text(f: SceneFacts, c: RuleConfig) -> str:
+    lf = merging_lane(f, c)
+    return (f"{lane_sentence(f, lf.side)} Its vehicle ahead merges into my lane before the lane ends, "
+            f"{fmt_s(lf.ahead_time_gap_s)} ahead of me. {_speed(f)}")
+
+
 def _over_text(f: SceneFacts, c: RuleConfig) -> str:
     return f"{_speed(f)} I am over the limit."
 
@@ -247,6 +262,7 @@ TABLE: tuple[Rule, ...] = (
     Rule("overtake_left", "LCL", "overtake", overtake("left"), _overtake_text("left")),
     Rule("overtake_right", "LCR", "overtake", overtake("right"), _overtake_text("right")),
     Rule("headway", "DC", "safe_gap", headway, _headway_text),
+    Rule("merge_gap", "DC", "safe_gap", merge_gap, _merge_text),
     Rule("over_limit", "DC", "speed_limit", over_limit, _over_text),
     Rule("keep_right", "LCR", "keep_right", keep_right, _keep_right_text),
     Rule("route_wait", "IDLE", "safe_lane_change",
@@ -348,6 +364,8 @@ def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "c
     if reasoning not in REASONING_STYLES:
         raise ValueError(f"reasoning {reasoning!r} is not one of {REASONING_STYLES}")
     cfg = cfg or RuleConfig()
+    if manoeuvre is None and facts.lane_change_under_way:  # D says a lane change is under way: it is carried through
+        manoeuvre = Manoeuvre(lane_change=facts.lane_change_under_way)
     first = _walk(facts, cfg, reasoning, manoeuvre)
     if manoeuvre is None or first.action == "STOP":
         return first

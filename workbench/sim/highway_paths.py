@@ -3,17 +3,27 @@ the ego's own path, and what the lanes beside the ego are. :meth:`~workbench.sim
 logs both in the frame (``Frame.extras``), for :mod:`workbench.agent.facts` to state.
 
 Conflicts (``extras["path_conflicts"]``: ``{track_id: {"t_s": float | None, "gap_m": float}}``, one entry per
-object assessed: crossing, oncoming and ``other`` road users within reach). Every path follows the vehicle's
-route through highway-env's lanes (straight, circular, sine) as its controller does (:func:`lane_path`). Another
-vehicle keeps its speed or, an IDM car, speeds up towards its target speed as highway-env's IDM does on a free road
-(:func:`travel_m`). The ego is placed anywhere between holding its speed and accelerating at
+object assessed: crossing, oncoming, ``other`` and neighbour-lane road users within reach). Every path follows the
+vehicle's route through highway-env's lanes (straight, circular, sine) as its controller does (:func:`lane_path`).
+Another vehicle keeps its speed or, an IDM car, speeds up towards its target speed as highway-env's IDM does on a
+free road (:func:`travel_m`). The ego is placed anywhere between holding its speed and accelerating at
 ``labels.THROTTLE_FULL_MPS2`` up to the speed limit: whether driving on is safe is what yielding decides, and a
-standing ego would otherwise never "meet" the car about to cross in front of it. A vehicle that moves along the
-ego's path where they would meet (within ``SAME_DIRECTION_RAD``) is compared with the ego at its held speed only,
-so a car ahead on the same curve is not a conflict because the ego could speed up into it. ``t_s`` is the first
-time, within ``HORIZON_S``, that the two footprints come within ``MARGIN_M`` (each a row of three circles of the
-vehicle's half width along its length, which leave a box's corners out by up to 0.4 m), None when they do not; ``gap_m`` is the smallest predicted gap within the
-ego's reach in the horizon, m.
+standing ego would otherwise never "meet" the car about to cross in front of it. How the other comes to the ego's
+path (:func:`_approach`) sets the rest:
+
+* it **joins** the path going the ego's way (a car entering the ring or cutting in, a ring car leaving across the
+  ego's lane): anywhere in the ego's range, footprints within ``MERGE_MARGIN_M`` conflict (the line a car takes
+  through a turn is uncertain by a metre: highway-env's heading lags its lane's);
+* it **follows** (behind the ego, going its way): it conflicts only where it crosses the ego's path at an angle;
+  running into the ego from behind is the follower's to avoid, not the ego's;
+* otherwise (on the path ahead, beside it, crossing it): where it moves along the ego's path (within
+  ``SAME_DIRECTION_RAD``) it is compared with the ego at its held speed only, so a car ahead on the same curve is
+  not a conflict because the ego could speed up into it; within ``MARGIN_M`` it conflicts.
+
+``t_s`` is the first time, within ``HORIZON_S``, that the two footprints (each a row of three circles of the
+vehicle's half width along its length, which leave a box's corners out by up to 0.4 m) come that close, None when
+they do not; ``gap_m`` is the smallest predicted gap within the ego's reach in the horizon, m. A neighbour that
+keeps to its lane stays a lane width apart (2 m between footprints) and does not conflict.
 
 Lane kinds (``extras["lane_kinds"]``: ``{"left": {"kind": ..., "ends_m": ...}, "right": ...}``), one lane width
 to either side of the ego: ``lane`` (the ego road's neighbour lane), ``acceleration`` (a lane that ends: the merge's
@@ -34,10 +44,15 @@ from workbench.sim import labels
 HORIZON_S = 5.0  # the rule table yields to conflicts within 5 s
 STEP_S = 0.1
 MARGIN_M = 1.5  # footprints closer than this conflict (1 m, and the box corners the circles leave out)
+# A vehicle turning onto the ego's path going its way: its line through the turn is uncertain by a metre
+# (highway-env's heading lags its lane's), so footprints closer than this conflict, wherever the ego may be by then.
+MERGE_MARGIN_M = 2.5
+ON_PATH_M = 2.0  # a vehicle this close to the ego path's centre line (half a lane) is on it
+ENTERS_M = 1.0  # a vehicle whose predicted centre comes this close to it turns onto it
 SAME_DIRECTION_RAD = math.radians(45)
 PATH_STEP_M = 0.5  # path resolution
 SAMPLE_STEP_M = 2.0  # lane positions are computed this far apart and interpolated
-ASSESSED = ("crossing", "oncoming", "other")
+ASSESSED = ("crossing", "oncoming", "other", "left_lane", "right_lane")
 BESIDE_CHECK_M = 10.0  # a lane of another road is beside the ego's when it still is this far ahead
 
 
@@ -137,6 +152,27 @@ def travel_m(vehicle: Any, times: np.ndarray) -> np.ndarray:
     return out
 
 
+def _approach(ego: Any, v: Any, xy: np.ndarray, h: np.ndarray, ego_pts: np.ndarray, ego_heads: np.ndarray) -> str:
+    """How ``v`` (predicted centres ``xy``, headings ``h``) comes to the ego's path: ``joins`` (not on it now, it
+    turns onto it going the ego's way: its centre comes within ``ENTERS_M`` of the path's centre line heading along
+    it, a car entering the ring or cutting in, a ring car leaving across the ego's lane), ``follows`` (behind the
+    ego, going its way: a follower gives way, the ego cannot, so only where it crosses the ego's path at an angle
+    does it conflict) or ``other`` (on the path ahead going its way, beside it, or crossing it)."""
+    pos = np.asarray(v.position, dtype=float)
+    fwd = np.array([math.cos(float(ego.heading)), math.sin(float(ego.heading))])
+    same_now = math.cos(float(v.heading) - float(ego.heading)) >= math.cos(SAME_DIRECTION_RAD)
+    if same_now and float((pos - np.asarray(ego.position, dtype=float)) @ fwd) < -(ego.LENGTH + v.LENGTH) / 2:
+        return "follows"
+    d_now = np.linalg.norm(ego_pts - pos, axis=-1)
+    k = int(np.argmin(d_now))
+    if d_now[k] <= ON_PATH_M and math.cos(float(v.heading) - float(ego_heads[k])) >= math.cos(SAME_DIRECTION_RAD):
+        return "other"  # already on the ego's path, going its way: the lead (or a car ahead on the curve)
+    dist = np.linalg.norm(xy[:, None, :] - ego_pts[None], axis=-1)  # K×N
+    t, n = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    along = math.cos(float(h[t]) - float(ego_heads[n])) >= math.cos(SAME_DIRECTION_RAD)
+    return "joins" if dist[t, n] <= ENTERS_M and along else "other"
+
+
 def path_conflicts(ego: Any, others: list[tuple[str, Any]], network: Any, speed_limit_mps: float,
                    ) -> dict[str, dict[str, float | None]]:
     """The conflict of each ``(track_id, vehicle)`` of ``others`` with the ego's path (module docstring)."""
@@ -167,10 +203,14 @@ def path_conflicts(ego: Any, others: list[tuple[str, Any]], network: Any, speed_
         centres = _circles(xy, h, float(v.LENGTH), float(v.WIDTH))  # K×3×2
         dist = np.linalg.norm(centres[:, :, None, :] - ego_pts[None, None], axis=-1).min(axis=1)  # K×N
         gap = dist - ego.WIDTH / 2 - float(v.WIDTH) / 2
-        same = np.cos(h[:, None] - ego_heads[None]) >= math.cos(SAME_DIRECTION_RAD)
-        allowed = np.where(same, held, in_range)
+        how = _approach(ego, v, xy, h, ego_pts, ego_heads)
+        if how == "joins":  # onto the ego's path: wherever the ego may be, and with room for the line it takes
+            allowed, margin = in_range, MERGE_MARGIN_M
+        else:
+            same = np.cos(h[:, None] - ego_heads[None]) >= math.cos(SAME_DIRECTION_RAD)
+            allowed, margin = np.where(same, held if how == "other" else False, in_range), MARGIN_M
         gaps = np.where(allowed, gap, np.inf).min(axis=1)  # K
-        hit = np.nonzero(gaps <= MARGIN_M)[0]
+        hit = np.nonzero(gaps <= margin)[0]
         best = float(gaps.min())
         out[tid] = {"t_s": round(float(times[hit[0]]), 2) if len(hit) else None,
                     "gap_m": round(best, 2) if math.isfinite(best) else None}

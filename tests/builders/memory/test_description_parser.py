@@ -53,3 +53,77 @@ def test_round_trip_on_synthetic_frames(kind):
         assert describe_facts(back, random.Random(fr.index)) == d, fr.index
         a, b = decide(facts), decide(back)
         assert (a.action, a.rule_id) == (b.action, b.rule_id), (fr.index, d)
+
+
+def _lc_frame(v, objects=(), **extras):
+    from workbench.logs.schema import Ego, Frame
+
+    ex = {"speed_limit_mps": 25.0, "adjacent_lanes": {"left": True, "right": True}, **extras}
+    return Frame("e", 0, 0, ego=Ego(speed=v, velocity=(v, 0.0)), command="LANE_FOLLOW", objects=list(objects),
+                 extras=ex)
+
+
+def _car(tid, x, y=0.0, vx=0.0, lane="ego_lane"):
+    from workbench.logs.schema import Box3D, Object
+
+    return Object(tid, "car", Box3D((x, y, 0.75), (5.0, 2.0, 1.5)), velocity=(vx, 0.0), lane_relation=lane)
+
+
+def test_a_lane_change_under_way_reads_back_and_the_table_continues_it():
+    from workbench.agent.rules import Manoeuvre
+
+    facts = facts_from_frame(_lc_frame(22.0, lane_change=-1))  # a clear road, the right lane free
+    d = describe_facts(facts, random.Random(0))
+    assert "Ego is changing lanes to the left (under way)." in d
+    back = parse_description(d)
+    assert back.lane_change_under_way == -1 and describe_facts(back, random.Random(0)) == d
+    table = decide(back)
+    assert (table.action, table.rule_id) == ("LCL", "continue_left")
+    assert "I am changing to the left lane and complete the change." in table.reasoning
+    # what the teacher policy decides there, with its own record of the manoeuvre
+    teacher = decide(facts, manoeuvre=Manoeuvre(lane_change=-1, lane_change_rule="overtake", last_lane_change=-1,
+                                                since_lane_change_s=0.5))
+    assert teacher.action == table.action == "LCL"
+    # to the right; and with a lead the headway row brakes for, both brake (the change goes on)
+    right = parse_description(describe_facts(facts_from_frame(_lc_frame(22.0, lane_change=1)), random.Random(0)))
+    assert (right.lane_change_under_way, decide(right).rule_id) == (1, "continue_right")
+    close = facts_from_frame(_lc_frame(22.0, [_car("l", 35.0, vx=18.0)], lane_change=-1))
+    assert decide(parse_description(describe_facts(close, random.Random(0)))).rule_id == "headway"
+    assert decide(close, manoeuvre=Manoeuvre(lane_change=-1)).rule_id == "headway"
+    # no lane change under way: no sentence, and the table alone would turn back right (keep_right)
+    plain = describe_facts(facts_from_frame(_lc_frame(22.0, lane_change=0)), random.Random(0))
+    assert "under way" not in plain and parse_description(plain).lane_change_under_way == 0
+    assert decide(parse_description(plain)).rule_id == "keep_right"
+
+
+def test_a_neighbour_lane_conflict_reads_back():
+    ring = _car("r", -1.0, y=4.0, vx=10.0, lane="left_lane")
+    facts = facts_from_frame(_lc_frame(1.6, [ring], path_conflicts={"r": {"t_s": 1.0, "gap_m": 0.5}}))
+    d = describe_facts(facts, random.Random(0))
+    back = parse_description(d)
+    assert back.left.beside.conflict_ttc_s == 1.0 and back.nearest_conflict() is back.left.beside
+    assert (decide(back).action, decide(back).rule_id) == (decide(facts).action, decide(facts).rule_id) == \
+        ("STOP", "yield_stop")
+
+
+def test_decisions_follow_d_on_a_teacher_collection_with_lane_changes(tmp_path):
+    """A tiny teacher collection on the highway (it overtakes): every record's S, lane changes under way included,
+    follows the table from D's own text, and those records are the continuation rows."""
+    import json
+
+    from workbench.agent.memory import MemoryBank
+    from workbench.agent.memory_config import MemoryConfig
+    from workbench.builders.memory.bank import build_memory
+    from workbench.cli import main
+    from workbench.logs.spec import adhoc_spec
+
+    sim = tmp_path / "sim"
+    assert main(["collect", "--sim", "highway", "--scenario", "highway", "--episodes", "2", "--steps", "20",
+                 "--seed", "1234", "--policy", "teacher", "--out", str(sim), "--image-size", "64x64",
+                 "--no-progress", "--workers", "1"]) == 0
+    build_memory(adhoc_spec("native", str(sim)), tmp_path / "b", MemoryConfig())
+    q = json.loads((tmp_path / "b" / "stats.json").read_text())["quality"]["decisions_follow_d"]
+    assert q["follows"] == 1.0 and q["unparsed"] == 0 and q["rule_agreement"] == 1.0
+    under_way = [e for e in MemoryBank.load(tmp_path / "b") if "(under way)." in e.description]
+    assert under_way and {e.teacher["rule_id"] for e in under_way} <= {"continue_left", "continue_right", "headway"}
+    assert any(e.teacher["rule_id"].startswith("continue_") for e in under_way)

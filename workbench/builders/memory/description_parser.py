@@ -11,9 +11,10 @@ What is read: the navigation command, ego speed and speed limit, the braking bou
 neighbour lane (exists / unknown / none; its vehicles beside, ahead (with ``(X s away)``) and behind; free or
 not); crossing and oncoming vehicles with their ``passing close to ego in X s``; the traffic control and what
 halting short of it needs; the lead (speed, closing, stopped / crashed) and the obstacle in the ego lane with its
-``needs X m/s²``; the other stationary vehicles. Not read: the stated differences (``1.2 m/s faster than the
-lead``), which the rules recompute from the two values; why a lane is not free is kept as text (and names the
-lane's kind: an acceleration, oncoming or another road's lane). A VLM's free text is not parsed
+``needs X m/s²``; the other stationary vehicles; a lane change under way (``Ego is changing lanes to the left
+(under way).``); when a neighbour lane's vehicle is ``passing close to ego in X s``. Not read: the stated
+differences (``1.2 m/s faster than the lead``), which the rules recompute from the two values; why a lane is not
+free is kept as text (and names the lane's kind: an acceleration, oncoming or another road's lane). A VLM's free text is not parsed
 (:class:`DescriptionParseError`).
 """
 
@@ -161,4 +162,10 @@ def parse_description(text: str) -> SceneFacts:
         stopping_distance_m=_num(r"ego stops within (\d+) m", text, 0.0), max_brake_mps2=max_brake,
         stop_margin_m=margin, lead=lead, obstacle=obstacle, stop_need_mps2=stop_need, left=left, right=right,
         crossing=items("Crossing traffic"), oncoming=items("Oncoming traffic"),
-        stationary=items("Also stationary"), light=light)
+        stationary=items("Also stationary"), light=light, lane_change_under_way=_lane_change(text))
+
+
+def _lane_change(text: str) -> int:
+    """-1 / +1 when D says the ego is changing lanes to the left / right (under way), else 0."""
+    m = re.search(r"\bEgo is changing lanes to the (left|right) \(under way\)\.", text)
+    return 0 if m is None else (-1 if m.group(1) == "left" else 1)
