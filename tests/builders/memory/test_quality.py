@@ -165,8 +165,15 @@ def test_lane_change_reversals():
     from workbench.builders.memory.quality import lane_change_reversals
 
     back = lane_change_reversals([_rec(0, "LCL", expert="LCL"), _rec(1, "LCR", expert="LCL"), _rec(2, "IDLE")])
-    assert back["decision"] == {"lane_changes": 2, "reversals": 1, "share": 0.5, "episodes": {"s/a": 1}}
+    assert back["decision"] == {"lane_changes": 2, "reversals": 1, "share": 0.5, "episodes": {"s/a": 1},
+                                "followed": 0}
     assert back["executed"]["reversals"] == 0 and not back["ok"]
+    # S continuing a change D states under way follows the driving policy: its weave is the policy's, not S's
+    follows = [_rec(0, "LCL", expert="LCL"), _rec(1, "LCR", expert="LCR"), _rec(2, "IDLE")]
+    follows[1].teacher = {"name": "analytic", "rule": "continue", "rule_id": "continue_right"}
+    out = lane_change_reversals(follows)
+    assert out["decision"]["reversals"] == 0 and out["decision"]["followed"] == 1 and out["ok"]
+    assert out["executed"]["reversals"] == 1
     fine = lane_change_reversals([_rec(0, "LCL"), _rec(1, "IDLE"), _rec(2, "LCR"), _rec(3, "LCR", episode="b"),
                                   _rec(4, "LCL", episode="c")])
     assert fine["decision"]["reversals"] == 0 and fine["decision"]["lane_changes"] == 4 and fine["ok"]
@@ -182,6 +189,10 @@ def test_executed_vs_decided():
     assert out["confusion"]["DC"] == {"DC": 3, "IDLE": 1}
     assert executed_vs_decided(recs[:4])["ok"]
     assert "skipped" in executed_vs_decided([_rec(0, "AC", expert="AC")])
+    # a DC the next decisions bring to a standstill is labelled STOP: it braked; an AC labelled STOP did not
+    stops = executed_vs_decided([_rec(0, "DC", expert="STOP", logged_decision="DC"),
+                                 _rec(1, "AC", expert="STOP", logged_decision="AC")])
+    assert stops["per_decided_action"] == {"AC": 0.0, "DC": 1.0} and stops["confusion"]["DC"] == {"STOP": 1}
 
 
 def test_train_classes_warns_on_a_rare_action():

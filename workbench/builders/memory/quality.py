@@ -274,25 +274,43 @@ def _episodes(exps: Sequence[Experience]) -> dict[str, list[Experience]]:
     return {k: sorted(v, key=lambda e: e.source_ref.frame_index) for k, v in out.items()}
 
 
+def _continues(e: Experience) -> bool:
+    return str((e.teacher or {}).get("rule_id") or "").startswith("continue_")
+
+
 def lane_change_reversals(exps: Sequence[Experience]) -> dict:
-    """Lane changes undone at the very next record of the same episode, in S and in the executed label."""
+    """Lane changes undone at the very next record of the same episode, in S and in the executed label. In S a
+    reversal counts where the teacher chose it: an S that continues the change D states under way (rule
+    ``continue_*``) follows the driving policy, and where that policy (the expert's MOBIL) weaves it is
+    counted in ``executed`` and in ``decision.followed``."""
     out: dict = {}
     for name, label in (("decision", lambda e: e.decision), ("executed", lambda e: e.expert_action)):
-        changes, per_ep = 0, Counter()
+        changes, per_ep, followed = 0, Counter(), 0
         for ep, rows in _episodes(exps).items():
             labels = [label(e) for e in rows]
             changes += sum(x in _OPPOSITE for x in labels)
-            per_ep[ep] = sum(_OPPOSITE.get(a) == b for a, b in zip(labels, labels[1:]))
+            flips = [b for a, b in zip(rows, rows[1:]) if _OPPOSITE.get(label(a)) == label(b)]
+            chosen = [b for b in flips if name == "executed" or not _continues(b)]
+            followed += len(flips) - len(chosen)
+            per_ep[ep] = len(chosen)
         n = sum(per_ep.values())
         out[name] = {"lane_changes": changes, "reversals": n, "share": round(n / changes, 4) if changes else 0.0,
                      "episodes": dict(sorted((k, v) for k, v in per_ep.items() if v)[:10])}
+        if name == "decision":
+            out[name]["followed"] = followed
     out["ok"] = out["decision"]["reversals"] == 0
     return out
 
 
+#: executed labels that carry out a decision besides its own: a DC that brings the ego to a standstill within
+#: the STOP label's look-ahead (the next decisions stopping it) is labelled STOP, and it did decelerate
+_EXECUTES = {"DC": {"DC", "STOP"}}
+
+
 def executed_vs_decided(exps: Sequence[Experience], min_agreement: float = 0.5) -> dict:
-    """Per decided action, how often the log's executed label (``expert_action``) is that action, where the
-    log has both the policy's decision (``extras.logged_decision``) and the label."""
+    """Per decided action, how often the log's executed label (``expert_action``) carries it out (the action
+    itself, or a label of :data:`_EXECUTES`), where the log has both the policy's decision
+    (``extras.logged_decision``) and the label; ``confusion`` keeps the labels as they are."""
     conf: dict[str, Counter] = {}
     for e in _scored(exps):
         d = e.extras.get("logged_decision")
@@ -300,7 +318,7 @@ def executed_vs_decided(exps: Sequence[Experience], min_agreement: float = 0.5) 
             conf.setdefault(d, Counter())[e.expert_action] += 1
     if not conf:
         return {"records": 0, "ok": True, "skipped": "no record carries both a logged decision and a label"}
-    per = {d: round(c[d] / sum(c.values()), 4) for d, c in sorted(conf.items())}
+    per = {d: round(sum(c[x] for x in _EXECUTES.get(d, {d})) / sum(c.values()), 4) for d, c in sorted(conf.items())}
     return {"records": sum(sum(c.values()) for c in conf.values()), "per_decided_action": per,
             "ok": min(per.values()) >= min_agreement, "min_agreement": min_agreement,
             "confusion": {d: dict(sorted(c.items())) for d, c in sorted(conf.items())}}
