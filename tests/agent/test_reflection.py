@@ -118,7 +118,11 @@ def test_build_memory_with_reflection(tmp_path):
     assert "reflection" not in stats["origins"]
     assert stats["reflection"]["verification"] == {
         "accidents": 2, "verified": 0, "unverified_written": 0, "unverified_dropped": 6, "avoidable": 0,
-        "corrected": 0, "corrected_at_earliest": 0, "unavoidable": 0, "not_verifiable": 2}
+        "corrected": 0, "corrected_at_earliest": 0, "facts_gaps": 0, "avoidable_unobserved": 0, "unavoidable": 0,
+        "not_verifiable": 2, "fragile_frames": 0, "share_corrected_at_earliest": None,
+        "per_accident": stats["reflection"]["verification"]["per_accident"]}
+    assert [(a["avoidable"], a["error"][:9]) for a in stats["reflection"]["verification"]["per_accident"]] == [
+        (False, "no replay")] * 2
     prompts = [json.loads(x) for x in (tmp_path / "b0" / "reflection" / "prompts.jsonl").read_text().splitlines()]
     assert all(p["verification"]["error"].startswith("no replay: source") for p in prompts)
     assert all(p["reference"].startswith("No correction could be verified: no replay") for p in prompts)
@@ -246,25 +250,35 @@ def test_short_episode_says_so_and_unavoidable_accidents_are_not_corrected():
 
 class FakeReplay:
     """A stand-in for the simulator's replay (``workbench.sim.replay.Verifier``): ``avoids(frame_index,
-    decision)`` says which replays end without the collision; None asks for the logged decision (the control)."""
+    decision)`` says which replays end without the collision (None asks for the logged decision: the control);
+    ``fragile(frame_index, decision, then, hold_s)`` which of those collide after all in another continuation
+    than the verifier's own; an avoiding replay keeps ``gap`` m from the object."""
 
-    def __init__(self, avoids, error=None):
-        self.avoids, self.error, self.calls = avoids, error, []
+    def __init__(self, avoids, error=None, fragile=None, gap=3.25):
+        self.avoids, self.error, self.fragile, self.gap, self.calls = avoids, error, fragile, gap, []
 
-    def __call__(self, frame_index, decision):
-        self.calls.append((frame_index, decision))
-        ok = self.avoids(frame_index, decision)
-        return {"collided": not ok, "min_gap_m": 3.25 if ok else 0.1, "frames": 26 if ok else 24,
+    def __call__(self, frame_index, decision, *, then=None, hold_s=None):
+        other = then is not None or hold_s is not None
+        self.calls.append((frame_index, decision, then, hold_s) if other else (frame_index, decision))
+        ok = self.avoids(frame_index, decision) and not (other and self.fragile is not None
+                                                         and self.fragile(frame_index, decision, then, hold_s))
+        return {"collided": not ok, "min_gap_m": self.gap if ok else 0.1, "frames": 26 if ok else 24,
                 "end": "horizon" if ok else "collision", "crash_index": None if ok else 24, "error": self.error}
 
 
-def _replayed(avoids, error=None):
-    # 20 m/s towards a crashed car, frames at 2 Hz, crash at frame 24; D states the car from t-3 s (frame 18)
-    ep = _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9)
-    fake = FakeReplay(avoids, error)
+def _replayed(avoids, error=None, fragile=None, gap=3.25, ep=None):
+    # 20 m/s towards a crashed car, frames at 2 Hz, crash at frame 24; the car is logged and D states it from
+    # t-3 s (frame 18, a 60 m gap)
+    ep = ep or _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9)
+    fake = FakeReplay(avoids, error, fragile, gap)
     rows = reflect_episode(ep, "ds", "train", MemoryConfig(reflection=ReflectionConfig(enabled=True)), {},
                            AnalyticTeacher(), fake)
     return rows[0], rows[1:], fake
+
+
+COUNTS = {"accidents": 1, "verified": 0, "unverified_written": 0, "unverified_dropped": 0, "avoidable": 0,
+          "corrected": 0, "corrected_at_earliest": 0, "facts_gaps": 0, "avoidable_unobserved": 0, "unavoidable": 0,
+          "not_verifiable": 0, "fragile_frames": 0}
 
 
 def test_corrections_are_written_only_where_the_replay_avoids_the_accident():
@@ -272,26 +286,71 @@ def test_corrections_are_written_only_where_the_replay_avoids_the_accident():
     v = prompt["verification"]
     assert [c["source_ref"]["frame_index"] for c in corrected] == [18, 20]
     assert [c["decision"] for c in corrected] == ["STOP", "STOP"]  # the physics' proposal is replayed first
-    assert v["verified"] == 2 and v["corrected"] and v["corrected_at_earliest"] and v["earliest_frame_index"] == 18
+    assert v["verified"] == 2 and v["corrected"] and v["corrected_at_earliest"] and v["corrected_frame_index"] == 18
+    assert v["earliest_avoiding"] == {"frame_index": 18, "seconds_before": 3.0, "decision": "STOP", "stated": True,
+                                      "min_gap_m": 3.25}
     assert v["unverified_dropped"] == 0 and v["error"] is None
+    variants = [{"then": "teacher", "hold_s": 1.5}, {"then": "hold", "hold_s": 1.0}]
+    assert v["robust"] == {"min_gap_m": 1.0, "variants": variants}
     first = corrected[0]["extras"]
     assert first["verified"] and first["earliest_avoidable"] and not corrected[1]["extras"]["earliest_avoidable"]
+    brief = {"collided": False, "min_gap_m": 3.25, "frames": 26, "end": "horizon", "crash_index": None}
     assert first["replay"] == {"frame_index": 18, "decision": "STOP", "collided": False, "min_gap_m": 3.25,
                                "frames": 26, "end": "horizon", "then": "teacher", "hold_s": 1.0,
                                "control": {"collided": True, "min_gap_m": 0.1, "frames": 24, "end": "collision",
-                                           "crash_index": 24, "decision": "IDLE"}}
-    assert "replayed with STOP here (held 1 s, then the teacher), the ego does not collide and keeps at least 3.2 m" \
-        in first["reflection_note"]
+                                           "crash_index": 24, "decision": "IDLE"},
+                               "robust": {"min_gap_m": 1.0, "variants": [v | brief for v in variants]}}
+    assert "replayed with STOP here (held 1 s, then the teacher), the ego does not collide and keeps at least 3.2 m " \
+           "from it, held 1.5 s or held to the end as well" in first["reflection_note"]
     assert first["reflection_physics"]["required_decel_mps2"] <= 6.0
+    assert (18, "STOP", "teacher", 1.5) in fake.calls and (18, "STOP", "hold", 1.0) in fake.calls
     # t-1 s: the control and every candidate collide (the left and right lanes are not known to exist)
     last = next(f for f in v["frames"] if f["frame_index"] == 22)
     assert last["found"] is None and [t["decision"] for t in last["tried"]] == ["DC", "STOP"]
     assert (22, None) in fake.calls and (22, "LCL") not in fake.calls
-    # frames where D does not state the car are replayed too (nothing avoids there), but never corrected
+    # frames where the car is not logged yet are replayed too (nothing avoids there), but never corrected
     assert {f["frame_index"] for f in v["frames"] if not f["stated"]} == set(range(4, 18, 2))
-    assert verification_counts([prompt]) == {"accidents": 1, "verified": 2, "unverified_written": 0,
-                                             "unverified_dropped": 0, "avoidable": 1, "corrected": 1,
-                                             "corrected_at_earliest": 1, "unavoidable": 0, "not_verifiable": 0}
+    assert {f["frame_index"] for f in v["frames"] if not f["observable"]} == set(range(4, 18, 2))
+    assert verification_counts([prompt]) == COUNTS | {"verified": 2, "avoidable": 1, "corrected": 1,
+                                                      "corrected_at_earliest": 1}
+    table = verification_counts([prompt], per_accident=True)
+    assert table["share_corrected_at_earliest"] == 1.0
+    assert table["per_accident"] == [{
+        "id": "ds/s/accident@24", "collision_track_id": "c", "accident_frame_index": 24, "avoidable": True,
+        "earliest_frame_index": 18, "earliest_seconds_before": 3.0, "earliest_decision": "STOP",
+        "earliest_stated": True, "corrected_frame_index": 18, "corrected_at_earliest": True,
+        "unobserved_frame_index": None, "fragile_frames": [], "error": None}]
+
+
+def test_an_avoidance_that_hinges_on_the_replay_timing_does_not_count():
+    # STOP at t-3 s avoids the car only when handed back to the teacher after exactly 1 s; at t-2 s it avoids
+    # held longer and held to the end as well.
+    prompt, corrected, _ = _replayed(lambda j, d: d == "STOP" and j in (18, 20),
+                                     fragile=lambda j, d, then, hold_s: j == 18 and hold_s == 1.5)
+    v = prompt["verification"]
+    assert [c["source_ref"]["frame_index"] for c in corrected] == [20]
+    assert v["earliest_avoiding"]["frame_index"] == 20 and v["corrected_at_earliest"]
+    assert v["fragile_frames"] == [18] and v["unverified_dropped"] == 1  # the physics' t-3 s STOP
+    f18 = next(f for f in v["frames"] if f["frame_index"] == 18)
+    stop = next(t for t in f18["tried"] if t["decision"] == "STOP")
+    assert f18["found"] is None and f18["fragile"] == "STOP"
+    assert stop["robust"]["robust"] is False and stop["robust"]["why"] == "held 1.5 s it collides"
+    assert [x["then"] for x in stop["robust"]["variants"]] == ["teacher"]  # the first failure ends the test
+    assert corrected[0]["extras"]["earliest_avoidable"]
+    # An avoidance the policy after the decision brings about (held to the end the decision collides) is none.
+    prompt, corrected, _ = _replayed(lambda j, d: d == "STOP" and j == 20,
+                                     fragile=lambda j, d, then, hold_s: then == "hold")
+    assert corrected == [] and prompt["verification"]["fragile_frames"] == [20]
+    f20 = next(f for f in prompt["verification"]["frames"] if f["frame_index"] == 20)
+    assert next(t for t in f20["tried"] if t["decision"] == "STOP")["robust"]["why"] == "held to the end it collides"
+    # A near miss (0.5 m of clearance) is no avoidance either, and needs no further replay to say so.
+    prompt, corrected, fake = _replayed(lambda j, d: d == "STOP" and j == 18, gap=0.5)
+    v = prompt["verification"]
+    assert corrected == [] and not v["avoidable"] and v["fragile_frames"] == [18]
+    assert not any(len(c) == 4 for c in fake.calls)
+    assert prompt["reference"].startswith("No queued decision could have avoided the accident") and \
+        "misses it only by the replay's exact timing or the policy after it (frames 18)" in prompt["reference"]
+    assert verification_counts([prompt]) == COUNTS | {"unavoidable": 1, "fragile_frames": 1, "unverified_dropped": 2}
 
 
 def test_a_frame_whose_own_decision_did_not_cause_the_accident_is_not_corrected():
@@ -307,16 +366,47 @@ def test_unavoidable_only_when_no_replayed_decision_avoids_it():
     assert corrected == [] and prompt["verification"]["avoidable"] is False
     assert prompt["reference"].startswith("No queued decision could have avoided the accident: each replayed with "
                                           "DC, STOP, LCL, LCR, IDLE instead")
-    assert verification_counts([prompt])["unavoidable"] == 1
-    assert verification_counts([prompt])["unverified_dropped"] == 2  # the physics' t-3 s and t-2 s proposals
-    assert {j for j, _ in fake.calls} == set(range(4, 24, 2))  # every queued frame was replayed
-    # Avoidable only where D does not state the car (braking 7 s before): said so, and nothing is written.
+    assert verification_counts([prompt]) == COUNTS | {"unavoidable": 1, "unverified_dropped": 2}  # t-3 s, t-2 s
+    assert {j for j, *_ in fake.calls} == set(range(4, 24, 2))  # every queued frame was replayed
+    # Avoidable only where the scene does not show the car yet (braking 7 s before, 144 m from it): reported,
+    # but the accident is not avoidable from what the frames show, and nothing is written.
     prompt, corrected, _ = _replayed(lambda j, d: d == "DC" and j == 10)
     v = prompt["verification"]
-    assert corrected == [] and v["avoidable"] and not v["corrected"] and not v["corrected_at_earliest"]
-    assert v["earliest_avoiding"] == {"frame_index": 10, "seconds_before": 7.0, "decision": "DC", "stated": False}
-    assert prompt["reference"].startswith("Replayed with DC 7 s before the accident") and "no correction" in \
-        prompt["reference"]
+    assert corrected == [] and not v["avoidable"] and not v["corrected"] and not v["corrected_at_earliest"]
+    assert v["earliest_avoiding"] is None
+    assert v["unobserved_avoiding"] == {"frame_index": 10, "seconds_before": 7.0, "decision": "DC"}
+    assert prompt["reference"].startswith("Replayed with DC 7 s before the accident") and \
+        "does not show the collision object" in prompt["reference"]
+    table = verification_counts([prompt], per_accident=True)
+    assert table["avoidable_unobserved"] == 1 and table["unavoidable"] == 0 and table["avoidable"] == 0
+    assert table["share_corrected_at_earliest"] is None and table["per_accident"][0]["unobserved_frame_index"] == 10
+
+
+def _passing_car_episode():
+    """The straight episode, but the ego is hit by a car two lanes to its left (8 m), which the frames log from
+    t-5 s on at 10 m ahead: in the facts' range, on no lane D describes, so D never names it."""
+    ep = _straight_episode(20.0, 300.0, 12.0, crash_at=300.0 - 4.9)
+    for f in ep.frames:
+        f.objects = [o for o in f.objects if o.track_id != "c"]
+        if f.index >= 14:
+            f.objects.append(Object("p", "car", Box3D((10.0, 8.0, 0.75), (5.0, 2.0, 1.5)), velocity=(20.0, 0.0)))
+    ep.frames[-1].extras["collision_track_id"] = "p"
+    return ep
+
+
+def test_an_avoiding_frame_whose_description_does_not_name_the_object_is_a_facts_gap():
+    prompt, corrected, _ = _replayed(lambda j, d: d == "DC" and j >= 14, ep=_passing_car_episode())
+    v = prompt["verification"]
+    assert corrected == [] and v["avoidable"] and not v["corrected"]
+    assert v["earliest_avoiding"] == {"frame_index": 14, "seconds_before": 5.0, "decision": "DC", "stated": False,
+                                      "min_gap_m": 3.25}
+    assert prompt["reference"].startswith("Replayed with DC 5 s before the accident") and \
+        "does not state the collision object there" in prompt["reference"]
+    table = verification_counts([prompt], per_accident=True)
+    assert table["facts_gaps"] == 1 and table["avoidable"] == 1 and table["corrected_at_earliest"] == 0
+    assert table["share_corrected_at_earliest"] == 0.0
+    line = table["per_accident"][0]
+    assert (line["earliest_frame_index"], line["earliest_stated"], line["corrected_frame_index"]) == (14, False, None)
 
 
 def test_nothing_is_written_without_a_replay_that_reproduces_the_log():

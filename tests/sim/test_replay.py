@@ -92,3 +92,48 @@ def test_a_log_the_replay_does_not_reproduce_is_never_verified(crashed, tmp_path
     assert verifier_for_episode(ep, tmp_path)[1].startswith("no collect_config.yaml")
     ep.source = "nuscenes"
     assert verifier_for_episode(ep, d) == (None, "source 'nuscenes' is not the simulator")
+
+
+def test_the_logged_policy_takes_over_with_its_memory(tmp_path):
+    """Handed back to the teacher right after its own logged decision, a teacher episode replays as logged, from
+    every frame: the teacher is shown the frames driven as logged, so it carries on its lane changes and STOPs
+    as it did. A policy whose decisions are not the log's (the expert here) takes over without that memory."""
+    ep, _ = _collected(tmp_path, "teacher", 5)
+    src = source_from_episode(ep, dataclasses.replace(SIM, scenario="highway"))
+    plain = replay(src, margin_s=0.0)
+    lane_changes = [f.index for f in ep.frames if f.extras["decision"] in ("LCL", "LCR")]
+    assert lane_changes, "the episode changes lanes: the teacher's memory matters"
+    for j in sorted(src.decisions)[:-1]:
+        out = replay(src, j, src.decisions[j], then="teacher", hold_s=0.5, margin_s=0.0)
+        assert (out.collided, out.crash_index, out.frames, out.end) == (plain.collided, plain.crash_index,
+                                                                       plain.frames, plain.end), j
+        assert out.min_gap_m == pytest.approx(plain.min_gap_m, abs=1e-9), j
+    assert replay(src, 2, src.decisions[2], then="expert", hold_s=0.5, margin_s=0.0).error is None
+
+
+def test_a_verifier_answers_for_another_hold_time(tmp_path):
+    ep, d = _collected(tmp_path, "random", 1)  # the crash of the module's fixture, unmodified
+    v, _ = verifier_for_episode(ep, d, then="teacher", hold_s=1.0)
+    with v:
+        base = v(3, "STOP")
+        other = v(3, "STOP", hold_s=1.5)
+        assert (base["hold_s"], other["hold_s"]) == (1.0, 1.5) and base["then"] == other["then"] == "teacher"
+        assert v.replays == 3  # the baseline, then one replay per hold time
+        assert v(3, "STOP", hold_s=1.0) == base and v.replays == 3
+        held = v(3, "STOP", then="hold")
+        assert held["then"] == "hold" and v.replays == 4
+
+
+def test_a_preset_episode_replays_on_the_preset_road(tmp_path):
+    """A ``dilu`` episode (4 lanes, 15 vehicles) replays with the preset's settings, not plain highway's."""
+    out = tmp_path / "dilu"
+    collect(CollectConfig(scenarios=["dilu"], episodes=1, seed=0, policy="expert",
+                          sim=SimConfig(image_width=64, image_height=48)), out, progress=False)
+    d = finished_episode_dirs(out)[0]
+    ep = read_episode_dir(d)
+    assert ep.map_name == "dilu" and ep.extras["scenario"] == "highway" and ep.extras["end"] == "crashed"
+    v, why = verifier_for_episode(ep, d)
+    assert why is None
+    with v:
+        assert v.reproduced, v.baseline
+        assert v.src.sim.lanes == 4 and v.src.sim.vehicles == 15

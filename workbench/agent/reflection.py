@@ -28,8 +28,9 @@ For the first crashed frame of an episode (``Frame.crashed``) at time t_c:
    * it is beside or behind: an original LCL/LCR towards its side -> ``IDLE`` (abort the change); rear-ended while
      braking with the follower inside its ``follower_headway_s`` -> ``IDLE`` (:func:`safe_action`).
 
-   Corrections are written from the **earliest** queued frame at which an avoiding action exists on (the first
-   carries ``extras["earliest_avoidable"]``), for each frame whose original decision differs. Frames where no
+   With ``verify=physics`` corrections are written from the **earliest** queued frame at which an avoiding
+   action exists on (the first carries ``extras["earliest_avoidable"]``), for each frame whose original decision
+   differs; with the replay (point 4) the correction at the earliest avoiding frame carries it. Frames where no
    action would have avoided it get none, and the prompt's ``reference`` says so. R_n states only facts D holds
    (the fact sentences of ``agent.facts``), the traffic rule and the decision — present tense, no mention of
    the later collision; the physics (required deceleration) is in ``extras["reflection_physics"]`` and in the
@@ -42,11 +43,33 @@ For the first crashed frame of an episode (``Frame.crashed``) at time t_c:
    logged decisions up to the frame, the correction there, held ``replay_hold_s``, then ``replay_then``, to
    the crash time plus ``replay_margin_s``) avoids the accident while the logged decision, replayed the same
    way, does not (:func:`~workbench.agent.reflection_actions.replay_search`: the physics' proposal above
-   first, then ``replay_candidates``). Every queued frame is replayed, oldest first; only frames where D states
-   the collision object are corrected. The record carries the evidence (``extras["replay"]``), the prompt row
-   a ``verification`` summary (:func:`verification_counts` adds them up); an accident is called unavoidable
-   only when no replayed decision avoids it. ``verify=physics`` keeps the physics alone, for logs no simulator
-   can replay (records marked ``verified: False``).
+   first, then ``replay_candidates``). Every queued frame is replayed, oldest first.
+
+   A queued frame is an **avoiding frame** when a decision there avoids the accident *robustly* at a frame that
+   *shows its cause*:
+
+   * **robust**: the replay keeps at least ``ROBUST_MIN_GAP_M`` (1 m) of box clearance to the collision object,
+     and so does the same decision held ``ROBUST_LONGER_HOLD_S`` (0.5 s) longer before the policy takes over,
+     and held to the end with no policy after it
+     (:func:`~workbench.agent.reflection_actions.robustness`). A different action seconds early can shift the
+     traffic's timing so that it happens to miss the ego, or leave the policy after it a lucky opening; such a
+     miss does not survive the longer hold or the hold to the end, and is counted (``fragile_frames``), not
+     used.
+   * **shows its cause**: the collision object is in the frame's facts, logged with a box within the facts'
+     range, whether or not D names it (:func:`~workbench.agent.reflection_actions.observable`). A robust
+     avoidance at a frame that does not show the object (``unobserved_avoiding``: it is beyond the logged
+     range, or not yet on the road) is reported, but the accident is not avoidable from what the fast system
+     saw.
+
+   The **earliest avoiding frame** is the oldest such frame; an accident with one is ``avoidable``. A correction
+   is written at every avoiding frame whose D states the collision object (a correction cites what it avoids);
+   an avoiding frame whose D does not is a facts gap, and the reference says no correction can cite it. The
+   accident is ``corrected_at_earliest`` when its first correction is at the earliest avoiding frame. The record
+   carries the evidence (``extras["replay"]``, with the robustness replays), the prompt row a ``verification``
+   summary (:func:`verification_counts` adds them up and, per accident, gives each line of
+   :func:`~workbench.agent.reflection_records.accident_summary`); an accident is called unavoidable only when no
+   replayed decision avoids it robustly. ``verify=physics`` keeps the physics alone, for logs no simulator can
+   replay (records marked ``verified: False``).
 
 The queue entry of a frame is the agent's own D / R / S when it logged a reasoning with its decision; else the
 bank's D, with the decision that was executed (the frame's logged policy decision, else its ``meta_action``, else
@@ -62,14 +85,12 @@ import os
 from pathlib import Path
 
 from workbench.agent.experiences import experience_id, frame_request, make_experience
-from workbench.agent.facts import facts_from_frame, fmt_mps, object_fact
-from workbench.agent.facts_text import lane_sentence, lead_sentence, obstacle_sentence
 from workbench.agent.labels import label_episode
-from workbench.agent.memory import Experience, SourceRef
 from workbench.agent.memory_config import MemoryConfig, ReflectionConfig
 from workbench.agent.prompts import rules_text
 from workbench.agent.reflection_actions import _CAUTION as _CAUTION
 from workbench.agent.reflection_actions import _EGO_HALF_LENGTH_M as _EGO_HALF_LENGTH_M
+from workbench.agent.reflection_actions import ROBUST_MIN_GAP_M, robust_variants, variant_words
 from workbench.agent.reflection_actions import Verify as Verify
 from workbench.agent.reflection_actions import _clearance as _clearance
 from workbench.agent.reflection_actions import _ego_travel as _ego_travel
@@ -80,13 +101,16 @@ from workbench.agent.reflection_actions import _world_xy as _world_xy
 from workbench.agent.reflection_actions import avoiding_action as avoiding_action
 from workbench.agent.reflection_actions import braking_avoids as braking_avoids
 from workbench.agent.reflection_actions import collision_object as collision_object
+from workbench.agent.reflection_actions import observable as observable
 from workbench.agent.reflection_actions import replay_search as replay_search
 from workbench.agent.reflection_actions import required_decel as required_decel
 from workbench.agent.reflection_actions import safe_action as safe_action
+from workbench.agent.reflection_records import after_words, correction_row, physics_how
+from workbench.agent.reflection_records import verification_counts as verification_counts
 from workbench.agent.teachers import Teacher
-from workbench.agent.vocabulary import ACTION_WORDS, META_ACTIONS, TRAFFIC_RULES, VRUS
+from workbench.agent.vocabulary import ACTION_WORDS, META_ACTIONS
 from workbench.fileio import write_jsonl_atomic
-from workbench.logs.schema import Episode, Frame, Object, ego_state_vector
+from workbench.logs.schema import Episode, Frame, Object
 
 REFLECTION_SYSTEM_PROMPT = (
     "You are the slow system (the reflective, heuristic process) of an autonomous driving agent. The fast system "
@@ -110,37 +134,6 @@ def accident_queue(frames: list[Frame], crash_index: int, m: int = 10, hz: float
         if frames[j].timestamp_us <= target and (not out or out[-1] != j):
             out.append(j)
     return out
-
-
-def _corrected_reasoning(f: Frame, tid: str, action: str, rule_id: str) -> tuple[str, str]:
-    """(R_n, traffic-rule key): the facts D states about the object and the lanes, the rule and the decision."""
-    facts = facts_from_frame(f)
-    obj = next(o for o in f.objects if o.track_id == tid)
-    of = object_fact(obj, f)
-    speed = f"I drive at {fmt_mps(facts.ego_speed_mps)}."
-    if action in ("LCL", "LCR"):
-        side = "left" if action == "LCL" else "right"
-        if rule_id.startswith("evade"):
-            why, rule = f"In my way is {of.phrase()}. {speed} {lane_sentence(facts, side)}", "obstacle"
-        else:
-            why, rule = f"{of.phrase()[0].upper()}{of.phrase()[1:]}. {speed} {lane_sentence(facts, side)}", \
-                "safe_lane_change"
-    elif action == "IDLE":
-        why = f"{of.phrase()[0].upper()}{of.phrase()[1:]}. {speed}"
-        rule = "safe_lane_change" if rule_id == "abort_lane_change" else "keep_lane"
-    else:
-        lead = facts.lead if facts.lead is not None and facts.lead.track_id == tid else None
-        if facts.obstacle is not None and facts.obstacle.track_id == tid:
-            why = f"In my way is {obstacle_sentence(facts)}. {speed}"
-        elif lead is not None:
-            why = f"The lead vehicle is {lead_sentence(facts)}. {speed}"
-        else:
-            why = f"{of.phrase()[0].upper()}{of.phrase()[1:]}, at {fmt_mps(of.speed_mps)}. {speed}"
-        # yield only to what D puts on a collision course; braking for anything else D states is margin
-        rule = ("obstacle" if facts.obstacle is not None and facts.obstacle.track_id == tid
-                else "safe_gap" if of.lane == "ego_lane" else "yield_pedestrian" if obj.category in VRUS
-                else "yield_crossing" if of.conflict_ttc_s is not None else "smooth_speed")
-    return f"{why} Rule: {TRAFFIC_RULES[rule]} Therefore I should {ACTION_WORDS[action]} ({action}).", rule
 
 
 def _queue_entry(frame: Frame, row: dict | None, cfg: MemoryConfig) -> dict:
@@ -196,39 +189,6 @@ def _queue(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, rows_by_ind
     return entries
 
 
-def _correction_row(ep: Episode, split: str, e: dict, f: Frame, crash: int, tid: str | None, new: str,
-                    rule_id: str, how: str, first: bool, evidence: dict, rc: ReflectionConfig) -> tuple[dict, str]:
-    """(the ``corrected`` experience row, its reference-answer block)."""
-    orig = e["decision"]
-    # R_n reads as a reasoning about the scene itself (the fast system cannot know the future); the
-    # look-back ("I chose X, which led to the accident") is the slow system's, kept in the reference answer.
-    reasoning, rule = _corrected_reasoning(f, tid, new, rule_id)
-    note = (f"{e['seconds_before']:.0f} s before a collision, I chose {orig} ({ACTION_WORDS.get(orig, orig)}), "
-            f"which led to the accident; {how}.")
-    answer = f"### t-{e['seconds_before']:.0f}s\n## Reasoning\nReflection: {note} {reasoning}\n## Decision\n{new}"
-    exp = Experience(
-        id=f"{e['id']}#reflection",
-        source_ref=SourceRef(ep.source, ep.episode_id, f.index, f.timestamp_us),
-        description=e["description"], ego_text=e["ego_text"], reasoning=reasoning, decision=new, outcome="ok",
-        origin="reflection", split=split, ego_state=[float(v) for v in ego_state_vector(f)],
-        teacher={"name": "analytic", "rule": rule, "rule_id": rule_id},
-        extras={"reflection_of": e["id"], "original_decision": orig, "reflection_note": note,
-                "seconds_before_accident": e["seconds_before"], "earliest_avoidable": first,
-                "accident_frame_index": ep.frames[crash].index, "collision_track_id": tid, **evidence})
-    exp.validate()
-    return {"kind": "corrected", **exp.to_dict()}, answer
-
-
-def _physics_how(physics: dict, rc: ReflectionConfig) -> str:
-    if "required_decel_mps2" in physics:
-        return (f"braking at {physics['required_decel_mps2']:.1f} m/s² (of at most {rc.max_brake_mps2:.0f}) would "
-                "have avoided it")
-    if "lane_free" in physics:
-        return f"the free {physics['lane_free']} lane would have avoided it"
-    why = physics.get("why", "")
-    return why[:1].lower() + why[1:]
-
-
 def _physics_corrections(ep: Episode, split: str, entries: list[tuple[int, dict]], crash: int, tid: str | None,
                          rc: ReflectionConfig) -> tuple[list[dict], list[str], dict]:
     """Corrections checked against the logged future alone (``verify=physics``), each marked unverified."""
@@ -241,7 +201,7 @@ def _physics_corrections(ep: Episode, split: str, entries: list[tuple[int, dict]
         new, rule_id, physics = found
         if new == e["decision"]:
             continue
-        row, answer = _correction_row(ep, split, e, ep.frames[j], crash, tid, new, rule_id, _physics_how(physics, rc),
+        row, answer = correction_row(ep, split, e, ep.frames[j], crash, tid, new, rule_id, physics_how(physics, rc),
                                       j == first_j, {"reflection_physics": physics, "verified": False}, rc)
         out.append(row)
         answers.append(answer)
@@ -251,15 +211,17 @@ def _physics_corrections(ep: Episode, split: str, entries: list[tuple[int, dict]
 
 def _replay_corrections(ep: Episode, split: str, entries: list[tuple[int, dict]], crash: int, tid: str | None,
                         rc: ReflectionConfig, verify: Verify | None) -> tuple[list[dict], list[str], dict]:
-    """Corrections the counterfactual replay proves (``verify=replay``): at each queued frame where D states
-    the collision object and the logged decision (held, then ``replay_then``) still collides, the first
-    candidate whose replay avoids the accident. The physics' proposals the replay does not confirm, or that
-    cannot be replayed, are counted (``unverified_dropped``) and not written."""
+    """Corrections the counterfactual replay proves (``verify=replay``; module docstring, point 4): at each
+    queued frame that shows the collision object, whose D states it and whose logged decision (held, then
+    ``replay_then``) still collides, the first candidate that avoids the accident robustly. The physics'
+    proposals the replay does not confirm, or that cannot be replayed, are counted (``unverified_dropped``) and
+    not written."""
     frames = ep.frames
     out, answers, evidence = [], [], []
     info = {"mode": "replay", "corrected": False, "verified": 0, "unverified_dropped": 0, "error": None,
-            "earliest_frame_index": None, "earliest_avoiding": None, "then": rc.replay_then,
-            "hold_s": rc.replay_hold_s}
+            "corrected_frame_index": None, "earliest_avoiding": None, "unobserved_avoiding": None,
+            "fragile_frames": [], "then": rc.replay_then, "hold_s": rc.replay_hold_s,
+            "robust": {"min_gap_m": ROBUST_MIN_GAP_M, "variants": robust_variants(rc)}}
     for j, e in entries:
         proposal = avoiding_action(frames, j, crash, tid, e["decision"], rc)
         proposed = proposal is not None and proposal[0] != e["decision"]
@@ -267,45 +229,49 @@ def _replay_corrections(ep: Episode, split: str, entries: list[tuple[int, dict]]
             info["unverified_dropped"] += int(proposed)
             continue
         res = replay_search(frames, j, crash, tid, e["decision"], rc, verify)
-        evidence.append({k: v for k, v in res.items() if k != "found"} | {"found": res["found"] and res["found"][0]})
+        found = res["found"]
+        evidence.append({k: v for k, v in res.items() if k != "found"} | {"found": found and found[0]})
         if res["error"]:
             info["error"] = res["error"]
             info["unverified_dropped"] += int(proposed)
             continue
-        if res["found"] is not None and info["earliest_avoiding"] is None:
-            info["earliest_avoiding"] = {"frame_index": frames[j].index, "seconds_before": e["seconds_before"],
-                                         "decision": res["found"][0], "stated": res["stated"]}
-        if res["found"] is None or not res["stated"]:
+        where = {"frame_index": frames[j].index, "seconds_before": e["seconds_before"]}
+        if found is None and res["fragile"]:
+            info["fragile_frames"].append(frames[j].index)
+        elif found is not None and not res["observable"]:
+            info["unobserved_avoiding"] = info["unobserved_avoiding"] or where | {"decision": found[0]}
+        elif found is not None and info["earliest_avoiding"] is None:
+            info["earliest_avoiding"] = where | {"decision": found[0], "stated": res["stated"],
+                                                 "min_gap_m": found[2].get("min_gap_m")}
+        if found is None or not res["observable"] or not res["stated"]:
             info["unverified_dropped"] += int(proposed)
             continue
-        new, rule_id, outcome = res["found"]
-        first = not info["corrected"]
-        info["corrected"] = True
-        info["earliest_frame_index"] = info["earliest_frame_index"] if not first else frames[j].index
+        new, rule_id, outcome, rob = found
+        first = frames[j].index == info["earliest_avoiding"]["frame_index"]
+        if not info["corrected"]:
+            info["corrected"], info["corrected_frame_index"] = True, frames[j].index
         replay = {"frame_index": frames[j].index, "decision": new, "collided": outcome["collided"],
                   "min_gap_m": outcome.get("min_gap_m"), "frames": outcome.get("frames"), "end": outcome.get("end"),
                   "then": rc.replay_then, "hold_s": rc.replay_hold_s,
-                  "control": res["control"] | {"decision": e["decision"]}}
+                  "control": res["control"] | {"decision": e["decision"]},
+                  "robust": {"min_gap_m": ROBUST_MIN_GAP_M, "variants": rob["variants"]}}
         gap = outcome.get("min_gap_m")
-        how = (f"replayed with {new} here ({_after(rc)}), the ego does not collide"
-               + (f" and keeps at least {gap:.1f} m from it" if gap is not None else ""))
+        also = " or ".join(variant_words(v) for v in robust_variants(rc))
+        how = (f"replayed with {new} here ({after_words(rc)}), the ego does not collide"
+               + (f" and keeps at least {gap:.1f} m from it" if gap is not None else "")
+               + (f", {also} as well" if also else ""))
         extras = {"replay": replay, "verified": True}
         if proposal is not None and "required_decel_mps2" in proposal[2]:
             extras["reflection_physics"] = proposal[2]
-        row, answer = _correction_row(ep, split, e, frames[j], crash, tid, new, rule_id, how, first, extras, rc)
+        row, answer = correction_row(ep, split, e, frames[j], crash, tid, new, rule_id, how, first, extras, rc)
         out.append(row)
         answers.append(answer)
         info["verified"] += 1
     info["avoidable"] = info["earliest_avoiding"] is not None
     info["corrected_at_earliest"] = info["corrected"] and \
-        info["earliest_frame_index"] == info["earliest_avoiding"]["frame_index"]
+        info["corrected_frame_index"] == info["earliest_avoiding"]["frame_index"]
     info["frames"] = evidence
     return out, answers, info
-
-
-def _after(rc: ReflectionConfig) -> str:
-    """What drives after the corrected decision in the replay, in words."""
-    return "held to the end" if rc.replay_then == "hold" else f"held {rc.replay_hold_s:g} s, then the {rc.replay_then}"
 
 
 def reflect_episode(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, rows_by_index: dict[int, dict],
@@ -354,13 +320,23 @@ def _prompt_row(ep: Episode, dataset: str, split: str, crash: int, tid: str | No
         reference = f"No correction could be verified: {info['error']}."
     elif info["mode"] == "replay" and info["avoidable"]:
         ea = info["earliest_avoiding"]
-        reference = (f"Replayed with {ea['decision']} {ea['seconds_before']:.0f} s before the accident ({_after(rc)}), "
-                     "the ego would not have collided, but the scene description does not state the collision "
-                     "object there, nor at a later queued decision that avoids it: no correction can cite it.")
+        reference = (f"Replayed with {ea['decision']} {ea['seconds_before']:.0f} s before the accident "
+                     f"({after_words(rc)}), the ego would not have collided, but the scene description does not "
+                     "state the collision object there, nor at a later queued decision that avoids it: no "
+                     "correction can cite it.")
+    elif info["mode"] == "replay" and info.get("unobserved_avoiding"):
+        ua = info["unobserved_avoiding"]
+        reference = (f"Replayed with {ua['decision']} {ua['seconds_before']:.0f} s before the accident "
+                     f"({after_words(rc)}), the ego would not have collided, but that scene does not show the "
+                     "collision object (it is not logged within the facts' range), and no queued decision that "
+                     "shows it avoids the accident: no correction can be drawn from a scene without its cause.")
     elif info["mode"] == "replay":
         reference = ("No queued decision could have avoided the accident: each replayed with "
                      f"{', '.join(rc.replay_candidates)} instead (a lane change only into a lane stated free; "
-                     f"{_after(rc)}) still ends in the collision.")
+                     f"{after_words(rc)}) still ends in the collision"
+                     + (", or misses it only by the replay's exact timing or the policy after it (frames "
+                        f"{', '.join(str(x) for x in info['fragile_frames'])})" if info["fragile_frames"] else "")
+                     + ".")
     elif info["avoidable"]:
         reference = "No decision needs correcting."
     else:
@@ -382,22 +358,4 @@ def write_reflection(rows: list[dict], out_dir: str | os.PathLike) -> dict:
     prompts = [r for r in rows if r.get("kind", "prompt") == "prompt"]
     write_jsonl_atomic(out / "prompts.jsonl", ({k: v for k, v in r.items() if k != "kind"} for r in prompts))
     return {"prompts": len(prompts), "queued_frames": sum(len(r["queue"]) for r in prompts),
-            "verification": verification_counts(prompts)}
-
-
-def verification_counts(prompts: list[dict]) -> dict:
-    """What the replay proved over the prompt rows: written corrections ``verified`` (``unverified_written``:
-    ``verify=physics`` only), physics proposals ``unverified_dropped``; accidents ``avoidable`` (some queued
-    decision replayed otherwise avoids it), ``corrected`` (a verified correction is written),
-    ``corrected_at_earliest`` (from the earliest avoiding queued frame), ``unavoidable`` (every queued decision
-    replayed, none avoids it) and ``not_verifiable`` (no replay, or one that does not reproduce the log)."""
-    info = [p.get("verification") or {} for p in prompts]
-    replayed = [i for i in info if i.get("mode") == "replay"]
-    return {"accidents": len(prompts), "verified": sum(i.get("verified", 0) for i in info),
-            "unverified_written": sum(i.get("unverified_written", 0) for i in info),
-            "unverified_dropped": sum(i.get("unverified_dropped", 0) for i in info),
-            "avoidable": sum(bool(i.get("avoidable")) for i in info),
-            "corrected": sum(bool(i.get("corrected")) for i in info),
-            "corrected_at_earliest": sum(bool(i.get("corrected_at_earliest")) for i in replayed),
-            "unavoidable": sum(not i.get("avoidable") and not i.get("error") for i in replayed),
-            "not_verifiable": sum(bool(i.get("error")) for i in replayed)}
+            "verification": verification_counts(prompts, per_accident=True)}

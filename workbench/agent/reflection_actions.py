@@ -1,6 +1,6 @@
-"""What would have avoided an accident: the collision object, the safe action of a queued frame and the
-braking physics (required deceleration on the logged future) behind the corrected memories of
-:mod:`workbench.agent.reflection` (its module docstring, point 3, states the rules).
+"""What would have avoided an accident: the collision object, the safe action of a queued frame, the braking
+physics (required deceleration on the logged future) and the replay search with its robustness test behind the
+corrected memories of :mod:`workbench.agent.reflection` (its module docstring, points 3 and 4, states the rules).
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from workbench.agent.facts import SceneFacts, facts_from_frame, object_fact, time_gap_s
+from workbench.agent.facts import FactsConfig, SceneFacts, facts_from_frame, object_fact, time_gap_s
 from workbench.agent.memory_config import ReflectionConfig
 from workbench.agent.rules import RuleConfig
 from workbench.agent.vocabulary import VRUS
@@ -194,11 +194,69 @@ def _stated(facts: SceneFacts, tid: str) -> bool:
 
 # -------------------------------------------------------------------------------- replay-verified corrections
 
-#: ``verify(frame_index, decision) -> outcome``: the counterfactual replay of the episode with ``decision`` at
-#: that frame (None: the logged one), held for the reaction time, then a stated policy, to the original crash
-#: time plus a margin (``workbench.sim.replay.Verifier``). The outcome has at least ``collided`` (bool),
-#: ``min_gap_m``, ``frames``, ``end`` and ``error`` (None, or why the replay could not answer).
-Verify = Callable[[int, "str | None"], Mapping[str, Any]]
+#: ``verify(frame_index, decision, *, then=None, hold_s=None) -> outcome``: the counterfactual replay of the
+#: episode with ``decision`` at that frame (None: the logged one), held for the reaction time, then a stated
+#: policy (``then`` / ``hold_s``: another continuation than the verifier's own), to the original crash time plus
+#: a margin (``workbench.sim.replay.Verifier``). The outcome has at least ``collided`` (bool), ``min_gap_m``,
+#: ``frames``, ``end`` and ``error`` (None, or why the replay could not answer).
+Verify = Callable[..., Mapping[str, Any]]
+
+#: A replayed avoidance counts only when it does not hinge on the replay's timing or on what the policy after it
+#: happens to do: the decision keeps at least this box clearance (m) to the collision object (a near miss is luck,
+#: not a lesson) ...
+ROBUST_MIN_GAP_M = 1.0
+#: ... and does so held this much (s) longer than ``replay_hold_s`` before the policy takes over, and held to the
+#: end with no policy after it (:func:`robust_variants`). No shorter hold: at 2 Hz it hands back after a single
+#: step to the logged policy, which may repeat its mistake at the next decision, one the 1 Hz queue leaves out.
+ROBUST_LONGER_HOLD_S = 0.5
+
+
+def observable(frame: Frame, tid: str | None, cfg: FactsConfig | None = None) -> bool:
+    """Whether the collision object ``tid`` is in the frame's facts: logged there with a box and within the facts'
+    range (``range_ahead_m`` of bumper gap ahead or beside, ``range_behind_m`` behind), whether or not D names
+    it. A decision at a frame that does not show the object cannot have been chosen for it."""
+    cfg = cfg or FactsConfig()
+    obj = next((o for o in frame.objects if o.track_id == tid and o.box is not None), None) if tid else None
+    if obj is None:
+        return False
+    of = object_fact(obj, frame)
+    return of.gap_m <= (cfg.range_behind_m if of.position == "behind" else cfg.range_ahead_m)
+
+
+def robust_variants(cfg: ReflectionConfig) -> list[dict]:
+    """The continuations (``then``, ``hold_s``) a robust avoidance is replayed with besides the verifier's own:
+    the hold :data:`ROBUST_LONGER_HOLD_S` longer, and the decision held to the end; none that repeats the own
+    one (with ``replay_then=hold`` the hold time changes nothing)."""
+    if cfg.replay_then == "hold":
+        return []
+    return [{"then": cfg.replay_then, "hold_s": cfg.replay_hold_s + ROBUST_LONGER_HOLD_S},
+            {"then": "hold", "hold_s": cfg.replay_hold_s}]
+
+
+def variant_words(variant: dict) -> str:
+    """A robustness variant in words, for the correction's note and the reasons a replay is not robust."""
+    return "held to the end" if variant["then"] == "hold" else f"held {variant['hold_s']:g} s"
+
+
+def robustness(verify: Verify, frame_index: int, decision: str, outcome: Mapping[str, Any],
+               cfg: ReflectionConfig) -> dict:
+    """Whether ``decision``'s avoiding ``outcome`` at ``frame_index`` is robust (:data:`ROBUST_MIN_GAP_M`, then
+    each of :func:`robust_variants`; the first failure ends the test): ``robust``, ``why`` not, the ``variants``
+    replayed, each with its outcome, and an ``error`` of the replay."""
+    gap = outcome.get("min_gap_m")
+    if gap is not None and gap < ROBUST_MIN_GAP_M:
+        return {"robust": False, "why": f"passes {gap:.2f} m from it", "variants": [], "error": None}
+    done: list[dict] = []
+    for var in robust_variants(cfg):
+        out = dict(verify(frame_index, decision, **var))
+        done.append({**var, **_brief(out)})
+        if out.get("error"):
+            return {"robust": False, "why": "", "variants": done, "error": out["error"]}
+        g = out.get("min_gap_m")
+        if out["collided"] or (g is not None and g < ROBUST_MIN_GAP_M):
+            why = "collides" if out["collided"] else f"passes {g:.2f} m from it"
+            return {"robust": False, "why": f"{variant_words(var)} it {why}", "variants": done, "error": None}
+    return {"robust": True, "why": "", "variants": done, "error": None}
 
 
 def replay_candidates(frames: list[Frame], j: int, crash: int, tid: str | None, original: str | None,
@@ -247,13 +305,16 @@ def _rule_id(d: str, side: str | None, of: Any, facts: SceneFacts, tid: str, ori
 def replay_search(frames: list[Frame], j: int, crash: int, tid: str | None, original: str | None,
                   cfg: ReflectionConfig, verify: Verify) -> dict:
     """What the replay says of queued frame ``j``: ``control`` (the logged decision, held, then the stated
-    policy), every candidate ``tried`` and the first that avoids the accident (``found``: decision, rule_id,
-    outcome), or an ``error``. A candidate counts only when the control collides: otherwise this frame's
-    decision was not what led to the accident."""
+    policy), every candidate ``tried`` (an avoiding one with its ``robust`` test), the first that avoids the
+    accident robustly (``found``: decision, rule_id, outcome, robustness; :func:`robustness`), the first that
+    avoids it only in the one replay (``fragile``), whether the frame shows the object (``observable``), or an
+    ``error``. A candidate counts only when the control collides: otherwise this frame's decision was not what
+    led to the accident."""
     f = frames[j]
     cands, stated = replay_candidates(frames, j, crash, tid, original, cfg)
-    res: dict = {"frame_index": f.index, "original": original, "stated": stated, "control": None, "tried": [],
-                 "found": None, "error": None}
+    res: dict = {"frame_index": f.index, "original": original, "stated": stated,
+                 "observable": observable(f, tid), "control": None, "tried": [], "found": None, "fragile": None,
+                 "error": None}
     if not cands:
         return res
     control = dict(verify(f.index, None))
@@ -265,13 +326,22 @@ def replay_search(frames: list[Frame], j: int, crash: int, tid: str | None, orig
         return res
     for d, rule_id in cands:
         out = dict(verify(f.index, d))
-        res["tried"].append({"decision": d, **_brief(out)})
+        tried = {"decision": d, **_brief(out)}
+        res["tried"].append(tried)
         if out.get("error"):
             res["error"] = out["error"]
             return res
-        if not out["collided"]:
-            res["found"] = (d, rule_id, out)
+        if out["collided"]:
+            continue
+        rob = robustness(verify, f.index, d, out, cfg)
+        tried["robust"] = {k: rob[k] for k in ("robust", "why", "variants")}
+        if rob["error"]:
+            res["error"] = rob["error"]
+            return res
+        if rob["robust"]:
+            res["found"] = (d, rule_id, out, rob)
             break
+        res["fragile"] = res["fragile"] or d
     return res
 
 

@@ -10,7 +10,12 @@ as the recorder does, so the objects' track ids are the log's; while it follows 
 pose is the logged one, so a replay that does not reproduce its log says where it parted (``diverged_at``).
 
 Holding a decision repeats it, except that a lane change is made once and then followed through (``IDLE``):
-a second ``LCL`` would pick the lane beyond.
+a second ``LCL`` would pick the lane beyond. The ``then`` policy is shown every frame the ego drives as logged
+(the logged decision executed there, the substituted one included when it is the logged one), so that a policy
+with a memory (the teacher's lane change under way, its hold on reversing one, a STOP carried through) takes
+over as the logged policy would have; that holds while its own decisions there are the logged ones, and a policy
+that would have decided otherwise (the log is another policy's) starts fresh at the hand-over.
+:class:`Verifier` answers for another hold time or ``then`` as well (a robustness check asks for them).
 
 What a native log must hold (``record_episode`` writes it): ``episode.json`` extras ``seed``, ``scenario``,
 ``params`` (checked against the parameters the seed draws) and each frame's ``extras.decision``; the
@@ -31,8 +36,10 @@ from workbench.agent.reflection_actions import collision_object
 from workbench.config import load_config
 from workbench.logs.schema import Episode, Frame
 from workbench.sim.env import ClosedLoopEnv
+from workbench.sim.fingerprint import fingerprint_mismatch, recorded_fingerprint
 from workbench.sim.highway import ContinuousAction, SimConfig
 from workbench.sim.policies import make_policy
+from workbench.sim.presets import SCENARIO_PRESETS
 from workbench.sim.recorder import CONFIG_FILE, CollectConfig
 
 THEN_POLICIES = ("teacher", "expert", "hold")
@@ -51,6 +58,7 @@ class ReplaySource:
     crash_index: int | None = None
     poses: dict[int, tuple[float, float]] = field(default_factory=dict)
     params: dict | None = None
+    code_differs: str | None = None  # fingerprint_mismatch of the simulator code the collection records
 
 
 @dataclass
@@ -158,6 +166,9 @@ def _run(env: ClosedLoopEnv, src: ReplaySource, at: int | None, decision: Any, t
     follower = None if then == "hold" else make_policy(then)
     if follower is not None:
         follower.reset(src.seed)
+    # The follower is shown the frames while the ego drives as logged (module docstring), so that a policy with
+    # a memory takes over as the logged policy would have; on a log of another policy it starts fresh instead.
+    memory, fresh, on_log = follower is not None, False, True
     last_logged = max(src.decisions, default=-1)
     end_at = (src.crash_index if src.crash_index is not None else last_logged + 1) + max(0, round(margin_s * hz))
     hold_steps = max(1, round(hold_s * hz))
@@ -177,6 +188,7 @@ def _run(env: ClosedLoopEnv, src: ReplaySource, at: int | None, decision: Any, t
             break
         if i == end_at:
             break
+        driving = False
         if at is not None and i == at:
             action = decision
         elif at is not None and at < i < at + hold_steps:
@@ -184,7 +196,15 @@ def _run(env: ClosedLoopEnv, src: ReplaySource, at: int | None, decision: Any, t
         elif following_log and i in src.decisions:
             action = src.decisions[i]
         else:
+            driving = True
+            if fresh:
+                follower.reset(src.seed)
+                fresh = False
             action = (_held(decision) if decision is not None else "IDLE") if follower is None else follower(i, frame)
+        on_log = on_log and not driving and i in src.decisions and _same(action, src.decisions[i])
+        if memory and on_log:
+            memory = _same(follower(i, frame), action)
+            fresh = not memory
         _, ev = env.step(action, observe=False)
         i += 1
         if ev.record.road_end or ev.record.deadlock:
@@ -195,6 +215,11 @@ def _run(env: ClosedLoopEnv, src: ReplaySource, at: int | None, decision: Any, t
         obs = env.observe()
     return ReplayOutcome(collided=end == "collision", crash_index=crash, min_gap_m=gap, frames=i, end=end,
                          diverged_at=diverged)
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Whether two env actions are the same decision (a meta-action or EXPERT; a continuous one never is)."""
+    return isinstance(a, str) and a == b
 
 
 def _min(a: float | None, b: float | None) -> float | None:
@@ -222,26 +247,34 @@ class Verifier:
         self.reproduced = (base["error"] is None and base["diverged_at"] is None
                            and base["crash_index"] == src.crash_index and base["collided"] == (src.crash_index is not None))
 
-    def _replay(self, at: int | None, decision: Any) -> dict:
-        key = (at, repr(decision))
+    def _replay(self, at: int | None, decision: Any, then: str | None = None, hold_s: float | None = None) -> dict:
+        then = self.then if then is None else then
+        hold_s = self.hold_s if hold_s is None else hold_s
+        key = (at, repr(decision), then, hold_s)
         if key not in self._cache:
-            out = replay(self.src, at, decision, then=self.then, hold_s=self.hold_s, margin_s=self.margin_s,
+            out = replay(self.src, at, decision, then=then, hold_s=hold_s, margin_s=self.margin_s,
                          watch=self.watch, env=self.env)
             self.replays += 1
             self._cache[key] = out.to_dict()
         return self._cache[key]
 
-    def __call__(self, frame_index: int, decision: str | None) -> dict:
+    def __call__(self, frame_index: int, decision: str | None, *, then: str | None = None,
+                 hold_s: float | None = None) -> dict:
+        """The outcome with ``decision`` at ``frame_index`` (None: the logged one); ``then`` / ``hold_s``: another
+        continuation than the verifier's own (a robustness check asks for one)."""
         if not self.reproduced:
             b = self.baseline
             why = b["error"] or (f"the replay parts from the log at frame {b['diverged_at']}" if b["diverged_at"]
                                  is not None else f"the replay ends in {b['end']} at frame {b['crash_index']}, the "
                                                   f"log crashes at frame {self.src.crash_index}")
+            why += f"; {self.src.code_differs}" if self.src.code_differs else ""
             return {**b, "error": f"no verification: {why}"}
         logged = self.src.decisions.get(frame_index)
         action = logged if decision is None else decision
-        return {**self._replay(frame_index, action), "decision": action if isinstance(action, str) else repr(action),
-                "then": self.then, "hold_s": self.hold_s}
+        then = self.then if then is None else then
+        hold_s = self.hold_s if hold_s is None else hold_s
+        return {**self._replay(frame_index, action, then, hold_s),
+                "decision": action if isinstance(action, str) else repr(action), "then": then, "hold_s": hold_s}
 
     def close(self) -> None:
         if self._own:
@@ -262,15 +295,18 @@ def verifier_for_episode(ep: Episode, ep_dir: str | Path | None, sim: SimConfig 
     if why is not None:
         return None, why
     scenario = str(ep.extras["scenario"])
+    # a preset's episode (``dilu``: map_name) runs the preset's settings on its scenario's road
+    name = ep.map_name if ep.map_name in SCENARIO_PRESETS else scenario
     sim = replace(sim, scenario=scenario) if sim is not None else (
-        collection_sim_config(ep_dir, scenario) if ep_dir is not None else None)
+        collection_sim_config(ep_dir, name) if ep_dir is not None else None)
     if sim is None:
         return None, f"no {CONFIG_FILE} beside the episode (the collection's simulator settings)"
     src = source_from_episode(ep, sim)
+    src.code_differs = fingerprint_mismatch(recorded_fingerprint(ep_dir)) if ep_dir is not None else None
     if "watch" not in kwargs and src.crash_index is not None:  # the gap that matters is the one to what was hit
         hit = collision_object(next(f for f in ep.frames if f.index == src.crash_index))
         kwargs["watch"] = None if hit is None else hit.track_id
     return Verifier(src, **kwargs), None
 
 
-Verify = Callable[[int, "str | None"], dict]
+Verify = Callable[..., dict]  # verify(frame_index, decision, *, then=None, hold_s=None) -> outcome
