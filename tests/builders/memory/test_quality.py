@@ -193,6 +193,12 @@ def test_executed_vs_decided():
     stops = executed_vs_decided([_rec(0, "DC", expert="STOP", logged_decision="DC"),
                                  _rec(1, "AC", expert="STOP", logged_decision="AC")])
     assert stops["per_decided_action"] == {"AC": 0.0, "DC": 1.0} and stops["confusion"]["DC"] == {"STOP": 1}
+    # a DC during a lane change is labelled LCL (the change goes on): carried out when the ego slowed
+    lane = [_rec(i, "DC", expert="LCL", logged_decision="DC") for i in range(3)]
+    for e, speed in zip(lane, (20.0, 19.0, 19.5)):
+        e.ego_state = [0.0] * 8 + [speed]
+    out = executed_vs_decided(lane)  # 20 -> 19 slowed; 19 -> 19.5 did not; the last has no next frame
+    assert out["per_decided_action"] == {"DC": round(1 / 3, 4)} and out["confusion"]["DC"] == {"LCL": 3}
 
 
 def test_train_classes_warns_on_a_rare_action():

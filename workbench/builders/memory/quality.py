@@ -305,20 +305,34 @@ def lane_change_reversals(exps: Sequence[Experience]) -> dict:
 #: executed labels that carry out a decision besides its own: a DC that brings the ego to a standstill within
 #: the STOP label's look-ahead (the next decisions stopping it) is labelled STOP, and it did decelerate
 _EXECUTES = {"DC": {"DC", "STOP"}}
+_LANE_CHANGES = ("LCL", "LCR")
+
+
+def _slowed(e: Experience, after: Experience | None) -> bool:
+    """The ego is slower at the next record of its episode (the step the decision drove)."""
+    return (after is not None and after.source_ref.frame_index == e.source_ref.frame_index + 1
+            and len(e.ego_state) == 9 and len(after.ego_state) == 9 and after.ego_state[8] < e.ego_state[8])
 
 
 def executed_vs_decided(exps: Sequence[Experience], min_agreement: float = 0.5) -> dict:
-    """Per decided action, how often the log's executed label (``expert_action``) carries it out (the action
-    itself, or a label of :data:`_EXECUTES`), where the log has both the policy's decision
-    (``extras.logged_decision``) and the label; ``confusion`` keeps the labels as they are."""
+    """Per decided action, how often the log's executed label (``expert_action``) carries it out, where the log
+    has both the policy's decision (``extras.logged_decision``) and the label: the action itself, a label of
+    :data:`_EXECUTES`, or, for a DC during a lane change (labelled LCL / LCR: DC keeps the target lane, and the
+    label names the change under way), a slower ego at the next frame. ``confusion`` keeps the labels as
+    they are."""
     conf: dict[str, Counter] = {}
-    for e in _scored(exps):
-        d = e.extras.get("logged_decision")
-        if d in META_ACTIONS and e.expert_action is not None:
+    done: Counter = Counter()
+    for rows in _episodes(exps).values():
+        for e, after in zip(rows, [*rows[1:], None]):
+            d = e.extras.get("logged_decision")
+            if d not in META_ACTIONS or e.expert_action is None or e.decision is None:
+                continue
             conf.setdefault(d, Counter())[e.expert_action] += 1
+            done[d] += e.expert_action in _EXECUTES.get(d, {d}) or (
+                d == "DC" and e.expert_action in _LANE_CHANGES and _slowed(e, after))
     if not conf:
         return {"records": 0, "ok": True, "skipped": "no record carries both a logged decision and a label"}
-    per = {d: round(sum(c[x] for x in _EXECUTES.get(d, {d})) / sum(c.values()), 4) for d, c in sorted(conf.items())}
+    per = {d: round(done[d] / sum(c.values()), 4) for d, c in sorted(conf.items())}
     return {"records": sum(sum(c.values()) for c in conf.values()), "per_decided_action": per,
             "ok": min(per.values()) >= min_agreement, "min_agreement": min_agreement,
             "confusion": {d: dict(sorted(c.items())) for d, c in sorted(conf.items())}}
