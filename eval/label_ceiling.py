@@ -42,7 +42,7 @@ def label_ceiling(contrastive: Path, bank: Path) -> dict:
     import pandas as pd
     from sklearn.ensemble import HistGradientBoostingClassifier
 
-    from workbench.agent.facts import FACT_FEATURES
+    from workbench.agent.facts_vector import FACT_FEATURES
 
     facts = {}
     with open(bank / "bank.jsonl", encoding="utf-8") as f:

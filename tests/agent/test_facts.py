@@ -3,8 +3,9 @@ import random
 
 import pytest
 
-from workbench.agent.facts import FACT_FEATURES, facts_from_frame, facts_vector, stop_need
+from workbench.agent.facts import facts_from_frame, stop_need
 from workbench.agent.facts_text import describe_facts
+from workbench.agent.facts_vector import FACT_FEATURES, facts_vector
 from workbench.logs.schema import Box3D, Ego, Frame, Object
 
 
@@ -261,3 +262,54 @@ def test_a_neighbour_lane_vehicle_leaving_its_lane_across_the_ego_path_comes_clo
                                path_conflicts=conflicts(e=0.0)))
     assert [(o.track_id, o.lane, o.conflict_ttc_s) for o in f.crossing] == [("e", "crossing", 0.0)]
     assert "Right lane: none (ego is in the rightmost lane)." in describe_facts(f, random.Random(0))
+
+
+def test_a_follower_closing_in_from_behind_in_the_ego_lane_is_stated():
+    # The ego at 2.5 m/s; a car 14.7 m behind (bumper gap 14.7 - 2.5 - 2.4 = 9.8 m) at 6.0 m/s: it reaches the
+    # ego in 10 / 3.5 = 2.9 s, within the 5 s horizon.
+    f = facts_from_frame(frame(2.5, [car("f", -14.7, vx=6.0, lane="ego_lane")], limit=6.4))
+    o = f.follower
+    assert (o.track_id, o.gap_m, o.speed_mps, o.closing_mps, o.ttc_s) == ("f", 10.0, 6.0, 3.5, 2.9)
+    d = describe_facts(f, random.Random(0))
+    assert "Behind: a car 10 m behind in the ego lane at 6.0 m/s, closing at 3.5 m/s (time to collision 2.9 s)." in d
+    assert ("follower", o) in f.named()
+    # Inside its own 2 s headway (25 m < 2 x 21 m/s) though reaching the ego only in 25 s: stated too.
+    tail = facts_from_frame(frame(20.0, [car("t", -29.9, vx=21.0, lane="ego_lane")])).follower
+    assert (tail.gap_m, tail.ttc_s) == (25.0, 25.0)
+    # Closing slowly from beyond its headway, pulling away, in the neighbour lane, or a queue creeping up 1 m
+    # behind a standing ego at 0.3 m/s (stopped; it reaches the ego in 3.3 s): not stated.
+    for v, behind in ((10.0, car("s", -29.9, vx=10.5, lane="ego_lane")), (2.5, car("p", -10.0, vx=1.0, lane="ego_lane")),
+                      (2.5, car("n", -10.0, y=3.5, vx=6.0, lane="left_lane")),
+                      (0.0, car("q", -5.9, vx=0.3, lane="ego_lane"))):
+        f = facts_from_frame(frame(v, [behind]))
+        assert f.follower is None and "Behind:" not in describe_facts(f, random.Random(0)), behind.track_id
+    assert [o.track_id for o in f.stationary] == ["q"]  # the creeping queue is a stationary vehicle
+
+
+def test_the_main_road_beside_the_on_ramp_is_named_merging_traffic():
+    # The ego on the on-ramp at 17.9 m/s (its lane joins the main road on the left, no neighbour lane); a car
+    # 14.7 m ahead and 14.5 m to the left (bumper gap 10 m) on the main road at 17.6 m/s, one 14.5 m behind and
+    # 10.5 m to the left, one 60 m ahead (beyond 30 m) and one to the right: only the first two are merging traffic.
+    objs = [car("v1", 14.7, y=14.5, vx=17.6, lane="other"), car("v5", -14.5, y=10.5, vx=17.0, lane="other"),
+            car("far", 65.0, y=10.5, vx=17.0, lane="other"), car("r", 5.0, y=-12.0, vx=17.0, lane="other")]
+    ramp = {"adjacent_lanes": {"left": False, "right": False}, "merge_side": "left"}
+    f = facts_from_frame(frame(17.9, objs, limit=22.6, **ramp))
+    assert f.merge_side == "left" and f.left.exists is False
+    assert [(o.track_id, o.lane, o.position, o.gap_m) for o in f.merging] == [
+        ("v1", "main_road", "ahead", 10.0), ("v5", "main_road", "behind", 10.0)]
+    d = describe_facts(f, random.Random(0))
+    assert ("Left lane: none (ego is in the leftmost lane). Right lane: none (ego is in the rightmost lane). Merging "
+            "traffic (ego's lane joins the main road on the left): a car 10 m ahead on the main road at 17.6 m/s, "
+            "14 m to the left, closing at 0.3 m/s; a car 10 m behind on the main road at 17.0 m/s, 10 m to the left, "
+            "pulling away at 0.9 m/s.") in d
+    assert [r for r, o in f.named() if o.track_id in ("v1", "v5")] == ["merging", "merging"]
+    # In the acceleration lane the main road's right lane is the ego's left lane: its car stays there, the car two
+    # lanes over is merging traffic. Off the ramp nothing is.
+    acc = [car("l", 10.0, y=4.0, vx=20.0, lane="left_lane"), car("x", 5.0, y=8.0, vx=20.0, lane="other")]
+    f = facts_from_frame(frame(20.0, acc, adjacent_lanes={"left": True, "right": False}, merge_side="left"))
+    assert f.left.ahead.track_id == "l" and [o.track_id for o in f.merging] == ["x"]
+    f = facts_from_frame(frame(17.9, objs, limit=22.6, adjacent_lanes={"left": False, "right": False}))
+    assert f.merging == [] and "Merging" not in describe_facts(f, random.Random(0))
+    empty = facts_from_frame(frame(17.9, [], **ramp))
+    assert "Merging traffic (ego's lane joins the main road on the left): no vehicle within range." in \
+        describe_facts(empty, random.Random(0))

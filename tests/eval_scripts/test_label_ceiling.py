@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from workbench.agent.facts import FACT_FEATURES
+from workbench.agent.facts_vector import FACT_FEATURES
 
 ROOT = Path(__file__).resolve().parents[2]
 

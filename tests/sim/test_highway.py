@@ -213,6 +213,27 @@ def test_the_merge_acceleration_lane_is_named_with_what_is_in_it():
         sim.close()
 
 
+def test_on_the_on_ramp_d_names_the_main_road_traffic_it_merges_into():
+    # The ego on the on-ramp (14.5 m right of the main road's left lane), 90 m along it at 17.9 m/s; a car on
+    # the main road's left lane 14.7 m ahead at 17.6 m/s. No neighbour lane, but the road the ramp joins.
+    sim, _ = _scene("merge", ("j", "k", 0), 90.0, 17.9, "d", [(("a", "b", 0), 104.7, 17.6, None)])
+    try:
+        frame, f = _facts(sim)
+        assert frame.extras["merge_side"] == "left" and frame.extras["adjacent_lanes"]["left"] is False
+        [car] = f.merging
+        assert (car.lane, car.gap_m, car.y_m, car.speed_mps) == ("main_road", 10.0, 14.5, 17.6)
+        assert ("Merging traffic (ego's lane joins the main road on the left): a car 10 m ahead on the main road at "
+                "17.6 m/s, 14 m to the left, closing at 0.3 m/s.") in _d(f)
+    finally:
+        sim.close()
+    sim, _ = _scene("merge", ("b", "c", 1), 20.0, 25.0, "d", [])  # on the main road the ego merges nowhere
+    try:
+        frame, f = _facts(sim)
+        assert frame.extras["merge_side"] is None and f.merge_side is None and "Merging" not in _d(f)
+    finally:
+        sim.close()
+
+
 def test_the_oncoming_lane_at_an_intersection_is_named_oncoming():
     # On the approach to the junction the lane to the ego's left is the exit lane of the same road: oncoming.
     sim, _ = _scene("intersection", ("o0", "ir0", 0), 60.0, 8.0, "o2", [(("il0", "o0", 0), 35.0, 8.0, None)])

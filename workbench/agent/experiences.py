@@ -7,8 +7,9 @@ from __future__ import annotations
 import random
 from typing import Any
 
-from workbench.agent.facts import facts_from_frame, facts_vector
+from workbench.agent.facts import facts_from_frame
 from workbench.agent.facts_text import describe_facts
+from workbench.agent.facts_vector import facts_vector
 from workbench.agent.memory import Experience, SourceRef
 from workbench.agent.memory_config import MemoryConfig
 from workbench.agent.prompts import ego_text
@@ -69,7 +70,7 @@ def make_experience(req: TeachRequest, res: TeachResult, frame: Frame | None, *,
                               "description_source": description_origin}
     if frame is not None and frame.controls is not None:
         extras["steer"] = round(float(frame.controls.steer), 6)  # normalised [-1, 1]; LeapAD's D carries it
-    if req.facts is not None:  # what the quality stats' facts classifier reads (agent.facts.FACT_FEATURES)
+    if req.facts is not None:  # what the quality stats' facts classifier reads (agent.facts_vector.FACT_FEATURES)
         extras["facts_vector"] = [round(float(v), 3) for v in facts_vector(req.facts.to_dict())]
         extras["rule_predicates"] = predicate_vector(req.facts)  # agent.rules.PREDICATE_FEATURES
     ref = None if frame is None else SourceRef(source=source, episode_id=frame.episode_id, frame_index=frame.index,

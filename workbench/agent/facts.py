@@ -46,6 +46,14 @@ Definitions
 * **lane change under way** (``lane_change_under_way``): -1 / +1 from the frame's own lane-change state
   (``extras["lane_change"]``, logged by the simulator from the decision until the ego has settled in the new lane),
   else its target lane beside its lane; 0 when the frame logs neither. What the ego is doing, not what it will do.
+* **follower**: the nearest vehicle behind in the ego lane within ``range_behind_m``, when it moves (not stopped),
+  closes in and either reaches the ego within ``follower_ttc_s`` or is inside its own ``follower_headway_s`` (gap <
+  its speed x that: braking hard would leave it no room); None otherwise. Running into the ego from behind is the follower's to avoid
+  (:mod:`workbench.sim.highway_paths`): no yield rule weighs it, D states it so that braking is weighed against it.
+* **merging traffic**: when the ego's lane ends into a road beside it (``extras["merge_side"]``, ``left`` /
+  ``right``: the merge's on-ramp and acceleration lane, logged by the simulator), the vehicles on that side that no
+  lane sentence lists (lane relation ``other``, or of a neighbour lane that is not there) within ``merge_window_m``
+  ahead or behind, the nearest ``merge_count``, front to back: the traffic the ego merges into (lane ``main_road``).
 * **light**: the nearest traffic control ahead: a traffic light with a known state (``red`` / ``yellow`` /
   ``green``), else a stop sign (state ``stop``, obeyed like a red light).
 """
@@ -89,6 +97,10 @@ class FactsConfig:
     lc_min_gap_m: float = 8.0
     lc_front_time_gap_s: float = 1.0
     lc_ttc_s: float = 4.0
+    follower_ttc_s: float = 5.0  # the yield rules' horizon: a follower reaching the ego this soon is a conflict
+    follower_headway_s: float = 2.0  # reflection's follower headway: closer than this, braking gets the ego hit
+    merge_window_m: float = 30.0  # main-road vehicles this close ahead or behind are where the ego merges
+    merge_count: int = 4
 
 
 # -------------------------------------------------------------------------------------------- formatting
@@ -117,7 +129,7 @@ class ObjectFact:
     track_id: str
     category: str
     noun: str  # "car", "traffic cone", "cyclist"
-    lane: str  # ego_lane | left_lane | right_lane | crossing | oncoming | other
+    lane: str  # ego_lane | left_lane | right_lane | crossing | oncoming | main_road | other
     x_m: float
     y_m: float
     distance_m: float
@@ -141,7 +153,8 @@ class ObjectFact:
         art = "an" if noun[0] in "aeiou" else "a"
         where = "beside ego" if self.position == "beside" else f"{fmt_m(self.gap_m)} {self.position}"
         lane = {"ego_lane": " in the ego lane", "left_lane": " in the left lane", "right_lane": " in the right lane",
-                "crossing": " crossing ego's path", "oncoming": " oncoming"}.get(self.lane, "")
+                "crossing": " crossing ego's path", "oncoming": " oncoming",
+                "main_road": " on the main road"}.get(self.lane, "")
         side = "" if self.lane != "crossing" else (" from the left" if self.y_m > 0 else " from the right")
         return f"{art} {noun} {where}{lane}{side}"
 
@@ -188,6 +201,24 @@ class SceneFacts:
     stationary: list[ObjectFact] = field(default_factory=list)  # stopped / crashed vehicles in range, any lane
     light: LightFact | None = None
     lane_change_under_way: int = 0  # -1 / +1: the ego is changing lanes to the left / right (module docstring)
+    follower: ObjectFact | None = None  # a vehicle closing in from behind in the ego lane (module docstring)
+    merge_side: str | None = None  # left | right: the ego's lane ends into the road on that side
+    merging: list[ObjectFact] = field(default_factory=list)  # that road's vehicles near the ego
+
+    def named(self) -> list[tuple[str, ObjectFact]]:
+        """(role, object) of every object D names (``facts_text.describe_facts``): the neighbour lanes' vehicles
+        (of a lane known to exist), crossing and oncoming traffic, the merging traffic, the follower, the other
+        stationary vehicles, the lead and an obstacle beyond it."""
+        lanes = [(f"{lf.side}_{k}", o) for lf in (self.left, self.right) if lf.exists is True
+                 for k in ("beside", "ahead", "behind") if (o := getattr(lf, k)) is not None]
+        out = lanes + [("crossing", o) for o in self.crossing] + [("oncoming", o) for o in self.oncoming]
+        out += [("merging", o) for o in self.merging] + ([("follower", self.follower)] if self.follower else [])
+        # a stationary vehicle of a lane that is not there is left out, as the lane sentence leaves it out
+        listed = [o for _, o in out] + [self.lead, self.obstacle] + [
+            x for lf in (self.left, self.right) for x in (lf.ahead, lf.behind, lf.beside)]
+        out += [("stationary", o) for o in self.stationary if all(o is not x for x in listed)]
+        out += [("lead", self.lead)] if self.lead is not None else []
+        return out + ([("obstacle", self.obstacle)] if self.obstacle is not None and self.obstacle is not self.lead else [])
 
     def lane(self, side: str) -> LaneFacts:
         return self.left if side == "left" else self.right
@@ -304,6 +335,27 @@ def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfi
     return lf
 
 
+def _follower(objs: list[ObjectFact], cfg: FactsConfig) -> ObjectFact | None:
+    """The follower D states (module docstring), or None."""
+    behind = [o for o in objs if o.lane == "ego_lane" and o.position == "behind" and o.gap_m <= cfg.range_behind_m]
+    o = min(behind, key=lambda o: o.gap_m) if behind else None
+    if o is None or o.ttc_s is None or o.stopped:  # not closing in (a queue creeping up behind a standing ego)
+        return None
+    return o if o.ttc_s <= cfg.follower_ttc_s or o.gap_m < o.speed_mps * cfg.follower_headway_s else None
+
+
+def _merging(objs: list[ObjectFact], side: str | None, lane: LaneFacts, cfg: FactsConfig) -> list[ObjectFact]:
+    """The merging traffic (module docstring) on ``side``, whose neighbour lane is ``lane``; marked ``main_road``."""
+    if side is None:
+        return []
+    unlisted = ("other",) if lane.exists is True else ("other", f"{side}_lane")
+    mine = sorted((o for o in objs if o.lane in unlisted and (o.y_m > 0) == (side == "left")
+                   and o.category not in OBSTACLES and o.gap_m <= cfg.merge_window_m), key=lambda o: o.distance_m)
+    for o in mine[:cfg.merge_count]:
+        o.lane = "main_road"
+    return sorted(mine[:cfg.merge_count], key=lambda o: -o.x_m)  # front to back: the gaps the ego may merge into
+
+
 def _traffic(movers: list[ObjectFact], lane: str, count: int) -> list[ObjectFact]:
     """The ``lane`` (crossing | oncoming) vehicles D lists, nearest first: every one that comes close to the ego,
     then the nearest others up to ``count``."""
@@ -344,89 +396,15 @@ def facts_from_frame(frame: Frame, cfg: FactsConfig | None = None) -> SceneFacts
     stationary = sorted((o for o in objs if o.stopped and o.category not in OBSTACLES and o.category not in VRUS
                          and (o.gap_m <= (cfg.range_ahead_m if o.position != "behind" else cfg.range_behind_m))),
                         key=lambda o: (o.position == "behind", o.gap_m))[:3]
+    left, right = _lane_facts("left", objs, frame, cfg), _lane_facts("right", objs, frame, cfg)
+    side = frame.extras.get("merge_side") if frame.extras.get("merge_side") in ("left", "right") else None
     return SceneFacts(
         ego_speed_mps=v, speed_limit_mps=round(float(limit), 1) if isinstance(limit, (int, float)) else None,
         command=frame.command if frame.command in NAV_COMMANDS else None,
         stopping_distance_m=float(round(v * v / (2 * cfg.max_brake_mps2))), max_brake_mps2=cfg.max_brake_mps2,
         stop_margin_m=cfg.stop_margin_m, lead=lead, obstacle=obstacle,
         stop_need_mps2=None if obstacle is None else stop_need(v, obstacle.gap_m, cfg.stop_margin_m),
-        left=_lane_facts("left", objs, frame, cfg), right=_lane_facts("right", objs, frame, cfg),
+        left=left, right=right,
         crossing=_traffic(movers, "crossing", 3), oncoming=_traffic(movers, "oncoming", 2),
-        stationary=stationary, light=light, lane_change_under_way=lane_change_under_way(frame.extras))
-
-
-# ------------------------------------------------------------------------------------------ feature vector
-
-FACT_FEATURES: tuple[str, ...] = (
-    "speed_mps", "limit_known", "over_limit_mps", "lead", "lead_gap_m", "lead_closing_mps", "lead_time_gap_s",
-    "lead_ttc_s", "lead_stopped", "lead_speed_mps", "lead_below_target_mps", "obstacle", "obstacle_gap_m",
-    "obstacle_time_gap_s", "stop_need_mps2", "left_exists", "left_free",
-    "right_exists", "right_free", "left_ahead_gap_m", "left_ahead_speed_mps", "right_ahead_gap_m",
-    "right_ahead_speed_mps", "left_gain_mps", "left_gain_m", "right_gain_mps", "right_gain_m", "crossing_conflict_s",
-    "oncoming_conflict_s", "light_red", "light_need_mps2",
-    *(f"cmd_{c}" for c in NAV_COMMANDS),
-    # Derived quantities the rule table thresholds on (so a classifier's splits can mirror its predicates).
-    "time_to_stop_s", "conflict_s", "conflict_minus_stop_s", "obstacle_vru", "obstacle_blocking",
-    "left_better", "right_better", "right_ahead_time_gap_s", "right_ahead_below_target_mps", "light_yellow",
-    "light_stop_sign", "lead_pulling_away", "lane_change_under_way")
-_BIG = 999.0
-
-
-def facts_vector(d: dict) -> list[float]:
-    """A fixed-length numeric vector (``FACT_FEATURES``) of a ``SceneFacts.to_dict()`` (for classifiers)."""
-    def fin(x):
-        return _BIG if x is None or not math.isfinite(x) else float(min(x, _BIG))
-
-    v = d["ego_speed_mps"]
-    lim = d["speed_limit_mps"]
-    lead, obs = d["lead"], d["obstacle"]
-
-    def ttc(o):
-        ok = o and o["closing_mps"] > 0.1 and o["position"] != "beside"
-        return round(o["gap_m"] / o["closing_mps"], 1) if ok else None
-
-    def gap_s(o):  # time_gap_s on an object's dict
-        return round(o["gap_m"] / v, 1) if o and v > STANDSTILL_MPS else None
-
-    def lane(side):
-        lf = d[side]
-        a = lf["ahead"]
-        return [float(lf["exists"] is True), float(lf["free"]), fin(a["gap_m"] if a else None),
-                fin(a["speed_mps"] if a else None)]
-    left, right = lane("left"), lane("right")
-
-    def gain(side):  # how much faster / farther the target lane's vehicle ahead is than the lead (overtaking)
-        a = d[side]["ahead"]
-        if lead is None:
-            return [0.0, 0.0]
-        return [_BIG if a is None else a["speed_mps"] - lead["speed_mps"], _BIG if a is None else a["gap_m"] - lead["gap_m"]]
-    conflicts = [o["conflict_ttc_s"] for o in d["crossing"] if o["conflict_ttc_s"] is not None]
-    onc = [o["conflict_ttc_s"] for o in d["oncoming"] if o["conflict_ttc_s"] is not None]
-    beside = [o["conflict_ttc_s"] for side in ("left", "right") for k in ("beside", "ahead", "behind")
-              if (o := d[side][k]) is not None and o["conflict_ttc_s"] is not None]  # leaving their lane
-    light = d["light"]
-    target = lim if lim is not None else v
-    conflict = min(conflicts + onc + beside) if conflicts or onc or beside else None
-    stop_s = v / d["max_brake_mps2"]
-
-    def better(side):  # rule_predicates._better: the target lane's vehicle ahead is faster or farther than the lead
-        a = d[side]["ahead"]
-        return float(lead is not None and (a is None or a["speed_mps"] >= lead["speed_mps"] + 1.0
-                                           or a["gap_m"] >= lead["gap_m"] + 10.0))
-    ra = d["right"]["ahead"]
-    state = light["state"] if light else None
-    derived = [stop_s, fin(conflict), fin(conflict - stop_s if conflict is not None else None),
-               float(bool(obs and obs["category"] in VRUS)), float(bool(obs and obs["category"] not in VRUS)),
-               better("left"), better("right"), fin(gap_s(ra)),
-               (target - ra["speed_mps"]) if ra else -_BIG, float(state == "yellow"), float(state == "stop"),
-               float(bool(lead and lead["closing_mps"] <= -1.0)), float(d.get("lane_change_under_way", 0))]
-    return [v, float(lim is not None), (v - lim) if lim is not None else 0.0, float(lead is not None),
-            fin(lead["gap_m"] if lead else None), lead["closing_mps"] if lead else 0.0,
-            fin(gap_s(lead)), fin(ttc(lead)), float(bool(lead and lead["stopped"])),
-            fin(lead["speed_mps"] if lead else None), ((lim if lim is not None else v) - lead["speed_mps"]) if lead else -_BIG,
-            float(obs is not None), fin(obs["gap_m"] if obs else None),
-            fin(gap_s(obs)), fin(d["stop_need_mps2"]),
-            left[0], left[1], right[0], right[1], left[2], left[3], right[2], right[3], *gain("left"), *gain("right"),
-            fin(min(conflicts) if conflicts else None), fin(min(onc) if onc else None),
-            float(bool(light and light["state"] in ("red", "yellow", "stop"))), fin(light["stop_need_mps2"] if light else None),
-            *(float(d["command"] == c) for c in NAV_COMMANDS), *derived]
+        stationary=stationary, light=light, lane_change_under_way=lane_change_under_way(frame.extras),
+        follower=_follower(objs, cfg), merge_side=side, merging=_merging(objs, side, left if side == "left" else right, cfg))

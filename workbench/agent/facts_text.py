@@ -185,6 +185,24 @@ def lane_change_sentence(side: int) -> str:
     return f"Ego is changing lanes to the {'left' if side < 0 else 'right'} (under way)."
 
 
+def follower_sentence(o: ObjectFact) -> str:
+    """``Behind: a car 10 m behind in the ego lane at 6.0 m/s, closing at 3.5 m/s (time to collision 2.9 s).``"""
+    ttc = f" (time to collision {fmt_s(o.ttc_s)})" if o.ttc_s is not None else ""
+    return f"Behind: {o.phrase()} at {fmt_mps(o.speed_mps)}, {closing_text(o)}{ttc}."
+
+
+def merging_sentence(f: SceneFacts) -> str:
+    """``Merging traffic (ego's lane joins the main road on the left): a car 10 m ahead on the main road at 17.6
+    m/s, 15 m to the left, pulling away at 0.3 m/s; ...``: the road the ego merges into, each vehicle with how far
+    to the side it is (which of its lanes) and, unless level with the ego, whether the gap to it shrinks."""
+    items = []
+    for o in f.merging:
+        item = f"{o.phrase()} at {fmt_mps(o.speed_mps)}, {fmt_m(abs(o.y_m))} to the {'left' if o.y_m > 0 else 'right'}"
+        items.append(item if o.position == "beside" else f"{item}, {closing_text(o)}")
+    body = "; ".join(items) if items else "no vehicle within range"
+    return f"Merging traffic (ego's lane joins the main road on the {f.merge_side}): {body}."
+
+
 def describe_facts(f: SceneFacts, rng: random.Random) -> str:
     """The scene description D: every fact the rules cite, in the formatters' rounding (module docstring).
 
@@ -205,15 +223,17 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
         out.append(lane_change_sentence(f.lane_change_under_way))
     out.append(lane_sentence(f, "left"))
     out.append(lane_sentence(f, "right"))
+    if f.merge_side is not None:
+        out.append(merging_sentence(f))
     if f.crossing:
         out.append("Crossing traffic: " + "; ".join(traffic_item(o, f, crossing=True) for o in f.crossing) + ".")
     if f.oncoming:
         out.append("Oncoming traffic: " + "; ".join(traffic_item(o, f) for o in f.oncoming) + ".")
     if not f.crossing and not f.oncoming:
         out.append(rng.choice(["No crossing or oncoming traffic.", "There is no crossing or oncoming traffic."]))
-    listed = [f.lead, f.obstacle, *f.crossing, *f.oncoming, *(x for lf in (f.left, f.right)
-                                                                for x in (lf.ahead, lf.behind, lf.beside))]
-    others = [o for o in f.stationary if all(o is not x for x in listed)]
+    if f.follower is not None:
+        out.append(follower_sentence(f.follower))
+    others = [o for role, o in f.named() if role == "stationary"]  # those no other sentence names
     if others:
         out.append("Also stationary: " + "; ".join(o.phrase() for o in others) + ".")
     if f.light is not None:

@@ -186,10 +186,7 @@ def avoiding_action(frames: list[Frame], j: int, crash: int, tid: str | None, or
 
 def _stated(facts: SceneFacts, tid: str) -> bool:
     """Whether D (``describe_facts``) names the object ``tid``."""
-    named = [facts.lead, facts.obstacle, *facts.crossing, *facts.oncoming, *facts.stationary]
-    # lane_sentence lists a lane's vehicles only for a lane known to exist
-    named += [x for lf in (facts.left, facts.right) if lf.exists is True for x in (lf.ahead, lf.behind, lf.beside)]
-    return any(o is not None and o.track_id == tid for o in named)
+    return any(o.track_id == tid for _, o in facts.named())
 
 
 # -------------------------------------------------------------------------------- replay-verified corrections

@@ -22,7 +22,9 @@ every policy, so a runner's log says the limit the expert would have kept).
 Paths and lanes. ``Frame.extras["path_conflicts"]`` (``{track_id: {"t_s", "gap_m"}}``) says, for every crossing,
 oncoming and ``other`` road user, when it comes close to the ego along both their lanes and routes (None: not within
 5 s); ``Frame.extras["lane_kinds"]`` says what lies beside the ego (``lane``, ``acceleration`` with where it ends,
-``oncoming``, ``closed``, ``none``). Both are defined in :mod:`workbench.sim.highway_paths`.
+``oncoming``, ``closed``, ``none``). Both are defined in :mod:`workbench.sim.highway_paths`. On a lane that ends
+(the merge's on-ramp and acceleration lane), ``Frame.extras["merge_side"]`` is the side (``left`` / ``right``) on
+which it joins the main road (``highway_scene.merge_side``), else None.
 
 Image. One top-down camera, ``BEV``, ego-centred and heading-up by default (``SimConfig.view``), its size by
 default the scenario's (``BevView.for_scenario``: every object D names is drawn); the projection and the 2D boxes
@@ -68,6 +70,7 @@ from workbench.sim.highway_scene import (  # noqa: E402
     adjacent_lanes,
     ego_state,
     lane_relation,
+    merge_side,
     road_objects,
     route_command,
 )
@@ -263,6 +266,7 @@ class HighwaySim:
         # the line within one interval, so the lanes alone cannot tell a policy that a change is still going on
         extras["lane_change"] = int(ego.update_lane_change())
         extras["lane_kinds"] = lane_kinds(ego, self.env.road.network)
+        extras["merge_side"] = merge_side(ego, self.env.road.network)
         command = route_command(ego, self.env.road.network, self._turn, self._entry_road, self._exit_road)
         return Snapshot(image=img, ego=state, objects=objects, crashed=bool(ego.crashed),
                         off_road=not ego.on_road, command=command, extras=extras)

@@ -170,6 +170,27 @@ def adjacent_lanes(ego: EgoVehicle, network: Any) -> dict[str, bool]:
     return {"left": ok.get(lane_id - 1, False), "right": ok.get(lane_id + 1, False)}
 
 
+def merge_side(ego: EgoVehicle, network: Any) -> str | None:
+    """The side on which the ego's lane joins the road beside it when it is a lane that ends (highway-env's
+    ``forbidden`` lanes: the merge's on-ramp and acceleration lane), ``left`` / ``right``: where the last lane of
+    that run has a neighbour lane that goes on; None on any other lane (``agent.facts``: merging traffic)."""
+    index = tuple(ego.lane_index)
+    if not getattr(network.get_lane(index), "forbidden", False):
+        return None
+    for _ in range(8):  # along the run of ending lanes (on-ramp, its curve, the acceleration lane) to its last
+        lane = network.get_lane(index)
+        nxt = network.next_lane(index, position=lane.position(lane.length, 0.0))
+        if nxt == index or not getattr(network.get_lane(nxt), "forbidden", False):
+            break
+        index = nxt
+    _from, _to, lane_id = index
+    lanes = network.graph[_from][_to]
+    for side, nid in (("left", lane_id - 1), ("right", lane_id + 1)):  # highway-env's lane ids grow to the right
+        if 0 <= nid < len(lanes) and not getattr(lanes[nid], "forbidden", False):
+            return side
+    return None
+
+
 def snapshot_frame(episode_id: str, index: int, timestamp_us: int, snap, image_path: str = "") -> Frame:
     """A schema ``Frame`` from a :class:`~workbench.sim.highway.Snapshot` (no controls / meta-action yet)."""
     h, w = (snap.image.shape[:2] if snap.image.size else (0, 0))

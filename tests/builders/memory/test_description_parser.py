@@ -106,6 +106,38 @@ def test_a_neighbour_lane_conflict_reads_back():
         ("STOP", "yield_stop")
 
 
+def _round_trip(facts):
+    d = describe_facts(facts, random.Random(0))
+    back = parse_description(d)
+    assert describe_facts(back, random.Random(0)) == d
+    a, b = decide(facts), decide(back)
+    assert (a.action, a.rule_id) == (b.action, b.rule_id)
+    return back
+
+
+def test_a_follower_and_merging_traffic_read_back():
+    # The rear-ended ego of an intersection approach: 2.5 m/s, a car 10 m behind at 6.0 m/s.
+    back = _round_trip(facts_from_frame(_lc_frame(2.5, [_car("f", -14.7, vx=6.0)])))
+    o = back.follower
+    assert (o.lane, o.position, o.gap_m, o.speed_mps, o.closing_mps, o.ttc_s) == ("ego_lane", "behind", 10.0, 6.0,
+                                                                                 3.5, 2.9)
+    # The ego on the on-ramp: the main road's cars to the left, one level with it, one ahead, one behind.
+    cars = [_car("v1", 14.7, y=14.5, vx=17.6, lane="other"), _car("b", 0.5, y=10.5, vx=18.0, lane="other"),
+            _car("v5", -14.5, y=10.5, vx=17.0, lane="other")]
+    ramp = _lc_frame(17.9, cars, adjacent_lanes={"left": False, "right": False}, merge_side="left")
+    back = _round_trip(facts_from_frame(ramp))
+    assert back.merge_side == "left" and back.left.exists is False
+    assert [(o.lane, o.position, o.gap_m, o.y_m, o.speed_mps) for o in back.merging] == [
+        ("main_road", "ahead", 10.0, 14.0, 17.6), ("main_road", "beside", 0.0, 10.0, 18.0),
+        ("main_road", "behind", 10.0, 10.0, 17.0)]
+    empty = _round_trip(facts_from_frame(_lc_frame(17.9, [], merge_side="left")))
+    assert (empty.merge_side, empty.merging, empty.follower) == ("left", [], None)
+    with pytest.raises(DescriptionParseError):
+        parse_description("Navigation: follow the lane. Ego drives at 10.0 m/s; no speed limit is known. Left lane: "
+                          "none (ego is in the leftmost lane). Right lane: none (ego is in the rightmost lane). "
+                          "Merging traffic (ego's lane joins the main road on the left): a few cars.")
+
+
 def test_decisions_follow_d_on_a_teacher_collection_with_lane_changes(tmp_path):
     """A tiny teacher collection on the highway (it overtakes): every record's S, lane changes under way included,
     follows the table from D's own text, and those records are the continuation rows."""

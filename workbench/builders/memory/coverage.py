@@ -23,16 +23,8 @@ _YIELD_RULES = ("yield", "yield_stop")
 
 
 def d_named_objects(f: SceneFacts) -> list[tuple[str, ObjectFact]]:
-    """(role, object) of every object D names (``agent.facts_text.describe_facts``): the neighbour lanes'
-    vehicles, crossing and oncoming traffic, other stationary vehicles, the lead and an obstacle beyond it."""
-    out = [(f"{lf.side}_{k}", o) for lf in (f.left, f.right) if lf.exists is True
-           for k in ("beside", "ahead", "behind") if (o := getattr(lf, k)) is not None]
-    out += [("crossing", o) for o in f.crossing] + [("oncoming", o) for o in f.oncoming]
-    lanes = [x for lf in (f.left, f.right) for x in (lf.ahead, lf.behind, lf.beside)]
-    out += [("stationary", o) for o in f.stationary
-            if o is not f.lead and o is not f.obstacle and all(o is not x for x in lanes)]
-    out += [("lead", f.lead)] if f.lead is not None else []
-    return out + ([("obstacle", f.obstacle)] if f.obstacle is not None and f.obstacle is not f.lead else [])
+    """(role, object) of every object D names (``agent.facts_text.describe_facts``): ``SceneFacts.named``."""
+    return f.named()
 
 
 def log_extras(ep: Episode, frame: Frame, facts: SceneFacts | None) -> dict:

@@ -12,7 +12,8 @@ neighbour lane (exists / unknown / none; its vehicles beside, ahead (with ``(X s
 not); crossing and oncoming vehicles with their ``passing close to ego in X s``; the traffic control and what
 halting short of it needs; the lead (speed, closing, stopped / crashed) and the obstacle in the ego lane with its
 ``needs X m/s²``; the other stationary vehicles; a lane change under way (``Ego is changing lanes to the left
-(under way).``); when a neighbour lane's vehicle is ``passing close to ego in X s``. Not read: the stated
+(under way).``); when a neighbour lane's vehicle is ``passing close to ego in X s``; the follower closing in
+(``Behind: ...``) and the merging traffic with the side the ego's lane joins the main road on. Not read: the stated
 differences (``1.2 m/s faster than the lead``), which the rules recompute from the two values; why a lane is not
 free is kept as text (and names the lane's kind: an acceleration, oncoming or another road's lane). A VLM's free text is not parsed
 (:class:`DescriptionParseError`).
@@ -36,7 +37,7 @@ _CATEGORY_OF_NOUN = {category_noun(c): c for c in CATEGORIES}
 _NOUNS = "|".join(sorted(map(re.escape, _CATEGORY_OF_NOUN), key=len, reverse=True))
 _OBJECT = re.compile(
     rf"\ban? (?P<qual>crashed |stopped )?(?P<noun>{_NOUNS}) (?:(?P<beside>beside ego)|(?P<gap>\d+) m "
-    r"(?P<pos>ahead|behind))(?P<lane> in the (?:ego|left|right) lane| crossing ego's path| oncoming)?"
+    r"(?P<pos>ahead|behind))(?P<lane> in the (?:ego|left|right) lane| crossing ego's path| oncoming| on the main road)?"
     r"(?P<side> from the (?:left|right))?")
 _SPEED = re.compile(r"^,? at (\d+(?:\.\d+)?) m/s")
 _CLOSING = re.compile(r"\b(closing at|pulling away at) (\d+(?:\.\d+)?) m/s|\bat a steady gap")
@@ -46,7 +47,7 @@ _NAV_OF_TEXT = {v: k for k, v in NAV_TEXT.items()}
 _KIND_WORDS = {"acceleration": "it is the acceleration lane", "oncoming": "it is the oncoming lane",
                "closed": "it is another road's lane"}
 _LANES = {" in the ego lane": "ego_lane", " in the left lane": "left_lane", " in the right lane": "right_lane",
-          " crossing ego's path": "crossing", " oncoming": "oncoming"}
+          " crossing ego's path": "crossing", " oncoming": "oncoming", " on the main road": "main_road"}
 
 
 def _num(pattern: str, text: str, default: float | None = None) -> float | None:
@@ -73,7 +74,7 @@ def _object(text: str, index: int) -> ObjectFact:
         closing_mps = float(closing.group(2)) * (1 if closing.group(1) == "closing at" else -1)
     side = m.group("side") or ""
     y = 1.0 if side.endswith("left") or lane == "left_lane" else -1.0 if side or lane == "right_lane" else 0.0
-    lateral = re.match(r"^,? at [\d.]+ m/s, (\d+) m to the (left|right)", rest)  # a crossing / oncoming one beside
+    lateral = re.match(r"^,? at [\d.]+ m/s, (\d+) m to the (left|right)", rest)  # crossing beside; main road
     if lateral:
         y = float(lateral.group(1)) * (1 if lateral.group(2) == "left" else -1)
     return ObjectFact(
@@ -131,6 +132,17 @@ def parse_description(text: str) -> SceneFacts:
         index[0] += 10
         return [_object(part, index[0] + k) for k, part in enumerate(s.split(": ", 1)[1].rstrip(".").split("; "))]
 
+    follower_s = starts.get("Behind")
+    follower = _object(follower_s, 200) if follower_s is not None else None
+    merge = next((s for s in sentences if s.startswith("Merging traffic (")), None)
+    merge_side, merging = None, []
+    if merge is not None:
+        m = re.match(r"Merging traffic \(ego's lane joins the main road on the (left|right)\): (.*)\.$", merge)
+        if m is None:
+            raise DescriptionParseError(f"unreadable merging traffic {merge!r}")
+        merge_side = m.group(1)
+        parts = [] if m.group(2) == "no vehicle within range" else m.group(2).split("; ")
+        merging = [_object(part, 300 + k) for k, part in enumerate(parts)]
     lead = obstacle = None
     lead_s = next((s for s in sentences if s.startswith(("Lead vehicle: ", "The lead vehicle is "))), None)
     if lead_s is not None:
@@ -162,7 +174,8 @@ def parse_description(text: str) -> SceneFacts:
         stopping_distance_m=_num(r"ego stops within (\d+) m", text, 0.0), max_brake_mps2=max_brake,
         stop_margin_m=margin, lead=lead, obstacle=obstacle, stop_need_mps2=stop_need, left=left, right=right,
         crossing=items("Crossing traffic"), oncoming=items("Oncoming traffic"),
-        stationary=items("Also stationary"), light=light, lane_change_under_way=_lane_change(text))
+        stationary=items("Also stationary"), light=light, lane_change_under_way=_lane_change(text),
+        follower=follower, merge_side=merge_side, merging=merging)
 
 
 def _lane_change(text: str) -> int:

@@ -9,7 +9,7 @@
   (``a car 23 m ahead``) must have that distance in a clause of D naming that noun.
 * ``heldout``: accuracy of predicting S on **held-out episodes** (``GroupKFold`` over episodes, up to 5 folds,
   scikit-learn) from (a) the navigation command alone (a decision tree on its one-hot), (b) D's structured facts
-  (``facts``: a decision tree on ``extras["facts_vector"]``, ``agent.facts.FACT_FEATURES``: the facts and the
+  (``facts``: a decision tree on ``extras["facts_vector"]``, ``agent.facts_vector.FACT_FEATURES``: the facts and the
   derived quantities the rules threshold on; ``facts_predicates``: the same plus ``extras["rule_predicates"]``,
   each rule row's condition on those facts, ``agent.rules.PREDICATE_FEATURES``, so the tree's splits can mirror
   the table's compound conditions; the analytic teacher's S is a function of them, so this approaches 1, short of
