@@ -144,7 +144,7 @@ def _rec(i, decision, description="d", episode="a", split="train", expert=None, 
 
 
 def test_decisions_follow_d_fails_on_a_contradictory_record():
-    from workbench.builders.memory.quality import decisions_follow_d
+    from workbench.builders.memory.quality_driving import decisions_follow_d
 
     good = decisions_follow_d([_rec(0, "AC", D_CLEAR), _rec(1, "DC", D_CLOSE)])
     assert good["records"] == 2 and good["follows"] == 1.0 and good["ok"]
@@ -162,7 +162,7 @@ def test_decisions_follow_d_fails_on_a_contradictory_record():
 
 
 def test_lane_change_reversals():
-    from workbench.builders.memory.quality import lane_change_reversals
+    from workbench.builders.memory.quality_driving import lane_change_reversals
 
     back = lane_change_reversals([_rec(0, "LCL", expert="LCL"), _rec(1, "LCR", expert="LCL"), _rec(2, "IDLE")])
     assert back["decision"] == {"lane_changes": 2, "reversals": 1, "share": 0.5, "episodes": {"s/a": 1},
@@ -180,7 +180,7 @@ def test_lane_change_reversals():
 
 
 def test_executed_vs_decided():
-    from workbench.builders.memory.quality import executed_vs_decided
+    from workbench.builders.memory.quality_driving import executed_vs_decided
 
     recs = [_rec(i, "DC", expert="DC" if i < 3 else "IDLE", logged_decision="DC") for i in range(4)]
     recs += [_rec(9, "IDLE", expert="AC", logged_decision="IDLE"), _rec(10, "AC", expert="AC")]  # 10: no logged one
@@ -202,7 +202,7 @@ def test_executed_vs_decided():
 
 
 def test_train_classes_warns_on_a_rare_action():
-    from workbench.builders.memory.quality import train_classes
+    from workbench.builders.memory.quality_driving import train_classes
 
     recs = [_rec(i, a) for i, a in enumerate(["AC", "DC", "IDLE", "STOP", "LCL", "LCR"] * 10)]
     assert train_classes(recs)["ok"]
