@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from workbench.sim.highway import EpisodeParams, HighwaySim, SimConfig
+from workbench.testing.sim_scenes import observed, placed_scene
 
 
 def test_episode_params_are_reproducible_and_diverse():
@@ -110,43 +111,6 @@ def test_adjacent_lanes_follow_the_lane_index_and_skip_the_merge_lane():
 
 # -- what the frame says about paths and lanes (sim.highway_paths, read by agent.facts) -------------------------
 
-def _scene(scenario: str, ego_lane: tuple, ego_s: float, ego_speed: float, destination: str,
-           cars: list[tuple[tuple, float, float, str | None]]):
-    """A sim with only the ego (on ``ego_lane``, ``ego_s`` m along it, routed to ``destination``) and IDM ``cars``
-    (lane, metres along it, speed m/s held as their target, destination or None)."""
-    from highway_env.vehicle.behavior import IDMVehicle
-
-    sim = HighwaySim(SimConfig(scenario=scenario, image_width=64, image_height=48))
-    sim.reset(0)
-    road, net = sim.env.road, sim.env.road.network
-    ego, lane = sim.ego, net.get_lane(ego_lane)
-    ego.position, ego.heading = lane.position(ego_s, 0.0), lane.heading_at(ego_s)
-    ego.lane_index = ego.target_lane_index = ego_lane
-    ego.lane, ego.speed, ego.target_speed = lane, ego_speed, ego_speed
-    ego.plan_route_to(destination)
-    others = []
-    for car_lane, car_s, speed, dest in cars:
-        car = IDMVehicle.make_on_lane(road, car_lane, car_s, speed=speed)
-        car.target_speed = speed
-        if dest:
-            car.plan_route_to(dest)
-        others.append(car)
-    road.vehicles = [ego, *others]
-    if scenario != "merge":
-        road.objects = []
-    sim.render()
-    return sim, others
-
-
-def _facts(sim, drop: tuple[str, ...] = ()):
-    from workbench.agent.facts import facts_from_frame
-    from workbench.sim.highway_scene import snapshot_frame
-
-    frame = snapshot_frame("t", 0, 0, sim.observe(image=False))
-    frame.extras = {k: v for k, v in frame.extras.items() if k not in drop}
-    return frame, facts_from_frame(frame)
-
-
 def _d(facts) -> str:
     import random
 
@@ -158,9 +122,9 @@ def _d(facts) -> str:
 def test_a_crossing_car_level_with_the_ego_is_in_d_with_its_time_to_conflict():
     # The ego stands in the intersection (straight on, 7 m into the junction); a car on the crossing road comes
     # from the left, level with it (its length overlaps the ego's), 15 m to the side, at 8 m/s.
-    sim, [car] = _scene("intersection", ("ir0", "il2", 0), 7.0, 0.0, "o2", [(("o1", "ir1", 0), 98.0, 8.0, "o3")])
+    sim, [car] = placed_scene("intersection", ("ir0", "il2", 0), 7.0, 0.0, "o2", [(("o1", "ir1", 0), 98.0, 8.0, "o3")])
     try:
-        frame, f = _facts(sim)
+        frame, f = observed(sim)
         [obj] = frame.objects
         assert abs(obj.box.center[0]) < 2.4 + obj.box.size[0] / 2 and obj.box.center[1] == pytest.approx(15.0, abs=0.5)
         conflict = frame.extras["path_conflicts"][obj.track_id]
@@ -177,12 +141,12 @@ def test_a_crossing_car_level_with_the_ego_is_in_d_with_its_time_to_conflict():
 def test_a_roundabout_car_on_its_curved_path_towards_the_ego_is_on_a_collision_course():
     # The ego enters the ring; a car on the ring's inner lane, 12 m ahead and 19 m to the left, drives along the
     # curve towards the entry. Its straight-line extrapolation (the tangent) misses the ego, the ring does not.
-    sim, [car] = _scene("roundabout", ("ses", "se", 0), 10.0, 6.0, "nxs", [(("we", "sx", 0), 10.0, 8.0, "exs")])
+    sim, [car] = placed_scene("roundabout", ("ses", "se", 0), 10.0, 6.0, "nxs", [(("we", "sx", 0), 10.0, 8.0, "exs")])
     try:
-        _, straight = _facts(sim, drop=("path_conflicts",))
+        _, straight = observed(sim, drop=("path_conflicts",))
         assert [o.conflict_ttc_s for o in straight.crossing] == [None]
         assert "not on a collision course" in _d(straight)
-        frame, f = _facts(sim)
+        frame, f = observed(sim)
         [x] = f.crossing
         assert x.conflict_ttc_s is not None and 3.0 <= x.conflict_ttc_s <= 5.0
         assert f"passing close to ego in {x.conflict_ttc_s:.1f} s" in _d(f)
@@ -198,9 +162,9 @@ def test_a_roundabout_car_on_its_curved_path_towards_the_ego_is_on_a_collision_c
 def test_the_merge_acceleration_lane_is_named_with_what_is_in_it():
     # The ego on the main road's right lane beside the acceleration lane (80 m long), 20 m along it; a car in the
     # acceleration lane 10 m ahead. Not a lane to change into, but a lane, with its car and its end.
-    sim, _ = _scene("merge", ("b", "c", 1), 20.0, 25.0, "d", [(("b", "c", 2), 30.0, 22.0, None)])
+    sim, _ = placed_scene("merge", ("b", "c", 1), 20.0, 25.0, "d", [(("b", "c", 2), 30.0, 22.0, None)])
     try:
-        frame, f = _facts(sim)
+        frame, f = observed(sim)
         assert frame.extras["lane_kinds"]["right"] == {"kind": "acceleration", "ends_m": 60.0}
         assert frame.extras["adjacent_lanes"]["right"] is False
         assert f.right.kind == "acceleration" and f.right.exists is True and not f.right.free
@@ -216,9 +180,9 @@ def test_the_merge_acceleration_lane_is_named_with_what_is_in_it():
 def test_on_the_on_ramp_d_names_the_main_road_traffic_it_merges_into():
     # The ego on the on-ramp (14.5 m right of the main road's left lane), 90 m along it at 17.9 m/s; a car on
     # the main road's left lane 14.7 m ahead at 17.6 m/s. No neighbour lane, but the road the ramp joins.
-    sim, _ = _scene("merge", ("j", "k", 0), 90.0, 17.9, "d", [(("a", "b", 0), 104.7, 17.6, None)])
+    sim, _ = placed_scene("merge", ("j", "k", 0), 90.0, 17.9, "d", [(("a", "b", 0), 104.7, 17.6, None)])
     try:
-        frame, f = _facts(sim)
+        frame, f = observed(sim)
         assert frame.extras["merge_side"] == "left" and frame.extras["adjacent_lanes"]["left"] is False
         [car] = f.merging
         assert (car.lane, car.gap_m, car.y_m, car.speed_mps) == ("main_road", 10.0, 14.5, 17.6)
@@ -226,9 +190,9 @@ def test_on_the_on_ramp_d_names_the_main_road_traffic_it_merges_into():
                 "17.6 m/s, 14 m to the left, closing at 0.3 m/s.") in _d(f)
     finally:
         sim.close()
-    sim, _ = _scene("merge", ("b", "c", 1), 20.0, 25.0, "d", [])  # on the main road the ego merges nowhere
+    sim, _ = placed_scene("merge", ("b", "c", 1), 20.0, 25.0, "d", [])  # on the main road the ego merges nowhere
     try:
-        frame, f = _facts(sim)
+        frame, f = observed(sim)
         assert frame.extras["merge_side"] is None and f.merge_side is None and "Merging" not in _d(f)
     finally:
         sim.close()
@@ -236,9 +200,9 @@ def test_on_the_on_ramp_d_names_the_main_road_traffic_it_merges_into():
 
 def test_the_oncoming_lane_at_an_intersection_is_named_oncoming():
     # On the approach to the junction the lane to the ego's left is the exit lane of the same road: oncoming.
-    sim, _ = _scene("intersection", ("o0", "ir0", 0), 60.0, 8.0, "o2", [(("il0", "o0", 0), 35.0, 8.0, None)])
+    sim, _ = placed_scene("intersection", ("o0", "ir0", 0), 60.0, 8.0, "o2", [(("il0", "o0", 0), 35.0, 8.0, None)])
     try:
-        frame, f = _facts(sim)
+        frame, f = observed(sim)
         assert frame.extras["lane_kinds"]["left"]["kind"] == "oncoming"
         assert frame.extras["lane_kinds"]["right"]["kind"] == "none"
         assert f.left.kind == "oncoming" and not f.left.free and f.right.exists is False
@@ -254,7 +218,7 @@ def test_the_oncoming_lane_at_an_intersection_is_named_oncoming():
 def test_paths_follow_the_lanes_curves():
     from workbench.sim.highway_paths import lane_path
 
-    sim, [car] = _scene("roundabout", ("ser", "ses", 0), 20.0, 8.0, "nxs", [(("se", "ex", 1), 2.0, 8.0, "nxs")])
+    sim, [car] = placed_scene("roundabout", ("ser", "ses", 0), 20.0, 8.0, "nxs", [(("se", "ex", 1), 2.0, 8.0, "nxs")])
     try:
         pts, heads = lane_path(car, sim.env.road.network, 30.0)
         radius = np.hypot(pts[:, 0], pts[:, 1])

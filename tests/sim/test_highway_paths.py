@@ -8,51 +8,15 @@ import random
 
 import pytest
 
-from workbench.sim.highway import HighwaySim, SimConfig
-
-
-def _scene(scenario: str, ego_lane: tuple, ego_s: float, ego_speed: float, destination: str | None,
-           cars: list[tuple[tuple, float, float, str | None]]):
-    """A sim with only the ego (on ``ego_lane``, ``ego_s`` m along it) and IDM ``cars`` (lane, metres along it,
-    speed m/s held as their target, destination or None)."""
-    from highway_env.vehicle.behavior import IDMVehicle
-
-    sim = HighwaySim(SimConfig(scenario=scenario, image_width=64, image_height=48))
-    sim.reset(0)
-    road, net = sim.env.road, sim.env.road.network
-    ego, lane = sim.ego, net.get_lane(ego_lane)
-    ego.position, ego.heading = lane.position(ego_s, 0.0), lane.heading_at(ego_s)
-    ego.lane_index = ego.target_lane_index = ego_lane
-    ego.lane, ego.speed, ego.target_speed = lane, ego_speed, ego_speed
-    if destination:
-        ego.plan_route_to(destination)
-    others = []
-    for car_lane, car_s, speed, dest in cars:
-        car = IDMVehicle.make_on_lane(road, car_lane, car_s, speed=speed)
-        car.target_speed = speed
-        if dest:
-            car.plan_route_to(dest)
-        others.append(car)
-    road.vehicles = [ego, *others]
-    road.objects = []
-    sim.render()
-    return sim, others
-
-
-def _observed(sim):
-    from workbench.agent.facts import facts_from_frame
-    from workbench.sim.highway_scene import snapshot_frame
-
-    frame = snapshot_frame("t", 0, 0, sim.observe(image=False))
-    return frame, facts_from_frame(frame)
+from workbench.testing.sim_scenes import observed, placed_scene
 
 
 def test_a_ring_car_leaving_across_the_ego_lane_comes_close():
     # The ego creeps along the ring's outer lane; a car in the inner lane beside it, faster, takes the next exit
     # across the outer lane. Its relation is the left lane, and its path crosses the ego's.
-    sim, [car] = _scene("roundabout", ("se", "ex", 1), 10.0, 2.0, "nxs", [(("se", "ex", 0), 4.0, 9.0, "exs")])
+    sim, [car] = placed_scene("roundabout", ("se", "ex", 1), 10.0, 2.0, "nxs", [(("se", "ex", 0), 4.0, 9.0, "exs")])
     try:
-        frame, f = _observed(sim)
+        frame, f = observed(sim)
         [obj] = frame.objects
         assert obj.lane_relation == "left_lane"
         t = frame.extras["path_conflicts"][obj.track_id]["t_s"]
@@ -66,11 +30,11 @@ def test_a_ring_car_leaving_across_the_ego_lane_comes_close():
 def test_lane_keeping_neighbours_do_not_come_close_and_a_cut_in_does():
     # Highway, ego in the middle lane at 25 m/s: a car it passes in the left lane keeps to it; a car 25 m ahead in
     # the right lane moves into the ego's lane; a faster one behind in the right lane moves in behind the ego.
-    sim, [passed, cut_in, follower] = _scene("highway", ("0", "1", 1), 100.0, 25.0, None, [
+    sim, [passed, cut_in, follower] = placed_scene("highway", ("0", "1", 1), 100.0, 25.0, None, [
         (("0", "1", 0), 115.0, 20.0, None), (("0", "1", 2), 130.0, 20.0, None), (("0", "1", 2), 85.0, 30.0, None)])
     try:
         cut_in.target_lane_index = follower.target_lane_index = ("0", "1", 1)
-        frame, f = _observed(sim)
+        frame, f = observed(sim)
         ids = {sim.track_id(v): v for v in (passed, cut_in, follower)}
         got = {v: frame.extras["path_conflicts"][tid]["t_s"] for tid, v in ids.items()}
         assert got[passed] is None and got[follower] is None
@@ -90,9 +54,9 @@ def test_a_car_entering_the_ring_onto_the_ego_lane_comes_close_with_room_for_its
     # may speed up: it is a conflict.
     from workbench.sim import highway_paths
 
-    sim, [car] = _scene("roundabout", ("ex", "ee", 1), 3.0, 9.2, "nxs", [(("ees", "ee", 0), 1.16, 17.9, "nxs")])
+    sim, [car] = placed_scene("roundabout", ("ex", "ee", 1), 3.0, 9.2, "nxs", [(("ees", "ee", 0), 1.16, 17.9, "nxs")])
     try:
-        frame, f = _observed(sim)
+        frame, f = observed(sim)
         [obj] = frame.objects
         given = frame.extras["path_conflicts"][obj.track_id]
         assert obj.lane_relation == "crossing" and given["t_s"] == pytest.approx(0.8, abs=0.15)

@@ -9,6 +9,8 @@
 * :mod:`workbench.testing.synthetic` - nuScenes-scale table sets and CARLA route folders (``bench read``).
 * :mod:`workbench.testing.camera_logs` - a multi-camera native log with known geometry (instruction builder).
 * :mod:`workbench.testing.drive_logs` - image-less highway-like episodes (memory and contrastive builders).
+* :mod:`workbench.testing.sim_scenes` - hand-placed highway-env scenes and the frame and facts they give (paths,
+  lanes, D).
 
 ``tests/conftest.py`` builds each model once per test run (session-scoped fixtures).
 """
