@@ -1,12 +1,11 @@
 """``workbench eval retrieval`` on a tiny trained encoder: results.json schema, report, figures, baselines."""
 
-import copy
 import json
 
 import pytest
 
 from workbench.cli import main
-from workbench.testing.tiny_contrastive import TINY_RECIPE, make_tiny_contrastive
+from workbench.testing.tiny_contrastive import make_tiny_contrastive, tiny_recipe
 from workbench.train.harness import train
 
 
@@ -14,11 +13,7 @@ from workbench.train.harness import train
 def evaluated(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("eval")
     data = make_tiny_contrastive(tmp / "con", {"train": 8, "val": 2})
-    recipe = copy.deepcopy(TINY_RECIPE)
-    recipe["data"]["dataset"] = str(data)
-    recipe["run"]["output_dir"] = str(tmp / "enc")
-    recipe["optim"]["epochs"] = 16
-    train(recipe)
+    train(tiny_recipe(tmp, data, "enc", optim__epochs=16))
     out = tmp / "out"
     rc = main(["eval", "retrieval", "--bank", f"{data}:train", "--queries", f"{data}:val", "--encoder",
                str(tmp / "enc"), "--out", str(out), "tsne_max_points=20"])

@@ -3,7 +3,6 @@ rankings and on a tiny set with a decision column) and the score spread; older s
 
 from __future__ import annotations
 
-import copy
 import json
 
 import numpy as np
@@ -12,7 +11,7 @@ import pytest
 from tests.train.test_encoder_decision import make_tiny_decision_set
 from workbench.cli import main
 from workbench.evaluate import metrics as M
-from workbench.testing.tiny_contrastive import TINY_RECIPE, make_tiny_contrastive
+from workbench.testing.tiny_contrastive import make_tiny_contrastive, tiny_recipe
 from workbench.train.harness import train
 
 
@@ -55,12 +54,7 @@ def test_constant_answer_and_score_spread():
 def evaluated(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("evdec")
     data = make_tiny_decision_set(tmp / "con", {"train": 4, "val": 2})
-    recipe = copy.deepcopy(TINY_RECIPE)
-    recipe["data"]["dataset"] = str(data)
-    recipe["run"]["output_dir"] = str(tmp / "enc")
-    recipe["model"]["decision_dim"] = 16
-    recipe["optim"]["epochs"] = 3
-    train(recipe)
+    train(tiny_recipe(tmp, data, "enc", model__decision_dim=16, optim__epochs=3))
     out = tmp / "out"
     assert main(["eval", "retrieval", "--bank", f"{data}:train", "--queries", f"{data}:val", "--encoder",
                  str(tmp / "enc"), "--out", str(out), "tsne=false", "baselines=[random,ego,ego_prev,untrained]"]) == 0
