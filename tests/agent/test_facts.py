@@ -313,3 +313,51 @@ def test_the_main_road_beside_the_on_ramp_is_named_merging_traffic():
     empty = facts_from_frame(frame(17.9, [], **ramp))
     assert "Merging traffic (ego's lane joins the main road on the left): no vehicle within range." in \
         describe_facts(empty, random.Random(0))
+
+
+def test_a_vehicle_two_lanes_over_level_with_the_ego_blocks_the_lane_between():
+    # dilu-61-00067 frame 1: the ego at 22.2 m/s in the rightmost of 4 lanes overtakes left while a car 7.6 m
+    # ahead and 6.2 m to the left (bumper gap 2.7 m) moves from the lane beyond into the same lane; they collide.
+    road = {"lane_id": 3, "lane_count": 4}
+    v0 = car("v0", 7.6, y=6.2, vx=18.1, vy=-4.4, lane="other")
+    f = facts_from_frame(frame(22.2, [v0], limit=22.3, **road))
+    assert f.left.beyond is not None and (f.left.beyond.track_id, f.left.beyond.lane, f.left.beyond.gap_m) == (
+        "v0", "left_beyond", 3.0)
+    assert not f.left.free and f.left.blocked_by == "a car 3 m ahead two lanes to the left may move into it too"
+    d = describe_facts(f, random.Random(0))  # 18.6 m/s: its speed, 18.1 forward and 4.4 to the side
+    assert ("Left lane: a car 3 m ahead two lanes to the left at 18.6 m/s; not free for a lane change (a car 3 m "
+            "ahead two lanes to the left may move into it too).") in d
+    assert ("left_beyond", f.left.beyond) in f.named()
+    # Not level (30 m ahead: beyond the 22 m front gap), no lane beyond (lane 1 of 4 on the left), a stopped car,
+    # or no lane index to tell the lane beyond exists: the lane is free.
+    for v, objs, extras in ((22.2, [car("far", 35.0, y=8.0, vx=20.0, lane="other")], road),
+                            (22.2, [car("x", 7.6, y=8.0, vx=20.0, lane="other")], {"lane_id": 1, "lane_count": 4}),
+                            (22.2, [car("s", 7.6, y=8.0, lane="other")], road),
+                            (22.2, [car("x", 7.6, y=8.0, vx=20.0, lane="other")], {})):
+        f = facts_from_frame(frame(v, objs, adjacent_lanes={"left": True, "right": False}, **extras))
+        assert f.left.beyond is None and f.left.free, objs[0].track_id
+    # Behind within the 8 m gap, and on the right: blocked; the lane's own vehicles come first in the reason.
+    f = facts_from_frame(frame(20.0, [car("b", -9.0, y=-8.0, vx=22.0, lane="other")], lane_id=0, lane_count=4))
+    assert f.right.beyond.track_id == "b" and f.right.beyond.position == "behind" and not f.right.free
+    f = facts_from_frame(frame(20.0, [car("b", 1.0, y=-8.0, vx=20.0, lane="other"),
+                                      car("n", 2.0, y=-4.0, vx=20.0, lane="right_lane")], lane_id=0, lane_count=4))
+    assert f.right.beyond.track_id == "b" and f.right.blocked_by == f.right.beside.phrase()
+
+
+def test_a_stationary_vehicle_the_ego_path_runs_into_is_stated_and_yielded_to():
+    # roundabout-61-00070 frame 27: at 3.7 m/s past two wrecks of the ring's right lane; the farther one juts
+    # into the ego's path (the source's prediction: close in 1.1 s). D named it only as "Also stationary" and
+    # the table accelerated into it.
+    from workbench.agent.rules import decide
+
+    wrecks = [car("w", 7.9, y=-2.5, lane="right_lane", attrs=["vehicle.crashed"]),
+              car("v0", 9.9, y=0.0, lane="right_lane", attrs=["vehicle.crashed"])]
+    f = facts_from_frame(frame(3.7, wrecks, limit=9.3, path_conflicts={"v0": {"t_s": 1.1}, "w": {"t_s": None}},
+                               adjacent_lanes={"left": False, "right": True}))
+    assert f.right.ahead.track_id == "w" and [o.track_id for o in f.conflicts()] == ["v0"]
+    d = describe_facts(f, random.Random(0))
+    assert "Also stationary: a crashed car 5 m ahead in the right lane, passing close to ego in 1.1 s" in d
+    assert decide(f).action == "STOP"
+    f = facts_from_frame(frame(3.7, wrecks, limit=9.3, path_conflicts={"v0": {"t_s": None}, "w": {"t_s": None}},
+                               adjacent_lanes={"left": False, "right": True}))
+    assert f.conflicts() == [] and decide(f).action == "AC"

@@ -277,3 +277,26 @@ def test_a_car_ahead_in_the_acceleration_lane_is_given_room_to_merge():
     assert decide_frame(ordinary).rule_id != "merge_gap"  # an ordinary lane's car keeps to its lane
     checklist = decide(facts_from_frame(SCENES["merge_gap"]), reasoning="checklist").reasoning
     assert "Merging: it merges in close ahead, I make room (a car 25 m ahead in the right lane" in checklist
+
+
+def test_a_lead_reached_within_3_s_is_braked_for_not_overtaken():
+    # highway-3141-00036 frame 1: at 22.2 m/s a car 5 m ahead at 19.2 m/s (time to collision 1.7 s), the left lane
+    # free: the lateral move would end in its back (it also moved left, and they collided); the headway row brakes.
+    near = frame(22.2, [car("v0", 10.3, vx=19.2, lane="ego_lane")], limit=20.7, left=True, right=False)
+    assert facts_from_frame(near).lead.ttc_s == 1.7
+    d = decide_frame(near)
+    assert (d.action, d.rule_id) == ("DC", "headway")
+    assert decide_frame(SCENES["overtake_left"]).rule_id == "overtake_left"  # reached in 3.3 s: overtaken
+
+
+def test_a_cut_in_during_a_lane_change_is_braked_for():
+    # highway-3141-00036 frame 2: changing left at 22.2 m/s; the old lead moves left too, 3 m ahead in the right
+    # lane now, its path crossing the ego's in 0.6 s: the change goes on braking (DC keeps the target lane).
+    changing = Manoeuvre(lane_change=-1, lane_change_rule="overtake", last_lane_change=-1, since_lane_change_s=0.5)
+    cut_in = frame(22.2, [car("v0", 8.3, y=-1.9, vx=17.6, vy=1.1, lane="right_lane")], limit=20.7, left=True,
+                   right=True)
+    cut_in.extras["path_conflicts"] = {"v0": {"t_s": 0.6}}
+    d = decide(facts_from_frame(cut_in), manoeuvre=changing)
+    assert (d.action, d.rule_id) == ("DC", "yield")
+    cut_in.extras["path_conflicts"] = {"v0": {"t_s": None}}  # staying in its lane: the change is completed
+    assert decide(facts_from_frame(cut_in), manoeuvre=changing).rule_id == "continue_left"

@@ -290,7 +290,7 @@ def test_teacher_policy_carries_a_lane_change_through_and_holds_it():
     from workbench.agent.rule_predicates import RuleConfig
     from workbench.sim.policies import LANE_CHANGE_S, TeacherPolicy
 
-    slow = car("s", 40.0, vx=12.0, lane="ego_lane")
+    slow = car("s", 40.0, vx=18.0, lane="ego_lane")  # closing at 7 m/s: reached in 5 s
     right_car = car("r", 80.0, y=-3.5, vx=20.0, lane="right_lane")  # 3 s ahead: keep_right would go back right
     hold_s = RuleConfig().lane_change_hold_s
     teacher = TeacherPolicy()

@@ -31,7 +31,10 @@ Definitions
   It is **free** for a lane change when it exists, nothing is beside the ego there, the gap to the vehicle
   ahead in it is >= max(``lc_min_gap_m``, ``lc_front_time_gap_s`` x ego speed) and it is not reached within
   ``lc_ttc_s``, and the gap to the vehicle behind is >= ``lc_min_gap_m`` and the follower does not reach the
-  ego within ``lc_ttc_s``.
+  ego within ``lc_ttc_s``, and no vehicle in the lane beyond it (two lanes over, known from the lane index, up to
+  ``beyond_lane_m`` to the side) is level with the ego: beside it, less than that front gap ahead or
+  ``lc_min_gap_m`` behind (it may move into the same lane at the same moment; ``LaneFacts.beyond``, lane
+  ``left_beyond`` / ``right_beyond``).
 * **crossing / oncoming**: vehicles and road users ahead of or level with the ego whose lane relation is crossing /
   oncoming, within ``range_ahead_m``; behind it, when they come close, or crossing within ``traffic_behind_m`` (a
   roundabout's traffic comes round behind the ego; an oncoming car behind has passed). ``conflict_ttc_s`` is when
@@ -63,7 +66,17 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
-from workbench.agent.lanes import KIND_BLOCKED, lane_change_under_way, lane_exists, lane_kind
+from workbench.agent.facts_lanes import LaneFacts, lane_facts
+from workbench.agent.lanes import lane_change_under_way, lane_exists, lane_kind
+from workbench.agent.numbers import (  # noqa: F401 (D's formatters, re-exported)
+    STANDSTILL_MPS,
+    fmt_m,
+    fmt_mps,
+    fmt_mps2,
+    fmt_s,
+    stop_need,
+    time_gap_s,
+)
 from workbench.agent.scene import (
     CriticalObjectPolicy,
     light_state,
@@ -88,6 +101,7 @@ class FactsConfig:
 
     lane_half_width_m: float = 1.75
     adjacent_lane_m: float = 5.25
+    beyond_lane_m: float = 10.5  # the lane two over ends this far to the side (three half lanes past the neighbour's)
     range_ahead_m: float = 60.0
     range_behind_m: float = 30.0
     traffic_behind_m: float = 12.0  # crossing vehicles this close behind are listed (a roundabout's traffic)
@@ -103,25 +117,6 @@ class FactsConfig:
     merge_count: int = 4
 
 
-# -------------------------------------------------------------------------------------------- formatting
-# The one place numbers are rounded: D and R both call these, so R's numbers are D's numbers.
-
-def fmt_m(x: float) -> str:
-    return f"{x:.0f} m"
-
-
-def fmt_mps(x: float) -> str:
-    return f"{x:.1f} m/s"
-
-
-def fmt_s(x: float) -> str:
-    return f"{x:.1f} s"
-
-
-def fmt_mps2(x: float) -> str:
-    return f"{x:.1f} m/s²" if math.isfinite(x) else "more than any car can brake"
-
-
 @dataclass
 class ObjectFact:
     """One object as the rules see it."""
@@ -129,7 +124,7 @@ class ObjectFact:
     track_id: str
     category: str
     noun: str  # "car", "traffic cone", "cyclist"
-    lane: str  # ego_lane | left_lane | right_lane | crossing | oncoming | main_road | other
+    lane: str  # ego_lane | left_lane | right_lane | left_beyond | right_beyond | crossing | oncoming | main_road | other
     x_m: float
     y_m: float
     distance_m: float
@@ -154,23 +149,10 @@ class ObjectFact:
         where = "beside ego" if self.position == "beside" else f"{fmt_m(self.gap_m)} {self.position}"
         lane = {"ego_lane": " in the ego lane", "left_lane": " in the left lane", "right_lane": " in the right lane",
                 "crossing": " crossing ego's path", "oncoming": " oncoming",
-                "main_road": " on the main road"}.get(self.lane, "")
+                "main_road": " on the main road", "left_beyond": " two lanes to the left",
+                "right_beyond": " two lanes to the right"}.get(self.lane, "")
         side = "" if self.lane != "crossing" else (" from the left" if self.y_m > 0 else " from the right")
         return f"{art} {noun} {where}{lane}{side}"
-
-
-@dataclass
-class LaneFacts:
-    side: str  # left | right
-    exists: bool | None  # None: unknown
-    ahead: ObjectFact | None = None
-    behind: ObjectFact | None = None
-    beside: ObjectFact | None = None
-    free: bool = False
-    blocked_by: str = ""  # why it is not free (text stated in D)
-    ahead_time_gap_s: float | None = None  # gap to ``ahead`` / ego speed (None when the ego nearly stands)
-    kind: str | None = None  # acceleration | oncoming | closed (module docstring); None: an ordinary lane, or none
-    ends_m: float | None = None  # an acceleration lane: where it ends, m ahead
 
 
 @dataclass
@@ -179,8 +161,6 @@ class LightFact:
     distance_m: float
     stop_need_mps2: float
 
-
-STANDSTILL_MPS = 0.5  # at or below it the ego stands: no time gap is defined, yielding holds the standstill
 
 
 @dataclass
@@ -210,7 +190,7 @@ class SceneFacts:
         (of a lane known to exist), crossing and oncoming traffic, the merging traffic, the follower, the other
         stationary vehicles, the lead and an obstacle beyond it."""
         lanes = [(f"{lf.side}_{k}", o) for lf in (self.left, self.right) if lf.exists is True
-                 for k in ("beside", "ahead", "behind") if (o := getattr(lf, k)) is not None]
+                 for k in ("beside", "ahead", "behind", "beyond") if (o := getattr(lf, k)) is not None]
         out = lanes + [("crossing", o) for o in self.crossing] + [("oncoming", o) for o in self.oncoming]
         out += [("merging", o) for o in self.merging] + ([("follower", self.follower)] if self.follower else [])
         # a stationary vehicle of a lane that is not there is left out, as the lane sentence leaves it out
@@ -224,10 +204,11 @@ class SceneFacts:
         return self.left if side == "left" else self.right
 
     def conflicts(self) -> list[ObjectFact]:
-        """Every vehicle D states comes close to the ego: crossing, oncoming, and those of the neighbour lanes
-        whose path leaves their lane across the ego's."""
+        """Every vehicle D states comes close to the ego: crossing, oncoming, those of the neighbour lanes whose
+        path leaves their lane across the ego's, and the other stationary vehicles the ego's path runs into."""
         lanes = [x for lf in (self.left, self.right) for x in (lf.beside, lf.ahead, lf.behind) if x is not None]
-        return [o for o in self.crossing + self.oncoming + lanes if o.conflict_ttc_s is not None]
+        still = [o for role, o in self.named() if role == "stationary"]  # a wreck jutting into the ego's path
+        return [o for o in self.crossing + self.oncoming + lanes + still if o.conflict_ttc_s is not None]
 
     def nearest_conflict(self) -> ObjectFact | None:
         """The vehicle that passes close to the ego soonest (:meth:`conflicts`; None: none does)."""
@@ -247,19 +228,6 @@ class SceneFacts:
     def to_dict(self) -> dict:
         return asdict(self)
 
-
-def stop_need(speed_mps: float, gap_m: float, margin_m: float) -> float:
-    """Constant deceleration (m/s², rounded as D states it) that stops from ``speed_mps`` ``margin_m`` short of
-    a gap of ``gap_m``."""
-    room = gap_m - margin_m
-    if speed_mps <= 0.05:
-        return 0.0
-    return round(speed_mps * speed_mps / (2 * room), 1) if room > 0 else math.inf
-
-
-def time_gap_s(o: ObjectFact, speed_mps: float) -> float | None:
-    """Gap / ego speed (s, rounded as D states it); None when the ego (nearly) stands."""
-    return round(o.gap_m / speed_mps, 1) if speed_mps > STANDSTILL_MPS else None
 
 
 def _object_fact(o, frame: Frame, cfg: FactsConfig, policy: CriticalObjectPolicy) -> ObjectFact | None:
@@ -301,38 +269,6 @@ def object_fact(o, frame: Frame, cfg: FactsConfig | None = None) -> ObjectFact |
 def _policy(cfg: FactsConfig) -> CriticalObjectPolicy:
     return CriticalObjectPolicy(require_box_2d=False, lane_half_width_m=cfg.lane_half_width_m,
                                 adjacent_lane_m=cfg.adjacent_lane_m, stationary_speed_mps=cfg.stopped_speed_mps)
-
-
-def _lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfig) -> LaneFacts:
-    kind, ends = lane_kind(side, frame.extras)
-    if kind == "oncoming":  # its vehicles are the oncoming ones on that side, within the neighbour lane
-        mine = [o for o in objs if o.lane == "oncoming" and (o.y_m > 0) == (side == "left")
-                and abs(o.y_m) <= cfg.adjacent_lane_m]
-    else:
-        mine = [o for o in objs if o.lane == f"{side}_lane"]
-    exists = True if kind else lane_exists(side, frame.extras, bool(mine))
-    lf = LaneFacts(side, exists, kind=kind, ends_m=ends)
-    ahead = [o for o in mine if o.position == "ahead" and o.gap_m <= cfg.range_ahead_m]
-    behind = [o for o in mine if o.position == "behind" and o.gap_m <= cfg.range_behind_m]
-    beside = [o for o in mine if o.position == "beside"]
-    lf.ahead = min(ahead, key=lambda o: o.gap_m) if ahead else None
-    lf.behind = min(behind, key=lambda o: o.gap_m) if behind else None
-    lf.beside = beside[0] if beside else None
-    v = round(max(frame.ego.speed, 0.0), 1)
-    lf.ahead_time_gap_s = time_gap_s(lf.ahead, v) if lf.ahead is not None else None
-    need_front = float(round(max(cfg.lc_min_gap_m, cfg.lc_front_time_gap_s * v)))
-    if kind:
-        lf.blocked_by = KIND_BLOCKED[kind].format(ends=fmt_m(ends) if ends is not None else "a few metres")
-    elif exists is not True:
-        lf.blocked_by = "it is not known to exist" if exists is None else "there is no such lane"
-    elif lf.beside is not None:
-        lf.blocked_by = f"{lf.beside.phrase()}"
-    elif lf.ahead is not None and (lf.ahead.gap_m < need_front or (lf.ahead.ttc_s or math.inf) < cfg.lc_ttc_s):
-        lf.blocked_by = f"the gap ahead is under {fmt_m(need_front)} or closes within {fmt_s(cfg.lc_ttc_s)}"
-    elif lf.behind is not None and (lf.behind.gap_m < cfg.lc_min_gap_m or (lf.behind.ttc_s or math.inf) < cfg.lc_ttc_s):
-        lf.blocked_by = f"the gap behind is under {fmt_m(cfg.lc_min_gap_m)} or closes within {fmt_s(cfg.lc_ttc_s)}"
-    lf.free = exists is True and not lf.blocked_by
-    return lf
 
 
 def _follower(objs: list[ObjectFact], cfg: FactsConfig) -> ObjectFact | None:
@@ -396,7 +332,7 @@ def facts_from_frame(frame: Frame, cfg: FactsConfig | None = None) -> SceneFacts
     stationary = sorted((o for o in objs if o.stopped and o.category not in OBSTACLES and o.category not in VRUS
                          and (o.gap_m <= (cfg.range_ahead_m if o.position != "behind" else cfg.range_behind_m))),
                         key=lambda o: (o.position == "behind", o.gap_m))[:3]
-    left, right = _lane_facts("left", objs, frame, cfg), _lane_facts("right", objs, frame, cfg)
+    left, right = lane_facts("left", objs, frame, cfg), lane_facts("right", objs, frame, cfg)
     side = frame.extras.get("merge_side") if frame.extras.get("merge_side") in ("left", "right") else None
     return SceneFacts(
         ego_speed_mps=v, speed_limit_mps=round(float(limit), 1) if isinstance(limit, (int, float)) else None,

@@ -174,6 +174,8 @@ def lane_sentence(f: SceneFacts, side: str) -> str:
     if lf.behind is not None:
         parts.append(f"{lf.behind.phrase()} at {fmt_mps(lf.behind.speed_mps)}, {closing_text(lf.behind)}"
                      f"{conflict_text(lf.behind, f)}")
+    if lf.beyond is not None:  # two lanes over, level with the ego: it may move into this lane at the same moment
+        parts.append(f"{lf.beyond.phrase()} at {fmt_mps(lf.beyond.speed_mps)}")
     body = "; ".join(parts) if parts else "no vehicle within range"
     free = "free for a lane change" if lf.free else f"not free for a lane change ({lf.blocked_by})"
     return head + f"{body}; {free}."
@@ -235,7 +237,7 @@ def describe_facts(f: SceneFacts, rng: random.Random) -> str:
         out.append(follower_sentence(f.follower))
     others = [o for role, o in f.named() if role == "stationary"]  # those no other sentence names
     if others:
-        out.append("Also stationary: " + "; ".join(o.phrase() for o in others) + ".")
+        out.append("Also stationary: " + "; ".join(o.phrase() + conflict_text(o, f) for o in others) + ".")
     if f.light is not None:
         out.append(f"Traffic control: {light_phrase(f)}.")
     if f.lead is None:

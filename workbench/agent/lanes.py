@@ -9,14 +9,18 @@ KIND_BLOCKED = {"acceleration": "it is the acceleration lane, which ends in {end
                 "oncoming": "it is the oncoming lane", "closed": "it is another road's lane, not to be entered here"}
 
 
-def lane_exists(side: str, extras: dict, seen: bool = False) -> bool | None:
+def lane_exists(side: str, extras: dict, seen: bool = False, beyond: bool = False) -> bool | None:
     """Whether the ``side`` (left | right) lane exists for a lane change (``agent.facts``): the source's
     ``adjacent_lanes``, else its lane index among ``lane_count`` lanes (0 = leftmost), else True when an object
-    was ``seen`` in it, else unknown (None)."""
+    was ``seen`` in it, else unknown (None). ``beyond``: the lane two over on that side, from the lane index
+    alone (False when the source does not give one)."""
+    lane_id, count = extras.get("lane_id"), extras.get("lane_count")
+    if beyond:
+        known = isinstance(lane_id, int) and isinstance(count, int) and 0 <= lane_id < count
+        return known and (lane_id > 1 if side == "left" else lane_id < count - 2)
     given = extras.get("adjacent_lanes")
     if isinstance(given, dict) and isinstance(given.get(side), bool):
         return given[side]
-    lane_id, count = extras.get("lane_id"), extras.get("lane_count")
     if isinstance(lane_id, int) and isinstance(count, int) and 0 <= lane_id < count:
         return lane_id > 0 if side == "left" else lane_id < count - 1
     if seen:

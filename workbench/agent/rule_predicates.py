@@ -26,6 +26,7 @@ class RuleConfig:
     yield_ttc_s: float = 5.0
     overtake_gain_mps: float = 1.0  # 1 m/s and 4 s: teacher-driven highway episodes overtake (and return right)
     overtake_time_gap_s: float = 4.0
+    overtake_min_ttc_s: float = 3.0  # a lead reached sooner is braked for: the lateral move alone takes about 2 s
     min_time_gap_s: float = 2.0
     ttc_dc_s: float = 6.0
     limit_tolerance_mps: float = 1.0
@@ -61,10 +62,16 @@ class Manoeuvre:
 
 def lead_too_close_to_continue(f: SceneFacts, c: RuleConfig) -> bool:
     """The vehicle ahead in the ego lane calls for braking (time gap under ``continue_min_time_gap_s`` unless it
-    pulls away, or time to collision under ``continue_min_ttc_s``): braking comes before completing a lane change
-    under way."""
+    pulls away, or time to collision under ``continue_min_ttc_s``), or a vehicle passes close to the ego within
+    ``yield_ttc_s`` (``SceneFacts.conflicts()``: one cutting into the lane the ego moves to): braking comes
+    before completing a lane change under way."""
+    if f.ego_standing:
+        return False
+    close = f.nearest_conflict()
+    if close is not None and close.conflict_ttc_s <= c.yield_ttc_s:  # a cut-in, a car leaving its lane across
+        return True
     o = f.lead
-    if o is None or f.ego_standing:
+    if o is None:
         return False
     short = time_gap_s(o, f.ego_speed_mps) < c.continue_min_time_gap_s and not pulls_away(o)
     return short or (o.ttc_s is not None and o.ttc_s < c.continue_min_ttc_s)
@@ -172,6 +179,8 @@ def no_better_lanes(f: SceneFacts) -> list[str]:
 def overtake(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
     def when(f: SceneFacts, c: RuleConfig) -> bool:
         if not slow_lead(f, c) or not f.lane(side).free or not _better(f.lane(side), f):
+            return False
+        if f.lead.ttc_s is not None and f.lead.ttc_s < c.overtake_min_ttc_s:
             return False
         return side == "left" or not (f.left.free and _better(f.left, f))
     return when

@@ -34,9 +34,10 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
                                      ego's path, ``SceneFacts.conflicts()``)
  9    route_left/right       LCL/R   the route command is CHANGE_LANE_LEFT/RIGHT and that lane is free
  10   overtake_left          LCL     the lead is slower than ego's target (the limit, else ego's speed) by
-                                     >= ``overtake_gain_mps``, within ``overtake_time_gap_s``, the left lane is free
-                                     and better (nothing ahead there, or it is faster than the lead by >= 1 m/s,
-                                     or >= 10 m farther)
+                                     >= ``overtake_gain_mps``, within ``overtake_time_gap_s``, not reached within
+                                     ``overtake_min_ttc_s`` (sooner: the headway row brakes), the left lane is
+                                     free and better (nothing ahead there, or it is faster than the lead by >= 1
+                                     m/s, or >= 10 m farther)
  11   overtake_right         LCR     the same on the right (left not free)
  12   headway                DC      lead time gap < ``min_time_gap_s`` (2 s) unless it pulls away at > 1 m/s,
                                      or time to collision < ``ttc_dc_s``
@@ -67,7 +68,8 @@ way, ``SceneFacts.lane_change_under_way``, so S follows from D on those frames t
 * **continue_left / continue_right** (LCL / LCR): a lane change under way is carried through: no new decision
   until the ego has settled in the new lane (what ``sim.labels`` labels LCL / LCR), unless the table asks for a
   STOP; when the vehicle ahead calls for braking (time gap under ``continue_min_time_gap_s`` unless it pulls
-  away, or time to collision under ``continue_min_ttc_s``: the headway row's thresholds) the table without its
+  away, or time to collision under ``continue_min_ttc_s``: the headway row's thresholds), or a vehicle passes
+  close within ``yield_ttc_s`` (a cut-in into the lane the ego moves to: the yield rows), the table without its
   lane-change rows decides instead (it brakes; the lane change goes on, as DC keeps the target lane). The decision says the change is continuing, so it is what is
   executed (``sim.ego.EgoVehicle.decide`` keeps the target lane on a repeated LCL / LCR).
 * **continue_stop** (STOP): a STOP is carried through to a standstill, whatever the table says meanwhile, so a

@@ -37,8 +37,8 @@ TRAFFIC_RULES: dict[str, str] = {
                 "through a free lane while it is at least 1.5 s away, else slow down and brake to a standstill once "
                 "stopping short of it needs 2 m/s² or more (braking is limited to 6 m/s²); within 10 m of it, stop "
                 "and hold.",
-    "overtake": "Overtake a vehicle ahead that is at least 1 m/s slower than your target speed and within a 4 s time "
-                "gap: on the left, else on the right, only through a lane that is free ahead and behind and better (nothing "
+    "overtake": "Overtake a vehicle ahead that is at least 1 m/s slower than your target speed, within a 4 s time "
+                "gap and not reached within 3 s (brake for it first): on the left, else on the right, only through a lane that is free ahead and behind and better (nothing "
                 "ahead there, or its vehicle ahead at least 1 m/s faster than the lead or 10 m farther).",
     "route_lane_change": "Change lanes where the route requires it (merge, exit) once the target lane is free.",
     "keep_right": "Keep to the right: return to the right lane when it is free and its vehicle ahead is at least "

@@ -12,6 +12,7 @@ from workbench.agent.facts import facts_from_frame
 from workbench.agent.facts_text import describe_facts
 from workbench.agent.rules import decide
 from workbench.builders.memory.description_parser import DescriptionParseError, parse_description
+from workbench.logs.schema import Box3D, Ego, Frame, Object
 from workbench.testing.drive_logs import synthetic_episode
 
 
@@ -159,3 +160,35 @@ def test_decisions_follow_d_on_a_teacher_collection_with_lane_changes(tmp_path):
     under_way = [e for e in MemoryBank.load(tmp_path / "b") if "(under way)." in e.description]
     assert under_way and {e.teacher["rule_id"] for e in under_way} <= {"continue_left", "continue_right", "headway"}
     assert any(e.teacher["rule_id"].startswith("continue_") for e in under_way)
+
+
+def test_a_vehicle_two_lanes_over_reads_back_and_blocks_the_lane_change():
+    # The ego at 22.2 m/s overtaking a slow lead 20 m ahead, a car level with it two lanes to the left: the table
+    # keeps the lane (the lane between is not free), and the parsed D decides the same.
+    objs = [Object("lead", "car", Box3D((25.0, 0.0, 0.75), (5.0, 2.0, 1.5)), velocity=(18.0, 0.0),
+                   lane_relation="ego_lane"),
+            Object("v0", "car", Box3D((7.6, 6.2, 0.75), (5.0, 2.0, 1.5)), velocity=(18.1, -4.4), lane_relation="other")]
+    fr = Frame("e", 0, 0, ego=Ego(speed=22.2, velocity=(22.2, 0.0)), command="LANE_FOLLOW", objects=objs,
+               extras={"speed_limit_mps": 22.3, "lane_id": 3, "lane_count": 4,
+                       "adjacent_lanes": {"left": True, "right": False}})
+    facts = facts_from_frame(fr)
+    parsed = parse_description(describe_facts(facts, random.Random(0)))
+    assert parsed.left.beyond is not None and parsed.left.beyond.lane == "left_beyond" and parsed.left.beyond.gap_m == 3.0
+    assert parsed.left.beyond.y_m > 0 and not parsed.left.free and parsed.left.ahead is None
+    assert decide(parsed).action == decide(facts).action != "LCL"
+    fr.objects = objs[:1]  # without it the table overtakes on the left
+    assert decide(facts_from_frame(fr)).action == "LCL"
+
+
+def test_a_stationary_vehicle_in_the_ego_path_reads_back_as_a_conflict():
+    wrecks = [Object("w", "car", Box3D((7.9, -2.5, 0.75), (5.0, 2.0, 1.5)), attributes=["vehicle.crashed"],
+                     lane_relation="right_lane"),
+              Object("v0", "car", Box3D((9.9, 0.0, 0.75), (5.0, 2.0, 1.5)), attributes=["vehicle.crashed"],
+                     lane_relation="right_lane")]
+    fr = Frame("e", 0, 0, ego=Ego(speed=3.7, velocity=(3.7, 0.0)), command="LANE_FOLLOW", objects=wrecks,
+               extras={"speed_limit_mps": 9.3, "path_conflicts": {"v0": {"t_s": 1.1}},
+                       "adjacent_lanes": {"left": False, "right": True}})
+    facts = facts_from_frame(fr)
+    parsed = parse_description(describe_facts(facts, random.Random(0)))
+    assert [(o.crashed, o.conflict_ttc_s) for o in parsed.conflicts()] == [(True, 1.1)]
+    assert decide(parsed).action == decide(facts).action == "STOP"

@@ -199,6 +199,13 @@ def test_executed_vs_decided():
         e.ego_state = [0.0] * 8 + [speed]
     out = executed_vs_decided(lane)  # 20 -> 19 slowed; 19 -> 19.5 did not; the last has no next frame
     assert out["per_decided_action"] == {"DC": round(1 / 3, 4)} and out["confusion"]["DC"] == {"LCL": 3}
+    # a STOP from 15 m/s stands only after 2.5 s at 6 m/s², past the label's 2 s look-ahead: labelled DC, carried
+    # out when the ego slowed; from 10 m/s a DC label means it did not stop in time
+    stop = [_rec(i, "STOP", expert="DC", logged_decision="STOP") for i in range(4)]
+    for e, speed in zip(stop, (15.0, 12.5, 10.0, 7.0)):
+        e.ego_state = [0.0] * 8 + [speed]
+    out = executed_vs_decided(stop)  # 15 -> 12.5 counts; 12.5 -> 10 counts; 10 -> 7 does not; the last has no next
+    assert out["per_decided_action"] == {"STOP": 0.5} and out["confusion"]["STOP"] == {"DC": 4}
 
 
 def test_train_classes_warns_on_a_rare_action():

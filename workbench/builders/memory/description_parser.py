@@ -9,7 +9,7 @@ decides otherwise.
 
 What is read: the navigation command, ego speed and speed limit, the braking bound and the stopping margin; each
 neighbour lane (exists / unknown / none; its vehicles beside, ahead (with ``(X s away)``) and behind; free or
-not); crossing and oncoming vehicles with their ``passing close to ego in X s``; the traffic control and what
+not; a vehicle two lanes over level with the ego); crossing and oncoming vehicles with their ``passing close to ego in X s``; the traffic control and what
 halting short of it needs; the lead (speed, closing, stopped / crashed) and the obstacle in the ego lane with its
 ``needs X m/s²``; the other stationary vehicles; a lane change under way (``Ego is changing lanes to the left
 (under way).``); when a neighbour lane's vehicle is ``passing close to ego in X s``; the follower closing in
@@ -37,7 +37,8 @@ _CATEGORY_OF_NOUN = {category_noun(c): c for c in CATEGORIES}
 _NOUNS = "|".join(sorted(map(re.escape, _CATEGORY_OF_NOUN), key=len, reverse=True))
 _OBJECT = re.compile(
     rf"\ban? (?P<qual>crashed |stopped )?(?P<noun>{_NOUNS}) (?:(?P<beside>beside ego)|(?P<gap>\d+) m "
-    r"(?P<pos>ahead|behind))(?P<lane> in the (?:ego|left|right) lane| crossing ego's path| oncoming| on the main road)?"
+    r"(?P<pos>ahead|behind))(?P<lane> in the (?:ego|left|right) lane| crossing ego's path| oncoming| on the main road"
+    r"| two lanes to the (?:left|right))?"
     r"(?P<side> from the (?:left|right))?")
 _SPEED = re.compile(r"^,? at (\d+(?:\.\d+)?) m/s")
 _CLOSING = re.compile(r"\b(closing at|pulling away at) (\d+(?:\.\d+)?) m/s|\bat a steady gap")
@@ -47,7 +48,8 @@ _NAV_OF_TEXT = {v: k for k, v in NAV_TEXT.items()}
 _KIND_WORDS = {"acceleration": "it is the acceleration lane", "oncoming": "it is the oncoming lane",
                "closed": "it is another road's lane"}
 _LANES = {" in the ego lane": "ego_lane", " in the left lane": "left_lane", " in the right lane": "right_lane",
-          " crossing ego's path": "crossing", " oncoming": "oncoming", " on the main road": "main_road"}
+          " crossing ego's path": "crossing", " oncoming": "oncoming", " on the main road": "main_road",
+          " two lanes to the left": "left_beyond", " two lanes to the right": "right_beyond"}
 
 
 def _num(pattern: str, text: str, default: float | None = None) -> float | None:
@@ -73,7 +75,8 @@ def _object(text: str, index: int) -> ObjectFact:
     if closing is not None and closing.group(1):
         closing_mps = float(closing.group(2)) * (1 if closing.group(1) == "closing at" else -1)
     side = m.group("side") or ""
-    y = 1.0 if side.endswith("left") or lane == "left_lane" else -1.0 if side or lane == "right_lane" else 0.0
+    y = (1.0 if side.endswith("left") or lane in ("left_lane", "left_beyond") else
+         -1.0 if side or lane in ("right_lane", "right_beyond") else 0.0)
     lateral = re.match(r"^,? at [\d.]+ m/s, (\d+) m to the (left|right)", rest)  # crossing beside; main road
     if lateral:
         y = float(lateral.group(1)) * (1 if lateral.group(2) == "left" else -1)
@@ -105,7 +108,7 @@ def _lane(side: str, sentence: str | None, index: list[int]) -> LaneFacts:
             continue
         index[0] += 1
         o = _object(part, index[0])
-        setattr(lf, o.position, o)
+        setattr(lf, "beyond" if o.lane.endswith("_beyond") else o.position, o)
         if o.position == "ahead":
             lf.ahead_time_gap_s = _num(r"\((\d+(?:\.\d+)?) s away\)", part)
     return lf

@@ -11,6 +11,7 @@ from workbench.agent.memory import Experience
 from workbench.agent.rules import decide
 from workbench.builders.memory.description_parser import DescriptionParseError, parse_description
 from workbench.logs.schema import META_ACTIONS
+from workbench.sim.labels import BRAKE_FULL_MPS2, STOP_HORIZON_S
 
 _LANE_CHANGES = ("LCL", "LCR")
 MIN_TRAIN_SHARE = 0.03
@@ -90,18 +91,28 @@ def lane_change_reversals(exps: Sequence[Experience]) -> dict:
 #: executed labels that carry out a decision besides its own: a DC that brings the ego to a standstill within
 #: the STOP label's look-ahead (the next decisions stopping it) is labelled STOP, and it did decelerate
 _EXECUTES = {"DC": {"DC", "STOP"}}
+#: above this speed (m/s) not even full braking stands within the STOP label's look-ahead: a STOP from it is
+#: labelled DC while the ego brakes towards the standstill
+STOP_LABEL_MAX_MPS = STOP_HORIZON_S * BRAKE_FULL_MPS2
+
+
 def _slowed(e: Experience, after: Experience | None) -> bool:
     """The ego is slower at the next record of its episode (the step the decision drove)."""
     return (after is not None and after.source_ref.frame_index == e.source_ref.frame_index + 1
             and len(e.ego_state) == 9 and len(after.ego_state) == 9 and after.ego_state[8] < e.ego_state[8])
 
 
+def _too_fast_to_label_stop(e: Experience) -> bool:
+    return len(e.ego_state) == 9 and e.ego_state[8] > STOP_LABEL_MAX_MPS
+
+
 def executed_vs_decided(exps: Sequence[Experience], min_agreement: float = 0.5) -> dict:
     """Per decided action, how often the log's executed label (``expert_action``) carries it out, where the log
     has both the policy's decision (``extras.logged_decision``) and the label: the action itself, a label of
     :data:`_EXECUTES`, or, for a DC during a lane change (labelled LCL / LCR: DC keeps the target lane, and the
-    label names the change under way), a slower ego at the next frame. ``confusion`` keeps the labels as
-    they are."""
+    label names the change under way), a slower ego at the next frame; for a STOP from above
+    :data:`STOP_LABEL_MAX_MPS` (labelled DC: the standstill comes after the label's look-ahead), a slower ego at
+    the next frame. ``confusion`` keeps the labels as they are."""
     conf: dict[str, Counter] = {}
     done: Counter = Counter()
     for rows in _episodes(exps).values():
@@ -111,7 +122,8 @@ def executed_vs_decided(exps: Sequence[Experience], min_agreement: float = 0.5) 
                 continue
             conf.setdefault(d, Counter())[e.expert_action] += 1
             done[d] += e.expert_action in _EXECUTES.get(d, {d}) or (
-                d == "DC" and e.expert_action in _LANE_CHANGES and _slowed(e, after))
+                d == "DC" and e.expert_action in _LANE_CHANGES and _slowed(e, after)) or (
+                d == "STOP" and e.expert_action == "DC" and _too_fast_to_label_stop(e) and _slowed(e, after))
     if not conf:
         return {"records": 0, "ok": True, "skipped": "no record carries both a logged decision and a label"}
     per = {d: round(done[d] / sum(c.values()), 4) for d, c in sorted(conf.items())}
