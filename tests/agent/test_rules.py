@@ -300,3 +300,18 @@ def test_a_cut_in_during_a_lane_change_is_braked_for():
     assert (d.action, d.rule_id) == ("DC", "yield")
     cut_in.extras["path_conflicts"] = {"v0": {"t_s": None}}  # staying in its lane: the change is completed
     assert decide(facts_from_frame(cut_in), manoeuvre=changing).rule_id == "continue_left"
+
+
+def test_a_ring_car_closing_from_behind_is_not_yielded_to():
+    # roundabout-8642-00002 frames 12-17: in the ring at 7.8 m/s, a car entering 1 m behind from the right, its
+    # path meeting the ego's in 1.9 s; the table stopped for it and was rear-ended. It is stated, not yielded to.
+    behind = frame(7.8, [car("v3", -8.5, y=-14.0, vx=2.1, vy=11.0, lane="crossing")], limit=11.0, left=True,
+                   right=False)
+    behind.extras["path_conflicts"] = {"v3": {"t_s": 1.9}}
+    f = facts_from_frame(behind)
+    assert [o.position for o in f.conflicts()] == ["behind"] and f.nearest_conflict() is None
+    assert "passing close to ego in 1.9 s" in describe_facts(f, random.Random(0))
+    assert decide(f).rule_id == "below_limit"
+    ahead = frame(7.8, [car("v3", 12.0, y=-14.0, vx=2.1, vy=11.0, lane="crossing")], limit=11.0, left=True, right=False)
+    ahead.extras["path_conflicts"] = {"v3": {"t_s": 1.9}}
+    assert decide_frame(ahead).rule_id == "yield_stop"

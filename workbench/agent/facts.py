@@ -211,8 +211,10 @@ class SceneFacts:
         return [o for o in self.crossing + self.oncoming + lanes + still if o.conflict_ttc_s is not None]
 
     def nearest_conflict(self) -> ObjectFact | None:
-        """The vehicle that passes close to the ego soonest (:meth:`conflicts`; None: none does)."""
-        close = self.conflicts()
+        """The vehicle ahead of or beside the ego that passes close to it soonest (:meth:`conflicts`; None: none
+        does), the one the yield rows weigh. One closing in from behind (a ring car coming round behind the ego)
+        is stated but not yielded to: braking would keep the ego in its way."""
+        close = [o for o in self.conflicts() if o.position != "behind"]
         return min(close, key=lambda o: o.conflict_ttc_s) if close else None
 
     @property

@@ -31,7 +31,8 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
                                      (v <= 0.5), within ``yield_ttc_s`` (it holds the standstill)
  8    yield                  DC      crossing / oncoming traffic passes close within ``yield_ttc_s``
                                      (rows 7-8: also a neighbour lane's vehicle that leaves its lane across the
-                                     ego's path, ``SceneFacts.conflicts()``)
+                                     ego's path, ``SceneFacts.conflicts()``; not one behind the ego, which
+                                     braking would not get out of the way of: ``nearest_conflict``)
  9    route_left/right       LCL/R   the route command is CHANGE_LANE_LEFT/RIGHT and that lane is free
  10   overtake_left          LCL     the lead is slower than ego's target (the limit, else ego's speed) by
                                      >= ``overtake_gain_mps``, within ``overtake_time_gap_s``, not reached within
