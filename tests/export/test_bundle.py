@@ -132,3 +132,33 @@ def test_export_refuses_a_truncated_or_unsealed_bank(tiny_bundle_parts, tmp_path
     with pytest.raises(LogError, match="an unfinished build"):
         export_bundle(parts["encoder"], bank, parts["llm"], tmp_path / "b2")
     assert not (tmp_path / "b1").exists() and not (tmp_path / "b2").exists()
+
+
+def test_a_half_precision_bundle_halves_the_weights_and_decides_the_same(tiny_bundle_parts, tmp_path):
+    import torch
+    from safetensors import safe_open
+
+    from workbench.export.bundle import export_bundle
+    from workbench.runner.bundle import load_bundle
+    from workbench.runner.fast import InProcessLLM
+
+    full, parts = tiny_bundle_parts
+    half = tmp_path / "half"
+    m = export_bundle(parts["encoder"], parts["memory"], full / "llm", half, dtype="float16")
+    assert m["weights_dtype"] == "float16" and verify_bundle(half)["weights_dtype"] == "float16"
+    for rel in ("encoder/encoder.safetensors", "llm/model.safetensors"):
+        with safe_open(str(half / rel), framework="pt") as fh:
+            assert {fh.get_tensor(k).dtype for k in fh.keys()} <= {torch.float16, torch.int64, torch.bool}, rel
+        ratio = m["files"][rel]["bytes"] / json.loads((full / MANIFEST).read_text())["files"][rel]["bytes"]
+        assert 0.45 < ratio < 0.55, (rel, ratio)
+    assert np.load(half / "memory" / "tokens.npy").dtype == np.float16
+    # The runner reads it in float32: the same tokens to half precision, the same greedy answers.
+    b16, b32 = load_bundle(half), load_bundle(full)
+    (_, t16), (_, t32) = b16.memory(), b32.memory()
+    assert t16.dtype == np.float32 and np.abs(t16 - t32).max() < 2e-2 * np.abs(t32).max()
+    llm16, llm32 = InProcessLLM(b16.llm_dir, max_new_tokens=24), InProcessLLM(b32.llm_dir, max_new_tokens=24)
+    assert next(llm16.model.parameters()).dtype == torch.float32
+    prompts = [[{"role": "system", "content": "Decide."}, {"role": "user", "content": f"Scene {i}: a car ahead."}]
+               for i in range(4)]
+    assert llm16.complete_many(prompts) == llm32.complete_many(prompts)
+    b16.close(), b32.close()

@@ -200,10 +200,12 @@ class MemoryBank:
         except LogError as e:
             raise LogError(e.reason, file=str(folder / TOKENS_FILE), record=e.record, field=e.field) from None
 
-    def save(self, path: str | os.PathLike, *, overwrite: bool = False, config: Any = None) -> Path:
+    def save(self, path: str | os.PathLike, *, overwrite: bool = False, config: Any = None,
+             tokens_dtype: str = "float32") -> Path:
         """Write ``bank.jsonl`` (+ ``tokens.npy``, ``stats.json``, ``config.yaml``) atomically per file.
 
-        ``stats.json`` is written last (its presence marks a finished bank) and records ``prompt_version``."""
+        ``stats.json`` is written last (its presence marks a finished bank) and records ``prompt_version``.
+        ``tokens_dtype="float16"`` stores the tokens in half precision (a small bundle; read back as float32)."""
         folder = Path(path)
         if (folder / BANK_FILE).exists() and not overwrite:
             raise ConfigError(f"{folder / BANK_FILE} already exists; pass overwrite=true to replace it")
@@ -216,7 +218,7 @@ class MemoryBank:
             e.validate()
         if self.tokens is not None:
             with atomic_path(folder / TOKENS_FILE) as tmp, open(tmp, "wb") as fh:  # a path would get ".npy" appended
-                np.save(fh, self.tokens)
+                np.save(fh, self.tokens.astype(tokens_dtype))
         elif (folder / TOKENS_FILE).exists():
             (folder / TOKENS_FILE).unlink()  # stale tokens of a previous bank would misalign
         write_jsonl_atomic(folder / BANK_FILE, (experience_dict(e) for e in self.experiences), compact=True)

@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="memories retrieved per decision (default: the k the LLM was trained on; another value is "
                         "recorded in the manifest as differing from training)")
     b.add_argument("--index", choices=("exact", "faiss"), default="exact", help="retrieval index stored in the bundle")
+    b.add_argument("--dtype", choices=("float32", "float16"), default="float32",
+                   help="precision of the stored weights and scene tokens (float16: half the size; the runner "
+                        "computes in float32)")
     b.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     b.add_argument("--smoke-data", help="SFT DIR[:split] for the LLM export's smoke check")
     b.set_defaults(_export=_run_bundle)
@@ -63,7 +66,7 @@ def _run_bundle(args: argparse.Namespace) -> int:
     from workbench.export.bundle import export_bundle
 
     manifest = export_bundle(args.encoder, args.memory, args.llm, args.out, vlm=args.vlm, k=args.k, index=args.index,
-                             overwrite=args.overwrite, smoke_data=args.smoke_data)
+                             dtype=args.dtype, overwrite=args.overwrite, smoke_data=args.smoke_data)
     print(summary_text(manifest, args.out))
     print(f"wrote {args.out}")
     return 0

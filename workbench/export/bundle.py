@@ -7,6 +7,8 @@
                                layout, the meta-actions, the box format, the prompt version + templates, retrieval
                                settings (k, metric, index), and the training config of each part
       encoder/                 encoder.safetensors + encoder.yaml (architecture) + preprocess.yaml + train_config.yaml
+                               (``--dtype float16``: the encoder, the LLM and the tokens in half precision,
+                               ``weights_dtype`` in the manifest; the runner computes in float32)
       memory/                  bank.jsonl, tokens.npy (recomputed with *this* encoder at export, so bank and live
                                queries share one embedding space), stats.json, config.yaml (the bank's build),
                                index.faiss (with --index faiss); appended.jsonl: experiences the runner adds
@@ -65,13 +67,36 @@ def prompt_templates(version: str) -> dict:
             "user_turn_layout": user_prompt(_Q(), [_S()], layout), "answer_format": "## Reasoning\n<R>\n## Decision\n<ACTION>"}
 
 
-def _export_encoder(run: Path, out: Path) -> tuple[Any, dict]:
+#: the weights' precision in the bundle: ``float16`` halves the encoder, the LLM and the bank's tokens (the
+#: runner computes in float32 either way; the tokens are recomputed with the rounded encoder)
+WEIGHT_DTYPES = ("float32", "float16")
+
+
+def halve_safetensors(path: Path) -> int:
+    """Rewrite a safetensors file with its float32 tensors in float16 (metadata kept); returns the tensors cast."""
+    import torch
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata()
+        tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    cast = {k: v.half() if v.dtype == torch.float32 else v for k, v in tensors.items()}
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    save_file({k: v.contiguous() for k, v in cast.items()}, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+    return sum(v.dtype == torch.float32 for v in tensors.values())
+
+
+def _export_encoder(run: Path, out: Path, dtype: str = "float32") -> tuple[Any, dict]:
     files = (WEIGHTS_FILE, CONFIG_FILE, PREPROCESS_FILE)
     if not all((run / f).exists() for f in files):
         raise ConfigError(f"{run}: not a finished scene-encoder run (needs {' + '.join(files)})")
     out.mkdir(parents=True)
     for f in files:
         shutil.copy2(run / f, out / f)
+    if dtype == "float16":
+        halve_safetensors(out / WEIGHTS_FILE)
     if (run / "config.yaml").exists():
         shutil.copy2(run / "config.yaml", out / "train_config.yaml")
     embedder = FrameEmbedder.from_folder(out)
@@ -81,14 +106,14 @@ def _export_encoder(run: Path, out: Path) -> tuple[Any, dict]:
     return embedder, info
 
 
-def _export_memory(memory: Path, embedder: Any, out: Path, index: str) -> dict:
+def _export_memory(memory: Path, embedder: Any, out: Path, index: str, dtype: str = "float32") -> dict:
     # A truncated or hand-edited bank must not be sealed into a bundle that then verifies as whole.
     if not isinstance(load_dataset_dir(memory, verify_hashes=True), MemoryDataset):
         raise ConfigError(f"--memory {memory}: not a memory bank (workbench build memory)")
     bank = MemoryBank.load(memory)
     tokens = bank_tokens(memory, embedder, bank.experiences)
     bank.attach_tokens(tokens)
-    bank.save(out)
+    bank.save(out, tokens_dtype=dtype)
     if (memory / "config.yaml").exists():
         shutil.copy2(memory / "config.yaml", out / "config.yaml")
     if index == "faiss":
@@ -103,12 +128,15 @@ def _export_memory(memory: Path, embedder: Any, out: Path, index: str) -> dict:
             "stats": bank.compute_stats(), "build_config": _yaml_or_none(out / "config.yaml")}
 
 
-def _export_llm(llm: Path, out: Path, smoke_data: str | None) -> dict:
+def _export_llm(llm: Path, out: Path, smoke_data: str | None, dtype: str = "float32") -> dict:
     if (llm / EXPORT_INFO).exists():  # already exported: copy as is
         shutil.copytree(llm, out)
         export = json.loads((out / EXPORT_INFO).read_text())
     else:
         export = export_model(str(llm), str(out), merge=True, smoke_data=smoke_data)
+    if dtype == "float16":
+        for f in sorted(out.glob("*.safetensors")):
+            halve_safetensors(f)
     if not export.get("merged", True):
         raise ConfigError(f"{llm}: the bundle needs merged weights (export the model with --merge)")
     src = Path(export.get("source") or llm)  # RUN/model (or a checkpoint): the run's config is beside it
@@ -129,11 +157,13 @@ def retrieval_k(requested: int | None, trained_k: int | None) -> tuple[int, str]
 
 def export_bundle(encoder: str | os.PathLike, memory: str | os.PathLike, llm: str | os.PathLike,
                   out: str | os.PathLike, *, vlm: str | os.PathLike | None = None, k: int | None = None,
-                  index: str = "exact",
+                  index: str = "exact", dtype: str = "float32",
                   overwrite: bool = False, smoke_data: str | None = None) -> dict:
-    """Write the bundle (module docstring); returns its manifest."""
+    """Write the bundle (module docstring); returns its manifest. ``dtype``: :data:`WEIGHT_DTYPES`."""
     if index not in INDEXES:
         raise ConfigError(f"--index {index!r} is not one of {INDEXES}")
+    if dtype not in WEIGHT_DTYPES:
+        raise ConfigError(f"--dtype {dtype!r} is not one of {WEIGHT_DTYPES}")
     if k is not None and k < 0:
         raise ConfigError(f"k must be >= 0, got {k}")
     out = Path(out)
@@ -143,9 +173,9 @@ def export_bundle(encoder: str | os.PathLike, memory: str | os.PathLike, llm: st
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        embedder, enc_info = _export_encoder(Path(encoder), tmp / "encoder")
-        mem_info = _export_memory(Path(memory), embedder, tmp / "memory", index)
-        llm_info = _export_llm(Path(llm), tmp / "llm", smoke_data)
+        embedder, enc_info = _export_encoder(Path(encoder), tmp / "encoder", dtype)
+        mem_info = _export_memory(Path(memory), embedder, tmp / "memory", index, dtype)
+        llm_info = _export_llm(Path(llm), tmp / "llm", smoke_data, dtype)
         if llm_info["prompt_version"] not in PROMPT_VERSIONS.values():
             raise BundleError(f"part llm ({llm}): trained on prompt version {llm_info['prompt_version']!r}, this "
                               f"workbench renders {sorted(PROMPT_VERSIONS.values())}; retrain or export with the "
@@ -162,7 +192,7 @@ def export_bundle(encoder: str | os.PathLike, memory: str | os.PathLike, llm: st
             "box_format": "none" if not vlm else "as the vlm part's training data",
             "prompt": prompt_templates(llm_info["prompt_version"]),
             "retrieval": {"k": k, "k_source": k_source, "trained_k": llm_info["trained_k"], "metric": METRIC, "index": index, "key": "tokens", "token_dim": enc_info["token_dim"]},
-            "perception": "vlm" if vlm else "ground_truth_templates",
+            "perception": "vlm" if vlm else "ground_truth_templates", "weights_dtype": dtype,
             "parts": parts, "files": _file_table(tmp)}
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, default=str))
         if out.exists():

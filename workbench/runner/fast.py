@@ -54,7 +54,9 @@ class InProcessLLM:
         if threads:
             torch.set_num_threads(threads)
         self.tok = AutoTokenizer.from_pretrained(model_dir, local_files_only=True)
-        self.model = AutoModelForCausalLM.from_pretrained(model_dir, local_files_only=True, dtype="auto").eval()
+        # float32 whatever the stored precision: CPU kernels are float32 (a half-precision bundle is upcast)
+        self.model = AutoModelForCausalLM.from_pretrained(model_dir, local_files_only=True,
+                                                          dtype=torch.float32).eval()
         self.gen = GenerationConfig.from_pretrained(model_dir)
         self.gen.max_new_tokens = max_new_tokens
         self.gen.max_time = max_time_s  # generation stops at the deadline (the answer is then late or cut)
