@@ -339,9 +339,11 @@ def test_a_vehicle_two_lanes_over_level_with_the_ego_blocks_the_lane_between():
     # Behind within the 8 m gap, and on the right: blocked; the lane's own vehicles come first in the reason.
     f = facts_from_frame(frame(20.0, [car("b", -9.0, y=-8.0, vx=22.0, lane="other")], lane_id=0, lane_count=4))
     assert f.right.beyond.track_id == "b" and f.right.beyond.position == "behind" and not f.right.free
+    # A lane not free already (a car beside in it): the lane beyond is not weighed, and D does not name it.
     f = facts_from_frame(frame(20.0, [car("b", 1.0, y=-8.0, vx=20.0, lane="other"),
                                       car("n", 2.0, y=-4.0, vx=20.0, lane="right_lane")], lane_id=0, lane_count=4))
-    assert f.right.beyond.track_id == "b" and f.right.blocked_by == f.right.beside.phrase()
+    assert f.right.beyond is None and f.right.blocked_by == f.right.beside.phrase()
+    assert "two lanes" not in describe_facts(f, random.Random(0))
 
 
 def test_a_stationary_vehicle_the_ego_path_runs_into_is_stated_and_yielded_to():
