@@ -215,7 +215,16 @@ def test_reflection_rounds_redrive_failed_seeds_with_the_grown_memory(bundle, tm
     redrive = [json.loads(line) for f in sorted((out / "steps" / "fast_tokens_reflect").glob("r1-*.jsonl"))
                for line in open(f)]
     hits = [x for s in redrive for x in s["retrieved"] if x["id"].endswith("#reflection")]
-    assert hits and max(x["similarity"] for x in hits) > 0.999
+    assert hits and max(x["similarity"] for x in hits) > 0.99999
+    # at the corrected frame it comes first: its token is that frame's query token (a temporal encoder's: the
+    # frame and the one before it), not one the base bank's near-identical scenes outrank
+    written = [e["id"] for e in map(json.loads, open(bundle / "memory" / "appended.jsonl"))]  # OUT.CONFIG.TASK/FRAME#..
+    firsts = []
+    for f in sorted((out / "steps" / "fast_tokens_reflect").glob("r1-*.jsonl")):
+        task = f.stem.removeprefix("r1-")
+        frames = {i.split("/")[-1].split("#")[0] for i in written if f".{task}/" in i}
+        firsts += [s["retrieved"][0] for s in map(json.loads, open(f)) if s["frame"].split("/")[-1] in frames]
+    assert firsts and all(x["id"].endswith("#reflection") and x["similarity"] > 0.99999 for x in firsts)
     assert any(s["decision"] != "AC" for s in redrive)  # and follows it
     assert "## Reflection rounds" in (out / "report.md").read_text()
     assert set(r0["failed_seeds"]) <= set(seeds)

@@ -108,7 +108,7 @@ class _Bank:
         self.appended = []
         self.embedder = self
 
-    def embed_many(self, views, ego):
+    def embed_many(self, views, ego, prev_views=None, prev_ego=None):
         import numpy as np
 
         return np.zeros((len(views), 4), np.float32)

@@ -102,10 +102,14 @@ def reflect(bundle, queue: FrameQueue, episode_id: str, scenario: str, memory_co
         info["replays"] = verifier.replays
     appended = []
     if corrected:
-        views = [[images[e.source_ref.frame_index]] for e in corrected]
-        ego = np.stack([ego_state_vector(next(f for f in frames if f.index == e.source_ref.frame_index))
-                        for e in corrected])
-        tokens = bundle.embedder.embed_many(views, ego)
+        # Each memory's token is the one the live query of its frame had: a temporal encoder sees the frame
+        # before it too (the queue holds every frame; an episode's first frame is its own previous one).
+        by_index = {f.index: f for f in frames}
+        at = [e.source_ref.frame_index for e in corrected]
+        before = [j - 1 if j - 1 in by_index else j for j in at]
+        tokens = bundle.embedder.embed_many(
+            [[images[j]] for j in at], np.stack([ego_state_vector(by_index[j]) for j in at]),
+            prev_views=[[images[j]] for j in before], prev_ego=np.stack([ego_state_vector(by_index[j]) for j in before]))
         for e, tok in zip(corrected, tokens, strict=True):
             # A restarted episode finds what its killed attempt appended already: still this episode's.
             if bundle.append(e, tok, written_by) or _written_by(bundle, e.id) == written_by:

@@ -38,6 +38,7 @@ def build_tiny_parts(root: str | os.PathLike, *, episodes: int = 4, steps: int =
     recipe["run"]["output_dir"] = str(p["encoder"])
     recipe["data"]["dataset"] = str(p["contrastive"])
     recipe["optim"]["epochs"] = 1
+    recipe["model"]["frames"] = 2  # temporal, as the CPU recipes: a query sees the frame before it too
     train(recipe)
     train_tiny_fast_llm(p["llm"], p["memory"] / "sft", epochs=llm_epochs,
                         extra=["model.scratch.max_position_embeddings=4096"])
