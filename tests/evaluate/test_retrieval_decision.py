@@ -8,10 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from tests.train.test_encoder_decision import make_tiny_decision_set
 from workbench.cli import main
 from workbench.evaluate import metrics as M
-from workbench.testing.tiny_contrastive import make_tiny_contrastive, tiny_recipe
+from workbench.testing.tiny_contrastive import make_tiny_contrastive, make_tiny_decision_set, tiny_recipe
 from workbench.train.harness import train
 
 

@@ -4,53 +4,26 @@ trains g_dec and keeps the codes in its queue, and the per-epoch decision check.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from workbench.builders.contrastive import ContrastiveConfig
-from workbench.builders.manifest import write_manifest
 from workbench.errors import ConfigError
-from workbench.testing.tiny_contrastive import make_tiny_contrastive, tiny_recipe
+from workbench.testing.tiny_contrastive import (
+    add_decisions,
+    make_tiny_contrastive,
+    make_tiny_decision_set,
+    tiny_decision_label,
+    tiny_recipe,
+)
 from workbench.train import data as D
 from workbench.train.harness import read_metrics, train
-
-
-def tiny_decision_label(steer: float, brake: bool, i: int) -> str | None:
-    """A decision the tiny images show: braking -> DC, a bar far left/right -> LCL/LCR, else IDLE; every 7th
-    frame unknown."""
-    if i % 7 == 6:
-        return None
-    if brake:
-        return "DC"
-    return "LCL" if steer < -0.45 else "LCR" if steer > 0.45 else "IDLE"
-
-
-def add_decisions(root: Path) -> Path:
-    """Give a :func:`make_tiny_contrastive` set a ``decision`` column (and a manifest over the new bytes)."""
-    manifest = json.loads((root / "manifest.json").read_text())
-    for name in manifest["splits"].values():
-        rows = [json.loads(line) for line in (root / name).read_text().splitlines()]
-        for r in rows:
-            r["decision"] = tiny_decision_label(r["steer"], r["brake_on"], r["frame_index"])
-        (root / name).write_text("".join(json.dumps(r) + "\n" for r in rows))
-    cfg = ContrastiveConfig(**{k: v for k, v in manifest["config"].items() if k != "labels"})
-    write_manifest(root, builder="contrastive", config=cfg, specs=[], counts=manifest["counts"],
-                   splits=manifest["splits"], info=manifest["info"])
-    return root
-
-
-def make_tiny_decision_set(root: Path, episodes: dict[str, int] | None = None) -> Path:
-    return add_decisions(make_tiny_contrastive(root, episodes))
 
 
 @pytest.fixture(scope="module")
 def dec_set(tmp_path_factory):
     return make_tiny_decision_set(tmp_path_factory.mktemp("tinydec") / "con")
-
-
 
 
 def test_rows_carry_decision_codes_and_old_sets_have_none(dec_set, tmp_path):

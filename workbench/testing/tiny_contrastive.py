@@ -94,3 +94,33 @@ def tiny_recipe(out_root: str | os.PathLike, data: str | os.PathLike, name: str,
         sec, key = k.split("__")
         r[sec][key] = v
     return r
+
+
+def tiny_decision_label(steer: float, brake: bool, i: int) -> str | None:
+    """A decision the tiny images show: braking -> DC, a bar far left/right -> LCL/LCR, else IDLE; every 7th
+    frame unknown."""
+    if i % 7 == 6:
+        return None
+    if brake:
+        return "DC"
+    return "LCL" if steer < -0.45 else "LCR" if steer > 0.45 else "IDLE"
+
+
+def add_decisions(root: str | os.PathLike) -> Path:
+    """Give a :func:`make_tiny_contrastive` set a ``decision`` column (and a manifest over the new bytes)."""
+    root = Path(root)
+    manifest = json.loads((root / "manifest.json").read_text())
+    for name in manifest["splits"].values():
+        rows = [json.loads(line) for line in (root / name).read_text().splitlines()]
+        for r in rows:
+            r["decision"] = tiny_decision_label(r["steer"], r["brake_on"], r["frame_index"])
+        (root / name).write_text("".join(json.dumps(r) + "\n" for r in rows))
+    cfg = ContrastiveConfig(**{k: v for k, v in manifest["config"].items() if k != "labels"})
+    write_manifest(root, builder="contrastive", config=cfg, specs=[], counts=manifest["counts"],
+                   splits=manifest["splits"], info=manifest["info"])
+    return root
+
+
+def make_tiny_decision_set(root: str | os.PathLike, episodes: dict[str, int] | None = None) -> Path:
+    """A :func:`make_tiny_contrastive` set with the decisions its images show (:func:`tiny_decision_label`)."""
+    return add_decisions(make_tiny_contrastive(root, episodes))
