@@ -44,8 +44,9 @@ Definitions
   of lane relation ``other``, or of a neighbour lane that is not there (a ring's entry lane), whose predicted path
   meets the ego's is crossing. Every one that comes close is listed, then the nearest others up to 3 crossing and
   2 oncoming. A neighbour lane's vehicle carries the source's predicted ``conflict_ttc_s`` too (one that leaves its
-  lane across the ego's path: a cut-in, a ring car taking the exit across the ego's lane; no straight-line test):
-  ``SceneFacts.conflicts()`` are all of them, the ones the yield rules weigh.
+  lane across the ego's path: a cut-in, a ring car taking the exit across the ego's lane; no straight-line test),
+  and so does a stopped or crashed one the ego's path runs into: ``SceneFacts.conflicts()`` are all of them; the
+  yield rules weigh those ahead of or beside the ego (``SceneFacts.nearest_conflict``).
 * **lane change under way** (``lane_change_under_way``): -1 / +1 from the frame's own lane-change state
   (``extras["lane_change"]``, logged by the simulator from the decision until the ego has settled in the new lane),
   else its target lane beside its lane; 0 when the frame logs neither. What the ego is doing, not what it will do.
