@@ -85,7 +85,6 @@ def collected(tmp_path_factory):
 
 
 def test_drawn_fraction_is_the_logged_visibility_and_d_objects_are_drawn(collected):
-    from workbench.builders.memory.coverage import d_named_objects
     from workbench.logs.native import NativeReader, finished_episode_dirs, read_episode_dir
 
     compared = named = drawn = 0
@@ -101,7 +100,7 @@ def test_drawn_fraction_is_the_logged_visibility_and_d_objects_are_drawn(collect
                     logged = o.boxes_2d["BEV"].visibility if "BEV" in o.boxes_2d else 0.0
                     assert drawn_fraction(fr, o, camera) == pytest.approx(logged, abs=0.01), (ep_dir.name, fr.index)
                     compared += 1
-                for _, of in d_named_objects(facts_from_frame(fr)):
+                for _, of in facts_from_frame(fr).named():
                     named += 1
                     drawn += visible(fr, by_id[of.track_id], camera)
         assert len(list(NativeReader(root).iter_episodes())) == 1

@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from workbench.agent.lanes import KIND_BLOCKED, lane_exists, lane_kind
+from workbench.agent.lanes import KIND_BLOCKED, beyond_lane_exists, lane_exists, lane_kind
 from workbench.agent.numbers import fmt_m, fmt_s, time_gap_s
 from workbench.agent.vocabulary import OBSTACLES, VRUS
 from workbench.logs.schema import Frame
@@ -72,7 +72,7 @@ def lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfig
 def beyond_vehicle(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfig, need_front_m: float) -> ObjectFact | None:
     """The vehicle two lanes over on ``side`` level with the ego (module docstring), marked ``{side}_beyond``;
     None when that lane is not known from the lane index or nothing is level there."""
-    if not lane_exists(side, frame.extras, beyond=True):
+    if not beyond_lane_exists(side, frame.extras):
         return None
     sign = 1 if side == "left" else -1
     level = [o for o in objs if o.lane == "other" and cfg.adjacent_lane_m < sign * o.y_m <= cfg.beyond_lane_m

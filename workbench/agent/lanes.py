@@ -9,18 +9,14 @@ KIND_BLOCKED = {"acceleration": "it is the acceleration lane, which ends in {end
                 "oncoming": "it is the oncoming lane", "closed": "it is another road's lane, not to be entered here"}
 
 
-def lane_exists(side: str, extras: dict, seen: bool = False, beyond: bool = False) -> bool | None:
+def lane_exists(side: str, extras: dict, seen: bool = False) -> bool | None:
     """Whether the ``side`` (left | right) lane exists for a lane change (``agent.facts``): the source's
     ``adjacent_lanes``, else its lane index among ``lane_count`` lanes (0 = leftmost), else True when an object
-    was ``seen`` in it, else unknown (None). ``beyond``: the lane two over on that side, from the lane index
-    alone (False when the source does not give one)."""
-    lane_id, count = extras.get("lane_id"), extras.get("lane_count")
-    if beyond:
-        known = isinstance(lane_id, int) and isinstance(count, int) and 0 <= lane_id < count
-        return known and (lane_id > 1 if side == "left" else lane_id < count - 2)
+    was ``seen`` in it, else unknown (None)."""
     given = extras.get("adjacent_lanes")
     if isinstance(given, dict) and isinstance(given.get(side), bool):
         return given[side]
+    lane_id, count = extras.get("lane_id"), extras.get("lane_count")
     if isinstance(lane_id, int) and isinstance(count, int) and 0 <= lane_id < count:
         return lane_id > 0 if side == "left" else lane_id < count - 1
     if seen:
@@ -28,6 +24,15 @@ def lane_exists(side: str, extras: dict, seen: bool = False, beyond: bool = Fals
     if side == "left" and isinstance(lane_id, int) and lane_id > 0:
         return True  # highway-env counts lanes from the left
     return None
+
+
+def beyond_lane_exists(side: str, extras: dict) -> bool:
+    """Whether the lane two over on the ``side`` exists, from the lane index among ``lane_count`` lanes alone
+    (False when the source does not give one)."""
+    lane_id, count = extras.get("lane_id"), extras.get("lane_count")
+    if not (isinstance(lane_id, int) and isinstance(count, int) and 0 <= lane_id < count):
+        return False
+    return lane_id > 1 if side == "left" else lane_id < count - 2
 
 
 def lane_kind(side: str, extras: dict) -> tuple[str | None, float | None]:

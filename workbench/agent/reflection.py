@@ -202,7 +202,7 @@ def _physics_corrections(ep: Episode, split: str, entries: list[tuple[int, dict]
         if new == e["decision"]:
             continue
         row, answer = correction_row(ep, split, e, ep.frames[j], crash, tid, new, rule_id, physics_how(physics, rc),
-                                      j == first_j, {"reflection_physics": physics, "verified": False}, rc)
+                                      j == first_j, {"reflection_physics": physics, "verified": False})
         out.append(row)
         answers.append(answer)
     return out, answers, {"mode": "physics", "avoidable": first_j is not None, "corrected": bool(out), "verified": 0,
@@ -263,7 +263,7 @@ def _replay_corrections(ep: Episode, split: str, entries: list[tuple[int, dict]]
         extras = {"replay": replay, "verified": True}
         if proposal is not None and "required_decel_mps2" in proposal[2]:
             extras["reflection_physics"] = proposal[2]
-        row, answer = correction_row(ep, split, e, frames[j], crash, tid, new, rule_id, how, first, extras, rc)
+        row, answer = correction_row(ep, split, e, frames[j], crash, tid, new, rule_id, how, first, extras)
         out.append(row)
         answers.append(answer)
         info["verified"] += 1

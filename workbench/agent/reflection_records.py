@@ -44,7 +44,7 @@ def corrected_reasoning(f: Frame, tid: str, action: str, rule_id: str) -> tuple[
 
 
 def correction_row(ep: Episode, split: str, e: dict, f: Frame, crash: int, tid: str | None, new: str,
-                    rule_id: str, how: str, first: bool, evidence: dict, rc: ReflectionConfig) -> tuple[dict, str]:
+                    rule_id: str, how: str, first: bool, evidence: dict) -> tuple[dict, str]:
     """(the ``corrected`` experience row, its reference-answer block)."""
     orig = e["decision"]
     # R_n reads as a reasoning about the scene itself (the fast system cannot know the future); the

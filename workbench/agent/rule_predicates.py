@@ -60,7 +60,7 @@ class Manoeuvre:
         return side != 0 and side == -self.last_lane_change and self.since_lane_change_s < c.lane_change_hold_s
 
 
-def lead_too_close_to_continue(f: SceneFacts, c: RuleConfig) -> bool:
+def brake_before_continuing(f: SceneFacts, c: RuleConfig) -> bool:
     """The vehicle ahead in the ego lane calls for braking (time gap under ``continue_min_time_gap_s`` unless it
     pulls away, or time to collision under ``continue_min_ttc_s``), or a vehicle passes close to the ego within
     ``yield_ttc_s`` (``SceneFacts.conflicts()``: one cutting into the lane the ego moves to): braking comes

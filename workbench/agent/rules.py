@@ -106,12 +106,12 @@ from workbench.agent.rule_predicates import (
     RuleConfig,
     below_limit,
     blocking,
+    brake_before_continuing,
     clear_ahead,
     evade,
     headway,
     keep_right,
     lead_slower,
-    lead_too_close_to_continue,
     merge_gap,
     merging_lane,
     nearest_conflict_s,
@@ -372,7 +372,7 @@ def decide(facts: SceneFacts, cfg: RuleConfig | None = None, reasoning: str = "c
     first = _walk(facts, cfg, reasoning, manoeuvre)
     if manoeuvre is None or first.action == "STOP":
         return first
-    if manoeuvre.lane_change and not manoeuvre.stopping_rule and lead_too_close_to_continue(facts, cfg):
+    if manoeuvre.lane_change and not manoeuvre.stopping_rule and brake_before_continuing(facts, cfg):
         return _walk(facts, cfg, reasoning, manoeuvre, lane_changes=False)  # brake first; the change goes on
     return _continued(facts, manoeuvre, reasoning == "cited") or first
 

@@ -72,8 +72,8 @@ def prompt_templates(version: str) -> dict:
 WEIGHT_DTYPES = ("float32", "float16")
 
 
-def halve_safetensors(path: Path) -> int:
-    """Rewrite a safetensors file with its float32 tensors in float16 (metadata kept); returns the tensors cast."""
+def halve_safetensors(path: Path) -> None:
+    """Rewrite a safetensors file with its float32 tensors in float16 (metadata kept)."""
     import torch
     from safetensors import safe_open
     from safetensors.torch import save_file
@@ -85,7 +85,6 @@ def halve_safetensors(path: Path) -> int:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     save_file({k: v.contiguous() for k, v in cast.items()}, str(tmp), metadata=meta)
     os.replace(tmp, path)
-    return sum(v.dtype == torch.float32 for v in tensors.values())
 
 
 def _export_encoder(run: Path, out: Path, dtype: str = "float32") -> tuple[Any, dict]:

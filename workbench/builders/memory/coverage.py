@@ -13,18 +13,13 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Sequence
 
-from workbench.agent.facts import ObjectFact, SceneFacts
+from workbench.agent.facts import SceneFacts
 from workbench.agent.memory import Experience
 from workbench.logs.schema import META_ACTIONS, Episode, Frame
 from workbench.sim.view import CAMERA, DRAWN_FRACTION, drawn_fraction
 
 MIN_DRAWN_SHARE = 0.99
 _YIELD_RULES = ("yield", "yield_stop")
-
-
-def d_named_objects(f: SceneFacts) -> list[tuple[str, ObjectFact]]:
-    """(role, object) of every object D names (``agent.facts_text.describe_facts``): ``SceneFacts.named``."""
-    return f.named()
 
 
 def log_extras(ep: Episode, frame: Frame, facts: SceneFacts | None) -> dict:
@@ -44,7 +39,7 @@ def log_extras(ep: Episode, frame: Frame, facts: SceneFacts | None) -> dict:
             return drawn_fraction(frame, o, camera)
         return max((b.visibility or 0.0 for b in o.boxes_2d.values()), default=0.0)  # a camera log's own boxes
     out["d_objects"] = [{"role": role, "id": o.track_id, "drawn": round(drawn(by_id[o.track_id]), 3)}
-                        for role, o in d_named_objects(facts) if o.track_id in by_id]
+                        for role, o in facts.named() if o.track_id in by_id]
     conflict = facts.nearest_conflict()
     out["d_conflict"] = None if conflict is None else conflict.track_id
     return out
