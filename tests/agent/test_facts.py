@@ -363,3 +363,16 @@ def test_a_stationary_vehicle_the_ego_path_runs_into_is_stated_and_yielded_to():
     f = facts_from_frame(frame(3.7, wrecks, limit=9.3, path_conflicts={"v0": {"t_s": None}, "w": {"t_s": None}},
                                adjacent_lanes={"left": False, "right": True}))
     assert f.conflicts() == [] and decide(f).action == "AC"
+
+
+def test_the_vectors_conflict_is_the_one_the_yield_rows_weigh():
+    # a wreck jutting into the path (stationary, close in 1.1 s) and a ring car closing from behind (0.5 s)
+    objs = [car("w", 9.9, y=0.0, lane="right_lane", attrs=["vehicle.crashed"]),
+            car("b", -8.5, y=-14.0, vx=2.1, vy=11.0, lane="crossing")]
+    for keep, want in ((["w", "b"], 1.1), (["b"], 999.0)):
+        f = facts_from_frame(frame(3.7, [o for o in objs if o.track_id in keep], limit=9.3,
+                                   path_conflicts={"w": {"t_s": 1.1}, "b": {"t_s": 0.5}},
+                                   adjacent_lanes={"left": False, "right": True}))
+        row = dict(zip(FACT_FEATURES, facts_vector(f.to_dict()), strict=True))
+        nearest = f.nearest_conflict()
+        assert row["conflict_s"] == want == (nearest.conflict_ttc_s if nearest else 999.0), keep

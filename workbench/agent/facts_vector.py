@@ -54,11 +54,14 @@ def facts_vector(d: dict) -> list[float]:
         return [_BIG if a is None else a["speed_mps"] - lead["speed_mps"], _BIG if a is None else a["gap_m"] - lead["gap_m"]]
     conflicts = [o["conflict_ttc_s"] for o in d["crossing"] if o["conflict_ttc_s"] is not None]
     onc = [o["conflict_ttc_s"] for o in d["oncoming"] if o["conflict_ttc_s"] is not None]
-    beside = [o["conflict_ttc_s"] for side in ("left", "right") for k in ("beside", "ahead", "behind")
-              if (o := d[side][k]) is not None and o["conflict_ttc_s"] is not None]  # leaving their lane
     light = d["light"]
     target = lim if lim is not None else v
-    conflict = min(conflicts + onc + beside) if conflicts or onc or beside else None
+    # SceneFacts.nearest_conflict, what the yield rows weigh: crossing, oncoming, the neighbour lanes' vehicles
+    # leaving their lane and stationary ones in the path, not one closing from behind
+    weighed = [o for o in d["crossing"] + d["oncoming"] + d["stationary"]
+               + [d[side][k] for side in ("left", "right") for k in ("beside", "ahead", "behind")]
+               if o is not None and o["conflict_ttc_s"] is not None and o["position"] != "behind"]
+    conflict = min(o["conflict_ttc_s"] for o in weighed) if weighed else None
     stop_s = v / d["max_brake_mps2"]
 
     def better(side):  # rule_predicates._better: the target lane's vehicle ahead is faster or farther than the lead
