@@ -64,3 +64,32 @@ def test_a_car_entering_the_ring_onto_the_ego_lane_comes_close_with_room_for_its
         assert f.crossing[0].conflict_ttc_s == round(given["t_s"], 1)
     finally:
         sim.close()
+
+
+def test_a_wreck_across_the_junction_path_blocks_the_route_and_one_beside_it_does_not():
+    # intersection-7121-00039: the ego stands before the junction, routed straight on (o0 → o2); a crashed car
+    # stands on its path through the junction, 12 m ahead. Moved 6 m to the side, the path is clear of it.
+    from workbench.sim.highway_paths import route_blocked
+
+    sim, [wreck] = placed_scene("intersection", ("o0", "ir0", 0), 80.0, 0.0, "o2", [(("o0", "ir0", 0), 92.0, 0.0, None)])
+    try:
+        wreck.crashed = True
+        net = sim.env.road.network
+        assert route_blocked(sim.ego, [wreck], net, 30.0)
+        assert not route_blocked(sim.ego, [wreck], net, 3.0)  # beyond the 3 m looked at
+        wreck.position = wreck.position + 6.0 * __import__("numpy").array([-wreck.direction[1], wreck.direction[0]])
+        assert not route_blocked(sim.ego, [wreck], net, 30.0)
+        assert not route_blocked(sim.ego, [], net, 30.0)
+    finally:
+        sim.close()
+
+
+def test_a_wreck_in_the_lane_is_not_a_blocked_route_where_a_lane_beside_goes_round_it():
+    from workbench.sim.highway_paths import route_blocked
+
+    sim, [wreck] = placed_scene("highway", ("0", "1", 1), 100.0, 0.0, None, [(("0", "1", 1), 115.0, 0.0, None)])
+    try:
+        wreck.crashed = True
+        assert not route_blocked(sim.ego, [wreck], sim.env.road.network, 30.0)  # lanes 0 and 2 go round it
+    finally:
+        sim.close()

@@ -12,6 +12,7 @@ from workbench.sim.env import ClosedLoopEnv, ContinuousAction
 from workbench.sim.episode import EpisodeTask, record_episode
 from workbench.sim.highway import SimConfig
 from workbench.sim.policies import ExpertPolicy, RandomPolicy, ScriptedPolicy
+from workbench.sim.stats import collection_stats
 
 
 def test_controls_scaling_and_sign():
@@ -356,3 +357,16 @@ def test_teacher_episodes_decide_what_they_execute(tmp_path):
             if dec[i] in ("LCL", "LCR") and (i == 0 or dec[i - 1] != dec[i]):
                 assert ({"LCL", "LCR"} - {dec[i]}).isdisjoint(dec[i + 1:i + hold]), (i, dec)
     assert {"IDLE", "AC", "DC"} <= seen and seen & {"LCL", "LCR"}
+
+
+def test_a_stop_behind_a_wreck_across_the_route_ends_blocked_not_deadlocked(tmp_path):
+    # intersection-7121-00039 (teacher): two crashed cars lie across the junction on the ego's straight route; the
+    # teacher stops before them and stands. That ends the episode as "blocked" (not a deadlock).
+    cfg = SimConfig(scenario="intersection", steps=30, image_width=64, image_height=48)
+    out = record_episode(EpisodeTask(39, "intersection", 2073179976, "blk", "teacher"), cfg, tmp_path, "teacher")
+    assert out["end"] == "blocked"
+    frames = [json.loads(line) for line in (tmp_path / "blk" / "frames.jsonl").read_text().splitlines()]
+    assert len(frames) < 30 and frames[-1]["ego"]["speed"] < labels.STOP_SPEED_MPS
+    assert not any(f["crashed"] for f in frames)
+    stats = collection_stats(tmp_path)
+    assert stats["all"]["blocked"] == 1 and stats["all"]["deadlocks"] == 0

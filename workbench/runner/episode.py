@@ -98,7 +98,7 @@ class EpisodeRun:
                                                            "seed": task["seed"]}, self.slow, env=self.env)
                 if refl["appended"]:
                     self.agent.refresh()
-        success = not accident and (ev is None or ev.reason in ("max_steps", "road_end", ""))
+        success = not accident and (ev is None or ev.reason in ("max_steps", "road_end", "blocked", ""))
         rows, steps = self.rows, len(self.rows)
         period_s = 1.0 / self.env.config.policy_hz
         lat_keys = sorted({k for r in rows for k in r["latency_ms"]})

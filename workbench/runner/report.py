@@ -107,7 +107,8 @@ def render_report(r: dict) -> str:
     if failed:
         lines += ["", f"Reflection endpoint failures (fell back per reflection_llm.on_failure): {failed}"]
     lines += ["", "Success: the episode reached its step limit or the end of the road without a collision or leaving "
-              "the road (a deadlock, standing still with nothing to wait for, is not a success).", "",
+              "the road (a deadlock, standing still with nothing to wait for, is not a success; a stop behind a wreck "
+              "across the route with no lane to go round by, end `blocked`, is).", "",
               "## Latency per stage (ms per step, mean)", "", "| config | " + " | ".join(STAGES) + " |",
               "|---|" + "---|" * len(STAGES)]
     for name, c in r["configs"].items():

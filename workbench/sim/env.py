@@ -44,8 +44,8 @@ class Observation:
 class Events:
     collision: bool
     off_road: bool
-    done: bool  # collision, off-road, end of road, deadlock or ``max_steps`` reached
-    reason: str  # "", "collision", "off_road", "road_end", "deadlock", "max_steps"
+    done: bool  # collision, off-road, end of road, deadlock, blocked route or ``max_steps`` reached
+    reason: str  # "", "collision", "off_road", "road_end", "deadlock", "blocked", "max_steps"
     step: int  # decision steps taken so far
     controls: Controls  # what the ego did over the interval (logging rules)
     meta_action: str  # the label of the interval (logging rules, without the logs' look-ahead), whatever was commanded
@@ -108,7 +108,7 @@ class ClosedLoopEnv:
         label_frame(scratch, rec, action)
         collision, off_road = bool(self.sim.ego.crashed), not self.sim.ego.on_road
         reason = ("collision" if collision else "off_road" if off_road else "road_end" if rec.road_end
-                  else "deadlock" if rec.deadlock else "max_steps" if self.sim.step_index >= self.max_steps else "")
+                  else "deadlock" if rec.deadlock else "blocked" if rec.blocked else "max_steps" if self.sim.step_index >= self.max_steps else "")
         return obs, Events(collision=collision, off_road=off_road, done=bool(reason), reason=reason,
                            step=self.sim.step_index, controls=scratch.controls, meta_action=scratch.meta_action,
                            extras=scratch.extras, record=rec)

@@ -30,9 +30,11 @@ Image. One top-down camera, ``BEV``, ego-centred and heading-up by default (``Si
 default the scenario's (``BevView.for_scenario``: every object D names is drawn); the projection and the 2D boxes
 are documented in :mod:`workbench.sim.view`.
 
-Episode ends: collision, off-road, the end of the road, or a **deadlock** (the ego has stood still for
-``SimConfig.deadlock_s`` with no moving traffic ahead, crossing or oncoming within
-:data:`DEADLOCK_CLEAR_M` that it could be waiting for, e.g. blocked by crashed cars).
+Episode ends: collision, off-road, the end of the road, a **deadlock** (the ego has stood still for
+``SimConfig.deadlock_s`` with no moving traffic ahead, crossing or oncoming within :data:`DEADLOCK_CLEAR_M` that
+it could be waiting for), or **blocked**: the same standstill behind a crashed or stopped vehicle that overlaps the
+ego's route, with no lane of its road beside it to go round by (a wreck across a junction's path). Stopping there
+is what a driver does; the episode ends, and it is not a failure of the policy.
 
 Layout: the settings (:class:`SimConfig`, :class:`EpisodeParams`) are in :mod:`workbench.sim.highway_config`,
 the snapshot / record types and the scene-to-frame conversion in :mod:`workbench.sim.highway_scene`; every
@@ -60,7 +62,7 @@ from workbench.sim.highway_config import _SCENARIO_RANGES as _SCENARIO_RANGES  #
 from workbench.sim.highway_config import RAMP_START_M as RAMP_START_M  # noqa: E402
 from workbench.sim.highway_config import EpisodeParams as EpisodeParams  # noqa: E402
 from workbench.sim.highway_config import SimConfig as SimConfig  # noqa: E402
-from workbench.sim.highway_paths import ASSESSED, lane_kinds, path_conflicts  # noqa: E402
+from workbench.sim.highway_paths import ASSESSED, lane_kinds, path_conflicts, route_blocked  # noqa: E402
 from workbench.sim.highway_scene import BOX_HEIGHT_M as BOX_HEIGHT_M  # noqa: E402
 from workbench.sim.highway_scene import CAMERA as CAMERA  # noqa: E402
 from workbench.sim.highway_scene import Snapshot as Snapshot  # noqa: E402
@@ -341,10 +343,11 @@ class HighwaySim:
         # on into the oncoming lane: an ego driving on would U-turn off the road at full lock).
         road_end = near_end and (not net.graph.get(ego.lane_index[1]) or tuple(ego.lane_index[:2]) == self._exit_road)
         self._stopped_s = self._stopped_s + 1.0 / self.cfg.policy_hz if ego.speed < labels.STOP_SPEED_MPS else 0.0
-        deadlock = self._stopped_s >= self.cfg.deadlock_s and not self._stop_required()
+        stuck = self._stopped_s >= self.cfg.deadlock_s and not self._stop_required()
+        blocked = stuck and self._route_blocked()
         return StepRecord(mean_steer_rad=float(np.mean(steer)), mean_accel_mps2=float(np.mean(acc)), v_start_mps=v0,
                           v_end_mps=float(ego.speed), lane_change_sides=sides, road_end=bool(road_end),
-                          deadlock=bool(deadlock))
+                          deadlock=bool(stuck and not blocked), blocked=bool(blocked))
 
     def _lane_change_side(self) -> int:
         """-1 / +1 while a lane change to the left / right is under way: from the decision (target lane beside
@@ -372,6 +375,14 @@ class HighwaySim:
             if rel in ("crossing", "oncoming") or (rel == "ego_lane" and ahead):
                 return True
         return False
+
+    def _route_blocked(self) -> bool:
+        """A standing vehicle within ``DEADLOCK_CLEAR_M`` overlaps the ego's route with no lane beside it to go
+        round by (:func:`~workbench.sim.highway_paths.route_blocked`): stopping there is right, not a deadlock."""
+        ego = self.ego
+        standing = [v for v in self.env.road.vehicles if v is not ego and (v.crashed or v.speed < LEADER_STOPPED_MPS)
+                    and np.linalg.norm(v.position - ego.position) <= DEADLOCK_CLEAR_M]
+        return route_blocked(ego, standing, self.env.road.network, DEADLOCK_CLEAR_M)
 
     def episode_extras(self) -> dict[str, Any]:
         """Metadata for the episode's ``episode.json``: parameters, units, image scale and orientation."""

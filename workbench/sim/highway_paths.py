@@ -217,6 +217,23 @@ def path_conflicts(ego: Any, others: list[tuple[str, Any]], network: Any, speed_
     return out
 
 
+def route_blocked(ego: Any, standing: list[Any], network: Any, length_m: float) -> bool:
+    """Whether a standing vehicle of ``standing`` (crashed or stopped) overlaps the ego's path within
+    ``length_m`` ahead, and no lane of the ego's own road lies beside it to go round by: the footprints along
+    the route (:func:`lane_path`) touch, so driving on runs into it and waiting does not clear it."""
+    if not standing or any(k["kind"] == "lane" for k in lane_kinds(ego, network).values()):
+        return False
+    pts, heads = lane_path(ego, network, length_m)
+    ego_circles = _circles(pts, heads, float(ego.LENGTH), float(ego.WIDTH)).reshape(-1, 2)
+    for v in standing:
+        centres = _circles(np.asarray(v.position, dtype=float)[None], np.array([float(v.heading)]),
+                           float(v.LENGTH), float(v.WIDTH))[0]
+        gap = np.linalg.norm(centres[:, None] - ego_circles[None], axis=-1).min() - (ego.WIDTH + v.WIDTH) / 2
+        if gap <= 0.0:
+            return True
+    return False
+
+
 def _forbidden_run_m(network: Any, index: tuple, long_m: float) -> float:
     """How far ahead of ``long_m`` a forbidden (ending) lane and its forbidden successors end, m."""
     lane = network.get_lane(index)

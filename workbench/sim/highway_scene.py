@@ -55,6 +55,7 @@ class StepRecord:
     lane_change_sides: list[int]
     road_end: bool  # the ego reached the end of a road with no successor
     deadlock: bool = False  # stopped for SimConfig.deadlock_s with nothing to wait for
+    blocked: bool = False  # the same standstill behind a standing vehicle across the route (highway._route_blocked)
 
 
 def ego_state(v: EgoVehicle) -> Ego:

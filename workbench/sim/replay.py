@@ -67,7 +67,7 @@ class ReplayOutcome:
     crash_index: int | None  # the frame whose observation first shows the ego crashed
     min_gap_m: float | None  # least box clearance (m) to the watched track (else any object) over the replay
     frames: int  # decision steps simulated
-    end: str  # collision | off_road | road_end | deadlock | horizon
+    end: str  # collision | off_road | road_end | deadlock | blocked | horizon
     diverged_at: int | None = None  # first frame whose ego pose differs from the log while following it
     error: str | None = None  # why the replay could not run (then nothing else is meaningful)
 
@@ -207,8 +207,8 @@ def _run(env: ClosedLoopEnv, src: ReplaySource, at: int | None, decision: Any, t
             fresh = not memory
         _, ev = env.step(action, observe=False)
         i += 1
-        if ev.record.road_end or ev.record.deadlock:
-            end = "road_end" if ev.record.road_end else "deadlock"
+        if ev.record.road_end or ev.record.deadlock or ev.record.blocked:
+            end = "road_end" if ev.record.road_end else "deadlock" if ev.record.deadlock else "blocked"
             obs = env.observe()
             gap = _min(gap, _clearance_m(obs.frame, watch))
             break

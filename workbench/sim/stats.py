@@ -57,7 +57,7 @@ def _new() -> dict[str, Any]:
 def _summary(s: dict[str, Any]) -> dict[str, Any]:
     n = max(1, s["frames"])
     return {"episodes": s["episodes"], "frames": s["frames"], "crashed_frames": s["crashed"],
-            "deadlocks": s["end"].get("deadlock", 0), "end": dict(sorted(s["end"].items())),
+            "deadlocks": s["end"].get("deadlock", 0), "blocked": s["end"].get("blocked", 0), "end": dict(sorted(s["end"].items())),
             "policy": dict(sorted(s["policy"].items())),
             "steer": _hist(s["steer"], STEER_BINS), "brake": _hist(s["brake"], BRAKE_BINS),
             "meta_action": {a: s["meta_action"].get(a, 0) for a in META_ACTIONS},
@@ -102,7 +102,7 @@ def format_stats(stats: dict[str, Any]) -> str:
     lines = []
     for sc, s in stats.items():
         lines.append(f"{sc}: {s['episodes']} episodes, {s['frames']} frames, {s['crashed_frames']} crashed frames, "
-                     f"{s['deadlocks']} deadlocks, ACT chance level {s['act_chance_level']}")
+                     f"{s['deadlocks']} deadlocks, {s.get('blocked', 0)} blocked by a wreck, ACT chance level {s['act_chance_level']}")
         for key in ("meta_action", "steer", "brake", "command", "end", "policy"):
             lines.append(f"  {key:<11} " + "  ".join(f"{k}:{v}" for k, v in s[key].items()))
     return "\n".join(lines)
