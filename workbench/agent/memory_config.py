@@ -50,6 +50,11 @@ class FewShotConfig:
     # the fewest whole times that lift it there (builders.memory.fewshot.class_repeats); 0 keeps the bank's
     # histogram. 0.03 is the memory quality check's minimum share of the training split.
     min_class_share: float = 0.03
+    # Share of the k>0 training rows whose first exemplar is the query's own experience (the same scene and its
+    # decision; a verified reflection correction always is): after reflection the runner retrieves the
+    # correction of the very scene it is in, and a model that only ever saw other episodes' scenes does not take
+    # it over (fewshot.same_scene). Validation rows never are.
+    same_scene_share: float = 0.2
 
     def validate(self) -> None:
         if not 0.0 <= self.min_class_share <= 1.0 / len(META_ACTIONS):
@@ -57,6 +62,8 @@ class FewShotConfig:
                               f"{self.min_class_share}")
         if not 0.0 <= self.k_zero_share <= 1.0:
             raise ConfigError(f"fewshot.k_zero_share must be in [0, 1], got {self.k_zero_share}")
+        if not 0.0 <= self.same_scene_share <= 1.0:
+            raise ConfigError(f"fewshot.same_scene_share must be in [0, 1], got {self.same_scene_share}")
         if self.layout not in LAYOUTS:
             raise ConfigError(f"fewshot.layout must be one of {list(LAYOUTS)}, got {self.layout!r}")
         if self.k < 0:

@@ -15,6 +15,7 @@ from workbench.builders.memory.fewshot import (
     class_repeats,
     exemplar_pool,
     retrieve_fewshot,
+    same_scene,
     sample_train_rows,
     zero_shot,
 )
@@ -45,17 +46,29 @@ def test_no_leakage_from_eval_split_or_own_episode(bank_dir):
     train, val = rows(bank_dir / "sft" / "train.jsonl"), rows(bank_dir / "sft" / "val.jsonl")
     assert train and val
     val_episodes = {group_of(e) for e in bank if e.split == "val"}
+    cfg = FewShotConfig()
+    own = 0
     for ex in train + val:
         q = by_id[ex["id"]]
-        # the default mix: a hashed 30 % of the prompts without exemplars, the rest with 3
-        assert len(ex["exemplar_ids"]) == (0 if zero_shot(ex["id"], FewShotConfig().k_zero_share) else 3)
+        shown = ex["exemplar_ids"]
+        if q.split == "train" and not zero_shot(q.id, cfg.k_zero_share) and same_scene(q, cfg.same_scene_share):
+            # the query's own experience first (what the runner retrieves after reflecting on this scene)
+            assert shown[0] == q.id and ex["exemplar_scores"][0] == 1.0 and len(shown) == 3
+            shown, own = shown[1:], own + 1
+        else:
+            # the default mix: a hashed 30 % of the prompts without exemplars, the rest with 3
+            assert len(shown) == (0 if zero_shot(ex["id"], cfg.k_zero_share) else 3)
         # at most one exemplar per episode
-        assert len({group_of(by_id[e]) for e in ex["exemplar_ids"]}) == len(ex["exemplar_ids"])
-        for eid in ex["exemplar_ids"]:
+        assert len({group_of(by_id[e]) for e in shown}) == len(shown)
+        for eid in shown:
             ref = by_id[eid]
             assert ref.split == "train" and group_of(ref) not in val_episodes  # never the evaluation split
             assert group_of(ref) != group_of(q) and eid != q.id  # never the sample or its episode
             assert ref.outcome == "ok" and ref.decision is not None
+    # about the share of the training rows; never a validation row
+    assert 0.1 * len(train) <= own <= 0.3 * len(train)
+    assert not any(ex["exemplar_ids"][:1] == [ex["id"]] for ex in val)
+    assert json.loads((bank_dir / "stats.json").read_text())["fewshot"]["same_scene"] == own
 
 
 def test_example_format(bank_dir):
@@ -239,3 +252,21 @@ def test_sft_training_rows_are_sampled_per_class_on_a_sim_collection(tmp_path):
     val = rows(tmp_path / "bank" / "sft" / "val.jsonl")
     assert all("repeat" not in r for r in val) and len({r["id"] for r in val}) == len(val)
     assert stats["quality"]["train_classes"]["sft"]["shares"] == classes["after"]["shares"]
+
+
+def test_same_scene_rows_show_the_query_first_and_corrections_always_are():
+    def exp(i, origin="analytic", **extras):
+        return Experience(id=f"x/ep{i}/0" + ("#reflection" if origin == "reflection" else ""),
+                          source_ref=SourceRef("x", f"ep{i}", 0, 0), description="d", ego_text="e", reasoning="r",
+                          decision="IDLE", origin=origin, split="train", ego_state=[0.0] * 9, extras=extras)
+
+    plain, fixed, unverified = exp(1), exp(2, "reflection", verified=True), exp(3, "reflection", verified=False)
+    assert same_scene(fixed, 0.0) and not same_scene(unverified, 0.0) and not same_scene(plain, 0.0)
+    assert same_scene(plain, 1.0)
+    ids = [exp(i) for i in range(2000)]
+    assert 0.17 < sum(same_scene(e, 0.2) for e in ids) / len(ids) < 0.23
+    # independent of the k=0 draw: about a fifth of the k=0 ids too
+    zero = [e for e in ids if zero_shot(e.id, 0.3)]
+    assert 0.14 < sum(same_scene(e, 0.2) for e in zero) / len(zero) < 0.26
+    with pytest.raises(ConfigError):
+        load_config(FewShotConfig, {}, ["same_scene_share=-0.1"])

@@ -16,6 +16,13 @@ rest k of them; which ones is decided by a hash of the query id (``zero_shot``),
 A k=0 row has ``exemplar_ids == []``. A model trained on the mix reads both prompts (one trained at k = 0 alone
 does not parse k = 3 prompts).
 
+``FewShotConfig.same_scene_share`` (default 0.2): that share of the k>0 **training** rows (another hash of the id,
+:func:`same_scene`) shows the query's own experience as the first exemplar (score 1.0), then k-1 retrieved ones;
+every verified reflection correction of the training split is shown so. It is what the closed loop shows after a
+reflection: the corrected memory of the very scene the ego is in, retrieved first. A model that has only read
+other episodes' exemplars decides from D and does not take over that memory's decision. The validation rows keep
+other episodes' exemplars only (``stats["same_scene"]`` counts the rows).
+
 ``FewShotConfig.min_class_share`` (default 0.03): the training rows are sampled per class so that every decision is
 at least that share of ``train.jsonl``: the rows of a rarer decision are repeated the fewest whole times that lift
 it there (:func:`class_repeats`, at most :data:`MAX_CLASS_REPEAT` times; each copy is its original row with
@@ -67,11 +74,26 @@ from workbench.logs.schema import META_ACTIONS
 MAX_CLASS_REPEAT = 8
 
 
+def _hashed_unit(text: str) -> float:
+    """A uniform value in [0, 1) hashed from ``text`` (sha256, not Python's salted ``hash``)."""
+    return int.from_bytes(hashlib.sha256(text.encode("utf-8")).digest()[:8], "big") / 2.0**64
+
+
 def zero_shot(query_id: str, k_zero_share: float) -> bool:
-    """Whether the query ``query_id`` gets a prompt without exemplars: a uniform value in [0, 1) hashed from the id
-    (sha256, not Python's salted ``hash``) below ``k_zero_share``."""
-    u = int.from_bytes(hashlib.sha256(query_id.encode("utf-8")).digest()[:8], "big") / 2.0**64
-    return u < k_zero_share
+    """Whether the query ``query_id`` gets a prompt without exemplars: :func:`_hashed_unit` of the id below
+    ``k_zero_share``."""
+    return _hashed_unit(query_id) < k_zero_share
+
+
+def _correction(e: Experience) -> bool:
+    return e.origin == "reflection" and bool(e.extras.get("verified", True))
+
+
+def same_scene(query: Experience, same_scene_share: float) -> bool:
+    """Whether a k>0 training row of ``query`` shows the query's own experience first: always for a verified
+    reflection correction (the scene the runner's reflection makes retrieval find; never a k=0 row), else when a
+    hash of the id (independent of :func:`zero_shot`'s) is below ``same_scene_share``."""
+    return _correction(query) or _hashed_unit(f"{query.id}#same-scene") < same_scene_share
 
 
 def class_repeats(decisions: Sequence[str], min_share: float, max_repeat: int = MAX_CLASS_REPEAT) -> dict[str, int]:
@@ -172,14 +194,19 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     found = retrieve_fewshot(bank, queries, cfg, text_key=text_key, info=used)
     by_split: dict[str, list[dict]] = {}
     train_decisions: list[str] = []
-    short = zero = 0
+    short = zero = own = 0
     for q, (rows, scores) in zip(queries, found, strict=True):
-        if cfg.k > 0 and zero_shot(q.id, cfg.k_zero_share):
-            rows, scores = [], []  # chosen k=0 (not counted as fewer_than_k)
+        exemplars = [bank.experiences[j] for j in rows]
+        zero_row = cfg.k > 0 and zero_shot(q.id, cfg.k_zero_share) and not _correction(q)
+        if cfg.k > 0 and q.split == "train" and not zero_row and same_scene(q, cfg.same_scene_share):
+            # the query's own experience first, as a memory of this very scene is retrieved (similarity 1)
+            exemplars, scores = [q, *exemplars[:cfg.k - 1]], [1.0, *scores[:cfg.k - 1]]
+            own += 1
+        elif zero_row:
+            exemplars, scores = [], []  # chosen k=0 (not counted as fewer_than_k)
             zero += 1
         else:
             short += int(len(rows) < cfg.k)
-        exemplars = [bank.experiences[j] for j in rows]
         by_split.setdefault(q.split, []).append(sft_example(q, exemplars, scores, cfg.layout))
         if q.split == "train":
             train_decisions.append(q.decision)
@@ -200,6 +227,7 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     shown = [bank.experiences[j] for rows, _ in found for j in rows]
     return {"examples": {s: len(r) for s, r in sorted(by_split.items())}, "k": cfg.k, "fewer_than_k": short,
             "k_zero_share": cfg.k_zero_share, "zero_shot": zero, "one_per_episode": cfg.one_per_episode,
+            "same_scene_share": cfg.same_scene_share, "same_scene": own,
             "prompt_version": prompt_version(cfg.layout), "layout": cfg.layout,
             "skipped_queries": len(bank) - len(queries), "key": used.get("key"), "pool_size": used.get("pool_size"),
             "score_spread": used.get("score_spread"),
