@@ -6,6 +6,7 @@ import pytest
 from workbench.agent.facts import facts_from_frame, stop_need
 from workbench.agent.facts_text import describe_facts
 from workbench.agent.facts_vector import FACT_FEATURES, facts_vector
+from workbench.agent.rules import decide
 from workbench.logs.schema import Box3D, Ego, Frame, Object
 
 
@@ -376,3 +377,20 @@ def test_the_vectors_conflict_is_the_one_the_yield_rows_weigh():
         row = dict(zip(FACT_FEATURES, facts_vector(f.to_dict()), strict=True))
         nearest = f.nearest_conflict()
         assert row["conflict_s"] == want == (nearest.conflict_ttc_s if nearest else 999.0), keep
+
+
+def test_in_the_acceleration_lane_a_main_road_car_moving_into_the_lane_ahead_blocks_the_merge():
+    # merge-8080-00029 frame 27: the ego at 17.9 m/s in the acceleration lane (lane 2 of 3, merging left) is told to
+    # change left; a main-road car 5.6 m ahead and 6.1 m to the left moves right (4.3 m/s) into that same lane. The
+    # teacher changed lanes into it and they collided. The lane beyond counts on the merge too.
+    road = {"lane_id": 2, "lane_count": 3, "adjacent_lanes": {"left": True, "right": False}, "merge_side": "left",
+            "lane_kinds": {"left": {"kind": "lane", "ends_m": None}, "right": {"kind": "none", "ends_m": None}}}
+    cut = car("v1", 5.6, y=6.1, vx=15.4, vy=-4.3, lane="other")
+    ahead = car("v0", 30.4, y=7.5, vx=16.7, vy=1.0, lane="other")
+    f = facts_from_frame(frame(17.9, [cut, ahead], limit=29.7, command="CHANGE_LANE_LEFT", **road))
+    assert not f.left.free and f.left.beyond is not None and f.left.beyond.track_id == "v1"
+    assert [o.track_id for o in f.merging] == ["v0"]  # the car two lanes over is stated once, as the lane beyond
+    assert decide(f).action != "LCL"
+    # Without it the merge goes ahead.
+    f = facts_from_frame(frame(17.9, [ahead], limit=29.7, command="CHANGE_LANE_LEFT", **road))
+    assert f.left.free and decide(f).action == "LCL"

@@ -34,7 +34,8 @@ Definitions
   ego within ``lc_ttc_s``, and no vehicle in the lane beyond it (two lanes over, known from the lane index, up to
   ``beyond_lane_m`` to the side) is level with the ego: beside it, less than that front gap ahead or
   ``lc_min_gap_m`` behind (it may move into the same lane at the same moment; ``LaneFacts.beyond``, lane
-  ``left_beyond`` / ``right_beyond``, set only when it is what makes the lane not free).
+  ``left_beyond`` / ``right_beyond``, set only when it is what makes the lane not free; in the acceleration lane
+  too, where that lane is the main road's far one: merging traffic is what is not already the lane beyond).
 * **crossing / oncoming**: vehicles and road users ahead of or level with the ego whose lane relation is crossing /
   oncoming, within ``range_ahead_m``; behind it, when they come close, or crossing within ``traffic_behind_m`` (a
   roundabout's traffic comes round behind the ego; an oncoming car behind has passed). ``conflict_ttc_s`` is when

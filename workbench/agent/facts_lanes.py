@@ -61,7 +61,7 @@ def lane_facts(side: str, objs: list[ObjectFact], frame: Frame, cfg: FactsConfig
     elif lf.behind is not None and (lf.behind.gap_m < cfg.lc_min_gap_m or (lf.behind.ttc_s or math.inf) < cfg.lc_ttc_s):
         lf.blocked_by = f"the gap behind is under {fmt_m(cfg.lc_min_gap_m)} or closes within {fmt_s(cfg.lc_ttc_s)}"
     # The lane beyond is weighed (and named) only when it decides: a lane not free already needs no more reasons.
-    if exists is True and not kind and not lf.blocked_by and frame.extras.get("merge_side") != side:
+    if exists is True and not kind and not lf.blocked_by:
         lf.beyond = beyond_vehicle(side, objs, frame, cfg, need_front)
         if lf.beyond is not None:
             lf.blocked_by = f"{lf.beyond.phrase()} may move into it too"
