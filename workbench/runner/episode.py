@@ -20,6 +20,15 @@ from workbench.runner.reflect import FrameQueue, reflect
 from workbench.runner.video import EpisodeVideo
 from workbench.sim.policies import EXPERT
 
+#: Episode ends that are a success when there was no accident: the step limit, the end of the road, and a stop
+#: behind a wreck across the route with no way round (``sim.highway``); a deadlock is not.
+SUCCESS_ENDS = ("max_steps", "road_end", "blocked", "")
+
+
+def success(accident: bool, end: str | None) -> bool:
+    """Whether an episode that ended with ``end`` (``Events.reason``; None: it was not stepped) succeeded."""
+    return not accident and (end is None or end in SUCCESS_ENDS)
+
 
 def scene_id(task: dict) -> str:
     return f"drive-{task['scenario']}-{task['seed']}"
@@ -98,13 +107,13 @@ class EpisodeRun:
                                                            "seed": task["seed"]}, self.slow, env=self.env)
                 if refl["appended"]:
                     self.agent.refresh()
-        success = not accident and (ev is None or ev.reason in ("max_steps", "road_end", "blocked", ""))
+        ok = success(accident, ev.reason if ev is not None else None)
         rows, steps = self.rows, len(self.rows)
         period_s = 1.0 / self.env.config.policy_hz
         lat_keys = sorted({k for r in rows for k in r["latency_ms"]})
         return {"key": f"{self.name}/{task['index']}", "config": self.name, "index": task["index"],
                 "seed": task["seed"], "scenario": task["scenario"], "episode_id": self.episode_id,
-                "end": ev.reason if ev else "", "success": success, "video": self._video(success, refl),
+                "end": ev.reason if ev else "", "success": ok, "video": self._video(ok, refl),
                 "collisions": int(bool(ev and ev.collision)), "off_road": bool(ev and ev.off_road), "steps": steps,
                 "distance_m": round(sum(self.speeds) * period_s, 2),
                 "mean_speed_mps": round(sum(self.speeds) / steps, 3) if steps else 0.0,
