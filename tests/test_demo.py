@@ -1,17 +1,19 @@
 """The demo pipeline end to end (what `make demo` runs), small: every stage must succeed and write its output."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
-from workbench.demo import DEMO_DRIVE_CONFIGS, run_demo, stages
+from workbench.demo import DEMO, DEMO_DRIVE_CONFIGS, REFERENCE_BUNDLE, run_demo, stages
 
 
 def test_demo_pipeline_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert run_demo(out, episodes=4, workers=1) == 0
+    size = replace(DEMO, reference_episodes=2, reference_steps=4)  # the reference drive cut to seconds
+    assert run_demo(out, episodes=4, workers=1, size=size) == 0
     summary = json.loads((out / "demo_summary.json").read_text())
-    assert [s["rc"] for s in summary["stages"]] == [0] * len(stages(out, episodes=4, workers=1))
-    for marker in [s.done_marker for s in stages(out, episodes=4, workers=1) if s.done_marker]:
+    assert [s["rc"] for s in summary["stages"]] == [0] * len(stages(out, episodes=4, workers=1, size=size))
+    for marker in [s.done_marker for s in stages(out, episodes=4, workers=1, size=size) if s.done_marker]:
         assert Path(marker).exists(), marker
     sim = json.loads((out / "sim" / "stats.json").read_text())
     assert sim["all"]["episodes"] == sum(v["episodes"] for k, v in sim.items() if k != "all") == 4
@@ -36,9 +38,16 @@ def test_demo_pipeline_end_to_end(tmp_path, capsys):
     assert set(drive["configs"]) == set(DEMO_DRIVE_CONFIGS.split(","))
     assert all(c["episodes"] == 2 for c in drive["configs"].values())
     assert (out / "export" / "bundle" / "manifest.json").exists() and (out / "drive" / "continual_learning.png").exists()
+    # The shipped reference bundle drives: its trained fast LLM answers every decision (no fallback), with memories,
+    # and the reflection round re-drives the seeds; the bundle itself is only read.
+    ref = json.loads((out / "drive_reference" / "results.json").read_text())
+    fast = ref["configs"]["fast_tokens_reflect"]
+    assert fast["episodes"] == 2 and fast["fallback_rate"] == 0.0 and ref["configs"]["teacher"]["episodes"] == 2
+    assert [r["round"] for r in ref["rounds"]] == [0, 1]
+    assert not (REFERENCE_BUNDLE / "memory" / "appended.jsonl").exists()
     # A second run keeps finished stages instead of redoing them.
     capsys.readouterr()
-    assert run_demo(out, episodes=4, workers=1) == 0
+    assert run_demo(out, episodes=4, workers=1, size=size) == 0
     assert "(already done:" in capsys.readouterr().out
 
 
@@ -56,7 +65,9 @@ def test_full_flag_parses_to_the_recipes_as_written(tmp_path, capsys):
     assert not out.exists()  # a dry run writes nothing
     full, demo = stages(out, episodes=FULL.episodes, workers=2, size=FULL), stages(out, episodes=8, workers=2)
     assert printed.count("$ workbench ") == len(full) == len(demo)
-    by = {s.argv[0] + (" " + s.argv[1] if s.argv[0] in ("train", "eval", "export") else ""): s.argv for s in full}
+    by: dict = {}  # the first stage of each command (the reference bundle's drive comes after the demo's)
+    for st in full:
+        by.setdefault(st.argv[0] + (" " + st.argv[1] if st.argv[0] in ("train", "eval", "export") else ""), st.argv)
     enc = next(s.argv for s in full if "scene_encoder_cpu.yaml" in " ".join(s.argv))
     llm = next(s.argv for s in full if "fast_llm_cpu.yaml" in " ".join(s.argv))
     assert not any(a.startswith(("optim.", "run.max_steps")) for a in enc + llm)  # the recipes as written

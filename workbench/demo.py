@@ -11,6 +11,12 @@ recipes as written (``recipes/scene_encoder_cpu.yaml``, ``recipes/fast_llm_cpu.y
 30 steps. It writes to ``demo_out/full/`` (never mixing with demo-size outputs) and takes an hour or more on two
 cores.
 ``--dry-run`` prints the commands only.
+
+The last stage drives the **reference bundle** shipped in ``datasets/reference_bundle/`` (the CPU memory recipes
+trained on 162 simulated episodes with DiLu's road; ``PROVENANCE.md`` there has the commands that made it): on
+DiLu's highway the fast system decides with scene-token memories, and one reflection round re-drives the failed
+seeds with the corrections the slow system wrote for them (``results.json["rounds"]``). The demo-size models
+above show the commands; this one shows what the trained system does.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from pathlib import Path
 from workbench.cli import main as cli
 
 REPO = Path(__file__).resolve().parents[1]
+REFERENCE_BUNDLE = REPO / "datasets" / "reference_bundle"
 
 
 @dataclass
@@ -54,6 +61,8 @@ class Size:
     drive_steps: int = 10
     drive_configs: str = DEMO_DRIVE_CONFIGS
     drive: list[str] = field(default_factory=list)  # drive key=value settings
+    reference_episodes: int = 6  # DiLu seeds the reference bundle drives (then one reflection round)
+    reference_steps: int = 30  # decisions per episode (DiLu's success: 30 without a collision)
 
 
 DEMO = Size(episodes=8, encoder=["optim.epochs=2"], llm=["run.max_steps=12"],
@@ -101,6 +110,7 @@ def stages(out: Path, *, episodes: int, workers: int, size: Size = DEMO) -> list
               str(out / "memory" / "stats.json")),
         *learning_stages(out, size),
         *closed_loop_stages(out, size),
+        *reference_stages(out, size),
     ]
 
 
@@ -148,6 +158,29 @@ def closed_loop_stages(out: Path, size: Size = DEMO) -> list[Stage]:
     ]
 
 
+#: The reference drive: episodes 30.. of DiLu base seed 100 (the seeds of docs/results.md's 50-seed run; its
+#: episode 33 collides and its reflection round fixes it).
+REFERENCE_SEED, REFERENCE_FIRST_EPISODE = 100, 30
+
+
+def reference_stages(out: Path, size: Size = DEMO) -> list[Stage]:
+    """Drive the shipped reference bundle (module docstring): its manifest checked, then DiLu's protocol with
+    memories and one reflection round. The run's memory log is the demo's; the bundle is only read."""
+    drive = out / "drive_reference"
+    n = size.reference_episodes
+    return [
+        Stage("inspect --check: the reference bundle (datasets/reference_bundle), every file's sha256",
+              ["inspect", str(REFERENCE_BUNDLE), "--check"]),
+        Stage(f"drive: the reference bundle on DiLu's highway, {n} seeds, memories (k = 3, scene tokens) + one "
+              "reflection round on the failed seeds",
+              ["drive", "--bundle", str(REFERENCE_BUNDLE), "--scenario", "dilu", "--episodes", str(n),
+               "--steps", str(size.reference_steps), "--seed", str(REFERENCE_SEED), "--rounds", "1",
+               "--configs", "teacher,fast_tokens_reflect", "--out", str(drive), "--no-progress", f"batch={n}",
+               f"memory_log={drive / 'appended.jsonl'}", f"first_episode={REFERENCE_FIRST_EPISODE}"],
+              str(drive / "results.json")),
+    ]
+
+
 def run_demo(out: Path, *, episodes: int | None = None, workers: int = 2, fresh: bool = False, size: Size = DEMO,
              dry_run: bool = False) -> int:
     """Run every stage (module docstring); ``dry_run``: print the commands and run none."""
@@ -183,7 +216,8 @@ def run_demo(out: Path, *, episodes: int | None = None, workers: int = 2, fresh:
                       ("fast-LLM run", "runs/fast_llm"), ("decision-accuracy report", "eval/llm/report.md"),
                       ("exported fast LLM", "export/fast_llm"), ("export bundle", "export/bundle"),
                       ("closed-loop report", "drive/report.md"), ("continual-learning curve",
-                      "drive/continual_learning.png"), ("drive latency per stage", "drive/latency.png")):
+                      "drive/continual_learning.png"), ("drive latency per stage", "drive/latency.png"),
+                      ("reference bundle's drive + rounds", "drive_reference/report.md")):
         if (out / rel).exists():
             print(f"  {name:<36} {out / rel}")
     print(f"  {'stage timings':<36} {out / 'demo_summary.json'}")

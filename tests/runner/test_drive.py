@@ -65,6 +65,26 @@ def test_drive_inprocess_against_baselines(bundle, tmp_path):
     assert (out / "episodes.jsonl").read_text() == before and r2["configs"] == r["configs"]
 
 
+def test_first_episode_drives_a_stretch_of_a_larger_run(bundle, tmp_path, capsys):
+    # Episodes 1-2 of base seed 7 alone are those episodes of a 3-episode run: same seeds, scenarios and outcomes.
+    whole = tmp_path / "whole"
+    _drive(bundle, whole, "--episodes", "3", "--steps", "4", "--seed", "7", "--configs", "teacher", "--scenario",
+           "highway,merge", "plots=false")
+    part = tmp_path / "part"
+    _drive(bundle, part, "--episodes", "2", "--steps", "4", "--seed", "7", "--configs", "teacher", "--scenario",
+           "highway,merge", "first_episode=1", "plots=false")
+    keys = ("index", "seed", "scenario", "steps", "success", "distance_m")
+
+    def rows(out):
+        return [{k: r[k] for k in keys} for r in map(json.loads, (out / "episodes.jsonl").read_text().splitlines())]
+
+    assert rows(part) == rows(whole)[1:] and [r["index"] for r in rows(part)] == [1, 2]
+    assert [r["scenario"] for r in rows(part)] == ["merge", "highway"]
+    assert main(["drive", "--bundle", str(bundle), "--out", str(tmp_path / "bad"), "--no-progress", "--configs",
+                 "teacher", "first_episode=-1"]) != 0
+    assert "first_episode >= 0" in capsys.readouterr().err
+
+
 def test_drive_with_pid_control(bundle, tmp_path, capsys):
     out = tmp_path / "run"
     r = _drive(bundle, out, "--episodes", "2", "--steps", "6", "--configs", "teacher,random", "control=pid",

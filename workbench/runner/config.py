@@ -93,6 +93,9 @@ class DriveConfig:
     # system answering each step's prompts as one batch (runner.episode.run_lockstep); 1: one by one
     batch: int = 1
     seed: int = 0  # base seed; episode i has seed episode_seed(seed, i) (as `workbench collect`)
+    # the first episode index driven: episodes first_episode .. first_episode + episodes - 1 of the base seed's
+    # sequence (re-drive a stretch of a larger run, e.g. the seeds around one that failed)
+    first_episode: int = 0
     steps: int = 40  # decision steps (2 Hz) per episode at most
     configs: list[str] = field(default_factory=lambda: list(DEFAULT_CONFIGS))
     k: int | None = None  # memories per decision for the fast configs (None: the bundle's retrieval.k)
@@ -125,8 +128,8 @@ class DriveConfig:
             raise ConfigError(f"unknown configuration(s) {unknown or self.configs}; known: {list(PRESETS)}")
         if len(set(self.configs)) != len(self.configs):
             raise ConfigError(f"configs repeat a name: {self.configs}")
-        if self.episodes < 1 or self.steps < 1 or self.queue_m < 1 or self.queue_hz <= 0:
-            raise ConfigError("episodes, steps and queue_m must be >= 1 and queue_hz > 0")
+        if self.episodes < 1 or self.steps < 1 or self.queue_m < 1 or self.queue_hz <= 0 or self.first_episode < 0:
+            raise ConfigError("episodes, steps and queue_m must be >= 1, queue_hz > 0 and first_episode >= 0")
         if self.k is not None and self.k < 0:
             raise ConfigError(f"k must be >= 0, got {self.k}")
         if self.rounds < 0 or self.batch < 1:

@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 
 def plan(cfg: DriveConfig) -> list[dict]:
     return [{"index": i, "seed": episode_seed(cfg.seed, i), "scenario": cfg.scenarios[i % len(cfg.scenarios)]}
-            for i in range(cfg.episodes)]
+            for i in range(cfg.first_episode, cfg.first_episode + cfg.episodes)]
 
 
 def make_fast_system(cfg: DriveConfig, bundle):

@@ -1,0 +1,1 @@
+crop_margin: 0.1

@@ -1,0 +1,72 @@
+recipe: scene_encoder
+run:
+  output_dir: /tmp/s38/ref/enc
+  seed: 0
+  resume: auto
+  overwrite: false
+  log_every_steps: 10
+  checkpoint_every_steps: 0
+  keep_checkpoints: 2
+  max_steps: 0
+  tensorboard: true
+  progress: false
+  device: cpu
+  threads: 1
+data:
+  dataset: /tmp/s38/ref/con
+  train_split: train
+  val_split: val
+  weighted_sampling: true
+  check_hashes: true
+  val_max_queries: 600
+  val_max_bank: 1500
+  cache_patch_features: true
+  holdout_episodes: 0.15
+  select_by: memory
+  drop_near_duplicates: true
+  near_duplicate_ego: 0.05
+model:
+  backbone: vit_small
+  image_size_px: 112
+  patch_size_px: 16
+  vit_layers: 4
+  vit_width: 128
+  vit_heads: 4
+  vit_mlp_dim: 512
+  pooling: max
+  flatten_dim: 16
+  scene_dim: 256
+  use_ego: true
+  ego_dim: 256
+  head_dim: 128
+  decision_dim: 128
+  decision_input: fused
+  pretrained: null
+  freeze_backbone: false
+  speed_scale_mps: 10.0
+  frames: 2
+  delta_scale_mps: 1.0
+moco:
+  queue_size: 2048
+  momentum: 0.99
+  temperature: 0.07
+  sigma_act: 0.08
+  loss: paper
+  lambda_act: 1.0
+  lambda_acc: 1.0
+  lambda_dec: 1.0
+augment:
+  crop_margin: 0.1
+  brightness: 0.3
+  contrast: 0.3
+  saturation: 0.3
+  flip_prob: 0.5
+optim:
+  optimizer: adamw
+  lr: 0.001
+  momentum: 0.9
+  weight_decay: 0.05
+  batch_size: 64
+  epochs: 8
+  schedule: cosine
+  warmup_steps: 20
