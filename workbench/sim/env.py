@@ -107,8 +107,8 @@ class ClosedLoopEnv:
         scratch = Frame(episode_id=self.episode_id, index=0, timestamp_us=0)
         label_frame(scratch, rec, action)
         collision, off_road = bool(self.sim.ego.crashed), not self.sim.ego.on_road
-        reason = ("collision" if collision else "off_road" if off_road else "road_end" if rec.road_end
-                  else "deadlock" if rec.deadlock else "blocked" if rec.blocked else "max_steps" if self.sim.step_index >= self.max_steps else "")
+        reason = ("collision" if collision else "off_road" if off_road else rec.end_reason
+                  or ("max_steps" if self.sim.step_index >= self.max_steps else ""))
         return obs, Events(collision=collision, off_road=off_road, done=bool(reason), reason=reason,
                            step=self.sim.step_index, controls=scratch.controls, meta_action=scratch.meta_action,
                            extras=scratch.extras, record=rec)

@@ -116,9 +116,8 @@ def _drive(env, policy, sim_cfg, writer, pool, t: dict[str, float], obs) -> tupl
         waiting.append((frame, obs.image, rec, decision))
         flush(False)
         t["write"] += time.perf_counter() - t1
-        if frame.crashed or frame.off_road or rec.road_end or rec.deadlock or rec.blocked:
-            end = ("crashed" if frame.crashed else "off_road" if frame.off_road else
-                   "road_end" if rec.road_end else "deadlock" if rec.deadlock else "blocked")
+        if frame.crashed or frame.off_road or rec.end_reason:
+            end = "crashed" if frame.crashed else "off_road" if frame.off_road else rec.end_reason
             break
         if i + 1 < sim_cfg.steps:
             obs = env.observe()

@@ -57,6 +57,12 @@ class StepRecord:
     deadlock: bool = False  # stopped for SimConfig.deadlock_s with nothing to wait for
     blocked: bool = False  # the same standstill behind a standing vehicle across the route (highway._route_blocked)
 
+    @property
+    def end_reason(self) -> str:
+        """The episode end this interval gives by itself: ``road_end``, ``deadlock``, ``blocked`` or "" (a
+        collision and leaving the road are the ego's state, read from the simulator)."""
+        return "road_end" if self.road_end else "deadlock" if self.deadlock else "blocked" if self.blocked else ""
+
 
 def ego_state(v: EgoVehicle) -> Ego:
     """The schema ``Ego`` of the ego vehicle ``v`` (world pose; velocity, acceleration in the ego frame)."""

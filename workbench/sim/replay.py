@@ -207,8 +207,8 @@ def _run(env: ClosedLoopEnv, src: ReplaySource, at: int | None, decision: Any, t
             fresh = not memory
         _, ev = env.step(action, observe=False)
         i += 1
-        if ev.record.road_end or ev.record.deadlock or ev.record.blocked:
-            end = "road_end" if ev.record.road_end else "deadlock" if ev.record.deadlock else "blocked"
+        if ev.record.end_reason:
+            end = ev.record.end_reason
             obs = env.observe()
             gap = _min(gap, _clearance_m(obs.frame, watch))
             break

@@ -102,7 +102,7 @@ def format_stats(stats: dict[str, Any]) -> str:
     lines = []
     for sc, s in stats.items():
         lines.append(f"{sc}: {s['episodes']} episodes, {s['frames']} frames, {s['crashed_frames']} crashed frames, "
-                     f"{s['deadlocks']} deadlocks, {s.get('blocked', 0)} blocked by a wreck, ACT chance level {s['act_chance_level']}")
+                     f"{s['deadlocks']} deadlocks, {s['blocked']} blocked by a wreck, ACT chance level {s['act_chance_level']}")
         for key in ("meta_action", "steer", "brake", "command", "end", "policy"):
             lines.append(f"  {key:<11} " + "  ".join(f"{k}:{v}" for k, v in s[key].items()))
     return "\n".join(lines)

@@ -91,8 +91,9 @@ def _correction(e: Experience) -> bool:
 
 def same_scene(query: Experience, same_scene_share: float) -> bool:
     """Whether a k>0 training row of ``query`` shows the query's own experience first: always for a verified
-    reflection correction (the scene the runner's reflection makes retrieval find; never a k=0 row), else when a
-    hash of the id (independent of :func:`zero_shot`'s) is below ``same_scene_share``."""
+    reflection correction (the scene the runner's reflection makes retrieval find; such a row is never made k=0),
+    else, for a row not chosen k=0, when a hash of the id (independent of :func:`zero_shot`'s) is below
+    ``same_scene_share``."""
     return _correction(query) or _hashed_unit(f"{query.id}#same-scene") < same_scene_share
 
 
@@ -197,14 +198,14 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     short = zero = own = 0
     for q, (rows, scores) in zip(queries, found, strict=True):
         exemplars = [bank.experiences[j] for j in rows]
-        zero_row = cfg.k > 0 and zero_shot(q.id, cfg.k_zero_share) and not _correction(q)
-        if cfg.k > 0 and q.split == "train" and not zero_row and same_scene(q, cfg.same_scene_share):
+        train = cfg.k > 0 and q.split == "train"
+        if cfg.k > 0 and zero_shot(q.id, cfg.k_zero_share) and not (train and _correction(q)):
+            exemplars, scores = [], []  # chosen k=0 (not counted as fewer_than_k)
+            zero += 1
+        elif train and same_scene(q, cfg.same_scene_share):
             # the query's own experience first, as a memory of this very scene is retrieved (similarity 1)
             exemplars, scores = [q, *exemplars[:cfg.k - 1]], [1.0, *scores[:cfg.k - 1]]
             own += 1
-        elif zero_row:
-            exemplars, scores = [], []  # chosen k=0 (not counted as fewer_than_k)
-            zero += 1
         else:
             short += int(len(rows) < cfg.k)
         by_split.setdefault(q.split, []).append(sft_example(q, exemplars, scores, cfg.layout))
