@@ -32,9 +32,18 @@ def test_queue_is_the_last_m_frames_at_1hz():
     fr = frames_at(10, 12.0)  # 121 frames, crash at t = 12 s
     q = accident_queue(fr, 120, m=10, hz=1.0)
     assert [fr[j].timestamp_us for j in q] == [int(t * 1e6) for t in range(2, 12)]
-    # A short log gives fewer frames; nothing before the log starts.
+    # A short log gives fewer frames; nothing before the log starts. The clock starts with the episode: the
+    # first frame is queued, and so is the frame half a second before the crash.
     fr = frames_at(10, 3.5)
-    assert [fr[j].timestamp_us / 1e6 for j in accident_queue(fr, 35, m=10)] == [0.5, 1.5, 2.5]
+    assert [fr[j].timestamp_us / 1e6 for j in accident_queue(fr, 35, m=10)] == [0.0, 1.0, 2.0, 3.0]
+    fr = frames_at(2, 1.5)  # an accident at the fourth decision of a 2 Hz loop
+    assert accident_queue(fr, 3, m=10) == [0, 2]
+    # Frames handed over from later in the episode keep the episode's clock (start_us), not their own.
+    fr = frames_at(2, 20.0)[15:]  # t = 7.5 .. 20 s, crash at 20 s
+    q = [fr[j].timestamp_us / 1e6 for j in accident_queue(fr, len(fr) - 1, m=10, start_us=0)]
+    assert q == [float(t) for t in range(10, 20)]
+    q = [fr[j].timestamp_us / 1e6 for j in accident_queue(fr, len(fr) - 1, m=10)]
+    assert q == [t + 0.5 for t in range(10, 20)]
     # Irregular timestamps: the latest frame at or before each second.
     fr = [Frame("e", i, t) for i, t in enumerate([0, 700_000, 1_300_000, 2_200_000, 3_000_000])]
     assert accident_queue(fr, 4, m=3) == [0, 1, 2]
@@ -117,7 +126,7 @@ def test_build_memory_with_reflection(tmp_path):
                          load_config(MemoryConfig, {}, ["reflection.enabled=true"]))
     assert "reflection" not in stats["origins"]
     assert stats["reflection"]["verification"] == {
-        "accidents": 2, "verified": 0, "unverified_written": 0, "unverified_dropped": 6, "avoidable": 0,
+        "accidents": 2, "verified": 0, "unverified_written": 0, "unverified_dropped": 5, "avoidable": 0,
         "corrected": 0, "corrected_at_earliest": 0, "facts_gaps": 0, "avoidable_unobserved": 0, "unavoidable": 0,
         "not_verifiable": 2, "fragile_frames": 0, "share_corrected_at_earliest": None,
         "per_accident": stats["reflection"]["verification"]["per_accident"]}
@@ -240,8 +249,8 @@ def test_short_episode_says_so_and_unavoidable_accidents_are_not_corrected():
     cfg = MemoryConfig(reflection=PHYSICS)
     rows = reflect_episode(ep, "ds", "train", cfg, {}, AnalyticTeacher())
     prompt = rows[0]
-    assert len(rows) == 1 and len(prompt["queue"]) == 1 and not prompt["queue_complete"]
-    assert "only 1 of 10 frames" in prompt["queue_note"] and prompt["queue_note"] in prompt["messages"][1]["content"]
+    assert len(rows) == 1 and len(prompt["queue"]) == 2 and not prompt["queue_complete"]
+    assert "only 2 of 10 frames" in prompt["queue_note"] and prompt["queue_note"] in prompt["messages"][1]["content"]
     assert prompt["reference"].startswith("No queued decision could have avoided the accident")
     # The queued frame carries D, R and S: the bank's D, the executed IDLE and a reasoning (never empty).
     q = prompt["queue"][0]

@@ -21,7 +21,7 @@ def reflection_answer(mode: str, user: str) -> str:
     """The slow system's answer to a reflection prompt (its user turn lists ``### t-<s>s`` blocks): ``stop``
     corrects every queued decision to STOP; ``mixed`` also adds a block for a time not queued and one with an
     out-of-vocabulary action; ``nothing`` says no decision needs correcting; ``garbage`` is prose."""
-    times = re.findall(r"^### t-(\d+)s$", user, re.MULTILINE)
+    times = re.findall(r"^### t-([\d.]+)s$", user, re.MULTILINE)
     blocks = [f"### t-{t}s\n## Reasoning\nReflection: a vehicle ahead is close, I must stop.\n## Decision\nSTOP"
               for t in times]
     if mode == "mixed":

@@ -2,8 +2,9 @@
 
 For the first crashed frame of an episode (``Frame.crashed``) at time t_c:
 
-1. **Queue**: the last ``m`` (10) frames before it at ``hz`` (1 Hz): for k = m .. 1 the latest frame at or before
-   t_c - k/hz (frames before the log starts are left out), each with its D / R / S. D/R/S are the agent's own
+1. **Queue**: the last ``m`` (10) frames before it at ``hz`` (1 Hz), as a queue filled on a clock started with the
+   episode holds them (:func:`accident_queue`; ``Episode.extras["start_timestamp_us"]`` when the frames given
+   begin later than the episode), each with its D / R / S. D/R/S are the agent's own
    when the frame carries them (``extras[description_key]``, ``extras["reasoning"]``, ``extras["decision"]``, as
    the closed-loop runner logs them), else those of the memory bank built from the same frame.
 2. **Prompt** (a) for the slow system: a ``messages`` list (system + user) that lists the queue, names the
@@ -105,7 +106,7 @@ from workbench.agent.reflection_actions import observable as observable
 from workbench.agent.reflection_actions import replay_search as replay_search
 from workbench.agent.reflection_actions import required_decel as required_decel
 from workbench.agent.reflection_actions import safe_action as safe_action
-from workbench.agent.reflection_records import after_words, correction_row, physics_how
+from workbench.agent.reflection_records import after_words, correction_row, physics_how, seconds_text
 from workbench.agent.reflection_records import verification_counts as verification_counts
 from workbench.agent.teachers import Teacher
 from workbench.agent.vocabulary import ACTION_WORDS, META_ACTIONS
@@ -120,13 +121,23 @@ REFLECTION_SYSTEM_PROMPT = (
     "## Reasoning\n<corrected reasoning>\n## Decision\n<ACTION>")
 
 
-def accident_queue(frames: list[Frame], crash_index: int, m: int = 10, hz: float = 1.0) -> list[int]:
-    """Positions in ``frames`` of the queue before ``frames[crash_index]`` (oldest first, no repeats)."""
+def accident_queue(frames: list[Frame], crash_index: int, m: int = 10, hz: float = 1.0,
+                   start_us: int | None = None) -> list[int]:
+    """Positions in ``frames`` of the queue before ``frames[crash_index]`` (oldest first, no repeats).
+
+    The queue is what a queue filled at ``hz`` since the episode's start holds when the accident happens: its
+    clock ticks at ``start_us`` (default: the first frame's time) + k / ``hz``, and for each of the last ``m``
+    ticks before the crash it holds the latest frame at or before the tick. A clock counted back from the crash
+    would know the crash in advance; at the start of an episode it would also skip the first frame, the only
+    decision an early accident may hinge on. Ticks before the first frame are left out."""
     t_c = frames[crash_index].timestamp_us
+    t0 = frames[0].timestamp_us if start_us is None else int(start_us)
+    period_us = int(round(1e6 / hz))
+    ticks = max(0, -(-(t_c - t0) // period_us))  # the ticks t0 + k * period strictly before t_c
     out: list[int] = []
     j = 0
-    for k in range(m, 0, -1):
-        target = t_c - int(round(k / hz * 1e6))
+    for k in range(max(0, ticks - m), ticks):
+        target = t0 + k * period_us
         if target < frames[0].timestamp_us:
             continue
         while j + 1 < crash_index and frames[j + 1].timestamp_us <= target:
@@ -167,7 +178,7 @@ def _queue(ep: Episode, dataset: str, split: str, cfg: MemoryConfig, rows_by_ind
     frames = ep.frames
     experts = None
     entries = []
-    for j in accident_queue(frames, crash, rc.m, rc.hz):
+    for j in accident_queue(frames, crash, rc.m, rc.hz, ep.extras.get("start_timestamp_us")):
         f = frames[j]
         row = rows_by_index.get(f.index)
         r = f.extras.get(rc.reasoning_key)
@@ -311,7 +322,7 @@ def _prompt_row(ep: Episode, dataset: str, split: str, crash: int, tid: str | No
              f"The last {len(entries)} decisions before the accident ({rc.hz:g} Hz)" + (f" ({note})" if note else "")
              + ":"]
     for _, e in entries:
-        lines.append(f"### t-{e['seconds_before']:.0f}s\nScene: {e['description']}\nEgo state: {e['ego_text']}\n"
+        lines.append(f"### t-{seconds_text(e['seconds_before'])}s\nScene: {e['description']}\nEgo state: {e['ego_text']}\n"
                      f"## Reasoning\n{e['reasoning']}\n## Decision\n{e['decision']}")
     lines.append("Which decisions led to the accident? Give the corrected reasoning and decision for each.")
     if answers:
@@ -320,13 +331,13 @@ def _prompt_row(ep: Episode, dataset: str, split: str, crash: int, tid: str | No
         reference = f"No correction could be verified: {info['error']}."
     elif info["mode"] == "replay" and info["avoidable"]:
         ea = info["earliest_avoiding"]
-        reference = (f"Replayed with {ea['decision']} {ea['seconds_before']:.0f} s before the accident "
+        reference = (f"Replayed with {ea['decision']} {seconds_text(ea['seconds_before'])} s before the accident "
                      f"({after_words(rc)}), the ego would not have collided, but the scene description does not "
                      "state the collision object there, nor at a later queued decision that avoids it: no "
                      "correction can cite it.")
     elif info["mode"] == "replay" and info.get("unobserved_avoiding"):
         ua = info["unobserved_avoiding"]
-        reference = (f"Replayed with {ua['decision']} {ua['seconds_before']:.0f} s before the accident "
+        reference = (f"Replayed with {ua['decision']} {seconds_text(ua['seconds_before'])} s before the accident "
                      f"({after_words(rc)}), the ego would not have collided, but that scene does not show the "
                      "collision object (it is not logged within the facts' range), and no queued decision that "
                      "shows it avoids the accident: no correction can be drawn from a scene without its cause.")

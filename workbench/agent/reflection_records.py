@@ -12,6 +12,12 @@ from workbench.agent.vocabulary import ACTION_WORDS, TRAFFIC_RULES, VRUS
 from workbench.logs.schema import Episode, Frame, ego_state_vector
 
 
+def seconds_text(seconds: float) -> str:
+    """Seconds before the accident as the reflection prompt and its answers write them (``t-1.5s``): to 0.1 s, so
+    a 2 Hz log's half seconds show and a jittered timestamp does not."""
+    return f"{round(float(seconds), 1):g}"
+
+
 def corrected_reasoning(f: Frame, tid: str, action: str, rule_id: str) -> tuple[str, str]:
     """(R_n, traffic-rule key): the facts D states about the object and the lanes, the rule and the decision."""
     facts = facts_from_frame(f)
@@ -50,9 +56,9 @@ def correction_row(ep: Episode, split: str, e: dict, f: Frame, crash: int, tid: 
     # R_n reads as a reasoning about the scene itself (the fast system cannot know the future); the
     # look-back ("I chose X, which led to the accident") is the slow system's, kept in the reference answer.
     reasoning, rule = corrected_reasoning(f, tid, new, rule_id)
-    note = (f"{e['seconds_before']:.0f} s before a collision, I chose {orig} ({ACTION_WORDS.get(orig, orig)}), "
+    note = (f"{seconds_text(e['seconds_before'])} s before a collision, I chose {orig} ({ACTION_WORDS.get(orig, orig)}), "
             f"which led to the accident; {how}.")
-    answer = f"### t-{e['seconds_before']:.0f}s\n## Reasoning\nReflection: {note} {reasoning}\n## Decision\n{new}"
+    answer = f"### t-{seconds_text(e['seconds_before'])}s\n## Reasoning\nReflection: {note} {reasoning}\n## Decision\n{new}"
     exp = Experience(
         id=f"{e['id']}#reflection",
         source_ref=SourceRef(ep.source, ep.episode_id, f.index, f.timestamp_us),

@@ -41,16 +41,20 @@ class FrameQueue:
     def __init__(self, m: int, hz: float, policy_hz: float):
         self.frames: deque = deque(maxlen=int(round(m / hz * policy_hz)) + 2)
         self.decisions: dict[int, str] = {}  # frame index -> decision, the whole episode: what a replay applies
+        self.start_us: int | None = None  # the episode's first frame time: the 1 Hz queue's clock starts there
 
     def push(self, frame, image: np.ndarray, decision: str, reasoning: str | None, description: str) -> None:
         frame.extras.update(description=description, decision=decision,
                             reasoning=reasoning or f"No reasoning: the policy chose {decision}.")
+        if self.start_us is None:
+            self.start_us = int(frame.timestamp_us)
         self.frames.append((frame, image))
         self.decisions.setdefault(frame.index, decision)  # the crash frame is pushed once more, after the step
 
     def clear(self) -> None:
         self.frames.clear()
         self.decisions.clear()
+        self.start_us = None
 
 
 def make_verifier(env, queue: FrameQueue, seed: int, reflection_config) -> Verifier:
@@ -86,7 +90,8 @@ def reflect(bundle, queue: FrameQueue, episode_id: str, scenario: str, memory_co
     if verifier is None:
         rc = dataclasses.replace(rc, verify="physics")
     cfg = dataclasses.replace(memory_config, reflection=rc)
-    ep = Episode(episode_id=episode_id, source="highway", map_name=scenario, frame_rate_hz=2.0, frames=frames)
+    ep = Episode(episode_id=episode_id, source="highway", map_name=scenario, frame_rate_hz=2.0, frames=frames,
+                 extras={"start_timestamp_us": queue.start_us})
     rows = reflect_episode(ep, DATASET, "train", cfg, {}, get_teacher("analytic", cfg.analytic), verifier)
     prompt = next((r for r in rows if r.get("kind", "prompt") == "prompt"), {})
     corrected = [Experience.from_dict({k: v for k, v in r.items() if k != "kind"}) for r in rows
