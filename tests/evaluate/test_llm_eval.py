@@ -121,8 +121,14 @@ def test_trained_model_with_memory_ablation(sft, tmp_path):
     assert abl["k0"]["exemplar_agreement"] is None and 0 <= abl["ego"]["exemplar_agreement"] <= 1
     episode = {e.id: e.source_ref.episode_id for e in bank.experiences}
     split = {e.id: e.split for e in bank.experiences}
+    fol = res["memory_following"]
+    assert (fol["k"], fol["base"]) == (1, "tokens")  # k = 1: the own memory alone
+    assert fol["own"]["n"] == fol["other"]["n"] == 24 and 0 <= fol["other"]["takeover_rate"] <= 1
+    assert "## Memory following" in (out / "report.md").read_text()
     preds = [json.loads(ln) for ln in (out / "predictions.jsonl").read_text().splitlines()]
-    assert len(preds) == 24 * 6
+    assert len(preds) == 24 * 8
+    assert sum(p["setting"].startswith("following:") for p in preds) == 48
+    preds = [p for p in preds if not p["setting"].startswith("following:")]
     for p in preds:
         ex = p["exemplar_ids"]
         if p["setting"]:  # "": the SFT file's own prompts (a share of them built at k = 0)

@@ -19,6 +19,10 @@ names (``agent.prompts.layout_of``). Exemplars never come from the query's episo
 few-shot builder's retrieval; the same for random ones). Identical prompts are answered once (greedy decoding is
 deterministic).
 
+**Memory following** (``evaluate/llm_following.py``, ``following=true``, the default with a bank): the query's own
+experience shown first, carrying the target decision (``own``) or the one a reflection would write instead
+(``other``): how often the model takes a memory of its own scene over, what a reflected correction needs.
+
 Outputs in ``out``: ``results.json`` (schema below), ``report.md``, ``confusion.png``, ``predictions.jsonl``::
 
     {"n", "accuracy", "majority_class_rate", "majority_class", "parse_failure_rate", "missing_predictions",
@@ -27,6 +31,9 @@ Outputs in ``out``: ``results.json`` (schema below), ``report.md``, ``confusion.
      "tokens_per_decision": float, "memory_ablation": {"<setting>": {"accuracy", "parse_failure_rate", "n",
      "method", "memory_size", "exemplar_vote_accuracy", "exemplar_agreement", "score_spread"} or {"skipped": reason}},
      "ablation_k", "ablation_k_source", "trained_k", "tokens" (the bank tokens used, or None),
+     "memory_following": {"k", "base", "own": {...}, "other": {"n", "takeover_rate", "kept_rate",
+                          "parse_failure_rate", "by_target": {"<ACTION>": {"n", "takeover_rate", "kept_rate"}}}}
+                         or {"skipped": reason} or {} (following=false, or answers from a predictions file),
      "model", "data", "split", "prompt_version",
      "diagnostics": {"number_copy": {"rate", "numbers", "answers"},
                      "first_wrong_check": {"wrong", "by_check": {"<check label>": count},
@@ -58,6 +65,8 @@ from workbench.data import parse_data_ref
 from workbench.errors import ConfigError, LogError
 from workbench.evaluate.decision_metrics import decision_of, plot_confusion, score
 from workbench.evaluate.llm_diagnostics import diagnostics, report_lines
+from workbench.evaluate.llm_following import PROBES, following_scores, probe_prompts
+from workbench.evaluate.llm_following import report_lines as following_lines
 from workbench.evaluate.llm_memory import (
     SETTINGS,
     ablation_settings,
@@ -89,6 +98,7 @@ class LLMEvalConfig:
     tokens: str | None = None  # scene tokens .npy aligned with bank.jsonl, for the tokens setting
     encoder: str | None = None  # scene-encoder run: embed the bank's frames here for the tokens setting
     memory_sizes: list[int] = field(default_factory=lambda: [90, 900])  # pool subsets per retrieval method
+    following: bool = True  # the memory-following probes (module docstring)
     k: int | None = None  # memories per prompt in the retrieval settings (None: the model's trained k, see above)
     max_examples: int = 0  # N queries evenly spaced over the split, so every episode has its share (0: all)
     max_new_tokens: int = 320  # the analytic teacher's longest answers are ~310 scratch-tokenizer tokens (obstacle rules)
@@ -197,7 +207,7 @@ def evaluate_llm(cfg: LLMEvalConfig) -> dict:
         preds = load_predictions(cfg.predictions)
         answers = [preds.get(("", r["id"])) for r in rows]
         results = {"missing_predictions": sum(a is None for a in answers), "latency_ms": None,
-                   "tokens_per_decision": None, "model": None, "trained_k": None}
+                   "tokens_per_decision": None, "model": None, "trained_k": None, "memory_following": {}}
         ablation = {}
         for s in cfg.ablation:
             got = [preds.get((s, r["id"])) for r in rows]
@@ -245,8 +255,10 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
     pred_rows = [{"id": r["id"], "setting": "", "prediction": a, "target": t, "exemplar_ids": r.get("exemplar_ids")}
                  for r, a, t in zip(rows, answers, targets, strict=True)]
     ablation, tokens = _ablation(cfg, rows, targets, bank_dir, k, gen, tok, pred_rows)
+    following = _following(cfg, rows, targets, bank_dir, k, tokens, gen, tok, pred_rows) if cfg.following else {}
     ms = np.asarray(latency) * 1000
     results = {"missing_predictions": 0, "model": info.get("path"), "trained_k": info.get("k"), "tokens": tokens,
+               "memory_following": following,
                "latency_ms": {"mean": float(ms.mean()) if len(ms) else None,
                               "p95": float(np.percentile(ms, 95)) if len(ms) else None, "n": len(ms), "batch_size": 1},
                "tokens_per_decision": float(np.mean(lengths)) if lengths else 0.0}
@@ -290,6 +302,26 @@ def _ablation(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir
     return ablation, tokens
 
 
+def _following(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir: Path, k: int, tokens: str | None,
+               gen: Generator, tok, pred_rows: list[dict]) -> dict:
+    """The memory-following probes (``llm_following``); appends their answers to ``pred_rows``."""
+    why = skip_reason("k0", bank_dir, None)
+    if why:
+        return {"skipped": why}
+    bank = MemoryBank.load(bank_dir)
+    layout = sft_data.prompt_layout(rows, cfg.data)
+    out: dict = {"k": k, "base": "tokens" if tokens else "random"}
+    for probe in PROBES:
+        msgs, shown = probe_prompts(rows, targets, bank, layout, k, probe, tokens=tokens, pool_rows=pool_of(bank),
+                                    seed=cfg.seed)
+        got, _, _ = gen.answer_all([render_prompt(tok, m) for m in msgs], cfg.batch_size)
+        out[probe] = following_scores(targets, shown, got)
+        pred_rows += [{"id": r["id"], "setting": f"following:{probe}", "prediction": g, "target": t, "shown": s}
+                      for r, g, t, s in zip(rows, got, targets, shown, strict=True)]
+        log.info("memory following %s: takes over %.3f", probe, out[probe]["takeover_rate"])
+    return out
+
+
 def report_md(r: dict, cfg: LLMEvalConfig) -> str:
     lat = r.get("latency_ms") or {}
     lines = [f"# Fast-system LLM evaluation: {cfg.model or cfg.predictions}", "",
@@ -331,6 +363,7 @@ def report_md(r: dict, cfg: LLMEvalConfig) -> str:
               "not tell memories apart)."]
     if r.get("memory_size_plot"):
         lines += ["", "![accuracy against memory size](memory_size.png)"]
+    lines += following_lines(r.get("memory_following") or {})
     lines += report_lines(r.get("diagnostics") or {})
     lines += ["", "Confusion matrix: `confusion.png` (rows: target, columns: predicted, INVALID = no parseable "
               "decision). Answers: `predictions.jsonl`."]
