@@ -55,6 +55,10 @@ class FewShotConfig:
     # correction of the very scene it is in, and a model that only ever saw other episodes' scenes does not take
     # it over (fewshot.same_scene). Validation rows never are.
     same_scene_share: float = 0.2
+    # Share of those same-scene rows whose own memory carries the more cautious decision a reflection writes, and
+    # which ask for it (fewshot.override_decision): rows where the memory, not D, decides. Off by default: the CPU
+    # recipe trained with 0.5 did not learn to take such a memory over (docs/results.md).
+    same_scene_override_share: float = 0.0
 
     def validate(self) -> None:
         if not 0.0 <= self.min_class_share <= 1.0 / len(META_ACTIONS):
@@ -64,6 +68,9 @@ class FewShotConfig:
             raise ConfigError(f"fewshot.k_zero_share must be in [0, 1], got {self.k_zero_share}")
         if not 0.0 <= self.same_scene_share <= 1.0:
             raise ConfigError(f"fewshot.same_scene_share must be in [0, 1], got {self.same_scene_share}")
+        if not 0.0 <= self.same_scene_override_share <= 1.0:
+            raise ConfigError("fewshot.same_scene_override_share must be in [0, 1], got "
+                              f"{self.same_scene_override_share}")
         if self.layout not in LAYOUTS:
             raise ConfigError(f"fewshot.layout must be one of {list(LAYOUTS)}, got {self.layout!r}")
         if self.k < 0:

@@ -12,6 +12,7 @@ from workbench.builders.memory.bank import build_memory
 from workbench.builders.memory.fewshot import (
     MAX_CLASS_REPEAT,
     build_fewshot,
+    OVERRIDE_DECISION,
     class_repeats,
     exemplar_pool,
     retrieve_fewshot,
@@ -270,3 +271,39 @@ def test_same_scene_rows_show_the_query_first_and_corrections_always_are():
     assert 0.14 < sum(same_scene(e, 0.2) for e in zero) / len(zero) < 0.26
     with pytest.raises(ConfigError):
         load_config(FewShotConfig, {}, ["same_scene_share=-0.1"])
+
+
+def test_override_rows_ask_for_the_own_memorys_cautious_decision(tmp_path):
+    logs = write_synthetic_logs(tmp_path / "logs", 10, 20, crash_every=5)
+    spec = adhoc_spec("native", str(logs), overrides=["split.val_fraction=0.4"])
+    cfg = load_config(MemoryConfig, {}, ["fewshot.enabled=true", "fewshot.key=ego", "stride=2",
+                                         "fewshot.same_scene_share=0.6", "fewshot.same_scene_override_share=0.5"])
+    build_memory(spec, tmp_path / "bank", cfg)
+    bank = MemoryBank.load(tmp_path / "bank")
+    by_id = {e.id: e for e in bank}
+    train = [r for r in rows(tmp_path / "bank" / "sft" / "train.jsonl") if "repeat" not in r]
+    own = [r for r in train if r["exemplar_ids"][:1] == [r["id"]]]
+    over = [r for r in own if "override_of" in r]
+    can = [r for r in own if by_id[r["id"]].decision in OVERRIDE_DECISION]
+    # about half the same-scene rows that have a more cautious decision; never a validation row
+    assert can and 0.25 * len(can) <= len(over) <= 0.75 * len(can)
+    assert not any("override_of" in r for r in train if r not in own)
+    assert not any("override_of" in r for r in rows(tmp_path / "bank" / "sft" / "val.jsonl"))
+    for r in over:
+        q = by_id[r["id"]]
+        user, answer = r["messages"][1]["content"], r["messages"][2]["content"]
+        first = user.split("### Experience 1\n", 1)[1].split("\n\n", 1)[0]
+        shown = first.rsplit("Decision: ", 1)[1]
+        assert r["override_of"] == q.decision != shown == OVERRIDE_DECISION[q.decision]
+        assert first.startswith(f"Scene: {q.description}\n")  # the own scene, verbatim
+        assert answer.endswith(f"## Decision\n{shown}") and "Experience 1 is this very scene" in answer
+    for r in own:  # a same-scene row that is not an override answers with the experience's own decision
+        if "override_of" not in r:
+            assert r["messages"][2]["content"] == by_id[r["id"]].answer_text()
+    stats = json.loads((tmp_path / "bank" / "stats.json").read_text())["fewshot"]
+    assert stats["same_scene_override"] == len(over) and stats["same_scene_override_share"] == 0.5
+    # off by default
+    assert json.loads((tmp_path / "bank" / "stats.json").read_text())["fewshot"]["same_scene"] == len(own)
+    assert MemoryConfig().fewshot.same_scene_override_share == 0.0
+    with pytest.raises(ConfigError, match="same_scene_override_share"):
+        load_config(MemoryConfig, {}, ["fewshot.same_scene_override_share=1.5"])

@@ -23,6 +23,16 @@ reflection: the corrected memory of the very scene the ego is in, retrieved firs
 other episodes' exemplars decides from D and does not take over that memory's decision. The validation rows keep
 other episodes' exemplars only (``stats["same_scene"]`` counts the rows).
 
+``FewShotConfig.same_scene_override_share`` (default 0, off): that share of the same-scene rows (a third hash; never
+a correction's) shows the own memory with **the more cautious decision a reflection writes**
+(:data:`OVERRIDE_DECISION`: AC / IDLE -> DC, LCL / LCR -> IDLE, DC -> STOP; a STOP row is never overridden) and asks
+for it, answered "Experience 1 is this very scene, decided X: …". Where the own memory agrees with D, D alone gives
+the answer and nothing in the row needs the memory; these rows do. Only slowing down, stopping and abandoning a lane
+change are shown: decisions every scene allows, where another could be impossible (a lane change into no lane) or
+unsafe (keeping speed 4 m behind a lead). The row carries ``"override_of": <the experience's own decision>``;
+``stats["same_scene_override"]`` counts them. ``eval llm``'s memory-following probe measures whether a model
+learnt to take the memory over (the CPU recipe does not: docs/results.md).
+
 ``FewShotConfig.min_class_share`` (default 0.03): the training rows are sampled per class so that every decision is
 at least that share of ``train.jsonl``: the rows of a rarer decision are repeated the fewest whole times that lift
 it there (:func:`class_repeats`, at most :data:`MAX_CLASS_REPEAT` times; each copy is its original row with
@@ -50,6 +60,7 @@ vectors. For quick iterations use ``fewshot.key=ego`` (no model, seconds) or sce
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -64,6 +75,7 @@ from workbench.agent.memory import Experience, MemoryBank, usable
 from workbench.agent.memory_config import FewShotConfig
 from workbench.agent.prompts import prompt_version, sft_example
 from workbench.agent.retrieval import Retriever, TextEmbeddingKey, group_of, make_key, score_spread
+from workbench.agent.vocabulary import ACTION_WORDS
 from workbench.builders.memory.quality import fewshot_agreement
 from workbench.config import save_config
 from workbench.fileio import write_jsonl_atomic
@@ -95,6 +107,31 @@ def same_scene(query: Experience, same_scene_share: float) -> bool:
     else, for a row not chosen k=0, when a hash of the id (independent of :func:`zero_shot`'s) is below
     ``same_scene_share``."""
     return _correction(query) or _hashed_unit(f"{query.id}#same-scene") < same_scene_share
+
+
+#: The more cautious decision an override row shows instead of the experience's own (module docstring).
+OVERRIDE_DECISION = {"AC": "DC", "IDLE": "DC", "LCL": "IDLE", "LCR": "IDLE", "DC": "STOP"}
+
+
+def override_decision(query: Experience, share: float) -> str | None:
+    """The decision a same-scene row of ``query`` shows and asks for instead of its own, or None (module
+    docstring): for a hashed ``share`` of the rows, :data:`OVERRIDE_DECISION`; never for a correction."""
+    if _correction(query) or query.decision not in OVERRIDE_DECISION or _hashed_unit(f"{query.id}#override") >= share:
+        return None
+    return OVERRIDE_DECISION[query.decision]
+
+
+def overridden(query: Experience, decision: str) -> tuple[Experience, Experience]:
+    """(the query as its override row answers it, the own memory the row shows first), both deciding
+    ``decision``; the memory's R (shown in layouts that show R) states the decision, the answer's R that a
+    memory of this very scene decides it."""
+    words = ACTION_WORDS[decision]
+    memory = dataclasses.replace(query, decision=decision,
+                                 reasoning=f"In this scene the decision is {decision} ({words}).")
+    answer = dataclasses.replace(query, decision=decision, reasoning=(
+        f"Experience 1 is this very scene, decided {decision}: a memory of the scene I am in outweighs what its "
+        f"description alone suggests. Therefore I should {words} ({decision})."))
+    return answer, memory
 
 
 def class_repeats(decisions: Sequence[str], min_share: float, max_repeat: int = MAX_CLASS_REPEAT) -> dict[str, int]:
@@ -195,20 +232,28 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     found = retrieve_fewshot(bank, queries, cfg, text_key=text_key, info=used)
     by_split: dict[str, list[dict]] = {}
     train_decisions: list[str] = []
-    short = zero = own = 0
+    short = zero = own = overrides = 0
     for q, (rows, scores) in zip(queries, found, strict=True):
         exemplars = [bank.experiences[j] for j in rows]
         train = cfg.k > 0 and q.split == "train"
+        override_of = None
         if cfg.k > 0 and zero_shot(q.id, cfg.k_zero_share) and not (train and _correction(q)):
             exemplars, scores = [], []  # chosen k=0 (not counted as fewer_than_k)
             zero += 1
         elif train and same_scene(q, cfg.same_scene_share):
             # the query's own experience first, as a memory of this very scene is retrieved (similarity 1)
-            exemplars, scores = [q, *exemplars[:cfg.k - 1]], [1.0, *scores[:cfg.k - 1]]
+            mine, other = q, override_decision(q, cfg.same_scene_override_share)
+            if other is not None:
+                override_of, (q, mine) = q.decision, overridden(q, other)
+                overrides += 1
+            exemplars, scores = [mine, *exemplars[:cfg.k - 1]], [1.0, *scores[:cfg.k - 1]]
             own += 1
         else:
             short += int(len(rows) < cfg.k)
-        by_split.setdefault(q.split, []).append(sft_example(q, exemplars, scores, cfg.layout))
+        row = sft_example(q, exemplars, scores, cfg.layout)
+        if override_of is not None:
+            row["override_of"] = override_of
+        by_split.setdefault(q.split, []).append(row)
         if q.split == "train":
             train_decisions.append(q.decision)
     classes = None
@@ -229,6 +274,7 @@ def build_fewshot(bank: MemoryBank, out_dir: str | os.PathLike, cfg: FewShotConf
     return {"examples": {s: len(r) for s, r in sorted(by_split.items())}, "k": cfg.k, "fewer_than_k": short,
             "k_zero_share": cfg.k_zero_share, "zero_shot": zero, "one_per_episode": cfg.one_per_episode,
             "same_scene_share": cfg.same_scene_share, "same_scene": own,
+            "same_scene_override_share": cfg.same_scene_override_share, "same_scene_override": overrides,
             "prompt_version": prompt_version(cfg.layout), "layout": cfg.layout,
             "skipped_queries": len(bank) - len(queries), "key": used.get("key"), "pool_size": used.get("pool_size"),
             "score_spread": used.get("score_spread"),
