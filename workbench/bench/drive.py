@@ -10,6 +10,7 @@ teacher configuration the rule table (no model at all), side by side in one run.
 
 from __future__ import annotations
 
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,13 +29,20 @@ MODEL_STAGES = ("embed", "embed_text", "llm", "simulate")
 GOAL_OVERHEAD_MS = 5.0
 
 
+def _load(bundle: str, scratch: str):
+    """The bundle with its memory log in ``scratch``: a benchmark writes nothing into the bundle it measures (a
+    shipped one included), not even the log's lock."""
+    return load_bundle(bundle, memory_log=Path(scratch) / "appended.jsonl")
+
+
 def bench_lockstep(bundle: str, *, episodes: int = 16, steps: int = 10, seed: int = 0, config: str = "fast_tokens",
                    llm_overrides: dict | None = None) -> dict:
     """Decisions per second of ``config`` driving ``episodes`` one by one against all of them side by side in
     lockstep (one batched LLM call per step), on the same seeds in one run, and whether every decision agrees."""
     cfg = check(from_dict(DriveConfig, {"bundle": bundle, "out": "bench", "episodes": episodes, "steps": steps,
                                         "seed": seed, "configs": [config], "llm": llm_overrides or {}}))
-    b = load_bundle(bundle)
+    scratch = tempfile.TemporaryDirectory(prefix="bench-drive-")
+    b = _load(bundle, scratch.name)
     perception = Perception(b.memory_config())
     fast = make_fast_system(cfg, b)
     agent = make_agent(PRESETS[config], perception, b, fast, b.k)
@@ -53,6 +61,7 @@ def bench_lockstep(bundle: str, *, episodes: int = 16, steps: int = 10, seed: in
         for env in envs:
             env.close()
         b.close()
+        scratch.cleanup()
     n_one, n_many = sum(map(len, one)), sum(map(len, many))
     same = [a["decision"] == c["decision"] for ra, rc in zip(one, many, strict=True) for a, c in zip(ra, rc)]
     return {"config": config, "episodes": episodes, "steps_max": steps,
@@ -68,8 +77,9 @@ def bench_drive(bundle: str, *, configs: tuple[str, ...] = ("teacher", "fast_tok
                 steps: int = 10, seed: int = 0, llm_overrides: dict | None = None) -> dict:
     cfg = check(from_dict(DriveConfig, {"bundle": bundle, "out": "bench", "episodes": episodes, "steps": steps,
                                         "seed": seed, "configs": list(configs), "llm": llm_overrides or {}}))
+    scratch = tempfile.TemporaryDirectory(prefix="bench-drive-")
     t0 = time.perf_counter()
-    b = load_bundle(bundle)
+    b = _load(bundle, scratch.name)
     load_s = time.perf_counter() - t0
     perception = Perception(b.memory_config())
     fast = make_fast_system(cfg, b) if any(PRESETS[c].policy == "fast" for c in configs) else None
@@ -86,6 +96,7 @@ def bench_drive(bundle: str, *, configs: tuple[str, ...] = ("teacher", "fast_tok
                 rows += ep_rows
             out["configs"][name] = _summary(rows, wall)
     b.close()
+    scratch.cleanup()
     fast_cfg = next((c for c in out["configs"].values() if "llm" in c["stages_ms"]), None)
     ref = out["configs"].get("teacher")
     if fast_cfg and ref:

@@ -11,8 +11,8 @@ from workbench.agent.vocabulary import TRAFFIC_RULES
 from workbench.builders.memory.bank import build_memory
 from workbench.builders.memory.fewshot import (
     MAX_CLASS_REPEAT,
-    build_fewshot,
     OVERRIDE_DECISION,
+    build_fewshot,
     class_repeats,
     exemplar_pool,
     retrieve_fewshot,
