@@ -65,7 +65,7 @@ from workbench.data import parse_data_ref
 from workbench.errors import ConfigError, LogError
 from workbench.evaluate.decision_metrics import decision_of, plot_confusion, score
 from workbench.evaluate.llm_diagnostics import diagnostics, report_lines
-from workbench.evaluate.llm_following import PROBES, following_scores, probe_prompts
+from workbench.evaluate.llm_following import PROBES, following_scores, probe_exemplars, probe_prompts
 from workbench.evaluate.llm_following import report_lines as following_lines
 from workbench.evaluate.llm_memory import (
     SETTINGS,
@@ -311,9 +311,10 @@ def _following(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_di
     bank = MemoryBank.load(bank_dir)
     layout = sft_data.prompt_layout(rows, cfg.data)
     out: dict = {"k": k, "base": "tokens" if tokens else "random"}
+    ex_ids = probe_exemplars(rows, bank, layout, k, tokens=tokens, pool_rows=pool_of(bank), seed=cfg.seed)
     for probe in PROBES:
-        msgs, shown = probe_prompts(rows, targets, bank, layout, k, probe, tokens=tokens, pool_rows=pool_of(bank),
-                                    seed=cfg.seed)
+        msgs, shown = probe_prompts(rows, targets, bank, layout, k, probe, tokens=tokens, pool_rows=[],
+                                    exemplar_ids=ex_ids)
         got, _, _ = gen.answer_all([render_prompt(tok, m) for m in msgs], cfg.batch_size)
         out[probe] = following_scores(targets, shown, got)
         pred_rows += [{"id": r["id"], "setting": f"following:{probe}", "prediction": g, "target": t, "shown": s}

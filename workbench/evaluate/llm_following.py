@@ -25,10 +25,13 @@ from collections import Counter
 from workbench.agent.memory import MemoryBank
 from workbench.agent.prompts import prompt_messages, user_prompt
 from workbench.agent.vocabulary import ACTION_WORDS
+from workbench.builders.memory.fewshot import OVERRIDE_DECISION
 from workbench.evaluate.decision_metrics import decision_of
 from workbench.evaluate.llm_memory import Setting, setting_prompts
 
-PROBE_DECISION = {"AC": "DC", "IDLE": "DC", "LCL": "IDLE", "LCR": "IDLE", "DC": "STOP", "STOP": "DC"}
+#: The decisions the few-shot builder's override rows show instead (the more cautious one a reflection writes),
+#: and for STOP, which those rows never override, DC.
+PROBE_DECISION = {**OVERRIDE_DECISION, "STOP": "DC"}
 PROBES = ("own", "other")
 
 
@@ -38,17 +41,25 @@ def probe_reasoning(original: str, shown: str) -> str:
             f"{shown} avoids it. Therefore I should {ACTION_WORDS[shown]} ({shown}).")
 
 
+def probe_exemplars(rows: list[dict], bank: MemoryBank, layout: str, k: int, *, tokens: str | None,
+                    pool_rows: list[int], seed: int = 0) -> list[list[str]]:
+    """The ids of the k - 1 exemplars of the base retrieval each row shows after its own memory (both probes)."""
+    if k <= 1:
+        return [[] for _ in rows]
+    base = Setting("tokens", "tokens") if tokens else Setting("random", "random")
+    return setting_prompts(rows, base, bank, layout, k - 1, tokens=tokens, pool_rows=pool_rows, seed=seed)[1]
+
+
 def probe_prompts(rows: list[dict], targets: list[str], bank: MemoryBank, layout: str, k: int, probe: str, *,
-                  tokens: str | None, pool_rows: list[int], seed: int = 0) -> tuple[list[list[dict]], list[str]]:
-    """(prompt messages, the decision the own memory shows) of every row for ``probe`` (module docstring)."""
+                  tokens: str | None, pool_rows: list[int], seed: int = 0,
+                  exemplar_ids: list[list[str]] | None = None) -> tuple[list[list[dict]], list[str]]:
+    """(prompt messages, the decision the own memory shows) of every row for ``probe`` (module docstring);
+    ``exemplar_ids``: :func:`probe_exemplars` already retrieved (else retrieved here)."""
     if probe not in PROBES:
         raise ValueError(f"probe {probe!r}: expected one of {PROBES}")
     by_id = {e.id: e for e in bank.experiences}
-    if k > 1:
-        base = Setting("tokens", "tokens") if tokens else Setting("random", "random")
-        _, ex_ids, _ = setting_prompts(rows, base, bank, layout, k - 1, tokens=tokens, pool_rows=pool_rows, seed=seed)
-    else:
-        ex_ids = [[] for _ in rows]
+    ex_ids = exemplar_ids if exemplar_ids is not None else probe_exemplars(
+        rows, bank, layout, k, tokens=tokens, pool_rows=pool_rows, seed=seed)
     msgs, shown = [], []
     for r, t, ids in zip(rows, targets, ex_ids, strict=True):
         q = by_id[r["id"]]
@@ -93,7 +104,8 @@ def report_lines(following: dict) -> list[str]:
     lines = ["", "## Memory following (the query's own scene shown first)", "",
              f"k = {following['k']}: the query's own experience, then {following['k'] - 1} exemplar(s) of "
              f"{following['base']} retrieval. `own`: that memory carries the target decision; `other`: it carries "
-             "the decision a reflection would write instead (AC/IDLE→DC, LCL/LCR→IDLE, DC→STOP, STOP→DC).", "",
+             "the decision a reflection would write instead ("
+             + ", ".join(f"{a}→{d}" for a, d in PROBE_DECISION.items()) + ").", "",
              "| probe | n | answers the memory's decision | answers the target | parse failures |", "|---|---|---|---|---|",
              f"| own | {own['n']} | {own['takeover_rate']:.3f} | {own['kept_rate']:.3f} | "
              f"{own['parse_failure_rate']:.3f} |",
