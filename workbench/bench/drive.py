@@ -77,26 +77,27 @@ def bench_drive(bundle: str, *, configs: tuple[str, ...] = ("teacher", "fast_tok
                 steps: int = 10, seed: int = 0, llm_overrides: dict | None = None) -> dict:
     cfg = check(from_dict(DriveConfig, {"bundle": bundle, "out": "bench", "episodes": episodes, "steps": steps,
                                         "seed": seed, "configs": list(configs), "llm": llm_overrides or {}}))
-    scratch = tempfile.TemporaryDirectory(prefix="bench-drive-")
-    t0 = time.perf_counter()
-    b = _load(bundle, scratch.name)
-    load_s = time.perf_counter() - t0
-    perception = Perception(b.memory_config())
-    fast = make_fast_system(cfg, b) if any(PRESETS[c].policy == "fast" for c in configs) else None
-    out: dict = {"bundle": str(Path(bundle)), "episodes": episodes, "steps_max": steps, "bundle_load_s": round(load_s, 3),
-                 "goal_overhead_ms": GOAL_OVERHEAD_MS, "configs": {}}
-    with ClosedLoopEnv(config=SimConfig(steps=steps)) as env:
-        for name in configs:
-            agent = make_agent(PRESETS[name], perception, b, fast, b.k)
-            rows, wall = [], 0.0
-            for task in plan(cfg):
-                t1 = time.perf_counter()
-                _, ep_rows = run_episode(env, agent, task, cfg, name, f"bench.{name}.{task['index']}")
-                wall += time.perf_counter() - t1
-                rows += ep_rows
-            out["configs"][name] = _summary(rows, wall)
-    b.close()
-    scratch.cleanup()
+    out: dict = {"bundle": str(Path(bundle)), "episodes": episodes, "steps_max": steps, "goal_overhead_ms": GOAL_OVERHEAD_MS,
+                 "configs": {}}
+    with tempfile.TemporaryDirectory(prefix="bench-drive-") as scratch:
+        t0 = time.perf_counter()
+        b = _load(bundle, scratch)
+        out["bundle_load_s"] = round(time.perf_counter() - t0, 3)
+        try:
+            perception = Perception(b.memory_config())
+            fast = make_fast_system(cfg, b) if any(PRESETS[c].policy == "fast" for c in configs) else None
+            with ClosedLoopEnv(config=SimConfig(steps=steps)) as env:
+                for name in configs:
+                    agent = make_agent(PRESETS[name], perception, b, fast, b.k)
+                    rows, wall = [], 0.0
+                    for task in plan(cfg):
+                        t1 = time.perf_counter()
+                        _, ep_rows = run_episode(env, agent, task, cfg, name, f"bench.{name}.{task['index']}")
+                        wall += time.perf_counter() - t1
+                        rows += ep_rows
+                    out["configs"][name] = _summary(rows, wall)
+        finally:
+            b.close()
     fast_cfg = next((c for c in out["configs"].values() if "llm" in c["stages_ms"]), None)
     ref = out["configs"].get("teacher")
     if fast_cfg and ref:

@@ -254,8 +254,11 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
     answers, lengths, latency = gen.answer_all(prompts, cfg.batch_size, cfg.latency_examples)
     pred_rows = [{"id": r["id"], "setting": "", "prediction": a, "target": t, "exemplar_ids": r.get("exemplar_ids")}
                  for r, a, t in zip(rows, answers, targets, strict=True)]
-    ablation, tokens = _ablation(cfg, rows, targets, bank_dir, k, gen, tok, pred_rows)
-    following = _following(cfg, rows, targets, bank_dir, k, tokens, gen, tok, pred_rows) if cfg.following else {}
+    # one read of the bank (~10 MB for a real one) serves the ablation and the probes
+    bank = None if skip_reason("k0", bank_dir, None) else MemoryBank.load(bank_dir)
+    ablation, tokens = _ablation(cfg, rows, targets, bank_dir, bank, k, gen, tok, pred_rows)
+    following = (_following(cfg, rows, targets, bank_dir, bank, k, tokens, gen, tok, pred_rows)
+                 if cfg.following else {})
     ms = np.asarray(latency) * 1000
     results = {"missing_predictions": 0, "model": info.get("path"), "trained_k": info.get("k"), "tokens": tokens,
                "memory_following": following,
@@ -265,16 +268,15 @@ def _generate_all(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank
     return answers, ablation, results, pred_rows
 
 
-def _ablation(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir: Path, k: int, gen: Generator,
-              tok, pred_rows: list[dict]) -> tuple[dict, str | None]:
+def _ablation(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir: Path, bank: MemoryBank | None,
+              k: int, gen: Generator, tok, pred_rows: list[dict]) -> tuple[dict, str | None]:
     """The memory-ablation table (``llm_memory``); appends each setting's answers to ``pred_rows``."""
     ablation: dict = {}
     methods = [m for m in SETTINGS if m in cfg.ablation]
     tokens = cfg.tokens
     reasons = {m: skip_reason(m, bank_dir, tokens or cfg.encoder) for m in methods}
-    if not methods or all(reasons.values()):
+    if not methods or all(reasons.values()) or bank is None:
         return {m: {"skipped": reasons[m]} for m in methods}, tokens
-    bank = MemoryBank.load(bank_dir)
     if cfg.encoder and not reasons.get("tokens", "x"):
         tokens = encoder_tokens(cfg.encoder, bank_dir, Path(cfg.out))
     pool = pool_of(bank)
@@ -302,13 +304,12 @@ def _ablation(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir
     return ablation, tokens
 
 
-def _following(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir: Path, k: int, tokens: str | None,
-               gen: Generator, tok, pred_rows: list[dict]) -> dict:
+def _following(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir: Path, bank: MemoryBank | None,
+               k: int, tokens: str | None, gen: Generator, tok, pred_rows: list[dict]) -> dict:
     """The memory-following probes (``llm_following``); appends their answers to ``pred_rows``."""
     why = skip_reason("k0", bank_dir, None)
-    if why:
+    if why or bank is None:
         return {"skipped": why}
-    bank = MemoryBank.load(bank_dir)
     layout = sft_data.prompt_layout(rows, cfg.data)
     out: dict = {"k": k, "base": "tokens" if tokens else "random"}
     ex_ids = probe_exemplars(rows, bank, layout, k, tokens=tokens, pool_rows=pool_of(bank), seed=cfg.seed)
