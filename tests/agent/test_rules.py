@@ -30,6 +30,13 @@ FAR_SIGN = Object("s", "stop_sign", Box3D((55.0, 3.0, 1.0), (0.5, 0.5, 2.0)))
 CRASHED = car("c", 50.0, lane="ego_lane", attrs=["vehicle.crashed"])
 SLOW = car("s", 40.0, vx=12.0, lane="ego_lane")
 
+def braking_lead(v=25.0, left=True, right=False, accel=-6.0, lead_mps=20.0):
+    """A lead 25 m ahead at ``lead_mps`` braking at ``-accel`` (the simulator logs it), the ego at ``v``."""
+    f = frame(v, [car("b", 30.0, vx=lead_mps, lane="ego_lane")], left=left, right=right)
+    f.extras["object_acceleration_mps2"] = {"b": accel}
+    return f
+
+
 def merging(v=27.0, x=30.0, vx=18.0):
     """The ego beside the merge's acceleration lane (it ends in 100 m), a car ahead in it at ``x`` m."""
     f = frame(v, [car("m", x, y=-4.0, vx=vx, lane="right_lane")], limit=28.0, left=False, right=False)
@@ -51,6 +58,9 @@ SCENES = {
     "yield": frame(8.0, [car("x", 30.0, y=14.0, vy=-3.7, lane="crossing")], limit=10.0),
     "route_left": frame(20.0, [], command="CHANGE_LANE_LEFT", left=True),
     "route_right": frame(20.0, [], command="CHANGE_LANE_RIGHT", right=True),
+    # stopping 2 m behind where it stops needs 25² / 2(25 + 20² / 12 - 2) = 5.6 m/s²
+    "evade_braking_left": braking_lead(left=True),
+    "evade_braking_right": braking_lead(left=False, right=True),
     "overtake_left": frame(22.0, [SLOW], left=True),
     "overtake_right": frame(22.0, [SLOW], left=False, right=True),
     "headway": frame(22.0, [SLOW], left=False, right=False),
@@ -315,3 +325,32 @@ def test_a_ring_car_closing_from_behind_is_not_yielded_to():
     ahead = frame(7.8, [car("v3", 12.0, y=-14.0, vx=2.1, vy=11.0, lane="crossing")], limit=11.0, left=True, right=False)
     ahead.extras["path_conflicts"] = {"v3": {"t_s": 1.9}}
     assert decide_frame(ahead).rule_id == "yield_stop"
+
+
+def test_a_lead_braking_too_hard_to_stop_behind_is_passed():
+    # merge-3434-00033, frame 5: 20 m behind a lead at 16.4 m/s braking at 6 m/s², the ego at 24.4 m/s; stopping
+    # behind it needs 7.4 m/s². The teacher decelerated (DC gives about 5.6 m/s²) and hit it four frames later;
+    # the replay avoids the crash with LCR there.
+    f = frame(24.4, [car("b", 24.9, vx=16.4, lane="ego_lane")], limit=29.0, left=False, right=True)
+    f.extras["object_acceleration_mps2"] = {"b": -6.0}
+    facts = facts_from_frame(f)
+    assert facts.lead_braking_mps2 == 6.0 and facts.lead_stop_need_mps2 == 7.4
+    d = decide(facts, reasoning="stepwise")
+    assert (d.action, d.rule_id) == ("LCR", "evade_braking_right")
+    assert "needs 7.4 m/s², 5 m/s² or more" in d.reasoning
+    desc = describe_facts(facts, random.Random(0))
+    assert "braking at 6.0 m/s², stopping 2 m behind where it stops needs 7.4 m/s²" in desc
+    # the lane-change hold does not keep it from passing (a keep-right LCR would be held 1 s after an LCL)
+    held = decide(facts, manoeuvre=Manoeuvre(last_lane_change=-1, since_lane_change_s=1.0))
+    assert held.rule_id == "evade_braking_right"
+    # braking that stopping behind copes with, or no free lane: the headway row brakes
+    f.extras["object_acceleration_mps2"] = {"b": -3.0}  # needs 24.4² / 2(20 + 16.4² / 6 - 2) = 4.7 m/s²
+    assert decide_frame(f).rule_id == "headway"
+    f.extras["object_acceleration_mps2"] = {"b": -6.0}
+    f.extras["adjacent_lanes"] = {"left": False, "right": False}
+    assert decide_frame(f).rule_id == "headway"
+    # comfortable braking is not stated, and a log without accelerations states none
+    f.extras["object_acceleration_mps2"] = {"b": -2.0}
+    assert "braking at" not in describe_facts(facts_from_frame(f), random.Random(0))
+    del f.extras["object_acceleration_mps2"]
+    assert facts_from_frame(f).lead_braking_mps2 is None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from workbench.agent.vocabulary import OBSTACLES
 from workbench.errors import ConfigError
 from workbench.logs.native import NativeReader, finished_episode_dirs
 from workbench.logs.schema import CATEGORIES, LANE_RELATIONS, META_ACTIONS, NAV_COMMANDS, Frame
@@ -173,6 +175,29 @@ def test_relative_velocity_is_logged_and_matches_the_motion(collected):
             assert moved == pytest.approx(mean_rel, abs=0.5)
             compared += 1
     assert compared >= 3
+
+
+def test_vehicle_accelerations_are_logged_and_match_the_speed_change(collected):
+    """extras.object_acceleration_mps2: each logged vehicle's acceleration now (static objects have none). It
+    changes within a 0.5 s interval, so it is compared with the speed change between frames in aggregate: they
+    correlate, and a vehicle braking hard at both ends of an interval slows down over it."""
+    logged, changes = [], []
+    for ep in NativeReader(collected).iter_episodes():
+        for f, g in zip(ep.frames, ep.frames[1:], strict=False):
+            acc, nxt_acc = f.extras["object_acceleration_mps2"], g.extras["object_acceleration_mps2"]
+            assert set(acc) <= {o.track_id for o in f.objects}
+            assert {o.track_id for o in f.objects if o.category not in OBSTACLES} <= set(acc)
+            for o in f.objects:
+                nxt = next((p for p in g.objects if p.track_id == o.track_id), None)
+                if o.track_id not in acc or nxt is None or o.track_id not in nxt_acc:
+                    continue
+                logged.append((acc[o.track_id] + nxt_acc[o.track_id]) / 2)
+                changes.append((math.hypot(*nxt.velocity) - math.hypot(*o.velocity)) / 0.5)
+    logged, changes = np.asarray(logged), np.asarray(changes)
+    assert len(logged) >= 50 and np.abs(logged).max() > 1.0
+    assert np.corrcoef(logged, changes)[0, 1] > 0.7
+    hard = logged <= -3.0
+    assert (changes[hard] < 0).all()
 
 
 def test_inspect_check_passes(collected, capsys):

@@ -59,6 +59,7 @@ from workbench.agent.facts_text import (
     control_name,
     difference_text,
     lane_ahead_phrase,
+    lead_braking_phrase,
     lead_sentence,
     lead_times,
     lead_vs_limit,
@@ -76,7 +77,7 @@ TOPICS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("obstacle", ("evade_left", "evade_right", "obstacle_stop", "obstacle_approach")),
     ("conflict", ("yield_stop", "yield")),
     ("route", ("route_left", "route_right")),
-    ("lead", ("overtake_left", "overtake_right", "headway")),
+    ("lead", ("evade_braking_left", "evade_braking_right", "overtake_left", "overtake_right", "headway")),
     ("merge", ("merge_gap",)),
     ("speed", ("over_limit",)),
     ("keep_right", ("keep_right",)),
@@ -93,6 +94,8 @@ VERDICTS = {
     "yield": "I slow down and yield", "route_left": "I change now", "route_right": "I change now",
     "overtake_left": "slower than my target, I overtake on the left",
     "overtake_right": "slower than my target, I overtake on the right", "headway": "too close",
+    "evade_braking_left": "braking behind it is not enough, I pass it on the left",
+    "evade_braking_right": "braking behind it is not enough, I pass it on the right",
     "merge_gap": "it merges in close ahead, I make room",
     "over_limit": "over the limit", "keep_right": "I keep right", "route_wait": "I wait for a gap",
     "below_limit": "the way is clear, I speed up",
@@ -106,7 +109,8 @@ QUOTED_STYLES = ("quoted", "quoted_first", "stepwise", "stepwise_quoted")
 STEPWISE_STYLES = ("stepwise", "stepwise_quoted")
 #: the stepwise lead check's threshold phrases (``under 2 s``, ``6 to 10 s``, ``1 m/s or more``): the rule table's
 #: constants, not D's numbers (``builders.memory.quality`` strips them, as it strips the quoted rules)
-THRESHOLD_PHRASE_RE = re.compile(r"\b(?:(?:under|over) \d+ (?:s|m/s)|\d+ to \d+ s|\d+ (?:s|m/s) or more)\b")
+THRESHOLD_PHRASE_RE = re.compile(
+    r"\b(?:(?:under|over) \d+ (?:m/s²|m/s|s)|\d+ to \d+ s|\d+ (?:m/s²|m/s|s) or more)(?!\w)")
 #: the check of a manoeuvre under way (a lane change or a stop carried through, a lane change not undone yet:
 #: ``rules.decide(..., manoeuvre=...)``), right after the lanes
 MANOEUVRE_LABEL = "Manoeuvre"
@@ -236,6 +240,10 @@ def _lead_steps(f: SceneFacts, holds: dict, quote: bool = False) -> str:
     elif o.closing_mps < -0.1:  # pulling away at 1 m/s or more lifts the headway rule's short gap
         steps.append(f"pulling away at {fmt_mps(-o.closing_mps)}, "
                      + ("1 m/s or more" if holds["pulls_away"] else "under 1 m/s"))
+    braking, need = lead_braking_phrase(f), f.lead_stop_need_mps2
+    if braking and need is not None:
+        band = c.evade_brake_need_mps2
+        steps.append(f"{braking}, " + (f"{band:g} m/s² or more" if need >= band else f"under {band:g} m/s²"))
     vs_limit = lead_vs_limit(f)
     if o.stopped:
         steps.append("it is stopped, not overtaken")

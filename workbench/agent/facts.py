@@ -92,6 +92,9 @@ from workbench.logs.schema import NAV_COMMANDS, Frame
 
 EGO_HALF_LENGTH_M = 2.4
 MAX_BRAKE_MPS2 = 6.0  # the simulator's (and a car's) emergency deceleration bound
+# D states the lead's braking from this much (comfortable braking stays under it; Frame.extras
+# ["object_acceleration_mps2"], logged by the simulator), with what stopping behind it needs
+LEAD_BRAKING_STATED_MPS2 = 3.0
 NAV_TEXT = {"LEFT": "turn left at the next intersection", "RIGHT": "turn right at the next intersection",
             "STRAIGHT": "go straight at the next intersection", "LANE_FOLLOW": "follow the lane",
             "CHANGE_LANE_LEFT": "change to the left lane", "CHANGE_LANE_RIGHT": "change to the right lane"}
@@ -137,6 +140,7 @@ class ObjectFact:
     stopped: bool
     crashed: bool
     conflict_ttc_s: float | None = None  # crossing / oncoming: time of a close approach
+    accel_mps2: float | None = None  # own longitudinal acceleration (< 0: braking), where the log has it
 
     @property
     def ttc_s(self) -> float | None:
@@ -225,6 +229,25 @@ class SceneFacts:
         return self.ego_speed_mps <= STANDSTILL_MPS
 
     @property
+    def lead_braking_mps2(self) -> float | None:
+        """How hard the moving lead brakes (m/s², > 0), when D states it (at least ``LEAD_BRAKING_STATED_MPS2``)."""
+        o = self.lead
+        if o is None or o.stopped or o.accel_mps2 is None or -o.accel_mps2 < LEAD_BRAKING_STATED_MPS2:
+            return None
+        return -o.accel_mps2
+
+    @property
+    def lead_stop_need_mps2(self) -> float | None:
+        """The constant deceleration (m/s², rounded as D states it) that stops the ego ``stop_margin_m`` behind the
+        point where the braking lead stands still, were it to keep braking as hard as now (None: D states no
+        braking lead; inf: no room)."""
+        b = self.lead_braking_mps2
+        if b is None or self.ego_standing:
+            return None
+        o = self.lead
+        return stop_need(self.ego_speed_mps, o.gap_m + o.speed_mps * o.speed_mps / (2 * b), self.stop_margin_m)
+
+    @property
     def stop_time_s(self) -> float:
         """Seconds to a standstill at the ``max_brake_mps2`` bound (rounded as D states it)."""
         return round(self.ego_speed_mps / self.max_brake_mps2, 1)
@@ -259,9 +282,11 @@ def _object_fact(o, frame: Frame, cfg: FactsConfig, policy: CriticalObjectPolicy
     elif lane in ("left_lane", "right_lane"):  # one that leaves its lane across the ego's path (a predicted path only)
         conflict = predicted
     # Stored as D states them (gaps in whole metres, speeds and times to 0.1), so the rules decide on D's numbers.
+    accel = (frame.extras.get("object_acceleration_mps2") or {}).get(o.track_id)
     return ObjectFact(o.track_id, o.category, category_noun(o.category), lane, round(x, 1), round(y, 1),
                       round(math.hypot(x, y), 1), float(round(max(gap, 0.0))), position, round(speed, 1),
-                      round(closing, 1), stopped, crashed, None if conflict is None else round(conflict, 1))
+                      round(closing, 1), stopped, crashed, None if conflict is None else round(conflict, 1),
+                      None if accel is None else round(float(accel), 1))
 
 
 def object_fact(o, frame: Frame, cfg: FactsConfig | None = None) -> ObjectFact | None:

@@ -5,6 +5,7 @@ checklist say a fact in the same words and rounding).
 
 from __future__ import annotations
 
+import math
 import random
 from collections.abc import Callable
 
@@ -66,8 +67,22 @@ def lead_sentence(f: SceneFacts) -> str:
         return ""
     times = lead_times(o, f.ego_speed_mps)
     vs_limit = lead_vs_limit(f)
+    braking = lead_braking_phrase(f)
     return (f"{o.phrase()}, at {fmt_mps(o.speed_mps)}" + (f", {vs_limit}" if vs_limit else "")
-            + f", {closing_text(o)}" + (f" ({', '.join(times)})" if times else ""))
+            + f", {closing_text(o)}" + (f" ({', '.join(times)})" if times else "") + (f"; {braking}" if braking else ""))
+
+
+def lead_braking_phrase(f: SceneFacts) -> str:
+    """``braking at 4.7 m/s², stopping 2 m behind where it stops needs 5.7 m/s²`` (a lead braking at least
+    ``LEAD_BRAKING_STATED_MPS2``; "" otherwise): whether braking behind it is enough."""
+    b, need = f.lead_braking_mps2, f.lead_stop_need_mps2
+    if b is None:
+        return ""
+    text = f"braking at {fmt_mps2(b)}"
+    if need is None:
+        return text
+    amount = "more than any car can brake" if math.isinf(need) else fmt_mps2(need)
+    return f"{text}, stopping {fmt_m(f.stop_margin_m)} behind where it stops needs {amount}"
 
 
 def lead_times(o: ObjectFact, ego_speed_mps: float) -> list[str]:

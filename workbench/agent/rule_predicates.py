@@ -29,6 +29,10 @@ class RuleConfig:
     overtake_min_ttc_s: float = 3.0  # a lead reached sooner is braked for: the lateral move alone takes about 2 s
     min_time_gap_s: float = 2.0
     ttc_dc_s: float = 6.0
+    # A braking lead that stopping behind needs this much for (SceneFacts.lead_stop_need_mps2) is passed through a
+    # free lane: DC takes about 5.6 m/s² off over a decision interval and STOP brakes at 6, so from here braking
+    # behind it leaves no margin (a lead braking at the 6 m/s² bound from a short gap)
+    evade_brake_need_mps2: float = 5.0
     limit_tolerance_mps: float = 1.0
     clear_time_gap_s: float = 3.0
     clear_ttc_s: float = 10.0
@@ -174,6 +178,17 @@ def no_better_lanes(f: SceneFacts) -> list[str]:
     if f.lead is None:
         return []
     return [side for side in ("left", "right") if f.lane(side).free and not _better(f.lane(side), f)]
+
+
+def evade_braking(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:
+    """The lead brakes so hard that stopping behind it needs ``evade_brake_need_mps2`` or more, and the lane on
+    ``side`` is free (the left one first)."""
+    def when(f: SceneFacts, c: RuleConfig) -> bool:
+        need = f.lead_stop_need_mps2
+        if need is None or need < c.evade_brake_need_mps2 or not f.lane(side).free:
+            return False
+        return side == "left" or not f.left.free
+    return when
 
 
 def overtake(side: str) -> Callable[[SceneFacts, RuleConfig], bool]:

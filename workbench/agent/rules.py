@@ -34,6 +34,10 @@ deceleration that stops the ego ``stop_margin_m`` short of the obstacle, v² / 2
                                      ego's path, ``SceneFacts.conflicts()``; not one behind the ego, which
                                      braking would not get out of the way of: ``nearest_conflict``)
  9    route_left/right       LCL/R   the route command is CHANGE_LANE_LEFT/RIGHT and that lane is free
+ 9a   evade_braking_left/r.  LCL/R   the lead brakes (D states it from 3 m/s²) so hard that stopping
+                                     ``stop_margin_m`` behind where it stops needs >= ``evade_brake_need_mps2``,
+                                     and that lane is free (the left first); within the lane-change hold too:
+                                     braking would not be enough
  10   overtake_left          LCL     the lead is slower than ego's target (the limit, else ego's speed) by
                                      >= ``overtake_gain_mps``, within ``overtake_time_gap_s``, not reached within
                                      ``overtake_min_ttc_s`` (sooner: the headway row brakes), the left lane is
@@ -109,6 +113,7 @@ from workbench.agent.rule_predicates import (
     brake_before_continuing,
     clear_ahead,
     evade,
+    evade_braking,
     headway,
     keep_right,
     lead_slower,
@@ -217,6 +222,12 @@ def _headway_text(f: SceneFacts, c: RuleConfig) -> str:
     return f"{_lead_text(f)} {_speed(f)}" + (f" {lanes}" if lanes else "")
 
 
+def _evade_braking_text(side: str) -> Callable[[SceneFacts, RuleConfig], str]:
+    def why(f: SceneFacts, c: RuleConfig) -> str:
+        return f"{_lead_text(f)} {_speed(f)} Braking behind it is not enough. {lane_sentence(f, side)}"
+    return why
+
+
 def _merge_text(f: SceneFacts, c: RuleConfig) -> str:
     lf = merging_lane(f, c)
     return (f"{lane_sentence(f, lf.side)} Its vehicle ahead merges into my lane before the lane ends, "
@@ -262,6 +273,8 @@ TABLE: tuple[Rule, ...] = (
     Rule("yield", "DC", "yield_crossing", lambda f, c: nearest_conflict_s(f) <= c.yield_ttc_s, _conflict_text),
     Rule("route_left", "LCL", "route_lane_change", route("left"), _route_text("left")),
     Rule("route_right", "LCR", "route_lane_change", route("right"), _route_text("right")),
+    Rule("evade_braking_left", "LCL", "safe_gap", evade_braking("left"), _evade_braking_text("left")),
+    Rule("evade_braking_right", "LCR", "safe_gap", evade_braking("right"), _evade_braking_text("right")),
     Rule("overtake_left", "LCL", "overtake", overtake("left"), _overtake_text("left")),
     Rule("overtake_right", "LCR", "overtake", overtake("right"), _overtake_text("right")),
     Rule("headway", "DC", "safe_gap", headway, _headway_text),
@@ -291,6 +304,8 @@ REASONING_STYLES = ("cited", "checklist", "quoted", "quoted_first", "stepwise", 
 
 
 SIDE_WORDS = {-1: "left", 1: "right"}
+#: The rows that pass a lead braking too hard to stop behind: not held back by the lane-change hold time.
+EVADE_IDS = ("evade_braking_left", "evade_braking_right")
 #: The manoeuvre rows: what the ego is doing is carried through (module docstring).
 CONTINUE_IDS = ("continue_left", "continue_right", "continue_stop")
 
@@ -337,7 +352,7 @@ def _walk(facts: SceneFacts, cfg: RuleConfig, reasoning: str, m: Manoeuvre | Non
             continue
         if rule.action in ("LCL", "LCR") and not lane_changes:
             continue
-        if m is not None and m.holds_back(rule.action, cfg):
+        if m is not None and rule.rule_id not in EVADE_IDS and m.holds_back(rule.action, cfg):
             held.append(rule.action)
             continue
         if reasoning != "cited":  # a checklist style

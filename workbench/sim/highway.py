@@ -15,6 +15,9 @@ velocity, ego frame, m/s; that car: about (0, 0)) is logged per frame in
 its speed along its heading; the ego's includes its slip angle (the kinematic bicycle model's), so it is
 exactly the ego's motion.
 
+``Frame.extras["object_acceleration_mps2"]`` (``{track_id: m/s²}``) is each logged vehicle's longitudinal
+acceleration, the one its controller applies now (< 0: braking; static objects have none).
+
 Speed limit. ``Frame.extras["speed_limit_mps"]`` is the road's posted speed in this simulation: the speed the
 expert cruises at, drawn per episode and changed mid-episode at ``TrafficParams.speed_changes`` (the same for
 every policy, so a runner's log says the limit the expert would have kept).
@@ -254,10 +257,11 @@ class HighwaySim:
             extras["bev_origin"] = [round(origin[0], 4), round(origin[1], 4)]
         extras["speed_limit_mps"] = round(self.speed_limit_mps, 4)
         state = ego_state(ego)
+        extras["object_acceleration_mps2"] = {}
         objects, extras["object_relative_velocity"] = road_objects(
             self.env.road, ego, state.velocity, radius_m=self.cfg.object_radius_m,
             image_size=(self.view.width, self.view.height), step_index=self.step_index,
-            track_id=self.track_id, pixel_box=self.pixel_box)
+            track_id=self.track_id, pixel_box=self.pixel_box, accelerations=extras["object_acceleration_mps2"])
         # Predicted conflicts along the lanes' paths and the kinds of the lanes beside the ego (highway_paths).
         # A vehicle two lanes over on the ego's own road drives parallel to it: nothing to predict.
         logged = {o.track_id: o.lane_relation for o in objects}

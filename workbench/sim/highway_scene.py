@@ -99,10 +99,12 @@ def lane_relation(ego: EgoVehicle, obj: Any) -> str:
 def road_objects(road: Any, ego: EgoVehicle, ego_velocity: tuple[float, float], *, radius_m: float,
                  image_size: tuple[int, int], step_index: int, track_id: Callable[[Any], str],
                  pixel_box: Callable[[Any], tuple[float, float, float, float]],
-                 ) -> tuple[list[Object], dict[str, list[float]]]:
+                 accelerations: dict[str, float] | None = None) -> tuple[list[Object], dict[str, list[float]]]:
     """Schema objects (``Object``) of the road objects within ``radius_m`` (``SimConfig.object_radius_m``),
     and their velocities relative to the ego (``track_id -> [forward, left]`` m/s, minus ``ego_velocity``: the
-    logged ``Ego.velocity``, ego frame; see :mod:`workbench.sim.highway`). ``image_size`` is the camera's
+    logged ``Ego.velocity``, ego frame; see :mod:`workbench.sim.highway`). ``accelerations``, when given, is
+    filled with each logged vehicle's longitudinal acceleration (m/s², < 0 braking: the one its controller
+    applies now). ``image_size`` is the camera's
     (width, height) in px, ``step_index`` the decision step (for errors), ``track_id`` and ``pixel_box`` the
     simulation's (:meth:`~workbench.sim.highway.HighwaySim.track_id`, ``pixel_box``)."""
     h = float(ego.heading)
@@ -127,6 +129,9 @@ def road_objects(road: Any, ego: EgoVehicle, ego_velocity: tuple[float, float], 
         vel = speed * np.array([math.cos(obj.heading), math.sin(obj.heading)])
         vel_ego = np.array([float(vel @ fwd), float(vel @ left)])
         rel[tid] = [round(float(v), 4) for v in vel_ego - ego_vel]
+        action = getattr(obj, "action", None)
+        if accelerations is not None and isinstance(action, dict) and "acceleration" in action:
+            accelerations[tid] = round(float(action["acceleration"]), 4)
         x1, y1, x2, y2 = pixel_box(obj)
         full = (x2 - x1) * (y2 - y1)
         # Round before testing, so a sliver that rounds to zero width is not logged as an empty box.

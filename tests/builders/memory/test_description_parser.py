@@ -192,3 +192,18 @@ def test_a_stationary_vehicle_in_the_ego_path_reads_back_as_a_conflict():
     parsed = parse_description(describe_facts(facts, random.Random(0)))
     assert [(o.crashed, o.conflict_ttc_s) for o in parsed.conflicts()] == [(True, 1.1)]
     assert decide(parsed).action == decide(facts).action == "STOP"
+
+
+def test_a_braking_lead_is_read_back():
+    # merge-3434-00033, frame 5: the lead brakes at 6 m/s²; D states it and what stopping behind it needs
+    lead = Object("b", "car", Box3D((24.9, 0.0, 0.75), (5.0, 2.0, 1.5)), velocity=(16.4, 0.0), lane_relation="ego_lane")
+    f = Frame("e", 0, 0, ego=Ego(speed=24.4, velocity=(24.4, 0.0)), command="LANE_FOLLOW", objects=[lead],
+              extras={"speed_limit_mps": 29.0, "adjacent_lanes": {"left": False, "right": True},
+                      "object_acceleration_mps2": {"b": -6.0}})
+    facts = facts_from_frame(f)
+    for seed in range(3):
+        parsed = parse_description(describe_facts(facts, random.Random(seed)))
+        assert parsed.lead.accel_mps2 == -6.0 and parsed.lead_stop_need_mps2 == facts.lead_stop_need_mps2 == 7.4
+        assert decide(parsed).rule_id == decide(facts).rule_id == "evade_braking_right"
+    f.extras["object_acceleration_mps2"] = {"b": -2.0}  # not stated: read back as unknown
+    assert parse_description(describe_facts(facts_from_frame(f), random.Random(0))).lead.accel_mps2 is None

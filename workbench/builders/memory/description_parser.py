@@ -84,7 +84,8 @@ def _object(text: str, index: int) -> ObjectFact:
         track_id=f"d{index}", category=category, noun=noun, lane=lane, x_m=gap if position != "behind" else -gap,
         y_m=y, distance_m=gap, gap_m=gap, position=position, speed_mps=float(speed.group(1)) if speed else 0.0,
         closing_mps=closing_mps, stopped=bool(qual) or category in OBSTACLES, crashed=qual == "crashed",
-        conflict_ttc_s=_num(r"passing close to ego in (\d+(?:\.\d+)?) s", rest))
+        conflict_ttc_s=_num(r"passing close to ego in (\d+(?:\.\d+)?) s", rest),
+        accel_mps2=None if (b := _num(r"braking at (\d+(?:\.\d+)?) m/s²", rest)) is None else -b)
 
 
 def _lane(side: str, sentence: str | None, index: list[int]) -> LaneFacts:
