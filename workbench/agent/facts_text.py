@@ -5,7 +5,6 @@ checklist say a fact in the same words and rounding).
 
 from __future__ import annotations
 
-import math
 import random
 from collections.abc import Callable
 
@@ -81,8 +80,7 @@ def lead_braking_phrase(f: SceneFacts) -> str:
     text = f"braking at {fmt_mps2(b)}"
     if need is None:
         return text
-    amount = "more than any car can brake" if math.isinf(need) else fmt_mps2(need)
-    return f"{text}, stopping {fmt_m(f.stop_margin_m)} behind where it stops needs {amount}"
+    return f"{text}, stopping {fmt_m(f.stop_margin_m)} behind where it stops needs {fmt_mps2(need)}"
 
 
 def lead_times(o: ObjectFact, ego_speed_mps: float) -> list[str]:

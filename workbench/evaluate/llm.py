@@ -306,10 +306,10 @@ def _ablation(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir
 
 def _following(cfg: LLMEvalConfig, rows: list[dict], targets: list[str], bank_dir: Path, bank: MemoryBank | None,
                k: int, tokens: str | None, gen: Generator, tok, pred_rows: list[dict]) -> dict:
-    """The memory-following probes (``llm_following``); appends their answers to ``pred_rows``."""
-    why = skip_reason("k0", bank_dir, None)
-    if why or bank is None:
-        return {"skipped": why}
+    """The memory-following probes (``llm_following``); appends their answers to ``pred_rows``. ``bank`` is None
+    when there is none to read (the caller's ``skip_reason``)."""
+    if bank is None:
+        return {"skipped": skip_reason("k0", bank_dir, None)}
     layout = sft_data.prompt_layout(rows, cfg.data)
     out: dict = {"k": k, "base": "tokens" if tokens else "random"}
     ex_ids = probe_exemplars(rows, bank, layout, k, tokens=tokens, pool_rows=pool_of(bank), seed=cfg.seed)

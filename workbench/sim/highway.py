@@ -257,11 +257,10 @@ class HighwaySim:
             extras["bev_origin"] = [round(origin[0], 4), round(origin[1], 4)]
         extras["speed_limit_mps"] = round(self.speed_limit_mps, 4)
         state = ego_state(ego)
-        extras["object_acceleration_mps2"] = {}
-        objects, extras["object_relative_velocity"] = road_objects(
+        objects, extras["object_relative_velocity"], extras["object_acceleration_mps2"] = road_objects(
             self.env.road, ego, state.velocity, radius_m=self.cfg.object_radius_m,
             image_size=(self.view.width, self.view.height), step_index=self.step_index,
-            track_id=self.track_id, pixel_box=self.pixel_box, accelerations=extras["object_acceleration_mps2"])
+            track_id=self.track_id, pixel_box=self.pixel_box)
         # Predicted conflicts along the lanes' paths and the kinds of the lanes beside the ego (highway_paths).
         # A vehicle two lanes over on the ego's own road drives parallel to it: nothing to predict.
         logged = {o.track_id: o.lane_relation for o in objects}

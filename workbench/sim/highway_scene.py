@@ -99,17 +99,17 @@ def lane_relation(ego: EgoVehicle, obj: Any) -> str:
 def road_objects(road: Any, ego: EgoVehicle, ego_velocity: tuple[float, float], *, radius_m: float,
                  image_size: tuple[int, int], step_index: int, track_id: Callable[[Any], str],
                  pixel_box: Callable[[Any], tuple[float, float, float, float]],
-                 accelerations: dict[str, float] | None = None) -> tuple[list[Object], dict[str, list[float]]]:
+                 ) -> tuple[list[Object], dict[str, list[float]], dict[str, float]]:
     """Schema objects (``Object``) of the road objects within ``radius_m`` (``SimConfig.object_radius_m``),
     and their velocities relative to the ego (``track_id -> [forward, left]`` m/s, minus ``ego_velocity``: the
-    logged ``Ego.velocity``, ego frame; see :mod:`workbench.sim.highway`). ``accelerations``, when given, is
-    filled with each logged vehicle's longitudinal acceleration (m/s², < 0 braking: the one its controller
-    applies now). ``image_size`` is the camera's
-    (width, height) in px, ``step_index`` the decision step (for errors), ``track_id`` and ``pixel_box`` the
+    logged ``Ego.velocity``, ego frame; see :mod:`workbench.sim.highway`), and each logged vehicle's
+    longitudinal acceleration (``track_id -> m/s²``, < 0 braking: the one its controller applies now).
+    ``image_size`` is the camera's (width, height) in px, ``step_index`` the decision step (for errors), ``track_id`` and ``pixel_box`` the
     simulation's (:meth:`~workbench.sim.highway.HighwaySim.track_id`, ``pixel_box``)."""
     h = float(ego.heading)
     ego_vel = np.asarray(ego_velocity, dtype=float)
     rel: dict[str, list[float]] = {}
+    accelerations: dict[str, float] = {}
     fwd = np.array([math.cos(h), math.sin(h)])
     left = np.array([math.sin(h), -math.cos(h)])
     width, height = image_size
@@ -130,7 +130,7 @@ def road_objects(road: Any, ego: EgoVehicle, ego_velocity: tuple[float, float], 
         vel_ego = np.array([float(vel @ fwd), float(vel @ left)])
         rel[tid] = [round(float(v), 4) for v in vel_ego - ego_vel]
         action = getattr(obj, "action", None)
-        if accelerations is not None and isinstance(action, dict) and "acceleration" in action:
+        if isinstance(action, dict) and "acceleration" in action:
             accelerations[tid] = round(float(action["acceleration"]), 4)
         x1, y1, x2, y2 = pixel_box(obj)
         full = (x2 - x1) * (y2 - y1)
@@ -151,7 +151,7 @@ def road_objects(road: Any, ego: EgoVehicle, ego_velocity: tuple[float, float], 
                           velocity=(round(float(vel_ego[0]), 4), round(float(vel_ego[1]), 4)),
                           attributes=attrs, boxes_2d=boxes, distance=round(dist, 4),
                           lane_relation=lane_relation(ego, obj), source_category=type(obj).__name__))
-    return out, rel
+    return out, rel, accelerations
 
 
 def route_command(ego: EgoVehicle, network: Any, turn: str | None, entry_road: tuple[str, str] | None,
